@@ -1,0 +1,56 @@
+//! `efcctl`: the operator's command-line tool for an efc bench.
+//!
+//! For now it has the `model` subcommand, which evaluates the optical model
+//! of a bench configuration (see `efcctl model --help`). Exit codes: 0 on
+//! success, 2 for a bad configuration, map or usage, 1 for other failures.
+
+mod maps;
+mod model;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// efcctl: operate an efc wavefront-control bench.
+#[derive(Parser, Debug)]
+#[command(name = "efcctl", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Evaluate the optical model of a bench: fiber coupling, P0, SMF NI,
+    /// pixel-aperture NI and disc NI at the fiber, per wavelength and band.
+    Model(model::ModelArgs),
+}
+
+/// An error that is the user's input's fault (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct InputError(pub String);
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Model(args) => model::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("efcctl: error: {e:#}");
+            if e.downcast_ref::<InputError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}

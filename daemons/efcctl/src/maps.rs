@@ -1,0 +1,39 @@
+//! Conversions between the optical model's matrices and FITS images.
+//!
+//! Matrices are indexed `(row, col) = (y, x)` with row 0 at the smallest y;
+//! a FITS image stores NAXIS1 = x fastest with its first row at the bottom,
+//! so row 0 of the matrix is the FITS file's first row.
+
+use efc_io::Image;
+use efc_io::fits::{self, Bitpix, Card, CardValue};
+use nalgebra::DMatrix;
+use std::path::Path;
+
+/// A matrix as a FITS-ordered image.
+pub fn to_image(m: &DMatrix<f64>) -> Image {
+    let (h, w) = (m.nrows(), m.ncols());
+    let data = (0..h)
+        .flat_map(|r| (0..w).map(move |c| m[(r, c)]))
+        .collect();
+    Image {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+/// A FITS-ordered image as a matrix.
+pub fn from_image(img: &Image) -> DMatrix<f64> {
+    DMatrix::from_fn(img.height, img.width, |r, c| img.data[r * img.width + c])
+}
+
+/// Write `m` as a 64-bit float FITS image with header `cards`.
+pub fn write_fits(path: &Path, m: &DMatrix<f64>, cards: &[Card]) -> anyhow::Result<()> {
+    fits::write(path, &to_image(m), Bitpix::F64, cards)?;
+    Ok(())
+}
+
+/// A header card (convenience).
+pub fn card(key: &str, value: CardValue, comment: &str) -> Card {
+    Card::new(key, value, comment)
+}
