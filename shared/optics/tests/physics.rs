@@ -229,7 +229,7 @@ fn overlap_focal_equals_lyot_plane() {
         let x_focal = mode.mode.inner(&focal);
         let b = pupil.field(|x, y| {
             let amp = s * w * (2.0 * PI).sqrt() * (-(PI * w * s).powi(2) * (x * x + y * y)).exp();
-            C64::from_polar(amp, 2.0 * PI * s * (x * 4.0 + y * -1.0))
+            C64::from_polar(amp, 2.0 * PI * s * (4.0 * x - y))
         });
         let x_lyot = b.inner(&lyot);
         let rel = (x_focal - x_lyot).norm() / x_lyot.norm();
