@@ -1,11 +1,12 @@
 //! `efcctl`: the operator's command-line tool for an efc bench.
 //!
-//! For now it has the `model` subcommand, which evaluates the optical model
-//! of a bench configuration (see `efcctl model --help`). Exit codes: 0 on
+//! `model` evaluates the optical model of a bench configuration, `simulate`
+//! runs the wavefront-control loop in one process against a simulated truth. Exit codes: 0 on
 //! success, 2 for a bad configuration, map or usage, 1 for other failures.
 
 mod maps;
 mod model;
+mod simulate;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -23,6 +24,9 @@ enum Command {
     /// Evaluate the optical model of a bench: fiber coupling, P0, SMF NI,
     /// pixel-aperture NI and disc NI at the fiber, per wavelength and band.
     Model(model::ModelArgs),
+    /// Run the closed loop in one process (truth bench measured, model bench
+    /// controlling), or a study (`efcctl simulate tiptilt ...`).
+    Simulate(Box<simulate::SimulateArgs>),
 }
 
 /// An error that is the user's input's fault (exit code 2).
@@ -41,6 +45,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Model(args) => model::run(&args),
+        Command::Simulate(args) => simulate::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

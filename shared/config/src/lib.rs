@@ -17,6 +17,7 @@
 #![deny(missing_docs)]
 
 use efc_optics::{Band, BandParams, BenchParams, ParamError};
+use efc_wfsc::sim::{ControlParams, PlantParams};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -69,6 +70,11 @@ pub struct Config {
     pub optics: BenchParams,
     /// `[bands]`: spectral bands.
     pub bands: Bands,
+    /// `[control]`: estimation and control settings.
+    pub control: ControlParams,
+    /// `[plant]`: the simulated truth bench (absent: truth = model, noiseless).
+    #[serde(default)]
+    pub plant: PlantParams,
 }
 
 /// A configuration that could not be read or is invalid.

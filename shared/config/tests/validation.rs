@@ -137,3 +137,38 @@ fn missing_file_is_an_io_error() {
     assert!(matches!(err, ConfigError::Io { .. }));
     assert!(err.to_string().contains("/nonexistent/efc.toml"));
 }
+
+#[test]
+fn control_and_plant_values_name_the_key() {
+    let t = shipped();
+    rejects(
+        &replace(&t, "gain = 1.0", "gain = -1.0"),
+        "control.gain",
+        "(0, 1.5]",
+    );
+    rejects(
+        &replace(&t, "pairs = 2", "pairs = 7"),
+        "control.probes.pairs",
+        "2 or 3",
+    );
+    rejects(
+        &replace(&t, "log10reg = [-3.0]", "log10reg = []"),
+        "control.log10reg",
+        "at least one",
+    );
+    rejects(
+        &replace(&t, "frozen_actuators = []", "frozen_actuators = [200]"),
+        "control.frozen_actuators",
+        "does not exist",
+    );
+    rejects(
+        &replace(&t, "actuator_gain_rms = 0.05", "actuator_gain_rms = nan"),
+        "plant.actuator_gain_rms",
+        "[0, 0.5)",
+    );
+    rejects(
+        &replace(&t, "adc_bits = 16", "adc_bits = 0"),
+        "plant.photodiode",
+        "adc_bits",
+    );
+}

@@ -9,13 +9,17 @@
 //!   compared with, or fed to, them.
 //! * [`render`]: 8-bit RGB PNG renderings for a quick look by humans, in the
 //!   same orientation a FITS viewer uses (row 0 at the bottom).
+//! * [`plot`]: PNG line plots (e.g. normalized intensity versus iteration on a
+//!   log axis), with a small built-in bitmap font.
 //!
-//! Both writers are atomic: they write `<path>.tmp` and rename it onto `path`,
+//! All writers are atomic: they write `<path>.tmp` and rename it onto `path`,
 //! so a reader never sees a half-written file.
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
 
 pub mod fits;
+mod font;
+pub mod plot;
 pub mod render;
 
 pub use fits::Image;

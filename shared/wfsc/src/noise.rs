@@ -1,0 +1,127 @@
+//! Detector noise of the simulated bench: photon (Poisson), dark and read
+//! noise, ADC quantisation and full-well saturation.
+
+use efc_optics::rng::SeededRng;
+use serde::{Deserialize, Serialize};
+
+/// Noise of the photodiode behind the fiber (`[plant.photodiode]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhotodiodeNoise {
+    /// Photoelectrons per reading for SMF NI = 1 (the fiber on the PSF core).
+    pub electrons_at_p0: f64,
+    /// Read noise per reading [e⁻ RMS].
+    pub read_noise_e: f64,
+    /// Mean dark signal per reading [e⁻] (subtracted, its shot noise stays).
+    pub dark_e: f64,
+    /// ADC resolution [bits] over the full scale.
+    pub adc_bits: u32,
+    /// ADC full scale [e⁻]; readings above it saturate.
+    pub full_scale_e: f64,
+}
+
+/// Noise of the science camera (`[plant.camera]`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraNoise {
+    /// Photoelectrons in the pixel at the non-coronagraphic peak per exposure.
+    pub electrons_at_peak: f64,
+    /// Read noise [e⁻ RMS per pixel].
+    pub read_noise_e: f64,
+    /// Mean dark signal per pixel and exposure [e⁻].
+    pub dark_e: f64,
+    /// Full well [e⁻]; pixels above it saturate.
+    pub full_well_e: f64,
+    /// Bias [e⁻] added by the electronics (and subtracted by the reduction).
+    pub bias_e: f64,
+}
+
+/// A Poisson deviate of mean `lambda` (Knuth's product method below 30,
+/// a continuity-corrected normal approximation above).
+pub fn poisson(rng: &mut SeededRng, lambda: f64) -> f64 {
+    if lambda <= 0.0 {
+        return 0.0;
+    }
+    if lambda < 30.0 {
+        let l = (-lambda).exp();
+        let mut k = 0.0;
+        let mut p = 1.0;
+        loop {
+            p *= rng.uniform();
+            if p <= l {
+                return k;
+            }
+            k += 1.0;
+        }
+    }
+    (lambda + lambda.sqrt() * rng.normal() + 0.5)
+        .floor()
+        .max(0.0)
+}
+
+impl PhotodiodeNoise {
+    /// A noisy reading of normalized intensity `ni`, returned in NI units.
+    pub fn read(&self, rng: &mut SeededRng, ni: f64) -> f64 {
+        let signal = poisson(rng, self.electrons_at_p0 * ni.max(0.0) + self.dark_e);
+        let mut e = signal + self.read_noise_e * rng.normal();
+        e = e.clamp(0.0, self.full_scale_e);
+        let lsb = self.full_scale_e / 2f64.powi(self.adc_bits as i32);
+        e = (e / lsb).round() * lsb;
+        (e - self.dark_e) / self.electrons_at_p0
+    }
+}
+
+impl CameraNoise {
+    /// A noisy pixel value of normalized intensity `ni` (NI units, bias and
+    /// mean dark removed); `saturated` is set when the pixel hit the full well.
+    pub fn read(&self, rng: &mut SeededRng, ni: f64, saturated: &mut bool) -> f64 {
+        let signal = poisson(rng, self.electrons_at_peak * ni.max(0.0) + self.dark_e);
+        let mut e = signal + self.bias_e + self.read_noise_e * rng.normal();
+        if e >= self.full_well_e {
+            e = self.full_well_e;
+            *saturated = true;
+        }
+        (e - self.bias_e - self.dark_e) / self.electrons_at_peak
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poisson_mean_and_variance() {
+        let mut rng = SeededRng::new(3);
+        for lambda in [0.7, 12.0, 400.0] {
+            let n = 100_000;
+            let xs: Vec<f64> = (0..n).map(|_| poisson(&mut rng, lambda)).collect();
+            let mean = xs.iter().sum::<f64>() / n as f64;
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
+            // 5-sigma bounds on the sample mean and a 3 % band on the variance.
+            assert!(
+                (mean - lambda).abs() < 5.0 * (lambda / n as f64).sqrt(),
+                "λ={lambda}: mean {mean}"
+            );
+            assert!((var / lambda - 1.0).abs() < 0.03, "λ={lambda}: var {var}");
+        }
+    }
+
+    #[test]
+    fn photodiode_reading_is_unbiased_and_saturates() {
+        let pd = PhotodiodeNoise {
+            electrons_at_p0: 1e9,
+            read_noise_e: 5.0,
+            dark_e: 10.0,
+            adc_bits: 16,
+            full_scale_e: 1e6,
+        };
+        let mut rng = SeededRng::new(1);
+        let n = 20_000;
+        let ni = 1e-4; // 1e5 e⁻
+        let mean = (0..n).map(|_| pd.read(&mut rng, ni)).sum::<f64>() / n as f64;
+        assert!((mean / ni - 1.0).abs() < 2e-3, "mean {mean:e}");
+        // Above full scale the reading clips at the full scale.
+        let sat = pd.read(&mut rng, 1e-2);
+        assert!((sat - (1e6 - 10.0) / 1e9).abs() < 1e-12);
+    }
+}

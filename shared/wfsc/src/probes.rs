@@ -1,0 +1,165 @@
+//! DM probe shapes for pairwise probing, and their amplitude schedule.
+//!
+//! * Fiber probes: sinusoids at the fiber's spatial frequency, u_k =
+//!   cos(2π (f_x x_k + f_y y_k) + φ_p) with f = fiber position [λ0/D] read as
+//!   cycles/D and φ_p = p·π/P for P pairs (the paper's lab probes).
+//! * Pixel probes (FALCO-style): u_k = sinc(W x_k) sinc(W y_k) cos(2π f·r_k + φ_p),
+//!   which lights a W × W λ0/D square centred on ±f.
+//!
+//! Shapes are unit-peak on the controlled actuators (zero elsewhere); the
+//! amplitude is chosen from the model so that the probe's modelled intensity
+//! is a multiple of the measured one, within bounds.
+
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+
+/// Probe settings (the `[control.probes]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProbeParams {
+    /// Number of probe pairs (2 or 3).
+    pub pairs: usize,
+    /// Target probe intensity as a multiple of the measured unprobed intensity.
+    pub intensity_ratio: f64,
+    /// Smallest probe amplitude [nm] (peak actuator height).
+    pub min_amplitude_nm: f64,
+    /// Largest probe amplitude [nm].
+    pub max_amplitude_nm: f64,
+    /// Width of the pixel-probe region [λ0/D].
+    pub pixel_region_lam0_d: f64,
+}
+
+/// Actuator centres (x, y) [D] of an n×n DM with `act_across` across D.
+pub fn actuator_positions(n_act: usize, act_across: f64) -> Vec<(f64, f64)> {
+    let pitch = 1.0 / act_across;
+    let c = |k: usize| (k as f64 - (n_act as f64 - 1.0) / 2.0) * pitch;
+    (0..n_act * n_act)
+        .map(|k| (c(k % n_act), c(k / n_act)))
+        .collect()
+}
+
+fn sinc(x: f64) -> f64 {
+    if x.abs() < 1e-12 {
+        1.0
+    } else {
+        (std::f64::consts::PI * x).sin() / (std::f64::consts::PI * x)
+    }
+}
+
+/// Unit-peak fiber probe shapes (one per pair) over all actuators, nonzero
+/// only on `controlled`.
+pub fn fiber_probes(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    freq: [f64; 2],
+    pairs: usize,
+) -> Vec<DVector<f64>> {
+    (0..pairs)
+        .map(|p| {
+            let phi = p as f64 * std::f64::consts::PI / pairs as f64;
+            shape(positions, controlled, |x, y| {
+                (2.0 * std::f64::consts::PI * (freq[0] * x + freq[1] * y) + phi).cos()
+            })
+        })
+        .collect()
+}
+
+/// Unit-peak FALCO-style pixel probes (one per pair) lighting a `width` λ0/D
+/// square centred on `center` [λ0/D].
+pub fn pixel_probes(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    center: [f64; 2],
+    width: f64,
+    pairs: usize,
+) -> Vec<DVector<f64>> {
+    (0..pairs)
+        .map(|p| {
+            let phi = p as f64 * std::f64::consts::PI / pairs as f64;
+            shape(positions, controlled, |x, y| {
+                sinc(width * x)
+                    * sinc(width * y)
+                    * (2.0 * std::f64::consts::PI * (center[0] * x + center[1] * y) + phi).cos()
+            })
+        })
+        .collect()
+}
+
+fn shape(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    f: impl Fn(f64, f64) -> f64,
+) -> DVector<f64> {
+    let mut u = DVector::zeros(positions.len());
+    for &k in controlled {
+        let (x, y) = positions[k];
+        u[k] = f(x, y);
+    }
+    let peak = u.amax();
+    if peak > 0.0 { u / peak } else { u }
+}
+
+/// Probe amplitude [m] such that the modelled probe intensity (|G p̂|² per
+/// unit amplitude², `unit_intensity`) equals `ratio` × `measured`, within
+/// [min, max] [m]. Non-finite or non-positive inputs give `max`.
+pub fn scheduled_amplitude(measured: f64, unit_intensity: f64, params: &ProbeParams) -> f64 {
+    let (lo, hi) = (
+        params.min_amplitude_nm * 1e-9,
+        params.max_amplitude_nm * 1e-9,
+    );
+    if !(measured.is_finite()
+        && measured > 0.0
+        && unit_intensity.is_finite()
+        && unit_intensity > 0.0)
+    {
+        return hi;
+    }
+    (params.intensity_ratio * measured / unit_intensity)
+        .sqrt()
+        .clamp(lo, hi)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fiber_probe_pairs_are_in_quadrature() {
+        let pos = actuator_positions(12, 10.0);
+        let ctrl: Vec<usize> = (0..144).collect();
+        let p = fiber_probes(&pos, &ctrl, [4.0, 0.0], 2);
+        // Column 3 sits at x = −0.25 D where the phase ramp is −2π: the cosine
+        // probe's peak is on an actuator, so its unit-peak scaling is exactly
+        // 1; the quadrature probe is scaled by its own largest sample.
+        let ph = |k: usize| 2.0 * std::f64::consts::PI * 4.0 * pos[k].0;
+        let peak1 = (0..144)
+            .map(|k| (ph(k) + std::f64::consts::FRAC_PI_2).cos().abs())
+            .fold(0.0, f64::max);
+        for col in 0..12 {
+            assert!((p[0][col] - ph(col).cos()).abs() < 1e-12);
+            assert!(
+                (p[1][col] - (ph(col) + std::f64::consts::FRAC_PI_2).cos() / peak1).abs() < 1e-12
+            );
+            // Constant along y for a fiber on the x axis.
+            assert!((p[0][11 * 12 + col] - p[0][col]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn schedule_is_bounded() {
+        let params = ProbeParams {
+            pairs: 2,
+            intensity_ratio: 1.0,
+            min_amplitude_nm: 0.1,
+            max_amplitude_nm: 10.0,
+            pixel_region_lam0_d: 3.0,
+        };
+        // Unit amplitude (1 m) gives intensity 1e16 → 1e-4 measured needs 1e-10 m.
+        let a = scheduled_amplitude(1e-4, 1e16, &params);
+        assert!((a - 1e-10).abs() < 1e-22, "{a:e}");
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-15 * b;
+        assert!(close(scheduled_amplitude(1e-30, 1e16, &params), 0.1e-9));
+        assert!(close(scheduled_amplitude(1.0, 1e10, &params), 10e-9));
+        assert!(close(scheduled_amplitude(f64::NAN, 1e10, &params), 10e-9));
+    }
+}

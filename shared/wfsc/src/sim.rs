@@ -1,0 +1,705 @@
+//! The in-process closed loop: a *truth* bench (the plant: its own
+//! aberrations, detector noise and model errors) is measured, and the *model*
+//! bench drives estimation and control, exactly as the daemons will over the
+//! bus.
+//!
+//! One iteration: evaluate the truth (figures of merit); relinearise the
+//! model at the current DM if due; estimate the sensed elements (perfect, or
+//! pairwise probing measured on the truth, one spectral channel per control
+//! wavelength, as a spectrograph behind the fiber or a filtered camera gives);
+//! compute the EFC update; clip to the stroke limits; apply.
+
+use crate::efc::{EfcError, EfcSolver, clip_to_stroke};
+use crate::estimator::{
+    Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
+};
+use crate::jacobian::{Elements, pixels_in_disc};
+use crate::metrics::{DmStats, dm_stats, estimate_error};
+use crate::noise::{CameraNoise, PhotodiodeNoise};
+use crate::probes::{
+    ProbeParams, actuator_positions, fiber_probes, pixel_probes, scheduled_amplitude,
+};
+use efc_optics::params::AberrationParams;
+use efc_optics::report::{Figures, report};
+use efc_optics::rng::SeededRng;
+use efc_optics::{
+    Band, Bench, BenchError, BenchParams, C64, FiberParams, LinearOperator, Mft, ParamError,
+};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+/// What is sensed and nulled.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Fibxels (EFC through the single-mode fiber).
+    Fiber,
+    /// Camera pixels in a dark hole around the fiber (conventional EFC).
+    Pixel,
+}
+
+/// How the field is estimated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimatorKind {
+    /// The truth's field is read directly (simulation only).
+    Perfect,
+    /// Pairwise DM probing measured on the truth.
+    Pairwise,
+}
+
+/// Control-loop settings (the `[control]` table).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlParams {
+    /// log10 of the Tikhonov regularisation per iteration (the last repeats).
+    pub log10reg: Vec<f64>,
+    /// If set, each iteration picks the best of these log10reg values on the
+    /// model (nonlinear model NI after the step) instead of the schedule.
+    #[serde(default)]
+    pub log10reg_search: Option<Vec<f64>>,
+    /// Loop gain applied to the EFC step.
+    pub gain: f64,
+    /// Relinearise the Jacobian every this many iterations (1 = every one).
+    pub relinearize_every: usize,
+    /// Per-actuator stroke limit of the total command [nm].
+    pub stroke_limit_nm: f64,
+    /// Radius of the pixel-mode dark hole around the fiber [λ0/D].
+    pub dark_hole_radius_lam0_d: f64,
+    /// Control every actuator, illuminated or not.
+    #[serde(default)]
+    pub control_all_actuators: bool,
+    /// Dead or frozen actuators (never commanded; held at zero).
+    #[serde(default)]
+    pub frozen_actuators: Vec<usize>,
+    /// Pairwise probing settings.
+    pub probes: ProbeParams,
+}
+
+/// The true bench (the `[plant]` table): what differs from the model.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantParams {
+    /// The truth's own aberrations (default: the model's).
+    #[serde(default)]
+    pub aberrations: Option<AberrationParams>,
+    /// RMS of per-actuator gain errors (fraction; 0.05 = 5 %).
+    #[serde(default)]
+    pub actuator_gain_rms: f64,
+    /// Lyot-stop shift of the truth relative to the model (x, y) [D].
+    #[serde(default)]
+    pub lyot_shift: [f64; 2],
+    /// Fiber offset of the truth relative to the model (x, y) [λ0/D].
+    #[serde(default)]
+    pub fiber_offset_lam0_d: [f64; 2],
+    /// Photodiode noise (none: noiseless).
+    #[serde(default)]
+    pub photodiode: Option<PhotodiodeNoise>,
+    /// Camera noise (none: noiseless).
+    #[serde(default)]
+    pub camera: Option<CameraNoise>,
+}
+
+impl ControlParams {
+    /// Check the values.
+    pub fn validate(&self, n_actuators: usize) -> Result<(), ParamError> {
+        if self.log10reg.is_empty() {
+            return Err(ParamError::new("log10reg", "must list at least one value"));
+        }
+        for (i, v) in self.log10reg.iter().enumerate() {
+            if !(v.is_finite() && (-15.0..=5.0).contains(v)) {
+                return Err(ParamError::new(
+                    format!("log10reg[{i}]"),
+                    format!("must be in [-15, 5], got {v}"),
+                ));
+            }
+        }
+        if let Some(s) = &self.log10reg_search
+            && (s.is_empty()
+                || s.iter()
+                    .any(|v| !(v.is_finite() && (-15.0..=5.0).contains(v))))
+        {
+            return Err(ParamError::new(
+                "log10reg_search",
+                "must be a non-empty list of values in [-15, 5]",
+            ));
+        }
+        if !(self.gain.is_finite() && self.gain > 0.0 && self.gain <= 1.5) {
+            return Err(ParamError::new(
+                "gain",
+                format!("must be in (0, 1.5], got {}", self.gain),
+            ));
+        }
+        if self.relinearize_every == 0 {
+            return Err(ParamError::new("relinearize_every", "must be ≥ 1"));
+        }
+        if !(self.stroke_limit_nm.is_finite() && self.stroke_limit_nm > 0.0) {
+            return Err(ParamError::new(
+                "stroke_limit_nm",
+                "must be a positive number",
+            ));
+        }
+        if !(self.dark_hole_radius_lam0_d.is_finite() && self.dark_hole_radius_lam0_d > 0.0) {
+            return Err(ParamError::new(
+                "dark_hole_radius_lam0_d",
+                "must be a positive number",
+            ));
+        }
+        if let Some(k) = self.frozen_actuators.iter().find(|&&k| k >= n_actuators) {
+            return Err(ParamError::new(
+                "frozen_actuators",
+                format!("actuator {k} does not exist ({n_actuators} actuators)"),
+            ));
+        }
+        let p = &self.probes;
+        if !(2..=3).contains(&p.pairs) {
+            return Err(ParamError::new(
+                "probes.pairs",
+                format!("must be 2 or 3, got {}", p.pairs),
+            ));
+        }
+        if !(p.intensity_ratio.is_finite() && p.intensity_ratio > 0.0) {
+            return Err(ParamError::new(
+                "probes.intensity_ratio",
+                "must be a positive number",
+            ));
+        }
+        if !(p.min_amplitude_nm.is_finite()
+            && p.min_amplitude_nm > 0.0
+            && p.max_amplitude_nm >= p.min_amplitude_nm)
+        {
+            return Err(ParamError::new(
+                "probes.min_amplitude_nm",
+                "need 0 < min_amplitude_nm ≤ max_amplitude_nm",
+            ));
+        }
+        if !(p.max_amplitude_nm.is_finite() && p.max_amplitude_nm <= 100.0) {
+            return Err(ParamError::new(
+                "probes.max_amplitude_nm",
+                "must be ≤ 100 nm",
+            ));
+        }
+        if !(p.pixel_region_lam0_d.is_finite() && p.pixel_region_lam0_d > 0.0) {
+            return Err(ParamError::new(
+                "probes.pixel_region_lam0_d",
+                "must be a positive number",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl PlantParams {
+    /// Check the values.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if !(self.actuator_gain_rms.is_finite() && (0.0..0.5).contains(&self.actuator_gain_rms)) {
+            return Err(ParamError::new("actuator_gain_rms", "must be in [0, 0.5)"));
+        }
+        for (i, v) in self.lyot_shift.iter().enumerate() {
+            if !(v.is_finite() && v.abs() <= 0.1) {
+                return Err(ParamError::new(
+                    format!("lyot_shift[{i}]"),
+                    "must be within ±0.1 D",
+                ));
+            }
+        }
+        for (i, v) in self.fiber_offset_lam0_d.iter().enumerate() {
+            if !(v.is_finite() && v.abs() <= 1.0) {
+                return Err(ParamError::new(
+                    format!("fiber_offset_lam0_d[{i}]"),
+                    "must be within ±1 λ0/D",
+                ));
+            }
+        }
+        if let Some(pd) = &self.photodiode {
+            let ok = pd.electrons_at_p0.is_finite()
+                && pd.electrons_at_p0 > 0.0
+                && pd.read_noise_e >= 0.0
+                && pd.dark_e >= 0.0
+                && (1..=32).contains(&pd.adc_bits)
+                && pd.full_scale_e > 0.0;
+            if !ok {
+                return Err(ParamError::new(
+                    "photodiode",
+                    "electrons_at_p0 and full_scale_e must be positive, noises ≥ 0, adc_bits in 1..=32",
+                ));
+            }
+        }
+        if let Some(c) = &self.camera {
+            let ok = c.electrons_at_peak.is_finite()
+                && c.electrons_at_peak > 0.0
+                && c.read_noise_e >= 0.0
+                && c.dark_e >= 0.0
+                && c.full_well_e > 0.0
+                && c.bias_e >= 0.0;
+            if !ok {
+                return Err(ParamError::new(
+                    "camera",
+                    "electrons_at_peak and full_well_e must be positive, noises and bias ≥ 0",
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The truth's bench parameters derived from the model's.
+    pub fn truth_params(&self, model: &BenchParams) -> BenchParams {
+        let mut p = model.clone();
+        if let Some(a) = &self.aberrations {
+            p.aberrations = a.clone();
+        }
+        p.coronagraph.lyot.offset[0] += self.lyot_shift[0];
+        p.coronagraph.lyot.offset[1] += self.lyot_shift[1];
+        for f in &mut p.fibers {
+            f.position_lam0_d[0] += self.fiber_offset_lam0_d[0];
+            f.position_lam0_d[1] += self.fiber_offset_lam0_d[1];
+        }
+        p
+    }
+}
+
+/// Errors of a simulation.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// A bench could not be built.
+    #[error(transparent)]
+    Bench(#[from] BenchError),
+    /// A parameter is invalid.
+    #[error("invalid parameter {0}")]
+    Param(#[from] ParamError),
+    /// The solver failed.
+    #[error(transparent)]
+    Efc(#[from] EfcError),
+    /// The estimator failed.
+    #[error(transparent)]
+    Estimator(#[from] EstimatorError),
+}
+
+/// Everything a run needs besides the benches.
+#[derive(Clone, Debug)]
+pub struct SimSettings {
+    /// Fiber or pixel control.
+    pub mode: Mode,
+    /// Estimator.
+    pub estimator: EstimatorKind,
+    /// Number of control iterations.
+    pub iterations: usize,
+    /// Control settings.
+    pub control: ControlParams,
+    /// Plant settings.
+    pub plant: PlantParams,
+    /// Seed of the noise and of the actuator gain errors.
+    pub seed: u64,
+}
+
+/// The record of one iteration (state measured before its correction).
+#[derive(Clone, Debug, Serialize)]
+pub struct IterationRecord {
+    /// Iteration number (0 = initial state).
+    pub iteration: usize,
+    /// Truth figures per evaluation wavelength.
+    pub per_wavelength: Vec<(f64, Figures)>,
+    /// Truth figures averaged over the evaluation band.
+    pub band: Figures,
+    /// DM surface statistics within the pupil.
+    pub dm: DmStats,
+    /// Relative error of the estimate used at this iteration (NaN when none).
+    pub estimate_error: f64,
+    /// log10reg used for this iteration's step.
+    pub log10reg: f64,
+    /// β used for this iteration's step.
+    pub beta: f64,
+    /// Actuators clipped by the stroke limit in this step.
+    pub clipped: usize,
+    /// Probe amplitude used [m] (0 for the perfect estimator).
+    pub probe_amplitude_m: f64,
+    /// Worst condition number of H over the elements (1 for perfect).
+    pub worst_condition: f64,
+}
+
+/// A closed-loop simulation (see the module doc).
+pub struct Simulation {
+    model: Bench,
+    truth_eval: Bench,
+    truth_ctrl: Bench,
+    settings: SimSettings,
+    controlled: Vec<usize>,
+    gains: DVector<f64>,
+    rng: SeededRng,
+    /// Sensed elements per control channel of the model.
+    model_elements: Vec<Elements>,
+    /// The same elements on the truth at the control wavelengths.
+    truth_elements: Vec<Elements>,
+    /// Current DM command [m] (all actuators).
+    pub command: DVector<f64>,
+}
+
+impl Simulation {
+    /// Build the model bench for `control_band`, the truth for `eval_band` and
+    /// for the control wavelengths.
+    pub fn new(
+        model_params: &BenchParams,
+        eval_band: &Band,
+        control_band: &Band,
+        settings: SimSettings,
+    ) -> Result<Self, SimError> {
+        settings
+            .control
+            .validate(model_params.dm.n_act.pow(2))
+            .map_err(|e| e.prefixed("control"))?;
+        settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
+        let model = Bench::new(model_params, control_band)?;
+        let truth_params = settings.plant.truth_params(model_params);
+        let truth_eval = Bench::new(&truth_params, eval_band)?;
+        let truth_ctrl = if eval_band == control_band {
+            truth_eval.clone()
+        } else {
+            Bench::new(&truth_params, control_band)?
+        };
+        let n_act = model.dm().n_actuators();
+        let illum = model.dm().illuminated(model.pupil());
+        let controlled: Vec<usize> = (0..n_act)
+            .filter(|&k| {
+                (settings.control.control_all_actuators || illum[k])
+                    && !settings.control.frozen_actuators.contains(&k)
+            })
+            .collect();
+        let mut rng = SeededRng::new(settings.seed);
+        let gains = DVector::from_fn(n_act, |_, _| {
+            1.0 + settings.plant.actuator_gain_rms * rng.normal()
+        });
+        // The pixel dark hole is a region of the camera around the model's
+        // fibers; the truth's camera samples the same pixels.
+        let dark_hole: Vec<(usize, usize)> = model_params
+            .fibers
+            .iter()
+            .flat_map(|f| {
+                pixels_in_disc(
+                    &model,
+                    f.position_lam0_d,
+                    settings.control.dark_hole_radius_lam0_d,
+                )
+            })
+            .collect();
+        let elements = |bench: &Bench| -> Vec<Elements> {
+            (0..bench.channels().len())
+                .map(|c| match settings.mode {
+                    Mode::Fiber => Elements::fibxels(bench, c),
+                    Mode::Pixel => Elements::pixels(bench, c, &dark_hole),
+                })
+                .collect()
+        };
+        let model_elements = elements(&model);
+        let truth_elements = elements(&truth_ctrl);
+        Ok(Simulation {
+            command: DVector::zeros(n_act),
+            model,
+            truth_eval,
+            truth_ctrl,
+            settings,
+            controlled,
+            gains,
+            rng,
+            model_elements,
+            truth_elements,
+        })
+    }
+
+    /// The model bench (control wavelengths).
+    pub fn model(&self) -> &Bench {
+        &self.model
+    }
+
+    /// The truth bench at the evaluation wavelengths.
+    pub fn truth(&self) -> &Bench {
+        &self.truth_eval
+    }
+
+    /// Controlled actuator indices.
+    pub fn controlled(&self) -> &[usize] {
+        &self.controlled
+    }
+
+    /// The surface the truth's DM takes for command `u` [m] (with its gain errors).
+    pub fn true_surface(&self, u: &DVector<f64>) -> DMatrix<f64> {
+        self.truth_eval.dm().surface(&u.component_mul(&self.gains))
+    }
+
+    /// Noiseless truth element values at control channel `c` for command `u`.
+    pub fn truth_values(&self, c: usize, u: &DVector<f64>) -> Vec<C64> {
+        let e = self.truth_ctrl.pupil_field(c, &self.true_surface(u));
+        self.truth_elements[c].values(&self.truth_ctrl.vortex().forward(&e))
+    }
+
+    /// Normalisation of an element's intensity on `bench` at channel `c`
+    /// (P0 for fibxels, the non-coronagraphic peak for pixels).
+    fn norm(&self, bench: &Bench, c: usize) -> f64 {
+        let ch = &bench.channels()[c];
+        match self.settings.mode {
+            Mode::Fiber => ch.p0,
+            Mode::Pixel => ch.peak,
+        }
+    }
+
+    /// A (noisy) measurement of the element intensities at control channel
+    /// `c` for command `u`, in model power units.
+    pub fn measure(&mut self, c: usize, u: &DVector<f64>) -> Vec<f64> {
+        let truth_norm = self.norm(&self.truth_ctrl, c);
+        let model_norm = self.norm(&self.model, c);
+        let values = self.truth_values(c, u);
+        let mut saturated = false;
+        values
+            .iter()
+            .map(|y| {
+                let ni = y.norm_sqr() / truth_norm;
+                let noisy = match (
+                    self.settings.mode,
+                    &self.settings.plant.photodiode,
+                    &self.settings.plant.camera,
+                ) {
+                    (Mode::Fiber, Some(pd), _) => pd.read(&mut self.rng, ni),
+                    (Mode::Pixel, _, Some(cam)) => cam.read(&mut self.rng, ni, &mut saturated),
+                    _ => ni,
+                };
+                noisy * model_norm
+            })
+            .collect()
+    }
+
+    fn figures(&self) -> (Vec<(f64, Figures)>, Figures) {
+        let r = report(&self.truth_eval, &self.true_surface(&self.command));
+        let per = r
+            .channels
+            .into_iter()
+            .map(|c| (c.wavelength_nm, c.figures))
+            .collect();
+        (per, r.band)
+    }
+
+    fn linearize(&self) -> Result<(Vec<DMatrix<C64>>, EfcSolver), SimError> {
+        let surface = self.model.dm().surface(&self.command);
+        let blocks: Vec<DMatrix<C64>> = self
+            .model_elements
+            .iter()
+            .map(|el| {
+                el.jacobian(
+                    &self.model,
+                    &self.model.pupil_field(el.channel, &surface),
+                    &self.controlled,
+                )
+            })
+            .collect();
+        let rows: usize = blocks.iter().map(|b| b.nrows()).sum();
+        let mut g = DMatrix::zeros(rows, self.controlled.len());
+        let mut r0 = 0;
+        for b in &blocks {
+            g.view_mut((r0, 0), b.shape()).copy_from(b);
+            r0 += b.nrows();
+        }
+        Ok((blocks, EfcSolver::new(&g)?))
+    }
+
+    fn scatter(&self, du: &DVector<f64>) -> DVector<f64> {
+        let mut full = DVector::zeros(self.command.len());
+        for (j, &k) in self.controlled.iter().enumerate() {
+            full[k] = du[j];
+        }
+        full
+    }
+
+    /// Pairwise estimate at channel `c`; returns (field, amplitude [m], worst condition).
+    fn pairwise(&mut self, c: usize, g: &DMatrix<C64>) -> Result<(Vec<C64>, f64, f64), SimError> {
+        let p = self.settings.control.probes.clone();
+        let pos = actuator_positions(
+            self.model.params().dm.n_act,
+            self.model.params().dm.act_across_pupil,
+        );
+        let shapes = match self.settings.mode {
+            Mode::Fiber => fiber_probes(
+                &pos,
+                &self.controlled,
+                self.model.params().fibers[0].position_lam0_d,
+                p.pairs,
+            ),
+            Mode::Pixel => pixel_probes(
+                &pos,
+                &self.controlled,
+                self.model.params().fibers[0].position_lam0_d,
+                p.pixel_region_lam0_d,
+                p.pairs,
+            ),
+        };
+        let unit: Vec<Vec<C64>> = shapes
+            .iter()
+            .map(|s| {
+                let sc = DVector::from_fn(self.controlled.len(), |j, _| {
+                    C64::new(s[self.controlled[j]], 0.0)
+                });
+                (g * sc).iter().copied().collect()
+            })
+            .collect();
+        let n = g.nrows();
+        let u0 = self.command.clone();
+        let i0 = self.measure(c, &u0);
+        let mean_i0 = i0.iter().sum::<f64>() / n as f64;
+        let unit_int =
+            unit.iter().flatten().map(|r| r.norm_sqr()).sum::<f64>() / (n * p.pairs) as f64;
+        let a = scheduled_amplitude(mean_i0, unit_int, &p);
+        let mut est = PairwiseEstimator::new(n, p.pairs);
+        est.begin(
+            unit.iter()
+                .map(|r| r.iter().map(|v| v * a).collect())
+                .collect(),
+        );
+        est.update(&Measurement::Intensity {
+            step: Step::Unprobed,
+            values: i0,
+        })?;
+        for (k, s) in shapes.iter().enumerate() {
+            for (sign, f) in [(Sign::Plus, 1.0), (Sign::Minus, -1.0)] {
+                let values = self.measure(c, &(&u0 + s * (a * f)));
+                est.update(&Measurement::Intensity {
+                    step: Step::Probe { k, sign },
+                    values,
+                })?;
+            }
+        }
+        let e = est.estimate()?;
+        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
+        Ok((e.field, a, worst))
+    }
+
+    /// Model-predicted mean normalized intensity of the sensed elements after
+    /// applying `u` (nonlinear model, control wavelengths).
+    fn model_cost(&self, u: &DVector<f64>) -> f64 {
+        let surface = self.model.dm().surface(u);
+        let mut total = 0.0;
+        let mut count = 0.0;
+        for el in &self.model_elements {
+            let e = self.model.pupil_field(el.channel, &surface);
+            let norm = self.norm(&self.model, el.channel);
+            for y in el.values(&self.model.vortex().forward(&e)) {
+                total += y.norm_sqr() / norm;
+                count += 1.0;
+            }
+        }
+        total / count
+    }
+
+    /// Run the loop; `on_iteration` sees each record as it is made. The last
+    /// record is the state after the final correction.
+    pub fn run(
+        &mut self,
+        mut on_iteration: impl FnMut(&IterationRecord),
+    ) -> Result<Vec<IterationRecord>, SimError> {
+        let mut records = Vec::new();
+        let mut lin: Option<(Vec<DMatrix<C64>>, EfcSolver)> = None;
+        let pupil = self.truth_eval.pupil().clone();
+        for it in 0..=self.settings.iterations {
+            let (per_wavelength, band) = self.figures();
+            let dm = dm_stats(&self.true_surface(&self.command), &pupil);
+            let mut rec = IterationRecord {
+                iteration: it,
+                per_wavelength,
+                band,
+                dm,
+                estimate_error: f64::NAN,
+                log10reg: f64::NAN,
+                beta: f64::NAN,
+                clipped: 0,
+                probe_amplitude_m: 0.0,
+                worst_condition: f64::NAN,
+            };
+            if it == self.settings.iterations {
+                on_iteration(&rec);
+                records.push(rec);
+                break;
+            }
+            if lin.is_none() || it % self.settings.control.relinearize_every == 0 {
+                lin = Some(self.linearize()?);
+            }
+            let Some((blocks, mut solver)) = lin.take() else {
+                unreachable!("linearised just above")
+            };
+            // Estimate, channel by channel.
+            let mut xhat = Vec::new();
+            let mut truth = Vec::new();
+            let mut worst = 1.0f64;
+            for (c, g) in blocks.iter().enumerate() {
+                let u = self.command.clone();
+                let t = self.truth_values(c, &u);
+                let x = match self.settings.estimator {
+                    EstimatorKind::Perfect => {
+                        let mut est = PerfectEstimator::default();
+                        est.begin(Vec::new());
+                        est.update(&Measurement::TrueField(t.clone()))?;
+                        est.estimate()?.field
+                    }
+                    EstimatorKind::Pairwise => {
+                        let (x, a, w) = self.pairwise(c, g)?;
+                        rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
+                        worst = worst.max(w);
+                        x
+                    }
+                };
+                xhat.extend(x);
+                truth.extend(t);
+            }
+            rec.worst_condition = worst;
+            rec.estimate_error = estimate_error(&xhat, &truth);
+            // Regularisation: the schedule, or a search on the model.
+            let sched = &self.settings.control.log10reg;
+            let mut log10reg = sched[it.min(sched.len() - 1)];
+            let gain = self.settings.control.gain;
+            if let Some(cands) = self.settings.control.log10reg_search.clone() {
+                let mut best = (f64::INFINITY, log10reg);
+                for l in cands {
+                    let du = self.scatter(&solver.step(&xhat, l, gain)?);
+                    let cost = self.model_cost(&(&self.command + du));
+                    if cost < best.0 {
+                        best = (cost, l);
+                    }
+                }
+                log10reg = best.1;
+            }
+            let du = self.scatter(&solver.step(&xhat, log10reg, gain)?);
+            let clipped = clip_to_stroke(
+                &(&self.command + du),
+                self.settings.control.stroke_limit_nm * 1e-9,
+            );
+            rec.log10reg = log10reg;
+            rec.beta = solver.beta(log10reg);
+            rec.clipped = clipped.n_clipped;
+            self.command = clipped.command;
+            lin = Some((blocks, solver));
+            on_iteration(&rec);
+            records.push(rec);
+        }
+        Ok(records)
+    }
+
+    /// SMF NI of the truth's fibers displaced by `offset` [λ0/D] from their
+    /// true position, for the current DM, at each evaluation wavelength.
+    pub fn displaced_smf_ni(&self, offset: [f64; 2]) -> Vec<f64> {
+        let surface = self.true_surface(&self.command);
+        let bench = &self.truth_eval;
+        (0..bench.channels().len())
+            .map(|c| {
+                let ch = &bench.channels()[c];
+                let vout = bench.vortex().forward(&bench.pupil_field(c, &surface));
+                let f0 = &bench.params().fibers[0];
+                let fiber = FiberParams {
+                    position_lam0_d: [
+                        f0.position_lam0_d[0] + offset[0],
+                        f0.position_lam0_d[1] + offset[1],
+                    ],
+                    ..f0.clone()
+                };
+                let mode = efc_optics::FiberMode::new(&fiber, 64, 6.0);
+                let mut b = Mft::new(*bench.grid(), *mode.grid(), ch.scale).adjoint(&mode.mode);
+                b.mul_real(bench.lyot_stop());
+                b.inner(&vout).norm_sqr() / ch.p0
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,100 @@
+//! The paper's studies as tests: estimation with noise, fiber versus pixel
+//! EFC in a 10 % band, and the tip-tilt sensitivity of the fiber null.
+
+mod common;
+use common::*;
+use efc_optics::Band;
+use efc_wfsc::noise::PhotodiodeNoise;
+use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, Simulation};
+
+/// With photon, read and dark noise, the pairwise estimate error falls as the
+/// photon count grows (mean over seeds; ~1/√N: 100× more photons must give
+/// at least 3× less error). The ADC (32 bits over NI = 1) is far below the
+/// photon noise here.
+#[test]
+fn pairwise_error_shrinks_with_photons() {
+    let mono = Band::mono(635.0);
+    let mut errs = Vec::new();
+    for electrons in [1e5, 1e7, 1e9] {
+        let mut sum = 0.0;
+        for seed in 0..4 {
+            let plant = PlantParams {
+                photodiode: Some(PhotodiodeNoise {
+                    electrons_at_p0: electrons,
+                    read_noise_e: 2.0,
+                    dark_e: 5.0,
+                    adc_bits: 32,
+                    full_scale_e: electrons,
+                }),
+                ..PlantParams::default()
+            };
+            let mut s = settings(Mode::Fiber, EstimatorKind::Pairwise, 1, plant);
+            s.seed = seed;
+            let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
+            sum += sim.run(|_| {}).unwrap()[0].estimate_error;
+        }
+        errs.push(sum / 4.0);
+    }
+    eprintln!("estimate errors {errs:?}");
+    assert!(
+        errs[0] > 3.0 * errs[1] && errs[1] > 3.0 * errs[2],
+        "errors {errs:?}"
+    );
+}
+
+fn final_band(mode: Mode, control: &Band, eval: &Band) -> (f64, f64) {
+    let s = settings(mode, EstimatorKind::Perfect, 8, PlantParams::default());
+    let mut sim = Simulation::new(&optics(64), eval, control, s).unwrap();
+    let r = sim.run(|_| {}).unwrap();
+    let last = r.last().unwrap();
+    (last.band.smf_ni[0], last.band.pixel_aperture_ni[0])
+}
+
+/// Same speckle field, 10 % band around λ0, perfect estimation: control at λ0
+/// only and with the Jacobian stacked over the band, fiber and pixel mode.
+/// Multi-wavelength fiber EFC reaches a lower band-averaged SMF NI than pixel
+/// EFC (either way), and after fiber EFC the pixel-aperture NI stays above
+/// the SMF NI.
+#[test]
+fn fiber_versus_pixel_in_a_10_percent_band() {
+    let eval = band(603.25, 666.75, 5);
+    let mono = Band::mono(635.0);
+    let fiber_mono = final_band(Mode::Fiber, &mono, &eval);
+    let fiber_multi = final_band(Mode::Fiber, &eval, &eval);
+    let pixel_mono = final_band(Mode::Pixel, &mono, &eval);
+    let pixel_multi = final_band(Mode::Pixel, &eval, &eval);
+    eprintln!(
+        "band SMF NI, pixel-aperture NI: fiber λ0 {fiber_mono:?}, fiber multi-λ {fiber_multi:?}, pixel λ0 {pixel_mono:?}, pixel multi-λ {pixel_multi:?}"
+    );
+    assert!(fiber_multi.0 < pixel_mono.0 && fiber_multi.0 < pixel_multi.0);
+    assert!(fiber_multi.1 > fiber_multi.0 && fiber_mono.1 > fiber_mono.0);
+}
+
+/// After a monochromatic fiber-EFC null, displacing the fiber degrades the
+/// SMF NI more for larger displacements, and by different amounts in
+/// different directions (paper §5.1, Fig. 5).
+#[test]
+fn tiptilt_degradation_grows_and_depends_on_direction() {
+    let mono = Band::mono(635.0);
+    let s = settings(
+        Mode::Fiber,
+        EstimatorKind::Perfect,
+        6,
+        PlantParams::default(),
+    );
+    let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
+    sim.run(|_| {}).unwrap();
+    let null = sim.displaced_smf_ni([0.0, 0.0])[0];
+    let mut at_1pct = Vec::new();
+    for d in 0..8 {
+        let th = d as f64 * std::f64::consts::FRAC_PI_4;
+        let ni = |r: f64| sim.displaced_smf_ni([r * th.cos(), r * th.sin()])[0];
+        let (a, b) = (ni(0.002), ni(0.01));
+        assert!(a > null && b > a, "direction {d}: {null:e} → {a:e} → {b:e}");
+        at_1pct.push(b);
+    }
+    let max = at_1pct.iter().cloned().fold(0.0, f64::max);
+    let min = at_1pct.iter().cloned().fold(f64::INFINITY, f64::min);
+    eprintln!("null {null:e}; at 1 % λ0/D per direction {at_1pct:?}");
+    assert!(max > 3.0 * min, "no direction dependence: {at_1pct:?}");
+}

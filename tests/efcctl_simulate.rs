@@ -1,0 +1,135 @@
+//! `efcctl simulate` end to end on the shipped HCST-T configuration.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn efcctl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_efcctl"))
+}
+
+fn cfg() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("config/hcst-t.toml")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("efc-sim-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn column(csv: &str, name: &str) -> Vec<f64> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let i = header
+        .iter()
+        .position(|h| *h == name)
+        .unwrap_or_else(|| panic!("no column {name}"));
+    lines
+        .map(|l| l.split(',').nth(i).unwrap().parse().unwrap())
+        .collect()
+}
+
+/// The default (noisy, mismatched) plant: fiber EFC with pairwise probing
+/// lowers the SMF NI by more than 100× in 4 iterations, the run directory has
+/// every product, and the pixel-aperture NI stays above the SMF NI.
+#[test]
+fn closed_loop_writes_products_and_converges() {
+    let out = scratch("loop");
+    let st = efcctl()
+        .args([
+            "simulate",
+            "--config",
+            cfg().to_str().unwrap(),
+            "--iterations",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    for f in [
+        "iterations.csv",
+        "ni.png",
+        "dm.png",
+        "dm.fits",
+        "psf_before.png",
+        "psf_before.fits",
+        "psf_after.png",
+        "psf_after.fits",
+        "config.toml",
+    ] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let smf = column(&csv, "smf_ni_f0");
+    let pix = column(&csv, "pixel_aperture_ni_f0");
+    assert_eq!(smf.len(), 5);
+    assert!(smf[4] < smf[0] / 100.0, "SMF NI {smf:?}");
+    assert!(
+        pix[4] > 10.0 * smf[4],
+        "pixel-aperture {pix:?} vs SMF {smf:?}"
+    );
+    // The DM map written is the one the loop left (nonzero, finite).
+    let (dm, _) = efc_io::fits::read(&out.join("dm.fits")).unwrap();
+    assert!(dm.data.iter().all(|v| v.is_finite()) && dm.data.iter().any(|v| v.abs() > 1e-3));
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn tiptilt_study_writes_eight_directions() {
+    let out = scratch("tiptilt");
+    let st = efcctl()
+        .args([
+            "simulate",
+            "tiptilt",
+            "--config",
+            cfg().to_str().unwrap(),
+            "--ideal-plant",
+            "--estimator",
+            "perfect",
+            "--iterations",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
+    let csv = std::fs::read_to_string(out.join("tiptilt.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + 8 * 11);
+    assert!(out.join("tiptilt.png").is_file());
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn bad_arguments_exit_2() {
+    let out = scratch("bad");
+    let text = std::fs::read_to_string(cfg())
+        .unwrap()
+        .replace("gain = 1.0", "gain = 0.0");
+    std::fs::create_dir_all(&out).unwrap();
+    let bad = out.join("bad.toml");
+    std::fs::write(&bad, text).unwrap();
+    let st = efcctl()
+        .args([
+            "simulate",
+            "--config",
+            bad.to_str().unwrap(),
+            "--out",
+            out.join("run").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(st.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&st.stderr).contains("control.gain"));
+    std::fs::remove_dir_all(&out).unwrap();
+}
