@@ -3,9 +3,11 @@
 //! A bench is described by one TOML file (see `config/hcst-t.toml`). This
 //! crate composes the parameter structs that each domain crate owns (the
 //! optical model's [`BenchParams`] under `[optics]`, the spectral bands under
-//! `[bands]`) and validates them. Every error names the file, the dotted key
-//! and the reason, e.g. `config/x.toml: optics.dm.coupling: must be in (0, 1), got 1.5`;
-//! unknown keys are rejected, so a typo never silently falls back to a default.
+//! `[bands]`, the control loop's [`ControlParams`] under `[control]` and the
+//! simulated truth's [`PlantParams`] under `[plant]`) and validates them.
+//! Every error names the file, the dotted key and the reason, e.g.
+//! `config/x.toml: optics.dm.coupling: must be in (0, 1), got 1.5`; unknown
+//! keys are rejected, so a typo never silently falls back to a default.
 //!
 //! ```
 //! let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/hcst-t.toml")).unwrap();
@@ -163,6 +165,10 @@ impl Config {
             .broad
             .resolve()
             .map_err(|e| e.prefixed("bands.broad"))?;
+        self.control
+            .validate(self.optics.dm.n_act.pow(2))
+            .map_err(|e| e.prefixed("control"))?;
+        self.plant.validate().map_err(|e| e.prefixed("plant"))?;
         Ok(())
     }
 
