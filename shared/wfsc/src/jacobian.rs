@@ -59,6 +59,17 @@ impl Elements {
     /// Camera pixels `pixels` (row, col) of channel `c`: one adjoint vortex
     /// propagation per pixel.
     pub fn pixels(bench: &Bench, c: usize, pixels: &[(usize, usize)]) -> Self {
+        Self::pixels_with(bench, c, pixels, true)
+    }
+
+    /// Camera pixels for reading values only (no Jacobian): the pupil-plane
+    /// adjoints are not computed (`pupil_modes` is empty), so no vortex
+    /// propagation is needed. This is what a truth bench needs.
+    pub fn pixel_readout(bench: &Bench, c: usize, pixels: &[(usize, usize)]) -> Self {
+        Self::pixels_with(bench, c, pixels, false)
+    }
+
+    fn pixels_with(bench: &Bench, c: usize, pixels: &[(usize, usize)], adjoints: bool) -> Self {
         let cam = &bench.channels()[c].camera;
         let grid = *cam.output();
         let mut lyot_modes = Vec::with_capacity(pixels.len());
@@ -68,7 +79,9 @@ impl Elements {
             delta.data[(r, col)] = C64::new(1.0 / grid.area(), 0.0);
             let mut b = cam.adjoint(&delta);
             b.mul_real(bench.lyot_stop());
-            pupil_modes.push(bench.vortex().adjoint(&b));
+            if adjoints {
+                pupil_modes.push(bench.vortex().adjoint(&b));
+            }
             lyot_modes.push(b);
         }
         Elements {
@@ -100,11 +113,12 @@ impl Elements {
             .collect()
     }
 
-    /// Jacobian rows (elements × `actuators`) [√power / m] at pupil field `e`.
+    /// Jacobian rows (elements × `actuators`) [√power / m] at pupil field `e`
+    /// (no rows for a [`Elements::pixel_readout`]).
     pub fn jacobian(&self, bench: &Bench, e: &Field, actuators: &[usize]) -> DMatrix<C64> {
         let lambda = bench.channels()[self.channel].wavelength_m;
         let k = C64::new(0.0, 4.0 * std::f64::consts::PI / lambda);
-        let mut jac = DMatrix::zeros(self.len(), actuators.len());
+        let mut jac = DMatrix::zeros(self.pupil_modes.len(), actuators.len());
         for (r, m) in self.pupil_modes.iter().enumerate() {
             let prod = m.data.zip_map(&e.data, |m, e| m.conj() * e);
             let row = bench.dm().adjoint_complex(&prod);

@@ -381,16 +381,18 @@ impl Simulation {
                 )
             })
             .collect();
-        let elements = |bench: &Bench| -> Vec<Elements> {
+        let elements = |bench: &Bench, adjoints: bool| -> Vec<Elements> {
             (0..bench.channels().len())
-                .map(|c| match settings.mode {
-                    Mode::Fiber => Elements::fibxels(bench, c),
-                    Mode::Pixel => Elements::pixels(bench, c, &dark_hole),
+                .map(|c| match (settings.mode, adjoints) {
+                    (Mode::Fiber, _) => Elements::fibxels(bench, c),
+                    (Mode::Pixel, true) => Elements::pixels(bench, c, &dark_hole),
+                    (Mode::Pixel, false) => Elements::pixel_readout(bench, c, &dark_hole),
                 })
                 .collect()
         };
-        let model_elements = elements(&model);
-        let truth_elements = elements(&truth_ctrl);
+        let model_elements = elements(&model, true);
+        // The truth is only read out, never linearised.
+        let truth_elements = elements(&truth_ctrl, false);
         Ok(Simulation {
             command: DVector::zeros(n_act),
             model,
