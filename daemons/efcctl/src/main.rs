@@ -4,6 +4,8 @@
 //! runs the wavefront-control loop in one process against a simulated truth. Exit codes: 0 on
 //! success, 2 for a bad configuration, map or usage, 1 for other failures.
 
+mod bench_bus;
+mod bus;
 mod maps;
 mod model;
 mod simulate;
@@ -27,6 +29,24 @@ enum Command {
     /// Run the closed loop in one process (truth bench measured, model bench
     /// controlling), or a study (`efcctl simulate tiptilt ...`).
     Simulate(Box<simulate::SimulateArgs>),
+    /// Tools on an instance's bus: topics, test traffic, heartbeats, health.
+    Bus(bus::BusArgs),
+    /// Record every topic of an instance into a file.
+    Record(bus::RecordArgs),
+    /// Replay a recording into a live instance.
+    Replay(bus::ReplayArgs),
+    /// Benchmarks of the running system.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Latency of the bus between two processes (round trip and one-way).
+    Bus(bench_bus::BenchBusArgs),
+    /// The echo side of `bench bus` (started by it).
+    #[command(hide = true)]
+    BusEcho(bench_bus::EchoArgs),
 }
 
 /// An error that is the user's input's fault (exit code 2).
@@ -46,6 +66,11 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Model(args) => model::run(&args),
         Command::Simulate(args) => simulate::run(&args),
+        Command::Bus(args) => bus::run(&args),
+        Command::Record(args) => bus::record(&args),
+        Command::Replay(args) => bus::replay(&args),
+        Command::Bench(BenchCommand::Bus(args)) => bench_bus::run(&args),
+        Command::Bench(BenchCommand::BusEcho(args)) => bench_bus::echo(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

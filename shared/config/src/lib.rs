@@ -18,6 +18,7 @@
 //! ```
 #![deny(missing_docs)]
 
+use efc_bus::{BusParams, Sizing};
 use efc_optics::{Band, BandParams, BenchParams, ParamError};
 use efc_wfsc::sim::{ControlParams, PlantParams};
 use serde::{Deserialize, Serialize};
@@ -77,6 +78,9 @@ pub struct Config {
     /// `[plant]`: the simulated truth bench (absent: truth = model, noiseless).
     #[serde(default)]
     pub plant: PlantParams,
+    /// `[bus]`: where the daemons' bus lives (instance, iceoryx2 prefix and root).
+    #[serde(default)]
+    pub bus: BusParams,
 }
 
 /// A configuration that could not be read or is invalid.
@@ -169,7 +173,33 @@ impl Config {
             .validate(self.optics.dm.n_act.pow(2))
             .map_err(|e| e.prefixed("control"))?;
         self.plant.validate().map_err(|e| e.prefixed("plant"))?;
+        self.bus.validate().map_err(|e| match e {
+            efc_bus::BusError::InvalidName { what, reason, .. } => {
+                ParamError::new(format!("bus.{what}"), reason)
+            }
+            other => ParamError::new("bus", other.to_string()),
+        })?;
         Ok(())
+    }
+
+    /// The bus's slice sizes for this bench: DM actuators, camera pixels,
+    /// photodiode block, and the largest estimate (camera pixels × the
+    /// broad band's wavelengths, the pixel-mode worst case).
+    pub fn bus_sizing(&self) -> Sizing {
+        let n_wl = self
+            .bands
+            .broad
+            .resolve()
+            .map(|b| b.wavelengths_m.len())
+            .unwrap_or(1)
+            .max(1);
+        let px = self.optics.camera.n_pixels.pow(2);
+        Sizing {
+            actuators: self.optics.dm.n_act.pow(2),
+            frame_pixels: px,
+            photodiode_block: Sizing::default().photodiode_block,
+            estimate_values: (px * n_wl).max(self.optics.fibers.len() * n_wl),
+        }
     }
 
     /// The resolved band `kind` (wavelengths [m] and weights).

@@ -1,0 +1,222 @@
+//! Liveness of the daemons of an instance.
+//!
+//! Every daemon publishes a [`Heartbeat`] on the `health` topic each period
+//! ([`HeartbeatSender`]); a [`Monitor`] (the supervisor, the DM writer,
+//! `efcctl status`) reports each watched daemon as alive, silent (no
+//! heartbeat within its deadline: hung, stopped, overloaded) or dead (its
+//! process is gone: iceoryx2 lists its node as dead, or its pid no longer
+//! exists). The monitor also removes a dead node's stale resources, so a
+//! restarted daemon gets its publisher slots back.
+
+use crate::clock::now_ns;
+use crate::endpoint::{Bus, BusError, MsgPublisher, MsgSubscriber};
+use crate::schema::{Heartbeat, encode_name};
+use crate::topics::Health;
+use iceoryx2::node::{DeadNodeView, NodeView};
+use iceoryx2::prelude::*;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+/// Publishes this daemon's heartbeat.
+pub struct HeartbeatSender {
+    publisher: MsgPublisher<Health>,
+    seq: u64,
+    name: [u8; crate::schema::NAME_LEN],
+    period: Duration,
+}
+
+impl HeartbeatSender {
+    /// A heartbeat for the bus's node, promised every `period`.
+    pub fn new(bus: &Bus, period: Duration) -> Result<Self, BusError> {
+        Ok(HeartbeatSender {
+            publisher: bus.msg_publisher::<Health>()?,
+            seq: 0,
+            name: encode_name(bus.name()),
+            period,
+        })
+    }
+
+    /// The promised period.
+    pub fn period(&self) -> Duration {
+        self.period
+    }
+
+    /// Publishes one heartbeat with the daemon's `state` (0 running, 1 degraded, 2 faulted).
+    pub fn beat(&mut self, state: u32) -> Result<(), BusError> {
+        let hb = Heartbeat {
+            seq: self.seq,
+            t_write_ns: now_ns(),
+            period_ns: self.period.as_nanos() as u64,
+            name: self.name,
+            state,
+            pid: std::process::id(),
+        };
+        self.publisher.send(&hb)?;
+        self.seq += 1;
+        Ok(())
+    }
+}
+
+/// What the monitor knows of a daemon.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Liveness {
+    /// No heartbeat seen yet.
+    Unknown,
+    /// Heartbeats arrive within the deadline.
+    Alive,
+    /// The last heartbeat is older than the deadline.
+    Silent,
+    /// The process is gone.
+    Dead,
+}
+
+/// The health of one daemon.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DaemonHealth {
+    /// Daemon (node) name.
+    pub name: String,
+    /// Alive, silent, dead or unknown.
+    pub liveness: Liveness,
+    /// Age of the last heartbeat.
+    pub age: Option<Duration>,
+    /// The deadline applied.
+    pub deadline: Duration,
+    /// The last heartbeat.
+    pub last: Option<Heartbeat>,
+    /// Times the daemon restarted (its heartbeat sequence went back).
+    pub restarts: u32,
+}
+
+#[derive(Debug)]
+struct Entry {
+    deadline: Duration,
+    last: Option<(Instant, Heartbeat)>,
+    dead_at: Option<Instant>,
+    restarts: u32,
+}
+
+/// Watches the heartbeats and nodes of an instance.
+pub struct Monitor {
+    sub: MsgSubscriber<Health>,
+    config: Config,
+    entries: BTreeMap<String, Entry>,
+}
+
+impl Monitor {
+    /// A monitor on the bus's instance. Daemons that send heartbeats
+    /// without being watched are added with a deadline of three periods.
+    pub fn new(bus: &Bus) -> Result<Self, BusError> {
+        Ok(Monitor {
+            sub: bus.msg_subscriber::<Health>()?,
+            config: bus.node().config().clone(),
+            entries: BTreeMap::new(),
+        })
+    }
+
+    /// Watches daemon `name`: silent when no heartbeat came for `deadline`.
+    pub fn watch(&mut self, name: &str, deadline: Duration) {
+        self.entries
+            .entry(name.to_string())
+            .and_modify(|e| e.deadline = deadline)
+            .or_insert(Entry {
+                deadline,
+                last: None,
+                dead_at: None,
+                restarts: 0,
+            });
+    }
+
+    /// Blocks until a heartbeat arrives or `timeout` passes.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, BusError> {
+        self.sub.wait(timeout)
+    }
+
+    /// Waits (tokio) for the next heartbeat.
+    pub async fn ready(&mut self) -> Result<(), BusError> {
+        self.sub.ready().await
+    }
+
+    /// Takes in the pending heartbeats, checks for dead nodes (cleaning up
+    /// their resources), and returns the health of every known daemon.
+    pub fn poll(&mut self) -> Result<Vec<DaemonHealth>, BusError> {
+        let now = Instant::now();
+        while let Some(hb) = self.sub.receive()? {
+            let name = hb.name_str();
+            let e = self.entries.entry(name).or_insert(Entry {
+                deadline: Duration::from_nanos(hb.period_ns.saturating_mul(3)),
+                last: None,
+                dead_at: None,
+                restarts: 0,
+            });
+            if let Some((_, prev)) = &e.last
+                && (hb.seq < prev.seq || hb.pid != prev.pid)
+            {
+                e.restarts += 1;
+            }
+            e.last = Some((now, hb));
+            e.dead_at = None;
+        }
+        self.check_dead(now);
+        Ok(self.report(now))
+    }
+
+    fn check_dead(&mut self, now: Instant) {
+        let mut dead: Vec<(String, DeadNodeView<ipc::Service>)> = Vec::new();
+        let _ = Node::<ipc::Service>::list(&self.config, |state| {
+            if let NodeState::Dead(view) = state
+                && let Some(d) = view.details()
+            {
+                dead.push((d.name().as_str().to_string(), view));
+            }
+            CallbackProgression::Continue
+        });
+        for (name, view) in dead {
+            if let Some(e) = self.entries.get_mut(&name)
+                && e.dead_at.is_none()
+            {
+                e.dead_at = Some(now);
+            }
+            if let Err(err) = view.try_remove_stale_resources() {
+                tracing::debug!(node = %name, ?err, "stale resources of a dead node not removed yet");
+            } else {
+                tracing::info!(node = %name, "removed the stale resources of a dead node");
+            }
+        }
+        // A heartbeat's pid that no longer exists is dead too (covers nodes
+        // already cleaned up by another process).
+        for e in self.entries.values_mut() {
+            if e.dead_at.is_none()
+                && let Some((_, hb)) = &e.last
+                && !std::path::Path::new(&format!("/proc/{}", hb.pid)).exists()
+            {
+                e.dead_at = Some(now);
+            }
+        }
+    }
+
+    fn report(&self, now: Instant) -> Vec<DaemonHealth> {
+        self.entries
+            .iter()
+            .map(|(name, e)| {
+                let age = e.last.as_ref().map(|(t, _)| now.duration_since(*t));
+                let liveness = if e.dead_at.is_some() {
+                    Liveness::Dead
+                } else {
+                    match age {
+                        None => Liveness::Unknown,
+                        Some(a) if a > e.deadline => Liveness::Silent,
+                        Some(_) => Liveness::Alive,
+                    }
+                };
+                DaemonHealth {
+                    name: name.clone(),
+                    liveness,
+                    age,
+                    deadline: e.deadline,
+                    last: e.last.map(|(_, hb)| hb),
+                    restarts: e.restarts,
+                }
+            })
+            .collect()
+    }
+}

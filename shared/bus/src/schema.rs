@@ -1,0 +1,463 @@
+//! The message schema of the efc bus (schema version [`SCHEMA_VERSION`]).
+//!
+//! Every message is a `#[repr(C)]` struct without padding (checked at
+//! compile time by `bytemuck::Pod`) that derives iceoryx2's `ZeroCopySend`
+//! with an explicit type name `efc_v<version>_<Type>`, so Python, C++ and the
+//! `iox2` tool can match it. Large arrays travel as dynamic slices after a
+//! header: DM heights `[f64]` in metres, frames and photodiode blocks `[f32]`
+//! in ADU, complex estimates as interleaved `[f64]` (re, im, re, im, …).
+//!
+//! Times are `CLOCK_MONOTONIC` nanoseconds ([`crate::clock::now_ns`]),
+//! comparable between the processes of one machine. Every header carries
+//! its own sequence number, the time the data was acquired or computed
+//! (`t_acq_ns`) and the time it was written to the bus (`t_write_ns`), as
+//! milk does, and the sequence numbers of what caused it (the DM state a
+//! frame was taken under, the request a reading answers), so latency and
+//! causality can be traced from any message.
+
+use bytemuck::{Pod, Zeroable};
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of this schema. It is part of every type name and a required
+/// attribute of every service, so that processes of mismatched builds fail
+/// to connect with [`crate::BusError::SchemaMismatch`].
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// Sequence number meaning "none" (no cause, not yet applied).
+pub const NO_SEQ: u64 = u64::MAX;
+
+/// The four DM channels summed by the DM writer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u32)]
+pub enum ChannelRole {
+    /// The flat map (from a file), owned by the operator.
+    Flat = 0,
+    /// The control correction, owned by the controller.
+    Control = 1,
+    /// The probe, owned by the supervisor.
+    Probe = 2,
+    /// Free user offsets (`efcctl poke`).
+    User = 3,
+}
+
+impl ChannelRole {
+    /// All channels, in the order of [`DmAppliedHeader::channel_seq`].
+    pub const ALL: [ChannelRole; 4] = [Self::Flat, Self::Control, Self::Probe, Self::User];
+
+    /// The role of a wire value, if valid.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.get(v as usize).copied()
+    }
+
+    /// Topic name component (`dm/channel/<name>`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Flat => "flat",
+            Self::Control => "control",
+            Self::Probe => "probe",
+            Self::User => "user",
+        }
+    }
+}
+
+/// Header of `dm/channel/{flat,control,probe,user}`; payload `[f64]` actuator
+/// heights [m], actuator k = row·n + col.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_DmChannelHeader")]
+pub struct DmChannelHeader {
+    /// Sequence number of this channel's commands (per publisher, from 0).
+    pub seq: u64,
+    /// Control iteration the command belongs to.
+    pub iteration: u64,
+    /// Sequence number of the message that caused it (the estimate for a
+    /// control command, the step for a probe), or [`NO_SEQ`].
+    pub cause_seq: u64,
+    /// When the command was computed [ns, monotonic].
+    pub t_acq_ns: u64,
+    /// When it was written to the bus [ns, monotonic].
+    pub t_write_ns: u64,
+    /// [`ChannelRole`] as `u32`.
+    pub role: u32,
+    /// Probe index k, or −1.
+    pub probe_index: i32,
+    /// Probe sign: +1, −1, or 0 for none.
+    pub probe_sign: i32,
+    /// Number of heights in the payload (= actuators of the DM).
+    pub n: u32,
+}
+
+/// Header of `dm/applied`; payload `[f64]` the total command written [m].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_DmAppliedHeader")]
+pub struct DmAppliedHeader {
+    /// Sequence number of the applied state (from 0; increments on every write).
+    pub applied_seq: u64,
+    /// `seq` of the last command of each channel included, in
+    /// [`ChannelRole::ALL`] order, or [`NO_SEQ`].
+    pub channel_seq: [u64; 4],
+    /// Iteration of the newest channel command included.
+    pub iteration: u64,
+    /// When the triggering command was received [ns].
+    pub t_acq_ns: u64,
+    /// When the command was written to the device [ns].
+    pub t_write_ns: u64,
+    /// When the DM had settled (write time + settle time) [ns].
+    pub t_settled_ns: u64,
+    /// Actuators clipped (stroke or step limit) in this command.
+    pub clipped: u32,
+    /// Commands rejected since start (non-finite or wrong length).
+    pub rejected: u32,
+    /// 1 once settled (published after the settle time), 0 otherwise.
+    pub settled: u32,
+    /// Number of heights in the payload.
+    pub n: u32,
+}
+
+/// `ttm/command`: tip-tilt mirror command.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_TtmCommand")]
+pub struct TtmCommand {
+    /// Sequence number.
+    pub seq: u64,
+    /// When it was written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Tip: image displacement along x [λ0/D].
+    pub tip: f64,
+    /// Tilt: image displacement along y [λ0/D].
+    pub tilt: f64,
+}
+
+/// `ttm/applied`: what the tip-tilt mirror was set to.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_TtmApplied")]
+pub struct TtmApplied {
+    /// Sequence number of the applied state.
+    pub applied_seq: u64,
+    /// `seq` of the command applied.
+    pub command_seq: u64,
+    /// When written to the device [ns].
+    pub t_write_ns: u64,
+    /// When settled [ns].
+    pub t_settled_ns: u64,
+    /// Tip applied [λ0/D].
+    pub tip: f64,
+    /// Tilt applied [λ0/D].
+    pub tilt: f64,
+    /// 1 if the command was clipped to the range.
+    pub clipped: u32,
+    /// 1 once settled.
+    pub settled: u32,
+}
+
+/// What a measurement is for ([`MeasureRequest::role`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum MeasureRole {
+    /// Unprobed measurement of the current DM state.
+    Unprobed = 0,
+    /// A probed measurement (probe index and sign in the request).
+    Probe = 1,
+    /// Measurement after a control update (the iteration's result).
+    Result = 2,
+    /// Calibration (P0, dark, flat).
+    Calibration = 3,
+}
+
+impl MeasureRole {
+    /// The role of a wire value, if valid.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        [Self::Unprobed, Self::Probe, Self::Result, Self::Calibration]
+            .get(v as usize)
+            .copied()
+    }
+}
+
+/// Device bit of [`MeasureRequest::devices`]: the fiber photodiode.
+pub const DEVICE_PHOTODIODE: u32 = 1;
+/// Device bit of [`MeasureRequest::devices`]: the camera.
+pub const DEVICE_CAMERA: u32 = 2;
+
+/// `measure/request`: the supervisor asks for a measurement of a DM state.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_MeasureRequest")]
+pub struct MeasureRequest {
+    /// Request sequence number (answers carry it).
+    pub req_seq: u64,
+    /// The DM applied state to measure: only data taken after it settled counts.
+    pub dm_applied_seq: u64,
+    /// Control iteration.
+    pub iteration: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Camera exposure time [s].
+    pub exposure_s: f64,
+    /// [`MeasureRole`] as `u32`.
+    pub role: u32,
+    /// Probe index k, or −1.
+    pub probe_index: i32,
+    /// Probe sign +1/−1, 0 for none.
+    pub probe_sign: i32,
+    /// Photodiode samples to integrate.
+    pub samples: u32,
+    /// Devices asked: a bit set of [`DEVICE_PHOTODIODE`], [`DEVICE_CAMERA`].
+    pub devices: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+/// Header of `photodiode/samples`; payload `[f32]` consecutive samples [ADU].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_PhotodiodeBlockHeader")]
+pub struct PhotodiodeBlockHeader {
+    /// Sequence number of the first sample of the block (samples are numbered from 0).
+    pub first_seq: u64,
+    /// Time of the first sample [ns].
+    pub t0_ns: u64,
+    /// Sample period [ns].
+    pub dt_ns: u64,
+    /// DM applied state during the block ([`NO_SEQ`] if it changed within it).
+    pub dm_applied_seq: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Number of samples.
+    pub n: u32,
+    /// Fiber (photodiode channel) index.
+    pub fiber: u32,
+}
+
+/// `photodiode/reading`: an integrated photodiode measurement answering a request.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_PhotodiodeReading")]
+pub struct PhotodiodeReading {
+    /// Sequence number of readings.
+    pub seq: u64,
+    /// The request answered.
+    pub req_seq: u64,
+    /// DM applied state the samples were taken under (settled).
+    pub dm_applied_seq: u64,
+    /// First and last sample time [ns].
+    pub t0_ns: u64,
+    /// Last sample time [ns].
+    pub t1_ns: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Mean of the samples [ADU].
+    pub mean: f64,
+    /// Sample variance [ADU²].
+    pub variance: f64,
+    /// Number of samples integrated.
+    pub n: u32,
+    /// Fiber index.
+    pub fiber: u32,
+    /// Samples at the ADC's full scale.
+    pub saturated: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+/// Header of `camera/frame`; payload `[f32]` pixels [ADU], row-major, row 0 at
+/// the bottom (y up), `width` fastest.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_FrameHeader")]
+pub struct FrameHeader {
+    /// Frame sequence number.
+    pub frame_seq: u64,
+    /// The request answered, or [`NO_SEQ`] when free-running.
+    pub req_seq: u64,
+    /// DM applied state during the whole exposure.
+    pub dm_applied_seq: u64,
+    /// Exposure start [ns].
+    pub t_acq_ns: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Exposure time [s].
+    pub exposure_s: f64,
+    /// Width [px].
+    pub width: u32,
+    /// Height [px].
+    pub height: u32,
+    /// Pixels at full well.
+    pub saturated: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+/// What an estimate estimates ([`EstimateHeader::kind`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum EstimateKind {
+    /// Fibxels: one overlap integral per fiber and wavelength.
+    Fibxel = 0,
+    /// Camera pixels of the dark hole, per wavelength.
+    Pixel = 1,
+}
+
+/// Header of `estimate/field`; payload `[f64]`: `n` complex values
+/// interleaved (re, im) in √(normalized intensity) units, ordered
+/// wavelength-major, then, if `has_covariance`, `n` triples (var re, var im,
+/// cov re-im).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_EstimateHeader")]
+pub struct EstimateHeader {
+    /// Estimate sequence number.
+    pub seq: u64,
+    /// Control iteration.
+    pub iteration: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// First request whose measurement went in.
+    pub first_req_seq: u64,
+    /// Last request whose measurement went in.
+    pub last_req_seq: u64,
+    /// DM applied state (unprobed) the estimate refers to.
+    pub dm_applied_seq: u64,
+    /// Condition number of the probe matrix H (worst element).
+    pub condition: f64,
+    /// RMS residual of z − H x̂, relative to |z|.
+    pub residual: f64,
+    /// [`EstimateKind`] as `u32`.
+    pub kind: u32,
+    /// Number of complex values.
+    pub n: u32,
+    /// Number of wavelengths (spectral channels).
+    pub n_wavelengths: u32,
+    /// 1 if covariances follow the values.
+    pub has_covariance: u32,
+}
+
+/// `loop/status`: one line of the run's telemetry, published by the supervisor.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_LoopStatus")]
+pub struct LoopStatus {
+    /// Status sequence number.
+    pub seq: u64,
+    /// Control iteration (completed).
+    pub iteration: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// SMF normalized intensity measured (band mean).
+    pub ni_smf: f64,
+    /// Camera normalized intensity in the pixel aperture.
+    pub ni_camera: f64,
+    /// DM surface RMS within the pupil [m].
+    pub dm_rms_m: f64,
+    /// DM surface peak-to-valley within the pupil [m].
+    pub dm_pv_m: f64,
+    /// Wall time of the iteration [s].
+    pub t_iteration_s: f64,
+    /// Time spent estimating [s].
+    pub t_estimate_s: f64,
+    /// Time spent computing control [s].
+    pub t_control_s: f64,
+    /// Run state (efc-supervisor's state machine, as `u32`).
+    pub state: u32,
+    /// 0 fiber, 1 pixel.
+    pub mode: u32,
+    /// Bit set of faults seen.
+    pub faults: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+/// Longest daemon name in a [`Heartbeat`] [bytes].
+pub const NAME_LEN: usize = 32;
+
+/// `health`: a daemon's heartbeat, published every period.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_Heartbeat")]
+pub struct Heartbeat {
+    /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
+    pub seq: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// The promised period [ns]; the deadline is a multiple of it.
+    pub period_ns: u64,
+    /// Daemon name, UTF-8, zero-padded.
+    pub name: [u8; NAME_LEN],
+    /// Daemon state (daemon-defined; 0 = running, 1 = degraded, 2 = faulted).
+    pub state: u32,
+    /// Process id.
+    pub pid: u32,
+}
+
+impl Heartbeat {
+    /// The name as text (up to the first zero byte; lossy for invalid UTF-8).
+    pub fn name_str(&self) -> String {
+        let end = self.name.iter().position(|&b| b == 0).unwrap_or(NAME_LEN);
+        String::from_utf8_lossy(&self.name[..end]).into_owned()
+    }
+}
+
+/// Encodes `name` into a fixed, zero-padded field (truncated to [`NAME_LEN`] bytes).
+pub fn encode_name(name: &str) -> [u8; NAME_LEN] {
+    let mut out = [0u8; NAME_LEN];
+    let b = name.as_bytes();
+    let n = b.len().min(NAME_LEN);
+    out[..n].copy_from_slice(&b[..n]);
+    out
+}
+
+/// Commands of the `control` service ([`ControlRequest::command`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ControlCommand {
+    /// Report the state only.
+    Status = 0,
+    /// Start a run with the request's parameters.
+    Start = 1,
+    /// Stop the run.
+    Stop = 2,
+    /// Pause after the current step.
+    Pause = 3,
+    /// Resume a paused run.
+    Resume = 4,
+}
+
+/// `control` request (efcctl → supervisor).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_ControlRequest")]
+pub struct ControlRequest {
+    /// Request sequence number.
+    pub seq: u64,
+    /// Iterations to run (Start).
+    pub iterations: u64,
+    /// [`ControlCommand`] as `u32`.
+    pub command: u32,
+    /// 0 fiber, 1 pixel (Start).
+    pub mode: u32,
+}
+
+/// `control` response (supervisor → efcctl).
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_ControlResponse")]
+pub struct ControlResponse {
+    /// The request answered.
+    pub request_seq: u64,
+    /// Iteration reached.
+    pub iteration: u64,
+    /// Run state after the request.
+    pub state: u32,
+    /// 0 accepted, otherwise a refusal code.
+    pub code: u32,
+    /// Human-readable message, UTF-8, zero-padded.
+    pub message: [u8; 112],
+}
+
+impl Default for ControlResponse {
+    fn default() -> Self {
+        Zeroable::zeroed()
+    }
+}

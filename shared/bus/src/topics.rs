@@ -1,0 +1,290 @@
+//! The topics of the bus: their names, message types and sizing.
+//!
+//! Every topic is an iceoryx2 publish-subscribe service
+//! `efc/<instance>/<topic>` plus an event service of the same name that the
+//! publisher notifies after each send, so consumers sleep until data arrives.
+//!
+//! ## Sizing, per topic
+//! iceoryx2 defaults (2 publishers, 8 subscribers, a buffer of 2 samples
+//! that silently overwrites the oldest) would lose data; each topic sets its
+//! own. Every topic keeps iceoryx2's *safe overflow* (a full subscriber
+//! buffer drops its oldest sample) because a producer — above all the DM
+//! writer — must never block on a stalled consumer. Nothing is lost
+//! silently: every message carries a sequence number and [`crate::Subscriber`]
+//! counts gaps. The buffers are deep enough that a consumer that falls
+//! behind by a whole iteration (≤ 16 steps) loses nothing:
+//!
+//! | topic | pubs | subs | buffer | history | why |
+//! |---|---|---|---|---|---|
+//! | `dm/channel/*` | 2 | 4 | 16 | 1 | owner + efcctl/replay; the DM writer, recorder, monitor; history 1 so a restarted DM writer gets each channel's current value |
+//! | `dm/applied` | 2 | 10 | 32 | 1 | every daemon waits on it; history 1 gives a late joiner the current DM state |
+//! | `ttm/command`, `ttm/applied` | 2 | 8 | 16 | 1 | as the DM |
+//! | `measure/request` | 2 | 8 | 32 | 0 | ≤ 2·3+2 requests per iteration |
+//! | `photodiode/samples` | 2 | 4 | 256 | 0 | blocks at ≤ 100 Hz: 2.5 s of slack for the recorder |
+//! | `photodiode/reading` | 2 | 8 | 64 | 0 | one per request |
+//! | `camera/frame` | 2 | 6 | 8 | 0 | frames are large (pool = subs·buffer frames); one per request |
+//! | `estimate/field` | 2 | 6 | 16 | 1 | one per iteration |
+//! | `loop/status` | 2 | 8 | 64 | 1 | one per iteration; history 1 for `efcctl status` |
+//! | `health` | 16 | 8 | 256 | 0 | one publisher per daemon at ≤ 20 Hz |
+
+use crate::schema::*;
+use bytemuck::Pod;
+use iceoryx2::prelude::ZeroCopySend;
+use std::fmt::Debug;
+
+/// Sizing of a topic's service (see the module table).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Maximum publishers.
+    pub publishers: usize,
+    /// Maximum subscribers.
+    pub subscribers: usize,
+    /// Samples buffered per subscriber.
+    pub buffer: usize,
+    /// Samples delivered to a new subscriber from the past.
+    pub history: usize,
+}
+
+/// Slice lengths fixed by the bench: how long each topic's payload may be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Sizing {
+    /// DM actuators (n²).
+    pub actuators: usize,
+    /// Camera pixels (width × height).
+    pub frame_pixels: usize,
+    /// Photodiode samples per block.
+    pub photodiode_block: usize,
+    /// Largest estimate: complex values (fibxels or pixels × wavelengths).
+    pub estimate_values: usize,
+}
+
+impl Default for Sizing {
+    /// HCST-T: 12×12 DM, 256×256 camera at most, 1000-sample blocks, 4096 values.
+    fn default() -> Self {
+        Sizing {
+            actuators: 144,
+            frame_pixels: 256 * 256,
+            photodiode_block: 1000,
+            estimate_values: 4096,
+        }
+    }
+}
+
+/// Everything that identifies a topic; implemented by a marker type per topic.
+pub trait Topic: 'static {
+    /// Topic name below `efc/<instance>/`.
+    const NAME: &'static str;
+    /// Stable id used in recordings.
+    const ID: u16;
+    /// Sizing of the service.
+    const QOS: Qos;
+}
+
+/// A topic whose message is one fixed-size struct.
+pub trait MsgTopic: Topic {
+    /// The message.
+    type Msg: Pod + ZeroCopySend + Debug + Send;
+}
+
+/// A topic whose message is a header plus a slice.
+pub trait SliceTopic: Topic {
+    /// The user header.
+    type Header: Pod + ZeroCopySend + Debug + Default + Send;
+    /// The slice element.
+    type Elem: Pod + ZeroCopySend + Debug + Send;
+    /// Maximum slice length for a bench.
+    fn max_len(s: &Sizing) -> usize;
+}
+
+macro_rules! topic {
+    ($(#[$m:meta])* $ty:ident, $name:literal, $id:literal, $qos:expr) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy)]
+        pub struct $ty;
+        impl Topic for $ty {
+            const NAME: &'static str = $name;
+            const ID: u16 = $id;
+            const QOS: Qos = $qos;
+        }
+    };
+}
+
+const fn qos(publishers: usize, subscribers: usize, buffer: usize, history: usize) -> Qos {
+    Qos {
+        publishers,
+        subscribers,
+        buffer,
+        history,
+    }
+}
+
+const DM_CHANNEL_QOS: Qos = qos(2, 4, 16, 1);
+
+topic!(
+    /// `dm/channel/flat`: the flat map [m].
+    DmFlat, "dm/channel/flat", 1, DM_CHANNEL_QOS);
+topic!(
+    /// `dm/channel/control`: the controller's correction [m].
+    DmControl, "dm/channel/control", 2, DM_CHANNEL_QOS);
+topic!(
+    /// `dm/channel/probe`: the supervisor's probe [m].
+    DmProbe, "dm/channel/probe", 3, DM_CHANNEL_QOS);
+topic!(
+    /// `dm/channel/user`: user offsets [m].
+    DmUser, "dm/channel/user", 4, DM_CHANNEL_QOS);
+topic!(
+    /// `dm/applied`: the total command written to the DM [m].
+    DmApplied, "dm/applied", 5, qos(2, 10, 32, 1));
+topic!(
+    /// `ttm/command`: tip-tilt command [λ0/D].
+    TtmCommandTopic, "ttm/command", 6, qos(2, 8, 16, 1));
+topic!(
+    /// `ttm/applied`: tip-tilt applied [λ0/D].
+    TtmAppliedTopic, "ttm/applied", 7, qos(2, 8, 16, 1));
+topic!(
+    /// `measure/request`: measurement requests.
+    Measure, "measure/request", 8, qos(2, 8, 32, 0));
+topic!(
+    /// `photodiode/samples`: raw sample blocks [ADU].
+    PdSamples, "photodiode/samples", 9, qos(2, 4, 256, 0));
+topic!(
+    /// `photodiode/reading`: integrated readings answering requests.
+    PdReading, "photodiode/reading", 10, qos(2, 8, 64, 0));
+topic!(
+    /// `camera/frame`: camera frames [ADU].
+    Frame, "camera/frame", 11, qos(2, 6, 8, 0));
+topic!(
+    /// `estimate/field`: complex field estimates.
+    Estimate, "estimate/field", 12, qos(2, 6, 16, 1));
+topic!(
+    /// `loop/status`: per-iteration telemetry.
+    Status, "loop/status", 13, qos(2, 8, 64, 1));
+topic!(
+    /// `health`: heartbeats of every daemon.
+    Health, "health", 14, qos(16, 8, 256, 0));
+
+macro_rules! dm_channel {
+    ($($ty:ident),*) => {$(
+        impl SliceTopic for $ty {
+            type Header = DmChannelHeader;
+            type Elem = f64;
+            fn max_len(s: &Sizing) -> usize { s.actuators }
+        }
+    )*};
+}
+dm_channel!(DmFlat, DmControl, DmProbe, DmUser);
+
+impl SliceTopic for DmApplied {
+    type Header = DmAppliedHeader;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        s.actuators
+    }
+}
+impl MsgTopic for TtmCommandTopic {
+    type Msg = TtmCommand;
+}
+impl MsgTopic for TtmAppliedTopic {
+    type Msg = TtmApplied;
+}
+impl MsgTopic for Measure {
+    type Msg = MeasureRequest;
+}
+impl SliceTopic for PdSamples {
+    type Header = PhotodiodeBlockHeader;
+    type Elem = f32;
+    fn max_len(s: &Sizing) -> usize {
+        s.photodiode_block
+    }
+}
+impl MsgTopic for PdReading {
+    type Msg = PhotodiodeReading;
+}
+impl SliceTopic for Frame {
+    type Header = FrameHeader;
+    type Elem = f32;
+    fn max_len(s: &Sizing) -> usize {
+        s.frame_pixels
+    }
+}
+impl SliceTopic for Estimate {
+    type Header = EstimateHeader;
+    type Elem = f64;
+    /// Values and covariances: 2 + 3 f64 per complex value.
+    fn max_len(s: &Sizing) -> usize {
+        5 * s.estimate_values
+    }
+}
+impl MsgTopic for Status {
+    type Msg = LoopStatus;
+}
+impl MsgTopic for Health {
+    type Msg = Heartbeat;
+}
+
+/// Static description of a topic, for listings and recordings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicDesc {
+    /// Topic name.
+    pub name: &'static str,
+    /// Recording id.
+    pub id: u16,
+    /// Type name of the header (or message).
+    pub type_name: &'static str,
+    /// Header (or message) size [bytes].
+    pub header_size: usize,
+    /// Slice element size [bytes], 0 for fixed messages.
+    pub element_size: usize,
+    /// Sizing.
+    pub qos: Qos,
+}
+
+/// The iceoryx2 type name of a message type (its `#[type_name]`).
+pub fn type_name<M: ZeroCopySend>() -> &'static str {
+    // SAFETY: `type_name` only returns the static name given by the derive's
+    // `#[type_name]`; its contract (identical layouts for every language that
+    // uses the name) is what the schema promises by `#[repr(C)]` + `Pod`.
+    unsafe { <M as ZeroCopySend>::type_name() }
+}
+
+fn msg_desc<T: MsgTopic>() -> TopicDesc {
+    TopicDesc {
+        name: T::NAME,
+        id: T::ID,
+        type_name: type_name::<T::Msg>(),
+        header_size: size_of::<T::Msg>(),
+        element_size: 0,
+        qos: T::QOS,
+    }
+}
+
+fn slice_desc<T: SliceTopic>() -> TopicDesc {
+    TopicDesc {
+        name: T::NAME,
+        id: T::ID,
+        type_name: type_name::<T::Header>(),
+        header_size: size_of::<T::Header>(),
+        element_size: size_of::<T::Elem>(),
+        qos: T::QOS,
+    }
+}
+
+/// Every topic of the schema, in id order.
+pub fn all_topics() -> Vec<TopicDesc> {
+    vec![
+        slice_desc::<DmFlat>(),
+        slice_desc::<DmControl>(),
+        slice_desc::<DmProbe>(),
+        slice_desc::<DmUser>(),
+        slice_desc::<DmApplied>(),
+        msg_desc::<TtmCommandTopic>(),
+        msg_desc::<TtmAppliedTopic>(),
+        msg_desc::<Measure>(),
+        slice_desc::<PdSamples>(),
+        msg_desc::<PdReading>(),
+        slice_desc::<Frame>(),
+        slice_desc::<Estimate>(),
+        msg_desc::<Status>(),
+        msg_desc::<Health>(),
+    ]
+}

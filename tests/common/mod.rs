@@ -1,0 +1,90 @@
+//! Helpers of the system tests: a unique bus per test, and child processes
+//! that are always stopped.
+
+#![allow(dead_code)]
+
+use efc_bus::{Bus, BusParams, Sizing};
+use std::process::{Child, Command};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+static COUNTER: AtomicUsize = AtomicUsize::new(0);
+
+/// A bus instance and iceoryx2 prefix of this test alone; its files are
+/// removed when it is dropped.
+pub struct TestBus {
+    pub params: BusParams,
+}
+
+impl TestBus {
+    pub fn new(tag: &str) -> TestBus {
+        let n = COUNTER.fetch_add(1, Ordering::SeqCst);
+        let pid = std::process::id();
+        TestBus {
+            params: BusParams {
+                instance: format!("t{pid}-{n}-{tag}"),
+                prefix: format!("efct{pid}x{n}_"),
+                root: None,
+            },
+        }
+    }
+
+    /// Another instance on the same prefix.
+    pub fn instance(&self, suffix: &str) -> BusParams {
+        BusParams {
+            instance: format!("{}-{suffix}", self.params.instance),
+            ..self.params.clone()
+        }
+    }
+
+    pub fn open(&self, node: &str) -> Bus {
+        Bus::open(&self.params, node, Sizing::default()).expect("open the test bus")
+    }
+
+    /// `--instance I --prefix P` for efcctl.
+    pub fn args(&self) -> Vec<String> {
+        args_of(&self.params)
+    }
+}
+
+pub fn args_of(p: &BusParams) -> Vec<String> {
+    vec![
+        "--instance".into(),
+        p.instance.clone(),
+        "--prefix".into(),
+        p.prefix.clone(),
+    ]
+}
+
+impl Drop for TestBus {
+    fn drop(&mut self) {
+        self.params.remove_files();
+    }
+}
+
+/// A child process killed and reaped when dropped.
+pub struct Proc(pub Child);
+
+impl Proc {
+    pub fn efcctl(args: &[String]) -> Proc {
+        Proc(
+            Command::new(env!("CARGO_BIN_EXE_efcctl"))
+                .args(args)
+                .spawn()
+                .expect("start efcctl"),
+        )
+    }
+    pub fn pid(&self) -> u32 {
+        self.0.id()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+pub fn s(v: &[&str]) -> Vec<String> {
+    v.iter().map(|x| x.to_string()).collect()
+}
