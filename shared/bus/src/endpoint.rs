@@ -537,6 +537,17 @@ impl<T: SliceTopic> SlicePublisher<T> {
         self.max_len
     }
 
+    /// Connects subscribers that appeared since the last send and hands
+    /// them the topic's history (iceoryx2 does this only on a send): a
+    /// daemon publishing a state (DM applied, the plant's light) calls it
+    /// periodically so late joiners get the current state.
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.inner
+            .update_connections()
+            .map_err(|e| self.send_err(format!("{e:?}")))
+    }
+
     /// Sends `header` + `data` (one copy into shared memory) and wakes the
     /// subscribers. Returns how many subscribers received it.
     pub fn send(&self, header: &T::Header, data: &[T::Elem]) -> Result<usize, BusError> {
@@ -613,6 +624,16 @@ impl<T: MsgTopic> MsgPublisher<T> {
     /// Service name.
     pub fn service(&self) -> &str {
         &self.service
+    }
+
+    /// Connects new subscribers and hands them the history (see
+    /// [`SlicePublisher::update_connections`]).
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.inner.update_connections().map_err(|e| BusError::Send {
+            service: self.service.clone(),
+            detail: format!("{e:?}"),
+        })
     }
 
     /// Sends `msg` and wakes the subscribers; returns how many received it.

@@ -109,11 +109,18 @@ pub struct DmAppliedHeader {
     pub clipped: u32,
     /// Commands rejected since start (non-finite or wrong length).
     pub rejected: u32,
-    /// 1 once settled (published after the settle time), 0 otherwise.
-    pub settled: u32,
+    /// Bit set: [`APPLIED_SETTLED`], [`APPLIED_SAFE`], [`APPLIED_TRIPPED`].
+    pub flags: u32,
     /// Number of heights in the payload.
     pub n: u32,
 }
+
+/// [`DmAppliedHeader::flags`]: the DM has settled (published after the settle time).
+pub const APPLIED_SETTLED: u32 = 1;
+/// [`DmAppliedHeader::flags`]: this is the safe state (loop commands are ignored).
+pub const APPLIED_SAFE: u32 = 2;
+/// [`DmAppliedHeader::flags`]: too many actuators saturated for too long; the loop is open.
+pub const APPLIED_TRIPPED: u32 = 4;
 
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
@@ -258,9 +265,14 @@ pub struct PhotodiodeReading {
     pub fiber: u32,
     /// Samples at the ADC's full scale.
     pub saturated: u32,
-    /// Reserved (0).
-    pub reserved: u32,
+    /// Bit set: [`READING_INCOMPLETE`], [`READING_TIMEOUT`].
+    pub flags: u32,
 }
+
+/// [`PhotodiodeReading::flags`]: the DM changed before all samples asked for were taken.
+pub const READING_INCOMPLETE: u32 = 1;
+/// [`PhotodiodeReading::flags`]: the requested DM state was not seen in time.
+pub const READING_TIMEOUT: u32 = 2;
 
 /// Header of `camera/frame`; payload `[f32]` pixels [ADU], row-major, row 0 at
 /// the bottom (y up), `width` fastest.
@@ -460,4 +472,61 @@ impl Default for ControlResponse {
     fn default() -> Self {
         Zeroable::zeroed()
     }
+}
+
+/// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_SimDmHeader")]
+pub struct SimDmHeader {
+    /// The DM applied sequence this surface belongs to.
+    pub applied_seq: u64,
+    /// When written [ns].
+    pub t_write_ns: u64,
+    /// Number of heights.
+    pub n: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+/// `sim/ttm`: what the simulated tip-tilt mirror was set to.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_SimTtm")]
+pub struct SimTtm {
+    /// The TTM applied sequence.
+    pub applied_seq: u64,
+    /// When written [ns].
+    pub t_write_ns: u64,
+    /// Tip [λ0/D].
+    pub tip: f64,
+    /// Tilt [λ0/D].
+    pub tilt: f64,
+}
+
+/// Header of `sim/state`: the light the simulated bench delivers for one DM
+/// and TTM state, published by efc-plant after each change. Payload `[f64]`:
+/// `n_fibers` powers coupled into the fibers relative to P0 (band-weighted,
+/// both polarizations), then `width × height` camera irradiances relative to
+/// the non-coronagraphic PSF peak (row-major, row 0 at the bottom).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v1_SimStateHeader")]
+pub struct SimStateHeader {
+    /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
+    pub dm_applied_seq: u64,
+    /// TTM applied sequence ([`NO_SEQ`] before the first TTM write).
+    pub ttm_applied_seq: u64,
+    /// When written [ns].
+    pub t_write_ns: u64,
+    /// Time the optics took [s].
+    pub compute_s: f64,
+    /// Number of fibers.
+    pub n_fibers: u32,
+    /// Camera width [px].
+    pub width: u32,
+    /// Camera height [px].
+    pub height: u32,
+    /// Reserved (0).
+    pub reserved: u32,
 }

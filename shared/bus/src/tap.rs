@@ -172,6 +172,9 @@ macro_rules! for_each_topic {
             $slice!(Estimate),
             $msg!(Status),
             $msg!(Health),
+            $slice!(SimDm),
+            $msg!(SimTtmTopic),
+            $slice!(SimState),
         ]
     };
 }

@@ -26,6 +26,8 @@
 //! | `estimate/field` | 2 | 6 | 16 | 1 | one per iteration |
 //! | `loop/status` | 2 | 8 | 64 | 1 | one per iteration; history 1 for `efcctl status` |
 //! | `health` | 16 | 8 | 256 | 0 | one publisher per daemon at ≤ 20 Hz |
+//! | `sim/dm`, `sim/ttm` | 2 | 4 | 16 | 1 | DM writer → plant (simulation only) |
+//! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
 
 use crate::schema::*;
 use bytemuck::Pod;
@@ -56,16 +58,19 @@ pub struct Sizing {
     pub photodiode_block: usize,
     /// Largest estimate: complex values (fibxels or pixels × wavelengths).
     pub estimate_values: usize,
+    /// Fibers of the bench.
+    pub fibers: usize,
 }
 
 impl Default for Sizing {
-    /// HCST-T: 12×12 DM, 256×256 camera at most, 1000-sample blocks, 4096 values.
+    /// HCST-T: 12×12 DM, 256×256 camera at most, 1000-sample blocks, 4096 values, 1 fiber.
     fn default() -> Self {
         Sizing {
             actuators: 144,
             frame_pixels: 256 * 256,
             photodiode_block: 1000,
             estimate_values: 4096,
+            fibers: 1,
         }
     }
 }
@@ -162,6 +167,34 @@ topic!(
 topic!(
     /// `health`: heartbeats of every daemon.
     Health, "health", 14, qos(16, 8, 256, 0));
+
+topic!(
+    /// `sim/dm`: the simulated DM's surface (DM writer → plant).
+    SimDm, "sim/dm", 15, qos(2, 4, 16, 1));
+topic!(
+    /// `sim/ttm`: the simulated TTM's position (DM writer → plant).
+    SimTtmTopic, "sim/ttm", 16, qos(2, 4, 16, 1));
+topic!(
+    /// `sim/state`: the light of the simulated bench (plant → detectors).
+    SimState, "sim/state", 17, qos(2, 8, 16, 1));
+
+impl SliceTopic for SimDm {
+    type Header = SimDmHeader;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        s.actuators
+    }
+}
+impl MsgTopic for SimTtmTopic {
+    type Msg = SimTtm;
+}
+impl SliceTopic for SimState {
+    type Header = SimStateHeader;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        s.fibers + s.frame_pixels
+    }
+}
 
 macro_rules! dm_channel {
     ($($ty:ident),*) => {$(
@@ -286,5 +319,8 @@ pub fn all_topics() -> Vec<TopicDesc> {
         slice_desc::<Estimate>(),
         msg_desc::<Status>(),
         msg_desc::<Health>(),
+        slice_desc::<SimDm>(),
+        msg_desc::<SimTtmTopic>(),
+        slice_desc::<SimState>(),
     ]
 }

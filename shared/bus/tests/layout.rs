@@ -21,7 +21,7 @@ fn message_layouts_are_fixed() {
         t_write_ns = 32, role = 40, probe_index = 44, probe_sign = 48, n = 52);
     layout!(DmAppliedHeader, 88, 8; applied_seq = 0, channel_seq = 8, iteration = 40,
         t_acq_ns = 48, t_write_ns = 56, t_settled_ns = 64, clipped = 72, rejected = 76,
-        settled = 80, n = 84);
+        flags = 80, n = 84);
     layout!(TtmCommand, 32, 8; seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
     layout!(TtmApplied, 56, 8; applied_seq = 0, command_seq = 8, t_write_ns = 16,
         t_settled_ns = 24, tip = 32, tilt = 40, clipped = 48, settled = 52);
@@ -32,7 +32,7 @@ fn message_layouts_are_fixed() {
         dm_applied_seq = 24, t_write_ns = 32, n = 40, fiber = 44);
     layout!(PhotodiodeReading, 80, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,
         t1_ns = 32, t_write_ns = 40, mean = 48, variance = 56, n = 64, fiber = 68,
-        saturated = 72, reserved = 76);
+        saturated = 72, flags = 76);
     layout!(FrameHeader, 64, 8; frame_seq = 0, req_seq = 8, dm_applied_seq = 16, t_acq_ns = 24,
         t_write_ns = 32, exposure_s = 40, width = 48, height = 52, saturated = 56, reserved = 60);
     layout!(EstimateHeader, 80, 8; seq = 0, iteration = 8, t_write_ns = 16, first_req_seq = 24,
@@ -43,6 +43,10 @@ fn message_layouts_are_fixed() {
         t_control_s = 72, state = 80, mode = 84, faults = 88, reserved = 92);
     layout!(Heartbeat, 64, 8; seq = 0, t_write_ns = 8, period_ns = 16, name = 24, state = 56,
         pid = 60);
+    layout!(SimDmHeader, 24, 8; applied_seq = 0, t_write_ns = 8, n = 16, reserved = 20);
+    layout!(SimTtm, 32, 8; applied_seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
+    layout!(SimStateHeader, 48, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
+        compute_s = 24, n_fibers = 32, width = 36, height = 40, reserved = 44);
     layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
     layout!(ControlResponse, 136, 8; request_seq = 0, iteration = 8, state = 16, code = 20,
         message = 24);
@@ -51,7 +55,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 14);
+    assert_eq!(t.len(), 17);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -60,7 +64,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 14, "unique names");
+    assert_eq!(names.len(), 17, "unique names");
 }
 
 #[test]

@@ -19,6 +19,7 @@
 #![deny(missing_docs)]
 
 use efc_bus::{BusParams, Sizing};
+use efc_hw::devices::{CameraParams, DmWriterParams, PhotodiodeParams};
 use efc_optics::{Band, BandParams, BenchParams, ParamError};
 use efc_wfsc::sim::{ControlParams, PlantParams};
 use serde::{Deserialize, Serialize};
@@ -81,6 +82,15 @@ pub struct Config {
     /// `[bus]`: where the daemons' bus lives (instance, iceoryx2 prefix and root).
     #[serde(default)]
     pub bus: BusParams,
+    /// `[dm]`: the DM writer (limits, settle time, safe state, watched daemons).
+    #[serde(default)]
+    pub dm: DmWriterParams,
+    /// `[photodiode]`: the photodiode sampler.
+    #[serde(default)]
+    pub photodiode: PhotodiodeParams,
+    /// `[camera]`: the camera grabber.
+    #[serde(default)]
+    pub camera: CameraParams,
 }
 
 /// A configuration that could not be read or is invalid.
@@ -173,6 +183,11 @@ impl Config {
             .validate(self.optics.dm.n_act.pow(2))
             .map_err(|e| e.prefixed("control"))?;
         self.plant.validate().map_err(|e| e.prefixed("plant"))?;
+        self.dm.validate().map_err(|e| e.prefixed("dm"))?;
+        self.photodiode
+            .validate()
+            .map_err(|e| e.prefixed("photodiode"))?;
+        self.camera.validate().map_err(|e| e.prefixed("camera"))?;
         self.bus.validate().map_err(|e| match e {
             efc_bus::BusError::InvalidName { what, reason, .. } => {
                 ParamError::new(format!("bus.{what}"), reason)
@@ -197,8 +212,9 @@ impl Config {
         Sizing {
             actuators: self.optics.dm.n_act.pow(2),
             frame_pixels: px,
-            photodiode_block: Sizing::default().photodiode_block,
+            photodiode_block: self.photodiode.block,
             estimate_values: (px * n_wl).max(self.optics.fibers.len() * n_wl),
+            fibers: self.optics.fibers.len(),
         }
     }
 

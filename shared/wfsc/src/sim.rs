@@ -98,6 +98,15 @@ pub struct PlantParams {
     /// Camera noise (none: noiseless).
     #[serde(default)]
     pub camera: Option<CameraNoise>,
+    /// Vortex leakage: intensity fraction of the beam that passes the mask
+    /// unmodulated (retardance error). efc-plant only; `efcctl simulate`
+    /// does not model it.
+    #[serde(default)]
+    pub vortex_leakage: f64,
+    /// Unpolarized source: half the light is in the other circular
+    /// polarization, which sees the opposite vortex charge. efc-plant only.
+    #[serde(default)]
+    pub unpolarized: bool,
 }
 
 impl ControlParams {
@@ -194,6 +203,12 @@ impl PlantParams {
     pub fn validate(&self) -> Result<(), ParamError> {
         if !(self.actuator_gain_rms.is_finite() && (0.0..0.5).contains(&self.actuator_gain_rms)) {
             return Err(ParamError::new("actuator_gain_rms", "must be in [0, 0.5)"));
+        }
+        if !(self.vortex_leakage.is_finite() && (0.0..1.0).contains(&self.vortex_leakage)) {
+            return Err(ParamError::new(
+                "vortex_leakage",
+                "must be an intensity fraction in [0, 1)",
+            ));
         }
         for (i, v) in self.lyot_shift.iter().enumerate() {
             if !(v.is_finite() && v.abs() <= 0.1) {

@@ -1,0 +1,124 @@
+//! efc-camera: exposes the science camera on `measure/request`, tags each
+//! frame with the DM state it was taken under, and discards (and retakes)
+//! frames whose exposure spans a DM change.
+
+use clap::Parser;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{DEVICE_CAMERA, FrameHeader, MeasureRequest, NO_SEQ};
+use efc_bus::topics::{Frame, Measure};
+use efc_daemon::{DaemonArgs, exit, init_logging, runtime, shutdown_signal};
+use efc_hw::detectors::CameraModel;
+use efc_hw::devices::{Camera, HwError};
+use efc_hw::sim::SimCamera;
+use std::time::Duration;
+
+const NAME: &str = "efc-camera";
+
+fn main() -> std::process::ExitCode {
+    init_logging();
+    exit(NAME, run(&DaemonArgs::parse()))
+}
+
+fn run(args: &DaemonArgs) -> anyhow::Result<()> {
+    let setup = args.setup()?;
+    let cam = setup.config.camera.clone();
+    let size = setup.config.optics.camera.n_pixels;
+    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(100))?;
+    let model = CameraModel::new(setup.config.plant.camera.as_ref(), cam.exposure_s);
+    let mut device = SimCamera::new(&bus, size, model, args.seed.wrapping_add(2))?;
+    let mut requests = bus.msg_subscriber::<Measure>()?;
+    let frames = bus.publisher::<Frame>()?;
+    let mut frame_seq = 0u64;
+    let rt = runtime()?;
+    rt.block_on(async {
+        let mut beat = tokio::time::interval(hb.period());
+        let stop = shutdown_signal();
+        tokio::pin!(stop);
+        loop {
+            tokio::select! {
+                r = requests.ready() => r?,
+                _ = beat.tick() => { hb.beat(0)?; continue; }
+                _ = &mut stop => break,
+            }
+            while let Some(req) = requests.receive()? {
+                if req.devices & DEVICE_CAMERA == 0 {
+                    continue;
+                }
+                hb.beat(0)?;
+                match expose(&mut device, &req, cam.exposure_s, cam.retries) {
+                    Ok(f) => {
+                        let exposure = if req.exposure_s > 0.0 {
+                            req.exposure_s
+                        } else {
+                            cam.exposure_s
+                        };
+                        let h = FrameHeader {
+                            frame_seq,
+                            req_seq: req.req_seq,
+                            dm_applied_seq: f.dm_state.unwrap_or(NO_SEQ),
+                            t_acq_ns: f.t_start_ns,
+                            t_write_ns: 0,
+                            exposure_s: exposure,
+                            width: f.size as u32,
+                            height: f.size as u32,
+                            saturated: f.saturated,
+                            reserved: 0,
+                        };
+                        frames.send_with(&h, f.pixels_adu.len(), |h, out| {
+                            out.copy_from_slice(&f.pixels_adu);
+                            h.t_write_ns = now_ns();
+                        })?;
+                        frame_seq += 1;
+                    }
+                    Err(e) => tracing::error!(req = req.req_seq, "no frame: {e}"),
+                }
+            }
+        }
+        anyhow::Ok(())
+    })
+}
+
+/// Exposes until a frame was taken entirely under the requested DM state
+/// (or a later one), retrying up to `retries` times.
+fn expose(
+    device: &mut SimCamera,
+    req: &MeasureRequest,
+    default_exposure_s: f64,
+    retries: u32,
+) -> Result<efc_hw::devices::RawFrame, HwError> {
+    let exposure = if req.exposure_s > 0.0 {
+        req.exposure_s
+    } else {
+        default_exposure_s
+    };
+    let mut last = None;
+    for _ in 0..=retries {
+        match device.expose(exposure) {
+            Ok(f) => {
+                let state = f.dm_state.unwrap_or(NO_SEQ);
+                if req.dm_applied_seq == NO_SEQ || (state != NO_SEQ && state >= req.dm_applied_seq)
+                {
+                    return Ok(f);
+                }
+                tracing::debug!(
+                    state,
+                    want = req.dm_applied_seq,
+                    "frame of an older DM state discarded"
+                );
+                last = Some(HwError::StateChanged {
+                    before: state,
+                    after: req.dm_applied_seq,
+                });
+            }
+            Err(e @ HwError::StateChanged { .. }) => {
+                tracing::info!("frame discarded: {e}");
+                last = Some(e);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Err(last.unwrap_or(HwError::Invalid {
+        device: "camera",
+        reason: "no exposure".into(),
+    }))
+}

@@ -1,0 +1,226 @@
+//! efc-dm: the DM writer, the only process that touches the DM. It sums the
+//! channels (flat, control, probe, user), validates every command in
+//! efc-hw's `DmGuard` before anything reaches the device, writes it, waits
+//! the settle time and publishes `dm/applied`. It starts into the safe
+//! state, and returns to it on SIGTERM, on loss of a watched daemon's
+//! heartbeat (the supervisor), and on a device failure.
+
+use clap::Parser;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{
+    APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, DmAppliedHeader,
+};
+use efc_bus::topics::SliceTopic;
+use efc_bus::topics::{DmApplied, DmControl, DmFlat, DmProbe, DmUser};
+use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
+use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
+use efc_hw::devices::DeformableMirror;
+use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
+use efc_hw::sim::SimDeformableMirror;
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+const NAME: &str = "efc-dm";
+
+fn main() -> std::process::ExitCode {
+    init_logging();
+    exit(NAME, run(&DaemonArgs::parse()))
+}
+
+/// The device, the guard and the applied state.
+struct Writer<D: DeformableMirror> {
+    device: D,
+    guard: DmGuard,
+    applied: SlicePublisher<DmApplied>,
+    seq: u64,
+    settle: Duration,
+    iteration: u64,
+}
+
+impl<D: DeformableMirror> Writer<D> {
+    async fn write(
+        &mut self,
+        heights: &[f64],
+        flags: u32,
+        clipped: u32,
+        t_acq_ns: u64,
+    ) -> anyhow::Result<()> {
+        let seq = self.seq;
+        self.device.write(heights, seq)?;
+        let t_write_ns = now_ns();
+        tokio::time::sleep(self.settle).await;
+        let h = DmAppliedHeader {
+            applied_seq: seq,
+            channel_seq: self.guard.channel_seq(),
+            iteration: self.iteration,
+            t_acq_ns,
+            t_write_ns,
+            t_settled_ns: now_ns(),
+            clipped,
+            rejected: self.guard.rejected().min(u32::MAX as u64) as u32,
+            flags: flags | APPLIED_SETTLED,
+            n: heights.len() as u32,
+        };
+        self.applied.send(&h, heights)?;
+        self.seq += 1;
+        Ok(())
+    }
+
+    async fn safe(&mut self, state: SafeState, why: &str) -> anyhow::Result<()> {
+        let heights = self.guard.safe_command(state);
+        tracing::warn!(?state, "DM to its safe state: {why}");
+        self.write(&heights, APPLIED_SAFE, 0, now_ns()).await
+    }
+}
+
+fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
+    sub: &SliceSubscriber<T>,
+    role: ChannelRole,
+    guard: &mut DmGuard,
+    iteration: &mut u64,
+) -> anyhow::Result<bool> {
+    let mut got = false;
+    while let Some(s) = sub.receive()? {
+        let h = s.header();
+        if h.n as usize != s.payload().len() {
+            tracing::error!(
+                role = role.name(),
+                n = h.n,
+                len = s.payload().len(),
+                "header length disagrees with the payload: rejected"
+            );
+            continue;
+        }
+        match guard.set_channel(role, s.payload(), h.seq) {
+            Ok(()) => {
+                got = true;
+                *iteration = (*iteration).max(h.iteration);
+            }
+            Err(e) => tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}"),
+        }
+    }
+    Ok(got)
+}
+
+fn run(args: &DaemonArgs) -> anyhow::Result<()> {
+    let setup = args.setup()?;
+    let p = &setup.config.dm;
+    let n = setup.config.optics.dm.n_act.pow(2);
+    let limits = DmLimits::uniform(
+        n,
+        p.stroke_min_nm * 1e-9,
+        p.stroke_max_nm * 1e-9,
+        p.max_step_nm * 1e-9,
+        p.trip_fraction,
+        p.trip_updates,
+    );
+    let guard = DmGuard::new(limits).map_err(|e| ConfigInvalid(format!("dm: {e}")))?;
+    let (bus, mut hb) = setup.open(NAME, Duration::from_secs_f64(p.heartbeat_ms * 1e-3))?;
+    let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
+    let device = SimDeformableMirror::new(&bus, n, settle, Duration::from_secs(30))?;
+    let mut subs = (
+        bus.subscriber::<DmFlat>()?,
+        bus.subscriber::<DmControl>()?,
+        bus.subscriber::<DmProbe>()?,
+        bus.subscriber::<DmUser>()?,
+    );
+    let mut monitor = Monitor::new(&bus)?;
+    let deadline = Duration::from_secs_f64(p.deadline_ms * 1e-3);
+    for w in &p.watch {
+        monitor.watch(w, deadline);
+    }
+    let mut w = Writer {
+        device,
+        guard,
+        applied: bus.publisher::<DmApplied>()?,
+        seq: 0,
+        settle,
+        iteration: 0,
+    };
+    let safe_state = p.safe_state;
+    let watch = p.watch.clone();
+    let rt = runtime()?;
+    let result = rt.block_on(async {
+        hb.beat(0)?;
+        w.safe(safe_state, "start-up").await?;
+        hb.beat(0)?;
+        // Watched daemons seen alive, and whether one was lost since.
+        let mut seen: BTreeMap<String, bool> = BTreeMap::new();
+        let mut lost = false;
+        let mut tick = tokio::time::interval(hb.period().min(deadline / 4));
+        let stop = shutdown_signal();
+        tokio::pin!(stop);
+        loop {
+            let t_acq = now_ns();
+            let mut iteration = w.iteration;
+            let mut got = drain(&subs.0, ChannelRole::Flat, &mut w.guard, &mut iteration)?;
+            got |= drain(&subs.1, ChannelRole::Control, &mut w.guard, &mut iteration)?;
+            got |= drain(&subs.2, ChannelRole::Probe, &mut w.guard, &mut iteration)?;
+            got |= drain(&subs.3, ChannelRole::User, &mut w.guard, &mut iteration)?;
+            w.iteration = iteration;
+            if got {
+                if lost {
+                    tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
+                } else {
+                    let cmd = w.guard.command();
+                    let flags = if cmd.tripped { APPLIED_TRIPPED } else { 0 };
+                    let clipped = cmd.clipped_stroke + cmd.clipped_step + cmd.non_finite_sum;
+                    if clipped > 0 {
+                        tracing::warn!(
+                            stroke = cmd.clipped_stroke,
+                            step = cmd.clipped_step,
+                            non_finite = cmd.non_finite_sum,
+                            "command clipped"
+                        );
+                    }
+                    if let Err(e) = w.write(&cmd.heights_m, flags, clipped, t_acq).await {
+                        tracing::error!("DM write failed: {e:#}");
+                        return Err(e);
+                    }
+                }
+                continue;
+            }
+            tokio::select! {
+                r = subs.0.ready() => r?,
+                r = subs.1.ready() => r?,
+                r = subs.2.ready() => r?,
+                r = subs.3.ready() => r?,
+                _ = tick.tick() => {
+                    hb.beat(if lost { 1 } else { 0 })?;
+                    w.applied.update_connections()?;
+                    for d in monitor.poll()? {
+                        if !watch.contains(&d.name) {
+                            continue;
+                        }
+                        let alive = d.liveness == Liveness::Alive;
+                        let was = seen.insert(d.name.clone(), alive).unwrap_or(false);
+                        if was && !alive && !lost {
+                            lost = true;
+                            w.safe(safe_state, &format!("{} is {:?}", d.name, d.liveness)).await?;
+                        }
+                    }
+                    if lost && watch.iter().all(|n| seen.get(n).copied().unwrap_or(false)) {
+                        tracing::info!("watched daemons alive again: accepting commands");
+                        lost = false;
+                    }
+                }
+                _ = &mut stop => break,
+            }
+        }
+        anyhow::Ok(())
+    });
+    // Whatever happened, leave the DM in its safe state.
+    let end = rt.block_on(w.safe(
+        safe_state,
+        if result.is_ok() {
+            "shutdown"
+        } else {
+            "fatal error"
+        },
+    ));
+    if let Err(e) = end {
+        tracing::error!("could not write the safe state: {e:#}");
+    }
+    w.device.close()?;
+    result
+}

@@ -1,0 +1,361 @@
+//! The device traits of a bench, with units in the signatures, and the
+//! devices' configuration sections.
+//!
+//! They are what a vendor driver implements: a Boston Micromachines DM
+//! through its SDK (`DeformableMirror::write` maps heights [m] to the
+//! driver's normalised 0–1 commands with the device's calibration), a
+//! Thorlabs or FLI camera (`Camera::expose` arms the sensor, waits, reads
+//! out in ADU), a photodiode read by a DAQ card (`Photodiode::read_block`
+//! returns the samples its buffer holds, time-stamped). The simulated
+//! backends of [`crate::sim`] implement them against efc-plant over the bus.
+
+use crate::dm_guard::SafeState;
+use serde::{Deserialize, Serialize};
+use std::time::Duration;
+
+/// Errors of a device.
+#[derive(Debug, thiserror::Error)]
+pub enum HwError {
+    /// The device (or the simulated bench behind it) did not answer in time.
+    #[error("{device}: no answer within {timeout:?}")]
+    Timeout {
+        /// Which device.
+        device: &'static str,
+        /// How long we waited.
+        timeout: Duration,
+    },
+    /// The command does not fit the device.
+    #[error("{device}: {reason}")]
+    Invalid {
+        /// Which device.
+        device: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// An exposure spanned a change of the DM state and was discarded.
+    #[error("camera: the DM changed during the exposure (state {before} → {after})")]
+    StateChanged {
+        /// DM applied sequence at the start.
+        before: u64,
+        /// At the end.
+        after: u64,
+    },
+    /// The bus to the simulated bench failed.
+    #[error(transparent)]
+    Bus(#[from] efc_bus::BusError),
+}
+
+/// What a DM can do.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DmCapabilities {
+    /// Actuators (n², actuator k = row·n + col).
+    pub actuators: usize,
+    /// Time after a write until the surface has settled.
+    pub settle: Duration,
+}
+
+/// A deformable mirror. Only the DM writer (efc-dm) owns one.
+pub trait DeformableMirror {
+    /// Capabilities.
+    fn capabilities(&self) -> DmCapabilities;
+    /// Sets the actuator heights [m] (already validated by the DM guard);
+    /// `applied_seq` identifies the state (a real device ignores it, the
+    /// simulated one tags the light with it). Returns when the device has
+    /// accepted the command (not settled).
+    fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError>;
+    /// Closes the device (after the safe state has been written).
+    fn close(&mut self) -> Result<(), HwError>;
+}
+
+/// A tip-tilt mirror.
+pub trait TipTiltMirror {
+    /// Range of each axis [λ0/D] (symmetric).
+    fn range_lam0_d(&self) -> f64;
+    /// Moves to (tip, tilt) [λ0/D].
+    fn write(&mut self, tip: f64, tilt: f64, applied_seq: u64) -> Result<(), HwError>;
+}
+
+/// A camera frame in ADU.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawFrame {
+    /// Pixels [ADU], row-major, row 0 at the bottom.
+    pub pixels_adu: Vec<f32>,
+    /// Width = height [px].
+    pub size: usize,
+    /// Pixels at full well.
+    pub saturated: u32,
+    /// Exposure start [ns, monotonic].
+    pub t_start_ns: u64,
+    /// DM applied sequence during the whole exposure, when the device knows
+    /// it (simulation); real cameras leave it to the grabber's timestamps.
+    pub dm_state: Option<u64>,
+}
+
+/// A science camera.
+pub trait Camera {
+    /// Width = height [px].
+    fn size(&self) -> usize;
+    /// Exposes for `exposure_s` [s] and reads out.
+    fn expose(&mut self, exposure_s: f64) -> Result<RawFrame, HwError>;
+}
+
+/// Consecutive photodiode samples.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleBlock {
+    /// Time of the first sample [ns, monotonic].
+    pub t0_ns: u64,
+    /// Sample period [ns].
+    pub dt_ns: u64,
+    /// Samples [ADU].
+    pub samples_adu: Vec<f32>,
+    /// DM applied sequence during the block, when the device knows it
+    /// (simulation: blocks never span a state change); `None` for real
+    /// hardware, whose samples the sampler attributes by time.
+    pub dm_state: Option<u64>,
+}
+
+/// The photodiode behind a fiber, read by an ADC.
+pub trait Photodiode {
+    /// Sample rate [Hz].
+    fn rate_hz(&self) -> f64;
+    /// The samples taken since the last call (at most `max` of them; blocks
+    /// end at DM state changes when the device knows them).
+    fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError>;
+}
+
+/// `[dm]`: the DM writer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DmWriterParams {
+    /// Settle time after a write [ms].
+    #[serde(default = "default_settle")]
+    pub settle_ms: f64,
+    /// Lower stroke limit of every actuator [nm].
+    #[serde(default = "default_min")]
+    pub stroke_min_nm: f64,
+    /// Upper stroke limit of every actuator [nm].
+    #[serde(default = "default_max")]
+    pub stroke_max_nm: f64,
+    /// Largest change of an actuator between two writes [nm].
+    #[serde(default = "default_step")]
+    pub max_step_nm: f64,
+    /// Fraction of actuators at their stroke limit that counts as saturated.
+    #[serde(default = "default_trip_fraction")]
+    pub trip_fraction: f64,
+    /// Consecutive saturated commands that open the loop.
+    #[serde(default = "default_trip_updates")]
+    pub trip_updates: u32,
+    /// The state the DM is put in on shutdown, fault or loss of a watched daemon.
+    #[serde(default = "default_safe")]
+    pub safe_state: SafeState,
+    /// Daemons whose loss puts the DM in its safe state.
+    #[serde(default = "default_watch")]
+    pub watch: Vec<String>,
+    /// Heartbeat deadline of a watched daemon [ms].
+    #[serde(default = "default_deadline")]
+    pub deadline_ms: f64,
+    /// This daemon's heartbeat period [ms].
+    #[serde(default = "default_period")]
+    pub heartbeat_ms: f64,
+}
+
+fn default_settle() -> f64 {
+    2.0
+}
+fn default_min() -> f64 {
+    -500.0
+}
+fn default_max() -> f64 {
+    500.0
+}
+fn default_step() -> f64 {
+    100.0
+}
+fn default_trip_fraction() -> f64 {
+    0.5
+}
+fn default_trip_updates() -> u32 {
+    5
+}
+fn default_safe() -> SafeState {
+    SafeState::Flat
+}
+fn default_watch() -> Vec<String> {
+    vec!["efc-supervisor".into()]
+}
+fn default_deadline() -> f64 {
+    300.0
+}
+fn default_period() -> f64 {
+    50.0
+}
+
+impl Default for DmWriterParams {
+    fn default() -> Self {
+        DmWriterParams {
+            settle_ms: default_settle(),
+            stroke_min_nm: default_min(),
+            stroke_max_nm: default_max(),
+            max_step_nm: default_step(),
+            trip_fraction: default_trip_fraction(),
+            trip_updates: default_trip_updates(),
+            safe_state: default_safe(),
+            watch: default_watch(),
+            deadline_ms: default_deadline(),
+            heartbeat_ms: default_period(),
+        }
+    }
+}
+
+/// `[photodiode]`: the sampler.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhotodiodeParams {
+    /// Sample rate [Hz].
+    #[serde(default = "default_rate")]
+    pub rate_hz: f64,
+    /// Samples per published block.
+    #[serde(default = "default_block")]
+    pub block: usize,
+    /// Samples a reading integrates when the request does not say, and the
+    /// number over which `[plant.photodiode]`'s per-reading flux is spread.
+    #[serde(default = "default_spr")]
+    pub samples_per_reading: usize,
+    /// Longest a request may wait for its DM state [ms].
+    #[serde(default = "default_timeout")]
+    pub request_timeout_ms: f64,
+}
+
+fn default_rate() -> f64 {
+    10_000.0
+}
+fn default_block() -> usize {
+    100
+}
+fn default_spr() -> usize {
+    100
+}
+fn default_timeout() -> f64 {
+    2000.0
+}
+
+impl Default for PhotodiodeParams {
+    fn default() -> Self {
+        PhotodiodeParams {
+            rate_hz: default_rate(),
+            block: default_block(),
+            samples_per_reading: default_spr(),
+            request_timeout_ms: default_timeout(),
+        }
+    }
+}
+
+/// `[camera]`: the grabber.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraParams {
+    /// Default exposure [s]; `[plant.camera]`'s flux is per this exposure.
+    #[serde(default = "default_exposure")]
+    pub exposure_s: f64,
+    /// Exposures retried when the DM changed during one.
+    #[serde(default = "default_retries")]
+    pub retries: u32,
+}
+
+fn default_exposure() -> f64 {
+    0.01
+}
+fn default_retries() -> u32 {
+    3
+}
+
+impl Default for CameraParams {
+    fn default() -> Self {
+        CameraParams {
+            exposure_s: default_exposure(),
+            retries: default_retries(),
+        }
+    }
+}
+
+fn check(ok: bool, key: &str, reason: &str) -> Result<(), efc_optics::ParamError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(efc_optics::ParamError::new(key, reason))
+    }
+}
+
+impl DmWriterParams {
+    /// Checks the values (the key in the error is relative to `[dm]`).
+    pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        check(
+            self.settle_ms.is_finite() && self.settle_ms >= 0.0,
+            "settle_ms",
+            "must be ≥ 0",
+        )?;
+        check(
+            self.stroke_min_nm.is_finite(),
+            "stroke_min_nm",
+            "must be finite",
+        )?;
+        check(
+            self.stroke_max_nm.is_finite() && self.stroke_max_nm > self.stroke_min_nm,
+            "stroke_max_nm",
+            "must be finite and above stroke_min_nm",
+        )?;
+        check(pos(self.max_step_nm), "max_step_nm", "must be > 0")?;
+        check(
+            self.trip_fraction > 0.0 && self.trip_fraction <= 1.0,
+            "trip_fraction",
+            "must be in (0, 1]",
+        )?;
+        check(self.trip_updates > 0, "trip_updates", "must be ≥ 1")?;
+        check(pos(self.deadline_ms), "deadline_ms", "must be > 0")?;
+        check(
+            pos(self.heartbeat_ms) && self.heartbeat_ms < self.deadline_ms,
+            "heartbeat_ms",
+            "must be > 0 and below deadline_ms",
+        )?;
+        Ok(())
+    }
+}
+
+impl PhotodiodeParams {
+    /// Checks the values (keys relative to `[photodiode]`).
+    pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        check(
+            self.rate_hz.is_finite() && (1.0..=1e6).contains(&self.rate_hz),
+            "rate_hz",
+            "must be in [1, 1e6] Hz",
+        )?;
+        check(
+            (1..=100_000).contains(&self.block),
+            "block",
+            "must be in [1, 100000]",
+        )?;
+        check(
+            self.samples_per_reading >= 1,
+            "samples_per_reading",
+            "must be ≥ 1",
+        )?;
+        check(
+            self.request_timeout_ms.is_finite() && self.request_timeout_ms > 0.0,
+            "request_timeout_ms",
+            "must be > 0",
+        )?;
+        Ok(())
+    }
+}
+
+impl CameraParams {
+    /// Checks the values (keys relative to `[camera]`).
+    pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        check(
+            self.exposure_s.is_finite() && self.exposure_s > 0.0 && self.exposure_s <= 60.0,
+            "exposure_s",
+            "must be in (0, 60] s",
+        )
+    }
+}

@@ -1,0 +1,156 @@
+//! The true bench of a simulation (what efc-plant computes): the config's
+//! `[plant]` errors on top of the model, plus two limits of the paper's lab
+//! (§7.4) that the model does not know: vortex leakage and the second
+//! circular polarization, which sees the opposite charge.
+//!
+//! For a DM command and a tip-tilt position it gives the light the
+//! detectors receive: the power coupled into each fiber relative to P0 and
+//! the camera irradiance relative to the non-coronagraphic peak, both
+//! weighted over the plant's band.
+//!
+//! Physics: the pupil field E (the truth's aberrations, the DM surface with
+//! the actuator gain errors, the TTM tilt phase 2π(λ0/λ)(tip·x + tilt·y))
+//! reaches the Lyot plane as √(1−ε)·V_l(E) + √ε·E, where ε is the leaked
+//! intensity fraction (a retardance error passes part of the beam
+//! unmodulated). Unpolarized light splits equally into the two circular
+//! polarizations; one sees V_l and the other V_−l, and the detectors add
+//! their intensities: I = ½(|x_+|² + |x_−|²).
+
+use efc_optics::rng::SeededRng;
+use efc_optics::{Band, Bench, BenchParams, C64, Field, LinearOperator, Vortex};
+use efc_wfsc::sim::PlantParams;
+use nalgebra::{DMatrix, DVector};
+
+/// Errors building the plant.
+#[derive(Debug, thiserror::Error)]
+pub enum PlantError {
+    /// The truth bench could not be built.
+    #[error("the plant's optics: {0}")]
+    Optics(#[from] efc_optics::BenchError),
+    /// A parameter is out of range (key and reason).
+    #[error("plant.{key}: {reason}")]
+    Param {
+        /// The key under `[plant]`.
+        key: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// The light of one bench state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Light {
+    /// Power coupled into each fiber relative to P0 (= SMF NI, band-weighted).
+    pub fiber_power: Vec<f64>,
+    /// Camera irradiance relative to the non-coronagraphic peak, row-major, row 0 at the bottom.
+    pub camera: Vec<f64>,
+    /// Camera width and height [px].
+    pub camera_size: usize,
+}
+
+/// The true bench.
+pub struct Plant {
+    truth: Bench,
+    opposite: Option<Vortex>,
+    leakage: f64,
+    gains: DVector<f64>,
+    lambda0_m: f64,
+}
+
+impl Plant {
+    /// The truth for the `model` optics, evaluated over `band`, with the
+    /// `[plant]` errors; `seed` draws the actuator gain errors exactly as
+    /// `efcctl simulate` does for the same seed.
+    pub fn new(
+        model: &BenchParams,
+        band: &Band,
+        plant: &PlantParams,
+        seed: u64,
+    ) -> Result<Self, PlantError> {
+        if !(0.0..1.0).contains(&plant.vortex_leakage) {
+            return Err(PlantError::Param {
+                key: "vortex_leakage".into(),
+                reason: format!(
+                    "{} is not an intensity fraction in [0, 1)",
+                    plant.vortex_leakage
+                ),
+            });
+        }
+        let truth = Bench::new(&plant.truth_params(model), band)?;
+        let opposite = plant.unpolarized.then(|| {
+            let mut vp = truth.params().coronagraph.vortex.clone();
+            vp.charge = -vp.charge;
+            Vortex::new(&vp, *truth.grid())
+        });
+        let n_act = truth.dm().n_actuators();
+        let mut rng = SeededRng::new(seed);
+        let gains = DVector::from_fn(n_act, |_, _| 1.0 + plant.actuator_gain_rms * rng.normal());
+        Ok(Plant {
+            lambda0_m: model.lambda0_nm * 1e-9,
+            truth,
+            opposite,
+            leakage: plant.vortex_leakage,
+            gains,
+        })
+    }
+
+    /// The truth bench (its optics, without leakage and polarization).
+    pub fn bench(&self) -> &Bench {
+        &self.truth
+    }
+
+    /// Number of DM actuators.
+    pub fn n_actuators(&self) -> usize {
+        self.gains.len()
+    }
+
+    /// The light for DM heights `heights_m` [m] (all actuators) and TTM
+    /// position `tip_tilt` [λ0/D].
+    pub fn light(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> Light {
+        let u = DVector::from_column_slice(heights_m).component_mul(&self.gains);
+        let surface = self.truth.dm().surface(&u);
+        let cam_n = self.truth.channels()[0].camera.output().n;
+        let mut camera = DMatrix::<f64>::zeros(cam_n, cam_n);
+        let mut fiber_power = vec![0.0; self.truth.channels()[0].lyot_modes.len()];
+        let (a, b) = ((1.0 - self.leakage).sqrt(), self.leakage.sqrt());
+        for (c, ch) in self.truth.channels().iter().enumerate() {
+            let mut e = self.truth.pupil_field(c, &surface);
+            if tip_tilt != [0.0, 0.0] {
+                let k = 2.0 * std::f64::consts::PI * self.lambda0_m / ch.wavelength_m;
+                let g = e.grid;
+                for i in 0..g.n {
+                    for j in 0..g.n {
+                        let phase = k * (tip_tilt[0] * g.x(j) + tip_tilt[1] * g.y(i));
+                        e.data[(i, j)] *= C64::from_polar(1.0, phase);
+                    }
+                }
+            }
+            let mut polarizations: Vec<Field> = vec![self.truth.vortex().forward(&e)];
+            if let Some(v) = &self.opposite {
+                polarizations.push(v.forward(&e));
+            }
+            let share = 1.0 / polarizations.len() as f64;
+            for mut lyot in polarizations {
+                if self.leakage > 0.0 {
+                    lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
+                }
+                for (f, x) in self.truth.fibxels(c, &lyot).iter().enumerate() {
+                    fiber_power[f] += ch.weight * share * x.norm_sqr() / ch.p0;
+                }
+                lyot.mul_real(self.truth.lyot_stop());
+                let img = self.truth.camera_field(c, &lyot).intensity();
+                camera += img * (ch.weight * share / ch.peak);
+            }
+        }
+        // DMatrix is column-major with [row][col] = [y][x]: emit row-major.
+        let camera = (0..cam_n)
+            .flat_map(|i| (0..cam_n).map(move |j| (i, j)))
+            .map(|(i, j)| camera[(i, j)])
+            .collect();
+        Light {
+            fiber_power,
+            camera,
+            camera_size: cam_n,
+        }
+    }
+}

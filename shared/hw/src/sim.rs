@@ -1,0 +1,369 @@
+//! The simulated backends of the devices: they talk to efc-plant over the
+//! bus (`sim/dm`, `sim/ttm` out; `sim/state`, the plant's light, in) and
+//! make the detectors' data from that light with [`crate::detectors`].
+//!
+//! The simulated DM's `write` returns once the plant has computed the light
+//! of the new surface (its acknowledgement is the `sim/state` of that
+//! applied sequence), so "settled" on the bus means the light has changed.
+
+use crate::detectors::{CameraModel, PhotodiodeModel};
+use crate::devices::*;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{NO_SEQ, SimDmHeader, SimStateHeader, SimTtm};
+use efc_bus::topics::{SimDm, SimState, SimTtmTopic};
+use efc_bus::{Bus, MsgPublisher, SlicePublisher, SliceSubscriber};
+use efc_optics::rng::SeededRng;
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+/// The latest light of the plant, as a detector holds it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StateView {
+    /// The plant's header.
+    pub header: SimStateHeader,
+    /// Fiber powers relative to P0.
+    pub fiber_power: Vec<f64>,
+    /// Camera irradiance relative to the peak (row-major).
+    pub camera: Vec<f64>,
+}
+
+fn view(h: &SimStateHeader, payload: &[f64]) -> StateView {
+    let nf = (h.n_fibers as usize).min(payload.len());
+    StateView {
+        header: *h,
+        fiber_power: payload[..nf].to_vec(),
+        camera: payload[nf..].to_vec(),
+    }
+}
+
+/// Waits until the plant published the state that `done` accepts; returns it.
+fn wait_state(
+    sub: &SliceSubscriber<SimState>,
+    timeout: Duration,
+    device: &'static str,
+    mut done: impl FnMut(&SimStateHeader) -> bool,
+) -> Result<StateView, HwError> {
+    let end = Instant::now() + timeout;
+    loop {
+        while let Some(s) = sub.receive()? {
+            if done(s.header()) {
+                return Ok(view(s.header(), s.payload()));
+            }
+        }
+        let left = end.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Err(HwError::Timeout { device, timeout });
+        }
+        sub.wait(left)?;
+    }
+}
+
+/// How often a simulated device re-sends a command the plant has not answered.
+const RESEND: Duration = Duration::from_millis(250);
+
+/// The simulated DM.
+pub struct SimDeformableMirror {
+    publisher: SlicePublisher<SimDm>,
+    state: SliceSubscriber<SimState>,
+    actuators: usize,
+    settle: Duration,
+    ack_timeout: Duration,
+}
+
+impl SimDeformableMirror {
+    /// A DM of `actuators` on `bus`, settling in `settle`; a write fails if
+    /// the plant has not answered within `ack_timeout`.
+    pub fn new(
+        bus: &Bus,
+        actuators: usize,
+        settle: Duration,
+        ack_timeout: Duration,
+    ) -> Result<Self, HwError> {
+        Ok(SimDeformableMirror {
+            publisher: bus.publisher::<SimDm>()?,
+            state: bus.subscriber::<SimState>()?,
+            actuators,
+            settle,
+            ack_timeout,
+        })
+    }
+}
+
+impl DeformableMirror for SimDeformableMirror {
+    fn capabilities(&self) -> DmCapabilities {
+        DmCapabilities {
+            actuators: self.actuators,
+            settle: self.settle,
+        }
+    }
+
+    fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
+        if heights_m.len() != self.actuators {
+            return Err(HwError::Invalid {
+                device: "dm",
+                reason: format!(
+                    "{} heights for {} actuators",
+                    heights_m.len(),
+                    self.actuators
+                ),
+            });
+        }
+        let h = SimDmHeader {
+            applied_seq,
+            t_write_ns: now_ns(),
+            n: heights_m.len() as u32,
+            reserved: 0,
+        };
+        // Re-sent until the plant answers: a plant that starts after the DM
+        // writer (or restarts) still gets the surface.
+        let end = Instant::now() + self.ack_timeout;
+        loop {
+            self.publisher.send(&h, heights_m)?;
+            match wait_state(&self.state, RESEND, "dm (plant)", |s| {
+                s.dm_applied_seq == applied_seq
+            }) {
+                Ok(_) => return Ok(()),
+                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
+                Err(HwError::Timeout { .. }) => {
+                    return Err(HwError::Timeout {
+                        device: "dm (plant)",
+                        timeout: self.ack_timeout,
+                    });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    fn close(&mut self) -> Result<(), HwError> {
+        Ok(())
+    }
+}
+
+/// The simulated tip-tilt mirror.
+pub struct SimTipTilt {
+    publisher: MsgPublisher<SimTtmTopic>,
+    state: SliceSubscriber<SimState>,
+    range: f64,
+    ack_timeout: Duration,
+}
+
+impl SimTipTilt {
+    /// A TTM of ±`range` λ0/D on `bus`.
+    pub fn new(bus: &Bus, range: f64, ack_timeout: Duration) -> Result<Self, HwError> {
+        Ok(SimTipTilt {
+            publisher: bus.msg_publisher::<SimTtmTopic>()?,
+            state: bus.subscriber::<SimState>()?,
+            range,
+            ack_timeout,
+        })
+    }
+}
+
+impl TipTiltMirror for SimTipTilt {
+    fn range_lam0_d(&self) -> f64 {
+        self.range
+    }
+
+    fn write(&mut self, tip: f64, tilt: f64, applied_seq: u64) -> Result<(), HwError> {
+        if !(tip.is_finite()
+            && tilt.is_finite()
+            && tip.abs() <= self.range
+            && tilt.abs() <= self.range)
+        {
+            return Err(HwError::Invalid {
+                device: "ttm",
+                reason: format!("({tip}, {tilt}) outside ±{} λ0/D", self.range),
+            });
+        }
+        let end = Instant::now() + self.ack_timeout;
+        loop {
+            self.publisher.send(&SimTtm {
+                applied_seq,
+                t_write_ns: now_ns(),
+                tip,
+                tilt,
+            })?;
+            match wait_state(&self.state, RESEND, "ttm (plant)", |s| {
+                s.ttm_applied_seq == applied_seq
+            }) {
+                Ok(_) => return Ok(()),
+                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
+                Err(e) => return Err(e),
+            }
+        }
+    }
+}
+
+/// The simulated camera.
+pub struct SimCamera {
+    state: SliceSubscriber<SimState>,
+    latest: Option<StateView>,
+    model: CameraModel,
+    rng: SeededRng,
+    size: usize,
+}
+
+impl SimCamera {
+    /// A `size`² camera with `model` on `bus`; `seed` seeds its noise.
+    pub fn new(bus: &Bus, size: usize, model: CameraModel, seed: u64) -> Result<Self, HwError> {
+        Ok(SimCamera {
+            state: bus.subscriber::<SimState>()?,
+            latest: None,
+            model,
+            rng: SeededRng::new(seed),
+            size,
+        })
+    }
+
+    fn refresh(&mut self) -> Result<(), HwError> {
+        while let Some(s) = self.state.receive()? {
+            self.latest = Some(view(s.header(), s.payload()));
+        }
+        Ok(())
+    }
+}
+
+impl Camera for SimCamera {
+    fn size(&self) -> usize {
+        self.size
+    }
+
+    fn expose(&mut self, exposure_s: f64) -> Result<RawFrame, HwError> {
+        if !(exposure_s.is_finite() && exposure_s > 0.0 && exposure_s <= 60.0) {
+            return Err(HwError::Invalid {
+                device: "camera",
+                reason: format!("exposure {exposure_s} s outside (0, 60]"),
+            });
+        }
+        self.refresh()?;
+        if self.latest.is_none() {
+            self.latest = Some(wait_state(
+                &self.state,
+                Duration::from_secs(10),
+                "camera (plant)",
+                |_| true,
+            )?);
+        }
+        let t_start_ns = now_ns();
+        let before = self
+            .latest
+            .as_ref()
+            .map_or(NO_SEQ, |v| v.header.dm_applied_seq);
+        std::thread::sleep(Duration::from_secs_f64(exposure_s));
+        self.refresh()?;
+        let Some(v) = &self.latest else {
+            return Err(HwError::Timeout {
+                device: "camera (plant)",
+                timeout: Duration::from_secs(10),
+            });
+        };
+        let after = v.header.dm_applied_seq;
+        if after != before {
+            return Err(HwError::StateChanged { before, after });
+        }
+        if v.camera.len() != self.size * self.size {
+            return Err(HwError::Invalid {
+                device: "camera",
+                reason: format!(
+                    "the plant's image has {} pixels, the camera {}²",
+                    v.camera.len(),
+                    self.size
+                ),
+            });
+        }
+        let (pixels_adu, saturated) = self.model.expose(&mut self.rng, &v.camera, exposure_s);
+        Ok(RawFrame {
+            pixels_adu,
+            size: self.size,
+            saturated,
+            t_start_ns,
+            dm_state: Some(after),
+        })
+    }
+}
+
+/// The simulated photodiode behind fiber `fiber`, sampled in real time.
+pub struct SimPhotodiode {
+    state: SliceSubscriber<SimState>,
+    /// Light states by the time they took effect: (t [ns], dm seq, power).
+    timeline: VecDeque<(u64, u64, f64)>,
+    model: PhotodiodeModel,
+    rng: SeededRng,
+    rate_hz: f64,
+    next_t_ns: u64,
+    fiber: usize,
+}
+
+impl SimPhotodiode {
+    /// A photodiode at `rate_hz` on `bus` with `model`; `seed` seeds its noise.
+    pub fn new(
+        bus: &Bus,
+        fiber: usize,
+        rate_hz: f64,
+        model: PhotodiodeModel,
+        seed: u64,
+    ) -> Result<Self, HwError> {
+        Ok(SimPhotodiode {
+            state: bus.subscriber::<SimState>()?,
+            timeline: VecDeque::new(),
+            model,
+            rng: SeededRng::new(seed),
+            rate_hz,
+            next_t_ns: now_ns(),
+            fiber,
+        })
+    }
+
+    /// The detector model.
+    pub fn model(&self) -> &PhotodiodeModel {
+        &self.model
+    }
+}
+
+impl Photodiode for SimPhotodiode {
+    fn rate_hz(&self) -> f64 {
+        self.rate_hz
+    }
+
+    fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError> {
+        while let Some(s) = self.state.receive()? {
+            let h = s.header();
+            let p = s.payload().get(self.fiber).copied().unwrap_or(0.0);
+            self.timeline.push_back((h.t_write_ns, h.dm_applied_seq, p));
+        }
+        let dt = (1e9 / self.rate_hz).round().max(1.0) as u64;
+        let now = now_ns();
+        let mut blocks: Vec<SampleBlock> = Vec::new();
+        let mut count = 0;
+        while self.next_t_ns + dt <= now && count < max {
+            let t = self.next_t_ns;
+            // The state in effect at t: the last one that started at or before t.
+            while self.timeline.len() > 1 && self.timeline[1].0 <= t {
+                self.timeline.pop_front();
+            }
+            let (seq, p) = match self.timeline.front() {
+                Some(&(t0, seq, p)) if t0 <= t => (seq, p),
+                _ => (NO_SEQ, 0.0),
+            };
+            let mut sat = false;
+            let v = self.model.sample(&mut self.rng, p, &mut sat);
+            match blocks.last_mut() {
+                Some(b) if b.dm_state == Some(seq) => b.samples_adu.push(v),
+                _ => blocks.push(SampleBlock {
+                    t0_ns: t,
+                    dt_ns: dt,
+                    samples_adu: vec![v],
+                    dm_state: Some(seq),
+                }),
+            }
+            self.next_t_ns += dt;
+            count += 1;
+        }
+        // Do not fall behind by more than a second after a stall.
+        if now.saturating_sub(self.next_t_ns) > 1_000_000_000 {
+            self.next_t_ns = now;
+        }
+        Ok(blocks)
+    }
+}

@@ -1,0 +1,435 @@
+//! The device daemons on the simulated bench, as separate processes:
+//! efc-plant, efc-dm, efc-camera and efc-photodiode. A DM poke shows its
+//! satellite speckles where the DM's spatial frequency puts them and changes
+//! the photodiode reading as the truth model predicts (within the noise); a
+//! reading never mixes two DM states; the DM writer goes to its safe state
+//! on SIGTERM and when the daemon that commands it dies.
+
+mod common;
+use common::*;
+use efc_bus::schema::*;
+use efc_bus::topics::{DmApplied, DmUser, Frame, Measure, PdReading};
+use efc_bus::{Bus, Liveness, Monitor, Sizing};
+use efc_hw::detectors::PhotodiodeModel;
+use efc_hw::plant::Plant;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+const N_PUPIL: usize = 64;
+
+/// The HCST-T config at N = 64 with `extra` TOML appended, in a temp file.
+fn config(tb: &TestBus, extra: &str) -> PathBuf {
+    let base = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
+        .unwrap()
+        .replace("pupil_samples = 128", &format!("pupil_samples = {N_PUPIL}"));
+    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
+    std::fs::write(&path, format!("{base}\n{extra}\n")).unwrap();
+    path
+}
+
+fn daemon(bin: &str, cfg: &std::path::Path, tb: &TestBus) -> Proc {
+    let exe = match bin {
+        "efc-plant" => env!("CARGO_BIN_EXE_efc-plant"),
+        "efc-dm" => env!("CARGO_BIN_EXE_efc-dm"),
+        "efc-camera" => env!("CARGO_BIN_EXE_efc-camera"),
+        _ => env!("CARGO_BIN_EXE_efc-photodiode"),
+    };
+    let mut args = s(&["--config", cfg.to_str().unwrap()]);
+    args.extend(tb.args());
+    Proc(
+        std::process::Command::new(exe)
+            .args(&args)
+            .env("RUST_LOG", "warn")
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn wait_alive(mon: &mut Monitor, names: &[&str]) {
+    for n in names {
+        mon.watch(n, Duration::from_secs(2));
+    }
+    let t0 = Instant::now();
+    loop {
+        let r = mon.poll().unwrap();
+        if names.iter().all(|n| {
+            r.iter()
+                .any(|d| d.name == *n && d.liveness == Liveness::Alive)
+        }) {
+            return;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "daemons not alive: {r:?}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The next `dm/applied` that `accept` takes.
+fn applied_where(
+    sub: &efc_bus::SliceSubscriber<DmApplied>,
+    within: Duration,
+    accept: impl Fn(&DmAppliedHeader) -> bool,
+) -> (DmAppliedHeader, Vec<f64>) {
+    let t0 = Instant::now();
+    loop {
+        while let Some(s) = sub.receive().unwrap() {
+            if accept(s.header()) {
+                return (*s.header(), s.payload().to_vec());
+            }
+        }
+        assert!(
+            t0.elapsed() < within,
+            "no matching dm/applied within {within:?}"
+        );
+        sub.wait(Duration::from_millis(50)).unwrap();
+    }
+}
+
+fn poke(n: usize, fx: f64, fy: f64, amp_m: f64) -> Vec<f64> {
+    // 10 actuators across D: pitch D/10, actuator (row, col) at ((col − 5.5)/10, (row − 5.5)/10) D.
+    (0..n * n)
+        .map(|k| {
+            let (r, c) = ((k / n) as f64, (k % n) as f64);
+            let (x, y) = ((c - 5.5) / 10.0, (r - 5.5) / 10.0);
+            amp_m * (2.0 * std::f64::consts::PI * (fx * x + fy * y)).cos()
+        })
+        .collect()
+}
+
+struct Measurer<'a> {
+    req: efc_bus::MsgPublisher<Measure>,
+    readings: efc_bus::MsgSubscriber<PdReading>,
+    frames: efc_bus::SliceSubscriber<Frame>,
+    seq: u64,
+    _bus: &'a Bus,
+}
+
+impl Measurer<'_> {
+    fn ask(&mut self, state: u64, samples: u32, devices: u32) -> u64 {
+        self.ask_exposed(state, samples, devices, 0.0)
+    }
+    fn ask_exposed(&mut self, state: u64, samples: u32, devices: u32, exposure_s: f64) -> u64 {
+        self.seq += 1;
+        self.req
+            .send(&MeasureRequest {
+                req_seq: self.seq,
+                dm_applied_seq: state,
+                samples,
+                devices,
+                exposure_s,
+                t_write_ns: efc_bus::clock::now_ns(),
+                ..Default::default()
+            })
+            .unwrap();
+        self.seq
+    }
+    fn reading(&self, req: u64) -> PhotodiodeReading {
+        let t0 = Instant::now();
+        loop {
+            while let Some(r) = self.readings.receive().unwrap() {
+                if r.req_seq == req {
+                    return r;
+                }
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "no reading for request {req}"
+            );
+            self.readings.wait(Duration::from_millis(50)).unwrap();
+        }
+    }
+    fn frame(&self, req: u64) -> (FrameHeader, Vec<f32>) {
+        let t0 = Instant::now();
+        loop {
+            while let Some(f) = self.frames.receive().unwrap() {
+                if f.header().req_seq == req {
+                    return (*f.header(), f.payload().to_vec());
+                }
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "no frame for request {req}"
+            );
+            self.frames.wait(Duration::from_millis(50)).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
+    let tb = TestBus::new("dev");
+    let cfg_path = config(&tb, "");
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    let mut dm = daemon("efc-dm", &cfg_path, &tb);
+    let _cam = daemon("efc-camera", &cfg_path, &tb);
+    let _pd = daemon("efc-photodiode", &cfg_path, &tb);
+    let bus = Bus::open(&tb.params, "test-devices", cfg.bus_sizing()).unwrap();
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(
+        &mut mon,
+        &["efc-plant", "efc-dm", "efc-camera", "efc-photodiode"],
+    );
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let user = bus.publisher::<DmUser>().unwrap();
+    let mut m = Measurer {
+        req: bus.msg_publisher::<Measure>().unwrap(),
+        readings: bus.msg_subscriber::<PdReading>().unwrap(),
+        frames: bus.subscriber::<Frame>().unwrap(),
+        seq: 0,
+        _bus: &bus,
+    };
+    // The start-up state: the safe (flat = zero) command, settled.
+    let (h0, u0) = applied_where(&applied, Duration::from_secs(30), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    assert!(u0.iter().all(|&v| v == 0.0) && h0.flags & APPLIED_SETTLED != 0);
+
+    let samples = 2000;
+    // Exposures 1000× shorter than the reference: 1e6 e⁻ at the PSF peak,
+    // so the satellites (≈ 7e-3 of it) stay below the 1e5 e⁻ full well.
+    let exposure = cfg.camera.exposure_s * 1e-3;
+    let r0 = m.ask_exposed(
+        h0.applied_seq,
+        samples,
+        DEVICE_PHOTODIODE | DEVICE_CAMERA,
+        exposure,
+    );
+    let before = m.reading(r0);
+    let (fh0, f0) = m.frame(r0);
+    assert_eq!(before.dm_applied_seq, h0.applied_seq);
+    assert_eq!(fh0.dm_applied_seq, h0.applied_seq);
+    assert_eq!((before.n, before.flags), (samples, 0));
+
+    // Poke a sinusoid of (3, 2) cycles per D, 10 nm: satellites of ≈ 1e-2
+    // of the peak, far above the speckles they interfere with.
+    let n = cfg.optics.dm.n_act;
+    let u = poke(n, 3.0, 2.0, 10e-9);
+    user.send(
+        &DmChannelHeader {
+            seq: 0,
+            n: (n * n) as u32,
+            role: 3,
+            ..Default::default()
+        },
+        &u,
+    )
+    .unwrap();
+    let (h1, u1) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 0);
+    assert_eq!(u1, u, "the poke is applied as sent (within limits)");
+    let r1 = m.ask_exposed(
+        h1.applied_seq,
+        samples,
+        DEVICE_PHOTODIODE | DEVICE_CAMERA,
+        exposure,
+    );
+    let after = m.reading(r1);
+    let (fh1, f1) = m.frame(r1);
+    assert_eq!(
+        (after.dm_applied_seq, fh1.dm_applied_seq),
+        (h1.applied_seq, h1.applied_seq)
+    );
+
+    // Satellites: the brightest pixel of the difference image is at ±(3, 2) λ0/D.
+    let size = fh1.width as usize;
+    let (k, _) =
+        f1.iter()
+            .zip(&f0)
+            .map(|(a, b)| a - b)
+            .enumerate()
+            .fold(
+                (0, f32::MIN),
+                |acc, (k, v)| if v > acc.1 { (k, v) } else { acc },
+            );
+    let scale = cfg.optics.camera.pixels_per_lam0_d;
+    let c = (size / 2) as f64;
+    let (x, y) = (
+        ((k % size) as f64 - c) / scale,
+        ((k / size) as f64 - c) / scale,
+    );
+    let d = ((x.abs() - 3.0).powi(2) + (y.abs() - 2.0).powi(2)).sqrt();
+    assert!(
+        d < 0.5 && x * y > 0.0,
+        "brightest speckle at ({x:.2}, {y:.2}) λ0/D, expected ±(3, 2)"
+    );
+
+    // Photodiode: the truth model (same [plant], seed 1) predicts both readings.
+    let plant = Plant::new(
+        &cfg.optics,
+        &cfg.band(efc_config::BandKind::Mono).unwrap(),
+        &cfg.plant,
+        1,
+    )
+    .unwrap();
+    let model = PhotodiodeModel::new(
+        cfg.plant.photodiode.as_ref(),
+        cfg.photodiode.samples_per_reading,
+    );
+    for (r, cmd) in [(&before, vec![0.0; n * n]), (&after, u.clone())] {
+        let want = plant.light(&cmd, [0.0, 0.0]).fiber_power[0];
+        let got = model.relative_power(r.mean);
+        let sigma =
+            (r.variance / r.n as f64).sqrt() * model.electrons_per_adu() / model.electrons_at_p0;
+        assert!(
+            (got - want).abs() < 5.0 * sigma + 1e-3 * want,
+            "reading {got:e} vs predicted {want:e} (σ {sigma:e})"
+        );
+        // The reading's variance is the noise model's.
+        let (_, var) = model.expected(want);
+        assert!(
+            (r.variance / var - 1.0).abs() < 0.2,
+            "variance {} vs model {var}",
+            r.variance
+        );
+    }
+    let p_before = plant.light(&vec![0.0; n * n], [0.0, 0.0]).fiber_power[0];
+    let p_after = plant.light(&u, [0.0, 0.0]).fiber_power[0];
+    // The change itself is resolved: far above the readings' noise.
+    let sig = |r: &PhotodiodeReading| {
+        (r.variance / r.n as f64).sqrt() * model.electrons_per_adu() / model.electrons_at_p0
+    };
+    let measured = model.relative_power(after.mean) - model.relative_power(before.mean);
+    let tol =
+        5.0 * (sig(&before).powi(2) + sig(&after).powi(2)).sqrt() + 2e-3 * p_after.max(p_before);
+    assert!(
+        (measured - (p_after - p_before)).abs() < tol
+            && (p_after - p_before).abs() > 10.0 * sig(&after),
+        "change {measured:e}, predicted {:e} ({p_before:e} → {p_after:e})",
+        p_after - p_before
+    );
+
+    // A DM change during a long request: the reading stops at the change,
+    // flagged incomplete, with only samples of the requested state.
+    let long = 20_000; // 2 s at 10 kHz
+    let r2 = m.ask(h1.applied_seq, long, DEVICE_PHOTODIODE);
+    std::thread::sleep(Duration::from_millis(300));
+    user.send(
+        &DmChannelHeader {
+            seq: 1,
+            n: (n * n) as u32,
+            role: 3,
+            ..Default::default()
+        },
+        &vec![0.0; n * n],
+    )
+    .unwrap();
+    let (h2, _) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 1);
+    let cut = m.reading(r2);
+    assert_eq!(cut.dm_applied_seq, h1.applied_seq);
+    assert!(
+        cut.flags & READING_INCOMPLETE != 0 && cut.n > 0 && cut.n < long,
+        "{cut:?}"
+    );
+    let got = model.relative_power(cut.mean);
+    let sigma =
+        (cut.variance / cut.n as f64).sqrt() * model.electrons_per_adu() / model.electrons_at_p0;
+    assert!(
+        (got - p_after).abs() < 5.0 * sigma + 1e-3 * p_after,
+        "mixed states? {got:e} vs {p_after:e}"
+    );
+    assert!(h2.applied_seq > h1.applied_seq);
+
+    // SIGTERM: the DM writer publishes its safe state and exits cleanly.
+    let pid = dm.pid().to_string();
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let (hs, us) = applied_where(&applied, Duration::from_secs(10), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    assert!(hs.applied_seq > h2.applied_seq && us.iter().all(|&v| v == 0.0));
+    assert!(dm.0.wait().unwrap().success());
+    let _ = std::fs::remove_file(&cfg_path);
+}
+
+#[test]
+fn losing_the_commanding_daemon_puts_the_dm_in_its_safe_state() {
+    let tb = TestBus::new("safe");
+    let deadline_ms = 300.0;
+    let cfg_path = config(
+        &tb,
+        &format!(
+            "[dm]\nwatch = [\"efc-supervisor\"]\ndeadline_ms = {deadline_ms}\nheartbeat_ms = 50\nsafe_state = \"zero\"\n"
+        ),
+    );
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    let _dm = daemon("efc-dm", &cfg_path, &tb);
+    let mut hb_args = s(&["bus"]);
+    hb_args.extend(tb.args());
+    hb_args.extend(s(&[
+        "heartbeat",
+        "--name",
+        "efc-supervisor",
+        "--period-ms",
+        "50",
+    ]));
+    let mut sup = Proc::efcctl(&hb_args);
+    let bus = Bus::open(
+        &tb.params,
+        "test-safe",
+        Sizing {
+            actuators: 144,
+            ..Sizing::default()
+        },
+    )
+    .unwrap();
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-plant", "efc-dm", "efc-supervisor"]);
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let user = bus.publisher::<DmUser>().unwrap();
+    let n = cfg.optics.dm.n_act;
+    let u = poke(n, 2.0, 0.0, 5e-9);
+    // Let the DM writer see the supervisor alive (its monitor ticks every deadline/4).
+    std::thread::sleep(Duration::from_millis(200));
+    user.send(
+        &DmChannelHeader {
+            seq: 0,
+            n: (n * n) as u32,
+            role: 3,
+            ..Default::default()
+        },
+        &u,
+    )
+    .unwrap();
+    let (h1, u1) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 0);
+    assert!(h1.flags & APPLIED_SAFE == 0 && u1 == u);
+
+    sup.0.kill().unwrap();
+    let t_kill = Instant::now();
+    sup.0.wait().unwrap();
+    let (hs, us) = applied_where(&applied, Duration::from_secs(10), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    let took = t_kill.elapsed();
+    assert!(
+        took < Duration::from_secs_f64(2.0 * deadline_ms * 1e-3),
+        "safe state after {took:?}, deadline {deadline_ms} ms"
+    );
+    assert!(hs.applied_seq > h1.applied_seq && us.iter().all(|&v| v == 0.0));
+    // Commands are held while the supervisor is gone.
+    user.send(
+        &DmChannelHeader {
+            seq: 1,
+            n: (n * n) as u32,
+            role: 3,
+            ..Default::default()
+        },
+        &u,
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    while let Some(s) = applied.receive().unwrap() {
+        assert!(
+            s.header().flags & APPLIED_SAFE != 0,
+            "a command reached the DM without its supervisor"
+        );
+    }
+    let _ = std::fs::remove_file(&cfg_path);
+}
