@@ -331,6 +331,40 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
     );
     assert!(h2.applied_seq > h1.applied_seq);
 
+    // The tip-tilt mirror: applied as sent, a NaN refused, out of range clipped.
+    let ttm = bus
+        .msg_publisher::<efc_bus::topics::TtmCommandTopic>()
+        .unwrap();
+    let ttm_applied = bus
+        .msg_subscriber::<efc_bus::topics::TtmAppliedTopic>()
+        .unwrap();
+    for (seq, tip) in [(0, 0.5), (1, f64::NAN), (2, 3.0)] {
+        ttm.send(&TtmCommand {
+            seq,
+            tip,
+            ..Default::default()
+        })
+        .unwrap();
+    }
+    let mut got = Vec::new();
+    let t0 = Instant::now();
+    while got.len() < 2 && t0.elapsed() < Duration::from_secs(20) {
+        while let Some(a) = ttm_applied.receive().unwrap() {
+            got.push(a);
+        }
+        ttm_applied.wait(Duration::from_millis(50)).unwrap();
+    }
+    assert_eq!(got.len(), 2, "{got:?}");
+    assert_eq!(
+        (got[0].command_seq, got[0].tip, got[0].clipped),
+        (0, 0.5, 0)
+    );
+    let range = cfg.dm.ttm_range_lam0_d;
+    assert_eq!(
+        (got[1].command_seq, got[1].tip, got[1].clipped),
+        (2, range, 1)
+    );
+
     // SIGTERM: the DM writer publishes its safe state and exits cleanly.
     let pid = dm.pid().to_string();
     assert!(

@@ -10,13 +10,16 @@ use efc_bus::clock::now_ns;
 use efc_bus::schema::{
     APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, DmAppliedHeader,
 };
+use efc_bus::schema::{TtmApplied, TtmCommand};
 use efc_bus::topics::SliceTopic;
-use efc_bus::topics::{DmApplied, DmControl, DmFlat, DmProbe, DmUser};
+use efc_bus::topics::{
+    DmApplied, DmControl, DmFlat, DmProbe, DmUser, TtmAppliedTopic, TtmCommandTopic,
+};
 use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
-use efc_hw::devices::DeformableMirror;
+use efc_hw::devices::{DeformableMirror, TipTiltMirror};
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
-use efc_hw::sim::SimDeformableMirror;
+use efc_hw::sim::{SimDeformableMirror, SimTipTilt};
 use std::collections::BTreeMap;
 use std::time::Duration;
 
@@ -114,10 +117,50 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         p.trip_fraction,
         p.trip_updates,
     );
-    let guard = DmGuard::new(limits).map_err(|e| ConfigInvalid(format!("dm: {e}")))?;
+    let mut guard = DmGuard::new(limits).map_err(|e| ConfigInvalid(format!("dm: {e}")))?;
+    if let Some(f) = &p.flat_file {
+        let path = args
+            .config
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join(f);
+        let flat = load_flat(&path, setup.config.optics.dm.n_act)
+            .map_err(|e| ConfigInvalid(format!("dm.flat_file {}: {e}", path.display())))?;
+        guard
+            .set_channel(ChannelRole::Flat, &flat, 0)
+            .map_err(|e| ConfigInvalid(format!("dm.flat_file {}: {e}", path.display())))?;
+        tracing::info!("flat map loaded from {}", path.display());
+    }
     let (bus, mut hb) = setup.open(NAME, Duration::from_secs_f64(p.heartbeat_ms * 1e-3))?;
     let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
     let device = SimDeformableMirror::new(&bus, n, settle, Duration::from_secs(30))?;
+    let mut ttm = SimTipTilt::new(&bus, p.ttm_range_lam0_d, Duration::from_secs(30))?;
+    let mut ttm_sub = bus.msg_subscriber::<TtmCommandTopic>()?;
+    let ttm_pub = bus.msg_publisher::<TtmAppliedTopic>()?;
+    let mut ttm_seq = 0u64;
+    let mut ttm_move = |cmd: &TtmCommand, ttm: &mut SimTipTilt| -> anyhow::Result<()> {
+        let r = ttm.range_lam0_d();
+        let finite = cmd.tip.is_finite() && cmd.tilt.is_finite();
+        if !finite {
+            tracing::error!(seq = cmd.seq, "non-finite tip-tilt command rejected");
+            return Ok(());
+        }
+        let (tip, tilt) = (cmd.tip.clamp(-r, r), cmd.tilt.clamp(-r, r));
+        ttm.write(tip, tilt, ttm_seq)?;
+        let t_write_ns = now_ns();
+        ttm_pub.send(&TtmApplied {
+            applied_seq: ttm_seq,
+            command_seq: cmd.seq,
+            t_write_ns,
+            t_settled_ns: now_ns(),
+            tip,
+            tilt,
+            clipped: u32::from(tip != cmd.tip || tilt != cmd.tilt),
+            settled: 1,
+        })?;
+        ttm_seq += 1;
+        Ok(())
+    };
     let mut subs = (
         bus.subscriber::<DmFlat>()?,
         bus.subscriber::<DmControl>()?,
@@ -158,6 +201,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             got |= drain(&subs.2, ChannelRole::Probe, &mut w.guard, &mut iteration)?;
             got |= drain(&subs.3, ChannelRole::User, &mut w.guard, &mut iteration)?;
             w.iteration = iteration;
+            while let Some(cmd) = ttm_sub.receive()? {
+                if lost {
+                    tracing::warn!("a watched daemon is not alive: tip-tilt command held");
+                } else {
+                    ttm_move(&cmd, &mut ttm)?;
+                }
+            }
             if got {
                 if lost {
                     tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
@@ -185,6 +235,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 r = subs.1.ready() => r?,
                 r = subs.2.ready() => r?,
                 r = subs.3.ready() => r?,
+                r = ttm_sub.ready() => r?,
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
@@ -197,6 +248,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         if was && !alive && !lost {
                             lost = true;
                             w.safe(safe_state, &format!("{} is {:?}", d.name, d.liveness)).await?;
+                            ttm_move(&TtmCommand::default(), &mut ttm)?;
                         }
                     }
                     if lost && watch.iter().all(|n| seen.get(n).copied().unwrap_or(false)) {
@@ -209,7 +261,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(())
     });
-    // Whatever happened, leave the DM in its safe state.
+    // Whatever happened, leave the DM (and the TTM, centred) in their safe state.
+    if let Err(e) = ttm_move(&TtmCommand::default(), &mut ttm) {
+        tracing::error!("could not centre the tip-tilt mirror: {e:#}");
+    }
     let end = rt.block_on(w.safe(
         safe_state,
         if result.is_ok() {
@@ -223,4 +278,19 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     }
     w.device.close()?;
     result
+}
+
+/// The flat map from a FITS image of n×n heights [m].
+fn load_flat(path: &std::path::Path, n: usize) -> anyhow::Result<Vec<f64>> {
+    let (img, _) = efc_io::fits::read(path)?;
+    if img.width != n || img.height != n {
+        anyhow::bail!("{}×{} image for a {n}×{n} DM", img.width, img.height);
+    }
+    let mut out = Vec::with_capacity(n * n);
+    for r in 0..n {
+        for c in 0..n {
+            out.push(img.get(c, r).unwrap_or(f64::NAN));
+        }
+    }
+    Ok(out)
 }

@@ -108,6 +108,12 @@ fn prepare(a: &LoopArgs) -> anyhow::Result<Prepared> {
         },
         seed: a.seed,
     };
+    if !a.ideal_plant && (cfg.plant.vortex_leakage > 0.0 || cfg.plant.unpolarized) {
+        eprintln!(
+            "note: efcctl simulate does not model [plant] vortex_leakage and unpolarized \
+             (the daemons' efc-plant does); they are ignored here"
+        );
+    }
     Ok(Prepared {
         cfg,
         text,

@@ -157,6 +157,17 @@ pub struct DmWriterParams {
     /// This daemon's heartbeat period [ms].
     #[serde(default = "default_period")]
     pub heartbeat_ms: f64,
+    /// The flat map: a FITS image of n×n actuator heights [m] (FITS axis 1 =
+    /// actuator column), relative to the config file's directory; none = 0.
+    #[serde(default)]
+    pub flat_file: Option<std::path::PathBuf>,
+    /// Range of each tip-tilt axis [λ0/D].
+    #[serde(default = "default_ttm_range")]
+    pub ttm_range_lam0_d: f64,
+}
+
+fn default_ttm_range() -> f64 {
+    2.0
 }
 
 fn default_settle() -> f64 {
@@ -203,6 +214,8 @@ impl Default for DmWriterParams {
             watch: default_watch(),
             deadline_ms: default_deadline(),
             heartbeat_ms: default_period(),
+            flat_file: None,
+            ttm_range_lam0_d: default_ttm_range(),
         }
     }
 }
@@ -317,6 +330,11 @@ impl DmWriterParams {
             pos(self.heartbeat_ms) && self.heartbeat_ms < self.deadline_ms,
             "heartbeat_ms",
             "must be > 0 and below deadline_ms",
+        )?;
+        check(
+            pos(self.ttm_range_lam0_d) && self.ttm_range_lam0_d <= 100.0,
+            "ttm_range_lam0_d",
+            "must be in (0, 100] λ0/D",
         )?;
         Ok(())
     }
