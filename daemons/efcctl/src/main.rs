@@ -6,8 +6,10 @@
 
 mod bench_bus;
 mod bus;
+mod launch;
 mod maps;
 mod model;
+mod run;
 mod simulate;
 
 use clap::{Parser, Subcommand};
@@ -38,6 +40,20 @@ enum Command {
     /// Benchmarks of the running system.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Start an instance's daemons (a detached launcher supervises them)
+    /// and wait until every heartbeat is alive.
+    Up(launch::UpArgs),
+    /// Stop an instance's launcher and its daemons.
+    Down(launch::DownArgs),
+    /// The launcher, daemons, loop status and iceoryx2 files of an instance.
+    Status(launch::StatusArgs),
+    /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
+    Run(run::RunArgs),
+    /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
+    Demo(run::DemoArgs),
+    /// The supervisor of the daemons' processes (started by `efcctl up`).
+    #[command(hide = true)]
+    Launcher(launch::LauncherArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -71,6 +87,12 @@ fn main() -> ExitCode {
         Command::Replay(args) => bus::replay(&args),
         Command::Bench(BenchCommand::Bus(args)) => bench_bus::run(&args),
         Command::Bench(BenchCommand::BusEcho(args)) => bench_bus::echo(&args),
+        Command::Run(args) => run::run(&args).map(|_| ()),
+        Command::Demo(args) => run::demo(&args),
+        Command::Up(args) => launch::up(&args),
+        Command::Down(args) => launch::down(&args),
+        Command::Status(args) => launch::status(&args),
+        Command::Launcher(args) => launch::launcher(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -108,9 +108,9 @@ fn prepare(a: &LoopArgs) -> anyhow::Result<Prepared> {
         },
         seed: a.seed,
     };
-    if !a.ideal_plant && (cfg.plant.vortex_leakage > 0.0 || cfg.plant.unpolarized) {
+    if !a.ideal_plant && (cfg.plant.vortex_leakage > 0.0 || cfg.plant.opposite_polarization > 0.0) {
         eprintln!(
-            "note: efcctl simulate does not model [plant] vortex_leakage and unpolarized \
+            "note: efcctl simulate does not model [plant] vortex_leakage and opposite_polarization \
              (the daemons' efc-plant does); they are ignored here"
         );
     }
@@ -224,7 +224,12 @@ fn camera_ni(bench: &Bench, s: &DMatrix<f64>) -> DMatrix<f64> {
     img
 }
 
-fn save_psf(dir: &Path, name: &str, bench: &Bench, img: &DMatrix<f64>) -> anyhow::Result<()> {
+pub(crate) fn save_psf(
+    dir: &Path,
+    name: &str,
+    bench: &Bench,
+    img: &DMatrix<f64>,
+) -> anyhow::Result<()> {
     let ppl = bench.params().camera.pixels_per_lam0_d;
     let n = bench.params().camera.n_pixels;
     let cards = [

@@ -29,7 +29,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         setup.config.plant.photodiode.as_ref(),
         p.samples_per_reading,
     );
-    let full_scale_adu = (model.full_scale_e / model.electrons_per_adu()) as f32;
+    let full_scale_adu = model.full_scale_e / model.electrons_per_adu();
     let mut device = SimPhotodiode::new(&bus, 0, p.rate_hz, model, args.seed.wrapping_add(1))?;
     let mut requests = bus.msg_subscriber::<Measure>()?;
     let applied = bus.subscriber::<DmApplied>()?;

@@ -217,7 +217,9 @@ pub struct MeasureRequest {
     pub reserved: u32,
 }
 
-/// Header of `photodiode/samples`; payload `[f32]` consecutive samples [ADU].
+/// Header of `photodiode/samples`; payload `[f64]` consecutive samples [ADU]
+/// (f64: a noiseless simulated detector is not quantised, and the closed
+/// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
 #[type_name("efc_v1_PhotodiodeBlockHeader")]
@@ -434,6 +436,21 @@ pub enum ControlCommand {
     Pause = 3,
     /// Resume a paused run.
     Resume = 4,
+}
+
+impl ControlCommand {
+    /// The command of a wire value, if valid.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        [
+            Self::Status,
+            Self::Start,
+            Self::Stop,
+            Self::Pause,
+            Self::Resume,
+        ]
+        .get(v as usize)
+        .copied()
+    }
 }
 
 /// `control` request (efcctl → supervisor).

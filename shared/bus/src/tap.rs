@@ -175,6 +175,8 @@ macro_rules! for_each_topic {
             $slice!(SimDm),
             $msg!(SimTtmTopic),
             $slice!(SimState),
+            $msg!(ControlIn),
+            $msg!(ControlOut),
         ]
     };
 }

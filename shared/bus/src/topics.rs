@@ -27,6 +27,7 @@
 //! | `loop/status` | 2 | 8 | 64 | 1 | one per iteration; history 1 for `efcctl status` |
 //! | `health` | 16 | 8 | 256 | 0 | one publisher per daemon at ≤ 20 Hz |
 //! | `sim/dm`, `sim/ttm` | 2 | 4 | 16 | 1 | DM writer → plant (simulation only) |
+//! | `control/request`, `control/response` | 4 / 2 | 4 / 8 | 16 | 0 | efcctl ↔ supervisor (pub-sub pairs matched by sequence number) |
 //! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
 
 use crate::schema::*;
@@ -178,6 +179,20 @@ topic!(
     /// `sim/state`: the light of the simulated bench (plant → detectors).
     SimState, "sim/state", 17, qos(2, 8, 16, 1));
 
+topic!(
+    /// `control/request`: efcctl → supervisor (start, stop, pause, resume, status).
+    ControlIn, "control/request", 18, qos(4, 4, 16, 0));
+topic!(
+    /// `control/response`: supervisor → efcctl.
+    ControlOut, "control/response", 19, qos(2, 8, 16, 0));
+
+impl MsgTopic for ControlIn {
+    type Msg = ControlRequest;
+}
+impl MsgTopic for ControlOut {
+    type Msg = ControlResponse;
+}
+
 impl SliceTopic for SimDm {
     type Header = SimDmHeader;
     type Elem = f64;
@@ -225,7 +240,7 @@ impl MsgTopic for Measure {
 }
 impl SliceTopic for PdSamples {
     type Header = PhotodiodeBlockHeader;
-    type Elem = f32;
+    type Elem = f64;
     fn max_len(s: &Sizing) -> usize {
         s.photodiode_block
     }
@@ -322,5 +337,7 @@ pub fn all_topics() -> Vec<TopicDesc> {
         slice_desc::<SimDm>(),
         msg_desc::<SimTtmTopic>(),
         slice_desc::<SimState>(),
+        msg_desc::<ControlIn>(),
+        msg_desc::<ControlOut>(),
     ]
 }

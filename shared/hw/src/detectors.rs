@@ -87,17 +87,17 @@ impl PhotodiodeModel {
     }
 
     /// A sample [ADU] at relative power `p`; `saturated` is set at full scale.
-    pub fn sample(&self, rng: &mut SeededRng, p: f64, saturated: &mut bool) -> f32 {
+    pub fn sample(&self, rng: &mut SeededRng, p: f64, saturated: &mut bool) -> f64 {
         let mean_e = self.electrons_at_p0 * p.max(0.0) + self.dark_e;
         if self.noiseless {
-            return mean_e as f32;
+            return mean_e;
         }
         let mut e = poisson(rng, mean_e) + self.read_noise_e * rng.normal();
         if e >= self.full_scale_e {
             e = self.full_scale_e;
             *saturated = true;
         }
-        (e.max(0.0) / self.electrons_per_adu()).round() as f32
+        (e.max(0.0) / self.electrons_per_adu()).round()
     }
 }
 

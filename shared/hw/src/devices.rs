@@ -107,7 +107,7 @@ pub struct SampleBlock {
     /// Sample period [ns].
     pub dt_ns: u64,
     /// Samples [ADU].
-    pub samples_adu: Vec<f32>,
+    pub samples_adu: Vec<f64>,
     /// DM applied sequence during the block, when the device knows it
     /// (simulation: blocks never span a state change); `None` for real
     /// hardware, whose samples the sampler attributes by time.

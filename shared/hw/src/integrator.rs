@@ -102,8 +102,8 @@ impl Integrator {
         state: u64,
         t0_ns: u64,
         dt_ns: u64,
-        values: &[f32],
-        saturated_at: f32,
+        values: &[f64],
+        saturated_at: f64,
     ) -> Vec<PhotodiodeReading> {
         let mut out = Vec::new();
         let mut i = 0;
@@ -122,7 +122,7 @@ impl Integrator {
                 }
                 continue;
             }
-            let x = values[i] as f64;
+            let x = values[i];
             if head.n == 0 {
                 head.t0_ns = t;
             }

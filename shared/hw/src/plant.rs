@@ -12,9 +12,10 @@
 //! the actuator gain errors, the TTM tilt phase 2π(λ0/λ)(tip·x + tilt·y))
 //! reaches the Lyot plane as √(1−ε)·V_l(E) + √ε·E, where ε is the leaked
 //! intensity fraction (a retardance error passes part of the beam
-//! unmodulated). Unpolarized light splits equally into the two circular
-//! polarizations; one sees V_l and the other V_−l, and the detectors add
-//! their intensities: I = ½(|x_+|² + |x_−|²).
+//! unmodulated). A fraction η of the light is in the other circular
+//! polarization, which sees V_−l (η = ½ for unpolarized light, small behind
+//! circular polarizers); the detectors add the intensities:
+//! I = (1−η)|x_+|² + η|x_−|².
 
 use efc_optics::rng::SeededRng;
 use efc_optics::{Band, Bench, BenchParams, C64, Field, LinearOperator, Vortex};
@@ -51,7 +52,7 @@ pub struct Light {
 /// The true bench.
 pub struct Plant {
     truth: Bench,
-    opposite: Option<Vortex>,
+    opposite: Option<(Vortex, f64)>,
     leakage: f64,
     gains: DVector<f64>,
     lambda0_m: f64,
@@ -77,10 +78,17 @@ impl Plant {
             });
         }
         let truth = Bench::new(&plant.truth_params(model), band)?;
-        let opposite = plant.unpolarized.then(|| {
+        let eta = plant.opposite_polarization;
+        if !(0.0..=0.5).contains(&eta) {
+            return Err(PlantError::Param {
+                key: "opposite_polarization".into(),
+                reason: format!("{eta} is not a fraction in [0, 0.5]"),
+            });
+        }
+        let opposite = (eta > 0.0).then(|| {
             let mut vp = truth.params().coronagraph.vortex.clone();
             vp.charge = -vp.charge;
-            Vortex::new(&vp, *truth.grid())
+            (Vortex::new(&vp, *truth.grid()), eta)
         });
         let n_act = truth.dm().n_actuators();
         let mut rng = SeededRng::new(seed);
@@ -125,12 +133,13 @@ impl Plant {
                     }
                 }
             }
-            let mut polarizations: Vec<Field> = vec![self.truth.vortex().forward(&e)];
-            if let Some(v) = &self.opposite {
-                polarizations.push(v.forward(&e));
+            let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
+            let mut polarizations: Vec<(Field, f64)> =
+                vec![(self.truth.vortex().forward(&e), 1.0 - eta)];
+            if let Some((v, eta)) = &self.opposite {
+                polarizations.push((v.forward(&e), *eta));
             }
-            let share = 1.0 / polarizations.len() as f64;
-            for mut lyot in polarizations {
+            for (mut lyot, share) in polarizations {
                 if self.leakage > 0.0 {
                     lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
                 }

@@ -65,7 +65,7 @@ fn polarizations_agree_for_a_symmetric_pupil_and_leakage_adds_the_unmodulated_be
         &p,
         &band,
         &PlantParams {
-            unpolarized: true,
+            opposite_polarization: 0.5,
             ..PlantParams::default()
         },
         1,
@@ -165,9 +165,7 @@ fn photodiode_samples_follow_the_noise_model() {
         let (mean, var) = m.expected(p);
         let n = 200_000;
         let mut sat = false;
-        let xs: Vec<f64> = (0..n)
-            .map(|_| m.sample(&mut rng, p, &mut sat) as f64)
-            .collect();
+        let xs: Vec<f64> = (0..n).map(|_| m.sample(&mut rng, p, &mut sat)).collect();
         let mu = xs.iter().sum::<f64>() / n as f64;
         let v = xs.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / (n - 1) as f64;
         // 5σ on the mean; the variance within 3 % (its relative σ is √(2/n) ≈ 0.3 %).
@@ -201,13 +199,13 @@ fn a_reading_never_mixes_two_dm_states() {
     // Samples of state 4 (not yet applied) are ignored, 3 samples of state 5
     // count, then the DM changes to 6: request 1 ends incomplete with
     // exactly those 3, and request 2 takes only state-6 samples.
-    assert!(integ.samples(4, 0, 10, &[100.0; 7], f32::MAX).is_empty());
+    assert!(integ.samples(4, 0, 10, &[100.0; 7], f64::MAX).is_empty());
     assert!(
         integ
-            .samples(5, 100, 10, &[1.0, 2.0, 3.0], f32::MAX)
+            .samples(5, 100, 10, &[1.0, 2.0, 3.0], f64::MAX)
             .is_empty()
     );
-    let r = integ.samples(6, 200, 10, &[50.0; 12], f32::MAX);
+    let r = integ.samples(6, 200, 10, &[50.0; 12], f64::MAX);
     assert_eq!(r.len(), 2);
     assert_eq!(
         (r[0].req_seq, r[0].n, r[0].flags),

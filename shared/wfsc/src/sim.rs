@@ -9,16 +9,15 @@
 //! wavelength, as a spectrograph behind the fiber or a filtered camera gives);
 //! compute the EFC update; clip to the stroke limits; apply.
 
-use crate::efc::{EfcError, EfcSolver, clip_to_stroke};
+use crate::efc::EfcError;
+use crate::engine::{Linearization, LoopModel};
 use crate::estimator::{
     Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
 };
 use crate::jacobian::{Elements, pixels_in_disc};
 use crate::metrics::{DmStats, dm_stats, estimate_error};
 use crate::noise::{CameraNoise, PhotodiodeNoise};
-use crate::probes::{
-    ProbeParams, actuator_positions, fiber_probes, pixel_probes, scheduled_amplitude,
-};
+use crate::probes::ProbeParams;
 use efc_optics::params::AberrationParams;
 use efc_optics::report::{Figures, report};
 use efc_optics::rng::SeededRng;
@@ -103,10 +102,11 @@ pub struct PlantParams {
     /// does not model it.
     #[serde(default)]
     pub vortex_leakage: f64,
-    /// Unpolarized source: half the light is in the other circular
-    /// polarization, which sees the opposite vortex charge. efc-plant only.
+    /// Fraction of the light in the other circular polarization, which sees
+    /// the opposite vortex charge: 0 = one polarization only (filtered), 0.5 =
+    /// unpolarized. efc-plant only.
     #[serde(default)]
-    pub unpolarized: bool,
+    pub opposite_polarization: f64,
 }
 
 impl ControlParams {
@@ -203,6 +203,14 @@ impl PlantParams {
     pub fn validate(&self) -> Result<(), ParamError> {
         if !(self.actuator_gain_rms.is_finite() && (0.0..0.5).contains(&self.actuator_gain_rms)) {
             return Err(ParamError::new("actuator_gain_rms", "must be in [0, 0.5)"));
+        }
+        if !(self.opposite_polarization.is_finite()
+            && (0.0..=0.5).contains(&self.opposite_polarization))
+        {
+            return Err(ParamError::new(
+                "opposite_polarization",
+                "must be a fraction in [0, 0.5] (0.5 = unpolarized)",
+            ));
         }
         if !(self.vortex_leakage.is_finite() && (0.0..1.0).contains(&self.vortex_leakage)) {
             return Err(ParamError::new(
@@ -334,16 +342,13 @@ pub struct IterationRecord {
 
 /// A closed-loop simulation (see the module doc).
 pub struct Simulation {
-    model: Bench,
+    engine: LoopModel,
     truth_eval: Bench,
     truth_ctrl: Bench,
     settings: SimSettings,
-    controlled: Vec<usize>,
     gains: DVector<f64>,
     rng: SeededRng,
-    /// Sensed elements per control channel of the model.
-    model_elements: Vec<Elements>,
-    /// The same elements on the truth at the control wavelengths.
+    /// The model's sensed elements on the truth at the control wavelengths.
     truth_elements: Vec<Elements>,
     /// Current DM command [m] (all actuators).
     pub command: DVector<f64>,
@@ -358,12 +363,9 @@ impl Simulation {
         control_band: &Band,
         settings: SimSettings,
     ) -> Result<Self, SimError> {
-        settings
-            .control
-            .validate(model_params.dm.n_act.pow(2))
-            .map_err(|e| e.prefixed("control"))?;
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
-        let model = Bench::new(model_params, control_band)?;
+        let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
+        let model = engine.bench();
         let truth_params = settings.plant.truth_params(model_params);
         let truth_eval = Bench::new(&truth_params, eval_band)?;
         let truth_ctrl = if eval_band == control_band {
@@ -372,13 +374,6 @@ impl Simulation {
             Bench::new(&truth_params, control_band)?
         };
         let n_act = model.dm().n_actuators();
-        let illum = model.dm().illuminated(model.pupil());
-        let controlled: Vec<usize> = (0..n_act)
-            .filter(|&k| {
-                (settings.control.control_all_actuators || illum[k])
-                    && !settings.control.frozen_actuators.contains(&k)
-            })
-            .collect();
         let mut rng = SeededRng::new(settings.seed);
         let gains = DVector::from_fn(n_act, |_, _| {
             1.0 + settings.plant.actuator_gain_rms * rng.normal()
@@ -390,41 +385,34 @@ impl Simulation {
             .iter()
             .flat_map(|f| {
                 pixels_in_disc(
-                    &model,
+                    model,
                     f.position_lam0_d,
                     settings.control.dark_hole_radius_lam0_d,
                 )
             })
             .collect();
-        let elements = |bench: &Bench, adjoints: bool| -> Vec<Elements> {
-            (0..bench.channels().len())
-                .map(|c| match (settings.mode, adjoints) {
-                    (Mode::Fiber, _) => Elements::fibxels(bench, c),
-                    (Mode::Pixel, true) => Elements::pixels(bench, c, &dark_hole),
-                    (Mode::Pixel, false) => Elements::pixel_readout(bench, c, &dark_hole),
-                })
-                .collect()
-        };
-        let model_elements = elements(&model, true);
         // The truth is only read out, never linearised.
-        let truth_elements = elements(&truth_ctrl, false);
+        let truth_elements = (0..truth_ctrl.channels().len())
+            .map(|c| match settings.mode {
+                Mode::Fiber => Elements::fibxels(&truth_ctrl, c),
+                Mode::Pixel => Elements::pixel_readout(&truth_ctrl, c, &dark_hole),
+            })
+            .collect();
         Ok(Simulation {
             command: DVector::zeros(n_act),
-            model,
+            engine,
             truth_eval,
             truth_ctrl,
             settings,
-            controlled,
             gains,
             rng,
-            model_elements,
             truth_elements,
         })
     }
 
     /// The model bench (control wavelengths).
     pub fn model(&self) -> &Bench {
-        &self.model
+        self.engine.bench()
     }
 
     /// The truth bench at the evaluation wavelengths.
@@ -434,7 +422,7 @@ impl Simulation {
 
     /// Controlled actuator indices.
     pub fn controlled(&self) -> &[usize] {
-        &self.controlled
+        self.engine.controlled()
     }
 
     /// The surface the truth's DM takes for command `u` [m] (with its gain errors).
@@ -462,7 +450,7 @@ impl Simulation {
     /// `c` for command `u`, in model power units.
     pub fn measure(&mut self, c: usize, u: &DVector<f64>) -> Vec<f64> {
         let truth_norm = self.norm(&self.truth_ctrl, c);
-        let model_norm = self.norm(&self.model, c);
+        let model_norm = self.engine.norm(c);
         let values = self.truth_values(c, u);
         let mut saturated = false;
         values
@@ -493,88 +481,20 @@ impl Simulation {
         (per, r.band)
     }
 
-    fn linearize(&self) -> Result<(Vec<DMatrix<C64>>, EfcSolver), SimError> {
-        let surface = self.model.dm().surface(&self.command);
-        let blocks: Vec<DMatrix<C64>> = self
-            .model_elements
-            .iter()
-            .map(|el| {
-                el.jacobian(
-                    &self.model,
-                    &self.model.pupil_field(el.channel, &surface),
-                    &self.controlled,
-                )
-            })
-            .collect();
-        let rows: usize = blocks.iter().map(|b| b.nrows()).sum();
-        let mut g = DMatrix::zeros(rows, self.controlled.len());
-        let mut r0 = 0;
-        for b in &blocks {
-            g.view_mut((r0, 0), b.shape()).copy_from(b);
-            r0 += b.nrows();
-        }
-        Ok((blocks, EfcSolver::new(&g)?))
-    }
-
-    fn scatter(&self, du: &DVector<f64>) -> DVector<f64> {
-        let mut full = DVector::zeros(self.command.len());
-        for (j, &k) in self.controlled.iter().enumerate() {
-            full[k] = du[j];
-        }
-        full
-    }
-
     /// Pairwise estimate at channel `c`; returns (field, amplitude [m], worst condition).
     fn pairwise(&mut self, c: usize, g: &DMatrix<C64>) -> Result<(Vec<C64>, f64, f64), SimError> {
-        let p = self.settings.control.probes.clone();
-        let pos = actuator_positions(
-            self.model.params().dm.n_act,
-            self.model.params().dm.act_across_pupil,
-        );
-        let shapes = match self.settings.mode {
-            Mode::Fiber => fiber_probes(
-                &pos,
-                &self.controlled,
-                self.model.params().fibers[0].position_lam0_d,
-                p.pairs,
-            ),
-            Mode::Pixel => pixel_probes(
-                &pos,
-                &self.controlled,
-                self.model.params().fibers[0].position_lam0_d,
-                p.pixel_region_lam0_d,
-                p.pairs,
-            ),
-        };
-        let unit: Vec<Vec<C64>> = shapes
-            .iter()
-            .map(|s| {
-                let sc = DVector::from_fn(self.controlled.len(), |j, _| {
-                    C64::new(s[self.controlled[j]], 0.0)
-                });
-                (g * sc).iter().copied().collect()
-            })
-            .collect();
-        let n = g.nrows();
         let u0 = self.command.clone();
         let i0 = self.measure(c, &u0);
-        let mean_i0 = i0.iter().sum::<f64>() / n as f64;
-        let unit_int =
-            unit.iter().flatten().map(|r| r.norm_sqr()).sum::<f64>() / (n * p.pairs) as f64;
-        let a = scheduled_amplitude(mean_i0, unit_int, &p);
-        let mut est = PairwiseEstimator::new(n, p.pairs);
-        est.begin(
-            unit.iter()
-                .map(|r| r.iter().map(|v| v * a).collect())
-                .collect(),
-        );
+        let plan = self.engine.probe_plan(g, &i0);
+        let mut est = PairwiseEstimator::new(g.nrows(), plan.shapes.len());
+        est.begin(plan.responses.clone());
         est.update(&Measurement::Intensity {
             step: Step::Unprobed,
             values: i0,
         })?;
-        for (k, s) in shapes.iter().enumerate() {
+        for k in 0..plan.shapes.len() {
             for (sign, f) in [(Sign::Plus, 1.0), (Sign::Minus, -1.0)] {
-                let values = self.measure(c, &(&u0 + s * (a * f)));
+                let values = self.measure(c, &(&u0 + plan.probe(k, f)));
                 est.update(&Measurement::Intensity {
                     step: Step::Probe { k, sign },
                     values,
@@ -583,24 +503,7 @@ impl Simulation {
         }
         let e = est.estimate()?;
         let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-        Ok((e.field, a, worst))
-    }
-
-    /// Model-predicted mean normalized intensity of the sensed elements after
-    /// applying `u` (nonlinear model, control wavelengths).
-    fn model_cost(&self, u: &DVector<f64>) -> f64 {
-        let surface = self.model.dm().surface(u);
-        let mut total = 0.0;
-        let mut count = 0.0;
-        for el in &self.model_elements {
-            let e = self.model.pupil_field(el.channel, &surface);
-            let norm = self.norm(&self.model, el.channel);
-            for y in el.values(&self.model.vortex().forward(&e)) {
-                total += y.norm_sqr() / norm;
-                count += 1.0;
-            }
-        }
-        total / count
+        Ok((e.field, plan.amplitude_m, worst))
     }
 
     /// Run the loop; `on_iteration` sees each record as it is made. The last
@@ -610,7 +513,7 @@ impl Simulation {
         mut on_iteration: impl FnMut(&IterationRecord),
     ) -> Result<Vec<IterationRecord>, SimError> {
         let mut records = Vec::new();
-        let mut lin: Option<(Vec<DMatrix<C64>>, EfcSolver)> = None;
+        let mut lin: Option<Linearization> = None;
         let pupil = self.truth_eval.pupil().clone();
         for it in 0..=self.settings.iterations {
             let (per_wavelength, band) = self.figures();
@@ -633,16 +536,16 @@ impl Simulation {
                 break;
             }
             if lin.is_none() || it % self.settings.control.relinearize_every == 0 {
-                lin = Some(self.linearize()?);
+                lin = Some(self.engine.linearize(&self.command)?);
             }
-            let Some((blocks, mut solver)) = lin.take() else {
+            let Some(mut l) = lin.take() else {
                 unreachable!("linearised just above")
             };
             // Estimate, channel by channel.
             let mut xhat = Vec::new();
             let mut truth = Vec::new();
             let mut worst = 1.0f64;
-            for (c, g) in blocks.iter().enumerate() {
+            for (c, g) in l.blocks.iter().enumerate() {
                 let u = self.command.clone();
                 let t = self.truth_values(c, &u);
                 let x = match self.settings.estimator {
@@ -664,31 +567,13 @@ impl Simulation {
             }
             rec.worst_condition = worst;
             rec.estimate_error = estimate_error(&xhat, &truth);
-            // Regularisation: the schedule, or a search on the model.
-            let sched = &self.settings.control.log10reg;
-            let mut log10reg = sched[it.min(sched.len() - 1)];
-            let gain = self.settings.control.gain;
-            if let Some(cands) = self.settings.control.log10reg_search.clone() {
-                let mut best = (f64::INFINITY, log10reg);
-                for l in cands {
-                    let du = self.scatter(&solver.step(&xhat, l, gain)?);
-                    let cost = self.model_cost(&(&self.command + du));
-                    if cost < best.0 {
-                        best = (cost, l);
-                    }
-                }
-                log10reg = best.1;
-            }
-            let du = self.scatter(&solver.step(&xhat, log10reg, gain)?);
-            let clipped = clip_to_stroke(
-                &(&self.command + du),
-                self.settings.control.stroke_limit_nm * 1e-9,
-            );
-            rec.log10reg = log10reg;
-            rec.beta = solver.beta(log10reg);
-            rec.clipped = clipped.n_clipped;
-            self.command = clipped.command;
-            lin = Some((blocks, solver));
+            // Regularisation (schedule or model search), gain, stroke clip.
+            let up = self.engine.control_step(&mut l, &self.command, &xhat, it)?;
+            rec.log10reg = up.log10reg;
+            rec.beta = up.beta;
+            rec.clipped = up.clipped;
+            self.command = up.command;
+            lin = Some(l);
             on_iteration(&rec);
             records.push(rec);
         }

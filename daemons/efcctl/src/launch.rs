@@ -1,0 +1,1059 @@
+//! `efcctl up`, `down`, `status` and the hidden `launcher`: the daemons of
+//! an instance as supervised child processes, when systemd is not used.
+//!
+//! `up` starts `efcctl launcher` detached (in its own process group) and
+//! waits until every daemon's heartbeat is alive on the bus. The launcher
+//! starts the daemons in dependency order ([`DAEMONS`]), each in its own
+//! process group (so a terminal's Ctrl-C reaches only the launcher, which
+//! stops them in order), restarts one that exits (at most [`MAX_RESTARTS`]
+//! times within [`RESTART_WINDOW`]), and on SIGTERM/SIGINT stops them in
+//! reverse order (SIGTERM, then SIGKILL after [`STOP_GRACE`]), removes the
+//! instance's iceoryx2 files and exits 0.
+//!
+//! Its state lives in [`state_dir`] (`/tmp/efc-<instance>-<prefix>/`):
+//! `launcher.pid`, `daemons.state` (pid, restarts and state of each daemon,
+//! for `status` and for `down` after a launcher crash), `launcher.log` and
+//! one `<daemon>.log` per daemon (stdout and stderr, appended).
+
+use crate::InputError;
+use crate::bus::BusOpts;
+use anyhow::Context;
+use efc_bus::topics::Status;
+use efc_bus::{Bus, BusParams, Liveness, Monitor};
+use rustix::process::{Pid, Signal, kill_process};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::ffi::OsString;
+use std::fs::{self, OpenOptions};
+use std::io::Write;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// The daemons in start order; they are stopped in the reverse order (the
+/// loop daemons first, then the DM writer, whose safe state needs the
+/// plant, then the plant).
+pub const DAEMONS: [&str; 7] = [
+    "efc-plant",
+    "efc-dm",
+    "efc-photodiode",
+    "efc-camera",
+    "efc-estimator",
+    "efc-controller",
+    "efc-supervisor",
+];
+
+/// Restarts of one daemon allowed within [`RESTART_WINDOW`]; the launcher
+/// gives up on a daemon that exits once more.
+pub const MAX_RESTARTS: usize = 3;
+
+/// The window over which restarts are counted.
+pub const RESTART_WINDOW: Duration = Duration::from_secs(60);
+
+/// How long a daemon may take to exit after SIGTERM before it is killed.
+pub const STOP_GRACE: Duration = Duration::from_secs(5);
+
+/// How long `efcctl down` waits for the launcher to exit.
+pub const DOWN_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// The configuration `efcctl up` uses without `--config`.
+pub const DEFAULT_CONFIG: &str = "config/hcst-t.toml";
+
+const PID_FILE: &str = "launcher.pid";
+const STATE_FILE: &str = "daemons.state";
+const LAUNCHER_LOG: &str = "launcher.log";
+
+/// Arguments of the hidden `efcctl launcher` (started by `efcctl up`).
+#[derive(clap::Args, Debug)]
+pub struct LauncherArgs {
+    #[command(flatten)]
+    opts: BusOpts,
+    /// Only these daemons (comma-separated), started in the usual order.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+}
+
+/// Arguments of `efcctl up`.
+#[derive(clap::Args, Debug)]
+pub struct UpArgs {
+    /// Bus options; `--config` defaults to `config/hcst-t.toml` in the
+    /// current directory and is passed to every daemon.
+    #[command(flatten)]
+    opts: BusOpts,
+    /// Only these daemons (comma-separated), started in the usual order:
+    /// efc-plant, efc-dm, efc-photodiode, efc-camera, efc-estimator,
+    /// efc-controller, efc-supervisor (default: all).
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Give up waiting for the heartbeats after this long [s] (exit 1; the
+    /// launcher keeps running).
+    #[arg(long, default_value_t = 60.0)]
+    timeout_s: f64,
+}
+
+/// Arguments of `efcctl down`.
+#[derive(clap::Args, Debug)]
+pub struct DownArgs {
+    #[command(flatten)]
+    opts: BusOpts,
+}
+
+/// Arguments of `efcctl status`.
+#[derive(clap::Args, Debug)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    opts: BusOpts,
+    /// How long to listen to the heartbeats [ms].
+    #[arg(long, default_value_t = 500)]
+    listen_ms: u64,
+}
+
+/// The launcher's state directory of an instance: `/tmp/efc-<instance>-<prefix>/`.
+pub fn state_dir(p: &BusParams) -> PathBuf {
+    PathBuf::from(format!("/tmp/efc-{}-{}", p.instance, p.prefix))
+}
+
+/// The daemons `--only` selects, in start order (all without `--only`).
+fn selection(only: &[String]) -> Result<Vec<&'static str>, InputError> {
+    if let Some(bad) = only.iter().find(|n| !DAEMONS.contains(&n.as_str())) {
+        return Err(InputError(format!(
+            "unknown daemon {bad:?} in --only; the daemons are {}",
+            DAEMONS.join(", ")
+        )));
+    }
+    let names: Vec<_> = DAEMONS
+        .into_iter()
+        .filter(|d| only.is_empty() || only.iter().any(|n| n == d))
+        .collect();
+    if names.is_empty() {
+        return Err(InputError("--only selects no daemon".into()));
+    }
+    Ok(names)
+}
+
+/// The daemons' executables, next to this one; an [`InputError`] names the
+/// missing ones.
+fn binaries(names: &[&str]) -> anyhow::Result<Vec<PathBuf>> {
+    let exe = std::env::current_exe().context("locating the efcctl executable")?;
+    let dir = exe
+        .parent()
+        .context("the efcctl executable has no directory")?;
+    let paths: Vec<PathBuf> = names.iter().map(|n| dir.join(n)).collect();
+    let missing: Vec<&str> = names
+        .iter()
+        .zip(&paths)
+        .filter(|(_, p)| !p.is_file())
+        .map(|(n, _)| *n)
+        .collect();
+    if !missing.is_empty() {
+        return Err(InputError(format!(
+            "not built next to efcctl (in {}): {}; build them or choose the daemons with --only",
+            dir.display(),
+            missing.join(", ")
+        ))
+        .into());
+    }
+    Ok(paths)
+}
+
+// ---------------------------------------------------------------- processes
+
+/// Whether process `pid` exists (a zombie counts as gone).
+pub fn pid_alive(pid: u32) -> bool {
+    fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| {
+        s.rsplit_once(')')
+            .and_then(|(_, rest)| rest.trim_start().chars().next())
+            .is_some_and(|state| state != 'Z' && state != 'X')
+    })
+}
+
+/// The command line of process `pid` (empty if it is gone).
+fn cmdline(pid: u32) -> Vec<String> {
+    fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|b| {
+            b.split(|&c| c == 0)
+                .filter(|a| !a.is_empty())
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// The file name of a command line's program.
+fn program(args: &[String]) -> Option<String> {
+    let first = args.first()?;
+    Some(Path::new(first).file_name()?.to_string_lossy().into_owned())
+}
+
+/// Whether `pid` is a live `efcctl launcher` (not a reused pid).
+fn is_launcher(pid: u32) -> bool {
+    let args = cmdline(pid);
+    pid_alive(pid)
+        && program(&args).is_some_and(|p| p.starts_with("efcctl"))
+        && args.iter().skip(1).any(|a| a == "launcher")
+}
+
+/// Whether `pid` is a live process of daemon `name`.
+fn is_daemon(pid: u32, name: &str) -> bool {
+    pid_alive(pid) && program(&cmdline(pid)).is_some_and(|p| p == name)
+}
+
+/// Sends `sig` to process `pid`.
+fn send_signal(pid: u32, sig: Signal) -> std::io::Result<()> {
+    let p = i32::try_from(pid)
+        .ok()
+        .and_then(Pid::from_raw)
+        .ok_or_else(|| std::io::Error::other(format!("invalid pid {pid}")))?;
+    kill_process(p, sig).map_err(std::io::Error::from)
+}
+
+/// The pid of the instance's running launcher, from its pid file.
+pub fn running_launcher(dir: &Path) -> Option<u32> {
+    let pid: u32 = fs::read_to_string(dir.join(PID_FILE))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()?;
+    is_launcher(pid).then_some(pid)
+}
+
+// ------------------------------------------------------------------- state
+
+/// One daemon's line of `daemons.state`.
+#[derive(Debug, Clone, PartialEq)]
+struct Record {
+    name: String,
+    pid: Option<u32>,
+    restarts: u32,
+    state: String,
+}
+
+fn read_state(dir: &Path) -> Vec<Record> {
+    let Ok(text) = fs::read_to_string(dir.join(STATE_FILE)) else {
+        return Vec::new();
+    };
+    text.lines()
+        .filter_map(|l| {
+            let mut f = l.split_whitespace();
+            Some(Record {
+                name: f.next()?.to_string(),
+                pid: f.next()?.parse().ok(),
+                restarts: f.next()?.parse().ok()?,
+                state: f.next()?.to_string(),
+            })
+        })
+        .collect()
+}
+
+fn write_state(dir: &Path, records: &[Record]) -> std::io::Result<()> {
+    let tmp = dir.join(format!("{STATE_FILE}.tmp"));
+    let mut text = String::new();
+    for r in records {
+        let pid = r.pid.map_or("-".to_string(), |p| p.to_string());
+        text.push_str(&format!("{} {pid} {} {}\n", r.name, r.restarts, r.state));
+    }
+    fs::write(&tmp, text)?;
+    fs::rename(&tmp, dir.join(STATE_FILE))
+}
+
+/// Daemons of a previous launcher still running (pids from `daemons.state`),
+/// in stop order. Only meaningful when no launcher is running.
+fn orphans(dir: &Path) -> Vec<(String, u32)> {
+    let mut v: Vec<(String, u32)> = read_state(dir)
+        .into_iter()
+        .filter_map(|r| {
+            r.pid
+                .filter(|&p| is_daemon(p, &r.name))
+                .map(|p| (r.name, p))
+        })
+        .collect();
+    v.sort_by_key(|(n, _)| std::cmp::Reverse(DAEMONS.iter().position(|d| d == n)));
+    v
+}
+
+/// The launcher's pid file, removed when dropped.
+struct PidFile(PathBuf);
+
+impl PidFile {
+    /// Creates `launcher.pid` atomically (complete or absent), replacing a
+    /// stale one; an [`InputError`] if a launcher is running.
+    fn acquire(dir: &Path) -> anyhow::Result<PidFile> {
+        let path = dir.join(PID_FILE);
+        let me = std::process::id();
+        let tmp = dir.join(format!("{PID_FILE}.{me}"));
+        fs::write(&tmp, format!("{me}\n")).with_context(|| format!("writing {}", tmp.display()))?;
+        let result = (|| {
+            for _ in 0..3 {
+                match fs::hard_link(&tmp, &path) {
+                    Ok(()) => return Ok(PidFile(path.clone())),
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                        if let Some(pid) = running_launcher(dir) {
+                            return Err(InputError(format!(
+                                "a launcher of this instance is already running (pid {pid}, pid file {})",
+                                path.display()
+                            ))
+                            .into());
+                        }
+                        tracing::info!("removing the stale pid file {}", path.display());
+                        let _ = fs::remove_file(&path);
+                    }
+                    Err(e) => {
+                        return Err(
+                            anyhow::Error::new(e).context(format!("creating {}", path.display()))
+                        );
+                    }
+                }
+            }
+            anyhow::bail!("cannot create {}", path.display())
+        })();
+        let _ = fs::remove_file(&tmp);
+        result
+    }
+}
+
+impl Drop for PidFile {
+    fn drop(&mut self) {
+        let ours =
+            fs::read_to_string(&self.0).is_ok_and(|s| s.trim() == std::process::id().to_string());
+        if ours {
+            let _ = fs::remove_file(&self.0);
+        }
+    }
+}
+
+// ------------------------------------------------------------- bus files
+
+/// The files of `p`'s prefix: in `/dev/shm`, and anywhere under the
+/// iceoryx2 root directory (default `/tmp/iceoryx2`).
+pub fn prefix_files(p: &BusParams) -> (Vec<PathBuf>, Vec<PathBuf>) {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        let Ok(rd) = fs::read_dir(dir) else { return };
+        for e in rd.flatten() {
+            let Ok(ft) = e.file_type() else { continue };
+            if ft.is_dir() {
+                walk(&e.path(), prefix, out);
+            } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                out.push(e.path());
+            }
+        }
+    }
+    let shm = fs::read_dir("/dev/shm")
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&p.prefix))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut tree = Vec::new();
+    walk(&iceoryx_root(p), &p.prefix, &mut tree);
+    (shm, tree)
+}
+
+fn iceoryx_root(p: &BusParams) -> PathBuf {
+    p.root
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("/tmp/iceoryx2"))
+}
+
+/// Removes every iceoryx2 file of the prefix: [`BusParams::remove_files`],
+/// then what it does not cover (the event sockets at the top of the root
+/// directory, files of killed processes). Returns how many were removed.
+fn remove_bus_files(p: &BusParams) -> usize {
+    let mut n = p.remove_files();
+    let (shm, tree) = prefix_files(p);
+    let root = iceoryx_root(p);
+    for f in shm.iter().chain(&tree) {
+        if fs::remove_file(f).is_ok() {
+            n += 1;
+            // A directory below the root that this emptied.
+            if let Some(d) = f.parent()
+                && d != root
+                && d.starts_with(&root)
+                && fs::read_dir(d).is_ok_and(|mut r| r.next().is_none())
+            {
+                let _ = fs::remove_dir(d);
+            }
+        }
+    }
+    n
+}
+
+// ---------------------------------------------------------------- launcher
+
+/// One supervised daemon.
+struct Supervised {
+    name: &'static str,
+    exe: PathBuf,
+    child: Option<Child>,
+    /// Times of the restarts within the window.
+    recent: VecDeque<Instant>,
+    restarts: u32,
+    gave_up: bool,
+}
+
+/// The launcher's children. Dropping it stops them (also on an error).
+struct Launcher {
+    dir: PathBuf,
+    args: Vec<OsString>,
+    daemons: Vec<Supervised>,
+}
+
+impl Launcher {
+    /// Starts daemon `i`; a daemon that cannot be started is given up.
+    fn spawn(&mut self, i: usize) {
+        let Launcher { dir, args, daemons } = self;
+        let d = &mut daemons[i];
+        let log_path = dir.join(format!("{}.log", d.name));
+        let result = (|| -> std::io::Result<Child> {
+            let mut log = OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log_path)?;
+            writeln!(
+                log,
+                "=== efcctl launcher (pid {}): starting {} (restart {}) ===",
+                std::process::id(),
+                d.name,
+                d.restarts
+            )?;
+            let err = log.try_clone()?;
+            Command::new(&d.exe)
+                .args(args.iter())
+                .stdin(Stdio::null())
+                .stdout(log)
+                .stderr(err)
+                .process_group(0)
+                .spawn()
+        })();
+        match result {
+            Ok(c) => {
+                tracing::info!(daemon = d.name, pid = c.id(), "started");
+                d.child = Some(c);
+            }
+            Err(e) => {
+                tracing::error!(
+                    daemon = d.name,
+                    "cannot start {}: {e}; giving up on it",
+                    d.exe.display()
+                );
+                d.gave_up = true;
+            }
+        }
+        self.save();
+    }
+
+    /// Restarts the daemons that exited, within the limits.
+    fn check(&mut self) {
+        for i in 0..self.daemons.len() {
+            let d = &mut self.daemons[i];
+            let Some(child) = d.child.as_mut() else {
+                continue;
+            };
+            let pid = child.id();
+            let status = match child.try_wait() {
+                Ok(Some(s)) => s,
+                Ok(None) => continue,
+                Err(e) => {
+                    tracing::warn!(daemon = d.name, pid, "cannot wait for it: {e}");
+                    continue;
+                }
+            };
+            d.child = None;
+            let now = Instant::now();
+            d.recent.retain(|t| now.duration_since(*t) < RESTART_WINDOW);
+            let log = self.dir.join(format!("{}.log", d.name));
+            if d.recent.len() >= MAX_RESTARTS {
+                tracing::error!(
+                    daemon = d.name,
+                    pid,
+                    "exited unexpectedly ({status}) after {MAX_RESTARTS} restarts within {} s; \
+                     giving up on it (see {})",
+                    RESTART_WINDOW.as_secs(),
+                    log.display()
+                );
+                d.gave_up = true;
+                self.save();
+            } else {
+                d.recent.push_back(now);
+                d.restarts += 1;
+                tracing::warn!(
+                    daemon = d.name,
+                    pid,
+                    "exited unexpectedly ({status}); restarting it ({} of at most {MAX_RESTARTS} \
+                     within {} s; see {})",
+                    d.recent.len(),
+                    RESTART_WINDOW.as_secs(),
+                    log.display()
+                );
+                self.spawn(i);
+            }
+        }
+    }
+
+    /// Stops the running daemons in reverse start order: SIGTERM, then
+    /// SIGKILL after [`STOP_GRACE`].
+    fn stop_all(&mut self) {
+        for i in (0..self.daemons.len()).rev() {
+            let d = &mut self.daemons[i];
+            let Some(mut child) = d.child.take() else {
+                continue;
+            };
+            let (name, pid) = (d.name, child.id());
+            let status = stop_child(name, &mut child);
+            match status {
+                Some(s) if s.success() => tracing::info!(daemon = name, pid, "stopped"),
+                Some(s) => tracing::warn!(daemon = name, pid, "stopped ({s})"),
+                None => tracing::warn!(daemon = name, pid, "stopped (status unknown)"),
+            }
+            self.save();
+        }
+    }
+
+    /// Writes `daemons.state`.
+    fn save(&self) {
+        let records: Vec<Record> = self
+            .daemons
+            .iter()
+            .map(|d| Record {
+                name: d.name.to_string(),
+                pid: d.child.as_ref().map(Child::id),
+                restarts: d.restarts,
+                state: if d.child.is_some() {
+                    "running"
+                } else if d.gave_up {
+                    "gave-up"
+                } else {
+                    "stopped"
+                }
+                .into(),
+            })
+            .collect();
+        if let Err(e) = write_state(&self.dir, &records) {
+            tracing::warn!("cannot write {}: {e}", self.dir.join(STATE_FILE).display());
+        }
+    }
+}
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        self.stop_all();
+    }
+}
+
+/// SIGTERM, up to [`STOP_GRACE`] for the child to exit, then SIGKILL.
+fn stop_child(name: &str, child: &mut Child) -> Option<ExitStatus> {
+    let pid = child.id();
+    if let Ok(Some(s)) = child.try_wait() {
+        return Some(s);
+    }
+    tracing::info!(daemon = name, pid, "stopping (SIGTERM)");
+    if let Err(e) = send_signal(pid, Signal::TERM) {
+        tracing::warn!(daemon = name, pid, "cannot send SIGTERM: {e}");
+    }
+    let end = Instant::now() + STOP_GRACE;
+    loop {
+        match child.try_wait() {
+            Ok(Some(s)) => return Some(s),
+            Ok(None) if Instant::now() < end => std::thread::sleep(Duration::from_millis(20)),
+            Ok(None) => {
+                tracing::warn!(
+                    daemon = name,
+                    pid,
+                    "still running {} s after SIGTERM; killing it",
+                    STOP_GRACE.as_secs()
+                );
+                let _ = child.kill();
+                return child.wait().ok();
+            }
+            Err(e) => {
+                tracing::warn!(daemon = name, pid, "cannot wait for it: {e}");
+                let _ = child.kill();
+                return child.wait().ok();
+            }
+        }
+    }
+}
+
+/// Run the hidden `efcctl launcher`: start, supervise and stop the daemons.
+pub fn launcher(a: &LauncherArgs) -> anyhow::Result<()> {
+    let config = a
+        .opts
+        .config
+        .clone()
+        .ok_or_else(|| InputError("the launcher needs --config FILE".into()))?;
+    let (params, _) = a.opts.resolve()?;
+    let names = selection(&a.only)?;
+    let exes = binaries(&names)?;
+    let dir = state_dir(&params);
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let pid_file = PidFile::acquire(&dir)?;
+    let left = orphans(&dir);
+    if !left.is_empty() {
+        return Err(orphan_error(&params, &left).into());
+    }
+
+    let mut args: Vec<OsString> = vec![
+        "--config".into(),
+        config.into(),
+        "--instance".into(),
+        params.instance.clone().into(),
+        "--prefix".into(),
+        params.prefix.clone().into(),
+    ];
+    if let Some(r) = &params.root {
+        args.extend(["--root".into(), r.clone().into()]);
+    }
+    let mut l = Launcher {
+        dir: dir.clone(),
+        args,
+        daemons: names
+            .iter()
+            .zip(exes)
+            .map(|(&name, exe)| Supervised {
+                name,
+                exe,
+                child: None,
+                recent: VecDeque::new(),
+                restarts: 0,
+                gave_up: false,
+            })
+            .collect(),
+    };
+    tracing::info!(
+        instance = %params.instance,
+        prefix = %params.prefix,
+        "launcher (pid {}) starting {}",
+        std::process::id(),
+        names.join(", ")
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let why = rt.block_on(async {
+        use tokio::signal::unix::{SignalKind, signal};
+        // Handlers first: a signal during the start-up stops cleanly.
+        let mut term = signal(SignalKind::terminate())?;
+        let mut int = signal(SignalKind::interrupt())?;
+        let mut hup = signal(SignalKind::hangup())?;
+        for i in 0..l.daemons.len() {
+            l.spawn(i);
+        }
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = term.recv() => break anyhow::Ok("SIGTERM"),
+                _ = int.recv() => break anyhow::Ok("SIGINT"),
+                _ = hup.recv() => tracing::info!("SIGHUP ignored"),
+                _ = tick.tick() => l.check(),
+            }
+        }
+    })?;
+    // tokio keeps its handlers installed: another SIGTERM/SIGINT while
+    // stopping does not interrupt the ordered stop.
+    tracing::info!("{why}: stopping the daemons");
+    l.stop_all();
+    drop(l);
+    let n = remove_bus_files(&params);
+    tracing::info!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
+    let _ = fs::remove_file(dir.join(STATE_FILE));
+    drop(pid_file);
+    tracing::info!("launcher stopped");
+    Ok(())
+}
+
+fn orphan_error(params: &BusParams, left: &[(String, u32)]) -> InputError {
+    let list: Vec<String> = left.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
+    InputError(format!(
+        "daemons of a previous launcher of instance {} are still running: {}; \
+         `efcctl down` stops them",
+        params.instance,
+        list.join(", ")
+    ))
+}
+
+// -------------------------------------------------------------------- up
+
+/// The last `n` lines of a file, for error messages.
+fn tail(path: &Path, n: usize) -> String {
+    let text = fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// Run `efcctl up`: start the launcher detached and wait for the heartbeats.
+pub fn up(a: &UpArgs) -> anyhow::Result<()> {
+    let mut opts = a.opts.clone();
+    let config = opts
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_CONFIG));
+    if !config.is_file() {
+        return Err(InputError(format!(
+            "configuration {} not found{}",
+            config.display(),
+            if opts.config.is_none() {
+                " (the default, relative to the current directory); give --config FILE"
+            } else {
+                ""
+            }
+        ))
+        .into());
+    }
+    let config =
+        fs::canonicalize(&config).with_context(|| format!("resolving {}", config.display()))?;
+    opts.config = Some(config.clone());
+    let (params, sizing) = opts.resolve()?;
+    let names = selection(&a.only)?;
+    binaries(&names)?;
+    if !(a.timeout_s.is_finite() && a.timeout_s >= 0.0) {
+        return Err(InputError(format!("--timeout-s {} is not a duration", a.timeout_s)).into());
+    }
+    let dir = state_dir(&params);
+    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    if let Some(pid) = running_launcher(&dir) {
+        return Err(InputError(format!(
+            "a launcher of instance {} is already running (pid {pid}); `efcctl status` shows it, \
+             `efcctl down` stops it",
+            params.instance
+        ))
+        .into());
+    }
+    let left = orphans(&dir);
+    if !left.is_empty() {
+        return Err(orphan_error(&params, &left).into());
+    }
+
+    // Listen before the daemons start (heartbeats have no history).
+    let bus = Bus::open(
+        &params,
+        &format!("efcctl-up-{}", std::process::id()),
+        sizing,
+    )?;
+    let mut mon = Monitor::new(&bus)?;
+    for n in &names {
+        mon.watch(n, Duration::from_secs(1));
+    }
+
+    let log_path = dir.join(LAUNCHER_LOG);
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.arg("launcher").arg("--config").arg(&config).args([
+        "--instance",
+        &params.instance,
+        "--prefix",
+        &params.prefix,
+    ]);
+    if let Some(r) = &params.root {
+        cmd.arg("--root").arg(r);
+    }
+    if !a.only.is_empty() {
+        cmd.arg("--only").arg(names.join(","));
+    }
+    if std::env::var_os("RUST_LOG").is_none() {
+        cmd.env("RUST_LOG", "info");
+    }
+    // The launcher's and the daemons' logs are files: no colour codes.
+    cmd.env("NO_COLOR", "1");
+    cmd.stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .process_group(0);
+    let mut child = cmd.spawn().context("starting efcctl launcher")?;
+    println!(
+        "launcher started (pid {}) for instance {}; logs in {}",
+        child.id(),
+        params.instance,
+        dir.display()
+    );
+
+    let end = Instant::now() + Duration::from_secs_f64(a.timeout_s);
+    let mut alive = BTreeSet::new();
+    loop {
+        let report = mon.poll()?;
+        for n in &names {
+            if let Some(d) = report.iter().find(|d| d.name == *n)
+                && d.liveness == Liveness::Alive
+                && alive.insert(*n)
+            {
+                let pid = d.last.map_or("?".into(), |h| h.pid.to_string());
+                println!("{n:<16} alive (pid {pid})");
+            }
+        }
+        if alive.len() == names.len() {
+            println!(
+                "all {} daemons of instance {} alive; `efcctl status` shows them, `efcctl down` stops them",
+                names.len(),
+                params.instance
+            );
+            return Ok(());
+        }
+        if let Some(status) = child.try_wait()? {
+            let msg = format!(
+                "the launcher exited ({status}) before every daemon was alive; {}:\n{}",
+                log_path.display(),
+                tail(&log_path, 10)
+            );
+            return Err(if status.code() == Some(2) {
+                InputError(msg).into()
+            } else {
+                anyhow::anyhow!(msg)
+            });
+        }
+        let now = Instant::now();
+        if now >= end {
+            let missing: Vec<&str> = names
+                .iter()
+                .copied()
+                .filter(|n| !alive.contains(n))
+                .collect();
+            let logs: Vec<String> = missing
+                .iter()
+                .map(|n| dir.join(format!("{n}.log")).display().to_string())
+                .collect();
+            anyhow::bail!(
+                "not alive after {} s: {}; see {} and {} (the launcher, pid {}, keeps running: \
+                 `efcctl down` stops it)",
+                a.timeout_s,
+                missing.join(", "),
+                logs.join(", "),
+                log_path.display(),
+                child.id()
+            );
+        }
+        mon.wait((end - now).min(Duration::from_millis(100)))?;
+    }
+}
+
+// ------------------------------------------------------------------ down
+
+/// Run `efcctl down`: stop the instance's launcher, and with it its daemons.
+pub fn down(a: &DownArgs) -> anyhow::Result<()> {
+    let (params, _) = a.opts.resolve()?;
+    let dir = state_dir(&params);
+    let Some(pid) = running_launcher(&dir) else {
+        let left = orphans(&dir);
+        if left.is_empty() {
+            println!("launcher of instance {} not running", params.instance);
+        } else {
+            // The launcher died without stopping its daemons (SIGKILL?).
+            println!(
+                "launcher of instance {} not running, but {} of its daemons are: stopping them",
+                params.instance,
+                left.len()
+            );
+            for (name, pid) in &left {
+                stop_foreign(name, *pid);
+            }
+            let n = remove_bus_files(&params);
+            println!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
+        }
+        let _ = fs::remove_file(dir.join(STATE_FILE));
+        if dir.join(PID_FILE).exists() {
+            let _ = fs::remove_file(dir.join(PID_FILE));
+        }
+        return Ok(());
+    };
+    println!(
+        "stopping the launcher of instance {} (pid {pid})",
+        params.instance
+    );
+    send_signal(pid, Signal::TERM).with_context(|| format!("signalling the launcher {pid}"))?;
+    let end = Instant::now() + DOWN_TIMEOUT;
+    while pid_alive(pid) {
+        if Instant::now() >= end {
+            anyhow::bail!(
+                "the launcher (pid {pid}) is still running {} s after SIGTERM; see {}",
+                DOWN_TIMEOUT.as_secs(),
+                dir.join(LAUNCHER_LOG).display()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let left = orphans(&dir);
+    if !left.is_empty() {
+        return Err(anyhow::anyhow!(
+            "the launcher exited but left daemons running: {:?}; run `efcctl down` again",
+            left
+        ));
+    }
+    println!("stopped: no daemon of instance {} running", params.instance);
+    Ok(())
+}
+
+/// Stops a daemon that is not our child: SIGTERM, [`STOP_GRACE`], SIGKILL.
+fn stop_foreign(name: &str, pid: u32) {
+    let _ = send_signal(pid, Signal::TERM);
+    let end = Instant::now() + STOP_GRACE;
+    while is_daemon(pid, name) && Instant::now() < end {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if is_daemon(pid, name) {
+        let _ = send_signal(pid, Signal::KILL);
+        let end = Instant::now() + Duration::from_secs(2);
+        while is_daemon(pid, name) && Instant::now() < end {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+    println!("stopped {name} (pid {pid})");
+}
+
+// ---------------------------------------------------------------- status
+
+/// Run `efcctl status`: the launcher, the daemons heard on the bus, the
+/// loop's latest status and the iceoryx2 files of the prefix.
+pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
+    let (params, sizing) = a.opts.resolve()?;
+    let dir = state_dir(&params);
+    let launcher = running_launcher(&dir);
+    match launcher {
+        Some(pid) => println!(
+            "launcher: running (pid {pid}), instance {}, logs in {}",
+            params.instance,
+            dir.display()
+        ),
+        None => {
+            println!("launcher: not running (instance {})", params.instance);
+            let left = orphans(&dir);
+            if !left.is_empty() {
+                let list: Vec<String> = left.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
+                println!(
+                    "  but daemons of a previous launcher still run: {}; `efcctl down` stops them",
+                    list.join(", ")
+                );
+            }
+        }
+    }
+    let records: BTreeMap<String, Record> = if launcher.is_some() {
+        read_state(&dir)
+            .into_iter()
+            .map(|r| (r.name.clone(), r))
+            .collect()
+    } else {
+        BTreeMap::new()
+    };
+    // Counted before this process opens its own node.
+    let (shm, tree) = prefix_files(&params);
+    let n_files = shm.len() + tree.len();
+    if n_files == 0 && launcher.is_none() {
+        // Nothing can be on this bus; opening it would only leave files.
+        println!("daemons: none (no iceoryx2 file of the prefix)");
+    } else {
+        let bus = Bus::open(
+            &params,
+            &format!("efcctl-status-{}", std::process::id()),
+            sizing,
+        )?;
+        let mut mon = Monitor::new(&bus)?;
+        let loop_status = bus.msg_subscriber::<Status>()?;
+        let end = Instant::now() + Duration::from_millis(a.listen_ms);
+        let mut report = mon.poll()?;
+        while Instant::now() < end {
+            mon.wait(end.saturating_duration_since(Instant::now()))?;
+            report = mon.poll()?;
+        }
+        println!(
+            "{:<24} {:<8} {:>10} {:>8} {:>8}",
+            "daemon", "state", "age [ms]", "pid", "restarts"
+        );
+        let mut heard = BTreeSet::new();
+        for d in &report {
+            heard.insert(d.name.clone());
+            let state = match d.liveness {
+                Liveness::Alive => "alive",
+                Liveness::Silent => "SILENT",
+                Liveness::Dead => "DEAD",
+                Liveness::Unknown => "unknown",
+            };
+            let restarts = records.get(&d.name).map_or(d.restarts, |r| r.restarts);
+            println!(
+                "{:<24} {:<8} {:>10} {:>8} {:>8}",
+                d.name,
+                state,
+                d.age
+                    .map_or("-".into(), |a| format!("{:.1}", a.as_secs_f64() * 1e3)),
+                d.last.map_or("-".into(), |h| h.pid.to_string()),
+                restarts
+            );
+        }
+        for r in records.values().filter(|r| !heard.contains(&r.name)) {
+            println!(
+                "{:<24} {:<8} {:>10} {:>8} {:>8}   (launcher: {})",
+                r.name,
+                "unheard",
+                "-",
+                r.pid.map_or("-".into(), |p| p.to_string()),
+                r.restarts,
+                r.state
+            );
+        }
+        let mut latest = None;
+        while let Some(s) = loop_status.receive()? {
+            latest = Some(s);
+        }
+        match latest {
+            Some(s) => println!("loop: iteration {}, SMF NI {:.3e}", s.iteration, s.ni_smf),
+            None => println!("loop: no status message"),
+        }
+    }
+    println!(
+        "iceoryx2 files of prefix {:?}: {} in /dev/shm, {} under {}{}",
+        params.prefix,
+        shm.len(),
+        tree.len(),
+        iceoryx_root(&params).display(),
+        if n_files == 0 { " (nothing left)" } else { "" }
+    );
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_keeps_the_start_order_and_refuses_unknown_names() {
+        let s = |v: &[&str]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>();
+        assert_eq!(selection(&[]).unwrap(), DAEMONS.to_vec());
+        assert_eq!(
+            selection(&s(&["efc-camera", "efc-plant", "efc-dm"])).unwrap(),
+            vec!["efc-plant", "efc-dm", "efc-camera"]
+        );
+        assert!(selection(&s(&["efc-nope"])).is_err());
+    }
+
+    #[test]
+    fn the_state_file_round_trips() {
+        let dir = std::env::temp_dir().join(format!("efc-launch-unit-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let r = vec![
+            Record {
+                name: "efc-plant".into(),
+                pid: Some(12),
+                restarts: 1,
+                state: "running".into(),
+            },
+            Record {
+                name: "efc-dm".into(),
+                pid: None,
+                restarts: 3,
+                state: "gave-up".into(),
+            },
+        ];
+        write_state(&dir, &r).unwrap();
+        assert_eq!(read_state(&dir), r);
+        fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn this_process_is_alive_and_not_a_launcher() {
+        assert!(pid_alive(std::process::id()));
+        assert!(!is_launcher(std::process::id()));
+        assert!(!pid_alive(u32::MAX));
+    }
+}

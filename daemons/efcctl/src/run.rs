@@ -1,0 +1,337 @@
+//! `efcctl run`: asks the supervisor of a running instance for a closed-loop
+//! run, shows its progress, records the bus, and writes the run products
+//! (ARCHITECTURE §5): the config used, `iterations.csv`, `ni.png`, the DM
+//! surface (FITS, PNG), the PSF before and after (FITS, PNG) and the bus
+//! recording `bus.efcrec`.
+
+use crate::InputError;
+use crate::bus::BusOpts;
+use crate::maps::{card, to_image, write_fits};
+use anyhow::{Context, bail};
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{ControlCommand, ControlRequest, LoopStatus};
+use efc_bus::tap::Recorder;
+use efc_bus::topics::{ControlIn, ControlOut, DmApplied, Frame, Status};
+use efc_io::fits::CardValue;
+use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
+use efc_io::render::{Colormap, Scale, write_png};
+use nalgebra::{DMatrix, DVector};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// Arguments of `efcctl run`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub opts: BusOpts,
+    /// Control iterations.
+    #[arg(long, default_value_t = 10)]
+    pub iterations: u64,
+    /// Sense the fibxel (fiber) — pixel mode over the bus is not available yet.
+    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
+    pub mode: String,
+    /// Run directory (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Give up if the loop makes no progress for this long [s].
+    #[arg(long, default_value_t = 120.0)]
+    pub stall_s: f64,
+}
+
+/// One line of telemetry.
+#[derive(Debug, Clone)]
+pub struct Row {
+    /// Iteration.
+    pub iteration: u64,
+    /// SMF NI measured.
+    pub ni_smf: f64,
+    /// DM RMS [m].
+    pub dm_rms_m: f64,
+    /// DM P-V [m].
+    pub dm_pv_m: f64,
+    /// Seconds since the start.
+    pub t_s: f64,
+}
+
+/// Runs the loop and writes the products; returns the telemetry.
+pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
+    if a.mode != "fiber" {
+        return Err(InputError("pixel mode runs in `efcctl simulate` only for now".into()).into());
+    }
+    let config_path = a
+        .opts
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml"));
+    let opts = BusOpts {
+        config: Some(config_path.clone()),
+        ..a.opts.clone()
+    };
+    let cfg = efc_config::Config::load(&config_path).map_err(|e| InputError(e.to_string()))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    std::fs::copy(&config_path, a.out.join("config.toml"))?;
+    let bus = opts.open(&format!("efcctl-run-{}", std::process::id()))?;
+    let file = std::fs::File::create(a.out.join("bus.efcrec"))?;
+    let mut recorder = Recorder::new(&bus, std::io::BufWriter::new(file))?;
+    let status = bus.msg_subscriber::<Status>()?;
+    let frames = bus.subscriber::<Frame>()?;
+    let applied = bus.subscriber::<DmApplied>()?;
+    let requests = bus.msg_publisher::<ControlIn>()?;
+    let responses = bus.msg_subscriber::<ControlOut>()?;
+    while status.receive()?.is_some() {}
+    let seq = now_ns();
+    requests.send(&ControlRequest {
+        seq,
+        iterations: a.iterations,
+        command: ControlCommand::Start as u32,
+        mode: 0,
+    })?;
+    let t0 = Instant::now();
+    let mut answered = false;
+    while !answered {
+        if let Some(r) = responses.receive()? {
+            if r.request_seq == seq {
+                let end = r
+                    .message
+                    .iter()
+                    .position(|&b| b == 0)
+                    .unwrap_or(r.message.len());
+                let msg = String::from_utf8_lossy(&r.message[..end]).into_owned();
+                if r.code != 0 {
+                    bail!("the supervisor refused the run: {msg}");
+                }
+                answered = true;
+            }
+            continue;
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            bail!("no answer from efc-supervisor (is the instance up? `efcctl status`)");
+        }
+        responses.wait(Duration::from_millis(50))?;
+    }
+    println!(
+        "{}: fiber EFC over the bus, {} iterations (instance {})",
+        cfg.bench.name,
+        a.iterations,
+        bus.params().instance
+    );
+    let mut rows: Vec<Row> = Vec::new();
+    let mut first_frame: Option<(efc_bus::schema::FrameHeader, Vec<f32>)> = None;
+    let mut last_frame = None;
+    let mut last_dm: Option<Vec<f64>> = None;
+    let mut last_progress = Instant::now();
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let done = loop {
+        recorder.poll()?;
+        while let Some(f) = frames.receive()? {
+            let v = (*f.header(), f.payload().to_vec());
+            if first_frame.is_none() {
+                first_frame = Some(v);
+            } else {
+                last_frame = Some(v);
+            }
+        }
+        while let Some(s) = applied.receive()? {
+            last_dm = Some(s.payload().to_vec());
+        }
+        let mut finished = false;
+        while let Some(s) = status.receive()? {
+            if s.ni_smf.is_finite() {
+                print_row(&s, t0);
+                rows.push(Row {
+                    iteration: s.iteration,
+                    ni_smf: s.ni_smf,
+                    dm_rms_m: s.dm_rms_m,
+                    dm_pv_m: s.dm_pv_m,
+                    t_s: t0.elapsed().as_secs_f64(),
+                });
+                last_progress = Instant::now();
+            }
+            if efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle)
+                && !rows.is_empty()
+            {
+                finished = true;
+            }
+        }
+        if finished {
+            break true;
+        }
+        if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
+            break false;
+        }
+        if last_progress.elapsed() > Duration::from_secs_f64(a.stall_s) {
+            bail!("no progress for {} s; see `efcctl status`", a.stall_s);
+        }
+        status.wait(Duration::from_millis(5))?;
+    };
+    recorder.poll()?;
+    let counts = recorder.counts().values().sum::<u64>();
+    recorder.finish()?;
+    write_products(a, &cfg, &rows, first_frame, last_frame, last_dm)?;
+    println!(
+        "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
+        rows.len().saturating_sub(1),
+        t0.elapsed().as_secs_f64(),
+        a.out.display(),
+        counts
+    );
+    if !done {
+        bail!("interrupted");
+    }
+    Ok(rows)
+}
+
+fn print_row(s: &LoopStatus, t0: Instant) {
+    println!(
+        "it {:3}  SMF NI {:.3e}  DM rms {:6.2} nm  t {:7.2} s",
+        s.iteration,
+        s.ni_smf,
+        s.dm_rms_m * 1e9,
+        t0.elapsed().as_secs_f64()
+    );
+}
+
+fn write_products(
+    a: &RunArgs,
+    cfg: &efc_config::Config,
+    rows: &[Row],
+    before: Option<(efc_bus::schema::FrameHeader, Vec<f32>)>,
+    after: Option<(efc_bus::schema::FrameHeader, Vec<f32>)>,
+    dm: Option<Vec<f64>>,
+) -> anyhow::Result<()> {
+    let mut csv = String::from("iteration,smf_ni,dm_rms_nm,dm_pv_nm,t_s\n");
+    for r in rows {
+        writeln!(
+            csv,
+            "{},{:e},{},{},{}",
+            r.iteration,
+            r.ni_smf,
+            r.dm_rms_m * 1e9,
+            r.dm_pv_m * 1e9,
+            r.t_s
+        )?;
+    }
+    std::fs::write(a.out.join("iterations.csv"), csv)?;
+    if !rows.is_empty() {
+        let series = vec![Series {
+            label: "SMF NI (photodiode)".into(),
+            x: rows.iter().map(|r| r.iteration as f64).collect(),
+            y: rows.iter().map(|r| r.ni_smf.max(1e-30)).collect(),
+            color: PALETTE[0],
+            marker: true,
+        }];
+        let opts = PlotOptions {
+            width: 800,
+            height: 560,
+            title: format!("{}: fiber EFC over the bus", cfg.bench.name),
+            x_label: "iteration".into(),
+            y_label: "normalized intensity".into(),
+            log_y: true,
+        };
+        write_line_plot(&a.out.join("ni.png"), &series, &opts)?;
+    }
+    let bench =
+        efc_optics::Bench::new(&cfg.optics, &efc_optics::Band::mono(cfg.optics.lambda0_nm))?;
+    if let Some(u) = dm {
+        let surface = bench.dm().surface(&DVector::from_column_slice(&u));
+        let nm = surface.map(|v| v * 1e9);
+        write_fits(
+            &a.out.join("dm.fits"),
+            &nm,
+            &[card("BUNIT", CardValue::Str("nm".into()), "DM surface")],
+        )?;
+        let max_abs = nm.amax().max(1e-3);
+        write_png(
+            &a.out.join("dm.png"),
+            &to_image(&nm),
+            Scale::SymmetricLinear { max_abs },
+            Colormap::Diverging,
+            &[],
+            4,
+        )?;
+    }
+    let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);
+    for (name, frame) in [("psf_before", before), ("psf_after", after)] {
+        let Some((h, px)) = frame else { continue };
+        let n = h.width as usize;
+        let e_peak = cam.electrons_at_peak(h.exposure_s);
+        let off = cam.offset_adu();
+        let img = DMatrix::from_fn(n, n, |i, j| (px[i * n + j] as f64 - off) / e_peak);
+        crate::simulate::save_psf(&a.out, name, &bench, &img)?;
+    }
+    Ok(())
+}
+
+/// Arguments of `efcctl demo`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DemoArgs {
+    /// Bench configuration.
+    #[arg(long, default_value = "config/hcst-t.toml")]
+    pub config: PathBuf,
+    /// Control iterations.
+    #[arg(long, default_value_t = 10)]
+    pub iterations: u64,
+    /// Run directory.
+    #[arg(long, default_value = "runs/demo")]
+    pub out: PathBuf,
+    /// Instance name (default: the config's).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// iceoryx2 prefix (default: the config's).
+    #[arg(long)]
+    pub prefix: Option<String>,
+}
+
+/// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
+pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
+    let exe = std::env::current_exe().context("locating efcctl")?;
+    let mut bus_args = vec!["--config".to_string(), a.config.display().to_string()];
+    if let Some(i) = &a.instance {
+        bus_args.extend(["--instance".into(), i.clone()]);
+    }
+    if let Some(p) = &a.prefix {
+        bus_args.extend(["--prefix".into(), p.clone()]);
+    }
+    let status = std::process::Command::new(&exe)
+        .arg("up")
+        .args(&bus_args)
+        .status()?;
+    if !status.success() {
+        let _ = std::process::Command::new(&exe)
+            .arg("down")
+            .args(&bus_args)
+            .status();
+        bail!("efcctl up failed ({status})");
+    }
+    let result = run(&RunArgs {
+        opts: BusOpts {
+            config: Some(a.config.clone()),
+            instance: a.instance.clone(),
+            prefix: a.prefix.clone(),
+            root: None,
+        },
+        iterations: a.iterations,
+        mode: "fiber".into(),
+        out: a.out.clone(),
+        stall_s: 120.0,
+    });
+    let down = std::process::Command::new(&exe)
+        .arg("down")
+        .args(&bus_args)
+        .status()?;
+    let rows = result?;
+    if !down.success() {
+        bail!("efcctl down failed ({down})");
+    }
+    if let (Some(f), Some(l)) = (rows.first(), rows.last()) {
+        println!(
+            "demo: SMF NI {:.2e} → {:.2e} ({:.0}× in {} iterations)",
+            f.ni_smf,
+            l.ni_smf,
+            f.ni_smf / l.ni_smf,
+            l.iteration
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,482 @@
+//! efc-supervisor: sequences the fiber-EFC loop. Per iteration: an
+//! unprobed measurement, then for each probe k and sign ±: set the probe
+//! channel, wait until the DM applied and settled it, request a
+//! measurement, wait for the reading; clear the probe; wait for the
+//! controller's update to be applied; publish `loop/status`. It answers
+//! `control/request` (start, stop, pause, resume, status) and pauses the
+//! loop while a daemon it needs is unhealthy.
+
+use clap::Parser;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::*;
+use efc_bus::topics::{
+    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, Measure, PdReading, Status,
+};
+use efc_bus::{Liveness, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber};
+use efc_daemon::{
+    DaemonArgs, LoopKit, RunEvent, RunState, exit, init_logging, runtime, shutdown_signal,
+};
+use efc_wfsc::metrics::dm_stats;
+use nalgebra::DVector;
+use std::time::{Duration, Instant};
+
+const NAME: &str = "efc-supervisor";
+/// Daemons the loop needs.
+const NEEDED: [&str; 5] = [
+    "efc-dm",
+    "efc-plant",
+    "efc-photodiode",
+    "efc-estimator",
+    "efc-controller",
+];
+
+fn main() -> std::process::ExitCode {
+    init_logging();
+    exit(NAME, run(&DaemonArgs::parse()))
+}
+
+/// Why a run ended early.
+#[derive(Debug, thiserror::Error)]
+enum Abort {
+    #[error("stopped by the operator")]
+    Stopped,
+    #[error("shutting down")]
+    Shutdown,
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl From<efc_bus::BusError> for Abort {
+    fn from(e: efc_bus::BusError) -> Self {
+        Abort::Failed(e.to_string())
+    }
+}
+
+struct Sup {
+    kit: LoopKit,
+    hb: efc_bus::HeartbeatSender,
+    monitor: Monitor,
+    probe: SlicePublisher<DmProbe>,
+    measure: MsgPublisher<Measure>,
+    status: MsgPublisher<Status>,
+    resp: MsgPublisher<ControlOut>,
+    ctrl_in: MsgSubscriber<ControlIn>,
+    applied: SliceSubscriber<DmApplied>,
+    readings: MsgSubscriber<PdReading>,
+    control: SliceSubscriber<DmControl>,
+    state: RunState,
+    iteration: u64,
+    req_seq: u64,
+    probe_seq: u64,
+    status_seq: u64,
+    last_applied: Option<(DmAppliedHeader, Vec<f64>)>,
+    last_control: Option<(DmChannelHeader, Vec<f64>)>,
+    samples: u32,
+    timeout: Duration,
+    last_health: Instant,
+    stop_requested: bool,
+}
+
+fn message(text: &str) -> [u8; 112] {
+    let mut m = [0u8; 112];
+    let b = text.as_bytes();
+    let n = b.len().min(111);
+    m[..n].copy_from_slice(&b[..n]);
+    m
+}
+
+impl Sup {
+    fn respond(&self, req: &ControlRequest, code: u32, text: &str) -> Result<(), Abort> {
+        self.resp.send(&ControlResponse {
+            request_seq: req.seq,
+            iteration: self.iteration,
+            state: self.state as u32,
+            code,
+            message: message(text),
+        })?;
+        Ok(())
+    }
+
+    fn transition(&mut self, ev: RunEvent) -> Result<(), &'static str> {
+        let s = self.state.next(ev)?;
+        tracing::info!("run state {:?} -> {:?} ({ev:?})", self.state, s);
+        self.state = s;
+        Ok(())
+    }
+
+    /// Handles pending control requests while a run is in progress, and
+    /// health; returns an abort if the run must end. Blocks while paused.
+    async fn checkpoint(&mut self) -> Result<(), Abort> {
+        loop {
+            while let Some(req) = self.ctrl_in.receive()? {
+                let ev = match ControlCommand::from_u32(req.command) {
+                    Some(ControlCommand::Stop) => Some(RunEvent::Stop),
+                    Some(ControlCommand::Pause) => Some(RunEvent::Pause),
+                    Some(ControlCommand::Resume) => Some(RunEvent::Resume),
+                    Some(ControlCommand::Start) => Some(RunEvent::Start),
+                    _ => None,
+                };
+                match ev.map(|e| self.transition(e)) {
+                    None => self.respond(&req, 0, "status")?,
+                    Some(Ok(())) => self.respond(&req, 0, "ok")?,
+                    Some(Err(why)) => self.respond(&req, 1, why)?,
+                }
+                if self.state == RunState::Stopping {
+                    self.stop_requested = true;
+                }
+            }
+            if self.last_health.elapsed() > Duration::from_millis(50) {
+                self.last_health = Instant::now();
+                self.hb.beat(0)?;
+                let report = self.monitor.poll()?;
+                let sick: Vec<String> = NEEDED
+                    .iter()
+                    .filter(|n| {
+                        !report
+                            .iter()
+                            .any(|d| d.name == **n && d.liveness == Liveness::Alive)
+                    })
+                    .map(|n| n.to_string())
+                    .collect();
+                if !sick.is_empty()
+                    && self.state != RunState::Faulted
+                    && self.state != RunState::Stopping
+                {
+                    tracing::warn!("pausing the loop: {sick:?} not alive");
+                    let _ = self.transition(RunEvent::Fault);
+                    self.publish_status(f64::NAN)?;
+                } else if sick.is_empty() && self.state == RunState::Faulted {
+                    let _ = self.transition(RunEvent::Recovered);
+                    // An automatic pause resumes by itself once healthy.
+                    let _ = self.transition(RunEvent::Resume);
+                }
+            }
+            if self.stop_requested {
+                return Err(Abort::Stopped);
+            }
+            match self.state {
+                RunState::Paused | RunState::Faulted => {
+                    self.ctrl_in.wait(Duration::from_millis(20))?;
+                }
+                _ => return Ok(()),
+            }
+        }
+    }
+
+    /// Waits for the `dm/applied` that `accept` takes (settled).
+    async fn wait_applied(
+        &mut self,
+        accept: impl Fn(&DmAppliedHeader) -> bool,
+    ) -> Result<DmAppliedHeader, Abort> {
+        let end = Instant::now() + self.timeout;
+        loop {
+            while let Some(s) = self.applied.receive()? {
+                let h = *s.header();
+                self.last_applied = Some((h, s.payload().to_vec()));
+                if h.flags & APPLIED_SETTLED != 0 && accept(&h) {
+                    if h.flags & APPLIED_SAFE != 0 {
+                        return Err(Abort::Failed("the DM writer went to its safe state".into()));
+                    }
+                    return Ok(h);
+                }
+            }
+            self.checkpoint().await?;
+            if Instant::now() > end {
+                return Err(Abort::Failed("no dm/applied in time".into()));
+            }
+            let _ = tokio::time::timeout(Duration::from_millis(20), self.applied.ready()).await;
+        }
+    }
+
+    fn set_probe(&mut self, heights: &DVector<f64>, k: i32, sign: i32) -> Result<u64, Abort> {
+        let seq = self.probe_seq;
+        self.probe.send(
+            &DmChannelHeader {
+                seq,
+                iteration: self.iteration,
+                cause_seq: NO_SEQ,
+                t_acq_ns: now_ns(),
+                t_write_ns: now_ns(),
+                role: ChannelRole::Probe as u32,
+                probe_index: k,
+                probe_sign: sign,
+                n: heights.len() as u32,
+            },
+            heights.as_slice(),
+        )?;
+        self.probe_seq += 1;
+        Ok(seq)
+    }
+
+    async fn apply_probe(
+        &mut self,
+        heights: &DVector<f64>,
+        k: i32,
+        sign: i32,
+    ) -> Result<DmAppliedHeader, Abort> {
+        let seq = self.set_probe(heights, k, sign)?;
+        self.wait_applied(|h| h.channel_seq[2] == seq).await
+    }
+
+    async fn measure(
+        &mut self,
+        state: u64,
+        role: MeasureRole,
+        k: i32,
+        sign: i32,
+        devices: u32,
+    ) -> Result<PhotodiodeReading, Abort> {
+        self.req_seq += 1;
+        let req_seq = self.req_seq;
+        self.measure.send(&MeasureRequest {
+            req_seq,
+            dm_applied_seq: state,
+            iteration: self.iteration,
+            t_write_ns: now_ns(),
+            exposure_s: 0.0,
+            role: role as u32,
+            probe_index: k,
+            probe_sign: sign,
+            samples: self.samples,
+            devices,
+            reserved: 0,
+        })?;
+        let end = Instant::now() + self.timeout;
+        loop {
+            while let Some(r) = self.readings.receive()? {
+                if r.req_seq == req_seq {
+                    if r.flags != 0 {
+                        return Err(Abort::Failed(format!(
+                            "reading {req_seq} flagged {:#x}",
+                            r.flags
+                        )));
+                    }
+                    return Ok(r);
+                }
+            }
+            self.checkpoint().await?;
+            if Instant::now() > end {
+                return Err(Abort::Failed(format!("no reading for request {req_seq}")));
+            }
+            let _ = tokio::time::timeout(Duration::from_millis(20), self.readings.ready()).await;
+        }
+    }
+
+    fn publish_status(&mut self, ni: f64) -> Result<(), Abort> {
+        let (rms, pv) = match &self.last_control {
+            Some((_, u)) => {
+                let bench = self.kit.engine.bench();
+                let s = dm_stats(
+                    &bench.dm().surface(&DVector::from_column_slice(u)),
+                    bench.pupil(),
+                );
+                (s.rms_m, s.pv_m)
+            }
+            None => (0.0, 0.0),
+        };
+        self.status.send(&LoopStatus {
+            seq: self.status_seq,
+            iteration: self.iteration,
+            t_write_ns: now_ns(),
+            ni_smf: ni,
+            ni_camera: f64::NAN,
+            dm_rms_m: rms,
+            dm_pv_m: pv,
+            t_iteration_s: 0.0,
+            t_estimate_s: 0.0,
+            t_control_s: 0.0,
+            state: self.state as u32,
+            mode: 0,
+            faults: 0,
+            reserved: 0,
+        })?;
+        self.status_seq += 1;
+        Ok(())
+    }
+
+    /// One run of `iterations` iterations.
+    async fn run_loop(&mut self, iterations: u64) -> Result<(), Abort> {
+        let n = self.kit.n_actuators();
+        let zeros = DVector::zeros(n);
+        let mut command = match &self.last_control {
+            Some((_, u)) => DVector::from_column_slice(u),
+            None => zeros.clone(),
+        };
+        let mut lin = None;
+        // Start from a settled state without probe.
+        let mut state = self.apply_probe(&zeros, -1, 0).await?;
+        let _ = self.transition(RunEvent::Calibrated);
+        for it in 0..=iterations {
+            let t_it = Instant::now();
+            self.iteration = it;
+            self.checkpoint().await?;
+            let cam = if it == 0 || it == iterations {
+                DEVICE_CAMERA
+            } else {
+                0
+            };
+            let r0 = self
+                .measure(
+                    state.applied_seq,
+                    MeasureRole::Unprobed,
+                    -1,
+                    0,
+                    DEVICE_PHOTODIODE | cam,
+                )
+                .await?;
+            let ni = self.kit.ni(r0.mean);
+            self.publish_status(ni)?;
+            tracing::info!(it, smf_ni = ni, "iteration");
+            if it == iterations {
+                break;
+            }
+            if self.kit.relinearize(it, lin.is_some()) {
+                lin = Some(
+                    self.kit
+                        .engine
+                        .linearize(&command)
+                        .map_err(|e| Abort::Failed(e.to_string()))?,
+                );
+            }
+            let Some(l) = &lin else {
+                unreachable!("linearised above")
+            };
+            let plan = self
+                .kit
+                .engine
+                .probe_plan(&l.blocks[0], &[self.kit.model_power(r0.mean)]);
+            for k in 0..plan.shapes.len() {
+                for sign in [1i32, -1] {
+                    let p = plan.probe(k, sign as f64);
+                    let s = self.apply_probe(&p, k as i32, sign).await?;
+                    self.measure(
+                        s.applied_seq,
+                        MeasureRole::Probe,
+                        k as i32,
+                        sign,
+                        DEVICE_PHOTODIODE,
+                    )
+                    .await?;
+                }
+            }
+            self.apply_probe(&zeros, -1, 0).await?;
+            // The controller answers the estimate with the control channel.
+            let end = Instant::now() + self.timeout;
+            let ctrl_seq = loop {
+                let mut got = None;
+                while let Some(c) = self.control.receive()? {
+                    if c.header().iteration == it {
+                        got = Some(*c.header());
+                        self.last_control = Some((*c.header(), c.payload().to_vec()));
+                        command = DVector::from_column_slice(c.payload());
+                    }
+                }
+                if let Some(h) = got {
+                    break h.seq;
+                }
+                self.checkpoint().await?;
+                if Instant::now() > end {
+                    return Err(Abort::Failed(format!(
+                        "no control update for iteration {it}"
+                    )));
+                }
+                let _ = tokio::time::timeout(Duration::from_millis(20), self.control.ready()).await;
+            };
+            state = self.wait_applied(|h| h.channel_seq[1] == ctrl_seq).await?;
+            tracing::debug!(it, t = t_it.elapsed().as_secs_f64(), "iteration done");
+        }
+        Ok(())
+    }
+}
+
+fn run(args: &DaemonArgs) -> anyhow::Result<()> {
+    let setup = args.setup()?;
+    let kit = LoopKit::new(&setup.config)?;
+    let (bus, hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let mut monitor = Monitor::new(&bus)?;
+    for n in NEEDED {
+        monitor.watch(n, Duration::from_millis(1000));
+    }
+    let mut sup = Sup {
+        kit,
+        hb,
+        monitor,
+        probe: bus.publisher::<DmProbe>()?,
+        measure: bus.msg_publisher::<Measure>()?,
+        status: bus.msg_publisher::<Status>()?,
+        resp: bus.msg_publisher::<ControlOut>()?,
+        ctrl_in: bus.msg_subscriber::<ControlIn>()?,
+        applied: bus.subscriber::<DmApplied>()?,
+        readings: bus.msg_subscriber::<PdReading>()?,
+        control: bus.subscriber::<DmControl>()?,
+        state: RunState::Idle,
+        iteration: 0,
+        req_seq: 0,
+        probe_seq: 0,
+        status_seq: 0,
+        last_applied: None,
+        last_control: None,
+        samples: setup.config.photodiode.samples_per_reading as u32,
+        timeout: Duration::from_secs(60),
+        last_health: Instant::now(),
+        stop_requested: false,
+    };
+    let rt = runtime()?;
+    rt.block_on(async {
+        let stop = shutdown_signal();
+        tokio::pin!(stop);
+        let mut beat = tokio::time::interval(Duration::from_millis(50));
+        loop {
+            tokio::select! {
+                r = sup.ctrl_in.ready() => r?,
+                _ = beat.tick() => {
+                    sup.hb.beat(0)?;
+                    sup.status.update_connections()?;
+                    continue;
+                }
+                _ = &mut stop => break,
+            }
+            while let Some(req) = sup.ctrl_in.receive()? {
+                match ControlCommand::from_u32(req.command) {
+                    Some(ControlCommand::Start) => {
+                        if let Err(why) = sup.transition(RunEvent::Start) {
+                            sup.respond(&req, 1, why)?;
+                            continue;
+                        }
+                        sup.respond(&req, 0, "started")?;
+                        sup.stop_requested = false;
+                        let result = tokio::select! {
+                            r = sup.run_loop(req.iterations) => r,
+                            _ = &mut stop => Err(Abort::Shutdown),
+                        };
+                        match &result {
+                            Ok(()) => tracing::info!("run done"),
+                            Err(e) => tracing::warn!("run ended: {e}"),
+                        }
+                        if sup.state != RunState::Stopping {
+                            sup.state = RunState::Stopping;
+                        }
+                        let _ = sup.transition(RunEvent::Done);
+                        // Leave no probe on the DM.
+                        let zeros = DVector::zeros(sup.kit.n_actuators());
+                        let _ = sup.set_probe(&zeros, -1, 0);
+                        sup.publish_status(f64::NAN)?;
+                        if matches!(result, Err(Abort::Shutdown)) {
+                            return anyhow::Ok(());
+                        }
+                    }
+                    _ => {
+                        let why = if req.command == ControlCommand::Status as u32 {
+                            "idle"
+                        } else {
+                            "no run in progress"
+                        };
+                        let code = u32::from(req.command != ControlCommand::Status as u32);
+                        sup.respond(&req, code, why)?;
+                    }
+                }
+            }
+        }
+        anyhow::Ok(())
+    })
+}

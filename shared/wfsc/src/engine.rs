@@ -1,0 +1,265 @@
+//! The model side of the EFC loop, shared by the in-process simulation and
+//! the daemons (supervisor, estimator, controller), so that both run the
+//! same arithmetic: the controlled actuators and sensed elements, the
+//! Jacobian at the current DM, the probe plan of an iteration (shapes and
+//! scheduled amplitude), and the EFC update.
+
+use crate::efc::{EfcSolver, clip_to_stroke};
+use crate::jacobian::{Elements, pixels_in_disc};
+use crate::probes::{actuator_positions, fiber_probes, pixel_probes, scheduled_amplitude};
+use crate::sim::{ControlParams, Mode, SimError};
+use efc_optics::{Band, Bench, BenchParams, C64, LinearOperator};
+use nalgebra::{DMatrix, DVector};
+
+/// The model bench with what the loop controls and senses.
+pub struct LoopModel {
+    model: Bench,
+    control: ControlParams,
+    mode: Mode,
+    controlled: Vec<usize>,
+    elements: Vec<Elements>,
+    shapes: Vec<DVector<f64>>,
+}
+
+/// The Jacobian blocks (one per control wavelength) and the EFC solver of
+/// their stack, at one linearisation point.
+pub struct Linearization {
+    /// Jacobian of the sensed elements per control channel [√power / m].
+    pub blocks: Vec<DMatrix<C64>>,
+    /// The stacked-Jacobian solver (SVD cached per β).
+    pub solver: EfcSolver,
+}
+
+/// The probes of one channel's estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProbePlan {
+    /// Probe amplitude [m].
+    pub amplitude_m: f64,
+    /// Unit probe shapes (all actuators); probe k with sign f is `shape_k · (a·f)`.
+    pub shapes: Vec<DVector<f64>>,
+    /// Model responses of the elements to each probe: a · G s_k [√power].
+    pub responses: Vec<Vec<C64>>,
+}
+
+impl ProbePlan {
+    /// The DM probe command of probe `k` with sign `sign` (±1) [m].
+    pub fn probe(&self, k: usize, sign: f64) -> DVector<f64> {
+        &self.shapes[k] * (self.amplitude_m * sign)
+    }
+}
+
+/// What one EFC update did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControlUpdate {
+    /// The new DM command (all actuators) [m].
+    pub command: DVector<f64>,
+    /// log10 of the regularisation used.
+    pub log10reg: f64,
+    /// β used.
+    pub beta: f64,
+    /// Actuators clipped to the stroke limit.
+    pub clipped: usize,
+}
+
+impl LoopModel {
+    /// The model bench of `model_params` over `control_band`, controlling in `mode`.
+    pub fn new(
+        model_params: &BenchParams,
+        control_band: &Band,
+        control: &ControlParams,
+        mode: Mode,
+    ) -> Result<Self, SimError> {
+        control
+            .validate(model_params.dm.n_act.pow(2))
+            .map_err(|e| e.prefixed("control"))?;
+        let model = Bench::new(model_params, control_band)?;
+        let n_act = model.dm().n_actuators();
+        let illum = model.dm().illuminated(model.pupil());
+        let controlled: Vec<usize> = (0..n_act)
+            .filter(|&k| {
+                (control.control_all_actuators || illum[k])
+                    && !control.frozen_actuators.contains(&k)
+            })
+            .collect();
+        let dark_hole: Vec<(usize, usize)> = model_params
+            .fibers
+            .iter()
+            .flat_map(|f| {
+                pixels_in_disc(&model, f.position_lam0_d, control.dark_hole_radius_lam0_d)
+            })
+            .collect();
+        let elements = (0..model.channels().len())
+            .map(|c| match mode {
+                Mode::Fiber => Elements::fibxels(&model, c),
+                Mode::Pixel => Elements::pixels(&model, c, &dark_hole),
+            })
+            .collect();
+        let p = &control.probes;
+        let pos = actuator_positions(model_params.dm.n_act, model_params.dm.act_across_pupil);
+        let fiber = model_params.fibers[0].position_lam0_d;
+        let shapes = match mode {
+            Mode::Fiber => fiber_probes(&pos, &controlled, fiber, p.pairs),
+            Mode::Pixel => pixel_probes(&pos, &controlled, fiber, p.pixel_region_lam0_d, p.pairs),
+        };
+        Ok(LoopModel {
+            model,
+            control: control.clone(),
+            mode,
+            controlled,
+            elements,
+            shapes,
+        })
+    }
+
+    /// The model bench.
+    pub fn bench(&self) -> &Bench {
+        &self.model
+    }
+
+    /// The control settings.
+    pub fn control(&self) -> &ControlParams {
+        &self.control
+    }
+
+    /// Controlled actuator indices.
+    pub fn controlled(&self) -> &[usize] {
+        &self.controlled
+    }
+
+    /// Sensed elements per control channel.
+    pub fn elements(&self) -> &[Elements] {
+        &self.elements
+    }
+
+    /// Probe pairs per estimate.
+    pub fn pairs(&self) -> usize {
+        self.shapes.len()
+    }
+
+    /// Normalisation of an element's intensity at channel `c` on the model
+    /// (P0 for fibxels, the non-coronagraphic peak for pixels).
+    pub fn norm(&self, c: usize) -> f64 {
+        let ch = &self.model.channels()[c];
+        match self.mode {
+            Mode::Fiber => ch.p0,
+            Mode::Pixel => ch.peak,
+        }
+    }
+
+    /// The Jacobian and solver at DM command `command` [m].
+    pub fn linearize(&self, command: &DVector<f64>) -> Result<Linearization, SimError> {
+        let surface = self.model.dm().surface(command);
+        let blocks: Vec<DMatrix<C64>> = self
+            .elements
+            .iter()
+            .map(|el| {
+                el.jacobian(
+                    &self.model,
+                    &self.model.pupil_field(el.channel, &surface),
+                    &self.controlled,
+                )
+            })
+            .collect();
+        let rows: usize = blocks.iter().map(|b| b.nrows()).sum();
+        let mut g = DMatrix::zeros(rows, self.controlled.len());
+        let mut r0 = 0;
+        for b in &blocks {
+            g.view_mut((r0, 0), b.shape()).copy_from(b);
+            r0 += b.nrows();
+        }
+        Ok(Linearization {
+            solver: EfcSolver::new(&g)?,
+            blocks,
+        })
+    }
+
+    /// The probe plan of a channel with Jacobian block `g`, given the
+    /// unprobed intensities `i0` [model power units]: the amplitude is
+    /// scheduled from the mean measured intensity.
+    pub fn probe_plan(&self, g: &DMatrix<C64>, i0: &[f64]) -> ProbePlan {
+        let p = &self.control.probes;
+        let unit: Vec<Vec<C64>> = self
+            .shapes
+            .iter()
+            .map(|s| {
+                let sc = DVector::from_fn(self.controlled.len(), |j, _| {
+                    C64::new(s[self.controlled[j]], 0.0)
+                });
+                (g * sc).iter().copied().collect()
+            })
+            .collect();
+        let n = g.nrows();
+        let mean_i0 = i0.iter().sum::<f64>() / n as f64;
+        let unit_int =
+            unit.iter().flatten().map(|r| r.norm_sqr()).sum::<f64>() / (n * p.pairs) as f64;
+        let a = scheduled_amplitude(mean_i0, unit_int, p);
+        ProbePlan {
+            amplitude_m: a,
+            shapes: self.shapes.clone(),
+            responses: unit
+                .iter()
+                .map(|r| r.iter().map(|v| v * a).collect())
+                .collect(),
+        }
+    }
+
+    fn scatter(&self, du: &DVector<f64>, n: usize) -> DVector<f64> {
+        let mut full = DVector::zeros(n);
+        for (j, &k) in self.controlled.iter().enumerate() {
+            full[k] = du[j];
+        }
+        full
+    }
+
+    /// Model-predicted mean normalized intensity of the sensed elements after
+    /// applying `u` (nonlinear model, control wavelengths).
+    pub fn model_cost(&self, u: &DVector<f64>) -> f64 {
+        let surface = self.model.dm().surface(u);
+        let mut total = 0.0;
+        let mut count = 0.0;
+        for el in &self.elements {
+            let e = self.model.pupil_field(el.channel, &surface);
+            let norm = self.norm(el.channel);
+            for y in el.values(&self.model.vortex().forward(&e)) {
+                total += y.norm_sqr() / norm;
+                count += 1.0;
+            }
+        }
+        total / count
+    }
+
+    /// The EFC update of iteration `it` from estimate `xhat` (all channels
+    /// stacked): the β schedule or a search on the model, the loop gain, the
+    /// stroke clip.
+    pub fn control_step(
+        &self,
+        lin: &mut Linearization,
+        command: &DVector<f64>,
+        xhat: &[C64],
+        it: usize,
+    ) -> Result<ControlUpdate, SimError> {
+        let sched = &self.control.log10reg;
+        let mut log10reg = sched[it.min(sched.len() - 1)];
+        let gain = self.control.gain;
+        let n = command.len();
+        if let Some(cands) = self.control.log10reg_search.clone() {
+            let mut best = (f64::INFINITY, log10reg);
+            for l in cands {
+                let du = self.scatter(&lin.solver.step(xhat, l, gain)?, n);
+                let cost = self.model_cost(&(command + du));
+                if cost < best.0 {
+                    best = (cost, l);
+                }
+            }
+            log10reg = best.1;
+        }
+        let du = self.scatter(&lin.solver.step(xhat, log10reg, gain)?, n);
+        let clipped = clip_to_stroke(&(command + du), self.control.stroke_limit_nm * 1e-9);
+        Ok(ControlUpdate {
+            command: clipped.command,
+            log10reg,
+            beta: lin.solver.beta(log10reg),
+            clipped: clipped.n_clipped,
+        })
+    }
+}
