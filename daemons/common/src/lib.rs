@@ -188,7 +188,7 @@ impl LoopKit {
 
     /// Whether iteration `it` relinearises (the in-process simulation's rule).
     pub fn relinearize(&self, it: u64, have: bool) -> bool {
-        !have || it as usize % self.relinearize_every == 0
+        !have || (it as usize).is_multiple_of(self.relinearize_every)
     }
 }
 

@@ -921,7 +921,8 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
             println!("launcher: not running (instance {})", params.instance);
             let left = orphans(&dir);
             if !left.is_empty() {
-                let list: Vec<String> = left.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
+                let list: Vec<String> =
+                    left.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
                 println!(
                     "  but daemons of a previous launcher still run: {}; `efcctl down` stops them",
                     list.join(", ")
@@ -929,14 +930,6 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
             }
         }
     }
-    let records: BTreeMap<String, Record> = if launcher.is_some() {
-        read_state(&dir)
-            .into_iter()
-            .map(|r| (r.name.clone(), r))
-            .collect()
-    } else {
-        BTreeMap::new()
-    };
     // Counted before this process opens its own node.
     let (shm, tree) = prefix_files(&params);
     let n_files = shm.len() + tree.len();
@@ -957,6 +950,15 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
             mon.wait(end.saturating_duration_since(Instant::now()))?;
             report = mon.poll()?;
         }
+        // Read after listening: it is then at least as new as the heartbeats.
+        let records: BTreeMap<String, Record> = if launcher.is_some() {
+            read_state(&dir)
+                .into_iter()
+                .map(|r| (r.name.clone(), r))
+                .collect()
+        } else {
+            BTreeMap::new()
+        };
         println!(
             "{:<24} {:<8} {:>10} {:>8} {:>8}",
             "daemon", "state", "age [ms]", "pid", "restarts"

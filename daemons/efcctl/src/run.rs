@@ -165,6 +165,15 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         }
         status.wait(Duration::from_millis(5))?;
     };
+    // The final PSF is exposed with the last measurement: let it arrive.
+    let t_wait = Instant::now();
+    while done && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
+        recorder.poll()?;
+        while let Some(f) = frames.receive()? {
+            last_frame = Some((*f.header(), f.payload().to_vec()));
+        }
+        frames.wait(Duration::from_millis(20))?;
+    }
     recorder.poll()?;
     let counts = recorder.counts().values().sum::<u64>();
     recorder.finish()?;

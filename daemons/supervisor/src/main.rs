@@ -169,6 +169,16 @@ impl Sup {
         accept: impl Fn(&DmAppliedHeader) -> bool,
     ) -> Result<DmAppliedHeader, Abort> {
         let end = Instant::now() + self.timeout;
+        // The latest state may already be it (a command applied while an
+        // earlier wait drained the subscriber): channel sequence numbers
+        // are those of the newest command of each channel.
+        if let Some((h, _)) = &self.last_applied
+            && h.flags & APPLIED_SETTLED != 0
+            && h.flags & APPLIED_SAFE == 0
+            && accept(h)
+        {
+            return Ok(*h);
+        }
         loop {
             while let Some(s) = self.applied.receive()? {
                 let h = *s.header();

@@ -257,6 +257,17 @@ impl BusParams {
         for sub in ["services", "nodes"] {
             walk(&root.join(sub), &self.prefix, &mut n);
         }
+        // Event sockets and other files at the top of the root directory.
+        if let Ok(rd) = std::fs::read_dir(&root) {
+            for e in rd.flatten() {
+                if e.file_type().is_ok_and(|t| !t.is_dir())
+                    && e.file_name().to_string_lossy().starts_with(&self.prefix)
+                    && std::fs::remove_file(e.path()).is_ok()
+                {
+                    n += 1;
+                }
+            }
+        }
         n
     }
 
