@@ -98,3 +98,86 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     }
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `efcctl demo` with the shipped HCST-T config (its noisy, mismatched
+/// [plant] with the lab's limits): every daemon runs as its own process, the
+/// SMF NI falls ≥ 100× (the paper's lab factor) within 10 iterations, the
+/// run directory holds every product, and after `down` nothing is left.
+#[test]
+fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
+    let tb = TestBus::new("demo");
+    let out = std::env::temp_dir().join(format!("{}-demo", tb.params.prefix));
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml");
+    let run = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .args([
+            "demo",
+            "--config",
+            cfg,
+            "--iterations",
+            "10",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args([
+            "--instance",
+            &tb.params.instance,
+            "--prefix",
+            &tb.params.prefix,
+        ])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "demo failed: {stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // Seven daemons came up as separate processes.
+    let pids: std::collections::BTreeSet<&str> = stdout
+        .lines()
+        .filter(|l| l.contains(" alive (pid "))
+        .filter_map(|l| l.split("(pid ").nth(1))
+        .collect();
+    assert_eq!(pids.len(), 7, "{stdout}");
+    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let ni: Vec<f64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
+        .collect();
+    assert_eq!(ni.len(), 11);
+    let best = ni.iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(ni[0] / best >= 100.0, "SMF NI {:e} → best {best:e}", ni[0]);
+    for f in [
+        "config.toml",
+        "iterations.csv",
+        "ni.png",
+        "dm.fits",
+        "dm.png",
+        "psf_before.fits",
+        "psf_before.png",
+        "psf_after.fits",
+        "psf_after.png",
+        "bus.efcrec",
+    ] {
+        assert!(out.join(f).exists(), "run product {f} missing");
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .args([
+            "status",
+            "--config",
+            cfg,
+            "--instance",
+            &tb.params.instance,
+            "--prefix",
+            &tb.params.prefix,
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains("nothing left") || text.contains(" 0 files"),
+        "status after down: {text}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
