@@ -6,8 +6,11 @@ use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, DmChannelHeader};
 use efc_bus::topics::{DmControl, Estimate};
-use efc_daemon::{DaemonArgs, LoopKit, exit, init_logging, runtime, shutdown_signal};
+use efc_daemon::{
+    ConfigInvalid, DaemonArgs, LoopKit, exit, init_logging, runtime, shutdown_signal,
+};
 use efc_optics::C64;
+use efc_wfsc::jacobian_file::JacobianFile;
 use nalgebra::DVector;
 use std::time::Duration;
 
@@ -25,7 +28,28 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let mut estimates = bus.subscriber::<Estimate>()?;
     let control = bus.publisher::<DmControl>()?;
     let mut command = DVector::zeros(kit.n_actuators());
-    let mut lin = None;
+    // A calibrated Jacobian for the first iteration, if the config names one.
+    let mut from_file = false;
+    let mut lin = match &setup.config.control.jacobian_file {
+        Some(f) => {
+            let path = args
+                .config
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .join(f);
+            let bad = |why: String| {
+                ConfigInvalid(format!("control.jacobian_file {}: {why}", path.display()))
+            };
+            let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
+            let file: JacobianFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+            let optics = serde_json::to_string(&setup.config.optics)?;
+            file.check(&kit.engine, &optics).map_err(bad)?;
+            from_file = true;
+            tracing::info!("Jacobian from {}", path.display());
+            Some(kit.engine.linearization_from(&file.matrix())?)
+        }
+        None => None,
+    };
     let mut seq = 0u64;
     let rt = runtime()?;
     rt.block_on(async {
@@ -51,7 +75,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 let xhat: Vec<C64> = (0..h.n as usize)
                     .map(|i| C64::new(p[2 * i], p[2 * i + 1]))
                     .collect();
-                if kit.relinearize(h.iteration, lin.is_some()) {
+                let keep_file = from_file && h.iteration == 0;
+                if !keep_file && kit.relinearize(h.iteration, lin.is_some()) {
                     lin = Some(kit.engine.linearize(&command)?);
                 }
                 let Some(l) = lin.as_mut() else { continue };

@@ -6,6 +6,8 @@
 
 mod bench_bus;
 mod bus;
+mod calibrate;
+mod dmtools;
 mod launch;
 mod maps;
 mod model;
@@ -47,6 +49,12 @@ enum Command {
     Down(launch::DownArgs),
     /// The launcher, daemons, loop status and iceoryx2 files of an instance.
     Status(launch::StatusArgs),
+    /// Write the model Jacobian as a file for the controller (`[control] jacobian_file`).
+    Calibrate(calibrate::CalibrateArgs),
+    /// Put a poke or a sinusoid on the DM's user channel (or clear it).
+    Poke(dmtools::PokeArgs),
+    /// Set the DM's flat channel (from a FITS file, or zero).
+    Flat(dmtools::FlatArgs),
     /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
     Run(run::RunArgs),
     /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
@@ -87,6 +95,9 @@ fn main() -> ExitCode {
         Command::Replay(args) => bus::replay(&args),
         Command::Bench(BenchCommand::Bus(args)) => bench_bus::run(&args),
         Command::Bench(BenchCommand::BusEcho(args)) => bench_bus::echo(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
+        Command::Poke(args) => dmtools::poke(&args),
+        Command::Flat(args) => dmtools::flat(&args),
         Command::Run(args) => run::run(&args).map(|_| ()),
         Command::Demo(args) => run::demo(&args),
         Command::Up(args) => launch::up(&args),

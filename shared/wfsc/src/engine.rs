@@ -173,6 +173,32 @@ impl LoopModel {
         })
     }
 
+    /// A linearisation from a stacked Jacobian `g` given by a file (one
+    /// block per control channel, in channel order).
+    pub fn linearization_from(&self, g: &DMatrix<C64>) -> Result<Linearization, SimError> {
+        let per = g.nrows() / self.model.channels().len().max(1);
+        let blocks = (0..self.model.channels().len())
+            .map(|c| g.rows(c * per, per).into_owned())
+            .collect();
+        Ok(Linearization {
+            solver: EfcSolver::new(g)?,
+            blocks,
+        })
+    }
+
+    /// The stacked Jacobian of a linearisation.
+    pub fn stacked(lin: &Linearization) -> DMatrix<C64> {
+        let rows: usize = lin.blocks.iter().map(|b| b.nrows()).sum();
+        let cols = lin.blocks.first().map_or(0, |b| b.ncols());
+        let mut g = DMatrix::zeros(rows, cols);
+        let mut r0 = 0;
+        for b in &lin.blocks {
+            g.view_mut((r0, 0), b.shape()).copy_from(b);
+            r0 += b.nrows();
+        }
+        g
+    }
+
     /// The probe plan of a channel with Jacobian block `g`, given the
     /// unprobed intensities `i0` [model power units]: the amplitude is
     /// scheduled from the mean measured intensity.

@@ -25,6 +25,7 @@ pub mod efc;
 pub mod engine;
 pub mod estimator;
 pub mod jacobian;
+pub mod jacobian_file;
 pub mod metrics;
 pub mod noise;
 pub mod probes;

@@ -71,6 +71,11 @@ pub struct ControlParams {
     /// Dead or frozen actuators (never commanded; held at zero).
     #[serde(default)]
     pub frozen_actuators: Vec<usize>,
+    /// A Jacobian written by `efcctl calibrate`, used by the controller for
+    /// the first iteration (relative to the config file's directory);
+    /// refused if it was made for another bench.
+    #[serde(default)]
+    pub jacobian_file: Option<String>,
     /// Pairwise probing settings.
     pub probes: ProbeParams,
 }
