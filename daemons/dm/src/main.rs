@@ -187,7 +187,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         hb.beat(0)?;
         w.safe(safe_state, "start-up").await?;
         hb.beat(0)?;
-        // Watched daemons seen alive, and whether one was lost since.
+        // Watched daemons ever seen alive, and whether one was lost since.
         let mut seen: BTreeMap<String, bool> = BTreeMap::new();
         let mut lost = false;
         let mut tick = tokio::time::interval(hb.period().min(deadline / 4));
@@ -239,19 +239,28 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
-                    for d in monitor.poll()? {
+                    let report = monitor.poll()?;
+                    let alive_now: Vec<String> = report
+                        .iter()
+                        .filter(|d| d.liveness == Liveness::Alive)
+                        .map(|d| d.name.clone())
+                        .collect();
+                    for d in report {
                         if !watch.contains(&d.name) {
                             continue;
                         }
                         let alive = d.liveness == Liveness::Alive;
-                        let was = seen.insert(d.name.clone(), alive).unwrap_or(false);
-                        if was && !alive && !lost {
+                        // Once seen alive, any later silence or death is a loss
+                        // (a transient silence too: the commander may be hung).
+                        let ever = seen.entry(d.name.clone()).or_insert(false);
+                        *ever |= alive;
+                        if *ever && !alive && !lost {
                             lost = true;
                             w.safe(safe_state, &format!("{} is {:?}", d.name, d.liveness)).await?;
                             ttm_move(&TtmCommand::default(), &mut ttm)?;
                         }
                     }
-                    if lost && watch.iter().all(|n| seen.get(n).copied().unwrap_or(false)) {
+                    if lost && watch.iter().all(|n| alive_now.contains(n)) {
                         tracing::info!("watched daemons alive again: accepting commands");
                         lost = false;
                     }

@@ -5,6 +5,7 @@
 //! success, 2 for a bad configuration, map or usage, 1 for other failures.
 
 mod bench_bus;
+mod bench_loop;
 mod bus;
 mod calibrate;
 mod dmtools;
@@ -68,6 +69,8 @@ enum Command {
 enum BenchCommand {
     /// Latency of the bus between two processes (round trip and one-way).
     Bus(bench_bus::BenchBusArgs),
+    /// Where a loop iteration's time goes, and the idle daemons' CPU.
+    Loop(bench_loop::BenchLoopArgs),
     /// The echo side of `bench bus` (started by it).
     #[command(hide = true)]
     BusEcho(bench_bus::EchoArgs),
@@ -95,6 +98,7 @@ fn main() -> ExitCode {
         Command::Replay(args) => bus::replay(&args),
         Command::Bench(BenchCommand::Bus(args)) => bench_bus::run(&args),
         Command::Bench(BenchCommand::BusEcho(args)) => bench_bus::echo(&args),
+        Command::Bench(BenchCommand::Loop(args)) => bench_loop::bench(&args),
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Poke(args) => dmtools::poke(&args),
         Command::Flat(args) => dmtools::flat(&args),

@@ -1,0 +1,220 @@
+//! `efcctl bench loop`: where a fiber-EFC iteration's time goes when the
+//! bench itself is fast (DM settle 0, photodiode readings of 10 samples at
+//! 10 kHz). From the run's bus recording, per iteration: wall time, the
+//! plant's optical computation (`sim/state` compute times), the photodiode
+//! integration (`photodiode/reading` spans), and the rest — bus hops,
+//! estimation, control, sequencing: the software overhead. Then the CPU the
+//! idle daemons use (from /proc), which must be ~0 (no busy-wait).
+
+use crate::bus::BusOpts;
+use crate::run::{RunArgs, run};
+use anyhow::Context;
+use efc_bus::recording::RecordingReader;
+use efc_bus::schema::{LoopStatus, PhotodiodeReading, SimStateHeader};
+use efc_bus::topics::{PdReading, SimState, Status, Topic};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+/// Arguments of `efcctl bench loop`.
+#[derive(clap::Args, Debug)]
+pub struct BenchLoopArgs {
+    /// Base configuration (its optics, control and plant).
+    #[arg(long, default_value = "config/hcst-t.toml")]
+    config: PathBuf,
+    /// Iterations.
+    #[arg(long, default_value_t = 30)]
+    iterations: u64,
+    /// Pupil samples (overrides the config; smaller = faster plant).
+    #[arg(long)]
+    pupil_samples: Option<usize>,
+}
+
+fn quantiles(mut v: Vec<f64>) -> String {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    format!(
+        "{:8.3} {:8.3} {:8.3} {:8.3}",
+        q(0.1),
+        q(0.5),
+        q(0.9),
+        q(1.0)
+    )
+}
+
+/// CPU seconds (user + system) of `pid` from /proc.
+fn cpu_s(pid: u32) -> Option<f64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = s.rsplit(')').next()?;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// Daemons whose command line carries `prefix`.
+fn daemons(prefix: &str) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir("/proc") {
+        for e in rd.flatten() {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+                continue;
+            };
+            let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+                continue;
+            };
+            let args: Vec<String> = cmd
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            if args.iter().any(|a| a == prefix) && args.first().is_some_and(|a| a.contains("efc-"))
+            {
+                let name = args[0].rsplit('/').next().unwrap_or("").to_string();
+                out.push((pid, name));
+            }
+        }
+    }
+    out
+}
+
+/// Run `efcctl bench loop`.
+pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
+    let pid = std::process::id();
+    let (instance, prefix) = (format!("benchloop{pid}"), format!("efcbl{pid}_"));
+    let text = std::fs::read_to_string(&a.config)
+        .with_context(|| format!("reading {}", a.config.display()))?;
+    let mut t: toml::Table = toml::from_str(&text)?;
+    let set = |t: &mut toml::Table, sec: &str, key: &str, v: toml::Value| {
+        let s = t
+            .entry(sec)
+            .or_insert(toml::Value::Table(Default::default()));
+        if let Some(s) = s.as_table_mut() {
+            s.insert(key.into(), v);
+        }
+    };
+    set(&mut t, "dm", "settle_ms", 0.0.into());
+    set(&mut t, "photodiode", "rate_hz", 10_000.0.into());
+    set(&mut t, "photodiode", "block", 10.into());
+    set(&mut t, "photodiode", "samples_per_reading", 10.into());
+    set(&mut t, "bus", "instance", instance.clone().into());
+    set(&mut t, "bus", "prefix", prefix.clone().into());
+    if let Some(n) = a.pupil_samples {
+        set(&mut t, "optics", "pupil_samples", (n as i64).into());
+    }
+    let dir = std::env::temp_dir().join(format!("efc-bench-loop-{pid}"));
+    std::fs::create_dir_all(&dir)?;
+    let cfg = dir.join("bench.toml");
+    std::fs::write(&cfg, toml::to_string(&t)?)?;
+    let exe = std::env::current_exe()?;
+    let cfg_s = cfg.display().to_string();
+    if !Command::new(&exe)
+        .args(["up", "--config", &cfg_s])
+        .status()?
+        .success()
+    {
+        let _ = Command::new(&exe)
+            .args(["down", "--config", &cfg_s])
+            .status();
+        anyhow::bail!("efcctl up failed");
+    }
+    let result = run(&RunArgs {
+        opts: BusOpts {
+            config: Some(cfg.clone()),
+            ..BusOpts::default()
+        },
+        iterations: a.iterations,
+        mode: "fiber".into(),
+        out: dir.join("run"),
+        stall_s: 60.0,
+    });
+    // Idle: the loop is done, the daemons wait for events.
+    let procs = daemons(&prefix);
+    let before: Vec<Option<f64>> = procs.iter().map(|(p, _)| cpu_s(*p)).collect();
+    std::thread::sleep(Duration::from_secs(3));
+    let idle: Vec<(String, f64)> = procs
+        .iter()
+        .zip(&before)
+        .filter_map(|((p, n), b)| Some((n.clone(), (cpu_s(*p)? - (*b)?) / 3.0 * 100.0)))
+        .collect();
+    let _ = Command::new(&exe)
+        .args(["down", "--config", &cfg_s])
+        .status();
+    result?;
+
+    // Per-iteration breakdown from the recording.
+    let reader = RecordingReader::new(std::io::BufReader::new(std::fs::File::open(
+        dir.join("run/bus.efcrec"),
+    )?))?;
+    let mut marks: Vec<u64> = Vec::new();
+    let mut plant: Vec<(u64, f64)> = Vec::new();
+    let mut pd: Vec<(u64, f64)> = Vec::new();
+    for rec in reader {
+        let rec = rec?;
+        match rec.topic {
+            id if id == Status::ID => {
+                let s: LoopStatus = bytemuck::pod_read_unaligned(&rec.header);
+                if s.ni_smf.is_finite() {
+                    marks.push(s.t_write_ns);
+                }
+            }
+            id if id == SimState::ID => {
+                let h: SimStateHeader = bytemuck::pod_read_unaligned(&rec.header);
+                plant.push((h.t_write_ns, h.compute_s));
+            }
+            id if id == PdReading::ID => {
+                let r: PhotodiodeReading = bytemuck::pod_read_unaligned(&rec.header);
+                pd.push((r.t_write_ns, (r.t1_ns - r.t0_ns) as f64 * 1e-9 + 1e-4));
+            }
+            _ => {}
+        }
+    }
+    let (mut wall, mut optics, mut integ, mut over) = (vec![], vec![], vec![], vec![]);
+    for w in marks.windows(2) {
+        let within = |t: u64| t > w[0] && t <= w[1];
+        let dt = (w[1] - w[0]) as f64 * 1e-9;
+        let p: f64 = plant.iter().filter(|(t, _)| within(*t)).map(|x| x.1).sum();
+        let i: f64 = pd.iter().filter(|(t, _)| within(*t)).map(|x| x.1).sum();
+        wall.push(dt * 1e3);
+        optics.push(p * 1e3);
+        integ.push(i * 1e3);
+        over.push((dt - p - i) * 1e3);
+    }
+    if wall.is_empty() {
+        anyhow::bail!("no iterations recorded");
+    }
+    println!(
+        "\n{} iterations (N = {}), per iteration [ms]:      p10      p50      p90      max",
+        wall.len(),
+        t["optics"]["pupil_samples"]
+    );
+    println!(
+        "wall time                                 {}",
+        quantiles(wall.clone())
+    );
+    println!(
+        "plant optics (sim/state compute)          {}",
+        quantiles(optics)
+    );
+    println!(
+        "photodiode integration (5 × 10 samples)   {}",
+        quantiles(integ)
+    );
+    println!(
+        "software overhead (the rest)              {}",
+        quantiles(over.clone())
+    );
+    let steps: Vec<f64> = over.iter().map(|o| 6.0 / (o * 1e-3)).collect();
+    println!(
+        "probe-step rate without optics/integration [Hz] (6 DM states per iteration): median {:.0}",
+        {
+            let mut s = steps;
+            s.sort_by(|a, b| a.total_cmp(b));
+            s[s.len() / 2]
+        }
+    );
+    println!("\nidle CPU over 3 s after the run [% of one core]:");
+    for (n, c) in idle {
+        println!("  {n:<16} {c:6.2}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
