@@ -58,6 +58,12 @@ enum Command {
     Flat(dmtools::FlatArgs),
     /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
     Run(run::RunArgs),
+    /// Pause the running loop after its current step.
+    Pause(run::ControlArgs),
+    /// Resume a paused loop.
+    Resume(run::ControlArgs),
+    /// Stop the running loop (the DM keeps its last control command).
+    Stop(run::ControlArgs),
     /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
     Demo(run::DemoArgs),
     /// The supervisor of the daemons' processes (started by `efcctl up`).
@@ -104,6 +110,9 @@ fn main() -> ExitCode {
         Command::Flat(args) => dmtools::flat(&args),
         Command::Run(args) => run::run(&args).map(|_| ()),
         Command::Demo(args) => run::demo(&args),
+        Command::Pause(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Pause),
+        Command::Resume(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Resume),
+        Command::Stop(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
         Command::Up(args) => launch::up(&args),
         Command::Down(args) => launch::down(&args),
         Command::Status(args) => launch::status(&args),

@@ -121,7 +121,24 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let mut last_frame = None;
     let mut last_dm: Option<Vec<f64>> = None;
     let mut last_progress = Instant::now();
+    // Ctrl-C pauses the loop (the supervisor holds its state); `efcctl
+    // resume` continues it, `efcctl stop` ends it.
     let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        std::thread::spawn(move || {
+            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                rt.block_on(async {
+                    if tokio::signal::ctrl_c().await.is_ok() {
+                        flag.store(true, std::sync::atomic::Ordering::SeqCst);
+                    }
+                });
+            }
+        });
+    }
     let done = loop {
         recorder.poll()?;
         while let Some(f) = frames.receive()? {
@@ -167,7 +184,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     };
     // The final PSF is exposed with the last measurement: let it arrive.
     let t_wait = Instant::now();
-    while done && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
+    let complete = rows.len() as u64 == a.iterations + 1;
+    while done && complete && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
         recorder.poll()?;
         while let Some(f) = frames.receive()? {
             last_frame = Some((*f.header(), f.payload().to_vec()));
@@ -186,7 +204,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         counts
     );
     if !done {
-        bail!("interrupted");
+        let r = control(&bus, ControlCommand::Pause)?;
+        println!(
+            "interrupted: {r}; `efcctl resume` continues the run, `efcctl stop` ends it (products so far in {})",
+            a.out.display()
+        );
     }
     Ok(rows)
 }
@@ -342,5 +364,67 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             l.iteration
         );
     }
+    Ok(())
+}
+
+/// Sends one control request to the supervisor and returns its answer.
+pub fn control(bus: &efc_bus::Bus, command: ControlCommand) -> anyhow::Result<String> {
+    let requests = bus.msg_publisher::<ControlIn>()?;
+    let responses = bus.msg_subscriber::<ControlOut>()?;
+    let seq = now_ns();
+    requests.send(&ControlRequest {
+        seq,
+        iterations: 0,
+        command: command as u32,
+        mode: 0,
+    })?;
+    let t0 = Instant::now();
+    loop {
+        while let Some(r) = responses.receive()? {
+            if r.request_seq == seq {
+                let end = r
+                    .message
+                    .iter()
+                    .position(|&b| b == 0)
+                    .unwrap_or(r.message.len());
+                let msg = String::from_utf8_lossy(&r.message[..end]).into_owned();
+                let state = efc_daemon::RunState::from_u32(r.state)
+                    .map_or("unknown".to_string(), |s| format!("{s:?}").to_lowercase());
+                if r.code != 0 {
+                    bail!(
+                        "the supervisor refused {command:?}: {msg} (state {state}, iteration {})",
+                        r.iteration
+                    );
+                }
+                return Ok(format!("{msg}; state {state}, iteration {}", r.iteration));
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            bail!("no answer from efc-supervisor (is the instance up? `efcctl status`)");
+        }
+        responses.wait(Duration::from_millis(50))?;
+    }
+}
+
+/// Arguments of `efcctl pause`, `resume`, `stop`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ControlArgs {
+    #[command(flatten)]
+    pub opts: BusOpts,
+}
+
+/// `efcctl pause|resume|stop`.
+pub fn control_cmd(a: &ControlArgs, command: ControlCommand) -> anyhow::Result<()> {
+    let opts = BusOpts {
+        config: Some(
+            a.opts
+                .config
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml")),
+        ),
+        ..a.opts.clone()
+    };
+    let bus = opts.open(&format!("efcctl-control-{}", std::process::id()))?;
+    println!("{}", control(&bus, command)?);
     Ok(())
 }
