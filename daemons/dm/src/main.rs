@@ -209,6 +209,12 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 }
             }
             if got {
+                // Health first: a command must not slip through before the
+                // loss of its commander is noticed.
+                if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                    w.safe(safe_state, &why).await?;
+                    ttm_move(&TtmCommand::default(), &mut ttm)?;
+                }
                 if lost {
                     tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
                 } else {
@@ -239,30 +245,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
-                    let report = monitor.poll()?;
-                    let alive_now: Vec<String> = report
-                        .iter()
-                        .filter(|d| d.liveness == Liveness::Alive)
-                        .map(|d| d.name.clone())
-                        .collect();
-                    for d in report {
-                        if !watch.contains(&d.name) {
-                            continue;
-                        }
-                        let alive = d.liveness == Liveness::Alive;
-                        // Once seen alive, any later silence or death is a loss
-                        // (a transient silence too: the commander may be hung).
-                        let ever = seen.entry(d.name.clone()).or_insert(false);
-                        *ever |= alive;
-                        if *ever && !alive && !lost {
-                            lost = true;
-                            w.safe(safe_state, &format!("{} is {:?}", d.name, d.liveness)).await?;
-                            ttm_move(&TtmCommand::default(), &mut ttm)?;
-                        }
-                    }
-                    if lost && watch.iter().all(|n| alive_now.contains(n)) {
-                        tracing::info!("watched daemons alive again: accepting commands");
-                        lost = false;
+                    if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                        w.safe(safe_state, &why).await?;
+                        ttm_move(&TtmCommand::default(), &mut ttm)?;
                     }
                 }
                 _ = &mut stop => break,
@@ -302,4 +287,40 @@ fn load_flat(path: &std::path::Path, n: usize) -> anyhow::Result<Vec<f64>> {
         }
     }
     Ok(out)
+}
+
+/// Polls the health of the watched daemons. A daemon once seen alive and
+/// now silent or dead is a loss (a transient silence too: the commander may
+/// be hung); returns the reason when the loss is new. Clears the loss once
+/// every watched daemon is alive again.
+fn health(
+    monitor: &mut Monitor,
+    watch: &[String],
+    seen: &mut BTreeMap<String, bool>,
+    lost: &mut bool,
+) -> anyhow::Result<Option<String>> {
+    let report = monitor.poll()?;
+    let mut newly = None;
+    for d in &report {
+        if !watch.contains(&d.name) {
+            continue;
+        }
+        let alive = d.liveness == Liveness::Alive;
+        let ever = seen.entry(d.name.clone()).or_insert(false);
+        *ever |= alive;
+        if *ever && !alive && !*lost {
+            *lost = true;
+            newly = Some(format!("{} is {:?}", d.name, d.liveness));
+        }
+    }
+    let all_alive = watch.iter().all(|n| {
+        report
+            .iter()
+            .any(|d| &d.name == n && d.liveness == Liveness::Alive)
+    });
+    if *lost && newly.is_none() && all_alive {
+        tracing::info!("watched daemons alive again: accepting commands");
+        *lost = false;
+    }
+    Ok(newly)
 }

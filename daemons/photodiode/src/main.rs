@@ -47,13 +47,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         Duration::from_secs_f64(p.block as f64 / p.rate_hz).max(Duration::from_millis(1));
     let rt = runtime()?;
     rt.block_on(async {
-        let mut tick = tokio::time::interval(block_period);
         let mut beat = tokio::time::interval(hb.period());
         let stop = shutdown_signal();
         tokio::pin!(stop);
+        let dt = Duration::from_secs_f64(1.0 / p.rate_hz);
+        let mut next = tokio::time::Instant::now() + block_period;
         loop {
             tokio::select! {
-                _ = tick.tick() => {}
+                _ = tokio::time::sleep_until(next) => {}
                 r = requests.ready() => r?,
                 _ = beat.tick() => { hb.beat(0)?; continue; }
                 _ = &mut stop => break,
@@ -94,6 +95,15 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     readings.send(&r)?;
                 }
             }
+            // Wake at the next block, or as soon as the pending reading can be
+            // complete (not a whole block later).
+            let missing = integ.head_missing();
+            next = tokio::time::Instant::now()
+                + if missing > 0 {
+                    (dt * missing).min(block_period) + Duration::from_micros(20)
+                } else {
+                    block_period
+                };
             for r in integ.expire(now_ns()) {
                 tracing::warn!(
                     req = r.req_seq,

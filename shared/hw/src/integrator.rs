@@ -51,6 +51,13 @@ impl Integrator {
         self.pending.len()
     }
 
+    /// Samples the oldest pending request still needs (0 if none).
+    pub fn head_missing(&self) -> u32 {
+        self.pending
+            .front()
+            .map_or(0, |p| p.want.saturating_sub(p.n))
+    }
+
     /// Queues a request received at `now_ns`.
     pub fn request(&mut self, req: MeasureRequest, now_ns: u64) {
         let want = if req.samples == 0 {
