@@ -72,6 +72,7 @@ struct Sup {
     last_applied: Option<(DmAppliedHeader, Vec<f64>)>,
     last_control: Option<(DmChannelHeader, Vec<f64>)>,
     samples: u32,
+    psf_exposure_s: f64,
     timeout: Duration,
     last_health: Instant,
     stop_requested: bool,
@@ -243,7 +244,13 @@ impl Sup {
             dm_applied_seq: state,
             iteration: self.iteration,
             t_write_ns: now_ns(),
-            exposure_s: 0.0,
+            // PSF exposures short enough that the speckle field (1e-4 of the
+            // peak) stays far below the full well.
+            exposure_s: if devices & DEVICE_CAMERA != 0 {
+                self.psf_exposure_s
+            } else {
+                0.0
+            },
             role: role as u32,
             probe_index: k,
             probe_sign: sign,
@@ -427,6 +434,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         last_applied: None,
         last_control: None,
         samples: setup.config.photodiode.samples_per_reading as u32,
+        psf_exposure_s: setup.config.camera.exposure_s * 1e-2,
         timeout: Duration::from_secs(60),
         last_health: Instant::now(),
         stop_requested: false,
