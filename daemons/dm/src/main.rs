@@ -190,6 +190,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         // Watched daemons ever seen alive, and whether one was lost since.
         let mut seen: BTreeMap<String, bool> = BTreeMap::new();
         let mut lost = false;
+        let mut last_health = std::time::Instant::now() - Duration::from_secs(1);
         let mut tick = tokio::time::interval(hb.period().min(deadline / 4));
         let stop = shutdown_signal();
         tokio::pin!(stop);
@@ -209,11 +210,16 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 }
             }
             if got {
-                // Health first: a command must not slip through before the
-                // loss of its commander is noticed.
-                if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                // Health first (at most every 20 ms: listing the nodes costs
+                // ≈ 1 ms): a command must not slip through before the loss of
+                // its commander is noticed.
+                let due = last_health.elapsed() > Duration::from_millis(20);
+                if due && let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
                     w.safe(safe_state, &why).await?;
                     ttm_move(&TtmCommand::default(), &mut ttm)?;
+                }
+                if due {
+                    last_health = std::time::Instant::now();
                 }
                 if lost {
                     tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
@@ -245,6 +251,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
+                    last_health = std::time::Instant::now();
                     if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
                         w.safe(safe_state, &why).await?;
                         ttm_move(&TtmCommand::default(), &mut ttm)?;
