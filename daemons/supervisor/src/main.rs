@@ -129,6 +129,8 @@ impl Sup {
             if self.last_health.elapsed() > Duration::from_millis(50) {
                 self.last_health = Instant::now();
                 self.hb.beat(0)?;
+                // A late `efcctl status` gets the latest loop status (history 1).
+                self.status.update_connections()?;
                 let report = self.monitor.poll()?;
                 let sick: Vec<String> = NEEDED
                     .iter()
