@@ -323,60 +323,12 @@ impl Drop for PidFile {
 
 // ------------------------------------------------------------- bus files
 
-/// The files of `p`'s prefix: in `/dev/shm`, and anywhere under the
-/// iceoryx2 root directory (default `/tmp/iceoryx2`).
+/// The files of `p`'s prefix ([`BusParams::files`]), split into those in
+/// `/dev/shm` and those under the iceoryx2 root directory.
 pub fn prefix_files(p: &BusParams) -> (Vec<PathBuf>, Vec<PathBuf>) {
-    fn walk(dir: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
-        let Ok(rd) = fs::read_dir(dir) else { return };
-        for e in rd.flatten() {
-            let Ok(ft) = e.file_type() else { continue };
-            if ft.is_dir() {
-                walk(&e.path(), prefix, out);
-            } else if e.file_name().to_string_lossy().starts_with(prefix) {
-                out.push(e.path());
-            }
-        }
-    }
-    let shm = fs::read_dir("/dev/shm")
-        .map(|rd| {
-            rd.flatten()
-                .filter(|e| e.file_name().to_string_lossy().starts_with(&p.prefix))
-                .map(|e| e.path())
-                .collect()
-        })
-        .unwrap_or_default();
-    let mut tree = Vec::new();
-    walk(&iceoryx_root(p), &p.prefix, &mut tree);
-    (shm, tree)
-}
-
-fn iceoryx_root(p: &BusParams) -> PathBuf {
-    p.root
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("/tmp/iceoryx2"))
-}
-
-/// Removes every iceoryx2 file of the prefix: [`BusParams::remove_files`],
-/// then what it does not cover (the event sockets at the top of the root
-/// directory, files of killed processes). Returns how many were removed.
-fn remove_bus_files(p: &BusParams) -> usize {
-    let mut n = p.remove_files();
-    let (shm, tree) = prefix_files(p);
-    let root = iceoryx_root(p);
-    for f in shm.iter().chain(&tree) {
-        if fs::remove_file(f).is_ok() {
-            n += 1;
-            // A directory below the root that this emptied.
-            if let Some(d) = f.parent()
-                && d != root
-                && d.starts_with(&root)
-                && fs::read_dir(d).is_ok_and(|mut r| r.next().is_none())
-            {
-                let _ = fs::remove_dir(d);
-            }
-        }
-    }
-    n
+    p.files()
+        .into_iter()
+        .partition(|f| f.starts_with("/dev/shm"))
 }
 
 // ---------------------------------------------------------------- launcher
@@ -655,7 +607,7 @@ pub fn launcher(a: &LauncherArgs) -> anyhow::Result<()> {
     tracing::info!("{why}: stopping the daemons");
     l.stop_all();
     drop(l);
-    let n = remove_bus_files(&params);
+    let n = params.remove_files();
     tracing::info!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
     let _ = fs::remove_file(dir.join(STATE_FILE));
     drop(pid_file);
@@ -850,7 +802,7 @@ pub fn down(a: &DownArgs) -> anyhow::Result<()> {
             for (name, pid) in &left {
                 stop_foreign(name, *pid);
             }
-            let n = remove_bus_files(&params);
+            let n = params.remove_files();
             println!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
         }
         let _ = fs::remove_file(dir.join(STATE_FILE));
@@ -1008,7 +960,7 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
         params.prefix,
         shm.len(),
         tree.len(),
-        iceoryx_root(&params).display(),
+        params.root_dir().display(),
         if n_files == 0 { " (nothing left)" } else { "" }
     );
     Ok(())

@@ -69,7 +69,7 @@ struct Sup {
     req_seq: u64,
     probe_seq: u64,
     status_seq: u64,
-    last_applied: Option<(DmAppliedHeader, Vec<f64>)>,
+    last_applied: Option<DmAppliedHeader>,
     last_control: Option<(DmChannelHeader, Vec<f64>)>,
     samples: u32,
     psf_exposure_s: f64,
@@ -175,7 +175,7 @@ impl Sup {
         // The latest state may already be it (a command applied while an
         // earlier wait drained the subscriber): channel sequence numbers
         // are those of the newest command of each channel.
-        if let Some((h, _)) = &self.last_applied
+        if let Some(h) = &self.last_applied
             && h.flags & APPLIED_SETTLED != 0
             && h.flags & APPLIED_SAFE == 0
             && accept(h)
@@ -185,7 +185,7 @@ impl Sup {
         loop {
             while let Some(s) = self.applied.receive()? {
                 let h = *s.header();
-                self.last_applied = Some((h, s.payload().to_vec()));
+                self.last_applied = Some(h);
                 if h.flags & APPLIED_SETTLED != 0 && accept(&h) {
                     if h.flags & APPLIED_SAFE != 0 {
                         return Err(Abort::Failed("the DM writer went to its safe state".into()));

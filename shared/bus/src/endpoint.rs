@@ -210,62 +210,63 @@ impl BusParams {
         Ok(cfg)
     }
 
-    /// Removes every file iceoryx2 made for this prefix: shared memory in
-    /// `/dev/shm`, service, node and tag files under the root directory
-    /// (empty node directories too). Only for a prefix no live process uses:
-    /// tests call it when they end; iceoryx2 itself leaves a
-    /// `*global_mgmt` file per prefix even after a clean exit. Returns how
-    /// many files were removed.
-    pub fn remove_files(&self) -> usize {
-        fn walk(dir: &std::path::Path, prefix: &str, n: &mut usize) {
+    /// The iceoryx2 root directory (default `/tmp/iceoryx2`).
+    pub fn root_dir(&self) -> PathBuf {
+        self.root
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("/tmp/iceoryx2"))
+    }
+
+    /// Every file iceoryx2 made for this prefix: shared memory in
+    /// `/dev/shm`, and service, node, tag and event-socket files anywhere
+    /// under the root directory.
+    pub fn files(&self) -> Vec<PathBuf> {
+        fn walk(dir: &std::path::Path, prefix: &str, out: &mut Vec<PathBuf>) {
             let Ok(rd) = std::fs::read_dir(dir) else {
                 return;
             };
             for e in rd.flatten() {
-                let path = e.path();
-                if path.is_dir() {
-                    let before = *n;
-                    walk(&path, prefix, n);
-                    // Only a directory that held our files, and is empty now:
-                    // another process may be filling a fresh one.
-                    if *n > before && std::fs::read_dir(&path).is_ok_and(|mut d| d.next().is_none())
-                    {
-                        let _ = std::fs::remove_dir(&path);
-                    }
-                } else if e.file_name().to_string_lossy().starts_with(prefix)
-                    && std::fs::remove_file(&path).is_ok()
-                {
-                    *n += 1;
+                let Ok(ft) = e.file_type() else { continue };
+                if ft.is_dir() {
+                    walk(&e.path(), prefix, out);
+                } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                    out.push(e.path());
                 }
             }
         }
+        let mut out: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+            .map(|rd| {
+                rd.flatten()
+                    .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
+                    .map(|e| e.path())
+                    .collect()
+            })
+            .unwrap_or_default();
+        walk(&self.root_dir(), &self.prefix, &mut out);
+        out
+    }
+
+    /// Removes every file of [`BusParams::files`], and the directories below
+    /// the root that this empties (only those that held our files: another
+    /// process may be filling a fresh one). Only for a prefix no live
+    /// process uses: tests call it when they end; iceoryx2 itself leaves a
+    /// `*global_mgmt` file per prefix even after a clean exit. Returns how
+    /// many files were removed.
+    pub fn remove_files(&self) -> usize {
+        let root = self.root_dir();
+        let keep = [root.clone(), root.join("services"), root.join("nodes")];
         let mut n = 0;
-        let root = self
-            .root
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("/tmp/iceoryx2"));
-        let shm = std::path::Path::new("/dev/shm");
-        if let Ok(rd) = std::fs::read_dir(shm) {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&self.prefix)
-                    && std::fs::remove_file(e.path()).is_ok()
-                {
-                    n += 1;
-                }
+        for f in self.files() {
+            if std::fs::remove_file(&f).is_err() {
+                continue;
             }
-        }
-        for sub in ["services", "nodes"] {
-            walk(&root.join(sub), &self.prefix, &mut n);
-        }
-        // Event sockets and other files at the top of the root directory.
-        if let Ok(rd) = std::fs::read_dir(&root) {
-            for e in rd.flatten() {
-                if e.file_type().is_ok_and(|t| !t.is_dir())
-                    && e.file_name().to_string_lossy().starts_with(&self.prefix)
-                    && std::fs::remove_file(e.path()).is_ok()
-                {
-                    n += 1;
-                }
+            n += 1;
+            if let Some(d) = f.parent()
+                && d.starts_with(&root)
+                && !keep.iter().any(|k| k == d)
+                && std::fs::read_dir(d).is_ok_and(|mut r| r.next().is_none())
+            {
+                let _ = std::fs::remove_dir(d);
             }
         }
         n
