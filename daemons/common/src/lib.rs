@@ -2,6 +2,8 @@
 //! plus bus overrides), logging, the bus, the heartbeat, and shutdown on
 //! SIGTERM/SIGINT. Daemons stay thin: parse config, open the bus, run the loop.
 
+pub mod timer;
+
 use anyhow::Context;
 use efc_bus::{Bus, BusParams, HeartbeatSender, Sizing};
 use efc_config::Config;

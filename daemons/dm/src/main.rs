@@ -16,6 +16,7 @@ use efc_bus::topics::{
     DmApplied, DmControl, DmFlat, DmProbe, DmUser, TtmAppliedTopic, TtmCommandTopic,
 };
 use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
+use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::devices::{DeformableMirror, TipTiltMirror};
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
@@ -37,6 +38,8 @@ struct Writer<D: DeformableMirror> {
     applied: SlicePublisher<DmApplied>,
     seq: u64,
     settle: Duration,
+    /// The settle wait (µs resolution; tokio's timer rounds up to 1 ms).
+    timer: PreciseTimer,
     iteration: u64,
 }
 
@@ -51,7 +54,7 @@ impl<D: DeformableMirror> Writer<D> {
         let seq = self.seq;
         self.device.write(heights, seq)?;
         let t_write_ns = now_ns();
-        tokio::time::sleep(self.settle).await;
+        self.timer.sleep(self.settle).await?;
         let h = DmAppliedHeader {
             applied_seq: seq,
             channel_seq: self.guard.channel_seq(),
@@ -172,17 +175,19 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     for w in &p.watch {
         monitor.watch(w, deadline);
     }
+    let rt = runtime()?;
+    let _enter = rt.enter();
     let mut w = Writer {
         device,
         guard,
         applied: bus.publisher::<DmApplied>()?,
         seq: 0,
         settle,
+        timer: PreciseTimer::new()?,
         iteration: 0,
     };
     let safe_state = p.safe_state;
     let watch = p.watch.clone();
-    let rt = runtime()?;
     let result = rt.block_on(async {
         hb.beat(0)?;
         w.safe(safe_state, "start-up").await?;

@@ -10,8 +10,14 @@ use crate::bus::BusOpts;
 use crate::run::{RunArgs, run};
 use anyhow::Context;
 use efc_bus::recording::RecordingReader;
-use efc_bus::schema::{LoopStatus, PhotodiodeReading, SimStateHeader};
-use efc_bus::topics::{PdReading, SimState, Status, Topic};
+use efc_bus::schema::{
+    DmAppliedHeader, DmChannelHeader, EstimateHeader, LoopStatus, MeasureRequest,
+    PhotodiodeReading, SimDmHeader, SimStateHeader,
+};
+use efc_bus::topics::{
+    DmApplied, DmControl, DmProbe, Estimate, Measure, PdReading, SimDm, SimState, Status, Topic,
+};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::Duration;
@@ -147,8 +153,10 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     let mut marks: Vec<u64> = Vec::new();
     let mut plant: Vec<(u64, f64)> = Vec::new();
     let mut pd: Vec<(u64, f64)> = Vec::new();
+    let mut tr = Trace::default();
     for rec in reader {
         let rec = rec?;
+        tr.add(&rec);
         match rec.topic {
             id if id == Status::ID => {
                 let s: LoopStatus = bytemuck::pod_read_unaligned(&rec.header);
@@ -211,10 +219,160 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             s[s.len() / 2]
         }
     );
+    tr.print();
     println!("\nidle CPU over 3 s after the run [% of one core]:");
     for (n, c) in idle {
         println!("  {n:<16} {c:6.2}");
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// The messages of a run, keyed for following one DM state through the
+/// processes: every header carries its writer's `t_write_ns`
+/// (`CLOCK_MONOTONIC`, one clock for all processes).
+#[derive(Default)]
+struct Trace {
+    /// Probe and control commands by (channel role, seq): t_write.
+    commands: BTreeMap<(u8, u64), u64>,
+    /// Settled `dm/applied` by applied_seq.
+    applied: BTreeMap<u64, DmAppliedHeader>,
+    /// `sim/dm` t_write by applied_seq (first send).
+    sim_dm: BTreeMap<u64, u64>,
+    /// `sim/state` (t_write, compute) by dm_applied_seq (first).
+    sim_state: BTreeMap<u64, (u64, f64)>,
+    /// Requests by req_seq.
+    requests: BTreeMap<u64, MeasureRequest>,
+    /// Readings by req_seq.
+    readings: BTreeMap<u64, PhotodiodeReading>,
+    /// Estimates in order.
+    estimates: Vec<EstimateHeader>,
+    /// Control commands in order (by cause).
+    controls: Vec<DmChannelHeader>,
+}
+
+impl Trace {
+    fn add(&mut self, rec: &efc_bus::recording::Record) {
+        let h = &rec.header;
+        match rec.topic {
+            id if id == DmProbe::ID => {
+                let c: DmChannelHeader = bytemuck::pod_read_unaligned(h);
+                self.commands.insert((2, c.seq), c.t_write_ns);
+            }
+            id if id == DmControl::ID => {
+                let c: DmChannelHeader = bytemuck::pod_read_unaligned(h);
+                self.commands.insert((1, c.seq), c.t_write_ns);
+                self.controls.push(c);
+            }
+            id if id == DmApplied::ID => {
+                let a: DmAppliedHeader = bytemuck::pod_read_unaligned(h);
+                self.applied.entry(a.applied_seq).or_insert(a);
+            }
+            id if id == SimDm::ID => {
+                let d: SimDmHeader = bytemuck::pod_read_unaligned(h);
+                self.sim_dm.entry(d.applied_seq).or_insert(d.t_write_ns);
+            }
+            id if id == SimState::ID => {
+                let d: SimStateHeader = bytemuck::pod_read_unaligned(h);
+                self.sim_state
+                    .entry(d.dm_applied_seq)
+                    .or_insert((d.t_write_ns, d.compute_s));
+            }
+            id if id == Measure::ID => {
+                let m: MeasureRequest = bytemuck::pod_read_unaligned(h);
+                self.requests.insert(m.req_seq, m);
+            }
+            id if id == PdReading::ID => {
+                let r: PhotodiodeReading = bytemuck::pod_read_unaligned(h);
+                self.readings.insert(r.req_seq, r);
+            }
+            id if id == Estimate::ID => self.estimates.push(bytemuck::pod_read_unaligned(h)),
+            _ => {}
+        }
+    }
+
+    /// One DM state's hops [µs] and the next command's cause.
+    fn print(&self) {
+        let us = |a: u64, b: u64| (b as f64 - a as f64) * 1e-3;
+        let mut hops: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+        let mut push = |k: &'static str, v: f64| hops.entry(k).or_default().push(v);
+        // Which DM state each request measured, and the command that made it.
+        for a in self.applied.values() {
+            let (Some(&t_dm), Some(&(t_state, compute))) = (
+                self.sim_dm.get(&a.applied_seq),
+                self.sim_state.get(&a.applied_seq),
+            ) else {
+                continue;
+            };
+            // The newest command included triggered this state.
+            let trig = [(1u8, a.channel_seq[1]), (2u8, a.channel_seq[2])]
+                .iter()
+                .filter_map(|k| self.commands.get(k).map(|t| (*t, k.0)))
+                .filter(|(t, _)| *t <= a.t_acq_ns)
+                .max();
+            if let Some((t_cmd, _)) = trig {
+                push("1 command -> DM writer received", us(t_cmd, a.t_acq_ns));
+            }
+            push("2 DM writer: guard + sim/dm sent", us(a.t_acq_ns, t_dm));
+            push(
+                "3 sim/dm -> plant start (hop)",
+                us(t_dm, t_state) - compute * 1e6,
+            );
+            push("4 plant optics", compute * 1e6);
+            push("5 sim/state -> dm/applied sent", us(t_state, a.t_write_ns));
+        }
+        for m in self.requests.values() {
+            let Some(a) = self.applied.get(&m.dm_applied_seq) else {
+                continue;
+            };
+            push(
+                "6 dm/applied -> measure/request (supervisor)",
+                us(a.t_write_ns, m.t_write_ns),
+            );
+            if let Some(r) = self.readings.get(&m.req_seq) {
+                push(
+                    "7 request -> reading (photodiode, incl. 1 ms integration)",
+                    us(m.t_write_ns, r.t_write_ns),
+                );
+            }
+        }
+        // Reading -> next probe command (supervisor), per probe request.
+        let probe_cmds: Vec<u64> = self
+            .commands
+            .iter()
+            .filter(|(k, _)| k.0 == 2)
+            .map(|(_, t)| *t)
+            .collect();
+        for r in self.readings.values() {
+            if let Some(t) = probe_cmds.iter().find(|t| **t > r.t_write_ns) {
+                let gap = us(r.t_write_ns, *t);
+                if gap < 1e5 {
+                    push("8 reading -> next probe command (supervisor)", gap);
+                }
+            }
+        }
+        for e in &self.estimates {
+            if let Some(r) = self.readings.get(&e.last_req_seq) {
+                push(
+                    "9 last reading -> estimate (estimator)",
+                    us(r.t_write_ns, e.t_write_ns),
+                );
+            }
+            if let Some(c) = self.controls.iter().find(|c| c.cause_seq == e.seq) {
+                push(
+                    "10 estimate -> control command (controller)",
+                    us(e.t_write_ns, c.t_write_ns),
+                );
+            }
+        }
+        println!(
+            "\nhops of one DM state and of an iteration's end [µs]:      n      p10      p50      p90      max"
+        );
+        let mut keys: Vec<_> = hops.keys().copied().collect();
+        keys.sort_by_key(|k| k.split(' ').next().and_then(|n| n.parse::<u32>().ok()));
+        for k in keys {
+            let v = hops[k].clone();
+            println!("  {k:<58} {:5} {}", v.len(), quantiles(v));
+        }
+    }
 }

@@ -7,6 +7,7 @@ use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{DEVICE_PHOTODIODE, NO_SEQ, PhotodiodeBlockHeader};
 use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples};
+use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::devices::Photodiode;
@@ -47,14 +48,15 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         Duration::from_secs_f64(p.block as f64 / p.rate_hz).max(Duration::from_millis(1));
     let rt = runtime()?;
     rt.block_on(async {
+        let mut timer = PreciseTimer::new()?;
         let mut beat = tokio::time::interval(hb.period());
         let stop = shutdown_signal();
         tokio::pin!(stop);
         let dt = Duration::from_secs_f64(1.0 / p.rate_hz);
-        let mut next = tokio::time::Instant::now() + block_period;
+        let mut next = now_ns() + block_period.as_nanos() as u64;
         loop {
             tokio::select! {
-                _ = tokio::time::sleep_until(next) => {}
+                r = timer.sleep_until(next) => r?,
                 r = requests.ready() => r?,
                 _ = beat.tick() => { hb.beat(0)?; continue; }
                 _ = &mut stop => break,
@@ -85,26 +87,31 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     samples_pub.send(&h, chunk)?;
                     next_sample_seq += chunk.len() as u64;
                 }
-                for r in integ.samples(
+                for mut r in integ.samples(
                     state,
                     block.t0_ns,
                     block.dt_ns,
                     &block.samples_adu,
                     full_scale_adu,
                 ) {
+                    // The integrator stamps its last sample's time; the
+                    // header's t_write_ns is when the reading is published.
+                    r.t_write_ns = now_ns();
                     readings.send(&r)?;
                 }
             }
             // Wake at the next block, or as soon as the pending reading can be
             // complete (not a whole block later).
             let missing = integ.head_missing();
-            next = tokio::time::Instant::now()
+            next = now_ns()
                 + if missing > 0 {
-                    (dt * missing).min(block_period) + Duration::from_micros(20)
+                    (dt * missing).min(block_period) + Duration::from_micros(5)
                 } else {
                     block_period
-                };
-            for r in integ.expire(now_ns()) {
+                }
+                .as_nanos() as u64;
+            for mut r in integ.expire(now_ns()) {
+                r.t_write_ns = now_ns();
                 tracing::warn!(
                     req = r.req_seq,
                     n = r.n,
