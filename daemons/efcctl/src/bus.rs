@@ -251,6 +251,9 @@ pub struct RecordArgs {
     /// Polling period of the subscribers [ms].
     #[arg(long, default_value_t = 2)]
     poll_ms: u64,
+    /// Topics to record, comma-separated (default: every topic).
+    #[arg(long, value_delimiter = ',')]
+    topics: Vec<String>,
 }
 
 /// Run `efcctl record`: every topic of the instance into a file.
@@ -260,7 +263,17 @@ pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
         .open(&format!("efcctl-record-{}", std::process::id()))?;
     let file =
         std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut rec = Recorder::new(&bus, std::io::BufWriter::new(file))?;
+    let known: Vec<&str> = all_topics().iter().map(|d| d.name).collect();
+    if let Some(bad) = a.topics.iter().find(|t| !known.contains(&t.as_str())) {
+        return Err(InputError(format!(
+            "--topics: unknown topic {bad:?} (known: {})",
+            known.join(", ")
+        ))
+        .into());
+    }
+    let mut rec = Recorder::with_topics(&bus, std::io::BufWriter::new(file), |name| {
+        a.topics.is_empty() || a.topics.iter().any(|t| t == name)
+    })?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

@@ -183,18 +183,34 @@ macro_rules! for_each_topic {
 
 /// Subscribers to every topic of the instance, as byte taps.
 pub fn all_taps(bus: &Bus) -> Result<Vec<Box<dyn Tap>>, BusError> {
+    taps(bus, |_| true)
+}
+
+/// Subscribers to the topics of the instance whose name `select` takes
+/// (e.g. `"photodiode/reading"`), as byte taps, in topic-id order.
+pub fn taps(bus: &Bus, select: impl Fn(&str) -> bool) -> Result<Vec<Box<dyn Tap>>, BusError> {
     macro_rules! s {
         ($t:ty) => {
-            bus.subscriber::<$t>().map(|x| Box::new(x) as Box<dyn Tap>)
+            if select(<$t as Topic>::NAME) {
+                Some(bus.subscriber::<$t>().map(|x| Box::new(x) as Box<dyn Tap>))
+            } else {
+                None
+            }
         };
     }
     macro_rules! m {
         ($t:ty) => {
-            bus.msg_subscriber::<$t>()
-                .map(|x| Box::new(x) as Box<dyn Tap>)
+            if select(<$t as Topic>::NAME) {
+                Some(
+                    bus.msg_subscriber::<$t>()
+                        .map(|x| Box::new(x) as Box<dyn Tap>),
+                )
+            } else {
+                None
+            }
         };
     }
-    for_each_topic!(s, m).into_iter().collect()
+    for_each_topic!(s, m).into_iter().flatten().collect()
 }
 
 /// A byte sink (publisher) for topic `id`, or `None` for an unknown id.
@@ -237,12 +253,19 @@ pub struct Recorder<W: Write> {
     writer: RecordingWriter<W>,
     t0_ns: u64,
     counts: BTreeMap<u16, u64>,
+    bytes: u64,
 }
 
 impl<W: Write> Recorder<W> {
     /// Subscribes to every topic of `bus`'s instance and writes the file header to `out`.
     pub fn new(bus: &Bus, out: W) -> Result<Self, TapError> {
-        let taps = all_taps(bus)?;
+        Self::with_topics(bus, out, |_| true)
+    }
+
+    /// Like [`Recorder::new`], recording only the topics whose name `select`
+    /// takes (the file's topic table still lists the whole schema).
+    pub fn with_topics(bus: &Bus, out: W, select: impl Fn(&str) -> bool) -> Result<Self, TapError> {
+        let taps = taps(bus, select)?;
         let header = RecordingHeader {
             schema_version: SCHEMA_VERSION,
             start_unix_ns: unix_ns(),
@@ -254,6 +277,7 @@ impl<W: Write> Recorder<W> {
             writer: RecordingWriter::new(out, &header)?,
             t0_ns: now_ns(),
             counts: BTreeMap::new(),
+            bytes: 0,
         })
     }
 
@@ -264,14 +288,21 @@ impl<W: Write> Recorder<W> {
             let id = tap.desc().id;
             let writer = &mut self.writer;
             let t0 = self.t0_ns;
+            let bytes = &mut self.bytes;
             let n = tap.drain(&mut |h, p| {
                 writer.write(id, now_ns().saturating_sub(t0), h, p)?;
+                *bytes += (h.len() + p.len()) as u64;
                 Ok(())
             })?;
             *self.counts.entry(id).or_default() += n as u64;
             total += n;
         }
         Ok(total)
+    }
+
+    /// Message bytes (headers and payloads) recorded so far.
+    pub fn bytes_written(&self) -> u64 {
+        self.bytes
     }
 
     /// Messages recorded so far, per topic id.

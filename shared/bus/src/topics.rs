@@ -16,7 +16,7 @@
 //!
 //! | topic | pubs | subs | buffer | history | why |
 //! |---|---|---|---|---|---|
-//! | `dm/channel/*` | 2 | 4 | 16 | 1 | owner + efcctl/replay; the DM writer, recorder, monitor; history 1 so a restarted DM writer gets each channel's current value |
+//! | `dm/channel/*` | 2 | 8 | 16 | 1 | owner + efcctl/replay; the DM writer, supervisor, estimator, efc-recorder, `efcctl run`'s recording, monitor; history 1 so a restarted DM writer gets each channel's current value |
 //! | `dm/applied` | 2 | 10 | 32 | 1 | every daemon waits on it; history 1 gives a late joiner the current DM state |
 //! | `ttm/command`, `ttm/applied` | 2 | 8 | 16 | 1 | as the DM |
 //! | `measure/request` | 2 | 8 | 32 | 0 | ≤ 2·3+2 requests per iteration |
@@ -124,7 +124,7 @@ const fn qos(publishers: usize, subscribers: usize, buffer: usize, history: usiz
     }
 }
 
-const DM_CHANNEL_QOS: Qos = qos(2, 4, 16, 1);
+const DM_CHANNEL_QOS: Qos = qos(2, 8, 16, 1);
 
 topic!(
     /// `dm/channel/flat`: the flat map [m].

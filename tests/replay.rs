@@ -1,0 +1,237 @@
+//! Replay of a recorded run (tests/data/replay/: 3 fiber-EFC iterations of
+//! the HCST-T demo at N = 64 with the shipped noisy plant, recorded by
+//! efc-recorder). Its measurement requests, photodiode readings and
+//! `dm/applied` states are published, in their recorded order, into a fresh
+//! efc-estimator and efc-controller (separate processes, a bus of this test
+//! alone); they must publish the recorded estimates and control commands.
+//!
+//! Integer header fields (sequence numbers, iteration, the requests an
+//! estimate spans, the estimate a command answers) must be equal; the
+//! floating-point values are expected bit-identical (same code, same
+//! input); the tolerance of 1e-12 relative only absorbs FFT code paths that
+//! differ between CPUs (rustfft selects SIMD at run time). A deliberate
+//! change of the estimator or controller regenerates the data with
+//! tests/data/replay/regenerate.sh.
+
+mod common;
+use common::*;
+use efc_bus::recording::{self, Record};
+use efc_bus::schema::*;
+use efc_bus::tap::sink;
+use efc_bus::topics::{DmApplied, DmControl, Estimate, Measure, PdReading, Topic};
+use efc_bus::{Bus, Liveness, Monitor};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+const DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/replay");
+
+/// When a recorded message was published [ns, monotonic], from its header.
+fn published_ns(r: &Record) -> Option<u64> {
+    let h = &r.header;
+    Some(match r.topic {
+        id if id == Measure::ID => bytemuck::pod_read_unaligned::<MeasureRequest>(h).t_write_ns,
+        id if id == PdReading::ID => {
+            bytemuck::pod_read_unaligned::<PhotodiodeReading>(h).t_write_ns
+        }
+        id if id == DmApplied::ID => {
+            bytemuck::pod_read_unaligned::<DmAppliedHeader>(h).t_settled_ns
+        }
+        id if id == DmControl::ID => bytemuck::pod_read_unaligned::<DmChannelHeader>(h).t_write_ns,
+        id if id == Estimate::ID => bytemuck::pod_read_unaligned::<EstimateHeader>(h).t_write_ns,
+        _ => return None,
+    })
+}
+
+fn f64s(bytes: &[u8]) -> Vec<f64> {
+    bytes
+        .chunks_exact(8)
+        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+        .collect()
+}
+
+/// Equal to 1e-12 relative (of the vector's largest value); counts the
+/// values that are not bit-identical.
+fn close(what: &str, got: &[f64], want: &[f64], not_bitwise: &mut usize) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-300);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        if g.to_bits() != w.to_bits() {
+            *not_bitwise += 1;
+        }
+        assert!(
+            (g - w).abs() <= 1e-12 * scale,
+            "{what}[{i}]: replayed {g:e}, recorded {w:e}"
+        );
+    }
+}
+
+fn wait_alive(bus: &Bus, names: &[&str]) {
+    let mut mon = Monitor::new(bus).unwrap();
+    for n in names {
+        mon.watch(n, Duration::from_secs(1));
+    }
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        let r = mon.poll().unwrap();
+        if names.iter().all(|n| {
+            r.iter()
+                .any(|d| d.name == *n && d.liveness == Liveness::Alive)
+        }) {
+            return;
+        }
+        assert!(Instant::now() < end, "daemons not alive: {r:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_output() {
+    let tb = TestBus::new("replay");
+    let cfg_path = Path::new(DATA).join("config.toml");
+    let cfg = efc_config::Config::load(&cfg_path).expect("tests/data/replay/config.toml");
+    let mut records: Vec<(u64, Record)> = recording::open_file(&Path::new(DATA).join("run.efcrec"))
+        .expect("tests/data/replay/run.efcrec")
+        .map(|r| r.expect("a valid recording"))
+        .filter_map(|r| published_ns(&r).map(|t| (t, r)))
+        .collect();
+    // The recorder drains topic by topic: the publication order is the
+    // headers' own timestamps (one clock for all processes).
+    records.sort_by_key(|(t, r)| (*t, r.topic));
+    let n_est = records
+        .iter()
+        .filter(|(_, r)| r.topic == Estimate::ID)
+        .count();
+    let n_ctl = records
+        .iter()
+        .filter(|(_, r)| r.topic == DmControl::ID)
+        .count();
+    assert!(
+        n_est >= 3 && n_ctl >= 3,
+        "the recording holds {n_est} estimates and {n_ctl} control commands; regenerate it"
+    );
+
+    let bus = Bus::open(&tb.params, "replay-test", cfg.bus_sizing()).unwrap();
+    let estimates = bus.subscriber::<Estimate>().unwrap();
+    let controls = bus.subscriber::<DmControl>().unwrap();
+    let sinks: Vec<_> = [Measure::ID, PdReading::ID, DmApplied::ID]
+        .iter()
+        .map(|id| (*id, sink(&bus, *id).unwrap().unwrap()))
+        .collect();
+    let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
+    args.extend(tb.args());
+    let spawn = |exe: &str| {
+        Proc(
+            std::process::Command::new(exe)
+                .args(&args)
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let _est = spawn(env!("CARGO_BIN_EXE_efc-estimator"));
+    let _ctl = spawn(env!("CARGO_BIN_EXE_efc-controller"));
+    wait_alive(&bus, &["efc-estimator", "efc-controller"]);
+
+    let mut not_bitwise = 0;
+    let (mut seen_est, mut seen_ctl) = (0, 0);
+    let wait = Duration::from_secs(30);
+    for (_, r) in &records {
+        match r.topic {
+            id if id == Estimate::ID => {
+                let want: EstimateHeader = bytemuck::pod_read_unaligned(&r.header);
+                let end = Instant::now() + wait;
+                let s = loop {
+                    if let Some(s) = estimates.receive().unwrap() {
+                        break s;
+                    }
+                    assert!(
+                        Instant::now() < end,
+                        "no estimate for iteration {}",
+                        want.iteration
+                    );
+                    estimates.wait(Duration::from_millis(10)).unwrap();
+                };
+                let got = *s.header();
+                let ints = |h: &EstimateHeader| {
+                    (
+                        h.seq,
+                        h.iteration,
+                        h.first_req_seq,
+                        h.last_req_seq,
+                        h.dm_applied_seq,
+                        h.kind,
+                        h.n,
+                        h.n_wavelengths,
+                        h.has_covariance,
+                    )
+                };
+                assert_eq!(ints(&got), ints(&want), "estimate header");
+                close(
+                    "estimate condition, residual",
+                    &[got.condition, got.residual],
+                    &[want.condition, want.residual],
+                    &mut not_bitwise,
+                );
+                close(
+                    &format!("estimate of iteration {}", want.iteration),
+                    s.payload(),
+                    &f64s(&r.payload),
+                    &mut not_bitwise,
+                );
+                seen_est += 1;
+            }
+            id if id == DmControl::ID => {
+                let want: DmChannelHeader = bytemuck::pod_read_unaligned(&r.header);
+                let end = Instant::now() + wait;
+                let s = loop {
+                    if let Some(s) = controls.receive().unwrap() {
+                        break s;
+                    }
+                    assert!(
+                        Instant::now() < end,
+                        "no control for iteration {}",
+                        want.iteration
+                    );
+                    controls.wait(Duration::from_millis(10)).unwrap();
+                };
+                let got = *s.header();
+                let ints = |h: &DmChannelHeader| {
+                    (
+                        h.seq,
+                        h.iteration,
+                        h.cause_seq,
+                        h.role,
+                        h.probe_index,
+                        h.probe_sign,
+                        h.n,
+                    )
+                };
+                assert_eq!(ints(&got), ints(&want), "control header");
+                close(
+                    &format!("control command of iteration {}", want.iteration),
+                    s.payload(),
+                    &f64s(&r.payload),
+                    &mut not_bitwise,
+                );
+                seen_ctl += 1;
+            }
+            id => {
+                let (_, sink) = sinks.iter().find(|(i, _)| *i == id).unwrap();
+                sink.publish_bytes(&r.header, &r.payload).unwrap();
+            }
+        }
+    }
+    assert_eq!((seen_est, seen_ctl), (n_est, n_ctl));
+    // Nothing more than what was recorded.
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(estimates.receive().unwrap().is_none(), "an extra estimate");
+    assert!(
+        controls.receive().unwrap().is_none(),
+        "an extra control command"
+    );
+    println!(
+        "replayed {} messages: {n_est} estimates and {n_ctl} control commands as recorded \
+         ({not_bitwise} values not bit-identical)",
+        records.len()
+    );
+}
