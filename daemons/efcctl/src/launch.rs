@@ -14,9 +14,15 @@
 //! `launcher.pid`, `daemons.state` (pid, restarts and state of each daemon,
 //! for `status` and for `down` after a launcher crash), `launcher.log` and
 //! one `<daemon>.log` per daemon (stdout and stderr, appended).
+//!
+//! With `--systemd`, `up`, `down` and `status` leave the processes to
+//! systemd instead (the units of `efcctl install`; the `systemctl` calls are
+//! in [`crate::systemd`]): `up` starts `efc.target` and waits for the same
+//! heartbeats, `down` stops it, `status` shows each unit next to the bus.
 
 use crate::InputError;
 use crate::bus::BusOpts;
+use crate::systemd;
 use anyhow::Context;
 use efc_bus::topics::Status;
 use efc_bus::{Bus, BusParams, Liveness, Monitor};
@@ -89,6 +95,10 @@ pub struct UpArgs {
     /// launcher keeps running).
     #[arg(long, default_value_t = 60.0)]
     timeout_s: f64,
+    /// Start the installed systemd units (`systemctl start efc.target`)
+    /// instead of the launcher; `--config` defaults to /etc/efc/efc.toml.
+    #[arg(long)]
+    systemd: bool,
 }
 
 /// Arguments of `efcctl down`.
@@ -96,6 +106,10 @@ pub struct UpArgs {
 pub struct DownArgs {
     #[command(flatten)]
     opts: BusOpts,
+    /// Stop the systemd units (`systemctl stop efc.target`) instead of the
+    /// launcher.
+    #[arg(long)]
+    systemd: bool,
 }
 
 /// Arguments of `efcctl status`.
@@ -106,6 +120,11 @@ pub struct StatusArgs {
     /// How long to listen to the heartbeats [ms].
     #[arg(long, default_value_t = 500)]
     listen_ms: u64,
+    /// Show the systemd units (`systemctl show`: active state, main pid,
+    /// restarts) instead of the launcher; `--config` defaults to
+    /// /etc/efc/efc.toml.
+    #[arg(long)]
+    systemd: bool,
 }
 
 /// The launcher's state directory of an instance: `/tmp/efc-<instance>-<prefix>/`.
@@ -372,6 +391,11 @@ impl Launcher {
             let err = log.try_clone()?;
             Command::new(&d.exe)
                 .args(args.iter())
+                // Not systemd's to hear: a launcher run from a unit must not
+                // have its children notify (or feed) the unit.
+                .env_remove(efc_bus::notify::NOTIFY_SOCKET)
+                .env_remove(efc_bus::notify::WATCHDOG_USEC)
+                .env_remove(efc_bus::notify::WATCHDOG_PID)
                 .stdin(Stdio::null())
                 .stdout(log)
                 .stderr(err)
@@ -634,8 +658,176 @@ fn tail(path: &Path, n: usize) -> String {
     lines[lines.len().saturating_sub(n)..].join("\n")
 }
 
-/// Run `efcctl up`: start the launcher detached and wait for the heartbeats.
+/// Waits until every daemon of `names` has a heartbeat alive on `mon`'s
+/// bus, printing each as it comes alive. `check` runs each round (its error
+/// ends the wait); `late` makes the error after `timeout_s` with the
+/// daemons still missing.
+fn wait_alive(
+    mon: &mut Monitor,
+    names: &[&str],
+    timeout_s: f64,
+    mut check: impl FnMut() -> anyhow::Result<()>,
+    late: impl Fn(&[&str]) -> anyhow::Error,
+) -> anyhow::Result<()> {
+    let end = Instant::now() + Duration::from_secs_f64(timeout_s);
+    let mut alive = BTreeSet::new();
+    loop {
+        let report = mon.poll()?;
+        for n in names {
+            if let Some(d) = report.iter().find(|d| d.name == *n)
+                && d.liveness == Liveness::Alive
+                && alive.insert(*n)
+            {
+                let pid = d.last.map_or("?".into(), |h| h.pid.to_string());
+                println!("{n:<16} alive (pid {pid})");
+            }
+        }
+        if alive.len() == names.len() {
+            return Ok(());
+        }
+        check()?;
+        let now = Instant::now();
+        if now >= end {
+            let missing: Vec<&str> = names
+                .iter()
+                .copied()
+                .filter(|n| !alive.contains(n))
+                .collect();
+            return Err(late(&missing));
+        }
+        mon.wait((end - now).min(Duration::from_millis(100)))?;
+    }
+}
+
+/// The timeout of `up`, checked.
+fn timeout_s(a: &UpArgs) -> Result<f64, InputError> {
+    if a.timeout_s.is_finite() && a.timeout_s >= 0.0 {
+        Ok(a.timeout_s)
+    } else {
+        Err(InputError(format!(
+            "--timeout-s {} is not a duration",
+            a.timeout_s
+        )))
+    }
+}
+
+/// `opts` with `--config` defaulting to the units' configuration, which
+/// must exist.
+fn systemd_opts(opts: &BusOpts) -> Result<BusOpts, InputError> {
+    let mut opts = opts.clone();
+    let default = opts.config.is_none();
+    let config = opts
+        .config
+        .get_or_insert_with(|| PathBuf::from(systemd::INSTALLED_CONFIG));
+    if !config.is_file() {
+        return Err(InputError(format!(
+            "configuration {} not found{}",
+            config.display(),
+            if default {
+                " (the units' configuration, which `efcctl install` writes); give --config FILE"
+            } else {
+                ""
+            }
+        )));
+    }
+    Ok(opts)
+}
+
+/// `efcctl up --systemd`: `systemctl start efc.target`, then the heartbeats.
+fn up_systemd(a: &UpArgs) -> anyhow::Result<()> {
+    if !a.only.is_empty() {
+        return Err(InputError(
+            "--only does not go with --systemd: efc.target starts the daemons it wants \
+             (`systemctl start efc-<daemon>` starts one)"
+                .into(),
+        )
+        .into());
+    }
+    let timeout = timeout_s(a)?;
+    let opts = systemd_opts(&a.opts)?;
+    let (params, sizing) = opts.resolve()?;
+    println!(
+        "systemctl {}",
+        systemd::systemctl_args(systemd::Action::Start).join(" ")
+    );
+    // Blocks until every unit the target wants told systemd READY (its
+    // services open, its first heartbeat sent) or failed. The bus is
+    // opened after: the daemons (user efc) must create its services, not
+    // efcctl (maybe root, whose files they could not open); heartbeats are
+    // periodic, so none is missed.
+    systemd::systemctl(systemd::Action::Start)?;
+    let states = systemd::states()?;
+    let failed: Vec<&systemd::UnitState> = states
+        .iter()
+        .skip(1)
+        .filter(|u| u.load_state == "loaded" && !u.is_up())
+        .collect();
+    if !failed.is_empty() {
+        let list: Vec<String> = failed
+            .iter()
+            .map(|u| format!("{} ({}/{})", u.id, u.active_state, u.sub_state))
+            .collect();
+        anyhow::bail!(
+            "started {} but not {}; `systemctl status {}` and `journalctl -u {}` say why",
+            systemd::TARGET,
+            list.join(", "),
+            failed[0].id,
+            failed[0].id
+        );
+    }
+    let names: Vec<&str> = states
+        .iter()
+        .skip(1)
+        .filter(|u| u.is_up())
+        .map(|u| u.daemon())
+        .collect();
+    if names.is_empty() {
+        anyhow::bail!(
+            "{} started no daemon: are the units installed (`efcctl install`, \
+             `systemctl daemon-reload`)?",
+            systemd::TARGET
+        );
+    }
+    let bus = Bus::open(
+        &params,
+        &format!("efcctl-up-{}", std::process::id()),
+        sizing,
+    )?;
+    let mut mon = Monitor::new(&bus)?;
+    for n in &names {
+        mon.watch(n, Duration::from_secs(1));
+    }
+    wait_alive(
+        &mut mon,
+        &names,
+        timeout,
+        || Ok(()),
+        |missing| {
+            anyhow::anyhow!(
+                "started by systemd but no heartbeat alive after {timeout} s: {}; \
+                 `journalctl -u {}` shows its log (`efcctl down --systemd` stops them)",
+                missing.join(", "),
+                missing
+                    .first()
+                    .map_or("efc-*".into(), |m| format!("{m}.service"))
+            )
+        },
+    )?;
+    println!(
+        "all {} daemons of instance {} alive under systemd; `efcctl status --systemd` shows them, \
+         `efcctl down --systemd` stops them",
+        names.len(),
+        params.instance
+    );
+    Ok(())
+}
+
+/// Run `efcctl up`: start the launcher detached and wait for the heartbeats
+/// (with `--systemd`: start efc.target).
 pub fn up(a: &UpArgs) -> anyhow::Result<()> {
+    if a.systemd {
+        return up_systemd(a);
+    }
     let mut opts = a.opts.clone();
     let config = opts
         .config
@@ -659,9 +851,7 @@ pub fn up(a: &UpArgs) -> anyhow::Result<()> {
     let (params, sizing) = opts.resolve()?;
     let names = selection(&a.only)?;
     binaries(&names)?;
-    if !(a.timeout_s.is_finite() && a.timeout_s >= 0.0) {
-        return Err(InputError(format!("--timeout-s {} is not a duration", a.timeout_s)).into());
-    }
+    let timeout = timeout_s(a)?;
     let dir = state_dir(&params);
     fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     if let Some(pid) = running_launcher(&dir) {
@@ -724,68 +914,112 @@ pub fn up(a: &UpArgs) -> anyhow::Result<()> {
         dir.display()
     );
 
-    let end = Instant::now() + Duration::from_secs_f64(a.timeout_s);
-    let mut alive = BTreeSet::new();
-    loop {
-        let report = mon.poll()?;
-        for n in &names {
-            if let Some(d) = report.iter().find(|d| d.name == *n)
-                && d.liveness == Liveness::Alive
-                && alive.insert(*n)
-            {
-                let pid = d.last.map_or("?".into(), |h| h.pid.to_string());
-                println!("{n:<16} alive (pid {pid})");
+    let child_id = child.id();
+    wait_alive(
+        &mut mon,
+        &names,
+        timeout,
+        || match child.try_wait()? {
+            None => Ok(()),
+            Some(status) => {
+                let msg = format!(
+                    "the launcher exited ({status}) before every daemon was alive; {}:\n{}",
+                    log_path.display(),
+                    tail(&log_path, 10)
+                );
+                Err(if status.code() == Some(2) {
+                    InputError(msg).into()
+                } else {
+                    anyhow::anyhow!(msg)
+                })
             }
-        }
-        if alive.len() == names.len() {
-            println!(
-                "all {} daemons of instance {} alive; `efcctl status` shows them, `efcctl down` stops them",
-                names.len(),
-                params.instance
-            );
-            return Ok(());
-        }
-        if let Some(status) = child.try_wait()? {
-            let msg = format!(
-                "the launcher exited ({status}) before every daemon was alive; {}:\n{}",
-                log_path.display(),
-                tail(&log_path, 10)
-            );
-            return Err(if status.code() == Some(2) {
-                InputError(msg).into()
-            } else {
-                anyhow::anyhow!(msg)
-            });
-        }
-        let now = Instant::now();
-        if now >= end {
-            let missing: Vec<&str> = names
-                .iter()
-                .copied()
-                .filter(|n| !alive.contains(n))
-                .collect();
+        },
+        |missing| {
             let logs: Vec<String> = missing
                 .iter()
                 .map(|n| dir.join(format!("{n}.log")).display().to_string())
                 .collect();
-            anyhow::bail!(
-                "not alive after {} s: {}; see {} and {} (the launcher, pid {}, keeps running: \
-                 `efcctl down` stops it)",
+            anyhow::anyhow!(
+                "not alive after {} s: {}; see {} and {} (the launcher, pid {child_id}, keeps \
+                 running: `efcctl down` stops it)",
                 a.timeout_s,
                 missing.join(", "),
                 logs.join(", "),
                 log_path.display(),
-                child.id()
-            );
-        }
-        mon.wait((end - now).min(Duration::from_millis(100)))?;
-    }
+            )
+        },
+    )?;
+    println!(
+        "all {} daemons of instance {} alive; `efcctl status` shows them, `efcctl down` stops them",
+        names.len(),
+        params.instance
+    );
+    Ok(())
 }
 
 // ------------------------------------------------------------------ down
 
-/// Run `efcctl down`: stop the instance's launcher, and with it its daemons.
+/// `efcctl down --systemd`: `systemctl stop efc.target`, then wait until
+/// no unit runs (systemctl returns once the target is stopped; its units
+/// stop after it, the DM writer and the plant last).
+fn down_systemd() -> anyhow::Result<()> {
+    println!(
+        "systemctl {}",
+        systemd::systemctl_args(systemd::Action::Stop).join(" ")
+    );
+    systemd::systemctl(systemd::Action::Stop)?;
+    let end = Instant::now() + DOWN_TIMEOUT;
+    loop {
+        let states = systemd::states()?;
+        let running: Vec<&systemd::UnitState> = states
+            .iter()
+            .skip(1)
+            .filter(|u| {
+                matches!(
+                    u.active_state.as_str(),
+                    "active" | "activating" | "deactivating" | "reloading"
+                )
+            })
+            .collect();
+        if running.is_empty() {
+            let failed: Vec<&str> = states
+                .iter()
+                .skip(1)
+                .filter(|u| u.active_state == "failed")
+                .map(|u| u.id.as_str())
+                .collect();
+            println!("stopped: no unit of {} running", systemd::TARGET);
+            if !failed.is_empty() {
+                println!(
+                    "  failed before or while stopping: {} (`systemctl status` says why; \
+                     `systemctl reset-failed` clears it)",
+                    failed.join(", ")
+                );
+            }
+            return Ok(());
+        }
+        if Instant::now() >= end {
+            let list: Vec<String> = running
+                .iter()
+                .map(|u| format!("{} ({})", u.id, u.active_state))
+                .collect();
+            anyhow::bail!(
+                "still running {} s after `systemctl stop {}`: {}",
+                DOWN_TIMEOUT.as_secs(),
+                systemd::TARGET,
+                list.join(", ")
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Run `efcctl down`: stop the instance's launcher, and with it its daemons
+/// (with `--systemd`: stop efc.target).
 pub fn down(a: &DownArgs) -> anyhow::Result<()> {
+    if a.systemd {
+        return down_systemd();
+    }
     let (params, _) = a.opts.resolve()?;
     let dir = state_dir(&params);
     let Some(pid) = running_launcher(&dir) else {
@@ -857,9 +1091,24 @@ fn stop_foreign(name: &str, pid: u32) {
 
 // ---------------------------------------------------------------- status
 
-/// Run `efcctl status`: the launcher, the daemons heard on the bus, the
-/// loop's latest status and the iceoryx2 files of the prefix.
+/// Run `efcctl status`: the launcher (with `--systemd`: each unit), the
+/// daemons heard on the bus, the loop's latest status and the iceoryx2
+/// files of the prefix.
 pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
+    if a.systemd {
+        let (params, sizing) = systemd_opts(&a.opts)?.resolve()?;
+        let states = systemd::states()?;
+        let (target, units) = states
+            .split_first()
+            .context("systemctl show printed nothing")?;
+        println!(
+            "systemd: {} {} ({}), instance {}",
+            target.id, target.active_state, target.sub_state, params.instance
+        );
+        print!("{}", systemd::table(units));
+        let any_up = units.iter().any(systemd::UnitState::is_up);
+        return bus_view(&params, sizing, a.listen_ms, &BTreeMap::new, any_up);
+    }
     let (params, sizing) = a.opts.resolve()?;
     let dir = state_dir(&params);
     let launcher = running_launcher(&dir);
@@ -882,35 +1131,51 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
             }
         }
     }
-    // Counted before this process opens its own node.
-    let (shm, tree) = prefix_files(&params);
-    let n_files = shm.len() + tree.len();
-    if n_files == 0 && launcher.is_none() {
-        // Nothing can be on this bus; opening it would only leave files.
-        println!("daemons: none (no iceoryx2 file of the prefix)");
-    } else {
-        let bus = Bus::open(
-            &params,
-            &format!("efcctl-status-{}", std::process::id()),
-            sizing,
-        )?;
-        let mut mon = Monitor::new(&bus)?;
-        let loop_status = bus.msg_subscriber::<Status>()?;
-        let end = Instant::now() + Duration::from_millis(a.listen_ms);
-        let mut report = mon.poll()?;
-        while Instant::now() < end {
-            mon.wait(end.saturating_duration_since(Instant::now()))?;
-            report = mon.poll()?;
-        }
-        // Read after listening: it is then at least as new as the heartbeats.
-        let records: BTreeMap<String, Record> = if launcher.is_some() {
+    let records = || -> BTreeMap<String, Record> {
+        if launcher.is_some() {
             read_state(&dir)
                 .into_iter()
                 .map(|r| (r.name.clone(), r))
                 .collect()
         } else {
             BTreeMap::new()
-        };
+        }
+    };
+    bus_view(&params, sizing, a.listen_ms, &records, launcher.is_some())
+}
+
+/// The bus part of `efcctl status`: the daemons heard (with the launcher's
+/// `records` of them, read after listening so that they are at least as new
+/// as the heartbeats), the loop's latest status, the iceoryx2 files. The
+/// bus is opened only when `running` or the prefix has files.
+fn bus_view(
+    params: &BusParams,
+    sizing: efc_bus::Sizing,
+    listen_ms: u64,
+    records: &dyn Fn() -> BTreeMap<String, Record>,
+    running: bool,
+) -> anyhow::Result<()> {
+    // Counted before this process opens its own node.
+    let (shm, tree) = prefix_files(params);
+    let n_files = shm.len() + tree.len();
+    if n_files == 0 && !running {
+        // Nothing can be on this bus; opening it would only leave files.
+        println!("daemons: none (no iceoryx2 file of the prefix)");
+    } else {
+        let bus = Bus::open(
+            params,
+            &format!("efcctl-status-{}", std::process::id()),
+            sizing,
+        )?;
+        let mut mon = Monitor::new(&bus)?;
+        let loop_status = bus.msg_subscriber::<Status>()?;
+        let end = Instant::now() + Duration::from_millis(listen_ms);
+        let mut report = mon.poll()?;
+        while Instant::now() < end {
+            mon.wait(end.saturating_duration_since(Instant::now()))?;
+            report = mon.poll()?;
+        }
+        let records = records();
         println!(
             "{:<24} {:<8} {:>10} {:>8} {:>8}",
             "daemon", "state", "age [ms]", "pid", "restarts"

@@ -9,11 +9,13 @@ mod bench_loop;
 mod bus;
 mod calibrate;
 mod dmtools;
+mod install;
 mod launch;
 mod maps;
 mod model;
 mod run;
 mod simulate;
+mod systemd;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -50,6 +52,9 @@ enum Command {
     Down(launch::DownArgs),
     /// The launcher, daemons, loop status and iceoryx2 files of an instance.
     Status(launch::StatusArgs),
+    /// Install the daemons as systemd services: binaries, units, sysusers and
+    /// tmpfiles snippets, the configuration (then the commands to run).
+    Install(install::InstallArgs),
     /// Write the model Jacobian as a file for the controller (`[control] jacobian_file`).
     Calibrate(calibrate::CalibrateArgs),
     /// Put a poke or a sinusoid on the DM's user channel (or clear it).
@@ -116,6 +121,7 @@ fn main() -> ExitCode {
         Command::Up(args) => launch::up(&args),
         Command::Down(args) => launch::down(&args),
         Command::Status(args) => launch::status(&args),
+        Command::Install(args) => install::run(&args),
         Command::Launcher(args) => launch::launcher(&args),
     };
     match result {

@@ -17,12 +17,20 @@ use iceoryx2::prelude::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-/// Publishes this daemon's heartbeat.
+/// Publishes this daemon's heartbeat, and tells systemd about it when the
+/// daemon runs as a `Type=notify` service ([`crate::notify`]).
+///
+/// The first heartbeat that reaches the bus sends `READY=1`: a daemon beats
+/// from its main loop, after it opened all its bus services, so systemd's
+/// "started" means "services open". The following heartbeats feed the
+/// watchdog (`WatchdogSec=`), so a hung loop is a watchdog failure. Dropping
+/// the sender sends `STOPPING=1`. Without `NOTIFY_SOCKET` only the bus hears.
 pub struct HeartbeatSender {
     publisher: MsgPublisher<Health>,
     seq: u64,
     name: [u8; crate::schema::NAME_LEN],
     period: Duration,
+    systemd: crate::notify::ServiceNotifier,
 }
 
 impl HeartbeatSender {
@@ -33,6 +41,7 @@ impl HeartbeatSender {
             seq: 0,
             name: encode_name(bus.name()),
             period,
+            systemd: crate::notify::ServiceNotifier::from_env(),
         })
     }
 
@@ -41,7 +50,9 @@ impl HeartbeatSender {
         self.period
     }
 
-    /// Publishes one heartbeat with the daemon's `state` (0 running, 1 degraded, 2 faulted).
+    /// Publishes one heartbeat with the daemon's `state` (0 running, 1
+    /// degraded, 2 faulted); then, under systemd, `READY=1` the first time
+    /// and `WATCHDOG=1` (a failure to notify systemd is logged, not returned).
     pub fn beat(&mut self, state: u32) -> Result<(), BusError> {
         let hb = Heartbeat {
             seq: self.seq,
@@ -53,7 +64,14 @@ impl HeartbeatSender {
         };
         self.publisher.send(&hb)?;
         self.seq += 1;
+        self.systemd.beat(state, self.period);
         Ok(())
+    }
+}
+
+impl Drop for HeartbeatSender {
+    fn drop(&mut self) {
+        self.systemd.stopping();
     }
 }
 

@@ -10,6 +10,7 @@
 pub mod clock;
 pub mod endpoint;
 pub mod health;
+pub mod notify;
 pub mod recording;
 pub mod schema;
 pub mod tap;
