@@ -2,7 +2,9 @@
 //! daemon as its own process (`efcctl up`), 5 noiseless fiber-EFC iterations
 //! with truth = model (`efcctl run`), the same per-iteration SMF NI as
 //! efc-wfsc's `Simulation` with the same config and seed, to 1e-9 relative
-//! while the NI is above 1e-14: the bus adds no error.
+//! while the NI is above 1e-14: the bus adds no error. Pixel mode likewise,
+//! to the f32 quantisation of the camera frames; and both modes with the
+//! shipped, noisy HCST-T config (`efcctl demo`).
 
 mod common;
 use common::*;
@@ -172,6 +174,212 @@ fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
             "--prefix",
             &tb.params.prefix,
         ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains("nothing left") || text.contains(" 0 files"),
+        "status after down: {text}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The per-iteration SMF NI and camera dark-hole NI columns of a run's
+/// `iterations.csv`.
+fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
+    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s")
+    );
+    lines
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').map(|v| v.parse().unwrap()).collect();
+            (f[1], f[2])
+        })
+        .unzip()
+}
+
+/// Pixel-mode EFC over the bus (every daemon a process, `efcctl run --mode
+/// pixel`, truth = model, noiseless, 4 iterations) against efc-wfsc's
+/// `Simulation` in pixel mode with the same config: per iteration the
+/// camera dark-hole NI (mean over the pixels within
+/// `dark_hole_radius_lam0_d` of the fiber) and the SMF NI.
+///
+/// The arithmetic is the same except one rounding: the camera frame is f32
+/// (efc-bus `FrameHeader` + `[f32]`), so each pixel intensity the bus loop
+/// measures carries a relative error ≤ u = 2⁻²⁴ ≈ 6e-8 that the in-process
+/// loop does not have. Iteration 0 (no control yet) is then equal to u for
+/// the camera NI (a mean of values each within u) and to 1e-9 for the SMF
+/// NI (the photodiode path is f64, as in fiber mode). From iteration k ≥ 1
+/// the DM commands differ: the pairwise estimate of iteration k−1 errs by
+/// ≈ κ u |x_{k−1}| (κ: the probe-matrix condition number and the (I₊+I₋)/
+/// (I₊−I₋) ≈ (1+r)/2√r factor of a difference of intensities at probe ratio
+/// r), and EFC turns that into a field error of the same size, so the NI
+/// after the step differs by a relative ≈ 2 κ u √(NI_{k−1}/NI_k). The test
+/// allows 100 u √(NI_{k−1}/NI_k) (κ ≲ 50) and prints the measured ratio to
+/// that bound.
+#[test]
+fn pixel_mode_over_the_bus_equals_the_in_process_loop_to_f32_rounding() {
+    let tb = TestBus::new("pxloop");
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
+        .unwrap();
+    let mut table: toml::Table = toml::from_str(&text).unwrap();
+    table.remove("plant");
+    table["optics"]["pupil_samples"] = toml::Value::Integer(64);
+    let cfg_path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
+    std::fs::write(&cfg_path, toml::to_string(&table).unwrap()).unwrap();
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let out = std::env::temp_dir().join(format!("{}-pxrun", tb.params.prefix));
+    let efcctl = env!("CARGO_BIN_EXE_efcctl");
+    let mut bus = s(&["--config", cfg_path.to_str().unwrap()]);
+    bus.extend(tb.args());
+
+    struct Down(Vec<String>, std::path::PathBuf);
+    impl Drop for Down {
+        fn drop(&mut self) {
+            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+                .arg("down")
+                .args(&self.0)
+                .status();
+            let _ = std::fs::remove_file(&self.1);
+        }
+    }
+    let iterations = 4usize;
+    let up = Command::new(efcctl).arg("up").args(&bus).status().unwrap();
+    let down = Down(bus.clone(), cfg_path.clone());
+    assert!(up.success(), "efcctl up failed");
+    let run = Command::new(efcctl)
+        .arg("run")
+        .args(&bus)
+        .args(["--mode", "pixel", "--iterations", &iterations.to_string()])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "efcctl run --mode pixel: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    drop(down);
+    let (bus_smf, bus_cam) = ni_columns(&out);
+    for f in [
+        "config.toml",
+        "ni.png",
+        "dm.fits",
+        "dm.png",
+        "psf_before.fits",
+        "psf_after.fits",
+        "bus.efcrec",
+    ] {
+        assert!(out.join(f).exists(), "run product {f} missing");
+    }
+
+    // The in-process loop: after k iterations (a run of k iterations ends
+    // in the same state as the first k of a longer one), the truth's
+    // dark-hole pixels read out as the simulation measures them.
+    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let mut sim_smf = Vec::new();
+    let mut sim_cam = Vec::new();
+    for k in 0..=iterations {
+        let settings = SimSettings {
+            mode: Mode::Pixel,
+            estimator: EstimatorKind::Pairwise,
+            iterations: k,
+            control: cfg.control.clone(),
+            plant: PlantParams::default(),
+            seed: 1,
+        };
+        let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
+        let recs = sim.run(|_| {}).unwrap();
+        sim_smf.push(recs[k].band.smf_ni[0]);
+        let peak = sim.truth().channels()[0].peak;
+        let u = sim.command.clone();
+        let dh = sim.truth_values(0, &u);
+        sim_cam.push(dh.iter().map(|y| y.norm_sqr() / peak).sum::<f64>() / dh.len() as f64);
+    }
+    eprintln!("bus camera {bus_cam:?}\nsim camera {sim_cam:?}");
+    eprintln!("bus SMF    {bus_smf:?}\nsim SMF    {sim_smf:?}");
+    assert_eq!(bus_cam.len(), iterations + 1);
+    assert!(
+        sim_cam[0] / sim_cam[iterations] > 100.0,
+        "the loop converges"
+    );
+    let u = 2f64.powi(-24);
+    for k in 0..=iterations {
+        let (tol_cam, tol_smf) = if k == 0 {
+            (u, 1e-9)
+        } else {
+            let t = |v: &[f64]| 100.0 * u * (v[k - 1] / v[k]).sqrt();
+            (t(&sim_cam), t(&sim_smf))
+        };
+        let e_cam = (bus_cam[k] - sim_cam[k]).abs() / sim_cam[k];
+        let e_smf = (bus_smf[k] - sim_smf[k]).abs() / sim_smf[k];
+        eprintln!(
+            "it {k}: camera rel. diff {e_cam:.2e} (bound {tol_cam:.2e}), SMF {e_smf:.2e} (bound {tol_smf:.2e})"
+        );
+        assert!(
+            e_cam <= tol_cam,
+            "iteration {k}: camera NI bus {:e}, in-process {:e}",
+            bus_cam[k],
+            sim_cam[k]
+        );
+        assert!(
+            e_smf <= tol_smf,
+            "iteration {k}: SMF NI bus {:e}, in-process {:e}",
+            bus_smf[k],
+            sim_smf[k]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `efcctl demo --mode pixel` with the shipped HCST-T config (noisy camera
+/// with a full well of 1e-4 of the peak at the configured exposure, the
+/// model errors and the lab's limits): the camera dark-hole NI falls ≥ 10×
+/// within 10 iterations and stays there (measured: 2.0e-4 → 1.2e-6, see
+/// RESULTS.md), and after `down` nothing is left.
+#[test]
+fn the_pixel_demo_reduces_the_dark_hole_ni_10_times() {
+    let tb = TestBus::new("pxdemo");
+    let out = std::env::temp_dir().join(format!("{}-pxdemo", tb.params.prefix));
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml");
+    let run = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .args(["demo", "--config", cfg, "--mode", "pixel"])
+        .args(["--iterations", "10", "--out", out.to_str().unwrap()])
+        .args(tb.args())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "pixel demo failed: {stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let (smf, cam) = ni_columns(&out);
+    eprintln!("camera NI {cam:?}\nSMF NI {smf:?}");
+    assert_eq!(cam.len(), 11);
+    assert!(cam.iter().all(|v| v.is_finite() && *v > 0.0), "{cam:?}");
+    assert!(smf.iter().all(|v| v.is_finite()), "{smf:?}");
+    assert!(
+        cam[0] / cam[10] >= 10.0,
+        "camera dark-hole NI {:e} → {:e}",
+        cam[0],
+        cam[10]
+    );
+    for f in [
+        "ni.png",
+        "dm.fits",
+        "psf_before.fits",
+        "psf_after.fits",
+        "bus.efcrec",
+    ] {
+        assert!(out.join(f).exists(), "run product {f} missing");
+    }
+    let status = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .args(["status", "--config", cfg])
+        .args(tb.args())
         .output()
         .unwrap();
     let text = String::from_utf8_lossy(&status.stdout);

@@ -1,15 +1,19 @@
 //! efc-controller: EFC. It holds the model Jacobian (relinearised at the
 //! current DM as the config says) and the β schedule, and turns each
-//! `estimate/field` into the DM's control channel.
+//! `estimate/field` into the DM's control channel. The estimate's kind says
+//! which model it belongs to: fibxels (fiber mode) or the dark-hole pixels
+//! (pixel mode, whose model is built on the first such estimate).
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, DmChannelHeader};
 use efc_bus::topics::{DmControl, Estimate};
 use efc_daemon::{
-    ConfigInvalid, DaemonArgs, LoopKit, exit, init_logging, runtime, shutdown_signal,
+    ConfigInvalid, DaemonArgs, Kits, Mode, exit, init_logging, mode_of_kind, runtime,
+    shutdown_signal,
 };
 use efc_optics::C64;
+use efc_wfsc::engine::Linearization;
 use efc_wfsc::jacobian_file::JacobianFile;
 use nalgebra::DVector;
 use std::time::Duration;
@@ -21,35 +25,72 @@ fn main() -> std::process::ExitCode {
     exit(NAME, run(&DaemonArgs::parse()))
 }
 
+/// Index of a mode's linearisation.
+fn slot(mode: Mode) -> usize {
+    match mode {
+        Mode::Fiber => 0,
+        Mode::Pixel => 1,
+    }
+}
+
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
-    let kit = LoopKit::new(&setup.config)?;
+    let mut kits = Kits::new(&setup.config)?;
     let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
     let mut estimates = bus.subscriber::<Estimate>()?;
     let control = bus.publisher::<DmControl>()?;
-    let mut command = DVector::zeros(kit.n_actuators());
-    // A calibrated Jacobian for the first iteration, if the config names one.
-    let mut from_file = false;
-    let mut lin = match &setup.config.control.jacobian_file {
-        Some(f) => {
-            let path = args
-                .config
-                .parent()
-                .unwrap_or(std::path::Path::new("."))
-                .join(f);
-            let bad = |why: String| {
-                ConfigInvalid(format!("control.jacobian_file {}: {why}", path.display()))
-            };
-            let text = std::fs::read_to_string(&path).map_err(|e| bad(e.to_string()))?;
-            let file: JacobianFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-            let optics = serde_json::to_string(&setup.config.optics)?;
-            file.check(&kit.engine, &optics).map_err(bad)?;
-            from_file = true;
-            tracing::info!("Jacobian from {}", path.display());
-            Some(kit.engine.linearization_from(&file.matrix())?)
+    let mut command = DVector::zeros(kits.fiber().n_actuators());
+    let optics = serde_json::to_string(&setup.config.optics)?;
+    // Per mode: the linearisation, and whether it came from the file (used
+    // for the first iteration only).
+    let mut lins: [Option<Linearization>; 2] = [None, None];
+    let mut from_file = [false, false];
+    // A calibrated Jacobian for the first iteration, if the config names
+    // one: `efcctl calibrate` writes fibxel Jacobians; a pixel one (its rows
+    // the dark-hole pixels) is kept for the pixel model.
+    let mut pixel_file: Option<JacobianFile> = None;
+    let file_path = setup.config.control.jacobian_file.as_ref().map(|f| {
+        args.config
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join(f)
+    });
+    if let Some(path) = &file_path {
+        let bad =
+            |why: String| ConfigInvalid(format!("control.jacobian_file {}: {why}", path.display()));
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let file: JacobianFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let fiber = kits.fiber();
+        // The fiber and pixel models share the DM, the controlled actuators,
+        // the wavelengths and the optics: the same checks hold for both.
+        file.check(&fiber.engine, &optics).map_err(bad)?;
+        let channels = fiber.engine.bench().channels().len();
+        let fiber_rows: usize = fiber
+            .engine
+            .elements()
+            .iter()
+            .map(|e| e.elements.len())
+            .sum();
+        let pixel_rows = fiber.dark_hole.pixels().len() * channels;
+        if file.rows == fiber_rows {
+            tracing::info!("fiber-mode Jacobian from {}", path.display());
+            lins[0] = Some(fiber.engine.linearization_from(&file.matrix())?);
+            from_file[0] = true;
+        } else if file.rows == pixel_rows {
+            tracing::info!(
+                "pixel-mode Jacobian from {} (for the first pixel-mode iteration)",
+                path.display()
+            );
+            pixel_file = Some(file);
+        } else {
+            return Err(bad(format!(
+                "{} rows: a fiber-mode Jacobian of this bench has {fiber_rows}, a pixel-mode one {pixel_rows}",
+                file.rows
+            ))
+            .into());
         }
-        None => None,
-    };
+    }
+    let mut said_pixel = false;
     let mut seq = 0u64;
     let rt = runtime()?;
     rt.block_on(async {
@@ -72,14 +113,59 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     );
                     continue;
                 }
+                let Some(mode) = mode_of_kind(h.kind) else {
+                    tracing::error!(
+                        seq = h.seq,
+                        kind = h.kind,
+                        "estimate of unknown kind: ignored"
+                    );
+                    continue;
+                };
                 let xhat: Vec<C64> = (0..h.n as usize)
                     .map(|i| C64::new(p[2 * i], p[2 * i + 1]))
                     .collect();
-                let keep_file = from_file && h.iteration == 0;
-                if !keep_file && kit.relinearize(h.iteration, lin.is_some()) {
-                    lin = Some(kit.engine.linearize(&command)?);
+                // The pixel model is built on first use (beating meanwhile).
+                while !kits.prepare(mode)? {
+                    hb.beat(0)?;
+                    tokio::time::sleep(Duration::from_millis(20)).await;
                 }
-                let Some(l) = lin.as_mut() else { continue };
+                let Some(kit) = kits.get(mode) else { continue };
+                if mode == Mode::Pixel && !said_pixel {
+                    said_pixel = true;
+                    match (pixel_file.take(), &file_path) {
+                        (Some(file), Some(path)) => {
+                            file.check(&kit.engine, &optics).map_err(|why| {
+                                ConfigInvalid(format!(
+                                    "control.jacobian_file {}: {why}",
+                                    path.display()
+                                ))
+                            })?;
+                            lins[1] = Some(kit.engine.linearization_from(&file.matrix())?);
+                            from_file[1] = true;
+                        }
+                        (None, Some(path)) => tracing::info!(
+                            "control.jacobian_file {} holds a fiber-mode Jacobian: pixel mode \
+                             computes the pixel Jacobian from the model",
+                            path.display()
+                        ),
+                        _ => tracing::info!("pixel mode: the pixel Jacobian from the model"),
+                    }
+                }
+                let i = slot(mode);
+                let rows: usize = kit.engine.elements().iter().map(|e| e.elements.len()).sum();
+                if rows != xhat.len() {
+                    tracing::error!(
+                        seq = h.seq,
+                        "estimate of {} values for a {mode:?} model of {rows}: ignored",
+                        xhat.len()
+                    );
+                    continue;
+                }
+                let keep_file = from_file[i] && h.iteration == 0;
+                if !keep_file && kit.relinearize(h.iteration, lins[i].is_some()) {
+                    lins[i] = Some(kit.engine.linearize(&command)?);
+                }
+                let Some(l) = lins[i].as_mut() else { continue };
                 let t_acq_ns = now_ns();
                 let up = kit
                     .engine
@@ -99,6 +185,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 control.send(&ch, command.as_slice())?;
                 tracing::debug!(
                     it = h.iteration,
+                    ?mode,
                     log10reg = up.log10reg,
                     clipped = up.clipped,
                     "control published"

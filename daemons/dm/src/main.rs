@@ -181,7 +181,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         device,
         guard,
         applied: bus.publisher::<DmApplied>()?,
-        seq: 0,
+        // A restarted writer's states must sort after its predecessor's
+        // (readings and frames are matched to "this state or a later one"):
+        // number them from the monotonic clock in µs at start.
+        seq: now_ns() / 1000,
         settle,
         timer: PreciseTimer::new()?,
         iteration: 0,

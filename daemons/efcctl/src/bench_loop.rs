@@ -34,6 +34,11 @@ pub struct BenchLoopArgs {
     /// Pupil samples (overrides the config; smaller = faster plant).
     #[arg(long)]
     pupil_samples: Option<usize>,
+    /// Pin the loop's chain (supervisor, DM writer, photodiode, estimator,
+    /// controller) to CPU 0 and the simulated bench (plant, camera) to CPU 1
+    /// (`taskset`), as `CPUAffinity=` would on the testbed.
+    #[arg(long)]
+    pin: bool,
 }
 
 fn quantiles(mut v: Vec<f64>) -> String {
@@ -121,6 +126,27 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             .args(["down", "--config", &cfg_s])
             .status();
         anyhow::bail!("efcctl up failed");
+    }
+    if a.pin {
+        // This process (efcctl run: progress and the run's recording) is an
+        // observer: with the simulated bench.
+        let mut procs = daemons(&prefix);
+        procs.push((std::process::id(), "efcctl".into()));
+        for (pid, name) in procs {
+            let cpu = if ["efc-plant", "efc-camera", "efcctl"].contains(&name.as_str()) {
+                "1"
+            } else {
+                "0"
+            };
+            let ok = Command::new("taskset")
+                .args(["-a", "-p", "-c", cpu, &pid.to_string()])
+                .stdout(std::process::Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+            if !ok {
+                eprintln!("could not pin {name} (pid {pid}) to CPU {cpu}");
+            }
+        }
     }
     let result = run(&RunArgs {
         opts: BusOpts {

@@ -1,17 +1,20 @@
 //! `efcctl run`: asks the supervisor of a running instance for a closed-loop
-//! run, shows its progress, records the bus, and writes the run products
-//! (ARCHITECTURE §5): the config used, `iterations.csv`, `ni.png`, the DM
-//! surface (FITS, PNG), the PSF before and after (FITS, PNG) and the bus
-//! recording `bus.efcrec`.
+//! run in fiber or pixel mode, shows its progress, records the bus, and
+//! writes the run products (ARCHITECTURE §5): the config used,
+//! `iterations.csv` (SMF NI and camera dark-hole NI), `ni.png`, the DM
+//! surface (FITS, PNG), the PSF before and after (FITS, PNG: the unprobed
+//! frames of the first and last iteration) and the bus recording
+//! `bus.efcrec`.
 
 use crate::InputError;
 use crate::bus::BusOpts;
 use crate::maps::{card, to_image, write_fits};
 use anyhow::{Context, bail};
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{ControlCommand, ControlRequest, LoopStatus};
+use efc_bus::schema::{ControlCommand, ControlRequest, LoopStatus, MeasureRole};
 use efc_bus::tap::Recorder;
-use efc_bus::topics::{ControlIn, ControlOut, DmApplied, Frame, Status};
+use efc_bus::topics::{ControlIn, ControlOut, DmApplied, Frame, Measure, Status};
+use efc_daemon::Mode;
 use efc_io::fits::CardValue;
 use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
 use efc_io::render::{Colormap, Scale, write_png};
@@ -28,7 +31,8 @@ pub struct RunArgs {
     /// Control iterations.
     #[arg(long, default_value_t = 10)]
     pub iterations: u64,
-    /// Sense the fibxel (fiber) — pixel mode over the bus is not available yet.
+    /// What is sensed and nulled: the fibxel (fiber: the photodiode) or the
+    /// camera's dark-hole pixels around the fiber (pixel: conventional EFC).
     #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
     pub mode: String,
     /// Run directory (created).
@@ -46,6 +50,8 @@ pub struct Row {
     pub iteration: u64,
     /// SMF NI measured.
     pub ni_smf: f64,
+    /// Mean camera NI over the dark-hole pixels (NaN without a frame).
+    pub ni_camera: f64,
     /// DM RMS [m].
     pub dm_rms_m: f64,
     /// DM P-V [m].
@@ -56,9 +62,11 @@ pub struct Row {
 
 /// Runs the loop and writes the products; returns the telemetry.
 pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
-    if a.mode != "fiber" {
-        return Err(InputError("pixel mode runs in `efcctl simulate` only for now".into()).into());
-    }
+    let mode = match a.mode.as_str() {
+        "fiber" => Mode::Fiber,
+        "pixel" => Mode::Pixel,
+        other => return Err(InputError(format!("unknown mode `{other}` (fiber or pixel)")).into()),
+    };
     let config_path = a
         .opts
         .config
@@ -76,6 +84,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let mut recorder = Recorder::new(&bus, std::io::BufWriter::new(file))?;
     let status = bus.msg_subscriber::<Status>()?;
     let frames = bus.subscriber::<Frame>()?;
+    let measure = bus.msg_subscriber::<Measure>()?;
     let applied = bus.subscriber::<DmApplied>()?;
     let requests = bus.msg_publisher::<ControlIn>()?;
     let responses = bus.msg_subscriber::<ControlOut>()?;
@@ -85,7 +94,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         seq,
         iterations: a.iterations,
         command: ControlCommand::Start as u32,
-        mode: 0,
+        mode: efc_daemon::mode_to_wire(mode),
     })?;
     let t0 = Instant::now();
     let mut answered = false;
@@ -111,13 +120,18 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         responses.wait(Duration::from_millis(50))?;
     }
     println!(
-        "{}: fiber EFC over the bus, {} iterations (instance {})",
+        "{}: {} EFC over the bus, {} iterations (instance {})",
         cfg.bench.name,
+        a.mode,
         a.iterations,
         bus.params().instance
     );
     let mut rows: Vec<Row> = Vec::new();
-    let mut first_frame: Option<(efc_bus::schema::FrameHeader, Vec<f32>)> = None;
+    // The PSF before: the last unprobed frame of iteration 0 (a saturated
+    // one is retaken); after: the last unprobed frame. Frames are matched to
+    // their requests; without the request, the first and the last frame.
+    let mut roles = Roles::new();
+    let mut first_frame: Option<FrameData> = None;
     let mut last_frame = None;
     let mut last_dm: Option<Vec<f64>> = None;
     let mut last_progress = Instant::now();
@@ -141,13 +155,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     }
     let done = loop {
         recorder.poll()?;
+        while let Some(r) = measure.receive()? {
+            roles.insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+        }
         while let Some(f) = frames.receive()? {
-            let v = (*f.header(), f.payload().to_vec());
-            if first_frame.is_none() {
-                first_frame = Some(v);
-            } else {
-                last_frame = Some(v);
-            }
+            let frame = (*f.header(), f.payload().to_vec());
+            keep_frame(frame, &roles, &mut first_frame, &mut last_frame);
         }
         while let Some(s) = applied.receive()? {
             last_dm = Some(s.payload().to_vec());
@@ -159,16 +172,19 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
                 rows.push(Row {
                     iteration: s.iteration,
                     ni_smf: s.ni_smf,
+                    ni_camera: s.ni_camera,
                     dm_rms_m: s.dm_rms_m,
                     dm_pv_m: s.dm_pv_m,
                     t_s: t0.elapsed().as_secs_f64(),
                 });
                 last_progress = Instant::now();
             }
-            if efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle)
-                && !rows.is_empty()
-            {
-                finished = true;
+            if efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle) {
+                // Without a row yet, an idle status may be an earlier
+                // run's: the supervisor confirms.
+                finished = !rows.is_empty()
+                    || control(&bus, ControlCommand::Status)
+                        .is_ok_and(|m| m.contains("state idle"));
             }
         }
         if finished {
@@ -187,8 +203,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let complete = rows.len() as u64 == a.iterations + 1;
     while done && complete && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
         recorder.poll()?;
+        while let Some(r) = measure.receive()? {
+            roles.insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+        }
         while let Some(f) = frames.receive()? {
-            last_frame = Some((*f.header(), f.payload().to_vec()));
+            let frame = (*f.header(), f.payload().to_vec());
+            keep_frame(frame, &roles, &mut first_frame, &mut last_frame);
         }
         frames.wait(Duration::from_millis(20))?;
     }
@@ -196,6 +216,21 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let counts = recorder.counts().values().sum::<u64>();
     recorder.finish()?;
     write_products(a, &cfg, &rows, first_frame, last_frame, last_dm)?;
+    if done && !complete {
+        // Why the supervisor ended the run early.
+        let why = control(&bus, ControlCommand::Status).unwrap_or_else(|e| e.to_string());
+        let msg = format!(
+            "the run ended after {} of {} iterations: {why} (products so far in {})",
+            rows.len().saturating_sub(1),
+            a.iterations,
+            a.out.display()
+        );
+        if why.contains("stopped by the operator") {
+            println!("{msg}");
+        } else {
+            bail!(msg);
+        }
+    }
     println!(
         "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
         rows.len().saturating_sub(1),
@@ -213,9 +248,36 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     Ok(rows)
 }
 
+/// Iteration and role of each measurement request, by `req_seq`.
+type Roles = std::collections::BTreeMap<u64, (u64, Option<MeasureRole>)>;
+/// A frame's header and pixels [ADU].
+type FrameData = (efc_bus::schema::FrameHeader, Vec<f32>);
+
+/// Keeps `frame` as the PSF before (an unprobed frame of iteration 0) or
+/// after (a later unprobed frame); by arrival when its request is unknown.
+fn keep_frame(
+    frame: FrameData,
+    roles: &Roles,
+    first: &mut Option<FrameData>,
+    last: &mut Option<FrameData>,
+) {
+    match roles.get(&frame.0.req_seq) {
+        Some((0, Some(MeasureRole::Unprobed))) => *first = Some(frame),
+        Some((_, Some(MeasureRole::Unprobed))) => *last = Some(frame),
+        Some(_) => {}
+        None if first.is_none() => *first = Some(frame),
+        None => *last = Some(frame),
+    }
+}
+
 fn print_row(s: &LoopStatus, t0: Instant) {
+    let camera = if s.ni_camera.is_finite() {
+        format!("  camera NI {:.3e}", s.ni_camera)
+    } else {
+        String::new()
+    };
     println!(
-        "it {:3}  SMF NI {:.3e}  DM rms {:6.2} nm  t {:7.2} s",
+        "it {:3}  SMF NI {:.3e}{camera}  DM rms {:6.2} nm  t {:7.2} s",
         s.iteration,
         s.ni_smf,
         s.dm_rms_m * 1e9,
@@ -231,13 +293,14 @@ fn write_products(
     after: Option<(efc_bus::schema::FrameHeader, Vec<f32>)>,
     dm: Option<Vec<f64>>,
 ) -> anyhow::Result<()> {
-    let mut csv = String::from("iteration,smf_ni,dm_rms_nm,dm_pv_nm,t_s\n");
+    let mut csv = String::from("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s\n");
     for r in rows {
         writeln!(
             csv,
-            "{},{:e},{},{},{}",
+            "{},{:e},{:e},{},{},{}",
             r.iteration,
             r.ni_smf,
+            r.ni_camera,
             r.dm_rms_m * 1e9,
             r.dm_pv_m * 1e9,
             r.t_s
@@ -245,17 +308,27 @@ fn write_products(
     }
     std::fs::write(a.out.join("iterations.csv"), csv)?;
     if !rows.is_empty() {
-        let series = vec![Series {
+        let mut series = vec![Series {
             label: "SMF NI (photodiode)".into(),
             x: rows.iter().map(|r| r.iteration as f64).collect(),
             y: rows.iter().map(|r| r.ni_smf.max(1e-30)).collect(),
             color: PALETTE[0],
             marker: true,
         }];
+        let cam: Vec<&Row> = rows.iter().filter(|r| r.ni_camera.is_finite()).collect();
+        if !cam.is_empty() {
+            series.push(Series {
+                label: "camera NI (dark-hole mean)".into(),
+                x: cam.iter().map(|r| r.iteration as f64).collect(),
+                y: cam.iter().map(|r| r.ni_camera.max(1e-30)).collect(),
+                color: PALETTE[1],
+                marker: true,
+            });
+        }
         let opts = PlotOptions {
             width: 800,
             height: 560,
-            title: format!("{}: fiber EFC over the bus", cfg.bench.name),
+            title: format!("{}: {} EFC over the bus", cfg.bench.name, a.mode),
             x_label: "iteration".into(),
             y_label: "normalized intensity".into(),
             log_y: true,
@@ -312,6 +385,10 @@ pub struct DemoArgs {
     /// iceoryx2 prefix (default: the config's).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// What is sensed and nulled: fiber (the photodiode) or pixel (the
+    /// camera's dark hole around the fiber).
+    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
+    pub mode: String,
 }
 
 /// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
@@ -343,7 +420,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             root: None,
         },
         iterations: a.iterations,
-        mode: "fiber".into(),
+        mode: a.mode.clone(),
         out: a.out.clone(),
         stall_s: 120.0,
     });
@@ -363,6 +440,14 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             f.ni_smf / l.ni_smf,
             l.iteration
         );
+        if f.ni_camera.is_finite() && l.ni_camera.is_finite() {
+            println!(
+                "demo: camera dark-hole NI {:.2e} → {:.2e} ({:.0}×)",
+                f.ni_camera,
+                l.ni_camera,
+                f.ni_camera / l.ni_camera
+            );
+        }
     }
     Ok(())
 }

@@ -1,14 +1,21 @@
-//! efc-estimator: pairwise-probe estimation of the fibxel. It follows the
-//! supervisor's measurement requests and the photodiode's readings, feeds
-//! efc-wfsc's estimator one measurement at a time (so a recursive Kalman
-//! estimator can replace it), and publishes `estimate/field` when an
-//! iteration's probes are complete.
+//! efc-estimator: pairwise-probe estimation of the fibxel (fiber mode) or
+//! of the dark-hole pixels (pixel mode). It follows the supervisor's
+//! measurement requests and, by their `req_seq`, the photodiode's readings
+//! (fiber mode) or the camera's frames (pixel mode, as the request's `mode`
+//! says), feeds efc-wfsc's estimator one measurement at a time (so a
+//! recursive Kalman estimator can replace it), and publishes
+//! `estimate/field` when an iteration's probes are complete. A frame whose
+//! dark-hole pixels saturated is not used (the supervisor retakes it).
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{EstimateHeader, MeasureRequest, MeasureRole};
-use efc_bus::topics::{DmControl, Estimate, Measure, PdReading};
-use efc_daemon::{DaemonArgs, LoopKit, exit, init_logging, runtime, shutdown_signal};
+use efc_bus::schema::{EstimateHeader, FrameHeader, MeasureRequest, MeasureRole};
+use efc_bus::topics::{DmControl, Estimate, Frame, Measure, PdReading};
+use efc_daemon::{
+    DaemonArgs, Kits, LoopKit, Mode, estimate_kind, exit, init_logging, mode_from_wire, runtime,
+    shutdown_signal,
+};
+use efc_wfsc::engine::Linearization;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use nalgebra::DVector;
 use std::collections::BTreeMap;
@@ -16,25 +23,110 @@ use std::time::Duration;
 
 const NAME: &str = "efc-estimator";
 
+/// Requests kept waiting for their answer, at most (older ones are dropped).
+const KEEP: usize = 256;
+
 fn main() -> std::process::ExitCode {
     init_logging();
     exit(NAME, run(&DaemonArgs::parse()))
 }
 
+/// The estimation state of one mode.
+#[derive(Default)]
+struct Feed {
+    lin: Option<Linearization>,
+    /// (iteration, estimator, first request).
+    current: Option<(u64, PairwiseEstimator, u64)>,
+}
+
+/// Feeds one measurement (`values` in model units, one per sensed element)
+/// of request `req`; returns the estimate when it completes an iteration.
+fn feed(
+    kit: &LoopKit,
+    f: &mut Feed,
+    command: &DVector<f64>,
+    req: &MeasureRequest,
+    values: Vec<f64>,
+) -> anyhow::Result<Option<(EstimateHeader, Vec<f64>)>> {
+    let pairs = kit.engine.pairs();
+    match MeasureRole::from_u32(req.role) {
+        Some(MeasureRole::Unprobed) => {
+            if kit.relinearize(req.iteration, f.lin.is_some()) {
+                f.lin = Some(kit.engine.linearize(command)?);
+            }
+            let Some(l) = &f.lin else { return Ok(None) };
+            let plan = kit.engine.probe_plan(&l.blocks[0], &values);
+            let mut est = PairwiseEstimator::new(values.len(), pairs);
+            est.begin(plan.responses.clone());
+            est.update(&Measurement::Intensity {
+                step: Step::Unprobed,
+                values,
+            })?;
+            f.current = Some((req.iteration, est, req.req_seq));
+            Ok(None)
+        }
+        Some(MeasureRole::Probe) => {
+            let Some((it, est, first)) = f.current.as_mut() else {
+                return Ok(None);
+            };
+            if *it != req.iteration || req.probe_index < 0 {
+                return Ok(None);
+            }
+            let sign = if req.probe_sign > 0 {
+                Sign::Plus
+            } else {
+                Sign::Minus
+            };
+            est.update(&Measurement::Intensity {
+                step: Step::Probe {
+                    k: req.probe_index as usize,
+                    sign,
+                },
+                values,
+            })?;
+            if req.probe_index as usize != pairs - 1 || sign != Sign::Minus {
+                return Ok(None);
+            }
+            let e = est.estimate()?;
+            let q = e.quality.first().copied();
+            let h = EstimateHeader {
+                seq: 0,
+                iteration: *it,
+                t_write_ns: now_ns(),
+                first_req_seq: *first,
+                last_req_seq: req.req_seq,
+                dm_applied_seq: req.dm_applied_seq,
+                condition: q.map_or(f64::NAN, |q| q.condition),
+                residual: q.map_or(f64::NAN, |q| q.residual),
+                kind: estimate_kind(kit.mode()) as u32,
+                n: e.field.len() as u32,
+                n_wavelengths: 1,
+                has_covariance: 0,
+            };
+            let data: Vec<f64> = e.field.iter().flat_map(|z| [z.re, z.im]).collect();
+            f.current = None;
+            Ok(Some((h, data)))
+        }
+        _ => Ok(None),
+    }
+}
+
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
-    let kit = LoopKit::new(&setup.config)?;
+    let mut kits = Kits::new(&setup.config)?;
     let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
     let mut requests = bus.msg_subscriber::<Measure>()?;
     let mut readings = bus.msg_subscriber::<PdReading>()?;
+    let mut frames = bus.subscriber::<Frame>()?;
     let control = bus.subscriber::<DmControl>()?;
     let out = bus.publisher::<Estimate>()?;
-    let mut command = DVector::zeros(kit.n_actuators());
-    let mut lin = None;
+    let mut command = DVector::zeros(kits.fiber().n_actuators());
+    let mut fiber = Feed::default();
+    let mut pixel = Feed::default();
     let mut asked: BTreeMap<u64, MeasureRequest> = BTreeMap::new();
-    let mut current: Option<(u64, PairwiseEstimator, u64)> = None; // (iteration, estimator, first req)
+    // Pixel-mode frames (by request) waiting for the pixel model to be built.
+    let mut pending: BTreeMap<u64, (FrameHeader, Vec<f32>)> = BTreeMap::new();
     let mut seq = 0u64;
-    let pairs = kit.engine.pairs();
     let rt = runtime()?;
     rt.block_on(async {
         let mut beat = tokio::time::interval(hb.period());
@@ -44,7 +136,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             tokio::select! {
                 r = requests.ready() => r?,
                 r = readings.ready() => r?,
-                _ = beat.tick() => { hb.beat(0)?; continue; }
+                r = frames.ready() => r?,
+                // Also polls a pixel model being built.
+                _ = beat.tick() => hb.beat(0)?,
                 _ = &mut stop => break,
             }
             while let Some(c) = control.receive()? {
@@ -52,73 +146,81 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     command.copy_from_slice(c.payload());
                 }
             }
-            while let Some(r) = requests.receive()? {
-                asked.insert(r.req_seq, r);
+            // A request is published before its answers: drained again
+            // before each answer is looked up.
+            let drain = |asked: &mut BTreeMap<u64, MeasureRequest>,
+                         kits: &mut Kits|
+             -> anyhow::Result<()> {
+                while let Some(r) = requests.receive()? {
+                    if mode_from_wire(r.mode) == Some(Mode::Pixel) {
+                        kits.prepare(Mode::Pixel)?;
+                    }
+                    asked.insert(r.req_seq, r);
+                }
+                while asked.len() > KEEP {
+                    asked.pop_first();
+                }
+                Ok(())
+            };
+            drain(&mut asked, &mut kits)?;
+            while let Some(s) = frames.receive()? {
+                drain(&mut asked, &mut kits)?;
+                let rs = s.header().req_seq;
+                if asked.get(&rs).map(|r| mode_from_wire(r.mode)) == Some(Some(Mode::Pixel)) {
+                    pending.insert(rs, (*s.header(), s.payload().to_vec()));
+                }
+            }
+            while pending.len() > KEEP {
+                pending.pop_first();
             }
             while let Some(reading) = readings.receive()? {
-                let Some(req) = asked.remove(&reading.req_seq) else {
+                drain(&mut asked, &mut kits)?;
+                let Some(req) = asked.get(&reading.req_seq).copied() else {
                     continue;
                 };
+                if mode_from_wire(req.mode) != Some(Mode::Fiber) {
+                    continue; // a pixel-mode request is answered by its frame
+                }
+                asked.remove(&reading.req_seq);
+                let kit = kits.fiber();
                 let value = kit.model_power(reading.mean);
-                match MeasureRole::from_u32(req.role) {
-                    Some(MeasureRole::Unprobed) => {
-                        if kit.relinearize(req.iteration, lin.is_some()) {
-                            lin = Some(kit.engine.linearize(&command)?);
-                        }
-                        let Some(l) = &lin else { continue };
-                        let plan = kit.engine.probe_plan(&l.blocks[0], &[value]);
-                        let mut est = PairwiseEstimator::new(1, pairs);
-                        est.begin(plan.responses.clone());
-                        est.update(&Measurement::Intensity {
-                            step: Step::Unprobed,
-                            values: vec![value],
-                        })?;
-                        current = Some((req.iteration, est, req.req_seq));
+                if let Some((mut h, data)) = feed(kit, &mut fiber, &command, &req, vec![value])? {
+                    h.seq = seq;
+                    out.send(&h, &data)?;
+                    seq += 1;
+                }
+            }
+            if pending.is_empty() || !kits.prepare(Mode::Pixel)? {
+                continue;
+            }
+            let Some(kit) = kits.get(Mode::Pixel) else {
+                continue;
+            };
+            while let Some((rs, (h, px))) = pending.pop_first() {
+                let Some(req) = asked.remove(&rs) else {
+                    continue;
+                };
+                let frame = match kit.dark_hole.reduce(&h, &px) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        tracing::error!(req = rs, "frame not used: {e}");
+                        continue;
                     }
-                    Some(MeasureRole::Probe) => {
-                        let Some((it, est, first)) = current.as_mut() else {
-                            continue;
-                        };
-                        if *it != req.iteration || req.probe_index < 0 {
-                            continue;
-                        }
-                        let sign = if req.probe_sign > 0 {
-                            Sign::Plus
-                        } else {
-                            Sign::Minus
-                        };
-                        est.update(&Measurement::Intensity {
-                            step: Step::Probe {
-                                k: req.probe_index as usize,
-                                sign,
-                            },
-                            values: vec![value],
-                        })?;
-                        if req.probe_index as usize == pairs - 1 && sign == Sign::Minus {
-                            let e = est.estimate()?;
-                            let q = e.quality.first().copied();
-                            let h = EstimateHeader {
-                                seq,
-                                iteration: *it,
-                                t_write_ns: now_ns(),
-                                first_req_seq: *first,
-                                last_req_seq: req.req_seq,
-                                dm_applied_seq: req.dm_applied_seq,
-                                condition: q.map_or(f64::NAN, |q| q.condition),
-                                residual: q.map_or(f64::NAN, |q| q.residual),
-                                kind: 0,
-                                n: e.field.len() as u32,
-                                n_wavelengths: 1,
-                                has_covariance: 0,
-                            };
-                            let data: Vec<f64> =
-                                e.field.iter().flat_map(|z| [z.re, z.im]).collect();
-                            out.send(&h, &data)?;
-                            seq += 1;
-                            current = None;
-                        }
-                    }
-                    _ => {}
+                };
+                if frame.saturated > 0 {
+                    tracing::info!(
+                        req = rs,
+                        saturated = frame.saturated,
+                        exposure_s = h.exposure_s,
+                        "frame with saturated dark-hole pixels not used"
+                    );
+                    continue;
+                }
+                let values = kit.frame_power(&frame)?;
+                if let Some((mut e, data)) = feed(kit, &mut pixel, &command, &req, values)? {
+                    e.seq = seq;
+                    out.send(&e, &data)?;
+                    seq += 1;
                 }
             }
         }

@@ -1,20 +1,34 @@
-//! efc-supervisor: sequences the fiber-EFC loop. Per iteration: an
-//! unprobed measurement, then for each probe k and sign ±: set the probe
-//! channel, wait until the DM applied and settled it, request a
-//! measurement, wait for the reading; clear the probe; wait for the
-//! controller's update to be applied; publish `loop/status`. It answers
-//! `control/request` (start, stop, pause, resume, status) and pauses the
-//! loop while a daemon it needs is unhealthy.
+//! efc-supervisor: sequences the EFC loop, in fiber or pixel mode (the
+//! mode travels with the start request). Per iteration: an unprobed
+//! measurement, then for each probe k and sign ±: set the probe channel,
+//! wait until the DM applied and settled it, request a measurement, wait
+//! for its answers; clear the probe; wait for the controller's update to be
+//! applied; publish `loop/status`. It answers `control/request` (start,
+//! stop, pause, resume, status) and pauses the loop while a daemon it needs
+//! is unhealthy.
+//!
+//! Fiber mode measures with the photodiode (plus PSF frames at 1 % of the
+//! configured exposure before and after). Pixel mode measures the
+//! photodiode *and* a camera frame every time: the dark-hole intensities of
+//! the unprobed frame schedule the probes (as the in-process simulation
+//! does), the photodiode keeps reporting the SMF NI. Dark-hole frames use
+//! the configured exposure unless the brightest dark-hole pixel (measured,
+//! or predicted from the probe plan) would fill more than half the full
+//! well; a frame whose dark-hole pixels saturate anyway is retaken at a
+//! tenth of the exposure, and the run fails if they still saturate at the
+//! shortest exposure.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::*;
 use efc_bus::topics::{
-    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, Measure, PdReading, Status,
+    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, Frame, Measure, PdReading, Status,
 };
 use efc_bus::{Liveness, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber};
+use efc_daemon::darkhole::probed_peak_ni;
 use efc_daemon::{
-    DaemonArgs, LoopKit, RunEvent, RunState, exit, init_logging, runtime, shutdown_signal,
+    DaemonArgs, DarkHoleFrame, Kits, Mode, RunEvent, RunState, exit, init_logging, mode_from_wire,
+    mode_name, mode_to_wire, runtime, shutdown_signal,
 };
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
@@ -29,6 +43,10 @@ const NEEDED: [&str; 5] = [
     "efc-estimator",
     "efc-controller",
 ];
+/// Needed in pixel mode as well.
+const CAMERA: &str = "efc-camera";
+/// How long fiber mode waits for a PSF frame after the reading.
+const PSF_GRACE: Duration = Duration::from_secs(2);
 
 fn main() -> std::process::ExitCode {
     init_logging();
@@ -52,8 +70,16 @@ impl From<efc_bus::BusError> for Abort {
     }
 }
 
+/// The answers to one measurement request.
+struct Shot {
+    reading: PhotodiodeReading,
+    /// The frame reduced to the dark hole, when the camera was asked.
+    frame: Option<DarkHoleFrame>,
+}
+
 struct Sup {
-    kit: LoopKit,
+    kits: Kits,
+    mode: Mode,
     hb: efc_bus::HeartbeatSender,
     monitor: Monitor,
     probe: SlicePublisher<DmProbe>,
@@ -63,6 +89,7 @@ struct Sup {
     ctrl_in: MsgSubscriber<ControlIn>,
     applied: SliceSubscriber<DmApplied>,
     readings: MsgSubscriber<PdReading>,
+    frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     state: RunState,
     iteration: u64,
@@ -76,6 +103,8 @@ struct Sup {
     timeout: Duration,
     last_health: Instant,
     stop_requested: bool,
+    /// How the last run ended, for `control` status requests while idle.
+    last_outcome: Option<String>,
 }
 
 fn message(text: &str) -> [u8; 112] {
@@ -132,12 +161,15 @@ impl Sup {
                 // A late `efcctl status` gets the latest loop status (history 1).
                 self.status.update_connections()?;
                 let report = self.monitor.poll()?;
+                let camera = (self.mode == Mode::Pixel).then_some(CAMERA);
                 let sick: Vec<String> = NEEDED
                     .iter()
+                    .copied()
+                    .chain(camera)
                     .filter(|n| {
                         !report
                             .iter()
-                            .any(|d| d.name == **n && d.liveness == Liveness::Alive)
+                            .any(|d| d.name == *n && d.liveness == Liveness::Alive)
                     })
                     .map(|n| n.to_string())
                     .collect();
@@ -147,7 +179,7 @@ impl Sup {
                 {
                     tracing::warn!("pausing the loop: {sick:?} not alive");
                     let _ = self.transition(RunEvent::Fault);
-                    self.publish_status(f64::NAN)?;
+                    self.publish_status(f64::NAN, f64::NAN)?;
                 } else if sick.is_empty() && self.state == RunState::Faulted {
                     let _ = self.transition(RunEvent::Recovered);
                     // An automatic pause resumes by itself once healthy.
@@ -231,6 +263,13 @@ impl Sup {
         self.wait_applied(|h| h.channel_seq[2] == seq).await
     }
 
+    /// Requests a measurement of DM state `state` from `devices` (camera
+    /// exposures of `exposure_s` [s]) for the loop in `mode`, and waits for
+    /// the reading and, if the camera was asked, the frame: in pixel mode
+    /// the frame is the measurement; in fiber mode it is a PSF for the run's
+    /// products and the camera NI, given up (with a warning) if it has not
+    /// come [`PSF_GRACE`] after the reading.
+    #[allow(clippy::too_many_arguments)]
     async fn measure(
         &mut self,
         state: u64,
@@ -238,29 +277,29 @@ impl Sup {
         k: i32,
         sign: i32,
         devices: u32,
-    ) -> Result<PhotodiodeReading, Abort> {
+        mode: Mode,
+        exposure_s: f64,
+    ) -> Result<Shot, Abort> {
         self.req_seq += 1;
         let req_seq = self.req_seq;
+        let camera = devices & DEVICE_CAMERA != 0;
         self.measure.send(&MeasureRequest {
             req_seq,
             dm_applied_seq: state,
             iteration: self.iteration,
             t_write_ns: now_ns(),
-            // PSF exposures short enough that the speckle field (1e-4 of the
-            // peak) stays far below the full well.
-            exposure_s: if devices & DEVICE_CAMERA != 0 {
-                self.psf_exposure_s
-            } else {
-                0.0
-            },
+            exposure_s: if camera { exposure_s } else { 0.0 },
             role: role as u32,
             probe_index: k,
             probe_sign: sign,
             samples: self.samples,
             devices,
-            reserved: 0,
+            mode: mode_to_wire(mode),
         })?;
         let end = Instant::now() + self.timeout;
+        let mut reading = None;
+        let mut frame = None;
+        let mut grace_end: Option<Instant> = None;
         loop {
             while let Some(r) = self.readings.receive()? {
                 if r.req_seq == req_seq {
@@ -270,21 +309,115 @@ impl Sup {
                             r.flags
                         )));
                     }
-                    return Ok(r);
+                    reading = Some(r);
+                }
+            }
+            if camera {
+                while let Some(f) = self.frames.receive()? {
+                    if f.header().req_seq == req_seq {
+                        let reduced = self
+                            .kits
+                            .fiber()
+                            .dark_hole
+                            .reduce(f.header(), f.payload())
+                            .map_err(|e| {
+                                Abort::Failed(format!("frame of request {req_seq}: {e}"))
+                            })?;
+                        frame = Some(reduced);
+                    }
+                }
+            }
+            if let Some(r) = reading {
+                if !camera || frame.is_some() {
+                    return Ok(Shot { reading: r, frame });
+                }
+                if mode == Mode::Fiber {
+                    let g = *grace_end.get_or_insert_with(|| {
+                        Instant::now() + PSF_GRACE + Duration::from_secs_f64(exposure_s)
+                    });
+                    if Instant::now() > g {
+                        tracing::warn!(req_seq, "no PSF frame: the camera NI is not reported");
+                        return Ok(Shot {
+                            reading: r,
+                            frame: None,
+                        });
+                    }
                 }
             }
             self.checkpoint().await?;
             if Instant::now() > end {
-                return Err(Abort::Failed(format!("no reading for request {req_seq}")));
+                let what = if reading.is_none() {
+                    "reading"
+                } else {
+                    "frame"
+                };
+                return Err(Abort::Failed(format!("no {what} for request {req_seq}")));
             }
-            let _ = tokio::time::timeout(Duration::from_millis(20), self.readings.ready()).await;
+            if reading.is_none() {
+                let _ =
+                    tokio::time::timeout(Duration::from_millis(20), self.readings.ready()).await;
+            } else {
+                let _ = tokio::time::timeout(Duration::from_millis(20), self.frames.ready()).await;
+            }
         }
     }
 
-    fn publish_status(&mut self, ni: f64) -> Result<(), Abort> {
+    /// A pixel-mode measurement (photodiode and camera) at `exposure_s`
+    /// [s], retaken at a tenth of the exposure while dark-hole pixels
+    /// saturate; fails when they saturate at the shortest exposure.
+    async fn measure_dark_hole(
+        &mut self,
+        state: u64,
+        role: MeasureRole,
+        k: i32,
+        sign: i32,
+        exposure_s: f64,
+    ) -> Result<(PhotodiodeReading, DarkHoleFrame), Abort> {
+        let mut t = exposure_s;
+        loop {
+            let shot = self
+                .measure(
+                    state,
+                    role,
+                    k,
+                    sign,
+                    DEVICE_PHOTODIODE | DEVICE_CAMERA,
+                    Mode::Pixel,
+                    t,
+                )
+                .await?;
+            let Some(frame) = shot.frame else {
+                unreachable!("the camera was asked")
+            };
+            if frame.saturated == 0 {
+                return Ok((shot.reading, frame));
+            }
+            let n = frame.ni.len();
+            let min = self.kits.fiber().dark_hole.min_exposure_s();
+            let next = t / 10.0;
+            if next < min * (1.0 - 1e-9) {
+                // The message fits a control response (111 bytes).
+                return Err(Abort::Failed(format!(
+                    "dark hole saturated: {}/{n} px at the shortest exposure {t:.1e} s (it {})",
+                    frame.saturated, self.iteration
+                )));
+            }
+            tracing::warn!(
+                it = self.iteration,
+                ?role,
+                k,
+                sign,
+                saturated = frame.saturated,
+                "dark-hole pixels saturated at {t:.3e} s: retaking at {next:.3e} s"
+            );
+            t = next;
+        }
+    }
+
+    fn publish_status(&mut self, ni: f64, ni_camera: f64) -> Result<(), Abort> {
         let (rms, pv) = match &self.last_control {
             Some((_, u)) => {
-                let bench = self.kit.engine.bench();
+                let bench = self.kits.fiber().engine.bench();
                 let s = dm_stats(
                     &bench.dm().surface(&DVector::from_column_slice(u)),
                     bench.pupil(),
@@ -298,14 +431,14 @@ impl Sup {
             iteration: self.iteration,
             t_write_ns: now_ns(),
             ni_smf: ni,
-            ni_camera: f64::NAN,
+            ni_camera,
             dm_rms_m: rms,
             dm_pv_m: pv,
             t_iteration_s: 0.0,
             t_estimate_s: 0.0,
             t_control_s: 0.0,
             state: self.state as u32,
-            mode: 0,
+            mode: mode_to_wire(self.mode),
             faults: 0,
             reserved: 0,
         })?;
@@ -313,15 +446,28 @@ impl Sup {
         Ok(())
     }
 
-    /// One run of `iterations` iterations.
+    /// One run of `iterations` iterations in `self.mode`.
     async fn run_loop(&mut self, iterations: u64) -> Result<(), Abort> {
-        let n = self.kit.n_actuators();
+        let mode = self.mode;
+        // The pixel model is built on first use (the loop stays responsive).
+        while !self.kits.prepare(mode).map_err(|e| {
+            Abort::Failed(format!(
+                "building the {}-mode model: {e:#}",
+                mode_name(mode)
+            ))
+        })? {
+            self.checkpoint().await?;
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let n = self.kits.fiber().n_actuators();
         let zeros = DVector::zeros(n);
         let mut command = match &self.last_control {
             Some((_, u)) => DVector::from_column_slice(u),
             None => zeros.clone(),
         };
         let mut lin = None;
+        // Dark-hole exposure of the next unprobed frame (pixel mode).
+        let mut exposure_s = self.kits.fiber().dark_hole.exposure_s();
         // Start from a settled state without probe.
         let mut state = self.apply_probe(&zeros, -1, 0).await?;
         let _ = self.transition(RunEvent::Calibrated);
@@ -329,53 +475,136 @@ impl Sup {
             let t_it = Instant::now();
             self.iteration = it;
             self.checkpoint().await?;
-            let cam = if it == 0 || it == iterations {
-                DEVICE_CAMERA
-            } else {
-                0
+            let (r0, f0) = match mode {
+                Mode::Fiber => {
+                    let cam = if it == 0 || it == iterations {
+                        DEVICE_CAMERA
+                    } else {
+                        0
+                    };
+                    // PSF exposures short enough that the speckle field
+                    // (1e-4 of the peak) stays far below the full well.
+                    let psf = self.psf_exposure_s;
+                    let s = self
+                        .measure(
+                            state.applied_seq,
+                            MeasureRole::Unprobed,
+                            -1,
+                            0,
+                            DEVICE_PHOTODIODE | cam,
+                            mode,
+                            psf,
+                        )
+                        .await?;
+                    (s.reading, s.frame)
+                }
+                Mode::Pixel => {
+                    let (r, f) = self
+                        .measure_dark_hole(
+                            state.applied_seq,
+                            MeasureRole::Unprobed,
+                            -1,
+                            0,
+                            exposure_s,
+                        )
+                        .await?;
+                    (r, Some(f))
+                }
             };
-            let r0 = self
-                .measure(
-                    state.applied_seq,
-                    MeasureRole::Unprobed,
-                    -1,
-                    0,
-                    DEVICE_PHOTODIODE | cam,
-                )
-                .await?;
-            let ni = self.kit.ni(r0.mean);
-            self.publish_status(ni)?;
-            tracing::info!(it, smf_ni = ni, "iteration");
+            let ni = self.kits.fiber().ni(r0.mean);
+            let ni_camera = match &f0 {
+                Some(f) if f.saturated == 0 => f.mean_ni(),
+                Some(f) => {
+                    tracing::warn!(
+                        it,
+                        saturated = f.saturated,
+                        "PSF frame saturated in the dark hole"
+                    );
+                    f64::NAN
+                }
+                None => f64::NAN,
+            };
+            self.publish_status(ni, ni_camera)?;
+            let exposure = f0.as_ref().map_or(f64::NAN, |f| f.exposure_s);
+            tracing::info!(
+                it,
+                smf_ni = ni,
+                camera_ni = ni_camera,
+                camera_exposure_s = exposure,
+                "iteration"
+            );
             if it == iterations {
                 break;
             }
-            if self.kit.relinearize(it, lin.is_some()) {
-                lin = Some(
-                    self.kit
-                        .engine
-                        .linearize(&command)
-                        .map_err(|e| Abort::Failed(e.to_string()))?,
-                );
-            }
-            let Some(l) = &lin else {
-                unreachable!("linearised above")
+            // The probe plan (and, in pixel mode, the probes' exposures).
+            let (plan, probe_exposures) = {
+                let kit = self
+                    .kits
+                    .get(mode)
+                    .ok_or_else(|| Abort::Failed(format!("no {mode:?}-mode model")))?;
+                if kit.relinearize(it, lin.is_some()) {
+                    lin = Some(
+                        kit.engine
+                            .linearize(&command)
+                            .map_err(|e| Abort::Failed(e.to_string()))?,
+                    );
+                }
+                let Some(l) = &lin else {
+                    unreachable!("linearised above")
+                };
+                match (&f0, mode) {
+                    (Some(f), Mode::Pixel) => {
+                        let i0 = kit
+                            .frame_power(f)
+                            .map_err(|e| Abort::Failed(e.to_string()))?;
+                        let plan = kit.engine.probe_plan(&l.blocks[0], &i0);
+                        let peaks = probed_peak_ni(&i0, &plan, kit.engine.norm(0));
+                        let t: Vec<f64> = peaks
+                            .iter()
+                            .map(|&p| kit.dark_hole.exposure_for(p))
+                            .collect();
+                        // The next unprobed frame: room for the correction
+                        // to double the brightest pixel (a retake covers worse).
+                        exposure_s = kit.dark_hole.exposure_for(2.0 * f.max_ni());
+                        (plan, t)
+                    }
+                    _ => (
+                        kit.engine
+                            .probe_plan(&l.blocks[0], &[kit.model_power(r0.mean)]),
+                        Vec::new(),
+                    ),
+                }
             };
-            let plan = self
-                .kit
-                .engine
-                .probe_plan(&l.blocks[0], &[self.kit.model_power(r0.mean)]);
             for k in 0..plan.shapes.len() {
                 for sign in [1i32, -1] {
                     let p = plan.probe(k, sign as f64);
                     let s = self.apply_probe(&p, k as i32, sign).await?;
-                    self.measure(
-                        s.applied_seq,
-                        MeasureRole::Probe,
-                        k as i32,
-                        sign,
-                        DEVICE_PHOTODIODE,
-                    )
-                    .await?;
+                    // Pixel mode: the exposure for this pair (fiber: none).
+                    let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
+                    match mode {
+                        Mode::Fiber => {
+                            self.measure(
+                                s.applied_seq,
+                                MeasureRole::Probe,
+                                k as i32,
+                                sign,
+                                DEVICE_PHOTODIODE,
+                                mode,
+                                0.0,
+                            )
+                            .await?;
+                        }
+                        Mode::Pixel => {
+                            self.measure_dark_hole(
+                                s.applied_seq,
+                                MeasureRole::Probe,
+                                k as i32,
+                                sign,
+                                t_k,
+                            )
+                            .await?;
+                        }
+                    }
                 }
             }
             self.apply_probe(&zeros, -1, 0).await?;
@@ -410,14 +639,22 @@ impl Sup {
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
-    let kit = LoopKit::new(&setup.config)?;
+    let kits = Kits::new(&setup.config)?;
     let (bus, hb) = setup.open(NAME, Duration::from_millis(50))?;
     let mut monitor = Monitor::new(&bus)?;
     for n in NEEDED {
         monitor.watch(n, Duration::from_millis(1000));
     }
+    // The camera beats between exposures (each possibly retried).
+    let cam = &setup.config.camera;
+    monitor.watch(
+        CAMERA,
+        Duration::from_millis(1000)
+            + Duration::from_secs_f64(cam.exposure_s * f64::from(cam.retries + 1)),
+    );
     let mut sup = Sup {
-        kit,
+        kits,
+        mode: Mode::Fiber,
         hb,
         monitor,
         probe: bus.publisher::<DmProbe>()?,
@@ -427,6 +664,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         ctrl_in: bus.msg_subscriber::<ControlIn>()?,
         applied: bus.subscriber::<DmApplied>()?,
         readings: bus.msg_subscriber::<PdReading>()?,
+        frames: bus.subscriber::<Frame>()?,
         control: bus.subscriber::<DmControl>()?,
         state: RunState::Idle,
         iteration: 0,
@@ -440,6 +678,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         timeout: Duration::from_secs(60),
         last_health: Instant::now(),
         stop_requested: false,
+        last_outcome: None,
     };
     let rt = runtime()?;
     rt.block_on(async {
@@ -459,10 +698,17 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             while let Some(req) = sup.ctrl_in.receive()? {
                 match ControlCommand::from_u32(req.command) {
                     Some(ControlCommand::Start) => {
+                        let Some(mode) = mode_from_wire(req.mode) else {
+                            let why = format!("unknown mode {} (0 fiber, 1 pixel)", req.mode);
+                            sup.respond(&req, 1, &why)?;
+                            continue;
+                        };
                         if let Err(why) = sup.transition(RunEvent::Start) {
                             sup.respond(&req, 1, why)?;
                             continue;
                         }
+                        sup.mode = mode;
+                        tracing::info!(?mode, iterations = req.iterations, "run started");
                         sup.respond(&req, 0, "started")?;
                         sup.stop_requested = false;
                         let result = tokio::select! {
@@ -473,26 +719,32 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                             Ok(()) => tracing::info!("run done"),
                             Err(e) => tracing::warn!("run ended: {e}"),
                         }
+                        sup.last_outcome = Some(match &result {
+                            Ok(()) => "last run completed".into(),
+                            Err(e) => format!("last run ended: {e}"),
+                        });
                         if sup.state != RunState::Stopping {
                             sup.state = RunState::Stopping;
                         }
                         let _ = sup.transition(RunEvent::Done);
                         // Leave no probe on the DM.
-                        let zeros = DVector::zeros(sup.kit.n_actuators());
+                        let zeros = DVector::zeros(sup.kits.fiber().n_actuators());
                         let _ = sup.set_probe(&zeros, -1, 0);
-                        sup.publish_status(f64::NAN)?;
+                        sup.publish_status(f64::NAN, f64::NAN)?;
                         if matches!(result, Err(Abort::Shutdown)) {
                             return anyhow::Ok(());
                         }
                     }
                     _ => {
-                        let why = if req.command == ControlCommand::Status as u32 {
-                            "idle"
-                        } else {
-                            "no run in progress"
+                        let why = match (&sup.last_outcome, req.command) {
+                            (Some(o), c) if c == ControlCommand::Status as u32 => {
+                                format!("idle; {o}")
+                            }
+                            (None, c) if c == ControlCommand::Status as u32 => "idle".into(),
+                            _ => "no run in progress".into(),
                         };
                         let code = u32::from(req.command != ControlCommand::Status as u32);
-                        sup.respond(&req, code, why)?;
+                        sup.respond(&req, code, &why)?;
                     }
                 }
             }

@@ -92,7 +92,9 @@ pub struct DmChannelHeader {
 #[repr(C)]
 #[type_name("efc_v1_DmAppliedHeader")]
 pub struct DmAppliedHeader {
-    /// Sequence number of the applied state (from 0; increments on every write).
+    /// Sequence number of the applied state: increments by one on every
+    /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
+    /// the states of a restarted writer sort after its predecessor's.
     pub applied_seq: u64,
     /// `seq` of the last command of each channel included, in
     /// [`ChannelRole::ALL`] order, or [`NO_SEQ`].
@@ -213,8 +215,11 @@ pub struct MeasureRequest {
     pub samples: u32,
     /// Devices asked: a bit set of [`DEVICE_PHOTODIODE`], [`DEVICE_CAMERA`].
     pub devices: u32,
-    /// Reserved (0).
-    pub reserved: u32,
+    /// The loop mode the measurement feeds (as `ControlRequest::mode`): 0
+    /// fiber (the photodiode reading feeds the fibxel estimate), 1 pixel (the
+    /// camera frame's dark hole feeds the pixel estimate). The devices
+    /// ignore it.
+    pub mode: u32,
 }
 
 /// Header of `photodiode/samples`; payload `[f64]` consecutive samples [ADU]
@@ -361,7 +366,9 @@ pub struct LoopStatus {
     pub t_write_ns: u64,
     /// SMF normalized intensity measured (band mean).
     pub ni_smf: f64,
-    /// Camera normalized intensity in the pixel aperture.
+    /// Camera normalized intensity: mean over the dark-hole pixels
+    /// (`[control] dark_hole_radius_lam0_d` around the fibers) of the
+    /// iteration's unprobed frame; NaN when no frame was taken.
     pub ni_camera: f64,
     /// DM surface RMS within the pupil [m].
     pub dm_rms_m: f64,

@@ -192,7 +192,9 @@ fn default_safe() -> SafeState {
     SafeState::Flat
 }
 fn default_watch() -> Vec<String> {
-    vec!["efc-supervisor".into()]
+    // The supervisor sequences probes; the controller owns the correction:
+    // the loss of either leaves commands on the DM that nobody follows up.
+    vec!["efc-supervisor".into(), "efc-controller".into()]
 }
 fn default_deadline() -> f64 {
     300.0
