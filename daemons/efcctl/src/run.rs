@@ -153,7 +153,31 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
             }
         });
     }
+    // The supervisor holds the run: if it dies or restarts, the run is lost.
+    let mut supervisor = efc_bus::Monitor::new(&bus)?;
+    supervisor.watch("efc-supervisor", Duration::from_secs(1));
+    let mut last_check = Instant::now();
+    let mut lost: Option<String> = None;
     let done = loop {
+        if last_check.elapsed() > Duration::from_millis(200) {
+            last_check = Instant::now();
+            if let Some(d) = supervisor
+                .poll()?
+                .into_iter()
+                .find(|d| d.name == "efc-supervisor")
+                && (d.restarts > 0 || d.liveness == efc_bus::Liveness::Dead)
+            {
+                lost = Some(format!(
+                    "efc-supervisor {} during the run after {} of {} iterations: the run is \
+                     lost (the DM writer put the DM in its safe state); products so far in {}",
+                    if d.restarts > 0 { "restarted" } else { "died" },
+                    rows.last().map_or(0, |r| r.iteration),
+                    a.iterations,
+                    a.out.display()
+                ));
+                break true;
+            }
+        }
         recorder.poll()?;
         while let Some(r) = measure.receive()? {
             roles.insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
@@ -200,7 +224,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     };
     // The final PSF is exposed with the last measurement: let it arrive.
     let t_wait = Instant::now();
-    let complete = rows.len() as u64 == a.iterations + 1;
+    // An iteration restarted after a fault has two rows (both kept in
+    // iterations.csv): completion is the last iteration's row.
+    let done_iterations = rows.last().map_or(0, |r| r.iteration);
+    let complete = rows.last().is_some_and(|r| r.iteration == a.iterations);
     while done && complete && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
         recorder.poll()?;
         while let Some(r) = measure.receive()? {
@@ -216,12 +243,15 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let counts = recorder.counts().values().sum::<u64>();
     recorder.finish()?;
     write_products(a, &cfg, &rows, first_frame, last_frame, last_dm)?;
+    if let Some(why) = lost {
+        bail!(why);
+    }
     if done && !complete {
         // Why the supervisor ended the run early.
         let why = control(&bus, ControlCommand::Status).unwrap_or_else(|e| e.to_string());
         let msg = format!(
             "the run ended after {} of {} iterations: {why} (products so far in {})",
-            rows.len().saturating_sub(1),
+            done_iterations,
             a.iterations,
             a.out.display()
         );
@@ -233,7 +263,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     }
     println!(
         "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
-        rows.len().saturating_sub(1),
+        done_iterations,
         t0.elapsed().as_secs_f64(),
         a.out.display(),
         counts

@@ -32,6 +32,7 @@ use efc_daemon::{
 };
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
+use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 const NAME: &str = "efc-supervisor";
@@ -62,7 +63,18 @@ enum Abort {
     Shutdown,
     #[error("{0}")]
     Failed(String),
+    /// A daemon the loop needs was lost and is back: the step in flight
+    /// may have lost a message, so the iteration starts again.
+    #[error("{0}")]
+    Retry(String),
 }
+
+/// Times one run restarts an iteration after a fault before it gives up.
+const MAX_RETRIES: u32 = 10;
+/// Daemons that hold state of the run (the estimator: the command it
+/// linearises at; the controller: the command it corrects): their restart
+/// ends the run instead of restarting the iteration.
+const STATEFUL: [&str; 2] = ["efc-estimator", "efc-controller"];
 
 impl From<efc_bus::BusError> for Abort {
     fn from(e: efc_bus::BusError) -> Self {
@@ -105,6 +117,11 @@ struct Sup {
     stop_requested: bool,
     /// How the last run ended, for `control` status requests while idle.
     last_outcome: Option<String>,
+    /// Restart counts of the needed daemons (the health monitor's).
+    restarts: BTreeMap<String, u32>,
+    /// Why the loop was disturbed since the last checkpoint (a fault or a
+    /// restart): the iteration starts again when the daemons are back.
+    disturbed: Option<String>,
 }
 
 fn message(text: &str) -> [u8; 112] {
@@ -173,21 +190,54 @@ impl Sup {
                     })
                     .map(|n| n.to_string())
                     .collect();
+                // A daemon restarted (by the launcher or systemd) between
+                // two polls is alive again, but it lost what it was doing.
+                let mut restarted = Vec::new();
+                let needed = |n: &str| NEEDED.contains(&n) || camera == Some(n);
+                for d in report.iter().filter(|d| needed(&d.name)) {
+                    let before = self.restarts.insert(d.name.clone(), d.restarts);
+                    if before.is_some_and(|b| d.restarts > b) {
+                        restarted.push(d.name.clone());
+                    }
+                }
+                let running = !matches!(self.state, RunState::Idle | RunState::Stopping);
+                if running
+                    && let Some(n) = restarted.iter().find(|n| STATEFUL.contains(&n.as_str()))
+                {
+                    return Err(Abort::Failed(format!(
+                        "{n} restarted during the run: the run's model state is lost; \
+                         the run ends (the DM keeps its last correction)"
+                    )));
+                }
                 if !sick.is_empty()
                     && self.state != RunState::Faulted
                     && self.state != RunState::Stopping
                 {
                     tracing::warn!("pausing the loop: {sick:?} not alive");
                     let _ = self.transition(RunEvent::Fault);
+                    self.disturbed = Some(format!("{} not alive", sick.join(", ")));
                     self.publish_status(f64::NAN, f64::NAN)?;
                 } else if sick.is_empty() && self.state == RunState::Faulted {
                     let _ = self.transition(RunEvent::Recovered);
                     // An automatic pause resumes by itself once healthy.
                     let _ = self.transition(RunEvent::Resume);
+                } else if running && !restarted.is_empty() && self.disturbed.is_none() {
+                    tracing::warn!("{restarted:?} restarted");
+                    self.disturbed = Some(format!("{} restarted", restarted.join(", ")));
+                    // The fault and its recovery, for whoever follows the loop.
+                    let _ = self.transition(RunEvent::Fault);
+                    self.publish_status(f64::NAN, f64::NAN)?;
+                    let _ = self.transition(RunEvent::Recovered);
+                    let _ = self.transition(RunEvent::Resume);
                 }
             }
             if self.stop_requested {
                 return Err(Abort::Stopped);
+            }
+            if matches!(self.state, RunState::Running | RunState::Calibrating)
+                && let Some(why) = self.disturbed.take()
+            {
+                return Err(Abort::Retry(why));
             }
             match self.state {
                 RunState::Paused | RunState::Faulted => {
@@ -204,6 +254,7 @@ impl Sup {
         accept: impl Fn(&DmAppliedHeader) -> bool,
     ) -> Result<DmAppliedHeader, Abort> {
         let end = Instant::now() + self.timeout;
+        let mut safe_since: Option<Instant> = None;
         // The latest state may already be it (a command applied while an
         // earlier wait drained the subscriber): channel sequence numbers
         // are those of the newest command of each channel.
@@ -220,9 +271,25 @@ impl Sup {
                 self.last_applied = Some(h);
                 if h.flags & APPLIED_SETTLED != 0 && accept(&h) {
                     if h.flags & APPLIED_SAFE != 0 {
-                        return Err(Abort::Failed("the DM writer went to its safe state".into()));
+                        // A watched daemon was lost: once it is back
+                        // (checkpoint), the iteration starts again.
+                        return Err(Abort::Retry("the DM writer went to its safe state".into()));
                     }
                     return Ok(h);
+                }
+            }
+            // The DM writer holds commands in its safe state until the
+            // daemons it watches are back, and then waits for a new one:
+            // send it again (the iteration restarts) while the DM is safe.
+            if self
+                .last_applied
+                .is_some_and(|h| h.flags & APPLIED_SAFE != 0)
+            {
+                let since = *safe_since.get_or_insert_with(Instant::now);
+                if since.elapsed() > Duration::from_millis(500) {
+                    return Err(Abort::Retry(
+                        "the DM is in its safe state: the loop's command is sent again".into(),
+                    ));
                 }
             }
             self.checkpoint().await?;
@@ -304,7 +371,10 @@ impl Sup {
             while let Some(r) = self.readings.receive()? {
                 if r.req_seq == req_seq {
                     if r.flags != 0 {
-                        return Err(Abort::Failed(format!(
+                        // The DM state changed under the reading (a safe
+                        // state, a restarted writer) or it timed out: the
+                        // iteration starts again (bounded by MAX_RETRIES).
+                        return Err(Abort::Retry(format!(
                             "reading {req_seq} flagged {:#x}",
                             r.flags
                         )));
@@ -469,171 +539,220 @@ impl Sup {
         // Dark-hole exposure of the next unprobed frame (pixel mode).
         let mut exposure_s = self.kits.fiber().dark_hole.exposure_s();
         // Start from a settled state without probe.
-        let mut state = self.apply_probe(&zeros, -1, 0).await?;
+        let mut state = self.settle_without_probe(&zeros).await?;
         let _ = self.transition(RunEvent::Calibrated);
-        for it in 0..=iterations {
+        let (mut it, mut retries) = (0, 0);
+        loop {
             let t_it = Instant::now();
             self.iteration = it;
-            self.checkpoint().await?;
-            let (r0, f0) = match mode {
-                Mode::Fiber => {
-                    let cam = if it == 0 || it == iterations {
-                        DEVICE_CAMERA
-                    } else {
-                        0
-                    };
-                    // PSF exposures short enough that the speckle field
-                    // (1e-4 of the peak) stays far below the full well.
-                    let psf = self.psf_exposure_s;
-                    let s = self
-                        .measure(
-                            state.applied_seq,
-                            MeasureRole::Unprobed,
-                            -1,
-                            0,
-                            DEVICE_PHOTODIODE | cam,
-                            mode,
-                            psf,
-                        )
-                        .await?;
-                    (s.reading, s.frame)
-                }
-                Mode::Pixel => {
-                    let (r, f) = self
-                        .measure_dark_hole(
-                            state.applied_seq,
-                            MeasureRole::Unprobed,
-                            -1,
-                            0,
-                            exposure_s,
-                        )
-                        .await?;
-                    (r, Some(f))
-                }
-            };
-            let ni = self.kits.fiber().ni(r0.mean);
-            let ni_camera = match &f0 {
-                Some(f) if f.saturated == 0 => f.mean_ni(),
-                Some(f) => {
-                    tracing::warn!(
-                        it,
-                        saturated = f.saturated,
-                        "PSF frame saturated in the dark hole"
-                    );
-                    f64::NAN
-                }
-                None => f64::NAN,
-            };
-            self.publish_status(ni, ni_camera)?;
-            let exposure = f0.as_ref().map_or(f64::NAN, |f| f.exposure_s);
-            tracing::info!(
-                it,
-                smf_ni = ni,
-                camera_ni = ni_camera,
-                camera_exposure_s = exposure,
-                "iteration"
-            );
-            if it == iterations {
-                break;
-            }
-            // The probe plan (and, in pixel mode, the probes' exposures).
-            let (plan, probe_exposures) = {
-                let kit = self
-                    .kits
-                    .get(mode)
-                    .ok_or_else(|| Abort::Failed(format!("no {mode:?}-mode model")))?;
-                if kit.relinearize(it, lin.is_some()) {
-                    lin = Some(
-                        kit.engine
-                            .linearize(&command)
-                            .map_err(|e| Abort::Failed(e.to_string()))?,
-                    );
-                }
-                let Some(l) = &lin else {
-                    unreachable!("linearised above")
-                };
-                match (&f0, mode) {
-                    (Some(f), Mode::Pixel) => {
-                        let i0 = kit
-                            .frame_power(f)
-                            .map_err(|e| Abort::Failed(e.to_string()))?;
-                        let plan = kit.engine.probe_plan(&l.blocks[0], &i0);
-                        let peaks = probed_peak_ni(&i0, &plan, kit.engine.norm(0));
-                        let t: Vec<f64> = peaks
-                            .iter()
-                            .map(|&p| kit.dark_hole.exposure_for(p))
-                            .collect();
-                        // The next unprobed frame: room for the correction
-                        // to double the brightest pixel (a retake covers worse).
-                        exposure_s = kit.dark_hole.exposure_for(2.0 * f.max_ni());
-                        (plan, t)
-                    }
-                    _ => (
-                        kit.engine
-                            .probe_plan(&l.blocks[0], &[kit.model_power(r0.mean)]),
-                        Vec::new(),
-                    ),
-                }
-            };
-            for k in 0..plan.shapes.len() {
-                for sign in [1i32, -1] {
-                    let p = plan.probe(k, sign as f64);
-                    let s = self.apply_probe(&p, k as i32, sign).await?;
-                    // Pixel mode: the exposure for this pair (fiber: none).
-                    let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
-                    match mode {
-                        Mode::Fiber => {
-                            self.measure(
-                                s.applied_seq,
-                                MeasureRole::Probe,
-                                k as i32,
-                                sign,
-                                DEVICE_PHOTODIODE,
-                                mode,
-                                0.0,
-                            )
-                            .await?;
-                        }
-                        Mode::Pixel => {
-                            self.measure_dark_hole(
-                                s.applied_seq,
-                                MeasureRole::Probe,
-                                k as i32,
-                                sign,
-                                t_k,
-                            )
-                            .await?;
-                        }
-                    }
-                }
-            }
-            self.apply_probe(&zeros, -1, 0).await?;
-            // The controller answers the estimate with the control channel.
-            let end = Instant::now() + self.timeout;
-            let ctrl_seq = loop {
-                let mut got = None;
-                while let Some(c) = self.control.receive()? {
-                    if c.header().iteration == it {
-                        got = Some(*c.header());
-                        self.last_control = Some((*c.header(), c.payload().to_vec()));
-                        command = DVector::from_column_slice(c.payload());
-                    }
-                }
-                if let Some(h) = got {
-                    break h.seq;
-                }
+            // One iteration; `Ok(true)` after the last measurement.
+            let step: Result<bool, Abort> = async {
                 self.checkpoint().await?;
-                if Instant::now() > end {
-                    return Err(Abort::Failed(format!(
-                        "no control update for iteration {it}"
-                    )));
+                let (r0, f0) = match mode {
+                    Mode::Fiber => {
+                        let cam = if it == 0 || it == iterations {
+                            DEVICE_CAMERA
+                        } else {
+                            0
+                        };
+                        // PSF exposures short enough that the speckle field
+                        // (1e-4 of the peak) stays far below the full well.
+                        let psf = self.psf_exposure_s;
+                        let s = self
+                            .measure(
+                                state.applied_seq,
+                                MeasureRole::Unprobed,
+                                -1,
+                                0,
+                                DEVICE_PHOTODIODE | cam,
+                                mode,
+                                psf,
+                            )
+                            .await?;
+                        (s.reading, s.frame)
+                    }
+                    Mode::Pixel => {
+                        let (r, f) = self
+                            .measure_dark_hole(
+                                state.applied_seq,
+                                MeasureRole::Unprobed,
+                                -1,
+                                0,
+                                exposure_s,
+                            )
+                            .await?;
+                        (r, Some(f))
+                    }
+                };
+                let ni = self.kits.fiber().ni(r0.mean);
+                let ni_camera = match &f0 {
+                    Some(f) if f.saturated == 0 => f.mean_ni(),
+                    Some(f) => {
+                        tracing::warn!(
+                            it,
+                            saturated = f.saturated,
+                            "PSF frame saturated in the dark hole"
+                        );
+                        f64::NAN
+                    }
+                    None => f64::NAN,
+                };
+                self.publish_status(ni, ni_camera)?;
+                let exposure = f0.as_ref().map_or(f64::NAN, |f| f.exposure_s);
+                tracing::info!(
+                    it,
+                    smf_ni = ni,
+                    camera_ni = ni_camera,
+                    camera_exposure_s = exposure,
+                    "iteration"
+                );
+                if it == iterations {
+                    return Ok(true);
                 }
-                let _ = tokio::time::timeout(Duration::from_millis(20), self.control.ready()).await;
-            };
-            state = self.wait_applied(|h| h.channel_seq[1] == ctrl_seq).await?;
-            tracing::debug!(it, t = t_it.elapsed().as_secs_f64(), "iteration done");
+                // The probe plan (and, in pixel mode, the probes' exposures).
+                let (plan, probe_exposures) = {
+                    let kit = self
+                        .kits
+                        .get(mode)
+                        .ok_or_else(|| Abort::Failed(format!("no {mode:?}-mode model")))?;
+                    if kit.relinearize(it, lin.is_some()) {
+                        lin = Some(
+                            kit.engine
+                                .linearize(&command)
+                                .map_err(|e| Abort::Failed(e.to_string()))?,
+                        );
+                    }
+                    let Some(l) = &lin else {
+                        unreachable!("linearised above")
+                    };
+                    match (&f0, mode) {
+                        (Some(f), Mode::Pixel) => {
+                            let i0 = kit
+                                .frame_power(f)
+                                .map_err(|e| Abort::Failed(e.to_string()))?;
+                            let plan = kit.engine.probe_plan(&l.blocks[0], &i0);
+                            let peaks = probed_peak_ni(&i0, &plan, kit.engine.norm(0));
+                            let t: Vec<f64> = peaks
+                                .iter()
+                                .map(|&p| kit.dark_hole.exposure_for(p))
+                                .collect();
+                            // The next unprobed frame: room for the correction
+                            // to double the brightest pixel (a retake covers worse).
+                            exposure_s = kit.dark_hole.exposure_for(2.0 * f.max_ni());
+                            (plan, t)
+                        }
+                        _ => (
+                            kit.engine
+                                .probe_plan(&l.blocks[0], &[kit.model_power(r0.mean)]),
+                            Vec::new(),
+                        ),
+                    }
+                };
+                for k in 0..plan.shapes.len() {
+                    for sign in [1i32, -1] {
+                        let p = plan.probe(k, sign as f64);
+                        let s = self.apply_probe(&p, k as i32, sign).await?;
+                        // Pixel mode: the exposure for this pair (fiber: none).
+                        let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
+                        match mode {
+                            Mode::Fiber => {
+                                self.measure(
+                                    s.applied_seq,
+                                    MeasureRole::Probe,
+                                    k as i32,
+                                    sign,
+                                    DEVICE_PHOTODIODE,
+                                    mode,
+                                    0.0,
+                                )
+                                .await?;
+                            }
+                            Mode::Pixel => {
+                                self.measure_dark_hole(
+                                    s.applied_seq,
+                                    MeasureRole::Probe,
+                                    k as i32,
+                                    sign,
+                                    t_k,
+                                )
+                                .await?;
+                            }
+                        }
+                    }
+                }
+                self.apply_probe(&zeros, -1, 0).await?;
+                // The controller answers the estimate with the control channel.
+                let end = Instant::now() + self.timeout;
+                let ctrl_seq = loop {
+                    let mut got = None;
+                    while let Some(c) = self.control.receive()? {
+                        if c.header().iteration == it {
+                            got = Some(*c.header());
+                            self.last_control = Some((*c.header(), c.payload().to_vec()));
+                            command = DVector::from_column_slice(c.payload());
+                        }
+                    }
+                    if let Some(h) = got {
+                        break h.seq;
+                    }
+                    self.checkpoint().await?;
+                    if Instant::now() > end {
+                        return Err(Abort::Failed(format!(
+                            "no control update for iteration {it}"
+                        )));
+                    }
+                    let _ =
+                        tokio::time::timeout(Duration::from_millis(20), self.control.ready()).await;
+                };
+                state = self.wait_applied(|h| h.channel_seq[1] == ctrl_seq).await?;
+                Ok(false)
+            }
+            .await;
+            match step {
+                Ok(true) => break,
+                Ok(false) => {
+                    tracing::debug!(it, t = t_it.elapsed().as_secs_f64(), "iteration done");
+                    it += 1;
+                }
+                Err(Abort::Retry(why)) => {
+                    retries += 1;
+                    if retries > MAX_RETRIES {
+                        return Err(Abort::Failed(format!(
+                            "{why}: gave up after restarting iterations {MAX_RETRIES} times"
+                        )));
+                    }
+                    tracing::warn!(it, "{why}: iteration {it} starts again");
+                    // Fresh answers only: what is still queued belongs to
+                    // the abandoned attempt.
+                    while self.readings.receive()?.is_some() {}
+                    while self.frames.receive()?.is_some() {}
+                    // A new DM state (it also takes the DM out of a safe
+                    // state into the loop's command).
+                    state = self.settle_without_probe(&zeros).await?;
+                }
+                Err(e) => return Err(e),
+            }
         }
         Ok(())
+    }
+
+    /// Clears the probe and waits until that state is applied, starting
+    /// again if the loop is disturbed meanwhile (at most `MAX_RETRIES` times).
+    async fn settle_without_probe(
+        &mut self,
+        zeros: &DVector<f64>,
+    ) -> Result<DmAppliedHeader, Abort> {
+        let mut tries = 0;
+        loop {
+            match self.apply_probe(zeros, -1, 0).await {
+                Err(Abort::Retry(why)) if tries < MAX_RETRIES => {
+                    tries += 1;
+                    tracing::warn!("{why}: clearing the probe again");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+                r => return r,
+            }
+        }
     }
 }
 
@@ -679,6 +798,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         last_health: Instant::now(),
         stop_requested: false,
         last_outcome: None,
+        restarts: BTreeMap::new(),
+        disturbed: None,
     };
     let rt = runtime()?;
     rt.block_on(async {

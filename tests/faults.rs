@@ -1,0 +1,400 @@
+//! Fault injection into the live multi-process system: every daemon of the
+//! loop, one at a time, gets SIGKILL, SIGTERM or SIGSTOP (a hang, continued
+//! 1.5 s later) in the middle of a fiber-EFC run (`efcctl up`, `efcctl run`,
+//! efc-recorder recording everything; a bus of each case alone). Checked
+//! from the recording and the run's outcome:
+//! - every height written to the (simulated) DM is finite and within the
+//!   stroke limits;
+//! - the loss of the supervisor or the controller puts the DM in its safe
+//!   state within two heartbeat deadlines of the DM writer's watch;
+//! - the supervisor marks the loop faulted (paused) within two of its
+//!   deadlines when a daemon it needs is lost;
+//! - the run then completes (the launcher restarted the daemon, or it was
+//!   continued) or ends with an error that says why — it never hangs;
+//! - the recording has no gap and no duplicate in any publisher's sequence
+//!   numbers (a restarted publisher starts again at 0);
+//! - no daemon panicked.
+//!
+//! RELIABILITY.md has the table of outcomes.
+
+mod common;
+use common::*;
+use efc_bus::recording::{self, Record};
+use efc_bus::schema::*;
+use efc_bus::topics::{DmApplied, DmControl, Estimate, Measure, PdReading, SimDm, Status, Topic};
+use rustix::process::{Pid, Signal, kill_process};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+const ITERATIONS: u64 = 8;
+/// The DM writer's watch deadline (`[dm] deadline_ms`, default).
+const DM_DEADLINE_MS: f64 = 300.0;
+/// The supervisor's deadline for the daemons it needs.
+const SUP_DEADLINE_MS: f64 = 1000.0;
+
+fn config(tb: &TestBus) -> PathBuf {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
+        .unwrap();
+    let mut t: toml::Table = toml::from_str(&text).unwrap();
+    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
+    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
+    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
+    path
+}
+
+/// The pid of daemon `name` of this test's instance.
+fn pid_of(name: &str, prefix: &str) -> Option<u32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        if args.first().is_some_and(|a| a.ends_with(name.as_bytes()))
+            && args.contains(&prefix.as_bytes())
+        {
+            return Some(pid);
+        }
+    }
+    None
+}
+
+fn signal(pid: u32, sig: Signal) {
+    let _ = kill_process(Pid::from_raw(pid as i32).unwrap(), sig);
+}
+
+/// Files and directories removed at the end of a case, always.
+struct Files(Vec<PathBuf>);
+
+impl Drop for Files {
+    fn drop(&mut self) {
+        for p in &self.0 {
+            let _ = std::fs::remove_dir_all(p);
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
+
+/// `efcctl down` (continuing a stopped daemon first), always.
+struct Cleanup {
+    args: Vec<String>,
+    stopped: Option<u32>,
+}
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        if let Some(pid) = self.stopped {
+            signal(pid, Signal::CONT);
+        }
+        let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+            .arg("down")
+            .args(&self.args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
+    }
+}
+
+/// A publisher's sequence numbers, in publication order, must step by one;
+/// a restarted publisher begins a new sequence (at 0, or for the DM writer
+/// at its start time, after its predecessor's).
+fn no_gap(what: &str, seqs: &[u64], may_restart: bool) {
+    for w in seqs.windows(2) {
+        let ok = w[1] == w[0] + 1 || (may_restart && (w[1] == 0 || w[1] > w[0] + 1));
+        assert!(ok, "{what}: sequence {} followed by {}", w[0], w[1]);
+    }
+}
+
+fn header<T: bytemuck::Pod>(r: &Record) -> T {
+    bytemuck::pod_read_unaligned(&r.header[..std::mem::size_of::<T>()])
+}
+
+fn case(daemon: &str, sig: Signal, sig_name: &str) {
+    let tb = TestBus::new(&format!("fault-{}", &daemon[4..]));
+    let cfg_path = config(&tb);
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let rec_dir = std::env::temp_dir().join(format!("{}rec", tb.params.prefix));
+    let run_dir = std::env::temp_dir().join(format!("{}run", tb.params.prefix));
+    let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
+    args.extend(tb.args());
+    let log_dir =
+        std::env::temp_dir().join(format!("efc-{}-{}", tb.params.instance, tb.params.prefix));
+    let _files = Files(vec![
+        cfg_path.clone(),
+        rec_dir.clone(),
+        run_dir.clone(),
+        log_dir.clone(),
+    ]);
+    let mut cleanup = Cleanup {
+        args: args.clone(),
+        stopped: None,
+    };
+    let efcctl = env!("CARGO_BIN_EXE_efcctl");
+    let up = Command::new(efcctl)
+        .arg("up")
+        .args(&args)
+        .stdout(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(
+        up.status.success(),
+        "up: {}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    let mut recorder = Proc(
+        Command::new(env!("CARGO_BIN_EXE_efc-recorder"))
+            .args(&args)
+            .args(["--dir", rec_dir.to_str().unwrap(), "--poll-ms", "2"])
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let bus = tb.open("fault-test");
+    let status = bus.msg_subscriber::<Status>().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let run = Command::new(efcctl)
+        .arg("run")
+        .args(&args)
+        .args(["--iterations", &ITERATIONS.to_string()])
+        .args(["--out", run_dir.to_str().unwrap(), "--stall-s", "15"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut run = Proc(run);
+
+    // Mid-run: after iteration 2's status.
+    let end = Instant::now() + Duration::from_secs(60);
+    loop {
+        if let Some(st) = status.receive().unwrap()
+            && st.iteration >= 2
+            && st.ni_smf.is_finite()
+        {
+            break;
+        }
+        assert!(Instant::now() < end, "the run did not reach iteration 2");
+        status.wait(Duration::from_millis(20)).unwrap();
+    }
+    let pid = pid_of(daemon, &tb.params.prefix).expect("the daemon's pid");
+    let t_signal = efc_bus::clock::now_ns();
+    signal(pid, sig);
+    if sig == Signal::STOP {
+        cleanup.stopped = Some(pid);
+        std::thread::sleep(Duration::from_millis(1500));
+        signal(pid, Signal::CONT);
+        cleanup.stopped = None;
+    }
+    // The run ends by itself: completed or failed, never hung.
+    let end = Instant::now() + Duration::from_secs(90);
+    let run_status = loop {
+        if let Some(st) = run.0.try_wait().unwrap() {
+            break st;
+        }
+        assert!(
+            Instant::now() < end,
+            "efcctl run hung after {daemon} got {sig_name}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut run_err = String::new();
+    if let Some(mut e) = run.0.stderr.take() {
+        use std::io::Read;
+        let _ = e.read_to_string(&mut run_err);
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    signal(recorder.pid(), Signal::TERM);
+    let _ = recorder.0.wait();
+    // The test's own node goes before `down` removes the instance's files.
+    drop(status);
+    drop(bus);
+    drop(cleanup);
+
+    // The recording.
+    let file = std::fs::read_dir(&rec_dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|e| e == "efcrec"))
+        .expect("a recording");
+    let records: Vec<Record> = recording::open_file(&file)
+        .unwrap()
+        .map(|r| r.expect("a valid recording"))
+        .collect();
+    let dm = &cfg.dm;
+    let (lo, hi) = (dm.stroke_min_nm * 1e-9, dm.stroke_max_nm * 1e-9);
+    let mut n_dm = 0;
+    let mut safe_after: Option<u64> = None;
+    let mut faulted_after: Option<u64> = None;
+    let mut seqs: [Vec<u64>; 6] = Default::default();
+    for r in &records {
+        match r.topic {
+            id if id == SimDm::ID => {
+                for c in r.payload.chunks_exact(8) {
+                    let h = f64::from_le_bytes(c.try_into().unwrap());
+                    assert!(
+                        h.is_finite() && h >= lo - 1e-15 && h <= hi + 1e-15,
+                        "{daemon} {sig_name}: {h:e} m written to the DM (limits {lo:e}..{hi:e})"
+                    );
+                }
+                n_dm += 1;
+            }
+            id if id == DmApplied::ID => {
+                let a: DmAppliedHeader = header(r);
+                if a.flags & APPLIED_SAFE != 0 && a.t_write_ns > t_signal && safe_after.is_none() {
+                    safe_after = Some(a.t_write_ns - t_signal);
+                }
+                seqs[0].push(a.applied_seq);
+            }
+            id if id == Status::ID => {
+                let st: LoopStatus = header(r);
+                if st.state == 5 && st.t_write_ns > t_signal && faulted_after.is_none() {
+                    faulted_after = Some(st.t_write_ns - t_signal);
+                }
+                seqs[1].push(st.seq);
+            }
+            id if id == Measure::ID => seqs[2].push(header::<MeasureRequest>(r).req_seq),
+            id if id == PdReading::ID => seqs[3].push(header::<PhotodiodeReading>(r).seq),
+            id if id == Estimate::ID => seqs[4].push(header::<EstimateHeader>(r).seq),
+            id if id == DmControl::ID => seqs[5].push(header::<DmChannelHeader>(r).seq),
+            _ => {}
+        }
+    }
+    assert!(
+        n_dm > 10,
+        "{daemon} {sig_name}: only {n_dm} DM writes recorded"
+    );
+    let restarted = sig != Signal::STOP;
+    let owners = [
+        "efc-dm",
+        "efc-supervisor",
+        "efc-supervisor",
+        "efc-photodiode",
+        "efc-estimator",
+        "efc-controller",
+    ];
+    let names = [
+        "dm/applied",
+        "loop/status",
+        "measure/request",
+        "photodiode/reading",
+        "estimate/field",
+        "dm/channel/control",
+    ];
+    for ((s, owner), name) in seqs.iter().zip(owners).zip(names) {
+        no_gap(
+            &format!("{daemon} {sig_name}: {name}"),
+            s,
+            restarted && owner == daemon,
+        );
+    }
+    let within = |t: Option<u64>, ms: f64| t.is_some_and(|t| (t as f64) * 1e-6 <= ms);
+    if daemon == "efc-supervisor" || daemon == "efc-controller" {
+        assert!(
+            within(safe_after, 2.0 * DM_DEADLINE_MS),
+            "{daemon} {sig_name}: DM safe {:?} ms after the signal (limit {} ms)",
+            safe_after.map(|t| t as f64 * 1e-6),
+            2.0 * DM_DEADLINE_MS
+        );
+    }
+    if [
+        "efc-dm",
+        "efc-plant",
+        "efc-photodiode",
+        "efc-estimator",
+        "efc-controller",
+    ]
+    .contains(&daemon)
+    {
+        assert!(
+            within(faulted_after, 2.0 * SUP_DEADLINE_MS),
+            "{daemon} {sig_name}: loop faulted {:?} ms after the signal (limit {} ms)",
+            faulted_after.map(|t| t as f64 * 1e-6),
+            2.0 * SUP_DEADLINE_MS
+        );
+    }
+    // No daemon panicked (the launcher's logs of this instance).
+    let logs: Vec<PathBuf> = std::fs::read_dir(&log_dir)
+        .map(|d| d.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    assert!(!logs.is_empty(), "no daemon logs in {}", log_dir.display());
+    for log in logs {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        assert!(
+            !text.contains("panicked"),
+            "{daemon} {sig_name}: a panic in {}",
+            log.display()
+        );
+    }
+    let sup_log = std::fs::read_to_string(log_dir.join("efc-supervisor.log")).unwrap_or_default();
+    let sup_tail: String = {
+        let lines: Vec<&str> = sup_log.lines().collect();
+        lines[lines.len().saturating_sub(25)..].join("\n")
+    };
+    // Stateless daemons and hangs: the run completes. The estimator,
+    // controller or supervisor restarted: the run ends saying who.
+    let stateful = ["efc-supervisor", "efc-estimator", "efc-controller"].contains(&daemon);
+    if stateful && sig != Signal::STOP {
+        assert!(
+            !run_status.success() && run_err.contains(daemon),
+            "{daemon} {sig_name}: the run should end naming {daemon}: {run_err}\n\
+             supervisor's log:\n{sup_tail}"
+        );
+    } else {
+        assert!(
+            run_status.success(),
+            "{daemon} {sig_name}: the run should complete: {run_err}\n\
+             supervisor's log:\n{sup_tail}"
+        );
+    }
+    let rows = std::fs::read_to_string(run_dir.join("iterations.csv"))
+        .map(|t| t.lines().count().saturating_sub(1))
+        .unwrap_or(0);
+    println!(
+        "| {daemon} | {sig_name} | DM safe after {} | loop faulted after {} | run {} |",
+        safe_after.map_or("—".into(), |t| format!("{:.0} ms", t as f64 * 1e-6)),
+        faulted_after.map_or("—".into(), |t| format!("{:.0} ms", t as f64 * 1e-6)),
+        if run_status.success() {
+            format!("completed ({rows} rows)")
+        } else {
+            format!("ended: {}", run_err.lines().last().unwrap_or("").trim())
+        }
+    );
+}
+
+macro_rules! cases {
+    ($($name:ident: $daemon:literal, $sig:ident;)*) => {
+        $(
+            #[test]
+            fn $name() {
+                case($daemon, Signal::$sig, concat!("SIG", stringify!($sig)));
+            }
+        )*
+    };
+}
+
+cases! {
+    kill_supervisor: "efc-supervisor", KILL;
+    term_supervisor: "efc-supervisor", TERM;
+    stop_supervisor: "efc-supervisor", STOP;
+    kill_controller: "efc-controller", KILL;
+    term_controller: "efc-controller", TERM;
+    stop_controller: "efc-controller", STOP;
+    kill_estimator: "efc-estimator", KILL;
+    term_estimator: "efc-estimator", TERM;
+    stop_estimator: "efc-estimator", STOP;
+    kill_photodiode: "efc-photodiode", KILL;
+    term_photodiode: "efc-photodiode", TERM;
+    stop_photodiode: "efc-photodiode", STOP;
+    kill_dm: "efc-dm", KILL;
+    term_dm: "efc-dm", TERM;
+    stop_dm: "efc-dm", STOP;
+    kill_plant: "efc-plant", KILL;
+    term_plant: "efc-plant", TERM;
+    stop_plant: "efc-plant", STOP;
+    kill_camera: "efc-camera", KILL;
+    term_camera: "efc-camera", TERM;
+    stop_camera: "efc-camera", STOP;
+}
