@@ -118,7 +118,15 @@ pub struct Monitor {
     sub: MsgSubscriber<Health>,
     config: Config,
     entries: BTreeMap<String, Entry>,
+    /// When the iceoryx2 nodes were last listed.
+    last_list: Option<Instant>,
 }
+
+/// How often [`Monitor::poll`] lists the iceoryx2 nodes (≈ 1 ms a listing,
+/// a directory scan) while every heartbeat is on time: the dead-node
+/// cleanup does not need more, and a dead daemon is seen at once anyway
+/// by its pid (`/proc/<pid>`, a stat per daemon on every poll).
+const LIST_EVERY: Duration = Duration::from_secs(1);
 
 impl Monitor {
     /// A monitor on the bus's instance. Daemons that send heartbeats
@@ -128,6 +136,7 @@ impl Monitor {
             sub: bus.msg_subscriber::<Health>()?,
             config: bus.node().config().clone(),
             entries: BTreeMap::new(),
+            last_list: None,
         })
     }
 
@@ -179,6 +188,31 @@ impl Monitor {
     }
 
     fn check_dead(&mut self, now: Instant) {
+        let overdue = self.entries.values().any(|e| {
+            e.dead_at.is_none() && e.last.is_some_and(|(t, _)| now.duration_since(t) > e.deadline)
+        });
+        let due = self
+            .last_list
+            .is_none_or(|t| now.duration_since(t) >= LIST_EVERY);
+        if overdue || due {
+            self.last_list = Some(now);
+            self.list_dead(now);
+        }
+        // A heartbeat's pid that no longer exists is dead too (covers nodes
+        // already cleaned up by another process).
+        for e in self.entries.values_mut() {
+            if e.dead_at.is_none()
+                && let Some((_, hb)) = &e.last
+                && !std::path::Path::new(&format!("/proc/{}", hb.pid)).exists()
+            {
+                e.dead_at = Some(now);
+            }
+        }
+    }
+
+    /// Lists the instance's nodes: marks the dead ones and removes their
+    /// stale resources.
+    fn list_dead(&mut self, now: Instant) {
         let mut dead: Vec<(String, DeadNodeView<ipc::Service>)> = Vec::new();
         let _ = Node::<ipc::Service>::list(&self.config, |state| {
             if let NodeState::Dead(view) = state
@@ -198,16 +232,6 @@ impl Monitor {
                 tracing::debug!(node = %name, ?err, "stale resources of a dead node not removed yet");
             } else {
                 tracing::info!(node = %name, "removed the stale resources of a dead node");
-            }
-        }
-        // A heartbeat's pid that no longer exists is dead too (covers nodes
-        // already cleaned up by another process).
-        for e in self.entries.values_mut() {
-            if e.dead_at.is_none()
-                && let Some((_, hb)) = &e.last
-                && !std::path::Path::new(&format!("/proc/{}", hb.pid)).exists()
-            {
-                e.dead_at = Some(now);
             }
         }
     }
