@@ -467,3 +467,85 @@ fn losing_the_commanding_daemon_puts_the_dm_in_its_safe_state() {
     }
     let _ = std::fs::remove_file(&cfg_path);
 }
+
+/// A DM command of the wrong length, one with a NaN, and one beyond the
+/// stroke, sent on the bus to a live DM writer: the first two are rejected
+/// (counted in `dm/applied.rejected`, nothing written), the third is
+/// clipped to the stroke limit; the simulated device (`sim/dm`) only ever
+/// sees finite heights within the limits.
+#[test]
+fn malformed_dm_commands_on_the_bus_never_reach_the_device() {
+    let tb = TestBus::new("baddm");
+    let cfg_path = config(&tb, "[dm]\nwatch = []\n");
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    let _dm = daemon("efc-dm", &cfg_path, &tb);
+    let bus = Bus::open(
+        &tb.params,
+        "test-baddm",
+        Sizing {
+            actuators: 144,
+            ..Sizing::default()
+        },
+    )
+    .unwrap();
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-plant", "efc-dm"]);
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let device = bus.subscriber::<efc_bus::topics::SimDm>().unwrap();
+    let user = bus.publisher::<DmUser>().unwrap();
+    let n = cfg.optics.dm.n_act;
+    let (h0, _) = applied_where(&applied, Duration::from_secs(30), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    let send = |seq: u64, u: &[f64]| {
+        user.send(
+            &DmChannelHeader {
+                seq,
+                n: u.len() as u32,
+                role: 3,
+                ..Default::default()
+            },
+            u,
+        )
+        .unwrap();
+    };
+    // Wrong length (one actuator short), then a NaN.
+    send(0, &vec![1e-9; n * n - 1]);
+    let mut nan = vec![1e-9; n * n];
+    nan[7] = f64::NAN;
+    send(1, &nan);
+    // Beyond the stroke: clipped, not rejected.
+    let hi = cfg.dm.stroke_max_nm * 1e-9;
+    send(2, &vec![10.0 * hi; n * n]);
+    let (h, u) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 2);
+    assert_eq!(
+        h.rejected as u64,
+        h0.rejected as u64 + 2,
+        "the wrong-length and the NaN command must be counted as rejected"
+    );
+    assert!(h.clipped > 0, "the over-stroke command must be clipped");
+    // The device saw exactly the states the writer published: finite and within the stroke.
+    let lo = cfg.dm.stroke_min_nm * 1e-9;
+    assert!(
+        u.iter()
+            .all(|v| v.is_finite() && *v <= hi + 1e-15 && *v >= lo - 1e-15)
+    );
+    let mut seen = 0;
+    while let Some(s) = device.receive().unwrap() {
+        assert_eq!(
+            s.payload().len(),
+            n * n,
+            "a wrong-length write reached the device"
+        );
+        assert!(
+            s.payload()
+                .iter()
+                .all(|v| v.is_finite() && *v <= hi + 1e-15 && *v >= lo - 1e-15),
+            "a non-finite or out-of-stroke height reached the device"
+        );
+        seen += 1;
+    }
+    assert!(seen >= 1, "the device saw no write at all");
+    let _ = std::fs::remove_file(&cfg_path);
+}
