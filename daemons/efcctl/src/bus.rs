@@ -327,6 +327,9 @@ pub struct ReplayArgs {
 pub fn replay(a: &ReplayArgs) -> anyhow::Result<()> {
     let reader = recording::open_file(&a.file)
         .map_err(|e| InputError(format!("{}: {e}", a.file.display())))?;
+    // Another schema is refused before the bus is opened.
+    tap::check_compatible(reader.header())
+        .map_err(|e| InputError(format!("{}: {e}", a.file.display())))?;
     let bus = a
         .opts
         .open(&format!("efcctl-replay-{}", std::process::id()))?;

@@ -785,11 +785,14 @@ impl Wake {
 
     /// Blocking wait with timeout; drains all pending notifications.
     pub(crate) fn wait(&self, timeout: Duration) -> Result<bool, BusError> {
-        let n = self
-            .listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| self.err(format!("{e:?}")))?;
-        Ok(n > 0)
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            // A signal interrupted the wait (EINTR: e.g. SIGSTOP and
+            // SIGCONT of this process): an early wake-up, not a failure —
+            // callers re-check their condition and wait again.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(e) => Err(self.err(format!("{e:?}"))),
+        }
     }
 
     /// Async wait through tokio's reactor (needs a tokio runtime).

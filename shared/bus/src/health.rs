@@ -189,7 +189,9 @@ impl Monitor {
 
     fn check_dead(&mut self, now: Instant) {
         let overdue = self.entries.values().any(|e| {
-            e.dead_at.is_none() && e.last.is_some_and(|(t, _)| now.duration_since(t) > e.deadline)
+            e.dead_at.is_none()
+                && e.last
+                    .is_some_and(|(t, _)| now.duration_since(t) > e.deadline)
         });
         let due = self
             .last_list

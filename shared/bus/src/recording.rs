@@ -499,7 +499,9 @@ fn read_header<R: Read>(src: &mut Source<R>) -> Result<RecordingHeader, Recordin
         what: "instance name",
     };
     let (_, count) = p.u16("topic count")?;
-    let mut raw = Vec::with_capacity(usize::from(count));
+    // The count is read from the file: reserve for a plausible table only
+    // (a corrupt count of 65535 must not cost a 9 MB allocation).
+    let mut raw = Vec::with_capacity(usize::from(count).min(64));
     for _ in 0..count {
         let (id_at, id) = p.u16("topic id")?;
         let (at, bytes) = p.name("topic name length", "topic name")?;

@@ -439,7 +439,19 @@ impl<'b> Replayer<'b> {
             let Some(s) = self.sinks.get(&rec.topic) else {
                 continue;
             };
-            s.publish_bytes(&rec.header, &rec.payload)?;
+            // A record the bus cannot take (e.g. a slice longer than the
+            // topic holds) is bad input at its offset: stop there, like a
+            // corrupt record, keeping everything published before it.
+            if let Err(e) = s.publish_bytes(&rec.header, &rec.payload) {
+                stats.error_offset = Some(rec.offset);
+                stats.file_error = Some(format!(
+                    "record at byte {} ({}, {} payload bytes) rejected by the bus: {e}",
+                    rec.offset,
+                    s.desc().name,
+                    rec.payload.len()
+                ));
+                break;
+            }
             *stats.published.entry(rec.topic).or_default() += 1;
             on_record(&rec);
         }

@@ -7,7 +7,12 @@
 //! simulated truth's [`PlantParams`] under `[plant]`) and validates them.
 //! Every error names the file, the dotted key and the reason, e.g.
 //! `config/x.toml: optics.dm.coupling: must be in (0, 1), got 1.5`; unknown
-//! keys are rejected, so a typo never silently falls back to a default.
+//! keys are rejected, so a typo never silently falls back to a default. No
+//! key takes a non-finite number: a TOML `nan`, `inf` or `-inf` anywhere is
+//! rejected with its full key path (array elements as `[i]`). Syntax errors
+//! carry the line and column (1-based, columns in characters).
+//! [`Config::from_toml`] is the entry point from text (the fuzz target
+//! `config_parse` drives it); it never panics, whatever the text.
 //!
 //! ```
 //! let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/hcst-t.toml")).unwrap();
@@ -165,8 +170,18 @@ impl Config {
         Ok(cfg)
     }
 
-    /// Check all values and cross-section rules.
+    /// Check all values and cross-section rules: first that no number is
+    /// NaN or infinite (the error names the exact key), then each section's
+    /// own rules, then the rules across sections (the truth bench of
+    /// `[plant]` must itself be a valid bench; the photodiode's samples per
+    /// reading must fit the bus's 32-bit sample count). A configuration
+    /// that cannot be written as TOML (a `u64` beyond TOML's `i64`) is
+    /// invalid too: runs save theirs as `config.toml`.
     pub fn validate(&self) -> Result<(), ParamError> {
+        let tree = toml::Value::try_from(self).map_err(|e| {
+            ParamError::new("<document>", format!("cannot be represented as TOML: {e}"))
+        })?;
+        check_finite(&tree, "")?;
         if self.bench.name.trim().is_empty() {
             return Err(ParamError::new("bench.name", "must not be empty"));
         }
@@ -183,10 +198,21 @@ impl Config {
             .validate(self.optics.dm.n_act.pow(2))
             .map_err(|e| e.prefixed("control"))?;
         self.plant.validate().map_err(|e| e.prefixed("plant"))?;
+        self.validate_truth()?;
         self.dm.validate().map_err(|e| e.prefixed("dm"))?;
         self.photodiode
             .validate()
             .map_err(|e| e.prefixed("photodiode"))?;
+        if u32::try_from(self.photodiode.samples_per_reading).is_err() {
+            return Err(ParamError::new(
+                "photodiode.samples_per_reading",
+                format!(
+                    "must be at most {} (the bus carries it as a 32-bit count), got {}",
+                    u32::MAX,
+                    self.photodiode.samples_per_reading
+                ),
+            ));
+        }
         self.camera.validate().map_err(|e| e.prefixed("camera"))?;
         self.bus.validate().map_err(|e| match e {
             efc_bus::BusError::InvalidName { what, reason, .. } => {
@@ -195,6 +221,26 @@ impl Config {
             other => ParamError::new("bus", other.to_string()),
         })?;
         Ok(())
+    }
+
+    /// The truth bench (`[optics]` with `[plant]`'s aberrations, Lyot shift
+    /// and fiber offset) must pass the same rules as the model; the error
+    /// names the `[plant]` key that broke it.
+    fn validate_truth(&self) -> Result<(), ParamError> {
+        let Err(e) = self.plant.truth_params(&self.optics).validate() else {
+            return Ok(());
+        };
+        // The model passed these rules, so the plant's changes broke them.
+        let reason = format!("the truth bench is invalid: {}: {}", e.key, e.reason);
+        Err(if e.key.starts_with("aberrations") {
+            e.prefixed("plant")
+        } else if e.key.starts_with("coronagraph.lyot") {
+            ParamError::new("plant.lyot_shift", reason)
+        } else if e.key.starts_with("fibers") {
+            ParamError::new("plant.fiber_offset_lam0_d", reason)
+        } else {
+            ParamError::new("plant", reason)
+        })
     }
 
     /// The bus's slice sizes for this bench: DM actuators, camera pixels,
@@ -235,6 +281,29 @@ impl Config {
     }
 }
 
+/// The first NaN or infinite number in `v` (at dotted path `path`).
+fn check_finite(v: &toml::Value, path: &str) -> Result<(), ParamError> {
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Err(ParamError::new(
+            if path.is_empty() { "<document>" } else { path },
+            format!("must be a finite number, got {f}"),
+        )),
+        toml::Value::Array(items) => items
+            .iter()
+            .enumerate()
+            .try_for_each(|(i, item)| check_finite(item, &format!("{path}[{i}]"))),
+        toml::Value::Table(t) => t.iter().try_for_each(|(k, item)| {
+            let key = if path.is_empty() {
+                k.clone()
+            } else {
+                format!("{path}.{k}")
+            };
+            check_finite(item, &key)
+        }),
+        _ => Ok(()),
+    }
+}
+
 /// " (line L, column C)" of the error's span, if any.
 fn location(text: &str, e: &toml::de::Error) -> String {
     match e.span() {
@@ -246,18 +315,46 @@ fn location(text: &str, e: &toml::de::Error) -> String {
     }
 }
 
+/// 1-based line and column (in characters) of byte `offset` of `text`; an
+/// offset past the end or inside a character counts as the character's start.
 fn line_col(text: &str, offset: usize) -> (usize, usize) {
-    let before = &text[..offset.min(text.len())];
+    let before = &text[..floor_char_boundary(text, offset)];
     let line = before.matches('\n').count() + 1;
-    let col = before
-        .rfind('\n')
-        .map_or(before.len(), |p| before.len() - p - 1)
-        + 1;
+    let line_start = before.rfind('\n').map_or(0, |p| p + 1);
+    let col = before[line_start..].chars().count() + 1;
     (line, col)
 }
 
+/// The largest character boundary of `text` at or before `offset`.
+fn floor_char_boundary(text: &str, offset: usize) -> usize {
+    let mut i = offset.min(text.len());
+    while !text.is_char_boundary(i) {
+        i -= 1;
+    }
+    i
+}
+
+/// The dotted name of a table header line (`[a.b]`, `[[a.b]]`, with spaces
+/// or quotes around the parts, and a trailing comment), and whether it is
+/// an array-of-tables header; `None` if the line is not a header.
+fn header_name(trimmed: &str) -> Option<(String, bool)> {
+    let (inner, array) = if let Some(rest) = trimmed.strip_prefix("[[") {
+        (rest.split("]]").next()?, true)
+    } else {
+        (trimmed.strip_prefix('[')?.split(']').next()?, false)
+    };
+    let name = inner
+        .split('.')
+        .map(|p| p.trim().trim_matches(|c| c == '"' || c == '\''))
+        .collect::<Vec<_>>()
+        .join(".");
+    Some((name, array))
+}
+
 /// Best-effort dotted key of a TOML error: the table header in force at the
-/// error's position, plus the key on its line or the field the message names.
+/// error's position (an array of tables with the index of its element, e.g.
+/// `optics.fibers[0]`), plus the key on its line or the field the message
+/// names.
 fn locate_key(text: &str, e: &toml::de::Error) -> String {
     let Some(span) = e.span() else {
         return "<document>".to_string();
@@ -265,6 +362,8 @@ fn locate_key(text: &str, e: &toml::de::Error) -> String {
     let start = span.start.min(text.len());
     let mut table = String::new();
     let mut line_key: Option<String> = None;
+    // Elements seen so far of each array of tables.
+    let mut elements: std::collections::HashMap<String, usize> = Default::default();
     let mut offset = 0;
     for line in text.split_inclusive('\n') {
         let trimmed = line.trim();
@@ -272,11 +371,21 @@ fn locate_key(text: &str, e: &toml::de::Error) -> String {
         if offset > start {
             break;
         }
-        if trimmed.starts_with('[') {
-            table = trimmed
-                .trim_matches(|c| c == '[' || c == ']')
-                .trim()
-                .to_string();
+        if let Some((name, array)) = header_name(trimmed) {
+            table = if array {
+                let n = elements.entry(name.clone()).or_insert(0);
+                *n += 1;
+                format!("{name}[{}]", *n - 1)
+            } else {
+                // A sub-table of an array element: `[a.b.c]` after `[[a.b]]`.
+                elements
+                    .iter()
+                    .filter(|(arr, _)| name.starts_with(&format!("{arr}.")))
+                    .max_by_key(|(arr, _)| arr.len())
+                    .map_or(name.clone(), |(arr, n)| {
+                        format!("{arr}[{}]{}", n - 1, &name[arr.len()..])
+                    })
+            };
             line_key = None;
         } else if start < line_end
             && let Some((k, _)) = trimmed.split_once('=')
@@ -292,11 +401,50 @@ fn locate_key(text: &str, e: &toml::de::Error) -> String {
         .nth(1)
         .filter(|_| e.message().contains("field"))
         .map(str::to_string);
-    let leaf = line_key.or(named);
-    match (table.is_empty(), leaf) {
-        (true, Some(k)) => k,
-        (true, None) => "<document>".to_string(),
-        (false, Some(k)) => format!("{table}.{k}"),
-        (false, None) => table,
+    // A missing field's span is the table that lacks it: its header, an
+    // inline table's value (on its key's line), or nothing for the root.
+    let missing = e.message().starts_with("missing field");
+    if span.is_empty() && span.start == 0 {
+        table.clear();
+        line_key = None;
+    }
+    let parts: Vec<String> = match (line_key, named) {
+        (Some(k), Some(f)) if missing => vec![k, f],
+        (Some(k), _) => vec![k],
+        (None, f) => f.into_iter().collect(),
+    };
+    let key = std::iter::once(table)
+        .chain(parts)
+        .filter(|p| !p.is_empty())
+        .collect::<Vec<_>>()
+        .join(".");
+    if key.is_empty() {
+        "<document>".to_string()
+    } else {
+        key
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{header_name, line_col};
+
+    #[test]
+    fn line_col_counts_characters_and_never_splits_one() {
+        let t = "a = 1\nλλ = x\n";
+        assert_eq!(line_col(t, 0), (1, 1));
+        assert_eq!(line_col(t, 6), (2, 1));
+        // Byte 8 is the second λ; byte 9 is inside it.
+        assert_eq!(line_col(t, 8), (2, 2));
+        assert_eq!(line_col(t, 9), (2, 2));
+        assert_eq!(line_col(t, 1000), (3, 1));
+    }
+
+    #[test]
+    fn header_names() {
+        assert_eq!(header_name("[a.b]"), Some(("a.b".into(), false)));
+        assert_eq!(header_name("[[ a . b ]] # x"), Some(("a.b".into(), true)));
+        assert_eq!(header_name("[\"a\".b] # [c]"), Some(("a.b".into(), false)));
+        assert_eq!(header_name("a = [1]"), None);
     }
 }

@@ -164,11 +164,144 @@ fn control_and_plant_values_name_the_key() {
     rejects(
         &replace(&t, "actuator_gain_rms = 0.05", "actuator_gain_rms = nan"),
         "plant.actuator_gain_rms",
-        "[0, 0.5)",
+        "must be a finite number, got NaN",
     );
     rejects(
         &replace(&t, "adc_bits = 16", "adc_bits = 0"),
         "plant.photodiode",
         "adc_bits",
+    );
+}
+
+#[test]
+fn non_finite_numbers_name_their_exact_key() {
+    let t = shipped();
+    // Checks that lump several fields under one key are preceded by the
+    // finiteness check, which names the field itself.
+    rejects(
+        &replace(&t, "read_noise_e = 10.0", "read_noise_e = inf"),
+        "plant.photodiode.read_noise_e",
+        "must be a finite number, got inf",
+    );
+    rejects(
+        &replace(&t, "full_well_e = 1.0e5", "full_well_e = -inf"),
+        "plant.camera.full_well_e",
+        "got -inf",
+    );
+    rejects(
+        &replace(
+            &t,
+            "knee_cycles_per_d = 5.0\nseed = 3\n",
+            "knee_cycles_per_d = nan\nseed = 3\n",
+        ),
+        "optics.aberrations.surfaces[2].knee_cycles_per_d",
+        "got NaN",
+    );
+    rejects(
+        &replace(&t, "log10reg = [-3.0]", "log10reg = [-3.0, nan]"),
+        "control.log10reg[1]",
+        "got NaN",
+    );
+    rejects(
+        &format!("{t}\n[photodiode]\nrate_hz = nan\n"),
+        "photodiode.rate_hz",
+        "got NaN",
+    );
+}
+
+#[test]
+fn arrays_of_tables_are_named_with_their_index() {
+    let t = shipped();
+    rejects(
+        &replace(&t, "seed = 4\n", "seed = 4\nsede = 4\n"),
+        "optics.aberrations.surfaces[3].sede",
+        "unknown field",
+    );
+    rejects(
+        &replace(&t, "mode_fwhm_lam0_d = 1.4", "mode_fwhm_lam0_d = \"wide\""),
+        "optics.fibers[0].mode_fwhm_lam0_d",
+        "invalid type",
+    );
+}
+
+#[test]
+fn the_truth_bench_must_be_a_valid_bench() {
+    let t = shipped();
+    // Within the plant's ±0.1 D, but the 0.9 D stop then leaves the pupil grid.
+    rejects(
+        &replace(&t, "lyot_shift = [0.005, 0.0]", "lyot_shift = [0.08, 0.0]"),
+        "plant.lyot_shift",
+        "inside the pupil grid",
+    );
+    let own = "\n[[plant.aberrations.surfaces]]\nrms_nm = -3.0\nindex = 3.0\nseed = 1\n";
+    rejects(
+        &replace(
+            &t,
+            "\n[plant.photodiode]",
+            &format!("{own}\n[plant.photodiode]"),
+        ),
+        "plant.aberrations.surfaces[0].rms_nm",
+        "in [0, 10000] nm",
+    );
+}
+
+#[test]
+fn samples_per_reading_must_fit_the_bus() {
+    rejects(
+        &format!(
+            "{}\n[photodiode]\nsamples_per_reading = 5000000000\n",
+            shipped()
+        ),
+        "photodiode.samples_per_reading",
+        "32-bit",
+    );
+}
+
+#[test]
+fn syntax_errors_give_line_and_column() {
+    let t = replace(&shipped(), "coupling = 0.15", "coupling = = 0.15");
+    let line = t.lines().position(|l| l.contains("= = 0.15")).unwrap() + 1;
+    let err = Config::from_toml(&t, "test.toml").unwrap_err();
+    assert!(matches!(err, ConfigError::Parse { .. }), "{err}");
+    assert_eq!(err.key(), "optics.dm.coupling", "{err}");
+    assert!(
+        err.to_string()
+            .contains(&format!("(line {line}, column 12)")),
+        "{err}"
+    );
+    // Columns count characters, not bytes.
+    let err = Config::from_toml("[bench]\nname = \"λλ\" x\n", "test.toml").unwrap_err();
+    assert!(err.to_string().contains("(line 2, column 13)"), "{err}");
+}
+
+#[test]
+fn missing_keys_are_named_wherever_the_table_is() {
+    let t = shipped();
+    // A missing section: the error has no table span.
+    let start = t.find("# Wavefront sensing and control").unwrap();
+    let end = t.find("# The simulated truth").unwrap();
+    let without_control = format!("{}{}", &t[..start], &t[end..]);
+    rejects(&without_control, "control", "missing field `control`");
+    // The same when the file starts with a table header (e.g. as
+    // `toml::to_string` orders tables) rather than with `[bench]`.
+    let bands_first = format!("[bands.mono]\nwavelengths_nm = [635.0]\n\n{without_control}")
+        .replacen("\n[bands.mono]\nwavelengths_nm = [635.0]\n", "\n", 1);
+    rejects(&bands_first, "control", "missing field `control`");
+    rejects("", "bench", "missing field `bench`");
+    // A missing key of an inline table.
+    let inline = replace(
+        &replace(
+            &t,
+            "pupil_samples = 128\n",
+            "pupil_samples = 128\nmetrics = {}\n",
+        ),
+        "[optics.metrics]\n",
+        "",
+    )
+    .replacen("aperture_radius_lam0_d = 0.7\n", "", 1);
+    rejects(
+        &inline,
+        "optics.metrics.aperture_radius_lam0_d",
+        "missing field",
     );
 }

@@ -365,6 +365,13 @@ impl PhotodiodeParams {
             "request_timeout_ms",
             "must be > 0",
         )?;
+        // A reading must be able to complete before its request times out.
+        let reading_ms = self.samples_per_reading as f64 / self.rate_hz * 1e3;
+        check(
+            reading_ms < self.request_timeout_ms,
+            "request_timeout_ms",
+            "must exceed a reading's duration (samples_per_reading / rate_hz)",
+        )?;
         Ok(())
     }
 }
