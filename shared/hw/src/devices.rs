@@ -366,9 +366,10 @@ impl PhotodiodeParams {
             "must be > 0",
         )?;
         // A reading must be able to complete before its request times out.
+        // (A count beyond the bus's u32 is efc-config's error, with its key.)
         let reading_ms = self.samples_per_reading as f64 / self.rate_hz * 1e3;
         check(
-            reading_ms < self.request_timeout_ms,
+            self.samples_per_reading > u32::MAX as usize || reading_ms < self.request_timeout_ms,
             "request_timeout_ms",
             "must exceed a reading's duration (samples_per_reading / rate_hz)",
         )?;
@@ -384,5 +385,29 @@ impl CameraParams {
             "exposure_s",
             "must be in (0, 60] s",
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A reading of 100 samples at 10 kHz lasts 10 ms: a timeout of 10 ms
+    /// or less could never be met and is refused under its key.
+    #[test]
+    fn the_photodiode_timeout_must_exceed_a_reading() {
+        let ok = PhotodiodeParams::default();
+        assert!(ok.validate().is_ok());
+        let short = PhotodiodeParams {
+            request_timeout_ms: 10.0,
+            ..PhotodiodeParams::default()
+        };
+        let e = short.validate().unwrap_err();
+        assert_eq!(e.key, "request_timeout_ms");
+        let just = PhotodiodeParams {
+            request_timeout_ms: 10.5,
+            ..PhotodiodeParams::default()
+        };
+        assert!(just.validate().is_ok());
     }
 }
