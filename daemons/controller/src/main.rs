@@ -36,9 +36,6 @@ fn slot(mode: Mode) -> usize {
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let mut kits = Kits::new(&setup.config)?;
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
-    let mut estimates = bus.subscriber::<Estimate>()?;
-    let control = bus.publisher::<DmControl>()?;
     let mut command = DVector::zeros(kits.fiber().n_actuators());
     let optics = serde_json::to_string(&setup.config.optics)?;
     // Per mode: the linearisation, and whether it came from the file (used
@@ -56,8 +53,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             .join(f)
     });
     if let Some(path) = &file_path {
-        let bad =
-            |why: String| ConfigInvalid(format!("control.jacobian_file {}: {why}", path.display()));
+        let bad = |why: String| {
+            ConfigInvalid(format!(
+                "{}: control.jacobian_file {}: {why}",
+                args.config.display(),
+                path.display()
+            ))
+        };
         let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
         let file: JacobianFile = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         let fiber = kits.fiber();
@@ -90,6 +92,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             .into());
         }
     }
+    // The bus only once the configuration (and its Jacobian file) is good.
+    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let mut estimates = bus.subscriber::<Estimate>()?;
+    let control = bus.publisher::<DmControl>()?;
     let mut said_pixel = false;
     let mut seq = 0u64;
     let rt = runtime()?;

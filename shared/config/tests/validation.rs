@@ -168,8 +168,8 @@ fn control_and_plant_values_name_the_key() {
     );
     rejects(
         &replace(&t, "adc_bits = 16", "adc_bits = 0"),
-        "plant.photodiode",
-        "adc_bits",
+        "plant.photodiode.adc_bits",
+        "must be in 1..=32",
     );
 }
 

@@ -239,33 +239,56 @@ impl PlantParams {
                 ));
             }
         }
-        if let Some(pd) = &self.photodiode {
-            let ok = pd.electrons_at_p0.is_finite()
-                && pd.electrons_at_p0 > 0.0
-                && pd.read_noise_e >= 0.0
-                && pd.dark_e >= 0.0
-                && (1..=32).contains(&pd.adc_bits)
-                && pd.full_scale_e > 0.0;
-            if !ok {
-                return Err(ParamError::new(
-                    "photodiode",
-                    "electrons_at_p0 and full_scale_e must be positive, noises ≥ 0, adc_bits in 1..=32",
-                ));
+        // Each value under its own key (`photodiode.adc_bits`, ...).
+        let field = |section: &str, key: &str, ok: bool, why: &str| {
+            if ok {
+                Ok(())
+            } else {
+                Err(ParamError::new(format!("{section}.{key}"), why))
             }
+        };
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+        if let Some(pd) = &self.photodiode {
+            let s = "photodiode";
+            field(
+                s,
+                "electrons_at_p0",
+                positive(pd.electrons_at_p0),
+                "must be > 0",
+            )?;
+            field(
+                s,
+                "read_noise_e",
+                non_negative(pd.read_noise_e),
+                "must be ≥ 0",
+            )?;
+            field(s, "dark_e", non_negative(pd.dark_e), "must be ≥ 0")?;
+            field(
+                s,
+                "adc_bits",
+                (1..=32).contains(&pd.adc_bits),
+                "must be in 1..=32",
+            )?;
+            field(s, "full_scale_e", positive(pd.full_scale_e), "must be > 0")?;
         }
         if let Some(c) = &self.camera {
-            let ok = c.electrons_at_peak.is_finite()
-                && c.electrons_at_peak > 0.0
-                && c.read_noise_e >= 0.0
-                && c.dark_e >= 0.0
-                && c.full_well_e > 0.0
-                && c.bias_e >= 0.0;
-            if !ok {
-                return Err(ParamError::new(
-                    "camera",
-                    "electrons_at_peak and full_well_e must be positive, noises and bias ≥ 0",
-                ));
-            }
+            let s = "camera";
+            field(
+                s,
+                "electrons_at_peak",
+                positive(c.electrons_at_peak),
+                "must be > 0",
+            )?;
+            field(
+                s,
+                "read_noise_e",
+                non_negative(c.read_noise_e),
+                "must be ≥ 0",
+            )?;
+            field(s, "dark_e", non_negative(c.dark_e), "must be ≥ 0")?;
+            field(s, "full_well_e", positive(c.full_well_e), "must be > 0")?;
+            field(s, "bias_e", non_negative(c.bias_e), "must be ≥ 0")?;
         }
         Ok(())
     }
