@@ -9,7 +9,7 @@ mod common;
 use common::*;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmUser, Frame, Measure, PdReading};
-use efc_bus::{Bus, Liveness, Monitor, Sizing};
+use efc_bus::{Bus, Monitor, Sizing};
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::plant::Plant;
 use std::path::PathBuf;
@@ -43,27 +43,6 @@ fn daemon(bin: &str, cfg: &std::path::Path, tb: &TestBus) -> Proc {
             .spawn()
             .unwrap(),
     )
-}
-
-fn wait_alive(mon: &mut Monitor, names: &[&str]) {
-    for n in names {
-        mon.watch(n, Duration::from_secs(2));
-    }
-    let t0 = Instant::now();
-    loop {
-        let r = mon.poll().unwrap();
-        if names.iter().all(|n| {
-            r.iter()
-                .any(|d| d.name == *n && d.liveness == Liveness::Alive)
-        }) {
-            return;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "daemons not alive: {r:?}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 /// The next `dm/applied` that `accept` takes.

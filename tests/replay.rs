@@ -19,7 +19,7 @@ use efc_bus::recording::{self, Record};
 use efc_bus::schema::*;
 use efc_bus::tap::sink;
 use efc_bus::topics::{DmApplied, DmControl, Estimate, Measure, PdReading, Topic};
-use efc_bus::{Bus, Liveness, Monitor};
+use efc_bus::{Bus, Monitor};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -62,25 +62,6 @@ fn close(what: &str, got: &[f64], want: &[f64], not_bitwise: &mut usize) {
             (g - w).abs() <= 1e-12 * scale,
             "{what}[{i}]: replayed {g:e}, recorded {w:e}"
         );
-    }
-}
-
-fn wait_alive(bus: &Bus, names: &[&str]) {
-    let mut mon = Monitor::new(bus).unwrap();
-    for n in names {
-        mon.watch(n, Duration::from_secs(1));
-    }
-    let end = Instant::now() + Duration::from_secs(60);
-    loop {
-        let r = mon.poll().unwrap();
-        if names.iter().all(|n| {
-            r.iter()
-                .any(|d| d.name == *n && d.liveness == Liveness::Alive)
-        }) {
-            return;
-        }
-        assert!(Instant::now() < end, "daemons not alive: {r:?}");
-        std::thread::sleep(Duration::from_millis(20));
     }
 }
 
@@ -130,7 +111,8 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
     };
     let _est = spawn(env!("CARGO_BIN_EXE_efc-estimator"));
     let _ctl = spawn(env!("CARGO_BIN_EXE_efc-controller"));
-    wait_alive(&bus, &["efc-estimator", "efc-controller"]);
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-estimator", "efc-controller"]);
 
     let mut not_bitwise = 0;
     let (mut seen_est, mut seen_ctl) = (0, 0);

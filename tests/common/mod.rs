@@ -88,3 +88,25 @@ impl Drop for Proc {
 pub fn s(v: &[&str]) -> Vec<String> {
     v.iter().map(|x| x.to_string()).collect()
 }
+
+/// Waits (≤ 60 s) until every daemon of `names` sends heartbeats.
+pub fn wait_alive(mon: &mut efc_bus::Monitor, names: &[&str]) {
+    for n in names {
+        mon.watch(n, std::time::Duration::from_secs(2));
+    }
+    let t0 = std::time::Instant::now();
+    loop {
+        let r = mon.poll().unwrap();
+        if names.iter().all(|n| {
+            r.iter()
+                .any(|d| d.name == *n && d.liveness == efc_bus::Liveness::Alive)
+        }) {
+            return;
+        }
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(60),
+            "daemons not alive: {r:?}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}

@@ -258,22 +258,14 @@ pub struct RecordArgs {
 
 /// Run `efcctl record`: every topic of the instance into a file.
 pub fn record(a: &RecordArgs) -> anyhow::Result<()> {
+    let select =
+        tap::topic_filter(&a.topics).map_err(|why| InputError(format!("--topics: {why}")))?;
     let bus = a
         .opts
         .open(&format!("efcctl-record-{}", std::process::id()))?;
     let file =
         std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let known: Vec<&str> = all_topics().iter().map(|d| d.name).collect();
-    if let Some(bad) = a.topics.iter().find(|t| !known.contains(&t.as_str())) {
-        return Err(InputError(format!(
-            "--topics: unknown topic {bad:?} (known: {})",
-            known.join(", ")
-        ))
-        .into());
-    }
-    let mut rec = Recorder::with_topics(&bus, std::io::BufWriter::new(file), |name| {
-        a.topics.is_empty() || a.topics.iter().any(|t| t == name)
-    })?;
+    let mut rec = Recorder::with_topics(&bus, std::io::BufWriter::new(file), select)?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;

@@ -101,12 +101,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     while !answered {
         if let Some(r) = responses.receive()? {
             if r.request_seq == seq {
-                let end = r
-                    .message
-                    .iter()
-                    .position(|&b| b == 0)
-                    .unwrap_or(r.message.len());
-                let msg = String::from_utf8_lossy(&r.message[..end]).into_owned();
+                let msg = r.message_str();
                 if r.code != 0 {
                     bail!("the supervisor refused the run: {msg}");
                 }
@@ -497,12 +492,7 @@ pub fn control(bus: &efc_bus::Bus, command: ControlCommand) -> anyhow::Result<St
     loop {
         while let Some(r) = responses.receive()? {
             if r.request_seq == seq {
-                let end = r
-                    .message
-                    .iter()
-                    .position(|&b| b == 0)
-                    .unwrap_or(r.message.len());
-                let msg = String::from_utf8_lossy(&r.message[..end]).into_owned();
+                let msg = r.message_str();
                 let state = efc_daemon::RunState::from_u32(r.state)
                     .map_or("unknown".to_string(), |s| format!("{s:?}").to_lowercase());
                 if r.code != 0 {

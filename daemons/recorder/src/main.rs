@@ -10,8 +10,7 @@
 use anyhow::Context;
 use clap::Parser;
 use efc_bus::clock::unix_ns;
-use efc_bus::tap::Recorder;
-use efc_bus::topics::all_topics;
+use efc_bus::tap::{Recorder, topic_filter};
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -68,7 +67,7 @@ fn open(
     bus: &efc_bus::Bus,
     dir: &Path,
     k: u32,
-    topics: &[String],
+    select: &dyn Fn(&str) -> bool,
 ) -> anyhow::Result<(FileRecorder, PathBuf)> {
     let path = dir.join(format!(
         "{}-{}-{k}.efcrec",
@@ -80,9 +79,7 @@ fn open(
         inner: BufWriter::new(file),
         bytes: 0,
     };
-    let rec = Recorder::with_topics(bus, out, |name| {
-        topics.is_empty() || topics.iter().any(|t| t == name)
-    })?;
+    let rec = Recorder::with_topics(bus, out, select)?;
     tracing::info!("recording to {}", path.display());
     Ok((rec, path))
 }
@@ -106,18 +103,13 @@ fn close(rec: FileRecorder, path: &Path) -> anyhow::Result<()> {
 
 fn run(args: &Args) -> anyhow::Result<()> {
     let setup = args.daemon.setup()?;
-    let known: Vec<&str> = all_topics().iter().map(|d| d.name).collect();
-    if let Some(bad) = args.topics.iter().find(|t| !known.contains(&t.as_str())) {
-        return Err(ConfigInvalid(format!(
-            "--topics: unknown topic {bad:?} (known: {})",
-            known.join(", ")
-        ))
-        .into());
-    }
+    // Checked before the bus opens.
+    let select =
+        topic_filter(&args.topics).map_err(|why| ConfigInvalid(format!("--topics: {why}")))?;
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating the record directory {}", args.dir.display()))?;
     let (bus, mut hb) = setup.open(NAME, Duration::from_millis(100))?;
-    let (mut rec, mut path) = open(&bus, &args.dir, 0, &args.topics)?;
+    let (mut rec, mut path) = open(&bus, &args.dir, 0, &select)?;
     let mut k = 0;
     let max_bytes = args.max_mb.max(1) * 1024 * 1024;
     let rt = runtime()?;
@@ -142,7 +134,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
             }
             if rec.bytes_written() >= max_bytes {
                 k += 1;
-                let (next, next_path) = open(&bus, &args.dir, k, &args.topics)?;
+                let (next, next_path) = open(&bus, &args.dir, k, &select)?;
                 let old = std::mem::replace(&mut rec, next);
                 close(old, &path)?;
                 path = next_path;

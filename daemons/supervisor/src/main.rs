@@ -124,14 +124,6 @@ struct Sup {
     disturbed: Option<String>,
 }
 
-fn message(text: &str) -> [u8; 112] {
-    let mut m = [0u8; 112];
-    let b = text.as_bytes();
-    let n = b.len().min(111);
-    m[..n].copy_from_slice(&b[..n]);
-    m
-}
-
 impl Sup {
     fn respond(&self, req: &ControlRequest, code: u32, text: &str) -> Result<(), Abort> {
         self.resp.send(&ControlResponse {
@@ -139,7 +131,7 @@ impl Sup {
             iteration: self.iteration,
             state: self.state as u32,
             code,
-            message: message(text),
+            message: ControlResponse::encode_message(text),
         })?;
         Ok(())
     }

@@ -492,6 +492,28 @@ pub struct ControlResponse {
     pub message: [u8; 112],
 }
 
+impl ControlResponse {
+    /// `text` as the zero-padded [`ControlResponse::message`] field
+    /// (truncated to 111 bytes, so a terminating zero always remains).
+    pub fn encode_message(text: &str) -> [u8; 112] {
+        let mut m = [0u8; 112];
+        let b = text.as_bytes();
+        let n = b.len().min(111);
+        m[..n].copy_from_slice(&b[..n]);
+        m
+    }
+
+    /// The message as text (up to its first zero byte).
+    pub fn message_str(&self) -> String {
+        let end = self
+            .message
+            .iter()
+            .position(|&b| b == 0)
+            .unwrap_or(self.message.len());
+        String::from_utf8_lossy(&self.message[..end]).into_owned()
+    }
+}
+
 impl Default for ControlResponse {
     fn default() -> Self {
         Zeroable::zeroed()

@@ -186,6 +186,20 @@ pub fn all_taps(bus: &Bus) -> Result<Vec<Box<dyn Tap>>, BusError> {
     taps(bus, |_| true)
 }
 
+/// A topic selection from names given by an operator (`--topics a,b`):
+/// every topic when `names` is empty; an unknown name is an error that lists
+/// the known ones.
+pub fn topic_filter(names: &[String]) -> Result<impl Fn(&str) -> bool + '_, String> {
+    let known: Vec<&str> = all_topics().iter().map(|d| d.name).collect();
+    if let Some(bad) = names.iter().find(|t| !known.contains(&t.as_str())) {
+        return Err(format!(
+            "unknown topic {bad:?} (known: {})",
+            known.join(", ")
+        ));
+    }
+    Ok(move |name: &str| names.is_empty() || names.iter().any(|t| t == name))
+}
+
 /// Subscribers to the topics of the instance whose name `select` takes
 /// (e.g. `"photodiode/reading"`), as byte taps, in topic-id order.
 pub fn taps(bus: &Bus, select: impl Fn(&str) -> bool) -> Result<Vec<Box<dyn Tap>>, BusError> {
