@@ -528,3 +528,45 @@ fn malformed_dm_commands_on_the_bus_never_reach_the_device() {
     assert!(seen >= 1, "the device saw no write at all");
     let _ = std::fs::remove_file(&cfg_path);
 }
+
+/// The DM writer is up (its first heartbeat: `efcctl up`'s "alive",
+/// systemd's READY) only once its device holds the safe state. Without a
+/// plant (the simulated device's other end) it stays unheard; once the
+/// plant answers it beats, and its first published state is the safe one.
+#[test]
+fn the_dm_writer_is_alive_only_once_its_device_is_safe() {
+    let tb = TestBus::new("dmup");
+    let cfg_path = config(&tb, "");
+    let bus = Bus::open(
+        &tb.params,
+        "test-dmup",
+        Sizing {
+            actuators: 144,
+            ..Sizing::default()
+        },
+    )
+    .unwrap();
+    let mut mon = Monitor::new(&bus).unwrap();
+    mon.watch("efc-dm", Duration::from_secs(2));
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let _dm = daemon("efc-dm", &cfg_path, &tb);
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(1500) {
+        let r = mon.poll().unwrap();
+        let dm = r.iter().find(|d| d.name == "efc-dm").unwrap();
+        assert_eq!(
+            dm.liveness,
+            efc_bus::Liveness::Unknown,
+            "the DM writer beat before its device answered: {dm:?}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    wait_alive(&mut mon, &["efc-dm"]);
+    let (h, _) = applied_where(&applied, Duration::from_secs(30), |_| true);
+    assert!(
+        h.flags & APPLIED_SAFE != 0,
+        "first DM state not the safe one: {h:?}"
+    );
+    let _ = std::fs::remove_file(&cfg_path);
+}

@@ -192,7 +192,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let safe_state = p.safe_state;
     let watch = p.watch.clone();
     let result = rt.block_on(async {
-        hb.beat(0)?;
+        // The first heartbeat (systemd's READY, `efcctl up`'s "alive")
+        // only once the device holds the safe state: a DM writer whose
+        // device (the simulated one: the plant) has not answered yet is
+        // not up. Beating before it made a run started at once find the
+        // writer silent while its first write waited for a late plant.
         w.safe(safe_state, "start-up").await?;
         hb.beat(0)?;
         // Watched daemons ever seen alive, and whether one was lost since.

@@ -9,7 +9,7 @@ use efc_bus::schema::LoopStatus;
 use efc_bus::tap::{self, Recorder, Timing};
 use efc_bus::testdata;
 use efc_bus::topics::{Status, all_topics};
-use efc_bus::{Bus, BusParams, HeartbeatSender, Liveness, Monitor, Sizing};
+use efc_bus::{Bus, BusParams, HeartbeatSender, Monitor, Sizing};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -217,12 +217,7 @@ fn health(opts: &BusOpts, listen_ms: u64) -> anyhow::Result<()> {
         "daemon", "state", "age [ms]", "deadline", "pid", "restarts"
     );
     for d in report {
-        let state = match d.liveness {
-            Liveness::Alive => "alive",
-            Liveness::Silent => "SILENT",
-            Liveness::Dead => "DEAD",
-            Liveness::Unknown => "unknown",
-        };
+        let state = d.liveness.label();
         println!(
             "{:<24} {:<8} {:>10} {:>10} {:>8} {:>8}",
             d.name,

@@ -1183,12 +1183,7 @@ fn bus_view(
         let mut heard = BTreeSet::new();
         for d in &report {
             heard.insert(d.name.clone());
-            let state = match d.liveness {
-                Liveness::Alive => "alive",
-                Liveness::Silent => "SILENT",
-                Liveness::Dead => "DEAD",
-                Liveness::Unknown => "unknown",
-            };
+            let state = d.liveness.label();
             let restarts = records.get(&d.name).map_or(d.restarts, |r| r.restarts);
             println!(
                 "{:<24} {:<8} {:>10} {:>8} {:>8}",

@@ -175,12 +175,13 @@ impl Sup {
                     .iter()
                     .copied()
                     .chain(camera)
-                    .filter(|n| {
-                        !report
+                    .filter_map(|n| {
+                        let l = report
                             .iter()
-                            .any(|d| d.name == *n && d.liveness == Liveness::Alive)
+                            .find(|d| d.name == n)
+                            .map_or(Liveness::Unknown, |d| d.liveness);
+                        (l != Liveness::Alive).then(|| format!("{n} ({})", l.meaning()))
                     })
-                    .map(|n| n.to_string())
                     .collect();
                 // A daemon restarted (by the launcher or systemd) between
                 // two polls is alive again, but it lost what it was doing.
@@ -518,7 +519,13 @@ impl Sup {
                 mode_name(mode)
             ))
         })? {
-            self.checkpoint().await?;
+            // Nothing is in flight yet: a daemon lost and back meanwhile
+            // leaves nothing to start again (the checkpoint still blocks
+            // while the loop is faulted or paused).
+            match self.checkpoint().await {
+                Ok(()) | Err(Abort::Retry(_)) => {}
+                Err(e) => return Err(e),
+            }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
         let n = self.kits.fiber().n_actuators();

@@ -88,6 +88,28 @@ pub enum Liveness {
     Dead,
 }
 
+impl Liveness {
+    /// The word `efcctl status` prints (the bad states in capitals).
+    pub fn label(self) -> &'static str {
+        match self {
+            Liveness::Alive => "alive",
+            Liveness::Silent => "SILENT",
+            Liveness::Dead => "DEAD",
+            Liveness::Unknown => "unknown",
+        }
+    }
+
+    /// What the state means, for a log line or an error message.
+    pub fn meaning(self) -> &'static str {
+        match self {
+            Liveness::Alive => "alive",
+            Liveness::Silent => "heartbeat overdue",
+            Liveness::Dead => "process gone",
+            Liveness::Unknown => "no heartbeat heard yet",
+        }
+    }
+}
+
 /// The health of one daemon.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DaemonHealth {
