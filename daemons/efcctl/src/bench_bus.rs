@@ -31,6 +31,11 @@ pub struct BenchBusArgs {
     /// Write the table (markdown) here too.
     #[arg(long)]
     out: Option<std::path::PathBuf>,
+    /// Hold a PM QoS bound on the CPUs' wake-up latency [µs] while
+    /// measuring (`/dev/cpu_dma_latency`, as `supervisor.cpu_wakeup_latency_us`
+    /// does during a run).
+    #[arg(long)]
+    cpu_latency_us: Option<u32>,
 }
 
 /// Arguments of the hidden echo side.
@@ -314,6 +319,14 @@ pub fn run(a: &BenchBusArgs) -> anyhow::Result<()> {
     let base = format!("bench{pid}");
     let prefix = format!("efcbench{pid}_");
     let exe = std::env::current_exe().context("locating efcctl")?;
+    let _latency = match a.cpu_latency_us {
+        Some(us) => Some(
+            efc_daemon::cpu_latency::CpuLatencyRequest::new(us).with_context(|| {
+                format!("--cpu-latency-us {us}: {}", efc_daemon::cpu_latency::DEVICE)
+            })?,
+        ),
+        None => None,
+    };
     let (ping, pong) = buses(&base, &prefix, "bench-main")?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()

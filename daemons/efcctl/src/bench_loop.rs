@@ -39,7 +39,22 @@ pub struct BenchLoopArgs {
     /// (`taskset`), as `CPUAffinity=` would on the testbed.
     #[arg(long)]
     pin: bool,
+    /// Run the loop's chain (supervisor, DM writer, plant, photodiode) as
+    /// SCHED_FIFO at this priority (`chrt`), as `CPUSchedulingPolicy=fifo`
+    /// would on the testbed: the daemon on the critical path runs before
+    /// the others woken by the same message. Needs CAP_SYS_NICE.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=99))]
+    rt_priority: Option<u8>,
+    /// Sets `supervisor.cpu_wakeup_latency_us`: the supervisor holds this
+    /// PM QoS bound on the CPUs' wake-up latency [µs] during the run
+    /// (`/dev/cpu_dma_latency`; 0 keeps idle CPUs polling instead of
+    /// halting). Needs write access to the device.
+    #[arg(long)]
+    cpu_latency_us: Option<u32>,
 }
+
+/// The daemons on a probe step's critical path (`--rt-priority`).
+const CHAIN_RT: [&str; 4] = ["efc-supervisor", "efc-dm", "efc-plant", "efc-photodiode"];
 
 fn quantiles(mut v: Vec<f64>) -> String {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -108,6 +123,19 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     set(&mut t, "photodiode", "samples_per_reading", 10.into());
     set(&mut t, "bus", "instance", instance.clone().into());
     set(&mut t, "bus", "prefix", prefix.clone().into());
+    if let Some(us) = a.cpu_latency_us {
+        // Refused here, not only logged by the supervisor: a bench that
+        // asked for it must not silently measure without it.
+        efc_daemon::cpu_latency::CpuLatencyRequest::new(us).with_context(|| {
+            format!("--cpu-latency-us {us}: {}", efc_daemon::cpu_latency::DEVICE)
+        })?;
+        set(
+            &mut t,
+            "supervisor",
+            "cpu_wakeup_latency_us",
+            i64::from(us).into(),
+        );
+    }
     if let Some(n) = a.pupil_samples {
         set(&mut t, "optics", "pupil_samples", (n as i64).into());
     }
@@ -145,6 +173,21 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
                 .is_ok_and(|s| s.success());
             if !ok {
                 eprintln!("could not pin {name} (pid {pid}) to CPU {cpu}");
+            }
+        }
+    }
+    if let Some(prio) = a.rt_priority {
+        for (pid, name) in daemons(&prefix) {
+            if !CHAIN_RT.contains(&name.as_str()) {
+                continue;
+            }
+            let ok = Command::new("chrt")
+                .args(["-a", "-f", "-p", &prio.to_string(), &pid.to_string()])
+                .stdout(std::process::Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+            if !ok {
+                eprintln!("could not make {name} (pid {pid}) SCHED_FIFO {prio}");
             }
         }
     }

@@ -60,9 +60,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 height: light.camera_size as u32,
                 reserved: 0,
             };
-            state_pub.send_with(&h, n_f + light.camera.len(), |h, out| {
-                out[..n_f].copy_from_slice(&light.fiber_power);
-                out[n_f..].copy_from_slice(&light.camera);
+            state_pub.send_parts(&h, &[&light.fiber_power, &light.camera], |h| {
                 h.t_write_ns = now_ns();
             })?;
             tracing::debug!(
@@ -102,9 +100,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 changed = true;
             }
             if changed {
-                hb.beat(0)?;
+                // Around a computation that may be long (a large pupil, a
+                // broad band), but not on every state of a fast loop.
+                hb.beat_if_due(0)?;
                 publish(&heights, tip_tilt, dm_seq, ttm_seq)?;
-                hb.beat(0)?;
+                hb.beat_if_due(0)?;
                 continue;
             }
             tokio::select! {

@@ -122,6 +122,8 @@ struct Sup {
     /// Why the loop was disturbed since the last checkpoint (a fault or a
     /// restart): the iteration starts again when the daemons are back.
     disturbed: Option<String>,
+    /// `supervisor.cpu_wakeup_latency_us`: the PM QoS bound held during a run [µs].
+    wakeup_latency: Option<u32>,
 }
 
 impl Sup {
@@ -512,6 +514,24 @@ impl Sup {
     /// One run of `iterations` iterations in `self.mode`.
     async fn run_loop(&mut self, iterations: u64) -> Result<(), Abort> {
         let mode = self.mode;
+        // Held for the run, withdrawn when it ends (dropped with this frame).
+        let _latency =
+            self.wakeup_latency.and_then(
+                |us| match efc_daemon::cpu_latency::CpuLatencyRequest::new(us) {
+                    Ok(r) => {
+                        tracing::info!("CPU wake-up latency held at ≤ {us} µs during the run");
+                        Some(r)
+                    }
+                    Err(e) => {
+                        tracing::warn!(
+                            "supervisor.cpu_wakeup_latency_us = {us}: {}: {e}; the run goes on \
+                         without it",
+                            efc_daemon::cpu_latency::DEVICE
+                        );
+                        None
+                    }
+                },
+            );
         // The pixel model is built on first use (the loop stays responsive).
         while !self.kits.prepare(mode).map_err(|e| {
             Abort::Failed(format!(
@@ -799,6 +819,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         last_outcome: None,
         restarts: BTreeMap::new(),
         disturbed: None,
+        wakeup_latency: setup.config.supervisor.cpu_wakeup_latency_us,
     };
     let rt = runtime()?;
     rt.block_on(async {

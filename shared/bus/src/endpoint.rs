@@ -595,6 +595,32 @@ impl<T: SliceTopic> SlicePublisher<T> {
         self.deliver(sample)
     }
 
+    /// Sends the concatenation of `parts` in one pass into shared memory
+    /// (no zero-fill, no staging copy); `stamp` finishes the header
+    /// (initially `header`) after the payload is written, so a producer's
+    /// `t_write_ns` excludes the copy.
+    pub fn send_parts(
+        &self,
+        header: &T::Header,
+        parts: &[&[T::Elem]],
+        stamp: impl FnOnce(&mut T::Header),
+    ) -> Result<usize, BusError> {
+        let len = parts.iter().map(|p| p.len()).sum();
+        self.check_len(len)?;
+        let sample = self
+            .inner
+            .loan_slice_uninit(len)
+            .map_err(|e| self.send_err(format!("{e:?}")))?;
+        let mut it = parts.iter().flat_map(|p| p.iter().copied());
+        // `it` yields exactly `len` elements: the fallback is never used.
+        let mut sample =
+            sample.write_from_fn(|_| it.next().unwrap_or_else(bytemuck::Zeroable::zeroed));
+        let mut h = *header;
+        stamp(&mut h);
+        *sample.user_header_mut() = h;
+        self.deliver(sample)
+    }
+
     fn check_len(&self, len: usize) -> Result<(), BusError> {
         if len > self.max_len {
             return Err(BusError::TooLong {

@@ -28,6 +28,7 @@ use std::time::{Duration, Instant};
 pub struct HeartbeatSender {
     publisher: MsgPublisher<Health>,
     seq: u64,
+    last: Option<Instant>,
     name: [u8; crate::schema::NAME_LEN],
     period: Duration,
     systemd: crate::notify::ServiceNotifier,
@@ -39,6 +40,7 @@ impl HeartbeatSender {
         Ok(HeartbeatSender {
             publisher: bus.msg_publisher::<Health>()?,
             seq: 0,
+            last: None,
             name: encode_name(bus.name()),
             period,
             systemd: crate::notify::ServiceNotifier::from_env(),
@@ -64,8 +66,21 @@ impl HeartbeatSender {
         };
         self.publisher.send(&hb)?;
         self.seq += 1;
+        self.last = Some(Instant::now());
         self.systemd.beat(state, self.period);
         Ok(())
+    }
+
+    /// Beats only if half a period passed since the last heartbeat (or
+    /// none was sent); returns whether it beat. For a loop that beats
+    /// around every unit of work: the promise is kept without a send (and
+    /// its notifications) on the hot path each time.
+    pub fn beat_if_due(&mut self, state: u32) -> Result<bool, BusError> {
+        if self.last.is_some_and(|t| t.elapsed() < self.period / 2) {
+            return Ok(false);
+        }
+        self.beat(state)?;
+        Ok(true)
     }
 }
 

@@ -159,3 +159,25 @@ fn a_heartbeat_that_stops_is_silent_after_its_deadline() {
     hb.beat(0).unwrap();
     assert_eq!(of(&mon.poll().unwrap(), "t-daemon"), Liveness::Alive);
 }
+
+/// `beat_if_due` sends at most one heartbeat per half period: the first
+/// call beats, an immediate second one does not, one after half a period
+/// does; the monitor hears exactly the beats sent.
+#[test]
+fn beat_if_due_beats_at_most_every_half_period() {
+    let p = params("hbdue");
+    let daemon = Bus::open(&p.0, "t-daemon", Sizing::default()).unwrap();
+    let monitor_bus = Bus::open(&p.0, "t-monitor", Sizing::default()).unwrap();
+    let mut mon = Monitor::new(&monitor_bus).unwrap();
+    let mut hb = HeartbeatSender::new(&daemon, Duration::from_millis(200)).unwrap();
+    assert!(hb.beat_if_due(0).unwrap());
+    assert!(!hb.beat_if_due(0).unwrap());
+    std::thread::sleep(Duration::from_millis(110));
+    assert!(hb.beat_if_due(0).unwrap());
+    assert!(!hb.beat_if_due(0).unwrap());
+    let r = mon.poll().unwrap();
+    let d = r.iter().find(|d| d.name == "t-daemon").unwrap();
+    // Sequence numbers count the beats sent: 0 then 1.
+    assert_eq!(d.last.map(|h| h.seq), Some(1));
+    assert_eq!(d.liveness, Liveness::Alive);
+}

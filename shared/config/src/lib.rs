@@ -96,7 +96,28 @@ pub struct Config {
     /// `[camera]`: the camera grabber.
     #[serde(default)]
     pub camera: CameraParams,
+    /// `[supervisor]`: the loop supervisor (what it asks of the machine during a run).
+    #[serde(default)]
+    pub supervisor: SupervisorParams,
 }
+
+/// `[supervisor]`: the loop supervisor.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorParams {
+    /// Bound on the CPUs' wake-up latency [µs] that the supervisor asks of
+    /// the kernel (PM QoS, `/dev/cpu_dma_latency`) while a run is in
+    /// progress, and withdraws when it ends; absent: none asked. 0 keeps
+    /// idle CPUs polling instead of sleeping, which shortens every bus hop
+    /// of the loop (BENCHMARKS.md) at the cost of idle CPUs spinning in the
+    /// kernel during a run. The device must be writable by the supervisor.
+    #[serde(default)]
+    pub cpu_wakeup_latency_us: Option<u32>,
+}
+
+/// The largest wake-up latency bound accepted [µs] (1 s: beyond it the
+/// request bounds nothing).
+pub const MAX_WAKEUP_LATENCY_US: u32 = 1_000_000;
 
 /// A configuration that could not be read or is invalid.
 #[derive(Debug, thiserror::Error)]
@@ -214,6 +235,14 @@ impl Config {
             ));
         }
         self.camera.validate().map_err(|e| e.prefixed("camera"))?;
+        if let Some(us) = self.supervisor.cpu_wakeup_latency_us
+            && us > MAX_WAKEUP_LATENCY_US
+        {
+            return Err(ParamError::new(
+                "supervisor.cpu_wakeup_latency_us",
+                format!("must be at most {MAX_WAKEUP_LATENCY_US} µs, got {us}"),
+            ));
+        }
         self.bus.validate().map_err(|e| match e {
             efc_bus::BusError::InvalidName { what, reason, .. } => {
                 ParamError::new(format!("bus.{what}"), reason)

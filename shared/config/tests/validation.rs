@@ -305,3 +305,29 @@ fn missing_keys_are_named_wherever_the_table_is() {
         "missing field",
     );
 }
+
+#[test]
+fn the_supervisors_wakeup_latency_bound_is_checked() {
+    let t = shipped();
+    let ok = Config::from_toml(
+        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = 0\n"),
+        "x.toml",
+    )
+    .unwrap();
+    assert_eq!(ok.supervisor.cpu_wakeup_latency_us, Some(0));
+    rejects(
+        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = 2000000\n"),
+        "supervisor.cpu_wakeup_latency_us",
+        "at most 1000000",
+    );
+    rejects(
+        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = -1\n"),
+        "supervisor.cpu_wakeup_latency_us",
+        "",
+    );
+    rejects(
+        &format!("{t}\n[supervisor]\nlatency = 0\n"),
+        "supervisor.latency",
+        "unknown field",
+    );
+}

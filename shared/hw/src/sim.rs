@@ -36,18 +36,20 @@ fn view(h: &SimStateHeader, payload: &[f64]) -> StateView {
     }
 }
 
-/// Waits until the plant published the state that `done` accepts; returns it.
-fn wait_state(
+/// Waits until the plant published a state that `take` accepts (it reads
+/// the header and the payload in place, in shared memory); returns what
+/// `take` made of it.
+fn wait_state<R>(
     sub: &SliceSubscriber<SimState>,
     timeout: Duration,
     device: &'static str,
-    mut done: impl FnMut(&SimStateHeader) -> bool,
-) -> Result<StateView, HwError> {
+    mut take: impl FnMut(&SimStateHeader, &[f64]) -> Option<R>,
+) -> Result<R, HwError> {
     let end = Instant::now() + timeout;
     loop {
         while let Some(s) = sub.receive()? {
-            if done(s.header()) {
-                return Ok(view(s.header(), s.payload()));
+            if let Some(r) = take(s.header(), s.payload()) {
+                return Ok(r);
             }
         }
         let left = end.saturating_duration_since(Instant::now());
@@ -119,8 +121,9 @@ impl DeformableMirror for SimDeformableMirror {
         let end = Instant::now() + self.ack_timeout;
         loop {
             self.publisher.send(&h, heights_m)?;
-            match wait_state(&self.state, RESEND, "dm (plant)", |s| {
-                s.dm_applied_seq == applied_seq
+            // The acknowledgement is the header: the light is not copied.
+            match wait_state(&self.state, RESEND, "dm (plant)", |s, _| {
+                (s.dm_applied_seq == applied_seq).then_some(())
             }) {
                 Ok(_) => return Ok(()),
                 Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
@@ -184,8 +187,8 @@ impl TipTiltMirror for SimTipTilt {
                 tip,
                 tilt,
             })?;
-            match wait_state(&self.state, RESEND, "ttm (plant)", |s| {
-                s.ttm_applied_seq == applied_seq
+            match wait_state(&self.state, RESEND, "ttm (plant)", |s, _| {
+                (s.ttm_applied_seq == applied_seq).then_some(())
             }) {
                 Ok(_) => return Ok(()),
                 Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
@@ -242,7 +245,7 @@ impl Camera for SimCamera {
                 &self.state,
                 Duration::from_secs(10),
                 "camera (plant)",
-                |_| true,
+                |h, p| Some(view(h, p)),
             )?);
         }
         let t_start_ns = now_ns();
