@@ -293,3 +293,28 @@ fn recording_replays_byte_identical_and_truncation_names_the_offset() {
     .unwrap();
     assert!(w.write(5, 0, &[0u8; 3], &[]).is_err());
 }
+
+/// `efcctl bus topics | head -1`: a reader that closes the pipe stops
+/// efcctl as it stops any pipeline writer (exit 141, or 0 if everything
+/// fitted in the pipe before it closed), never with a panic message.
+#[test]
+fn a_closed_stdout_ends_efcctl_quietly() {
+    for _ in 0..5 {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+            .args(["bus", "topics"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Close the read end before efcctl writes its table.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            matches!(out.status.code(), Some(141) | Some(0)),
+            "{:?}: {err}",
+            out.status
+        );
+    }
+}

@@ -58,6 +58,12 @@ pub fn args_of(p: &BusParams) -> Vec<String> {
 impl Drop for TestBus {
     fn drop(&mut self) {
         self.params.remove_files();
+        // The launcher's log directory (`efcctl up`): kept when the test
+        // failed, for its logs.
+        if !std::thread::panicking() {
+            let dir = format!("/tmp/efc-{}-{}", self.params.instance, self.params.prefix);
+            let _ = std::fs::remove_dir_all(dir);
+        }
     }
 }
 

@@ -101,7 +101,51 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    let result = match cli.command {
+    quiet_on_closed_stdout();
+    let result = match std::panic::catch_unwind(|| dispatch(cli)) {
+        Ok(r) => r,
+        // The reader of stdout went away (`efcctl bus topics | head`): stop
+        // as a pipeline's writer does, after unwinding ran every cleanup.
+        Err(p) if is_closed_stdout(&*p) => return ExitCode::from(141),
+        Err(p) => std::panic::resume_unwind(p),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("efcctl: error: {e:#}");
+            if e.downcast_ref::<InputError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+/// `println!`'s panic when stdout is a closed pipe.
+fn is_closed_stdout(payload: &(dyn std::any::Any + Send)) -> bool {
+    let msg = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("");
+    msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe")
+}
+
+/// Silences the panic message of a write to a closed stdout (every other
+/// panic is reported as before).
+fn quiet_on_closed_stdout() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !is_closed_stdout(info.payload()) {
+            default(info);
+        }
+    }));
+}
+
+/// Runs one subcommand.
+fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
         Command::Model(args) => model::run(&args),
         Command::Simulate(args) => simulate::run(&args),
         Command::Bus(args) => bus::run(&args),
@@ -123,16 +167,5 @@ fn main() -> ExitCode {
         Command::Status(args) => launch::status(&args),
         Command::Install(args) => install::run(&args),
         Command::Launcher(args) => launch::launcher(&args),
-    };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("efcctl: error: {e:#}");
-            if e.downcast_ref::<InputError>().is_some() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::FAILURE
-            }
-        }
     }
 }

@@ -90,6 +90,12 @@ impl Drop for HeartbeatSender {
     }
 }
 
+/// How old heartbeat `hb` is at `now_ns` (`CLOCK_MONOTONIC` [ns]); a
+/// stamp from the future (it cannot be, on one clock) counts as fresh.
+fn beat_age(now_ns: u64, hb: &Heartbeat) -> Duration {
+    Duration::from_nanos(now_ns.saturating_sub(hb.t_write_ns))
+}
+
 /// What the monitor knows of a daemon.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Liveness {
@@ -132,7 +138,9 @@ pub struct DaemonHealth {
     pub name: String,
     /// Alive, silent, dead or unknown.
     pub liveness: Liveness,
-    /// Age of the last heartbeat.
+    /// Age of the last heartbeat: now minus its `t_write_ns` (one
+    /// `CLOCK_MONOTONIC` for every process), so a beat that waited in the
+    /// monitor's queue is as old as it is, not as old as its receipt.
     pub age: Option<Duration>,
     /// The deadline applied.
     pub deadline: Duration,
@@ -145,7 +153,7 @@ pub struct DaemonHealth {
 #[derive(Debug)]
 struct Entry {
     deadline: Duration,
-    last: Option<(Instant, Heartbeat)>,
+    last: Option<Heartbeat>,
     dead_at: Option<Instant>,
     restarts: u32,
 }
@@ -212,23 +220,22 @@ impl Monitor {
                 dead_at: None,
                 restarts: 0,
             });
-            if let Some((_, prev)) = &e.last
+            if let Some(prev) = &e.last
                 && (hb.seq < prev.seq || hb.pid != prev.pid)
             {
                 e.restarts += 1;
             }
-            e.last = Some((now, hb));
+            e.last = Some(hb);
             e.dead_at = None;
         }
         self.check_dead(now);
-        Ok(self.report(now))
+        Ok(self.report())
     }
 
     fn check_dead(&mut self, now: Instant) {
+        let now_ns = now_ns();
         let overdue = self.entries.values().any(|e| {
-            e.dead_at.is_none()
-                && e.last
-                    .is_some_and(|(t, _)| now.duration_since(t) > e.deadline)
+            e.dead_at.is_none() && e.last.is_some_and(|hb| beat_age(now_ns, &hb) > e.deadline)
         });
         let due = self
             .last_list
@@ -241,7 +248,7 @@ impl Monitor {
         // already cleaned up by another process).
         for e in self.entries.values_mut() {
             if e.dead_at.is_none()
-                && let Some((_, hb)) = &e.last
+                && let Some(hb) = &e.last
                 && !std::path::Path::new(&format!("/proc/{}", hb.pid)).exists()
             {
                 e.dead_at = Some(now);
@@ -275,11 +282,12 @@ impl Monitor {
         }
     }
 
-    fn report(&self, now: Instant) -> Vec<DaemonHealth> {
+    fn report(&self) -> Vec<DaemonHealth> {
+        let now_ns = now_ns();
         self.entries
             .iter()
             .map(|(name, e)| {
-                let age = e.last.as_ref().map(|(t, _)| now.duration_since(*t));
+                let age = e.last.as_ref().map(|hb| beat_age(now_ns, hb));
                 let liveness = if e.dead_at.is_some() {
                     Liveness::Dead
                 } else {
@@ -294,7 +302,7 @@ impl Monitor {
                     liveness,
                     age,
                     deadline: e.deadline,
-                    last: e.last.map(|(_, hb)| hb),
+                    last: e.last,
                     restarts: e.restarts,
                 }
             })

@@ -22,6 +22,16 @@ fn params(tag: &str) -> Scoped {
     })
 }
 
+/// A daemon's bus (node `t-daemon`) and a monitor on another node of the
+/// same instance, with that node; the scope guard comes first (dropped last).
+fn daemon_and_monitor(tag: &str) -> (Scoped, Bus, Monitor, Bus) {
+    let p = params(tag);
+    let daemon = Bus::open(&p.0, "t-daemon", Sizing::default()).unwrap();
+    let monitor_bus = Bus::open(&p.0, "t-monitor", Sizing::default()).unwrap();
+    let mon = Monitor::new(&monitor_bus).unwrap();
+    (p, daemon, mon, monitor_bus)
+}
+
 #[test]
 fn slices_longer_than_the_bench_are_refused_and_exact_ones_arrive() {
     let p = params("len");
@@ -140,10 +150,7 @@ fn blocking_and_tokio_waits_wake_on_send() {
 
 #[test]
 fn a_heartbeat_that_stops_is_silent_after_its_deadline() {
-    let p = params("hb");
-    let daemon = Bus::open(&p.0, "t-daemon", Sizing::default()).unwrap();
-    let monitor_bus = Bus::open(&p.0, "t-monitor", Sizing::default()).unwrap();
-    let mut mon = Monitor::new(&monitor_bus).unwrap();
+    let (_p, daemon, mut mon, _mb) = daemon_and_monitor("hb");
     mon.watch("t-daemon", Duration::from_millis(100));
     mon.watch("never-started", Duration::from_millis(100));
     let mut hb = HeartbeatSender::new(&daemon, Duration::from_millis(20)).unwrap();
@@ -165,10 +172,7 @@ fn a_heartbeat_that_stops_is_silent_after_its_deadline() {
 /// does; the monitor hears exactly the beats sent.
 #[test]
 fn beat_if_due_beats_at_most_every_half_period() {
-    let p = params("hbdue");
-    let daemon = Bus::open(&p.0, "t-daemon", Sizing::default()).unwrap();
-    let monitor_bus = Bus::open(&p.0, "t-monitor", Sizing::default()).unwrap();
-    let mut mon = Monitor::new(&monitor_bus).unwrap();
+    let (_p, daemon, mut mon, _mb) = daemon_and_monitor("hbdue");
     let mut hb = HeartbeatSender::new(&daemon, Duration::from_millis(200)).unwrap();
     assert!(hb.beat_if_due(0).unwrap());
     assert!(!hb.beat_if_due(0).unwrap());
@@ -180,4 +184,24 @@ fn beat_if_due_beats_at_most_every_half_period() {
     // Sequence numbers count the beats sent: 0 then 1.
     assert_eq!(d.last.map(|h| h.seq), Some(1));
     assert_eq!(d.liveness, Liveness::Alive);
+}
+
+/// A heartbeat is as old as its stamp, not its receipt: one that waited
+/// in the queue while the monitor was busy is silent once it is older than
+/// the deadline, even though the monitor only now receives it.
+#[test]
+fn a_queued_heartbeat_ages_from_its_stamp() {
+    let (_p, daemon, mut mon, _mb) = daemon_and_monitor("hbage");
+    mon.watch("t-daemon", Duration::from_millis(100));
+    let mut hb = HeartbeatSender::new(&daemon, Duration::from_millis(20)).unwrap();
+    hb.beat(0).unwrap();
+    std::thread::sleep(Duration::from_millis(150));
+    let r = mon.poll().unwrap();
+    let d = r.iter().find(|d| d.name == "t-daemon").unwrap();
+    assert_eq!(d.last.map(|h| h.seq), Some(0), "the beat was received");
+    assert_eq!(d.liveness, Liveness::Silent, "{d:?}");
+    assert!(
+        d.age.is_some_and(|a| a >= Duration::from_millis(150)),
+        "{d:?}"
+    );
 }
