@@ -258,7 +258,13 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
             id if id == Measure::ID => seqs[2].push(header::<MeasureRequest>(r).req_seq),
             id if id == PdReading::ID => seqs[3].push(header::<PhotodiodeReading>(r).seq),
             id if id == Estimate::ID => seqs[4].push(header::<EstimateHeader>(r).seq),
-            id if id == DmControl::ID => seqs[5].push(header::<DmChannelHeader>(r).seq),
+            // A controller's start-up zero (seq NO_SEQ) is outside its sequence.
+            id if id == DmControl::ID => {
+                let seq = header::<DmChannelHeader>(r).seq;
+                if seq != NO_SEQ {
+                    seqs[5].push(seq);
+                }
+            }
             _ => {}
         }
     }
@@ -397,4 +403,118 @@ cases! {
     kill_camera: "efc-camera", KILL;
     term_camera: "efc-camera", TERM;
     stop_camera: "efc-camera", STOP;
+}
+
+/// SMF NI of each row of a run directory's `iterations.csv`.
+fn ni_rows(run_dir: &std::path::Path) -> Vec<f64> {
+    let text = std::fs::read_to_string(run_dir.join("iterations.csv")).unwrap_or_default();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let col = head
+        .iter()
+        .position(|h| *h == "smf_ni")
+        .expect("an smf_ni column");
+    lines
+        .filter_map(|l| l.split(',').nth(col)?.parse().ok())
+        .collect()
+}
+
+/// A restarted controller knows no correction (the control channel's
+/// history died with its predecessor): it zeroes the channel at start-up,
+/// so the DM returns to no correction, and the next run starts from that
+/// state with supervisor, estimator and controller agreeing, and converges
+/// again. Before, the DM kept the old correction while the new controller
+/// started from zero.
+#[test]
+fn a_restarted_controller_zeroes_the_correction_and_the_next_run_starts_from_it() {
+    let tb = TestBus::new("ctlrestart");
+    let cfg_path = config(&tb);
+    let run1 = std::env::temp_dir().join(format!("{}run1", tb.params.prefix));
+    let run2 = std::env::temp_dir().join(format!("{}run2", tb.params.prefix));
+    let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
+    args.extend(tb.args());
+    let _files = Files(vec![cfg_path.clone(), run1.clone(), run2.clone()]);
+    let _cleanup = Cleanup {
+        args: args.clone(),
+        stopped: None,
+    };
+    let efcctl = env!("CARGO_BIN_EXE_efcctl");
+    let ok = |c: &mut Command, what: &str| {
+        let o = c.stdout(Stdio::null()).output().unwrap();
+        assert!(
+            o.status.success(),
+            "{what}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    ok(Command::new(efcctl).arg("up").args(&args), "up");
+    let bus = tb.open("ctl-restart-test");
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let run = |dir: &PathBuf| {
+        ok(
+            Command::new(efcctl).arg("run").args(&args).args([
+                "--iterations",
+                "3",
+                "--out",
+                dir.to_str().unwrap(),
+            ]),
+            "run",
+        );
+        ni_rows(dir)
+    };
+    let first = run(&run1);
+    let mut last = None;
+    while let Some(a) = applied.receive().unwrap() {
+        last = Some(a.payload().to_vec());
+    }
+    let corrected = last.expect("DM states during the run");
+    let peak = corrected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    assert!(
+        peak > 1e-10,
+        "no correction on the DM after a run: {peak} m"
+    );
+
+    let pid = pid_of("efc-controller", &tb.params.prefix).expect("the controller's pid");
+    signal(pid, Signal::KILL);
+    // The launcher restarts it (the DM writer holds its safe state
+    // meanwhile); the new controller's start-up zero is on the channel.
+    let end = Instant::now() + Duration::from_secs(30);
+    while pid_of("efc-controller", &tb.params.prefix).is_none_or(|p| p == pid) {
+        assert!(Instant::now() < end, "the controller was not restarted");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let mut mon = efc_bus::Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-controller"]);
+    while applied.receive().unwrap().is_some() {}
+    let second = run(&run2);
+    // The first state the DM applies out of its safe state: no correction
+    // (and no probe yet).
+    let mut first_state = None;
+    while let Some(a) = applied.receive().unwrap() {
+        if a.header().flags & APPLIED_SAFE == 0 {
+            first_state = Some(a.payload().to_vec());
+            break;
+        }
+    }
+    let state = first_state.expect("DM states during the second run");
+    let peak2 = state.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    assert!(
+        peak2 == 0.0,
+        "the second run began on the old correction ({peak2} m; before: {peak} m)"
+    );
+    assert!(
+        first.len() == 4 && second.len() == 4,
+        "{first:?} {second:?}"
+    );
+    // Both runs start from the uncorrected DM (the noise differs) ...
+    let r0 = second[0] / first[0];
+    assert!(
+        (0.5..2.0).contains(&r0),
+        "first NI {first:?}, second {second:?}"
+    );
+    // ... and the second converges as the first did.
+    assert!(
+        second[3] < 0.1 * second[0],
+        "second run did not converge: {second:?} (first {first:?})"
+    );
 }

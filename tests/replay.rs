@@ -82,9 +82,12 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
         .iter()
         .filter(|(_, r)| r.topic == Estimate::ID)
         .count();
+    // A controller's start-up zero (seq NO_SEQ) answers no estimate: the
+    // comparison is of the commands that answer estimates.
+    let startup = |h: &[u8]| bytemuck::pod_read_unaligned::<DmChannelHeader>(h).seq == NO_SEQ;
     let n_ctl = records
         .iter()
-        .filter(|(_, r)| r.topic == DmControl::ID)
+        .filter(|(_, r)| r.topic == DmControl::ID && !startup(&r.header))
         .count();
     assert!(
         n_est >= 3 && n_ctl >= 3,
@@ -162,11 +165,19 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
                 );
                 seen_est += 1;
             }
+            id if id == DmControl::ID && startup(&r.header) => {}
             id if id == DmControl::ID => {
                 let want: DmChannelHeader = bytemuck::pod_read_unaligned(&r.header);
                 let end = Instant::now() + wait;
                 let s = loop {
                     if let Some(s) = controls.receive().unwrap() {
+                        if s.header().seq == NO_SEQ {
+                            assert!(
+                                s.payload().iter().all(|&v| v == 0.0),
+                                "start-up command not zero"
+                            );
+                            continue;
+                        }
                         break s;
                     }
                     assert!(
@@ -207,10 +218,9 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
     // Nothing more than what was recorded.
     std::thread::sleep(Duration::from_millis(200));
     assert!(estimates.receive().unwrap().is_none(), "an extra estimate");
-    assert!(
-        controls.receive().unwrap().is_none(),
-        "an extra control command"
-    );
+    while let Some(c) = controls.receive().unwrap() {
+        assert_eq!(c.header().seq, NO_SEQ, "an extra control command");
+    }
     println!(
         "replayed {} messages: {n_est} estimates and {n_ctl} control commands as recorded \
          ({not_bitwise} values not bit-identical)",

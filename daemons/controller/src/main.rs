@@ -6,7 +6,7 @@
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{ChannelRole, DmChannelHeader};
+use efc_bus::schema::{ChannelRole, DmChannelHeader, NO_SEQ};
 use efc_bus::topics::{DmControl, Estimate};
 use efc_daemon::{
     ConfigInvalid, DaemonArgs, Kits, Mode, exit, init_logging, mode_of_kind, runtime,
@@ -96,6 +96,30 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
     let mut estimates = bus.subscriber::<Estimate>()?;
     let control = bus.publisher::<DmControl>()?;
+    // The correction a predecessor left on the control channel died with
+    // its publisher (the channel's history is the publisher's): this
+    // controller starts from zero, and says so on the channel (seq NO_SEQ:
+    // "not set", answering no estimate), so the DM writer (within its step
+    // limit), the estimator and the supervisor all start from the same
+    // command as the controller. On a first start the channel is zero anyway.
+    {
+        let t = now_ns();
+        control.send(
+            &DmChannelHeader {
+                seq: NO_SEQ,
+                iteration: 0,
+                cause_seq: NO_SEQ,
+                t_acq_ns: t,
+                t_write_ns: t,
+                role: ChannelRole::Control as u32,
+                probe_index: -1,
+                probe_sign: 0,
+                n: command.len() as u32,
+            },
+            command.as_slice(),
+        )?;
+        tracing::info!("control channel set to zero: a controller starts from no correction");
+    }
     let mut said_pixel = false;
     let mut seq = 0u64;
     let rt = runtime()?;

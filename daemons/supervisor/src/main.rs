@@ -514,6 +514,10 @@ impl Sup {
     /// One run of `iterations` iterations in `self.mode`.
     async fn run_loop(&mut self, iterations: u64) -> Result<(), Abort> {
         let mode = self.mode;
+        // Restarts before this run are not this run's: count from now.
+        for d in self.monitor.poll()? {
+            self.restarts.insert(d.name.clone(), d.restarts);
+        }
         // Held for the run, withdrawn when it ends (dropped with this frame).
         let _latency =
             self.wakeup_latency.and_then(
@@ -550,6 +554,13 @@ impl Sup {
         }
         let n = self.kits.fiber().n_actuators();
         let zeros = DVector::zeros(n);
+        // The control channel as it is now: its newest message (a restarted
+        // controller zeroed it since the last run, say).
+        while let Some(c) = self.control.receive()? {
+            if c.payload().len() == n {
+                self.last_control = Some((*c.header(), c.payload().to_vec()));
+            }
+        }
         let mut command = match &self.last_control {
             Some((_, u)) => DVector::from_column_slice(u),
             None => zeros.clone(),
@@ -705,7 +716,8 @@ impl Sup {
                 let ctrl_seq = loop {
                     let mut got = None;
                     while let Some(c) = self.control.receive()? {
-                        if c.header().iteration == it {
+                        // A controller's start-up zero (seq NO_SEQ) answers no estimate.
+                        if c.header().iteration == it && c.header().seq != NO_SEQ {
                             got = Some(*c.header());
                             self.last_control = Some((*c.header(), c.payload().to_vec()));
                             command = DVector::from_column_slice(c.payload());
