@@ -47,6 +47,25 @@ impl CpuLatencyRequest {
     }
 }
 
+/// Holds `latency_us` if set (`supervisor.cpu_wakeup_latency_us`), saying
+/// so in the log; a device that refuses is logged and the caller goes on
+/// without the bound (it makes hops faster, it is not needed for a run).
+pub fn hold(latency_us: Option<u32>) -> Option<CpuLatencyRequest> {
+    let us = latency_us?;
+    match CpuLatencyRequest::new(us) {
+        Ok(r) => {
+            tracing::info!("CPU wake-up latency held at ≤ {us} µs");
+            Some(r)
+        }
+        Err(e) => {
+            tracing::warn!(
+                "supervisor.cpu_wakeup_latency_us = {us}: {DEVICE}: {e}; going on without it"
+            );
+            None
+        }
+    }
+}
+
 /// The bound in force now (the smallest request held by any process) [µs];
 /// `None` when the device cannot be read.
 pub fn current_us() -> Option<i64> {

@@ -519,23 +519,7 @@ impl Sup {
             self.restarts.insert(d.name.clone(), d.restarts);
         }
         // Held for the run, withdrawn when it ends (dropped with this frame).
-        let _latency =
-            self.wakeup_latency.and_then(
-                |us| match efc_daemon::cpu_latency::CpuLatencyRequest::new(us) {
-                    Ok(r) => {
-                        tracing::info!("CPU wake-up latency held at ≤ {us} µs during the run");
-                        Some(r)
-                    }
-                    Err(e) => {
-                        tracing::warn!(
-                            "supervisor.cpu_wakeup_latency_us = {us}: {}: {e}; the run goes on \
-                         without it",
-                            efc_daemon::cpu_latency::DEVICE
-                        );
-                        None
-                    }
-                },
-            );
+        let _latency = efc_daemon::cpu_latency::hold(self.wakeup_latency);
         // The pixel model is built on first use (the loop stays responsive).
         while !self.kits.prepare(mode).map_err(|e| {
             Abort::Failed(format!(
