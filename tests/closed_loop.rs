@@ -11,10 +11,24 @@ use common::*;
 use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, SimSettings, Simulation};
 use std::process::Command;
 
-#[test]
-fn five_iterations_over_the_bus_equal_the_in_process_loop() {
-    let tb = TestBus::new("loop");
-    // HCST-T at N = 64 with truth = model: no [plant].
+/// `efcctl down`, then the removal of the config it needs: always, even
+/// when the test fails.
+struct Down(Vec<String>, std::path::PathBuf);
+
+impl Drop for Down {
+    fn drop(&mut self) {
+        let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+            .arg("down")
+            .args(&self.0)
+            .status();
+        let _ = std::fs::remove_file(&self.1);
+    }
+}
+
+/// HCST-T at N = 64 with truth = model (no `[plant]`), its daemons up on
+/// this test's bus: the parsed config, efcctl's `--config … --instance …`
+/// arguments, and the guard that stops them.
+fn up_noiseless(tb: &TestBus) -> (efc_config::Config, Vec<String>, Down) {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
         .unwrap();
     let mut table: toml::Table = toml::from_str(&text).unwrap();
@@ -23,25 +37,24 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     let cfg_path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
     std::fs::write(&cfg_path, toml::to_string(&table).unwrap()).unwrap();
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
+    args.extend(tb.args());
+    let up = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("up")
+        .args(&args)
+        .status()
+        .unwrap();
+    let down = Down(args.clone(), cfg_path);
+    assert!(up.success(), "efcctl up failed");
+    (cfg, args, down)
+}
+
+#[test]
+fn five_iterations_over_the_bus_equal_the_in_process_loop() {
+    let tb = TestBus::new("loop");
+    let (cfg, bus, _down) = up_noiseless(&tb);
     let out = std::env::temp_dir().join(format!("{}-run", tb.params.prefix));
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
-    let mut bus = s(&["--config", cfg_path.to_str().unwrap()]);
-    bus.extend(tb.args());
-
-    /// Always `efcctl down`, then remove the config it needs.
-    struct Down(Vec<String>, std::path::PathBuf);
-    impl Drop for Down {
-        fn drop(&mut self) {
-            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-                .arg("down")
-                .args(&self.0)
-                .status();
-            let _ = std::fs::remove_file(&self.1);
-        }
-    }
-    let up = Command::new(efcctl).arg("up").args(&bus).status().unwrap();
-    let _down = Down(bus.clone(), cfg_path.clone());
-    assert!(up.success(), "efcctl up failed");
     let run = Command::new(efcctl)
         .arg("run")
         .args(&bus)
@@ -53,12 +66,7 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
         "efcctl run: {}",
         String::from_utf8_lossy(&run.stderr)
     );
-    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
-    let bus_ni: Vec<f64> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
-        .collect();
+    let (bus_ni, _) = ni_columns(&out);
     for f in [
         "config.toml",
         "ni.png",
@@ -141,12 +149,7 @@ fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
         .filter_map(|l| l.split("(pid ").nth(1))
         .collect();
     assert_eq!(pids.len(), 7, "{stdout}");
-    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
-    let ni: Vec<f64> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(1).unwrap().parse().unwrap())
-        .collect();
+    let (ni, _) = ni_columns(&out);
     assert_eq!(ni.len(), 11);
     let best = ni.iter().copied().fold(f64::INFINITY, f64::min);
     assert!(ni[0] / best >= 100.0, "SMF NI {:e} → best {best:e}", ni[0]);
@@ -184,23 +187,6 @@ fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
     let _ = std::fs::remove_dir_all(&out);
 }
 
-/// The per-iteration SMF NI and camera dark-hole NI columns of a run's
-/// `iterations.csv`.
-fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
-    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
-    let mut lines = csv.lines();
-    assert_eq!(
-        lines.next(),
-        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s")
-    );
-    lines
-        .map(|l| {
-            let f: Vec<f64> = l.split(',').map(|v| v.parse().unwrap()).collect();
-            (f[1], f[2])
-        })
-        .unzip()
-}
-
 /// Pixel-mode EFC over the bus (every daemon a process, `efcctl run --mode
 /// pixel`, truth = model, noiseless, 4 iterations) against efc-wfsc's
 /// `Simulation` in pixel mode with the same config: per iteration the
@@ -223,33 +209,10 @@ fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
 #[test]
 fn pixel_mode_over_the_bus_equals_the_in_process_loop_to_f32_rounding() {
     let tb = TestBus::new("pxloop");
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-        .unwrap();
-    let mut table: toml::Table = toml::from_str(&text).unwrap();
-    table.remove("plant");
-    table["optics"]["pupil_samples"] = toml::Value::Integer(64);
-    let cfg_path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
-    std::fs::write(&cfg_path, toml::to_string(&table).unwrap()).unwrap();
-    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let iterations = 4usize;
+    let (cfg, bus, down) = up_noiseless(&tb);
     let out = std::env::temp_dir().join(format!("{}-pxrun", tb.params.prefix));
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
-    let mut bus = s(&["--config", cfg_path.to_str().unwrap()]);
-    bus.extend(tb.args());
-
-    struct Down(Vec<String>, std::path::PathBuf);
-    impl Drop for Down {
-        fn drop(&mut self) {
-            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-                .arg("down")
-                .args(&self.0)
-                .status();
-            let _ = std::fs::remove_file(&self.1);
-        }
-    }
-    let iterations = 4usize;
-    let up = Command::new(efcctl).arg("up").args(&bus).status().unwrap();
-    let down = Down(bus.clone(), cfg_path.clone());
-    assert!(up.success(), "efcctl up failed");
     let run = Command::new(efcctl)
         .arg("run")
         .args(&bus)

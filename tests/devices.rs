@@ -9,7 +9,7 @@ mod common;
 use common::*;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmUser, Frame, Measure, PdReading};
-use efc_bus::{Bus, Monitor, Sizing};
+use efc_bus::{Bus, Monitor};
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::plant::Plant;
 use std::path::PathBuf;
@@ -384,15 +384,7 @@ fn losing_the_commanding_daemon_puts_the_dm_in_its_safe_state() {
         "50",
     ]));
     let mut sup = Proc::efcctl(&hb_args);
-    let bus = Bus::open(
-        &tb.params,
-        "test-safe",
-        Sizing {
-            actuators: 144,
-            ..Sizing::default()
-        },
-    )
-    .unwrap();
+    let bus = Bus::open(&tb.params, "test-safe", cfg.bus_sizing()).unwrap();
     let mut mon = Monitor::new(&bus).unwrap();
     wait_alive(&mut mon, &["efc-plant", "efc-dm", "efc-supervisor"]);
     let applied = bus.subscriber::<DmApplied>().unwrap();
@@ -459,15 +451,7 @@ fn malformed_dm_commands_on_the_bus_never_reach_the_device() {
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let _plant = daemon("efc-plant", &cfg_path, &tb);
     let _dm = daemon("efc-dm", &cfg_path, &tb);
-    let bus = Bus::open(
-        &tb.params,
-        "test-baddm",
-        Sizing {
-            actuators: 144,
-            ..Sizing::default()
-        },
-    )
-    .unwrap();
+    let bus = Bus::open(&tb.params, "test-baddm", cfg.bus_sizing()).unwrap();
     let mut mon = Monitor::new(&bus).unwrap();
     wait_alive(&mut mon, &["efc-plant", "efc-dm"]);
     let applied = bus.subscriber::<DmApplied>().unwrap();
@@ -537,15 +521,8 @@ fn malformed_dm_commands_on_the_bus_never_reach_the_device() {
 fn the_dm_writer_is_alive_only_once_its_device_is_safe() {
     let tb = TestBus::new("dmup");
     let cfg_path = config(&tb, "");
-    let bus = Bus::open(
-        &tb.params,
-        "test-dmup",
-        Sizing {
-            actuators: 144,
-            ..Sizing::default()
-        },
-    )
-    .unwrap();
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let bus = Bus::open(&tb.params, "test-dmup", cfg.bus_sizing()).unwrap();
     let mut mon = Monitor::new(&bus).unwrap();
     mon.watch("efc-dm", Duration::from_secs(2));
     let applied = bus.subscriber::<DmApplied>().unwrap();

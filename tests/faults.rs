@@ -405,20 +405,6 @@ cases! {
     stop_camera: "efc-camera", STOP;
 }
 
-/// SMF NI of each row of a run directory's `iterations.csv`.
-fn ni_rows(run_dir: &std::path::Path) -> Vec<f64> {
-    let text = std::fs::read_to_string(run_dir.join("iterations.csv")).unwrap_or_default();
-    let mut lines = text.lines();
-    let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let col = head
-        .iter()
-        .position(|h| *h == "smf_ni")
-        .expect("an smf_ni column");
-    lines
-        .filter_map(|l| l.split(',').nth(col)?.parse().ok())
-        .collect()
-}
-
 /// A restarted controller knows no correction (the control channel's
 /// history died with its predecessor): it zeroes the channel at start-up,
 /// so the DM returns to no correction, and the next run starts from that
@@ -460,7 +446,7 @@ fn a_restarted_controller_zeroes_the_correction_and_the_next_run_starts_from_it(
             ]),
             "run",
         );
-        ni_rows(dir)
+        ni_columns(dir).0
     };
     let first = run(&run1);
     let mut last = None;

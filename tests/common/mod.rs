@@ -116,3 +116,20 @@ pub fn wait_alive(mon: &mut efc_bus::Monitor, names: &[&str]) {
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
 }
+
+/// The per-iteration SMF NI and camera dark-hole NI columns of a run's
+/// `iterations.csv`.
+pub fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
+    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s")
+    );
+    lines
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').map(|v| v.parse().unwrap()).collect();
+            (f[1], f[2])
+        })
+        .unzip()
+}

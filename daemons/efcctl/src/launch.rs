@@ -25,7 +25,7 @@ use crate::bus::BusOpts;
 use crate::systemd;
 use anyhow::Context;
 use efc_bus::topics::Status;
-use efc_bus::{Bus, BusParams, Liveness, Monitor};
+use efc_bus::{Bus, BusParams, Liveness, Monitor, Sizing};
 use rustix::process::{Pid, Signal, kill_process};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::ffi::OsString;
@@ -662,6 +662,21 @@ fn tail(path: &Path, n: usize) -> String {
 /// bus, printing each as it comes alive. `check` runs each round (its error
 /// ends the wait); `late` makes the error after `timeout_s` with the
 /// daemons still missing.
+/// `efcctl up`'s node on the instance and its monitor watching `names`
+/// (deadline 1 s); the bus is returned to outlive the monitor.
+fn up_monitor(
+    params: &BusParams,
+    sizing: Sizing,
+    names: &[&str],
+) -> anyhow::Result<(Bus, Monitor)> {
+    let bus = Bus::open(params, &format!("efcctl-up-{}", std::process::id()), sizing)?;
+    let mut mon = Monitor::new(&bus)?;
+    for n in names {
+        mon.watch(n, Duration::from_secs(1));
+    }
+    Ok((bus, mon))
+}
+
 fn wait_alive(
     mon: &mut Monitor,
     names: &[&str],
@@ -788,15 +803,7 @@ fn up_systemd(a: &UpArgs) -> anyhow::Result<()> {
             systemd::TARGET
         );
     }
-    let bus = Bus::open(
-        &params,
-        &format!("efcctl-up-{}", std::process::id()),
-        sizing,
-    )?;
-    let mut mon = Monitor::new(&bus)?;
-    for n in &names {
-        mon.watch(n, Duration::from_secs(1));
-    }
+    let (_bus, mut mon) = up_monitor(&params, sizing, &names)?;
     wait_alive(
         &mut mon,
         &names,
@@ -868,15 +875,7 @@ pub fn up(a: &UpArgs) -> anyhow::Result<()> {
     }
 
     // Listen before the daemons start (heartbeats have no history).
-    let bus = Bus::open(
-        &params,
-        &format!("efcctl-up-{}", std::process::id()),
-        sizing,
-    )?;
-    let mut mon = Monitor::new(&bus)?;
-    for n in &names {
-        mon.watch(n, Duration::from_secs(1));
-    }
+    let (_bus, mut mon) = up_monitor(&params, sizing, &names)?;
 
     let log_path = dir.join(LAUNCHER_LOG);
     let log = OpenOptions::new()
