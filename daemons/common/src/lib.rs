@@ -2,6 +2,7 @@
 //! plus bus overrides), logging, the bus, the heartbeat, and shutdown on
 //! SIGTERM/SIGINT. Daemons stay thin: parse config, open the bus, run the loop.
 
+pub mod ahead;
 pub mod cpu_latency;
 pub mod darkhole;
 pub mod timer;

@@ -8,6 +8,7 @@ use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, DmChannelHeader, NO_SEQ};
 use efc_bus::topics::{DmControl, Estimate};
+use efc_daemon::ahead::Ahead;
 use efc_daemon::{
     ConfigInvalid, DaemonArgs, Kits, Mode, exit, init_logging, mode_of_kind, runtime,
     shutdown_signal,
@@ -38,10 +39,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let mut kits = Kits::new(&setup.config)?;
     let mut command = DVector::zeros(kits.fiber().n_actuators());
     let optics = serde_json::to_string(&setup.config.optics)?;
-    // Per mode: the linearisation, and whether it came from the file (used
-    // for the first iteration only).
-    let mut lins: [Option<Linearization>; 2] = [None, None];
-    let mut from_file = [false, false];
+    // Per mode: the linearisation at the command the next iteration starts
+    // from, computed as soon as that command is published (a file's is
+    // held for the first iteration only).
+    let mut lins: [Ahead<Linearization>; 2] = [Ahead::new(), Ahead::new()];
     // A calibrated Jacobian for the first iteration, if the config names
     // one: `efcctl calibrate` writes fibxel Jacobians; a pixel one (its rows
     // the dark-hole pixels) is kept for the pixel model.
@@ -76,8 +77,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         let pixel_rows = fiber.dark_hole.pixels().len() * channels;
         if file.rows == fiber_rows {
             tracing::info!("fiber-mode Jacobian from {}", path.display());
-            lins[0] = Some(fiber.engine.linearization_from(&file.matrix())?);
-            from_file[0] = true;
+            lins[0].set(fiber.engine.linearization_from(&file.matrix())?, 0);
         } else if file.rows == pixel_rows {
             tracing::info!(
                 "pixel-mode Jacobian from {} (for the first pixel-mode iteration)",
@@ -170,8 +170,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                                     path.display()
                                 ))
                             })?;
-                            lins[1] = Some(kit.engine.linearization_from(&file.matrix())?);
-                            from_file[1] = true;
+                            lins[1].set(kit.engine.linearization_from(&file.matrix())?, 0);
                         }
                         (None, Some(path)) => tracing::info!(
                             "control.jacobian_file {} holds a fiber-mode Jacobian: pixel mode \
@@ -191,11 +190,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     );
                     continue;
                 }
-                let keep_file = from_file[i] && h.iteration == 0;
-                if !keep_file && kit.relinearize(h.iteration, lins[i].is_some()) {
-                    lins[i] = Some(kit.engine.linearize(&command)?);
-                }
-                let Some(l) = lins[i].as_mut() else { continue };
+                let l = lins[i].for_iteration(
+                    h.iteration,
+                    |it, had| kit.relinearize(it, had),
+                    || kit.engine.linearize(&command),
+                )?;
                 let t_acq_ns = now_ns();
                 let up = kit
                     .engine
@@ -221,6 +220,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     "control published"
                 );
                 seq += 1;
+                // The next iteration starts from this command: its
+                // Jacobian is computed now, while the DM applies it.
+                lins[i].prepare(
+                    h.iteration + 1,
+                    |it, had| kit.relinearize(it, had),
+                    || kit.engine.linearize(&command),
+                )?;
             }
         }
         anyhow::Ok(())

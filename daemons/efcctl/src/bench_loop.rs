@@ -39,10 +39,12 @@ pub struct BenchLoopArgs {
     /// (`taskset`), as `CPUAffinity=` would on the testbed.
     #[arg(long)]
     pin: bool,
-    /// Run the loop's chain (supervisor, DM writer, plant, photodiode) as
-    /// SCHED_FIFO at this priority (`chrt`), as `CPUSchedulingPolicy=fifo`
-    /// would on the testbed: the daemon on the critical path runs before
-    /// the others woken by the same message. Needs CAP_SYS_NICE.
+    /// Run the loop's daemons (supervisor, DM writer, photodiode,
+    /// estimator, controller) as SCHED_FIFO at this priority (`chrt`), as
+    /// `CPUSchedulingPolicy=fifo` would on the testbed: they run before any
+    /// ordinary process woken with them. The simulated bench (plant) stays
+    /// an ordinary process: a FIFO plant computing for milliseconds would
+    /// hold off every FIFO daemon woken on its CPU. Needs CAP_SYS_NICE.
     #[arg(long, value_parser = clap::value_parser!(u8).range(1..=99))]
     rt_priority: Option<u8>,
     /// Sets `supervisor.cpu_wakeup_latency_us`: the supervisor holds this
@@ -54,7 +56,13 @@ pub struct BenchLoopArgs {
 }
 
 /// The daemons on a probe step's critical path (`--rt-priority`).
-const CHAIN_RT: [&str; 4] = ["efc-supervisor", "efc-dm", "efc-plant", "efc-photodiode"];
+const CHAIN_RT: [&str; 5] = [
+    "efc-supervisor",
+    "efc-dm",
+    "efc-photodiode",
+    "efc-estimator",
+    "efc-controller",
+];
 
 fn quantiles(mut v: Vec<f64>) -> String {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -9,8 +9,9 @@
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{EstimateHeader, FrameHeader, MeasureRequest, MeasureRole};
+use efc_bus::schema::{EstimateHeader, FrameHeader, MeasureRequest, MeasureRole, NO_SEQ};
 use efc_bus::topics::{DmControl, Estimate, Frame, Measure, PdReading};
+use efc_daemon::ahead::Ahead;
 use efc_daemon::{
     DaemonArgs, Kits, LoopKit, Mode, estimate_kind, exit, init_logging, mode_from_wire, runtime,
     shutdown_signal,
@@ -34,7 +35,9 @@ fn main() -> std::process::ExitCode {
 /// The estimation state of one mode.
 #[derive(Default)]
 struct Feed {
-    lin: Option<Linearization>,
+    /// The Jacobian at the command of the iteration being estimated,
+    /// computed when that command was published.
+    lin: Ahead<Linearization>,
     /// (iteration, estimator, first request).
     current: Option<(u64, PairwiseEstimator, u64)>,
 }
@@ -51,10 +54,11 @@ fn feed(
     let pairs = kit.engine.pairs();
     match MeasureRole::from_u32(req.role) {
         Some(MeasureRole::Unprobed) => {
-            if kit.relinearize(req.iteration, f.lin.is_some()) {
-                f.lin = Some(kit.engine.linearize(command)?);
-            }
-            let Some(l) = &f.lin else { return Ok(None) };
+            let l = f.lin.for_iteration(
+                req.iteration,
+                |i, h| kit.relinearize(i, h),
+                || kit.engine.linearize(command),
+            )?;
             let plan = kit.engine.probe_plan(&l.blocks[0], &values);
             let mut est = PairwiseEstimator::new(values.len(), pairs);
             est.begin(plan.responses.clone());
@@ -115,10 +119,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let mut kits = Kits::new(&setup.config)?;
     let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
-    let mut requests = bus.msg_subscriber::<Measure>()?;
+    let requests = bus.msg_subscriber::<Measure>()?;
     let mut readings = bus.msg_subscriber::<PdReading>()?;
     let mut frames = bus.subscriber::<Frame>()?;
-    let control = bus.subscriber::<DmControl>()?;
+    let mut control = bus.subscriber::<DmControl>()?;
     let out = bus.publisher::<Estimate>()?;
     let mut command = DVector::zeros(kits.fiber().n_actuators());
     let mut fiber = Feed::default();
@@ -127,23 +131,50 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     // Pixel-mode frames (by request) waiting for the pixel model to be built.
     let mut pending: BTreeMap<u64, (FrameHeader, Vec<f32>)> = BTreeMap::new();
     let mut seq = 0u64;
+    // The mode of the last estimate: the controller's next command is its answer.
+    let mut last_mode: Option<Mode> = None;
     let rt = runtime()?;
     rt.block_on(async {
         let mut beat = tokio::time::interval(hb.period());
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
+            // Not woken by requests: they are drained before each answer
+            // is looked up (a wake-up per request would cost the
+            // supervisor's send, on the probe step's critical path).
             tokio::select! {
-                r = requests.ready() => r?,
                 r = readings.ready() => r?,
                 r = frames.ready() => r?,
+                r = control.ready() => r?,
                 // Also polls a pixel model being built.
                 _ = beat.tick() => hb.beat(0)?,
                 _ = &mut stop => break,
             }
             while let Some(c) = control.receive()? {
-                if c.payload().len() == command.len() {
-                    command.copy_from_slice(c.payload());
+                if c.payload().len() != command.len() {
+                    continue;
+                }
+                command.copy_from_slice(c.payload());
+                let h = c.header();
+                if h.seq == NO_SEQ {
+                    // A (re)started controller zeroed the correction.
+                    fiber.lin.forget();
+                    pixel.lin.forget();
+                } else if let Some(mode) = last_mode
+                    && let Some(kit) = kits.get(mode)
+                {
+                    // The next iteration starts from this command: its
+                    // Jacobian is computed now, while the DM applies it.
+                    let f = if mode == Mode::Pixel {
+                        &mut pixel
+                    } else {
+                        &mut fiber
+                    };
+                    f.lin.prepare(
+                        h.iteration + 1,
+                        |i, had| kit.relinearize(i, had),
+                        || kit.engine.linearize(&command),
+                    )?;
                 }
             }
             // A request is published before its answers: drained again
@@ -187,6 +218,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if let Some((mut h, data)) = feed(kit, &mut fiber, &command, &req, vec![value])? {
                     h.seq = seq;
                     out.send(&h, &data)?;
+                    last_mode = Some(Mode::Fiber);
                     seq += 1;
                 }
             }
@@ -220,6 +252,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if let Some((mut e, data)) = feed(kit, &mut pixel, &command, &req, values)? {
                     e.seq = seq;
                     out.send(&e, &data)?;
+                    last_mode = Some(Mode::Pixel);
                     seq += 1;
                 }
             }

@@ -549,7 +549,9 @@ impl Sup {
             Some((_, u)) => DVector::from_column_slice(u),
             None => zeros.clone(),
         };
-        let mut lin = None;
+        // The Jacobian at the command each iteration starts from, computed
+        // while that command is applied (not after the unprobed reading).
+        let mut lin = efc_daemon::ahead::Ahead::new();
         // Dark-hole exposure of the next unprobed frame (pixel mode).
         let mut exposure_s = self.kits.fiber().dark_hole.exposure_s();
         // Start from a settled state without probe.
@@ -629,16 +631,13 @@ impl Sup {
                         .kits
                         .get(mode)
                         .ok_or_else(|| Abort::Failed(format!("no {mode:?}-mode model")))?;
-                    if kit.relinearize(it, lin.is_some()) {
-                        lin = Some(
-                            kit.engine
-                                .linearize(&command)
-                                .map_err(|e| Abort::Failed(e.to_string()))?,
-                        );
-                    }
-                    let Some(l) = &lin else {
-                        unreachable!("linearised above")
-                    };
+                    let l = lin
+                        .for_iteration(
+                            it,
+                            |i, h| kit.relinearize(i, h),
+                            || kit.engine.linearize(&command),
+                        )
+                        .map_err(|e| Abort::Failed(e.to_string()))?;
                     match (&f0, mode) {
                         (Some(f), Mode::Pixel) => {
                             let i0 = kit
@@ -719,6 +718,18 @@ impl Sup {
                     let _ =
                         tokio::time::timeout(Duration::from_millis(20), self.control.ready()).await;
                 };
+                // The next iteration's Jacobian, at the command now being
+                // applied: computed while the DM and the plant work.
+                if it + 1 < iterations
+                    && let Some(kit) = self.kits.get(mode)
+                {
+                    lin.prepare(
+                        it + 1,
+                        |i, h| kit.relinearize(i, h),
+                        || kit.engine.linearize(&command),
+                    )
+                    .map_err(|e| Abort::Failed(e.to_string()))?;
+                }
                 state = self.wait_applied(|h| h.channel_seq[1] == ctrl_seq).await?;
                 Ok(false)
             }
