@@ -114,7 +114,8 @@ fn mismatched_schema_fails_with_a_clear_error() {
         err.contains(&tb.params.service_name("health")),
         "stderr: {err}"
     );
-    assert!(err.contains("efc_v1_Heartbeat"), "stderr: {err}");
+    let name = format!("efc_v{}_Heartbeat", efc_bus::SCHEMA_VERSION);
+    assert!(err.contains(&name), "stderr: {err}");
 }
 
 #[test]

@@ -77,6 +77,17 @@ fn poke(n: usize, fx: f64, fy: f64, amp_m: f64) -> Vec<f64> {
         .collect()
 }
 
+/// Sends heights `u` [m] as command `seq` of the DM's user channel.
+fn send_user(user: &efc_bus::SlicePublisher<DmUser>, seq: u64, u: &[f64]) {
+    let h = DmChannelHeader {
+        seq,
+        n: u.len() as u32,
+        role: ChannelRole::User as u32,
+        ..Default::default()
+    };
+    user.send(&h, u).unwrap();
+}
+
 struct Measurer<'a> {
     req: efc_bus::MsgPublisher<Measure>,
     readings: efc_bus::MsgSubscriber<PdReading>,
@@ -85,7 +96,53 @@ struct Measurer<'a> {
     _bus: &'a Bus,
 }
 
-impl Measurer<'_> {
+/// A test bus `name`, the HCST-T config at N = 64 on it (file and parsed),
+/// and this test's connection to the bus.
+fn bench(name: &str) -> (TestBus, PathBuf, efc_config::Config, Bus) {
+    let tb = TestBus::new(name);
+    let cfg_path = config(&tb, "");
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let bus = Bus::open(&tb.params, &format!("test-{name}"), cfg.bus_sizing()).unwrap();
+    (tb, cfg_path, cfg, bus)
+}
+
+/// The four device daemons of the simulated bench, each its own process.
+struct Devices {
+    _plant: Proc,
+    dm: Proc,
+    _camera: Proc,
+    _photodiode: Proc,
+}
+
+impl Devices {
+    /// Starts them with config `cfg` on `tb` and waits until `bus` hears
+    /// each one's heartbeat.
+    fn start(cfg: &std::path::Path, tb: &TestBus, bus: &Bus) -> Devices {
+        let d = Devices {
+            _plant: daemon("efc-plant", cfg, tb),
+            dm: daemon("efc-dm", cfg, tb),
+            _camera: daemon("efc-camera", cfg, tb),
+            _photodiode: daemon("efc-photodiode", cfg, tb),
+        };
+        let mut mon = Monitor::new(bus).unwrap();
+        wait_alive(
+            &mut mon,
+            &["efc-plant", "efc-dm", "efc-camera", "efc-photodiode"],
+        );
+        d
+    }
+}
+
+impl<'a> Measurer<'a> {
+    fn new(bus: &'a Bus) -> Self {
+        Measurer {
+            req: bus.msg_publisher::<Measure>().unwrap(),
+            readings: bus.msg_subscriber::<PdReading>().unwrap(),
+            frames: bus.subscriber::<Frame>().unwrap(),
+            seq: 0,
+            _bus: bus,
+        }
+    }
     fn ask(&mut self, state: u64, samples: u32, devices: u32) -> u64 {
         self.ask_exposed(state, samples, devices, 0.0)
     }
@@ -138,28 +195,11 @@ impl Measurer<'_> {
 
 #[test]
 fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
-    let tb = TestBus::new("dev");
-    let cfg_path = config(&tb, "");
-    let cfg = efc_config::Config::load(&cfg_path).unwrap();
-    let _plant = daemon("efc-plant", &cfg_path, &tb);
-    let mut dm = daemon("efc-dm", &cfg_path, &tb);
-    let _cam = daemon("efc-camera", &cfg_path, &tb);
-    let _pd = daemon("efc-photodiode", &cfg_path, &tb);
-    let bus = Bus::open(&tb.params, "test-devices", cfg.bus_sizing()).unwrap();
-    let mut mon = Monitor::new(&bus).unwrap();
-    wait_alive(
-        &mut mon,
-        &["efc-plant", "efc-dm", "efc-camera", "efc-photodiode"],
-    );
+    let (tb, cfg_path, cfg, bus) = bench("dev");
+    let mut devices = Devices::start(&cfg_path, &tb, &bus);
     let applied = bus.subscriber::<DmApplied>().unwrap();
     let user = bus.publisher::<DmUser>().unwrap();
-    let mut m = Measurer {
-        req: bus.msg_publisher::<Measure>().unwrap(),
-        readings: bus.msg_subscriber::<PdReading>().unwrap(),
-        frames: bus.subscriber::<Frame>().unwrap(),
-        seq: 0,
-        _bus: &bus,
-    };
+    let mut m = Measurer::new(&bus);
     // The start-up state: the safe (flat = zero) command, settled.
     let (h0, u0) = applied_where(&applied, Duration::from_secs(30), |h| {
         h.flags & APPLIED_SAFE != 0
@@ -186,16 +226,7 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
     // of the peak, far above the speckles they interfere with.
     let n = cfg.optics.dm.n_act;
     let u = poke(n, 3.0, 2.0, 10e-9);
-    user.send(
-        &DmChannelHeader {
-            seq: 0,
-            n: (n * n) as u32,
-            role: 3,
-            ..Default::default()
-        },
-        &u,
-    )
-    .unwrap();
+    send_user(&user, 0, &u);
     let (h1, u1) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 0);
     assert_eq!(u1, u, "the poke is applied as sent (within limits)");
     let r1 = m.ask_exposed(
@@ -345,7 +376,7 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
     );
 
     // SIGTERM: the DM writer publishes its safe state and exits cleanly.
-    let pid = dm.pid().to_string();
+    let pid = devices.dm.pid().to_string();
     assert!(
         std::process::Command::new("kill")
             .args(["-TERM", &pid])
@@ -357,7 +388,7 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
         h.flags & APPLIED_SAFE != 0
     });
     assert!(hs.applied_seq > h2.applied_seq && us.iter().all(|&v| v == 0.0));
-    assert!(dm.0.wait().unwrap().success());
+    assert!(devices.dm.0.wait().unwrap().success());
     let _ = std::fs::remove_file(&cfg_path);
 }
 
@@ -546,4 +577,83 @@ fn the_dm_writer_is_alive_only_once_its_device_is_safe() {
         "first DM state not the safe one: {h:?}"
     );
     let _ = std::fs::remove_file(&cfg_path);
+}
+
+#[test]
+fn an_armed_request_measures_the_state_that_includes_its_command() {
+    // A request sent before its command (as the supervisor sends a probe's)
+    // waits in the photodiode and the camera until `dm/applied` shows the
+    // settled state that includes the command, and measures that state.
+    let (tb, cfg_path, cfg, bus) = bench("arm");
+    let _devices = Devices::start(&cfg_path, &tb, &bus);
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let user = bus.publisher::<DmUser>().unwrap();
+    let mut m = Measurer::new(&bus);
+    let (h0, _) = applied_where(&applied, Duration::from_secs(30), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    let samples = 500;
+    let exposure = cfg.camera.exposure_s * 1e-3;
+    let r0 = m.ask(h0.applied_seq, samples, DEVICE_PHOTODIODE);
+    let before = m.reading(r0);
+    assert_eq!((before.n, before.flags), (samples, 0));
+    let mut after = [NO_SEQ; 4];
+    after[ChannelRole::User as usize] = 0;
+    let t_req = efc_bus::clock::now_ns();
+    m.req
+        .send(&MeasureRequest {
+            req_seq: 10,
+            dm_applied_seq: NO_SEQ,
+            after_channel_seq: after,
+            samples,
+            devices: DEVICE_PHOTODIODE | DEVICE_CAMERA,
+            exposure_s: exposure,
+            t_write_ns: t_req,
+            ..Default::default()
+        })
+        .unwrap();
+    m.seq = 10;
+    // Nothing answers while no state includes the command.
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(400) {
+        assert!(
+            m.readings.receive().unwrap().is_none(),
+            "answered before its DM state existed"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    send_user(&user, 0, &poke(cfg.optics.dm.n_act, 3.0, 2.0, 10e-9));
+    let (h1, _) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 0);
+    assert!(h1.applied_seq > h0.applied_seq);
+    let armed = m.reading(10);
+    let (fh, _) = m.frame(10);
+    assert_eq!(
+        (armed.dm_applied_seq, fh.dm_applied_seq),
+        (h1.applied_seq, h1.applied_seq),
+        "both devices measured the state with the command"
+    );
+    assert_eq!((armed.n, armed.flags), (samples, 0));
+    assert!(
+        armed.t0_ns >= h1.t_acq_ns,
+        "no sample from before the DM writer had the command"
+    );
+    // The same state asked for by its seq: the same light, within the noise.
+    let r2 = m.ask(h1.applied_seq, samples, DEVICE_PHOTODIODE);
+    let classic = m.reading(r2);
+    assert_eq!(classic.dm_applied_seq, h1.applied_seq);
+    let sigma = ((armed.variance + classic.variance) / samples as f64).sqrt();
+    assert!(
+        (armed.mean - classic.mean).abs() < 5.0 * sigma,
+        "armed {} vs classic {} ADU (σ {sigma})",
+        armed.mean,
+        classic.mean
+    );
+    // And not the light before the poke (its satellite is next to the fiber).
+    let sigma0 = ((armed.variance + before.variance) / samples as f64).sqrt();
+    assert!(
+        (armed.mean - before.mean).abs() > 20.0 * sigma0,
+        "armed {} vs before the poke {} ADU (σ {sigma0})",
+        armed.mean,
+        before.mean
+    );
 }

@@ -1,15 +1,17 @@
 //! efc-camera: exposes the science camera on `measure/request`, tags each
 //! frame with the DM state it was taken under, and discards (and retakes)
-//! frames whose exposure spans a DM change.
+//! frames whose exposure spans a DM change. An armed request is exposed
+//! once `dm/applied` shows its DM state.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{DEVICE_CAMERA, FrameHeader, MeasureRequest, NO_SEQ};
-use efc_bus::topics::{Frame, Measure};
+use efc_bus::topics::{DmApplied, Frame, Measure};
 use efc_daemon::{DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::detectors::CameraModel;
 use efc_hw::devices::{Camera, HwError};
 use efc_hw::sim::SimCamera;
+use efc_hw::trigger::Trigger;
 use std::time::Duration;
 
 const NAME: &str = "efc-camera";
@@ -27,23 +29,50 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let model = CameraModel::new(setup.config.plant.camera.as_ref(), cam.exposure_s);
     let mut device = SimCamera::new(&bus, size, model, args.seed.wrapping_add(2))?;
     let mut requests = bus.msg_subscriber::<Measure>()?;
+    let mut applied = bus.subscriber::<DmApplied>()?;
     let frames = bus.publisher::<Frame>()?;
     let mut frame_seq = 0u64;
+    // Armed requests, waiting for their DM state on `dm/applied`.
+    let mut trigger = Trigger::new();
     let rt = runtime()?;
     rt.block_on(async {
         let mut beat = tokio::time::interval(hb.period());
         let stop = shutdown_signal();
         tokio::pin!(stop);
         loop {
+            // Woken by `dm/applied` only while a request waits for its state.
+            let waiting = trigger.is_waiting();
             tokio::select! {
                 r = requests.ready() => r?,
-                _ = beat.tick() => { hb.beat(0)?; continue; }
+                r = applied.ready(), if waiting => r?,
+                _ = beat.tick() => {
+                    hb.beat(0)?;
+                    for r in trigger.expire(now_ns()) {
+                        tracing::error!(req = r.req_seq, "no frame: no DM state with the request's commands in time");
+                    }
+                    continue;
+                }
                 _ = &mut stop => break,
             }
+            let mut due = Vec::new();
             while let Some(req) = requests.receive()? {
                 if req.devices & DEVICE_CAMERA == 0 {
                     continue;
                 }
+                if req.is_armed() {
+                    let fired = trigger.arm(req, now_ns());
+                    due.extend(fired.bound);
+                    for r in fired.dropped {
+                        tracing::error!(req = r.req_seq, "no frame: too many armed requests");
+                    }
+                } else {
+                    due.push(req);
+                }
+            }
+            while let Some(s) = applied.receive()? {
+                due.extend(trigger.applied(s.header()));
+            }
+            for req in due {
                 hb.beat(0)?;
                 match expose(&mut device, &req, cam.exposure_s, cam.retries) {
                     Ok(f) => {

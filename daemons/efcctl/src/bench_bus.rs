@@ -36,6 +36,10 @@ pub struct BenchBusArgs {
     /// does during a run).
     #[arg(long)]
     cpu_latency_us: Option<u32>,
+    /// Idle time between round trips [µs] (both processes asleep), as
+    /// between the loop's messages; 0: back to back.
+    #[arg(long, default_value_t = 0)]
+    gap_us: u64,
 }
 
 /// Arguments of the hidden echo side.
@@ -267,6 +271,7 @@ async fn ping_loop<T: Tx, R: Rx>(
     mut rx: R,
     wait: Wait,
     count: usize,
+    gap: Duration,
 ) -> anyhow::Result<(Stats, Stats)> {
     // Handshake: ping HELLO until the echo answers.
     let t_end = Instant::now() + Duration::from_secs(20);
@@ -299,6 +304,9 @@ async fn ping_loop<T: Tx, R: Rx>(
         if i >= warm as u64 {
             rtt.push(t1 - t0);
             oneway.push(t1.saturating_sub(t_echo));
+        }
+        if !gap.is_zero() {
+            std::thread::sleep(gap);
         }
     }
     tx.ping(BYE)?;
@@ -347,18 +355,21 @@ pub fn run(a: &BenchBusArgs) -> anyhow::Result<()> {
                     pong.msg_subscriber::<TtmCommandTopic>()?,
                     wait,
                     a.count,
+                    Duration::from_micros(a.gap_us),
                 ))?,
                 "dm" => rt.block_on(ping_loop(
                     ping.publisher::<DmControl>()?,
                     pong.subscriber::<DmControl>()?,
                     wait,
                     a.count,
+                    Duration::from_micros(a.gap_us),
                 ))?,
                 _ => rt.block_on(ping_loop(
                     ping.publisher::<Frame>()?,
                     pong.subscriber::<Frame>()?,
                     wait,
                     a.count,
+                    Duration::from_micros(a.gap_us),
                 ))?,
             };
             let _ = guard.0.wait();
@@ -377,10 +388,10 @@ pub fn run(a: &BenchBusArgs) -> anyhow::Result<()> {
         _ => "frame, 256×256 f32 (256 KiB) + 64-byte header",
     };
     let mut table = format!(
-        "{} round trips per case after 1000 warm-up, two processes; µs\n\n\
+        "{} round trips per case after 1000 warm-up, two processes, {} µs apart; µs\n\n\
          | payload | wait | one-way median | p99 | p99.9 | max | round trip median | p99 | p99.9 | max |\n\
          |---|---|---|---|---|---|---|---|---|---|\n",
-        a.count
+        a.count, a.gap_us
     );
     for (p, w, r, o) in &rows {
         table += &format!(

@@ -39,8 +39,9 @@ pub struct BenchLoopArgs {
     /// (`taskset`), as `CPUAffinity=` would on the testbed.
     #[arg(long)]
     pin: bool,
-    /// Run the loop's daemons (supervisor, DM writer, photodiode,
-    /// estimator, controller) as SCHED_FIFO at this priority (`chrt`), as
+    /// Run the loop's daemons as SCHED_FIFO (`chrt`): the DM writer at this
+    /// priority, the supervisor 1 below, the photodiode 2, the controller 3
+    /// and the estimator 4 below (the order a probe step needs them in), as
     /// `CPUSchedulingPolicy=fifo` would on the testbed: they run before any
     /// ordinary process woken with them. The simulated bench (plant) stays
     /// an ordinary process: a FIFO plant computing for milliseconds would
@@ -55,13 +56,16 @@ pub struct BenchLoopArgs {
     cpu_latency_us: Option<u32>,
 }
 
-/// The daemons on a probe step's critical path (`--rt-priority`).
-const CHAIN_RT: [&str; 5] = [
-    "efc-supervisor",
-    "efc-dm",
-    "efc-photodiode",
-    "efc-estimator",
-    "efc-controller",
+/// The loop's daemons (`--rt-priority`), by their priority below the
+/// given one: the DM writer first (a probe step starts with it), then the
+/// supervisor and the photodiode, then the estimator and the controller,
+/// whose work at a reading can wait for the supervisor's next probe.
+const CHAIN_RT: [(&str, u8); 5] = [
+    ("efc-dm", 0),
+    ("efc-supervisor", 1),
+    ("efc-photodiode", 2),
+    ("efc-controller", 3),
+    ("efc-estimator", 4),
 ];
 
 fn quantiles(mut v: Vec<f64>) -> String {
@@ -186,9 +190,10 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     }
     if let Some(prio) = a.rt_priority {
         for (pid, name) in daemons(&prefix) {
-            if !CHAIN_RT.contains(&name.as_str()) {
+            let Some(&(_, below)) = CHAIN_RT.iter().find(|(n, _)| *n == name) else {
                 continue;
-            }
+            };
+            let prio = prio.saturating_sub(below).max(1);
             let ok = Command::new("chrt")
                 .args(["-a", "-f", "-p", &prio.to_string(), &pid.to_string()])
                 .stdout(std::process::Stdio::null())
@@ -247,7 +252,7 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             }
             id if id == PdReading::ID => {
                 let r: PhotodiodeReading = bytemuck::pod_read_unaligned(&rec.header);
-                pd.push((r.t_write_ns, (r.t1_ns - r.t0_ns) as f64 * 1e-9 + 1e-4));
+                pd.push((r.t_write_ns, integration_s(&r)));
             }
             _ => {}
         }
@@ -303,6 +308,16 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
+}
+
+/// A reading's integration time [s]: its n samples' span, n · dt.
+fn integration_s(r: &PhotodiodeReading) -> f64 {
+    let span = r.t1_ns.saturating_sub(r.t0_ns) as f64 * 1e-9;
+    if r.n > 1 {
+        span * r.n as f64 / (r.n - 1) as f64
+    } else {
+        span
+    }
 }
 
 /// The messages of a run, keyed for following one DM state through the
@@ -399,19 +414,34 @@ impl Trace {
             push("5 sim/state -> dm/applied sent", us(t_state, a.t_write_ns));
         }
         for m in self.requests.values() {
-            let Some(a) = self.applied.get(&m.dm_applied_seq) else {
+            let Some(r) = self.readings.get(&m.req_seq) else {
                 continue;
             };
-            push(
-                "6 dm/applied -> measure/request (supervisor)",
-                us(a.t_write_ns, m.t_write_ns),
-            );
-            if let Some(r) = self.readings.get(&m.req_seq) {
+            if m.is_armed() {
+                // Armed with its command: the photodiode binds it to the
+                // state on `dm/applied`; samples count from the state's
+                // taking effect (the plant's light).
+                if let Some(&(t_state, _)) = self.sim_state.get(&r.dm_applied_seq) {
+                    push(
+                        "7a state in effect -> first sample (sampling phase)",
+                        us(t_state, r.t0_ns),
+                    );
+                }
+            } else if let Some(a) = self.applied.get(&m.dm_applied_seq) {
                 push(
-                    "7 request -> reading (photodiode, incl. 1 ms integration)",
+                    "6 dm/applied -> measure/request (supervisor)",
+                    us(a.t_write_ns, m.t_write_ns),
+                );
+                push(
+                    "7 request -> reading (photodiode, incl. integration)",
                     us(m.t_write_ns, r.t_write_ns),
                 );
             }
+            let end = r.t0_ns as f64 + integration_s(r) * 1e9;
+            push(
+                "7b integration end -> reading sent (photodiode)",
+                (r.t_write_ns as f64 - end) * 1e-3,
+            );
         }
         // Reading -> next probe command (supervisor), per probe request.
         let probe_cmds: Vec<u64> = self

@@ -156,20 +156,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let done = loop {
         if last_check.elapsed() > Duration::from_millis(200) {
             last_check = Instant::now();
-            if let Some(d) = supervisor
-                .poll()?
-                .into_iter()
-                .find(|d| d.name == "efc-supervisor")
-                && (d.restarts > 0 || d.liveness == efc_bus::Liveness::Dead)
-            {
-                lost = Some(format!(
-                    "efc-supervisor {} during the run after {} of {} iterations: the run is \
-                     lost (the DM writer put the DM in its safe state); products so far in {}",
-                    if d.restarts > 0 { "restarted" } else { "died" },
-                    rows.last().map_or(0, |r| r.iteration),
-                    a.iterations,
-                    a.out.display()
-                ));
+            if let Some(how) = supervisor_lost(&mut supervisor)? {
+                lost = Some(lost_message(how, rows.last().map_or(0, |r| r.iteration), a));
                 break true;
             }
         }
@@ -244,6 +232,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     if done && !complete {
         // Why the supervisor ended the run early.
         let why = control(&bus, ControlCommand::Status).unwrap_or_else(|e| e.to_string());
+        // A supervisor terminated mid-run says "idle" as it exits, and the
+        // one restarted in its place answers the status: the run was lost
+        // with the first, and the message says so.
+        if let Some(how) = supervisor_lost(&mut supervisor)? {
+            bail!(lost_message(how, done_iterations, a));
+        }
         let msg = format!(
             "the run ended after {} of {} iterations: {why} (products so far in {})",
             done_iterations,
@@ -280,6 +274,34 @@ type FrameData = (efc_bus::schema::FrameHeader, Vec<f32>);
 
 /// Keeps `frame` as the PSF before (an unprobed frame of iteration 0) or
 /// after (a later unprobed frame); by arrival when its request is unknown.
+/// "restarted" or "died" if the supervisor watched by `mon` did since the
+/// run started.
+fn supervisor_lost(mon: &mut efc_bus::Monitor) -> anyhow::Result<Option<&'static str>> {
+    Ok(mon
+        .poll()?
+        .into_iter()
+        .find(|d| d.name == "efc-supervisor")
+        .and_then(|d| {
+            if d.restarts > 0 {
+                Some("restarted")
+            } else if d.liveness == efc_bus::Liveness::Dead {
+                Some("died")
+            } else {
+                None
+            }
+        }))
+}
+
+/// Why a run whose supervisor was lost (`how`) after `done` iterations ended.
+fn lost_message(how: &str, done: u64, a: &RunArgs) -> String {
+    format!(
+        "efc-supervisor {how} during the run after {done} of {} iterations: the run is lost \
+         (the DM writer put the DM in its safe state); products so far in {}",
+        a.iterations,
+        a.out.display()
+    )
+}
+
 fn keep_frame(
     frame: FrameData,
     roles: &Roles,

@@ -206,9 +206,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             }
             while let Some(reading) = readings.receive()? {
                 drain(&mut asked, &mut kits)?;
-                let Some(req) = asked.get(&reading.req_seq).copied() else {
+                let Some(mut req) = asked.get(&reading.req_seq).copied() else {
                     continue;
                 };
+                // The state measured (an armed request names commands).
+                req.dm_applied_seq = reading.dm_applied_seq;
                 if mode_from_wire(req.mode) != Some(Mode::Fiber) {
                     continue; // a pixel-mode request is answered by its frame
                 }
@@ -229,9 +231,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 continue;
             };
             while let Some((rs, (h, px))) = pending.pop_first() {
-                let Some(req) = asked.remove(&rs) else {
+                let Some(mut req) = asked.remove(&rs) else {
                     continue;
                 };
+                req.dm_applied_seq = h.dm_applied_seq;
                 let frame = match kit.dark_hole.reduce(&h, &px) {
                     Ok(f) => f,
                     Err(e) => {

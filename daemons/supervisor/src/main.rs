@@ -89,6 +89,33 @@ struct Shot {
     frame: Option<DarkHoleFrame>,
 }
 
+/// The DM state a measurement is of.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Target {
+    /// An applied state seen on `dm/applied`.
+    State(u64),
+    /// Armed: the first settled state that includes these commands, per
+    /// channel (`NO_SEQ`: any); the devices wait for it themselves.
+    After([u64; 4]),
+}
+
+impl Target {
+    /// The state that includes probe command `seq`.
+    fn after_probe(seq: u64) -> Self {
+        let mut after = [NO_SEQ; 4];
+        after[ChannelRole::Probe as usize] = seq;
+        Target::After(after)
+    }
+
+    /// `(dm_applied_seq, after_channel_seq)` of a request.
+    fn wire(self) -> (u64, [u64; 4]) {
+        match self {
+            Target::State(s) => (s, [NO_SEQ; 4]),
+            Target::After(a) => (NO_SEQ, a),
+        }
+    }
+}
+
 struct Sup {
     kits: Kits,
     mode: Mode,
@@ -243,6 +270,25 @@ impl Sup {
         }
     }
 
+    /// The DM writer holds commands in its safe state until the daemons it
+    /// watches are back, and then waits for a new one: once the DM has been
+    /// safe (the newest `dm/applied` seen) for 500 ms since `since`, the
+    /// iteration restarts and sends its command again.
+    fn safe_too_long(&self, since: &mut Option<Instant>) -> Result<(), Abort> {
+        if self
+            .last_applied
+            .is_some_and(|h| h.flags & APPLIED_SAFE != 0)
+        {
+            let t = *since.get_or_insert_with(Instant::now);
+            if t.elapsed() > Duration::from_millis(500) {
+                return Err(Abort::Retry(
+                    "the DM is in its safe state: the loop's command is sent again".into(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Waits for the `dm/applied` that `accept` takes (settled).
     async fn wait_applied(
         &mut self,
@@ -273,20 +319,7 @@ impl Sup {
                     return Ok(h);
                 }
             }
-            // The DM writer holds commands in its safe state until the
-            // daemons it watches are back, and then waits for a new one:
-            // send it again (the iteration restarts) while the DM is safe.
-            if self
-                .last_applied
-                .is_some_and(|h| h.flags & APPLIED_SAFE != 0)
-            {
-                let since = *safe_since.get_or_insert_with(Instant::now);
-                if since.elapsed() > Duration::from_millis(500) {
-                    return Err(Abort::Retry(
-                        "the DM is in its safe state: the loop's command is sent again".into(),
-                    ));
-                }
-            }
+            self.safe_too_long(&mut safe_since)?;
             self.checkpoint().await?;
             if Instant::now() > end {
                 return Err(Abort::Failed("no dm/applied in time".into()));
@@ -334,7 +367,7 @@ impl Sup {
     #[allow(clippy::too_many_arguments)]
     async fn measure(
         &mut self,
-        state: u64,
+        target: Target,
         role: MeasureRole,
         k: i32,
         sign: i32,
@@ -345,9 +378,11 @@ impl Sup {
         self.req_seq += 1;
         let req_seq = self.req_seq;
         let camera = devices & DEVICE_CAMERA != 0;
+        let (dm_applied_seq, after_channel_seq) = target.wire();
         self.measure.send(&MeasureRequest {
             req_seq,
-            dm_applied_seq: state,
+            dm_applied_seq,
+            after_channel_seq,
             iteration: self.iteration,
             t_write_ns: now_ns(),
             exposure_s: if camera { exposure_s } else { 0.0 },
@@ -362,7 +397,17 @@ impl Sup {
         let mut reading = None;
         let mut frame = None;
         let mut grace_end: Option<Instant> = None;
+        let mut safe_since: Option<Instant> = None;
         loop {
+            if matches!(target, Target::After(_)) {
+                // The DM writer holds commands while it is in its safe
+                // state: the armed request would wait for ever. Once the
+                // lost daemon is back (checkpoint), the iteration restarts.
+                while let Some(a) = self.applied.receive()? {
+                    self.last_applied = Some(*a.header());
+                }
+                self.safe_too_long(&mut safe_since)?;
+            }
             while let Some(r) = self.readings.receive()? {
                 if r.req_seq == req_seq {
                     if r.flags != 0 {
@@ -432,17 +477,18 @@ impl Sup {
     /// saturate; fails when they saturate at the shortest exposure.
     async fn measure_dark_hole(
         &mut self,
-        state: u64,
+        target: Target,
         role: MeasureRole,
         k: i32,
         sign: i32,
         exposure_s: f64,
     ) -> Result<(PhotodiodeReading, DarkHoleFrame), Abort> {
         let mut t = exposure_s;
+        let mut target = target;
         loop {
             let shot = self
                 .measure(
-                    state,
+                    target,
                     role,
                     k,
                     sign,
@@ -457,6 +503,8 @@ impl Sup {
             if frame.saturated == 0 {
                 return Ok((shot.reading, frame));
             }
+            // A retake is of the same DM state.
+            target = Target::State(shot.reading.dm_applied_seq);
             let n = frame.ni.len();
             let min = self.kits.fiber().dark_hole.min_exposure_s();
             let next = t / 10.0;
@@ -554,8 +602,9 @@ impl Sup {
         let mut lin = efc_daemon::ahead::Ahead::new();
         // Dark-hole exposure of the next unprobed frame (pixel mode).
         let mut exposure_s = self.kits.fiber().dark_hole.exposure_s();
-        // Start from a settled state without probe.
-        let mut state = self.settle_without_probe(&zeros).await?;
+        // Start from a settled state without probe; each later iteration's
+        // unprobed measurement is armed on its control update.
+        let mut unprobed = Target::State(self.settle_without_probe(&zeros).await?.applied_seq);
         let _ = self.transition(RunEvent::Calibrated);
         let (mut it, mut retries) = (0, 0);
         loop {
@@ -576,7 +625,7 @@ impl Sup {
                         let psf = self.psf_exposure_s;
                         let s = self
                             .measure(
-                                state.applied_seq,
+                                unprobed,
                                 MeasureRole::Unprobed,
                                 -1,
                                 0,
@@ -589,13 +638,7 @@ impl Sup {
                     }
                     Mode::Pixel => {
                         let (r, f) = self
-                            .measure_dark_hole(
-                                state.applied_seq,
-                                MeasureRole::Unprobed,
-                                -1,
-                                0,
-                                exposure_s,
-                            )
+                            .measure_dark_hole(unprobed, MeasureRole::Unprobed, -1, 0, exposure_s)
                             .await?;
                         (r, Some(f))
                     }
@@ -664,13 +707,15 @@ impl Sup {
                 for k in 0..plan.shapes.len() {
                     for sign in [1i32, -1] {
                         let p = plan.probe(k, sign as f64);
-                        let s = self.apply_probe(&p, k as i32, sign).await?;
+                        // The probe, and its measurement armed on it: the
+                        // devices start when the DM has settled.
+                        let probe = Target::after_probe(self.set_probe(&p, k as i32, sign)?);
                         // Pixel mode: the exposure for this pair (fiber: none).
                         let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
                         match mode {
                             Mode::Fiber => {
                                 self.measure(
-                                    s.applied_seq,
+                                    probe,
                                     MeasureRole::Probe,
                                     k as i32,
                                     sign,
@@ -682,7 +727,7 @@ impl Sup {
                             }
                             Mode::Pixel => {
                                 self.measure_dark_hole(
-                                    s.applied_seq,
+                                    probe,
                                     MeasureRole::Probe,
                                     k as i32,
                                     sign,
@@ -693,7 +738,10 @@ impl Sup {
                         }
                     }
                 }
-                self.apply_probe(&zeros, -1, 0).await?;
+                // The probe cleared while the estimator and the controller
+                // work; the next unprobed measurement is of the state with
+                // both the clear and the control update.
+                let clear_seq = self.set_probe(&zeros, -1, 0)?;
                 // The controller answers the estimate with the control channel.
                 let end = Instant::now() + self.timeout;
                 let ctrl_seq = loop {
@@ -730,7 +778,10 @@ impl Sup {
                     )
                     .map_err(|e| Abort::Failed(e.to_string()))?;
                 }
-                state = self.wait_applied(|h| h.channel_seq[1] == ctrl_seq).await?;
+                let mut after = [NO_SEQ; 4];
+                after[ChannelRole::Control as usize] = ctrl_seq;
+                after[ChannelRole::Probe as usize] = clear_seq;
+                unprobed = Target::After(after);
                 Ok(false)
             }
             .await;
@@ -754,7 +805,7 @@ impl Sup {
                     while self.frames.receive()?.is_some() {}
                     // A new DM state (it also takes the DM out of a safe
                     // state into the loop's command).
-                    state = self.settle_without_probe(&zeros).await?;
+                    unprobed = Target::State(self.settle_without_probe(&zeros).await?.applied_seq);
                 }
                 Err(e) => return Err(e),
             }

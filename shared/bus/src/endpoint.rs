@@ -607,14 +607,24 @@ impl<T: SliceTopic> SlicePublisher<T> {
     ) -> Result<usize, BusError> {
         let len = parts.iter().map(|p| p.len()).sum();
         self.check_len(len)?;
-        let sample = self
+        let mut sample = self
             .inner
             .loan_slice_uninit(len)
             .map_err(|e| self.send_err(format!("{e:?}")))?;
-        let mut it = parts.iter().flat_map(|p| p.iter().copied());
-        // `it` yields exactly `len` elements: the fallback is never used.
-        let mut sample =
-            sample.write_from_fn(|_| it.next().unwrap_or_else(bytemuck::Zeroable::zeroed));
+        // One straight copy per part (vectorised), not a chained iterator
+        // behind a closure: the plant's light is 128² camera pixels on
+        // every DM state.
+        let mut rest = sample.payload_mut();
+        for part in parts {
+            let (head, tail) = rest.split_at_mut(part.len());
+            for (d, v) in head.iter_mut().zip(part.iter()) {
+                d.write(*v);
+            }
+            rest = tail;
+        }
+        // SAFETY: the payload has `len` = Σ part lengths elements, and the
+        // loop above wrote every one of them (the parts cover it in order).
+        let mut sample = unsafe { sample.assume_init() };
         let mut h = *header;
         stamp(&mut h);
         *sample.user_header_mut() = h;

@@ -21,7 +21,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// Version of this schema. It is part of every type name and a required
 /// attribute of every service, so that processes of mismatched builds fail
 /// to connect with [`crate::BusError::SchemaMismatch`].
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -64,7 +64,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_DmChannelHeader")]
+#[type_name("efc_v2_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -90,7 +90,7 @@ pub struct DmChannelHeader {
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_DmAppliedHeader")]
+#[type_name("efc_v2_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -127,7 +127,7 @@ pub const APPLIED_TRIPPED: u32 = 4;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_TtmCommand")]
+#[type_name("efc_v2_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -142,7 +142,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_TtmApplied")]
+#[type_name("efc_v2_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -191,13 +191,22 @@ pub const DEVICE_PHOTODIODE: u32 = 1;
 pub const DEVICE_CAMERA: u32 = 2;
 
 /// `measure/request`: the supervisor asks for a measurement of a DM state.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+///
+/// The state is named in one of two ways. Either `dm_applied_seq` is an
+/// applied state already seen on `dm/applied`, or it is [`NO_SEQ`] and the
+/// request is *armed*: it measures the first settled, non-safe DM state whose
+/// channels include the commands `after_channel_seq` names, which the device
+/// daemons learn from `dm/applied` themselves. An armed request is sent with
+/// the command, so the measurement starts when the DM has settled, without
+/// a round trip through the supervisor; its answers carry the state measured.
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_MeasureRequest")]
+#[type_name("efc_v2_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
-    /// The DM applied state to measure: only data taken after it settled counts.
+    /// The DM applied state to measure: only data taken after it settled
+    /// counts. [`NO_SEQ`]: the state `after_channel_seq` names (armed).
     pub dm_applied_seq: u64,
     /// Control iteration.
     pub iteration: u64,
@@ -220,6 +229,40 @@ pub struct MeasureRequest {
     /// camera frame's dark hole feeds the pixel estimate). The devices
     /// ignore it.
     pub mode: u32,
+    /// Armed request (`dm_applied_seq` = [`NO_SEQ`]): per DM channel, in
+    /// [`ChannelRole`] order, the oldest command seq the measured state must
+    /// include ([`NO_SEQ`]: any).
+    pub after_channel_seq: [u64; 4],
+}
+
+impl Default for MeasureRequest {
+    /// Zeros, and no command named (`after_channel_seq` all [`NO_SEQ`]): a
+    /// request of DM state `dm_applied_seq`, never an armed one by accident.
+    fn default() -> Self {
+        MeasureRequest {
+            after_channel_seq: [NO_SEQ; 4],
+            ..bytemuck::Zeroable::zeroed()
+        }
+    }
+}
+
+impl MeasureRequest {
+    /// Whether the state is named by `after_channel_seq` (see the type).
+    pub fn is_armed(&self) -> bool {
+        self.dm_applied_seq == NO_SEQ && self.after_channel_seq.iter().any(|&s| s != NO_SEQ)
+    }
+
+    /// Whether the applied DM state `a` is the one an armed request asks
+    /// for: settled, not the safe state, and including every command named.
+    pub fn fires_on(&self, a: &DmAppliedHeader) -> bool {
+        a.flags & APPLIED_SETTLED != 0
+            && a.flags & APPLIED_SAFE == 0
+            && self
+                .after_channel_seq
+                .iter()
+                .zip(a.channel_seq.iter())
+                .all(|(&want, &have)| want == NO_SEQ || (have != NO_SEQ && have >= want))
+    }
 }
 
 /// Header of `photodiode/samples`; payload `[f64]` consecutive samples [ADU]
@@ -227,7 +270,7 @@ pub struct MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_PhotodiodeBlockHeader")]
+#[type_name("efc_v2_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (samples are numbered from 0).
     pub first_seq: u64,
@@ -248,7 +291,7 @@ pub struct PhotodiodeBlockHeader {
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_PhotodiodeReading")]
+#[type_name("efc_v2_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -285,7 +328,7 @@ pub const READING_TIMEOUT: u32 = 2;
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_FrameHeader")]
+#[type_name("efc_v2_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -325,7 +368,7 @@ pub enum EstimateKind {
 /// cov re-im).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_EstimateHeader")]
+#[type_name("efc_v2_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -356,7 +399,7 @@ pub struct EstimateHeader {
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_LoopStatus")]
+#[type_name("efc_v2_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -396,7 +439,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_Heartbeat")]
+#[type_name("efc_v2_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -463,7 +506,7 @@ impl ControlCommand {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_ControlRequest")]
+#[type_name("efc_v2_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -478,7 +521,7 @@ pub struct ControlRequest {
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_ControlResponse")]
+#[type_name("efc_v2_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -523,7 +566,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_SimDmHeader")]
+#[type_name("efc_v2_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -538,7 +581,7 @@ pub struct SimDmHeader {
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_SimTtm")]
+#[type_name("efc_v2_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -557,7 +600,7 @@ pub struct SimTtm {
 /// the non-coronagraphic PSF peak (row-major, row 0 at the bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v1_SimStateHeader")]
+#[type_name("efc_v2_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,

@@ -97,11 +97,12 @@ fn another_schema_version_is_refused_with_a_clear_error() {
     let err = bus.msg_subscriber::<Status>().err().expect("refused");
     let text = err.to_string();
     assert!(
-        matches!(err, BusError::SchemaMismatch { ours: 1, .. }),
+        matches!(err, BusError::SchemaMismatch { ours, .. } if ours == efc_bus::SCHEMA_VERSION),
         "{text}"
     );
     assert!(
-        text.contains("schema v1") && text.contains("efc_v1_LoopStatus"),
+        text.contains(&format!("schema v{}", efc_bus::SCHEMA_VERSION))
+            && text.contains(&format!("efc_v{}_LoopStatus", efc_bus::SCHEMA_VERSION)),
         "{text}"
     );
 }

@@ -6,6 +6,12 @@
 //! its DM state is the one requested; samples of an older state (the DM has
 //! not been applied or settled yet) are skipped; a sample of a newer state
 //! ends the request early, flagged [`READING_INCOMPLETE`], with what it had.
+//!
+//! Samples that arrive while no request is pending are kept (a bounded
+//! number, the newest) and offered to the next request: an armed request is
+//! bound to its DM state only when `dm/applied` reaches the sampler, after
+//! the state took effect, and the samples taken under that state meanwhile
+//! belong to it.
 
 use efc_bus::schema::{MeasureRequest, PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT};
 use std::collections::VecDeque;
@@ -23,6 +29,27 @@ struct Pending {
     deadline_ns: u64,
 }
 
+impl Pending {
+    /// Request `req` wanting `want` samples by `deadline_ns`, none taken yet.
+    fn new(req: MeasureRequest, want: u32, deadline_ns: u64) -> Self {
+        Pending {
+            req,
+            want,
+            n: 0,
+            mean: 0.0,
+            m2: 0.0,
+            t0_ns: 0,
+            t1_ns: 0,
+            saturated: 0,
+            deadline_ns,
+        }
+    }
+}
+
+/// A sample kept while no request was pending: (DM state, time [ns],
+/// value [ADU], saturated).
+type Kept = (u64, u64, f64, bool);
+
 /// Turns tagged samples into readings.
 #[derive(Debug, Clone, Default)]
 pub struct Integrator {
@@ -31,6 +58,8 @@ pub struct Integrator {
     default_samples: u32,
     timeout_ns: u64,
     fiber: u32,
+    kept: VecDeque<Kept>,
+    keep: usize,
 }
 
 impl Integrator {
@@ -43,7 +72,16 @@ impl Integrator {
             default_samples: default_samples.max(1),
             timeout_ns,
             fiber,
+            kept: VecDeque::new(),
+            keep: 4 * default_samples.max(1) as usize,
         }
+    }
+
+    /// Keeps at most `keep` samples taken while no request was pending
+    /// (default: four readings' worth).
+    pub fn keeping(mut self, keep: usize) -> Self {
+        self.keep = keep;
+        self
     }
 
     /// Requests not answered yet.
@@ -58,24 +96,24 @@ impl Integrator {
             .map_or(0, |p| p.want.saturating_sub(p.n))
     }
 
-    /// Queues a request received at `now_ns`.
-    pub fn request(&mut self, req: MeasureRequest, now_ns: u64) {
+    /// Queues a request received at `now_ns` (naming its DM state); returns
+    /// the readings that samples kept from before it already complete.
+    pub fn request(&mut self, req: MeasureRequest, now_ns: u64) -> Vec<PhotodiodeReading> {
         let want = if req.samples == 0 {
             self.default_samples
         } else {
             req.samples
         };
-        self.pending.push_back(Pending {
+        self.pending.push_back(Pending::new(
             req,
             want,
-            n: 0,
-            mean: 0.0,
-            m2: 0.0,
-            t0_ns: 0,
-            t1_ns: 0,
-            saturated: 0,
-            deadline_ns: now_ns.saturating_add(self.timeout_ns),
-        });
+            now_ns.saturating_add(self.timeout_ns),
+        ));
+        let mut out = Vec::new();
+        for (state, t, x, sat) in std::mem::take(&mut self.kept) {
+            self.feed(state, t, x, sat, &mut out);
+        }
+        out
     }
 
     fn finish(&mut self, p: Pending, flags: u32, now_ns: u64) -> PhotodiodeReading {
@@ -113,15 +151,35 @@ impl Integrator {
         saturated_at: f64,
     ) -> Vec<PhotodiodeReading> {
         let mut out = Vec::new();
-        let mut i = 0;
-        while i < values.len() {
-            let Some(head) = self.pending.front_mut() else {
-                break;
-            };
+        for (i, &x) in values.iter().enumerate() {
             let t = t0_ns + i as u64 * dt_ns;
+            self.feed(state, t, x, x >= saturated_at, &mut out);
+        }
+        out
+    }
+
+    /// One sample: to the head request, skipped, or kept for the next one.
+    fn feed(
+        &mut self,
+        state: u64,
+        t: u64,
+        x: f64,
+        saturated: bool,
+        out: &mut Vec<PhotodiodeReading>,
+    ) {
+        loop {
+            let Some(head) = self.pending.front_mut() else {
+                if self.keep > 0 {
+                    if self.kept.len() == self.keep {
+                        self.kept.pop_front();
+                    }
+                    self.kept.push_back((state, t, x, saturated));
+                }
+                return;
+            };
             if state == efc_bus::schema::NO_SEQ || state < head.req.dm_applied_seq {
-                // Not yet the requested state: skip this block's samples.
-                break;
+                // Not yet the requested state: skipped.
+                return;
             }
             if state > head.req.dm_applied_seq {
                 if let Some(p) = self.pending.pop_front() {
@@ -129,7 +187,6 @@ impl Integrator {
                 }
                 continue;
             }
-            let x = values[i];
             if head.n == 0 {
                 head.t0_ns = t;
             }
@@ -138,17 +195,27 @@ impl Integrator {
             head.mean += d / head.n as f64;
             head.m2 += d * (x - head.mean);
             head.t1_ns = t;
-            if values[i] >= saturated_at {
+            if saturated {
                 head.saturated += 1;
             }
-            i += 1;
             if head.n >= head.want
                 && let Some(p) = self.pending.pop_front()
             {
                 out.push(self.finish(p, 0, t));
             }
+            return;
         }
-        out
+    }
+
+    /// The answer to a request that got no sample (an armed request that
+    /// never fired), flagged `flags`, at `now_ns`.
+    pub fn unanswered(
+        &mut self,
+        req: MeasureRequest,
+        flags: u32,
+        now_ns: u64,
+    ) -> PhotodiodeReading {
+        self.finish(Pending::new(req, 0, now_ns), flags, now_ns)
     }
 
     /// Ends requests whose deadline passed (flagged [`READING_TIMEOUT`]).

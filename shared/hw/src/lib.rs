@@ -8,3 +8,4 @@ pub mod dm_guard;
 pub mod integrator;
 pub mod plant;
 pub mod sim;
+pub mod trigger;

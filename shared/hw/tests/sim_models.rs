@@ -217,3 +217,45 @@ fn a_reading_never_mixes_two_dm_states() {
     assert_eq!(r[1].dm_applied_seq, 6);
     assert_eq!(integ.pending(), 0);
 }
+
+#[test]
+fn samples_taken_before_a_late_request_count_for_it() {
+    // An armed request reaches the sampler bound to its DM state only when
+    // `dm/applied` does, after the state took effect: the samples of that
+    // state taken meanwhile are kept and belong to it; older ones do not.
+    let mut integ = Integrator::new(0, 4, 1_000_000_000).keeping(6);
+    let req = |seq, state| MeasureRequest {
+        req_seq: seq,
+        dm_applied_seq: state,
+        samples: 4,
+        ..Default::default()
+    };
+    assert!(integ.samples(8, 0, 10, &[9.0; 3], f64::MAX).is_empty());
+    assert!(
+        integ
+            .samples(9, 30, 10, &[1.0, 2.0, 3.0], f64::MAX)
+            .is_empty()
+    );
+    let r = integ.request(req(1, 9), 60);
+    assert!(
+        r.is_empty(),
+        "three kept samples of state 9: one more needed"
+    );
+    let r = integ.samples(9, 60, 10, &[4.0, 5.0], f64::MAX);
+    assert_eq!(r.len(), 1);
+    assert_eq!((r[0].req_seq, r[0].n, r[0].dm_applied_seq), (1, 4, 9));
+    assert_eq!((r[0].t0_ns, r[0].t1_ns), (30, 60));
+    assert!((r[0].mean - 2.5).abs() < 1e-12);
+    // The sample after the reading is kept; only the newest `keep` are.
+    assert!(integ.samples(10, 80, 10, &[7.0; 8], f64::MAX).is_empty());
+    let r = integ.request(req(2, 10), 200);
+    assert_eq!((r.len(), r[0].n, r[0].t0_ns), (1, 4, 100));
+    // A request for a state already gone ends at once, incomplete: the two
+    // kept samples left over by request 2 are of a newer state.
+    let r = integ.request(req(3, 9), 300);
+    assert_eq!(
+        (r[0].req_seq, r[0].n, r[0].flags),
+        (3, 0, READING_INCOMPLETE)
+    );
+    assert_eq!(integ.pending(), 0);
+}
