@@ -248,7 +248,10 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             }
             id if id == SimState::ID => {
                 let h: SimStateHeader = bytemuck::pod_read_unaligned(&rec.header);
-                plant.push((h.t_write_ns, h.compute_s));
+                // Once per state: its first message (fiber powers alone).
+                if h.width == 0 {
+                    plant.push((h.t_write_ns, h.compute_s));
+                }
             }
             id if id == PdReading::ID => {
                 let r: PhotodiodeReading = bytemuck::pod_read_unaligned(&rec.header);

@@ -1,7 +1,8 @@
 //! efc-plant: the simulated testbed (the optical truth). It takes the
 //! simulated DM's surface and TTM position from the bus (`sim/dm`,
 //! `sim/ttm`), recomputes the light only when one of them changed, and
-//! publishes it on `sim/state` for the simulated detectors.
+//! publishes it on `sim/state` for the simulated detectors: the fiber
+//! powers first, then the same state with the camera image.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
@@ -50,19 +51,24 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             let t = Instant::now();
             let light = plant.light(heights, tip_tilt);
             let n_f = light.fiber_power.len();
-            let h = SimStateHeader {
+            let mut h = SimStateHeader {
                 dm_applied_seq: dm_seq,
                 ttm_applied_seq: ttm_seq,
                 t_write_ns: 0,
                 compute_s: t.elapsed().as_secs_f64(),
                 n_fibers: n_f as u32,
-                width: light.camera_size as u32,
-                height: light.camera_size as u32,
+                width: 0,
+                height: 0,
                 reserved: 0,
             };
-            state_pub.send_parts(&h, &[&light.fiber_power, &light.camera], |h| {
-                h.t_write_ns = now_ns();
-            })?;
+            let stamp = |h: &mut SimStateHeader| h.t_write_ns = now_ns();
+            // The fiber powers at once (the DM's acknowledgement and the
+            // photodiode wait for them), then the camera image (128² values
+            // to copy) in a second message of the same state.
+            state_pub.send_parts(&h, &[&light.fiber_power], stamp)?;
+            h.width = light.camera_size as u32;
+            h.height = light.camera_size as u32;
+            state_pub.send_parts(&h, &[&light.fiber_power, &light.camera], stamp)?;
             tracing::debug!(
                 dm_seq,
                 ttm_seq,

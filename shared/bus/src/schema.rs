@@ -612,9 +612,10 @@ pub struct SimStateHeader {
     pub compute_s: f64,
     /// Number of fibers.
     pub n_fibers: u32,
-    /// Camera width [px].
+    /// Camera width [px]; 0 in the first message of a state, which carries
+    /// the fiber powers alone (the camera image follows in a second one).
     pub width: u32,
-    /// Camera height [px].
+    /// Camera height [px] (0 with `width`).
     pub height: u32,
     /// Reserved (0).
     pub reserved: u32,

@@ -201,7 +201,11 @@ impl TipTiltMirror for SimTipTilt {
 /// The simulated camera.
 pub struct SimCamera {
     state: SliceSubscriber<SimState>,
+    /// The light with the camera image of the newest state that had one.
     latest: Option<StateView>,
+    /// The newest DM state the plant published (its camera image may not
+    /// have come yet).
+    newest: u64,
     model: CameraModel,
     rng: SeededRng,
     size: usize,
@@ -213,6 +217,7 @@ impl SimCamera {
         Ok(SimCamera {
             state: bus.subscriber::<SimState>()?,
             latest: None,
+            newest: NO_SEQ,
             model,
             rng: SeededRng::new(seed),
             size,
@@ -221,7 +226,37 @@ impl SimCamera {
 
     fn refresh(&mut self) -> Result<(), HwError> {
         while let Some(s) = self.state.receive()? {
-            self.latest = Some(view(s.header(), s.payload()));
+            self.take(s.header(), s.payload());
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, h: &SimStateHeader, payload: &[f64]) {
+        self.newest = h.dm_applied_seq;
+        if h.width > 0 {
+            self.latest = Some(view(h, payload));
+        }
+    }
+
+    /// Waits (up to `timeout`) until the camera image of the newest state
+    /// has come.
+    fn current_image(&mut self, timeout: Duration) -> Result<(), HwError> {
+        let end = Instant::now() + timeout;
+        self.refresh()?;
+        while self
+            .latest
+            .as_ref()
+            .is_none_or(|v| v.header.dm_applied_seq != self.newest)
+        {
+            let left = end.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(HwError::Timeout {
+                    device: "camera (plant)",
+                    timeout,
+                });
+            }
+            self.state.wait(left)?;
+            self.refresh()?;
         }
         Ok(())
     }
@@ -239,32 +274,21 @@ impl Camera for SimCamera {
                 reason: format!("exposure {exposure_s} s outside (0, 60]"),
             });
         }
-        self.refresh()?;
-        if self.latest.is_none() {
-            self.latest = Some(wait_state(
-                &self.state,
-                Duration::from_secs(10),
-                "camera (plant)",
-                |h, p| Some(view(h, p)),
-            )?);
-        }
+        self.current_image(Duration::from_secs(10))?;
         let t_start_ns = now_ns();
-        let before = self
-            .latest
-            .as_ref()
-            .map_or(NO_SEQ, |v| v.header.dm_applied_seq);
+        let before = self.newest;
         std::thread::sleep(Duration::from_secs_f64(exposure_s));
         self.refresh()?;
+        let after = self.newest;
+        if after != before {
+            return Err(HwError::StateChanged { before, after });
+        }
         let Some(v) = &self.latest else {
             return Err(HwError::Timeout {
                 device: "camera (plant)",
                 timeout: Duration::from_secs(10),
             });
         };
-        let after = v.header.dm_applied_seq;
-        if after != before {
-            return Err(HwError::StateChanged { before, after });
-        }
         if v.camera.len() != self.size * self.size {
             return Err(HwError::Invalid {
                 device: "camera",
@@ -333,6 +357,15 @@ impl Photodiode for SimPhotodiode {
         while let Some(s) = self.state.receive()? {
             let h = s.header();
             let p = s.payload().get(self.fiber).copied().unwrap_or(0.0);
+            // A state's second message (with the camera image) changes
+            // nothing at the fiber.
+            if self
+                .timeline
+                .back()
+                .is_some_and(|&(_, seq, q)| seq == h.dm_applied_seq && q == p)
+            {
+                continue;
+            }
             self.timeline.push_back((h.t_write_ns, h.dm_applied_seq, p));
         }
         let dt = (1e9 / self.rate_hz).round().max(1.0) as u64;
