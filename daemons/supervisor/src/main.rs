@@ -137,6 +137,10 @@ struct Sup {
     status_seq: u64,
     last_applied: Option<DmAppliedHeader>,
     last_control: Option<(DmChannelHeader, Vec<f64>)>,
+    /// RMS and PV of the DM surface of `last_control` [m], computed when
+    /// it arrives (the DM surface on the pupil grid is not free), not when
+    /// a status is published after a reading.
+    control_stats: (f64, f64),
     samples: u32,
     psf_exposure_s: f64,
     timeout: Duration,
@@ -226,6 +230,11 @@ impl Sup {
                 if running
                     && let Some(n) = restarted.iter().find(|n| STATEFUL.contains(&n.as_str()))
                 {
+                    // Lost and back between two polls: the loop faulted all
+                    // the same, and whoever follows it hears so before the
+                    // run ends.
+                    let _ = self.transition(RunEvent::Fault);
+                    self.publish_status(f64::NAN, f64::NAN)?;
                     return Err(Abort::Failed(format!(
                         "{n} restarted during the run: the run's model state is lost; \
                          the run ends (the DM keeps its last correction)"
@@ -527,18 +536,19 @@ impl Sup {
         }
     }
 
+    /// Takes control command `h`, `u` [m] as the loop's correction.
+    fn set_control(&mut self, h: DmChannelHeader, u: &[f64]) {
+        let bench = self.kits.fiber().engine.bench();
+        let s = dm_stats(
+            &bench.dm().surface(&DVector::from_column_slice(u)),
+            bench.pupil(),
+        );
+        self.control_stats = (s.rms_m, s.pv_m);
+        self.last_control = Some((h, u.to_vec()));
+    }
+
     fn publish_status(&mut self, ni: f64, ni_camera: f64) -> Result<(), Abort> {
-        let (rms, pv) = match &self.last_control {
-            Some((_, u)) => {
-                let bench = self.kits.fiber().engine.bench();
-                let s = dm_stats(
-                    &bench.dm().surface(&DVector::from_column_slice(u)),
-                    bench.pupil(),
-                );
-                (s.rms_m, s.pv_m)
-            }
-            None => (0.0, 0.0),
-        };
+        let (rms, pv) = self.control_stats;
         self.status.send(&LoopStatus {
             seq: self.status_seq,
             iteration: self.iteration,
@@ -590,7 +600,7 @@ impl Sup {
         // controller zeroed it since the last run, say).
         while let Some(c) = self.control.receive()? {
             if c.payload().len() == n {
-                self.last_control = Some((*c.header(), c.payload().to_vec()));
+                self.set_control(*c.header(), c.payload());
             }
         }
         let mut command = match &self.last_control {
@@ -750,7 +760,7 @@ impl Sup {
                         // A controller's start-up zero (seq NO_SEQ) answers no estimate.
                         if c.header().iteration == it && c.header().seq != NO_SEQ {
                             got = Some(*c.header());
-                            self.last_control = Some((*c.header(), c.payload().to_vec()));
+                            self.set_control(*c.header(), c.payload());
                             command = DVector::from_column_slice(c.payload());
                         }
                     }
@@ -869,6 +879,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         status_seq: 0,
         last_applied: None,
         last_control: None,
+        control_stats: (0.0, 0.0),
         samples: setup.config.photodiode.samples_per_reading as u32,
         psf_exposure_s: setup.config.camera.exposure_s * 1e-2,
         timeout: Duration::from_secs(60),
