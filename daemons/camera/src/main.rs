@@ -59,14 +59,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if req.devices & DEVICE_CAMERA == 0 {
                     continue;
                 }
-                if req.is_armed() {
-                    let fired = trigger.arm(req, now_ns());
-                    due.extend(fired.bound);
-                    for r in fired.dropped {
-                        tracing::error!(req = r.req_seq, "no frame: too many armed requests");
-                    }
-                } else {
-                    due.push(req);
+                let fired = trigger.request(req, now_ns());
+                due.extend(fired.bound);
+                for r in fired.dropped {
+                    tracing::error!(req = r.req_seq, "no frame: too many armed requests");
                 }
             }
             while let Some(s) = applied.receive()? {

@@ -77,17 +77,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if req.devices & DEVICE_PHOTODIODE == 0 {
                     continue;
                 }
-                if req.is_armed() {
-                    let fired = trigger.arm(req, now);
-                    for r in fired.bound {
-                        done.extend(integ.request(r, now));
-                    }
-                    for r in fired.dropped {
-                        tracing::warn!(req = r.req_seq, "too many armed requests: dropped");
-                        done.push(integ.unanswered(r, READING_TIMEOUT, now));
-                    }
-                } else {
-                    done.extend(integ.request(req, now));
+                let fired = trigger.request(req, now);
+                for r in fired.bound {
+                    done.extend(integ.request(r, now));
+                }
+                for r in fired.dropped {
+                    tracing::warn!(req = r.req_seq, "too many armed requests: dropped");
+                    done.push(integ.unanswered(r, READING_TIMEOUT, now));
                 }
             }
             while let Some(s) = applied.receive()? {

@@ -100,10 +100,13 @@ enum Target {
 }
 
 impl Target {
-    /// The state that includes probe command `seq`.
-    fn after_probe(seq: u64) -> Self {
+    /// The first settled state that includes each of these commands
+    /// (channel, seq).
+    fn after(commands: &[(ChannelRole, u64)]) -> Self {
         let mut after = [NO_SEQ; 4];
-        after[ChannelRole::Probe as usize] = seq;
+        for &(role, seq) in commands {
+            after[role as usize] = seq;
+        }
         Target::After(after)
     }
 
@@ -598,10 +601,14 @@ impl Sup {
         let zeros = DVector::zeros(n);
         // The control channel as it is now: its newest message (a restarted
         // controller zeroed it since the last run, say).
+        let mut newest = None;
         while let Some(c) = self.control.receive()? {
             if c.payload().len() == n {
-                self.set_control(*c.header(), c.payload());
+                newest = Some((*c.header(), c.payload().to_vec()));
             }
+        }
+        if let Some((h, u)) = newest {
+            self.set_control(h, &u);
         }
         let mut command = match &self.last_control {
             Some((_, u)) => DVector::from_column_slice(u),
@@ -719,7 +726,8 @@ impl Sup {
                         let p = plan.probe(k, sign as f64);
                         // The probe, and its measurement armed on it: the
                         // devices start when the DM has settled.
-                        let probe = Target::after_probe(self.set_probe(&p, k as i32, sign)?);
+                        let seq = self.set_probe(&p, k as i32, sign)?;
+                        let probe = Target::after(&[(ChannelRole::Probe, seq)]);
                         // Pixel mode: the exposure for this pair (fiber: none).
                         let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
                         match mode {
@@ -788,10 +796,10 @@ impl Sup {
                     )
                     .map_err(|e| Abort::Failed(e.to_string()))?;
                 }
-                let mut after = [NO_SEQ; 4];
-                after[ChannelRole::Control as usize] = ctrl_seq;
-                after[ChannelRole::Probe as usize] = clear_seq;
-                unprobed = Target::After(after);
+                unprobed = Target::after(&[
+                    (ChannelRole::Control, ctrl_seq),
+                    (ChannelRole::Probe, clear_seq),
+                ]);
                 Ok(false)
             }
             .await;

@@ -226,40 +226,43 @@ impl SimCamera {
 
     fn refresh(&mut self) -> Result<(), HwError> {
         while let Some(s) = self.state.receive()? {
-            self.take(s.header(), s.payload());
+            absorb(&mut self.newest, &mut self.latest, s.header(), s.payload());
         }
         Ok(())
-    }
-
-    fn take(&mut self, h: &SimStateHeader, payload: &[f64]) {
-        self.newest = h.dm_applied_seq;
-        if h.width > 0 {
-            self.latest = Some(view(h, payload));
-        }
     }
 
     /// Waits (up to `timeout`) until the camera image of the newest state
     /// has come.
     fn current_image(&mut self, timeout: Duration) -> Result<(), HwError> {
-        let end = Instant::now() + timeout;
         self.refresh()?;
-        while self
-            .latest
-            .as_ref()
-            .is_none_or(|v| v.header.dm_applied_seq != self.newest)
-        {
-            let left = end.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Err(HwError::Timeout {
-                    device: "camera (plant)",
-                    timeout,
-                });
-            }
-            self.state.wait(left)?;
-            self.refresh()?;
-        }
-        Ok(())
+        let (mut newest, mut latest) = (self.newest, self.latest.take());
+        let got = if image_of(newest, &latest) {
+            Ok(())
+        } else {
+            wait_state(&self.state, timeout, "camera (plant)", |h, p| {
+                absorb(&mut newest, &mut latest, h, p);
+                image_of(newest, &latest).then_some(())
+            })
+        };
+        (self.newest, self.latest) = (newest, latest);
+        got
     }
+}
+
+/// Takes one `sim/state` message into the camera's newest state and its
+/// latest image (a state's first message carries no image).
+fn absorb(newest: &mut u64, latest: &mut Option<StateView>, h: &SimStateHeader, p: &[f64]) {
+    *newest = h.dm_applied_seq;
+    if h.width > 0 {
+        *latest = Some(view(h, p));
+    }
+}
+
+/// Whether `latest` is the image of state `newest`.
+fn image_of(newest: u64, latest: &Option<StateView>) -> bool {
+    latest
+        .as_ref()
+        .is_some_and(|v| v.header.dm_applied_seq == newest)
 }
 
 impl Camera for SimCamera {

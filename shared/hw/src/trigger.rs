@@ -45,6 +45,20 @@ impl Trigger {
         !self.armed.is_empty()
     }
 
+    /// A request for this device received at `now_ns`: one that names its
+    /// DM state is bound already and comes straight back; an armed one is
+    /// [`Trigger::arm`]ed.
+    pub fn request(&mut self, req: MeasureRequest, now_ns: u64) -> Fired {
+        if req.is_armed() {
+            self.arm(req, now_ns)
+        } else {
+            Fired {
+                bound: vec![req],
+                dropped: Vec::new(),
+            }
+        }
+    }
+
     /// Arms `req` received at `now_ns`. If the newest settled state already
     /// includes its commands (a DM faster than the request's delivery), it
     /// is bound to that state at once.
@@ -185,6 +199,20 @@ mod tests {
         t.arm(armed(6, PROBE, 6), 0);
         let b = t.applied(&state(31, 1, 6, APPLIED_SETTLED));
         assert_eq!(b.iter().map(|r| r.req_seq).collect::<Vec<_>>(), [5, 6]);
+    }
+
+    #[test]
+    fn a_request_naming_its_state_passes_straight_through() {
+        let mut t = Trigger::new();
+        t.arm(armed(1, PROBE, 5), 0);
+        let r = MeasureRequest {
+            req_seq: 2,
+            dm_applied_seq: 12,
+            ..Default::default()
+        };
+        assert_eq!(t.request(r, 0).bound, [r]);
+        assert_eq!(t.request(armed(3, PROBE, 6), 0), Fired::default());
+        assert!(t.is_waiting());
     }
 
     #[test]
