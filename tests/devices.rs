@@ -8,7 +8,7 @@
 mod common;
 use common::*;
 use efc_bus::schema::*;
-use efc_bus::topics::{DmApplied, DmUser, Frame, Measure, PdReading};
+use efc_bus::topics::{DmApplied, DmProbe, DmUser, Frame, Measure, PdReading};
 use efc_bus::{Bus, Monitor};
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::plant::Plant;
@@ -656,4 +656,119 @@ fn an_armed_request_measures_the_state_that_includes_its_command() {
         armed.mean,
         before.mean
     );
+}
+
+/// Sends heights `u` [m] as probe command `seq`, held by the DM writer
+/// until the reading of request `after_req` (NO_SEQ: at once).
+fn send_probe(probe: &efc_bus::SlicePublisher<DmProbe>, seq: u64, after_req: u64, u: &[f64]) {
+    let h = DmChannelHeader {
+        seq,
+        cause_seq: after_req,
+        n: u.len() as u32,
+        role: ChannelRole::Probe as u32,
+        ..Default::default()
+    };
+    probe.send(&h, u).unwrap();
+}
+
+/// Publishes a reading of request `req_seq` as the photodiode would.
+fn send_reading(readings: &efc_bus::MsgPublisher<PdReading>, req_seq: u64) -> u64 {
+    let t = efc_bus::clock::now_ns();
+    readings
+        .send(&PhotodiodeReading {
+            req_seq,
+            t_write_ns: t,
+            ..Default::default()
+        })
+        .unwrap();
+    t
+}
+
+/// No `dm/applied` accepted by `accept` for `quiet`.
+fn no_applied_where(
+    sub: &efc_bus::SliceSubscriber<DmApplied>,
+    quiet: Duration,
+    accept: impl Fn(&DmAppliedHeader) -> bool,
+    why: &str,
+) {
+    let t0 = Instant::now();
+    while t0.elapsed() < quiet {
+        while let Some(s) = sub.receive().unwrap() {
+            assert!(!accept(s.header()), "{why}: {:?}", s.header());
+        }
+        sub.wait(Duration::from_millis(20)).unwrap();
+    }
+}
+
+#[test]
+fn a_held_probe_is_applied_by_the_reading_it_names_and_no_other() {
+    // The supervisor sends the next probe ahead, held until the reading of
+    // the current state: the DM writer applies it when that reading (and
+    // no other) is published, drops it when a newer probe is applied at
+    // once, and refuses a held probe that could never be written.
+    let (tb, cfg_path, cfg, bus) = bench("hold");
+    let _devices = Devices::start(&cfg_path, &tb, &bus);
+    let applied = bus.subscriber::<DmApplied>().unwrap();
+    let probe = bus.publisher::<DmProbe>().unwrap();
+    let readings = bus.msg_publisher::<PdReading>().unwrap();
+    applied_where(&applied, Duration::from_secs(30), |h| {
+        h.flags & APPLIED_SAFE != 0
+    });
+    let n = cfg.optics.dm.n_act;
+    let p = poke(n, 3.0, 2.0, 10e-9);
+    let probe_seq = |h: &DmAppliedHeader| h.channel_seq[ChannelRole::Probe as usize];
+
+    send_probe(&probe, 5, 77, &p);
+    no_applied_where(
+        &applied,
+        Duration::from_millis(300),
+        |h| probe_seq(h) == 5,
+        "applied before any reading",
+    );
+    send_reading(&readings, 76);
+    no_applied_where(
+        &applied,
+        Duration::from_millis(300),
+        |h| probe_seq(h) == 5,
+        "applied by another request's reading",
+    );
+    let t_reading = send_reading(&readings, 77);
+    let (h, u) = applied_where(&applied, Duration::from_secs(10), |h| probe_seq(h) == 5);
+    assert!(
+        h.t_acq_ns >= t_reading,
+        "applied before its reading was published"
+    );
+    assert_eq!(h.flags & APPLIED_SAFE, 0);
+    assert_eq!(
+        u, p,
+        "the held heights, bit for bit (flat 0, no other channel)"
+    );
+
+    // A newer probe for now supersedes the held one.
+    send_probe(&probe, 6, 88, &p);
+    send_probe(&probe, 7, NO_SEQ, &vec![0.0; n * n]);
+    applied_where(&applied, Duration::from_secs(10), |h| probe_seq(h) == 7);
+    send_reading(&readings, 88);
+    no_applied_where(
+        &applied,
+        Duration::from_millis(300),
+        |h| probe_seq(h) == 6,
+        "a superseded probe applied",
+    );
+
+    // A non-finite held probe is refused on arrival: its reading writes nothing.
+    let mut bad = p.clone();
+    bad[17] = f64::NAN;
+    send_probe(&probe, 8, 99, &bad);
+    send_reading(&readings, 99);
+    no_applied_where(
+        &applied,
+        Duration::from_millis(300),
+        |h| probe_seq(h) == 8,
+        "a NaN probe applied",
+    );
+    // A reading published before its probe arrives releases it on arrival.
+    send_reading(&readings, 111);
+    send_probe(&probe, 9, 111, &p);
+    applied_where(&applied, Duration::from_secs(10), |h| probe_seq(h) == 9);
 }

@@ -3,23 +3,27 @@
 //! efc-hw's `DmGuard` before anything reaches the device, writes it, waits
 //! the settle time and publishes `dm/applied`. It starts into the safe
 //! state, and returns to it on SIGTERM, on loss of a watched daemon's
-//! heartbeat (the supervisor), and on a device failure.
+//! heartbeat (the supervisor), and on a device failure. A probe whose
+//! header names a measurement request (`cause_seq`) is checked on arrival
+//! and held until the photodiode's reading of that request is published
+//! (efc-hw's `hold`): a fiber-mode probe sequence steps on the readings.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, DmAppliedHeader,
+    APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, DmAppliedHeader, NO_SEQ,
 };
 use efc_bus::schema::{TtmApplied, TtmCommand};
 use efc_bus::topics::SliceTopic;
 use efc_bus::topics::{
-    DmApplied, DmControl, DmFlat, DmProbe, DmUser, TtmAppliedTopic, TtmCommandTopic,
+    DmApplied, DmControl, DmFlat, DmProbe, DmUser, PdReading, TtmAppliedTopic, TtmCommandTopic,
 };
 use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
 use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::devices::{DeformableMirror, TipTiltMirror};
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
+use efc_hw::hold::{HeldProbe, Hold};
 use efc_hw::sim::{SimDeformableMirror, SimTipTilt};
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -108,6 +112,81 @@ fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
     Ok(got)
 }
 
+/// Drains the probe channel: a probe naming a measurement request
+/// (`cause_seq`) is checked and held until that request's reading (see
+/// efc-hw's `hold`); one for now is taken at once and supersedes an older
+/// held probe. True if the probe channel changed.
+fn drain_probe(
+    sub: &SliceSubscriber<DmProbe>,
+    guard: &mut DmGuard,
+    hold: &mut Hold,
+    iteration: &mut u64,
+) -> anyhow::Result<bool> {
+    let role = ChannelRole::Probe;
+    let mut got = false;
+    while let Some(s) = sub.receive()? {
+        let h = s.header();
+        if h.n as usize != s.payload().len() {
+            tracing::error!(
+                n = h.n,
+                len = s.payload().len(),
+                "probe header length disagrees with the payload: rejected"
+            );
+            continue;
+        }
+        if h.cause_seq != NO_SEQ {
+            if let Err(e) = guard.check(role, s.payload()) {
+                tracing::error!(seq = h.seq, "held probe rejected: {e}");
+                continue;
+            }
+            let probe = HeldProbe {
+                after_req: h.cause_seq,
+                seq: h.seq,
+                iteration: h.iteration,
+                heights_m: s.payload().to_vec(),
+                since_ns: now_ns(),
+            };
+            let (now, replaced) = hold.offer(probe, now_ns());
+            if let Some(old) = replaced {
+                tracing::warn!(
+                    seq = old.seq,
+                    by = h.seq,
+                    "held probe replaced before its reading"
+                );
+            }
+            if let Some(p) = now {
+                got |= release(p, guard, iteration);
+            }
+            continue;
+        }
+        for old in hold.supersede(h.seq) {
+            tracing::debug!(seq = old.seq, by = h.seq, "held probe superseded");
+        }
+        match guard.set_channel(role, s.payload(), h.seq) {
+            Ok(()) => {
+                got = true;
+                *iteration = (*iteration).max(h.iteration);
+            }
+            Err(e) => tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}"),
+        }
+    }
+    Ok(got)
+}
+
+/// Takes a released held probe into the probe channel; true if accepted.
+fn release(p: HeldProbe, guard: &mut DmGuard, iteration: &mut u64) -> bool {
+    match guard.set_channel(ChannelRole::Probe, &p.heights_m, p.seq) {
+        Ok(()) => {
+            *iteration = (*iteration).max(p.iteration);
+            true
+        }
+        Err(e) => {
+            tracing::error!(seq = p.seq, "held probe rejected: {e}");
+            false
+        }
+    }
+}
+
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let p = &setup.config.dm;
@@ -170,6 +249,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         bus.subscriber::<DmProbe>()?,
         bus.subscriber::<DmUser>()?,
     );
+    // Readings release a held probe (fiber-mode probe sequences).
+    let mut readings = bus.msg_subscriber::<PdReading>()?;
+    let mut hold = Hold::new();
     let mut monitor = Monitor::new(&bus)?;
     let deadline = Duration::from_secs_f64(p.deadline_ms * 1e-3);
     for w in &p.watch {
@@ -209,9 +291,19 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         loop {
             let t_acq = now_ns();
             let mut iteration = w.iteration;
-            let mut got = drain(&subs.0, ChannelRole::Flat, &mut w.guard, &mut iteration)?;
+            // Readings before the probes: the probe a reading releases was
+            // sent before it; a probe sent after it (the supervisor woke by
+            // the same reading first) is held for the next one. A reading
+            // queued before its probe arrives is remembered by the hold.
+            let mut got = false;
+            while let Some(r) = readings.receive()? {
+                if let Some(p) = hold.reading(r.req_seq, r.t_write_ns, now_ns()) {
+                    got |= release(p, &mut w.guard, &mut iteration);
+                }
+            }
+            got |= drain(&subs.0, ChannelRole::Flat, &mut w.guard, &mut iteration)?;
             got |= drain(&subs.1, ChannelRole::Control, &mut w.guard, &mut iteration)?;
-            got |= drain(&subs.2, ChannelRole::Probe, &mut w.guard, &mut iteration)?;
+            got |= drain_probe(&subs.2, &mut w.guard, &mut hold, &mut iteration)?;
             got |= drain(&subs.3, ChannelRole::User, &mut w.guard, &mut iteration)?;
             w.iteration = iteration;
             while let Some(cmd) = ttm_sub.receive()? {
@@ -227,6 +319,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 // its commander is noticed.
                 let due = last_health.elapsed() > Duration::from_millis(20);
                 if due && let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                    drop_hold(&mut hold);
                     w.safe(safe_state, &why).await?;
                     ttm_move(&TtmCommand::default(), &mut ttm)?;
                 }
@@ -260,11 +353,16 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 r = subs.2.ready() => r?,
                 r = subs.3.ready() => r?,
                 r = ttm_sub.ready() => r?,
+                r = readings.ready(), if hold.is_holding() => r?,
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
                     last_health = std::time::Instant::now();
+                    for p in hold.expire(now_ns()) {
+                        tracing::warn!(seq = p.seq, req = p.after_req, "held probe dropped: no reading of its request");
+                    }
                     if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                        drop_hold(&mut hold);
                         w.safe(safe_state, &why).await?;
                         ttm_move(&TtmCommand::default(), &mut ttm)?;
                     }
@@ -291,6 +389,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     }
     w.device.close()?;
     result
+}
+
+/// Drops the held probe: its commander was lost.
+fn drop_hold(hold: &mut Hold) {
+    for p in hold.clear() {
+        tracing::warn!(seq = p.seq, "held probe dropped: a watched daemon was lost");
+    }
 }
 
 /// The flat map from a FITS image of n×n heights [m].

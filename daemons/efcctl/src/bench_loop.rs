@@ -11,8 +11,8 @@ use crate::run::{RunArgs, run};
 use anyhow::Context;
 use efc_bus::recording::RecordingReader;
 use efc_bus::schema::{
-    DmAppliedHeader, DmChannelHeader, EstimateHeader, LoopStatus, MeasureRequest,
-    PhotodiodeReading, SimDmHeader, SimStateHeader,
+    DmAppliedHeader, DmChannelHeader, EstimateHeader, LoopStatus, MeasureRequest, MeasureRole,
+    NO_SEQ, PhotodiodeReading, SimDmHeader, SimStateHeader,
 };
 use efc_bus::topics::{
     DmApplied, DmControl, DmProbe, Estimate, Measure, PdReading, SimDm, SimState, Status, Topic,
@@ -54,6 +54,11 @@ pub struct BenchLoopArgs {
     /// halting). Needs write access to the device.
     #[arg(long)]
     cpu_latency_us: Option<u32>,
+    /// Sets `photodiode.sampling = "dm-triggered"`: the photodiode's ADC
+    /// clock restarts when a DM state takes effect (a DAQ start trigger on
+    /// the DM driver's settled signal), so a reading has no sampling phase.
+    #[arg(long)]
+    triggered_photodiode: bool,
 }
 
 /// The loop's daemons (`--rt-priority`), by their priority below the
@@ -150,6 +155,9 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     }
     if let Some(n) = a.pupil_samples {
         set(&mut t, "optics", "pupil_samples", (n as i64).into());
+    }
+    if a.triggered_photodiode {
+        set(&mut t, "photodiode", "sampling", "dm-triggered".into());
     }
     let dir = std::env::temp_dir().join(format!("efc-bench-loop-{pid}"));
     std::fs::create_dir_all(&dir)?;
@@ -330,6 +338,8 @@ fn integration_s(r: &PhotodiodeReading) -> f64 {
 struct Trace {
     /// Probe and control commands by (channel role, seq): t_write.
     commands: BTreeMap<(u8, u64), u64>,
+    /// Probes held by the DM writer until a reading: seq -> the request.
+    held: BTreeMap<u64, u64>,
     /// Settled `dm/applied` by applied_seq.
     applied: BTreeMap<u64, DmAppliedHeader>,
     /// `sim/dm` t_write by applied_seq (first send).
@@ -353,6 +363,9 @@ impl Trace {
             id if id == DmProbe::ID => {
                 let c: DmChannelHeader = bytemuck::pod_read_unaligned(h);
                 self.commands.insert((2, c.seq), c.t_write_ns);
+                if c.cause_seq != NO_SEQ {
+                    self.held.insert(c.seq, c.cause_seq);
+                }
             }
             id if id == DmControl::ID => {
                 let c: DmChannelHeader = bytemuck::pod_read_unaligned(h);
@@ -399,14 +412,27 @@ impl Trace {
             ) else {
                 continue;
             };
-            // The newest command included triggered this state.
+            // The newest command included triggered this state; a held
+            // probe was triggered by the reading that released it.
+            let released = |k: &(u8, u64)| {
+                let after = (k.0 == 2).then(|| self.held.get(&k.1)).flatten()?;
+                self.readings.get(after).map(|r| r.t_write_ns)
+            };
             let trig = [(1u8, a.channel_seq[1]), (2u8, a.channel_seq[2])]
                 .iter()
-                .filter_map(|k| self.commands.get(k).map(|t| (*t, k.0)))
+                .filter_map(|k| match released(k) {
+                    Some(t) => Some((t, true)),
+                    None => self.commands.get(k).map(|t| (*t, false)),
+                })
                 .filter(|(t, _)| *t <= a.t_acq_ns)
                 .max();
-            if let Some((t_cmd, _)) = trig {
-                push("1 command -> DM writer received", us(t_cmd, a.t_acq_ns));
+            match trig {
+                Some((t, true)) => push(
+                    "1h reading -> DM writer (held probe released)",
+                    us(t, a.t_acq_ns),
+                ),
+                Some((t, false)) => push("1 command -> DM writer received", us(t, a.t_acq_ns)),
+                None => {}
             }
             push("2 DM writer: guard + sim/dm sent", us(a.t_acq_ns, t_dm));
             push(
@@ -446,15 +472,26 @@ impl Trace {
                 (r.t_write_ns as f64 - end) * 1e-3,
             );
         }
-        // Reading -> next probe command (supervisor), per probe request.
-        let probe_cmds: Vec<u64> = self
+        // Reading -> next probe command (supervisor), where the probe after
+        // the reading is sent for at once: after the unprobed reading (the
+        // probe plan), and after every probe in pixel mode. Probes held by
+        // the DM writer (fiber mode) are sent ahead of the reading.
+        let mut probe_cmds: Vec<(u64, bool)> = self
             .commands
             .iter()
             .filter(|(k, _)| k.0 == 2)
-            .map(|(_, t)| *t)
+            .map(|(k, t)| (*t, self.held.contains_key(&k.1)))
             .collect();
+        probe_cmds.sort();
         for r in self.readings.values() {
-            if let Some(t) = probe_cmds.iter().find(|t| **t > r.t_write_ns) {
+            let unprobed = self
+                .requests
+                .get(&r.req_seq)
+                .is_some_and(|m| m.role == MeasureRole::Unprobed as u32);
+            let next = probe_cmds.iter().find(|(t, _)| *t > r.t_write_ns);
+            if let Some((t, false)) = next
+                && (unprobed || self.held.is_empty())
+            {
                 let gap = us(r.t_write_ns, *t);
                 if gap < 1e5 {
                     push("8 reading -> next probe command (supervisor)", gap);

@@ -33,7 +33,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         p.samples_per_reading,
     );
     let full_scale_adu = model.full_scale_e / model.electrons_per_adu();
-    let mut device = SimPhotodiode::new(&bus, 0, p.rate_hz, model, args.seed.wrapping_add(1))?;
+    let mut device = SimPhotodiode::new(&bus, 0, p.rate_hz, model, args.seed.wrapping_add(1))?
+        .with_sampling(p.sampling);
     let mut requests = bus.msg_subscriber::<Measure>()?;
     let mut applied = bus.subscriber::<DmApplied>()?;
     let samples_pub = bus.publisher::<PdSamples>()?;

@@ -1,9 +1,14 @@
 //! efc-supervisor: sequences the EFC loop, in fiber or pixel mode (the
 //! mode travels with the start request). Per iteration: an unprobed
-//! measurement, then for each probe k and sign ±: set the probe channel,
-//! wait until the DM applied and settled it, request a measurement, wait
-//! for its answers; clear the probe; wait for the controller's update to be
-//! applied; publish `loop/status`. It answers `control/request` (start,
+//! measurement (of the state with the last control update), then for each
+//! probe k and sign ±: set the probe channel and send the probe's request,
+//! armed on it (the devices start when the DM has applied and settled it),
+//! wait for its answers; clear the probe; take the controller's update;
+//! publish `loop/status` once the first probe is on its way. In fiber mode
+//! the next probe (then the clear) is sent ahead, held by the DM writer
+//! until the photodiode's reading of the current state, with its own
+//! request armed on it: from one integration to the next the DM writer
+//! follows the photodiode alone. It answers `control/request` (start,
 //! stop, pause, resume, status) and pauses the loop while a daemon it needs
 //! is unhealthy.
 //!
@@ -117,6 +122,20 @@ impl Target {
             Target::After(a) => (NO_SEQ, a),
         }
     }
+}
+
+/// A measurement to ask the devices for: of `target`, by `devices`
+/// (`DEVICE_*` bits), for the loop in `mode`, in `role` with probe `k` of
+/// `sign` (−1 and 0 for none), camera exposures of `exposure_s` [s].
+#[derive(Debug, Clone, Copy)]
+struct Ask {
+    target: Target,
+    role: MeasureRole,
+    k: i32,
+    sign: i32,
+    devices: u32,
+    mode: Mode,
+    exposure_s: f64,
 }
 
 struct Sup {
@@ -340,13 +359,22 @@ impl Sup {
         }
     }
 
-    fn set_probe(&mut self, heights: &DVector<f64>, k: i32, sign: i32) -> Result<u64, Abort> {
+    /// Sends probe `k` of `sign` (k = −1: no probe); `after_req` names the
+    /// measurement request whose photodiode reading the DM writer waits for
+    /// before applying it (its hold), or is [`NO_SEQ`] for at once.
+    fn set_probe(
+        &mut self,
+        heights: &DVector<f64>,
+        k: i32,
+        sign: i32,
+        after_req: u64,
+    ) -> Result<u64, Abort> {
         let seq = self.probe_seq;
         self.probe.send(
             &DmChannelHeader {
                 seq,
                 iteration: self.iteration,
-                cause_seq: NO_SEQ,
+                cause_seq: after_req,
                 t_acq_ns: now_ns(),
                 t_write_ns: now_ns(),
                 role: ChannelRole::Probe as u32,
@@ -366,27 +394,32 @@ impl Sup {
         k: i32,
         sign: i32,
     ) -> Result<DmAppliedHeader, Abort> {
-        let seq = self.set_probe(heights, k, sign)?;
+        let seq = self.set_probe(heights, k, sign, NO_SEQ)?;
         self.wait_applied(|h| h.channel_seq[2] == seq).await
     }
 
-    /// Requests a measurement of DM state `state` from `devices` (camera
-    /// exposures of `exposure_s` [s]) for the loop in `mode`, and waits for
-    /// the reading and, if the camera was asked, the frame: in pixel mode
-    /// the frame is the measurement; in fiber mode it is a PSF for the run's
-    /// products and the camera NI, given up (with a warning) if it has not
-    /// come [`PSF_GRACE`] after the reading.
-    #[allow(clippy::too_many_arguments)]
-    async fn measure(
-        &mut self,
-        target: Target,
-        role: MeasureRole,
-        k: i32,
-        sign: i32,
-        devices: u32,
-        mode: Mode,
-        exposure_s: f64,
-    ) -> Result<Shot, Abort> {
+    /// Requests measurement `ask` and waits for the reading and, if the
+    /// camera was asked, the frame: in pixel mode the frame is the
+    /// measurement; in fiber mode it is a PSF for the run's products and the
+    /// camera NI, given up (with a warning) if it has not come
+    /// [`PSF_GRACE`] after the reading.
+    async fn measure(&mut self, ask: Ask) -> Result<Shot, Abort> {
+        let req_seq = self.request(&ask)?;
+        self.answer(req_seq, &ask).await
+    }
+
+    /// Sends the request of measurement `ask` (see [`Self::measure`]);
+    /// returns its sequence number.
+    fn request(&mut self, ask: &Ask) -> Result<u64, Abort> {
+        let Ask {
+            target,
+            role,
+            k,
+            sign,
+            devices,
+            mode,
+            exposure_s,
+        } = *ask;
         self.req_seq += 1;
         let req_seq = self.req_seq;
         let camera = devices & DEVICE_CAMERA != 0;
@@ -405,6 +438,20 @@ impl Sup {
             devices,
             mode: mode_to_wire(mode),
         })?;
+        Ok(req_seq)
+    }
+
+    /// Waits for the answer to request `req_seq` of measurement `ask` (see
+    /// [`Self::measure`]).
+    async fn answer(&mut self, req_seq: u64, ask: &Ask) -> Result<Shot, Abort> {
+        let Ask {
+            target,
+            devices,
+            mode,
+            exposure_s,
+            ..
+        } = *ask;
+        let camera = devices & DEVICE_CAMERA != 0;
         let end = Instant::now() + self.timeout;
         let mut reading = None;
         let mut frame = None;
@@ -499,15 +546,15 @@ impl Sup {
         let mut target = target;
         loop {
             let shot = self
-                .measure(
+                .measure(Ask {
                     target,
                     role,
                     k,
                     sign,
-                    DEVICE_PHOTODIODE | DEVICE_CAMERA,
-                    Mode::Pixel,
-                    t,
-                )
+                    devices: DEVICE_PHOTODIODE | DEVICE_CAMERA,
+                    mode: Mode::Pixel,
+                    exposure_s: t,
+                })
                 .await?;
             let Some(frame) = shot.frame else {
                 unreachable!("the camera was asked")
@@ -548,6 +595,22 @@ impl Sup {
         );
         self.control_stats = (s.rms_m, s.pv_m);
         self.last_control = Some((h, u.to_vec()));
+    }
+
+    /// Publishes and logs an iteration's result — SMF NI, camera NI, the
+    /// PSF exposure [s] — once (`report` is taken).
+    fn report(&mut self, report: &mut Option<(f64, f64, f64)>) -> Result<(), Abort> {
+        if let Some((ni, ni_camera, exposure)) = report.take() {
+            self.publish_status(ni, ni_camera)?;
+            tracing::info!(
+                it = self.iteration,
+                smf_ni = ni,
+                camera_ni = ni_camera,
+                camera_exposure_s = exposure,
+                "iteration"
+            );
+        }
+        Ok(())
     }
 
     fn publish_status(&mut self, ni: f64, ni_camera: f64) -> Result<(), Abort> {
@@ -641,15 +704,15 @@ impl Sup {
                         // (1e-4 of the peak) stays far below the full well.
                         let psf = self.psf_exposure_s;
                         let s = self
-                            .measure(
-                                unprobed,
-                                MeasureRole::Unprobed,
-                                -1,
-                                0,
-                                DEVICE_PHOTODIODE | cam,
+                            .measure(Ask {
+                                target: unprobed,
+                                role: MeasureRole::Unprobed,
+                                k: -1,
+                                sign: 0,
+                                devices: DEVICE_PHOTODIODE | cam,
                                 mode,
-                                psf,
-                            )
+                                exposure_s: psf,
+                            })
                             .await?;
                         (s.reading, s.frame)
                     }
@@ -673,16 +736,13 @@ impl Sup {
                     }
                     None => f64::NAN,
                 };
-                self.publish_status(ni, ni_camera)?;
                 let exposure = f0.as_ref().map_or(f64::NAN, |f| f.exposure_s);
-                tracing::info!(
-                    it,
-                    smf_ni = ni,
-                    camera_ni = ni_camera,
-                    camera_exposure_s = exposure,
-                    "iteration"
-                );
+                // The iteration's result, published once the next DM state
+                // is on its way: its followers (efcctl run, the recorder)
+                // wake on it and would take the CPUs from the next probe.
+                let mut report = Some((ni, ni_camera, exposure));
                 if it == iterations {
+                    self.report(&mut report)?;
                     return Ok(true);
                 }
                 // The probe plan (and, in pixel mode, the probes' exposures).
@@ -721,45 +781,63 @@ impl Sup {
                         ),
                     }
                 };
-                for k in 0..plan.shapes.len() {
-                    for sign in [1i32, -1] {
-                        let p = plan.probe(k, sign as f64);
-                        // The probe, and its measurement armed on it: the
-                        // devices start when the DM has settled.
-                        let seq = self.set_probe(&p, k as i32, sign)?;
-                        let probe = Target::after(&[(ChannelRole::Probe, seq)]);
-                        // Pixel mode: the exposure for this pair (fiber: none).
-                        let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
-                        match mode {
-                            Mode::Fiber => {
-                                self.measure(
-                                    probe,
-                                    MeasureRole::Probe,
-                                    k as i32,
-                                    sign,
-                                    DEVICE_PHOTODIODE,
-                                    mode,
-                                    0.0,
-                                )
-                                .await?;
-                            }
-                            Mode::Pixel => {
-                                self.measure_dark_hole(
-                                    probe,
-                                    MeasureRole::Probe,
-                                    k as i32,
-                                    sign,
-                                    t_k,
-                                )
-                                .await?;
-                            }
-                        }
-                    }
-                }
+                let steps: Vec<(usize, i32)> = (0..plan.shapes.len())
+                    .flat_map(|k| [(k, 1i32), (k, -1)])
+                    .collect();
                 // The probe cleared while the estimator and the controller
                 // work; the next unprobed measurement is of the state with
                 // both the clear and the control update.
-                let clear_seq = self.set_probe(&zeros, -1, 0)?;
+                let clear_seq = match mode {
+                    Mode::Fiber => {
+                        // Each next DM state (the next probe, then the
+                        // clear) is sent ahead, held by the DM writer until
+                        // the photodiode's reading of the current one, and
+                        // its measurement armed on it: the supervisor is off
+                        // the path from one integration to the next.
+                        let mut after = NO_SEQ;
+                        let mut in_flight: Option<(u64, Ask)> = None;
+                        for &(k, sign) in &steps {
+                            let p = plan.probe(k, sign as f64);
+                            let seq = self.set_probe(&p, k as i32, sign, after)?;
+                            let ask = Ask {
+                                target: Target::after(&[(ChannelRole::Probe, seq)]),
+                                role: MeasureRole::Probe,
+                                k: k as i32,
+                                sign,
+                                devices: DEVICE_PHOTODIODE,
+                                mode,
+                                exposure_s: 0.0,
+                            };
+                            let req = self.request(&ask)?;
+                            self.report(&mut report)?;
+                            if let Some((r, a)) = in_flight.replace((req, ask)) {
+                                self.answer(r, &a).await?;
+                            }
+                            after = req;
+                        }
+                        self.report(&mut report)?;
+                        let clear_seq = self.set_probe(&zeros, -1, 0, after)?;
+                        if let Some((r, a)) = in_flight {
+                            self.answer(r, &a).await?;
+                        }
+                        clear_seq
+                    }
+                    Mode::Pixel => {
+                        self.report(&mut report)?;
+                        for &(k, sign) in &steps {
+                            let p = plan.probe(k, sign as f64);
+                            // The probe, and its measurement armed on it: the
+                            // devices start when the DM has settled.
+                            let seq = self.set_probe(&p, k as i32, sign, NO_SEQ)?;
+                            let probe = Target::after(&[(ChannelRole::Probe, seq)]);
+                            // The exposure for this pair.
+                            let t_k = probe_exposures.get(k).copied().unwrap_or(0.0);
+                            self.measure_dark_hole(probe, MeasureRole::Probe, k as i32, sign, t_k)
+                                .await?;
+                        }
+                        self.set_probe(&zeros, -1, 0, NO_SEQ)?
+                    }
+                };
                 // The controller answers the estimate with the control channel.
                 let end = Instant::now() + self.timeout;
                 let ctrl_seq = loop {
@@ -947,7 +1025,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         let _ = sup.transition(RunEvent::Done);
                         // Leave no probe on the DM.
                         let zeros = DVector::zeros(sup.kits.fiber().n_actuators());
-                        let _ = sup.set_probe(&zeros, -1, 0);
+                        let _ = sup.set_probe(&zeros, -1, 0, NO_SEQ);
                         sup.publish_status(f64::NAN, f64::NAN)?;
                         if matches!(result, Err(Abort::Shutdown)) {
                             return anyhow::Ok(());

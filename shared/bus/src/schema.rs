@@ -70,8 +70,10 @@ pub struct DmChannelHeader {
     pub seq: u64,
     /// Control iteration the command belongs to.
     pub iteration: u64,
-    /// Sequence number of the message that caused it (the estimate for a
-    /// control command, the step for a probe), or [`NO_SEQ`].
+    /// Sequence number of the message that caused it, or [`NO_SEQ`]: for a
+    /// control command the estimate it answers; for a probe the measurement
+    /// request whose photodiode reading the DM writer waits for before
+    /// applying it ([`NO_SEQ`]: at once).
     pub cause_seq: u64,
     /// When the command was computed [ns, monotonic].
     pub t_acq_ns: u64,

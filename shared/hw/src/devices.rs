@@ -239,6 +239,24 @@ pub struct PhotodiodeParams {
     /// Longest a request may wait for its DM state [ms].
     #[serde(default = "default_timeout")]
     pub request_timeout_ms: f64,
+    /// How the ADC's sample clock runs.
+    #[serde(default)]
+    pub sampling: Sampling,
+}
+
+/// How a photodiode's ADC clocks its samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sampling {
+    /// A free-running clock: a new DM state's first whole sample starts on
+    /// the next tick, on average half a sample period after the state
+    /// took effect.
+    #[default]
+    FreeRunning,
+    /// A retriggerable clock, started by the DM driver's settled signal
+    /// (a DAQ start trigger): the first sample of a new state starts when
+    /// the state takes effect, and the sample it interrupts is discarded.
+    DmTriggered,
 }
 
 fn default_rate() -> f64 {
@@ -261,6 +279,7 @@ impl Default for PhotodiodeParams {
             block: default_block(),
             samples_per_reading: default_spr(),
             request_timeout_ms: default_timeout(),
+            sampling: Sampling::default(),
         }
     }
 }

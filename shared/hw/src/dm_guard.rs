@@ -328,7 +328,10 @@ impl DmGuard {
         checked
     }
 
-    fn check(&self, role: ChannelRole, heights_m: &[f64]) -> Result<(), Rejection> {
+    /// Whether `heights_m` [m] would be accepted on channel `role` now
+    /// (length, finiteness, a trip), without taking it: a command held for
+    /// later is refused on arrival for what it already is.
+    pub fn check(&self, role: ChannelRole, heights_m: &[f64]) -> Result<(), Rejection> {
         if self.tripped && role == ChannelRole::Control {
             return Err(Rejection::Tripped { role });
         }

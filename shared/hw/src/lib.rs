@@ -5,6 +5,7 @@
 pub mod detectors;
 pub mod devices;
 pub mod dm_guard;
+pub mod hold;
 pub mod integrator;
 pub mod plant;
 pub mod sim;

@@ -313,20 +313,108 @@ impl Camera for SimCamera {
     }
 }
 
+/// The light at one fiber over time, as the plant published it, and the
+/// photodiode's sample clock running over it.
+#[derive(Debug)]
+struct SampleClock {
+    /// Light states by the time they took effect: (t [ns], dm seq, power).
+    timeline: VecDeque<(u64, u64, f64)>,
+    /// Start of the next sample [ns].
+    next_t_ns: u64,
+    /// Sample period [ns].
+    dt_ns: u64,
+    sampling: Sampling,
+}
+
+impl SampleClock {
+    fn new(start_ns: u64, dt_ns: u64, sampling: Sampling) -> Self {
+        SampleClock {
+            timeline: VecDeque::new(),
+            next_t_ns: start_ns,
+            dt_ns: dt_ns.max(1),
+            sampling,
+        }
+    }
+
+    /// The plant's light `power` for DM state `seq`, in effect from `t_ns`.
+    fn push(&mut self, t_ns: u64, seq: u64, power: f64) {
+        // A state's second message (with the camera image) changes
+        // nothing at the fiber.
+        if self
+            .timeline
+            .back()
+            .is_some_and(|&(_, s, q)| s == seq && q == power)
+        {
+            return;
+        }
+        self.timeline.push_back((t_ns, seq, power));
+    }
+
+    /// The samples complete by `now_ns` (at most `max`), each drawn by
+    /// `sample` from the power in effect when it started, in blocks that
+    /// never span a state change.
+    fn take(
+        &mut self,
+        now_ns: u64,
+        max: usize,
+        mut sample: impl FnMut(f64) -> f64,
+    ) -> Vec<SampleBlock> {
+        let dt = self.dt_ns;
+        let mut blocks: Vec<SampleBlock> = Vec::new();
+        let mut count = 0;
+        while self.next_t_ns + dt <= now_ns && count < max {
+            let t = self.next_t_ns;
+            // The state in effect at t: the last one that started at or before t.
+            while self.timeline.len() > 1 && self.timeline[1].0 <= t {
+                self.timeline.pop_front();
+            }
+            // A triggered clock restarts when the next state takes effect
+            // during this sample: the sample is discarded.
+            if self.sampling == Sampling::DmTriggered
+                && let Some(&(t_next, _, _)) = self.timeline.get(1)
+                && t_next < t + dt
+            {
+                self.next_t_ns = t_next;
+                continue;
+            }
+            let (seq, p) = match self.timeline.front() {
+                Some(&(t0, seq, p)) if t0 <= t => (seq, p),
+                _ => (NO_SEQ, 0.0),
+            };
+            let v = sample(p);
+            match blocks.last_mut() {
+                Some(b) if b.dm_state == Some(seq) => b.samples_adu.push(v),
+                _ => blocks.push(SampleBlock {
+                    t0_ns: t,
+                    dt_ns: dt,
+                    samples_adu: vec![v],
+                    dm_state: Some(seq),
+                }),
+            }
+            self.next_t_ns += dt;
+            count += 1;
+        }
+        // Do not fall behind by more than a second after a stall.
+        if now_ns.saturating_sub(self.next_t_ns) > 1_000_000_000 {
+            self.next_t_ns = now_ns;
+        }
+        blocks
+    }
+}
+
 /// The simulated photodiode behind fiber `fiber`, sampled in real time.
 pub struct SimPhotodiode {
     state: SliceSubscriber<SimState>,
-    /// Light states by the time they took effect: (t [ns], dm seq, power).
-    timeline: VecDeque<(u64, u64, f64)>,
+    clock: SampleClock,
     model: PhotodiodeModel,
     rng: SeededRng,
     rate_hz: f64,
-    next_t_ns: u64,
     fiber: usize,
 }
 
 impl SimPhotodiode {
-    /// A photodiode at `rate_hz` on `bus` with `model`; `seed` seeds its noise.
+    /// A photodiode at `rate_hz` on `bus` with `model`; `seed` seeds its
+    /// noise. Its ADC runs free ([`Sampling::FreeRunning`]).
     pub fn new(
         bus: &Bus,
         fiber: usize,
@@ -334,15 +422,21 @@ impl SimPhotodiode {
         model: PhotodiodeModel,
         seed: u64,
     ) -> Result<Self, HwError> {
+        let dt = (1e9 / rate_hz).round().max(1.0) as u64;
         Ok(SimPhotodiode {
             state: bus.subscriber::<SimState>()?,
-            timeline: VecDeque::new(),
+            clock: SampleClock::new(now_ns(), dt, Sampling::FreeRunning),
             model,
             rng: SeededRng::new(seed),
             rate_hz,
-            next_t_ns: now_ns(),
             fiber,
         })
+    }
+
+    /// The same photodiode with its ADC clocked by `sampling`.
+    pub fn with_sampling(mut self, sampling: Sampling) -> Self {
+        self.clock.sampling = sampling;
+        self
     }
 
     /// The detector model.
@@ -360,49 +454,71 @@ impl Photodiode for SimPhotodiode {
         while let Some(s) = self.state.receive()? {
             let h = s.header();
             let p = s.payload().get(self.fiber).copied().unwrap_or(0.0);
-            // A state's second message (with the camera image) changes
-            // nothing at the fiber.
-            if self
-                .timeline
-                .back()
-                .is_some_and(|&(_, seq, q)| seq == h.dm_applied_seq && q == p)
-            {
-                continue;
-            }
-            self.timeline.push_back((h.t_write_ns, h.dm_applied_seq, p));
+            self.clock.push(h.t_write_ns, h.dm_applied_seq, p);
         }
-        let dt = (1e9 / self.rate_hz).round().max(1.0) as u64;
-        let now = now_ns();
-        let mut blocks: Vec<SampleBlock> = Vec::new();
-        let mut count = 0;
-        while self.next_t_ns + dt <= now && count < max {
-            let t = self.next_t_ns;
-            // The state in effect at t: the last one that started at or before t.
-            while self.timeline.len() > 1 && self.timeline[1].0 <= t {
-                self.timeline.pop_front();
-            }
-            let (seq, p) = match self.timeline.front() {
-                Some(&(t0, seq, p)) if t0 <= t => (seq, p),
-                _ => (NO_SEQ, 0.0),
-            };
-            let mut sat = false;
-            let v = self.model.sample(&mut self.rng, p, &mut sat);
-            match blocks.last_mut() {
-                Some(b) if b.dm_state == Some(seq) => b.samples_adu.push(v),
-                _ => blocks.push(SampleBlock {
-                    t0_ns: t,
-                    dt_ns: dt,
-                    samples_adu: vec![v],
-                    dm_state: Some(seq),
-                }),
-            }
-            self.next_t_ns += dt;
-            count += 1;
-        }
-        // Do not fall behind by more than a second after a stall.
-        if now.saturating_sub(self.next_t_ns) > 1_000_000_000 {
-            self.next_t_ns = now;
-        }
-        Ok(blocks)
+        let (model, rng) = (&self.model, &mut self.rng);
+        Ok(self.clock.take(now_ns(), max, |p| {
+            let mut saturated = false;
+            model.sample(rng, p, &mut saturated)
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sample start times and states of `blocks`.
+    fn starts(blocks: &[SampleBlock]) -> Vec<(u64, u64)> {
+        blocks
+            .iter()
+            .flat_map(|b| {
+                (0..b.samples_adu.len() as u64)
+                    .map(move |i| (b.t0_ns + i * b.dt_ns, b.dm_state.unwrap_or(NO_SEQ)))
+            })
+            .collect()
+    }
+
+    /// States 1 from t = 0 and 2 from t = 250 (mid-sample) on a 100 ns
+    /// clock, sampled until 600, with the power as the sample value.
+    fn run(sampling: Sampling) -> Vec<SampleBlock> {
+        let mut c = SampleClock::new(0, 100, sampling);
+        c.push(0, 1, 10.0);
+        c.push(0, 1, 10.0); // the same state's camera message
+        c.push(250, 2, 20.0);
+        c.take(600, 100, |p| p)
+    }
+
+    #[test]
+    fn a_free_running_clock_starts_a_new_state_on_its_next_tick() {
+        let b = run(Sampling::FreeRunning);
+        // The sample straddling the change at 250 is the old state's (its
+        // start's); the new state's first whole sample starts at 300.
+        assert_eq!(
+            starts(&b),
+            vec![(0, 1), (100, 1), (200, 1), (300, 2), (400, 2), (500, 2)]
+        );
+        assert_eq!(b[0].samples_adu, vec![10.0; 3]);
+        assert_eq!(b[1].samples_adu, vec![20.0; 3]);
+    }
+
+    #[test]
+    fn a_triggered_clock_restarts_when_a_state_takes_effect() {
+        let b = run(Sampling::DmTriggered);
+        // The sample from 200 is interrupted at 250 and discarded; the
+        // clock restarts at 250: the new state's samples start there.
+        assert_eq!(
+            starts(&b),
+            vec![(0, 1), (100, 1), (250, 2), (350, 2), (450, 2)]
+        );
+        assert_eq!(b[1].samples_adu, vec![20.0; 3]);
+        // A state change on a tick interrupts nothing.
+        let mut c = SampleClock::new(0, 100, Sampling::DmTriggered);
+        c.push(0, 1, 1.0);
+        c.push(200, 2, 2.0);
+        assert_eq!(
+            starts(&c.take(400, 100, |p| p)),
+            vec![(0, 1), (100, 1), (200, 2), (300, 2)]
+        );
     }
 }

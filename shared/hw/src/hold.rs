@@ -1,0 +1,232 @@
+//! A probe held by the DM writer until a photodiode reading is published.
+//!
+//! In a fiber-mode probe sequence the next DM state is known in advance:
+//! it must take effect as soon as the photodiode has integrated the current
+//! one. The supervisor sends that next probe with `cause_seq` naming the
+//! measurement request of the current state; the DM writer validates it on
+//! arrival, holds it, and applies it when the photodiode's reading of that
+//! request appears on the bus. A probe step then costs one event hop
+//! (photodiode → DM writer) between the end of one integration and the next
+//! DM write, not two through the supervisor — what a DM driver sequenced by
+//! the sensor's end-of-exposure trigger does on a hardware bench.
+//!
+//! Rules, in the DM writer's favour of doing nothing unexpected:
+//! - up to [`MAX_HELD`] probes are held, each released by its own reading;
+//!   past that the oldest is dropped;
+//! - a probe sent for immediate application (`cause_seq` = `NO_SEQ`)
+//!   newer than the held one supersedes it (a retry's probe clear);
+//! - a reading seen before its held probe arrived releases the probe at
+//!   once, if it was seen within [`READING_MEMORY_NS`];
+//! - the hold is dropped when a watched daemon is lost (the DM goes to its
+//!   safe state) and after [`HOLD_TIMEOUT_NS`].
+
+use std::collections::VecDeque;
+
+/// How long a probe may be held at most [ns]: longer than any photodiode
+/// integration the supervisor asks for; its own timeout is shorter.
+pub const HOLD_TIMEOUT_NS: u64 = 60_000_000_000;
+
+/// How long a reading is remembered for a held probe that arrives after
+/// it [ns]. A restarted supervisor numbers its requests from 1 again; it
+/// takes longer than this to start, so an old reading never releases a
+/// new probe.
+pub const READING_MEMORY_NS: u64 = 1_000_000_000;
+
+/// Readings remembered at most.
+const MEMORY: usize = 16;
+
+/// Probes held at most (a supervisor has one or two in flight).
+pub const MAX_HELD: usize = 8;
+
+/// A probe command waiting for a reading.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeldProbe {
+    /// The measurement request whose reading releases it.
+    pub after_req: u64,
+    /// The probe channel's sequence number of the command.
+    pub seq: u64,
+    /// The control iteration it belongs to.
+    pub iteration: u64,
+    /// Actuator heights [m] (validated on arrival).
+    pub heights_m: Vec<f64>,
+    /// When it arrived [ns, monotonic].
+    pub since_ns: u64,
+}
+
+/// The DM writer's held probe and the readings it has seen.
+#[derive(Debug, Default)]
+pub struct Hold {
+    held: VecDeque<HeldProbe>,
+    /// Recent readings: (req_seq, when seen [ns]).
+    seen: VecDeque<(u64, u64)>,
+}
+
+impl Hold {
+    /// Nothing held.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Whether a probe waits (then the DM writer should wake on readings).
+    pub fn is_holding(&self) -> bool {
+        !self.held.is_empty()
+    }
+
+    /// The probes waiting, oldest first.
+    pub fn held(&self) -> impl Iterator<Item = &HeldProbe> {
+        self.held.iter()
+    }
+
+    /// A probe to hold, received at `now_ns`. Returns `(released,
+    /// dropped)`: `released` is the probe itself when its reading was
+    /// already seen (apply it now, nothing is held); `dropped` is the
+    /// oldest held probe, given up to stay within [`MAX_HELD`].
+    pub fn offer(
+        &mut self,
+        probe: HeldProbe,
+        now_ns: u64,
+    ) -> (Option<HeldProbe>, Option<HeldProbe>) {
+        self.forget(now_ns);
+        if self.seen.iter().any(|&(r, _)| r == probe.after_req) {
+            return (Some(probe), None);
+        }
+        self.held.push_back(probe);
+        let dropped = (self.held.len() > MAX_HELD)
+            .then(|| self.held.pop_front())
+            .flatten();
+        (None, dropped)
+    }
+
+    /// A reading of request `req_seq` was published at `t_ns` (seen by
+    /// `now_ns`): the probe it releases, if one is held for it.
+    pub fn reading(&mut self, req_seq: u64, t_ns: u64, now_ns: u64) -> Option<HeldProbe> {
+        self.forget(now_ns);
+        if now_ns.saturating_sub(t_ns) <= READING_MEMORY_NS {
+            self.seen.push_back((req_seq, t_ns));
+            while self.seen.len() > MEMORY {
+                self.seen.pop_front();
+            }
+        }
+        let i = self.held.iter().position(|h| h.after_req == req_seq)?;
+        self.held.remove(i)
+    }
+
+    /// A probe command with sequence number `seq` is applied at once: the
+    /// held probes older than it are superseded and returned.
+    pub fn supersede(&mut self, seq: u64) -> Vec<HeldProbe> {
+        let (old, keep): (Vec<_>, Vec<_>) = self.held.drain(..).partition(|h| h.seq < seq);
+        self.held = keep.into();
+        old
+    }
+
+    /// Drops the held probes and the readings seen (a watched daemon was
+    /// lost: what it asked for no longer stands).
+    pub fn clear(&mut self) -> Vec<HeldProbe> {
+        self.seen.clear();
+        self.held.drain(..).collect()
+    }
+
+    /// The held probes that have waited longer than [`HOLD_TIMEOUT_NS`].
+    pub fn expire(&mut self, now_ns: u64) -> Vec<HeldProbe> {
+        let (old, keep): (Vec<_>, Vec<_>) = self
+            .held
+            .drain(..)
+            .partition(|h| now_ns.saturating_sub(h.since_ns) > HOLD_TIMEOUT_NS);
+        self.held = keep.into();
+        old
+    }
+
+    fn forget(&mut self, now_ns: u64) {
+        self.seen
+            .retain(|&(_, t)| now_ns.saturating_sub(t) <= READING_MEMORY_NS);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn probe(after_req: u64, seq: u64, since_ns: u64) -> HeldProbe {
+        HeldProbe {
+            after_req,
+            seq,
+            iteration: 3,
+            heights_m: vec![seq as f64 * 1e-9; 4],
+            since_ns,
+        }
+    }
+
+    #[test]
+    fn a_held_probe_waits_for_the_reading_of_its_request_only() {
+        let mut h = Hold::new();
+        assert_eq!(h.offer(probe(7, 2, 0), 0), (None, None));
+        assert!(h.is_holding());
+        assert_eq!(h.reading(6, 10, 10), None, "another request's reading");
+        assert!(h.is_holding());
+        assert_eq!(h.reading(7, 20, 20), Some(probe(7, 2, 0)));
+        assert!(!h.is_holding());
+        assert_eq!(h.reading(7, 30, 30), None, "released once");
+    }
+
+    #[test]
+    fn each_held_probe_is_released_by_its_own_reading() {
+        // The supervisor may send the probe after next before the DM
+        // writer has taken the reading that releases the next one.
+        let mut h = Hold::new();
+        h.offer(probe(7, 2, 0), 0);
+        h.offer(probe(8, 3, 0), 0);
+        assert_eq!(h.reading(8, 5, 5), Some(probe(8, 3, 0)));
+        assert_eq!(h.reading(7, 6, 6), Some(probe(7, 2, 0)));
+        assert!(!h.is_holding());
+        for i in 0..MAX_HELD as u64 + 1 {
+            let (now, dropped) = h.offer(probe(100 + i, 10 + i, 0), 0);
+            assert_eq!(now, None);
+            assert_eq!(dropped, (i == MAX_HELD as u64).then(|| probe(100, 10, 0)));
+        }
+        assert_eq!(h.held().count(), MAX_HELD);
+    }
+
+    #[test]
+    fn a_reading_seen_first_releases_its_probe_on_arrival_within_the_memory() {
+        let mut h = Hold::new();
+        assert_eq!(h.reading(7, 1_000, 1_500), None);
+        let (now, dropped) = h.offer(probe(7, 2, 2_000), 2_000);
+        assert_eq!(now, Some(probe(7, 2, 2_000)));
+        assert_eq!(dropped, None);
+        assert!(!h.is_holding());
+        // Older than the memory: a restarted supervisor's request 8 is not
+        // the reading of the previous one's request 8.
+        h.reading(8, 0, 0);
+        let late = READING_MEMORY_NS + 1;
+        assert_eq!(h.offer(probe(8, 3, late), late).0, None);
+        // A reading published long before it is seen is not remembered.
+        h.reading(9, 0, late);
+        assert_eq!(h.offer(probe(9, 4, late), late).0, None);
+        assert_eq!(h.held().count(), 2);
+    }
+
+    #[test]
+    fn an_immediate_probe_supersedes_older_held_ones_only() {
+        let mut h = Hold::new();
+        h.offer(probe(7, 2, 0), 0);
+        h.offer(probe(8, 3, 0), 0);
+        assert_eq!(h.supersede(2), vec![], "an older immediate command");
+        assert_eq!(h.supersede(3), vec![probe(7, 2, 0)]);
+        assert!(h.is_holding());
+        assert_eq!(h.supersede(4), vec![probe(8, 3, 0)]);
+        assert!(!h.is_holding());
+    }
+
+    #[test]
+    fn loss_and_timeout_drop_the_hold() {
+        let mut h = Hold::new();
+        h.reading(5, 0, 0);
+        h.offer(probe(7, 2, 0), 0);
+        assert_eq!(h.clear(), vec![probe(7, 2, 0)]);
+        // The readings seen before the loss no longer release anything.
+        assert_eq!(h.offer(probe(5, 3, 1), 1).0, None);
+        assert_eq!(h.expire(HOLD_TIMEOUT_NS), vec![]);
+        assert_eq!(h.expire(HOLD_TIMEOUT_NS + 2), vec![probe(5, 3, 1)]);
+        assert!(!h.is_holding());
+    }
+}
