@@ -421,17 +421,23 @@ impl Trace {
             let trig = [(1u8, a.channel_seq[1]), (2u8, a.channel_seq[2])]
                 .iter()
                 .filter_map(|k| match released(k) {
-                    Some(t) => Some((t, true)),
-                    None => self.commands.get(k).map(|t| (*t, false)),
+                    Some(t) => Some((t, 0)),
+                    None => self.commands.get(k).map(|t| (*t, k.0)),
                 })
                 .filter(|(t, _)| *t <= a.t_acq_ns)
                 .max();
             match trig {
-                Some((t, true)) => push(
+                Some((t, 0)) => push(
                     "1h reading -> DM writer (held probe released)",
                     us(t, a.t_acq_ns),
                 ),
-                Some((t, false)) => push("1 command -> DM writer received", us(t, a.t_acq_ns)),
+                Some((t, 2)) => push("1 probe command -> DM writer received", us(t, a.t_acq_ns)),
+                // Sent while the DM writer applies the clear (the plant's
+                // optics): its wait adds nothing to the wall time.
+                Some((t, _)) => push(
+                    "1c control command -> DM writer received",
+                    us(t, a.t_acq_ns),
+                ),
                 None => {}
             }
             push("2 DM writer: guard + sim/dm sent", us(a.t_acq_ns, t_dm));
@@ -516,7 +522,15 @@ impl Trace {
             "\nhops of one DM state and of an iteration's end [µs]:      n      p10      p50      p90      max"
         );
         let mut keys: Vec<_> = hops.keys().copied().collect();
-        keys.sort_by_key(|k| k.split(' ').next().and_then(|n| n.parse::<u32>().ok()));
+        // By the hop's number, then its letter: 1, 1c, 1h, 2, …, 7a, 7b, 8.
+        keys.sort_by_key(|k| {
+            let tag = k.split(' ').next().unwrap_or("");
+            let digits = tag.chars().take_while(char::is_ascii_digit).count();
+            (
+                tag[..digits].parse::<u32>().unwrap_or(u32::MAX),
+                tag[digits..].to_string(),
+            )
+        });
         for k in keys {
             let v = hops[k].clone();
             println!("  {k:<58} {:5} {}", v.len(), quantiles(v));
