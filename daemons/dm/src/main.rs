@@ -83,11 +83,12 @@ impl<D: DeformableMirror> Writer<D> {
     }
 }
 
-fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
+/// Drains channel `role`, handing each command whose header agrees with
+/// its payload to `take` (header, heights [m]); true if any `take` did.
+fn drain_with<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
     sub: &SliceSubscriber<T>,
     role: ChannelRole,
-    guard: &mut DmGuard,
-    iteration: &mut u64,
+    mut take: impl FnMut(&efc_bus::schema::DmChannelHeader, &[f64]) -> bool,
 ) -> anyhow::Result<bool> {
     let mut got = false;
     while let Some(s) = sub.receive()? {
@@ -101,21 +102,46 @@ fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
             );
             continue;
         }
-        match guard.set_channel(role, s.payload(), h.seq) {
-            Ok(()) => {
-                got = true;
-                *iteration = (*iteration).max(h.iteration);
-            }
-            Err(e) => tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}"),
-        }
+        got |= take(h, s.payload());
     }
     Ok(got)
 }
 
+/// Takes command `h`, `u` [m] into channel `role` of the guard; true if
+/// accepted.
+fn take_command(
+    guard: &mut DmGuard,
+    role: ChannelRole,
+    h: &efc_bus::schema::DmChannelHeader,
+    u: &[f64],
+    iteration: &mut u64,
+) -> bool {
+    match guard.set_channel(role, u, h.seq) {
+        Ok(()) => {
+            *iteration = (*iteration).max(h.iteration);
+            true
+        }
+        Err(e) => {
+            tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}");
+            false
+        }
+    }
+}
+
+/// Drains channel `role` into the guard; true if it changed.
+fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
+    sub: &SliceSubscriber<T>,
+    role: ChannelRole,
+    guard: &mut DmGuard,
+    iteration: &mut u64,
+) -> anyhow::Result<bool> {
+    drain_with(sub, role, |h, u| take_command(guard, role, h, u, iteration))
+}
+
 /// Drains the probe channel: a probe naming a measurement request
 /// (`cause_seq`) is checked and held until that request's reading (see
-/// efc-hw's `hold`); one for now is taken at once and supersedes an older
-/// held probe. True if the probe channel changed.
+/// efc-hw's `hold`); one for now is taken at once and supersedes the older
+/// held probes. True if the probe channel changed.
 fn drain_probe(
     sub: &SliceSubscriber<DmProbe>,
     guard: &mut DmGuard,
@@ -123,54 +149,30 @@ fn drain_probe(
     iteration: &mut u64,
 ) -> anyhow::Result<bool> {
     let role = ChannelRole::Probe;
-    let mut got = false;
-    while let Some(s) = sub.receive()? {
-        let h = s.header();
-        if h.n as usize != s.payload().len() {
-            tracing::error!(
-                n = h.n,
-                len = s.payload().len(),
-                "probe header length disagrees with the payload: rejected"
-            );
-            continue;
-        }
-        if h.cause_seq != NO_SEQ {
-            if let Err(e) = guard.check(role, s.payload()) {
-                tracing::error!(seq = h.seq, "held probe rejected: {e}");
-                continue;
+    drain_with(sub, role, |h, u| {
+        if h.cause_seq == NO_SEQ {
+            for old in hold.supersede(h.seq) {
+                tracing::debug!(seq = old.seq, by = h.seq, "held probe superseded");
             }
-            let probe = HeldProbe {
-                after_req: h.cause_seq,
-                seq: h.seq,
-                iteration: h.iteration,
-                heights_m: s.payload().to_vec(),
-                since_ns: now_ns(),
-            };
-            let (now, replaced) = hold.offer(probe, now_ns());
-            if let Some(old) = replaced {
-                tracing::warn!(
-                    seq = old.seq,
-                    by = h.seq,
-                    "held probe replaced before its reading"
-                );
-            }
-            if let Some(p) = now {
-                got |= release(p, guard, iteration);
-            }
-            continue;
+            return take_command(guard, role, h, u, iteration);
         }
-        for old in hold.supersede(h.seq) {
-            tracing::debug!(seq = old.seq, by = h.seq, "held probe superseded");
+        if let Err(e) = guard.check(role, u) {
+            tracing::error!(seq = h.seq, "held probe rejected: {e}");
+            return false;
         }
-        match guard.set_channel(role, s.payload(), h.seq) {
-            Ok(()) => {
-                got = true;
-                *iteration = (*iteration).max(h.iteration);
-            }
-            Err(e) => tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}"),
+        let probe = HeldProbe {
+            after_req: h.cause_seq,
+            seq: h.seq,
+            iteration: h.iteration,
+            heights_m: u.to_vec(),
+            since_ns: now_ns(),
+        };
+        let (now, dropped) = hold.offer(probe, now_ns());
+        if let Some(old) = dropped {
+            tracing::warn!(seq = old.seq, "too many held probes: the oldest dropped");
         }
-    }
-    Ok(got)
+        now.is_some_and(|p| release(p, guard, iteration))
+    })
 }
 
 /// Takes a released held probe into the probe channel; true if accepted.
