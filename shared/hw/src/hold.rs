@@ -14,7 +14,7 @@
 //! - up to [`MAX_HELD`] probes are held, each released by its own reading;
 //!   past that the oldest is dropped;
 //! - a probe sent for immediate application (`cause_seq` = `NO_SEQ`)
-//!   newer than the held one supersedes it (a retry's probe clear);
+//!   supersedes the held ones older than it (a retry's probe clear);
 //! - a reading seen before its held probe arrived releases the probe at
 //!   once, if it was seen within [`READING_MEMORY_NS`];
 //! - the hold is dropped when a watched daemon is lost (the DM goes to its
@@ -27,9 +27,9 @@ use std::collections::VecDeque;
 pub const HOLD_TIMEOUT_NS: u64 = 60_000_000_000;
 
 /// How long a reading is remembered for a held probe that arrives after
-/// it [ns]. A restarted supervisor numbers its requests from 1 again; it
-/// takes longer than this to start, so an old reading never releases a
-/// new probe.
+/// it [ns]. A restarted supervisor numbers its requests from 1 again: the
+/// DM writer forgets the readings when it loses the supervisor
+/// ([`Hold::clear`]), and a reading older than this never counts.
 pub const READING_MEMORY_NS: u64 = 1_000_000_000;
 
 /// Readings remembered at most.
