@@ -167,11 +167,16 @@ pub struct Monitor {
     last_list: Option<Instant>,
 }
 
-/// How often [`Monitor::poll`] lists the iceoryx2 nodes (≈ 1 ms a listing,
-/// a directory scan) while every heartbeat is on time: the dead-node
-/// cleanup does not need more, and a dead daemon is seen at once anyway
-/// by its pid (`/proc/<pid>`, a stat per daemon on every poll).
-const LIST_EVERY: Duration = Duration::from_secs(1);
+/// How often [`Monitor::poll`] lists the iceoryx2 nodes while every
+/// heartbeat is on time and every daemon's pid exists. A listing reads and
+/// parses every node's details (≈ 5 M instructions with the loop's nine
+/// nodes, measured with callgrind: 1–2 ms in which the monitoring daemon —
+/// the DM writer, the supervisor — does nothing else). A dead daemon is
+/// seen at once by its pid (`/proc/<pid>`, a stat per daemon on every
+/// poll), and that triggers a listing to clean up its resources; this
+/// period only bounds how long the stale resources of a node nobody
+/// watched can stay.
+const LIST_EVERY: Duration = Duration::from_secs(10);
 
 impl Monitor {
     /// A monitor on the bus's instance. Daemons that send heartbeats
@@ -240,19 +245,21 @@ impl Monitor {
         let due = self
             .last_list
             .is_none_or(|t| now.duration_since(t) >= LIST_EVERY);
-        if overdue || due {
-            self.last_list = Some(now);
-            self.list_dead(now);
-        }
-        // A heartbeat's pid that no longer exists is dead too (covers nodes
-        // already cleaned up by another process).
+        // A heartbeat's pid that no longer exists is dead (this also covers
+        // nodes already cleaned up by another process).
+        let mut newly_dead = false;
         for e in self.entries.values_mut() {
             if e.dead_at.is_none()
                 && let Some(hb) = &e.last
                 && !std::path::Path::new(&format!("/proc/{}", hb.pid)).exists()
             {
                 e.dead_at = Some(now);
+                newly_dead = true;
             }
+        }
+        if overdue || due || newly_dead {
+            self.last_list = Some(now);
+            self.list_dead(now);
         }
     }
 
