@@ -107,22 +107,23 @@ fn drain_with<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f6
     Ok(got)
 }
 
-/// Takes command `h`, `u` [m] into channel `role` of the guard; true if
-/// accepted.
+/// Takes command `seq` of control iteration `cmd_iteration`, heights `u`
+/// [m], into channel `role` of the guard; true if accepted.
 fn take_command(
     guard: &mut DmGuard,
     role: ChannelRole,
-    h: &efc_bus::schema::DmChannelHeader,
+    seq: u64,
+    cmd_iteration: u64,
     u: &[f64],
     iteration: &mut u64,
 ) -> bool {
-    match guard.set_channel(role, u, h.seq) {
+    match guard.set_channel(role, u, seq) {
         Ok(()) => {
-            *iteration = (*iteration).max(h.iteration);
+            *iteration = (*iteration).max(cmd_iteration);
             true
         }
         Err(e) => {
-            tracing::error!(role = role.name(), seq = h.seq, "command rejected: {e}");
+            tracing::error!(role = role.name(), seq, "command rejected: {e}");
             false
         }
     }
@@ -135,7 +136,9 @@ fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64>>(
     guard: &mut DmGuard,
     iteration: &mut u64,
 ) -> anyhow::Result<bool> {
-    drain_with(sub, role, |h, u| take_command(guard, role, h, u, iteration))
+    drain_with(sub, role, |h, u| {
+        take_command(guard, role, h.seq, h.iteration, u, iteration)
+    })
 }
 
 /// Drains the probe channel: a probe naming a measurement request
@@ -154,7 +157,7 @@ fn drain_probe(
             for old in hold.supersede(h.seq) {
                 tracing::debug!(seq = old.seq, by = h.seq, "held probe superseded");
             }
-            return take_command(guard, role, h, u, iteration);
+            return take_command(guard, role, h.seq, h.iteration, u, iteration);
         }
         if let Err(e) = guard.check(role, u) {
             tracing::error!(seq = h.seq, "held probe rejected: {e}");
@@ -167,7 +170,7 @@ fn drain_probe(
             heights_m: u.to_vec(),
             since_ns: now_ns(),
         };
-        let (now, dropped) = hold.offer(probe, now_ns());
+        let (now, dropped) = hold.offer(probe);
         if let Some(old) = dropped {
             tracing::warn!(seq = old.seq, "too many held probes: the oldest dropped");
         }
@@ -177,16 +180,14 @@ fn drain_probe(
 
 /// Takes a released held probe into the probe channel; true if accepted.
 fn release(p: HeldProbe, guard: &mut DmGuard, iteration: &mut u64) -> bool {
-    match guard.set_channel(ChannelRole::Probe, &p.heights_m, p.seq) {
-        Ok(()) => {
-            *iteration = (*iteration).max(p.iteration);
-            true
-        }
-        Err(e) => {
-            tracing::error!(seq = p.seq, "held probe rejected: {e}");
-            false
-        }
-    }
+    take_command(
+        guard,
+        ChannelRole::Probe,
+        p.seq,
+        p.iteration,
+        &p.heights_m,
+        iteration,
+    )
 }
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {

@@ -77,16 +77,12 @@ impl Hold {
         self.held.iter()
     }
 
-    /// A probe to hold, received at `now_ns`. Returns `(released,
+    /// A probe to hold, received at its `since_ns`. Returns `(released,
     /// dropped)`: `released` is the probe itself when its reading was
     /// already seen (apply it now, nothing is held); `dropped` is the
     /// oldest held probe, given up to stay within [`MAX_HELD`].
-    pub fn offer(
-        &mut self,
-        probe: HeldProbe,
-        now_ns: u64,
-    ) -> (Option<HeldProbe>, Option<HeldProbe>) {
-        self.forget(now_ns);
+    pub fn offer(&mut self, probe: HeldProbe) -> (Option<HeldProbe>, Option<HeldProbe>) {
+        self.forget(probe.since_ns);
         if self.seen.iter().any(|&(r, _)| r == probe.after_req) {
             return (Some(probe), None);
         }
@@ -159,7 +155,7 @@ mod tests {
     #[test]
     fn a_held_probe_waits_for_the_reading_of_its_request_only() {
         let mut h = Hold::new();
-        assert_eq!(h.offer(probe(7, 2, 0), 0), (None, None));
+        assert_eq!(h.offer(probe(7, 2, 0)), (None, None));
         assert!(h.is_holding());
         assert_eq!(h.reading(6, 10, 10), None, "another request's reading");
         assert!(h.is_holding());
@@ -173,13 +169,13 @@ mod tests {
         // The supervisor may send the probe after next before the DM
         // writer has taken the reading that releases the next one.
         let mut h = Hold::new();
-        h.offer(probe(7, 2, 0), 0);
-        h.offer(probe(8, 3, 0), 0);
+        h.offer(probe(7, 2, 0));
+        h.offer(probe(8, 3, 0));
         assert_eq!(h.reading(8, 5, 5), Some(probe(8, 3, 0)));
         assert_eq!(h.reading(7, 6, 6), Some(probe(7, 2, 0)));
         assert!(!h.is_holding());
         for i in 0..MAX_HELD as u64 + 1 {
-            let (now, dropped) = h.offer(probe(100 + i, 10 + i, 0), 0);
+            let (now, dropped) = h.offer(probe(100 + i, 10 + i, 0));
             assert_eq!(now, None);
             assert_eq!(dropped, (i == MAX_HELD as u64).then(|| probe(100, 10, 0)));
         }
@@ -190,7 +186,7 @@ mod tests {
     fn a_reading_seen_first_releases_its_probe_on_arrival_within_the_memory() {
         let mut h = Hold::new();
         assert_eq!(h.reading(7, 1_000, 1_500), None);
-        let (now, dropped) = h.offer(probe(7, 2, 2_000), 2_000);
+        let (now, dropped) = h.offer(probe(7, 2, 2_000));
         assert_eq!(now, Some(probe(7, 2, 2_000)));
         assert_eq!(dropped, None);
         assert!(!h.is_holding());
@@ -198,18 +194,18 @@ mod tests {
         // the reading of the previous one's request 8.
         h.reading(8, 0, 0);
         let late = READING_MEMORY_NS + 1;
-        assert_eq!(h.offer(probe(8, 3, late), late).0, None);
+        assert_eq!(h.offer(probe(8, 3, late)).0, None);
         // A reading published long before it is seen is not remembered.
         h.reading(9, 0, late);
-        assert_eq!(h.offer(probe(9, 4, late), late).0, None);
+        assert_eq!(h.offer(probe(9, 4, late)).0, None);
         assert_eq!(h.held().count(), 2);
     }
 
     #[test]
     fn an_immediate_probe_supersedes_older_held_ones_only() {
         let mut h = Hold::new();
-        h.offer(probe(7, 2, 0), 0);
-        h.offer(probe(8, 3, 0), 0);
+        h.offer(probe(7, 2, 0));
+        h.offer(probe(8, 3, 0));
         assert_eq!(h.supersede(2), vec![], "an older immediate command");
         assert_eq!(h.supersede(3), vec![probe(7, 2, 0)]);
         assert!(h.is_holding());
@@ -221,10 +217,10 @@ mod tests {
     fn loss_and_timeout_drop_the_hold() {
         let mut h = Hold::new();
         h.reading(5, 0, 0);
-        h.offer(probe(7, 2, 0), 0);
+        h.offer(probe(7, 2, 0));
         assert_eq!(h.clear(), vec![probe(7, 2, 0)]);
         // The readings seen before the loss no longer release anything.
-        assert_eq!(h.offer(probe(5, 3, 1), 1).0, None);
+        assert_eq!(h.offer(probe(5, 3, 1)).0, None);
         assert_eq!(h.expire(HOLD_TIMEOUT_NS), vec![]);
         assert_eq!(h.expire(HOLD_TIMEOUT_NS + 2), vec![probe(5, 3, 1)]);
         assert!(!h.is_holding());
