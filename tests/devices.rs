@@ -66,6 +66,13 @@ fn applied_where(
     }
 }
 
+/// The DM writer's start-up state on `sub`: its safe command, settled.
+fn safe_start(sub: &efc_bus::SliceSubscriber<DmApplied>) -> (DmAppliedHeader, Vec<f64>) {
+    applied_where(sub, Duration::from_secs(30), |h| {
+        h.flags & APPLIED_SAFE != 0
+    })
+}
+
 fn poke(n: usize, fx: f64, fy: f64, amp_m: f64) -> Vec<f64> {
     // 10 actuators across D: pitch D/10, actuator (row, col) at ((col − 5.5)/10, (row − 5.5)/10) D.
     (0..n * n)
@@ -201,9 +208,7 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
     let user = bus.publisher::<DmUser>().unwrap();
     let mut m = Measurer::new(&bus);
     // The start-up state: the safe (flat = zero) command, settled.
-    let (h0, u0) = applied_where(&applied, Duration::from_secs(30), |h| {
-        h.flags & APPLIED_SAFE != 0
-    });
+    let (h0, u0) = safe_start(&applied);
     assert!(u0.iter().all(|&v| v == 0.0) && h0.flags & APPLIED_SETTLED != 0);
 
     let samples = 2000;
@@ -489,9 +494,7 @@ fn malformed_dm_commands_on_the_bus_never_reach_the_device() {
     let device = bus.subscriber::<efc_bus::topics::SimDm>().unwrap();
     let user = bus.publisher::<DmUser>().unwrap();
     let n = cfg.optics.dm.n_act;
-    let (h0, _) = applied_where(&applied, Duration::from_secs(30), |h| {
-        h.flags & APPLIED_SAFE != 0
-    });
+    let (h0, _) = safe_start(&applied);
     let send = |seq: u64, u: &[f64]| {
         user.send(
             &DmChannelHeader {
@@ -589,9 +592,7 @@ fn an_armed_request_measures_the_state_that_includes_its_command() {
     let applied = bus.subscriber::<DmApplied>().unwrap();
     let user = bus.publisher::<DmUser>().unwrap();
     let mut m = Measurer::new(&bus);
-    let (h0, _) = applied_where(&applied, Duration::from_secs(30), |h| {
-        h.flags & APPLIED_SAFE != 0
-    });
+    let (h0, _) = safe_start(&applied);
     let samples = 500;
     let exposure = cfg.camera.exposure_s * 1e-3;
     let r0 = m.ask(h0.applied_seq, samples, DEVICE_PHOTODIODE);
@@ -711,9 +712,7 @@ fn a_held_probe_is_applied_by_the_reading_it_names_and_no_other() {
     let applied = bus.subscriber::<DmApplied>().unwrap();
     let probe = bus.publisher::<DmProbe>().unwrap();
     let readings = bus.msg_publisher::<PdReading>().unwrap();
-    applied_where(&applied, Duration::from_secs(30), |h| {
-        h.flags & APPLIED_SAFE != 0
-    });
+    safe_start(&applied);
     let n = cfg.optics.dm.n_act;
     let p = poke(n, 3.0, 2.0, 10e-9);
     let probe_seq = |h: &DmAppliedHeader| h.channel_seq[ChannelRole::Probe as usize];
