@@ -115,6 +115,47 @@ fn feed(
     }
 }
 
+/// Takes in the controller's new commands: `command` [m] is what the next
+/// iteration starts from, and (after an estimate in `last_mode`) its
+/// linearisation is computed now, while the DM applies it.
+fn take_controls(
+    control: &efc_bus::SliceSubscriber<DmControl>,
+    command: &mut DVector<f64>,
+    fiber: &mut Feed,
+    pixel: &mut Feed,
+    last_mode: Option<Mode>,
+    kits: &Kits,
+) -> anyhow::Result<()> {
+    while let Some(c) = control.receive()? {
+        if c.payload().len() != command.len() {
+            continue;
+        }
+        command.copy_from_slice(c.payload());
+        let h = c.header();
+        if h.seq == NO_SEQ {
+            // A (re)started controller zeroed the correction.
+            fiber.lin.forget();
+            pixel.lin.forget();
+        } else if let Some(mode) = last_mode
+            && let Some(kit) = kits.get(mode)
+        {
+            // The next iteration starts from this command: its
+            // Jacobian is computed now, while the DM applies it.
+            let f = if mode == Mode::Pixel {
+                &mut *pixel
+            } else {
+                &mut *fiber
+            };
+            f.lin.prepare(
+                h.iteration + 1,
+                |i, had| kit.relinearize(i, had),
+                || kit.engine.linearize(command),
+            )?;
+        }
+    }
+    Ok(())
+}
+
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let mut kits = Kits::new(&setup.config)?;
@@ -150,33 +191,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 _ = beat.tick() => hb.beat(0)?,
                 _ = &mut stop => break,
             }
-            while let Some(c) = control.receive()? {
-                if c.payload().len() != command.len() {
-                    continue;
-                }
-                command.copy_from_slice(c.payload());
-                let h = c.header();
-                if h.seq == NO_SEQ {
-                    // A (re)started controller zeroed the correction.
-                    fiber.lin.forget();
-                    pixel.lin.forget();
-                } else if let Some(mode) = last_mode
-                    && let Some(kit) = kits.get(mode)
-                {
-                    // The next iteration starts from this command: its
-                    // Jacobian is computed now, while the DM applies it.
-                    let f = if mode == Mode::Pixel {
-                        &mut pixel
-                    } else {
-                        &mut fiber
-                    };
-                    f.lin.prepare(
-                        h.iteration + 1,
-                        |i, had| kit.relinearize(i, had),
-                        || kit.engine.linearize(&command),
-                    )?;
-                }
-            }
+            take_controls(
+                &control,
+                &mut command,
+                &mut fiber,
+                &mut pixel,
+                last_mode,
+                &kits,
+            )?;
             // A request is published before its answers: drained again
             // before each answer is looked up.
             let drain = |asked: &mut BTreeMap<u64, MeasureRequest>,
@@ -205,6 +227,18 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 pending.pop_first();
             }
             while let Some(reading) = readings.receive()? {
+                // The control update a reading's state includes was
+                // published before the reading: taken in first, so that a
+                // pass begun before it arrived never estimates at the
+                // command before it.
+                take_controls(
+                    &control,
+                    &mut command,
+                    &mut fiber,
+                    &mut pixel,
+                    last_mode,
+                    &kits,
+                )?;
                 drain(&mut asked, &mut kits)?;
                 let Some(mut req) = asked.get(&reading.req_seq).copied() else {
                     continue;
@@ -227,6 +261,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             if pending.is_empty() || !kits.prepare(Mode::Pixel)? {
                 continue;
             }
+            take_controls(
+                &control,
+                &mut command,
+                &mut fiber,
+                &mut pixel,
+                last_mode,
+                &kits,
+            )?;
             let Some(kit) = kits.get(Mode::Pixel) else {
                 continue;
             };
