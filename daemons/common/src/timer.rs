@@ -76,6 +76,25 @@ impl PreciseTimer {
         }
     }
 
+    /// Sleeps until `ahead_ns` [ns] before `deadline_ns`, then waits the
+    /// rest on the clock without yielding the CPU, so it returns within
+    /// about a microsecond of the deadline instead of a timer wake-up's
+    /// latency after it (20–60 µs on the VMs here, `BENCHMARKS.md`). The
+    /// wait costs at most `ahead_ns` of CPU, and none when the wake-up is
+    /// that late; `ahead_ns` = 0 is [`Self::sleep_until`].
+    pub async fn sleep_until_ahead(
+        &mut self,
+        deadline_ns: u64,
+        ahead_ns: u64,
+    ) -> std::io::Result<()> {
+        self.sleep_until(deadline_ns.saturating_sub(ahead_ns))
+            .await?;
+        while efc_bus::clock::now_ns() < deadline_ns {
+            std::hint::spin_loop();
+        }
+        Ok(())
+    }
+
     /// Sleeps for `d` (returns at once for zero).
     pub async fn sleep(&mut self, d: Duration) -> std::io::Result<()> {
         if d.is_zero() {
@@ -105,6 +124,16 @@ mod tests {
             }
             // A past deadline and a zero sleep return at once.
             t.sleep_until(0).await.expect("past");
+            // Woken 2 ms ahead, it waits the rest on the clock and still
+            // returns at the deadline, not before.
+            for _ in 0..20 {
+                let deadline = efc_bus::clock::now_ns() + 3_000_000;
+                t.sleep_until_ahead(deadline, 2_000_000)
+                    .await
+                    .expect("ahead");
+                let now = efc_bus::clock::now_ns();
+                assert!(now >= deadline, "woke {} ns early", deadline - now);
+            }
             t.sleep(Duration::ZERO).await.expect("zero");
         });
     }

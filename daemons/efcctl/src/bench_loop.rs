@@ -11,11 +11,11 @@ use crate::run::{RunArgs, run};
 use anyhow::Context;
 use efc_bus::recording::RecordingReader;
 use efc_bus::schema::{
-    DmAppliedHeader, DmChannelHeader, EstimateHeader, LoopStatus, MeasureRequest, MeasureRole,
-    NO_SEQ, PhotodiodeReading, SimDmHeader, SimStateHeader,
+    DmAppliedHeader, DmChannelHeader, EstimateHeader, MeasureRequest, MeasureRole, NO_SEQ,
+    PhotodiodeReading, SimDmHeader, SimStateHeader,
 };
 use efc_bus::topics::{
-    DmApplied, DmControl, DmProbe, Estimate, Measure, PdReading, SimDm, SimState, Status, Topic,
+    DmApplied, DmControl, DmProbe, Estimate, Measure, PdReading, SimDm, SimState, Topic,
 };
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -52,8 +52,12 @@ pub struct BenchLoopArgs {
     /// PM QoS bound on the CPUs' wake-up latency [µs] during the run
     /// (`/dev/cpu_dma_latency`; 0 keeps idle CPUs polling instead of
     /// halting). Needs write access to the device.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "no_cpu_latency")]
     cpu_latency_us: Option<u32>,
+    /// Removes `supervisor.cpu_wakeup_latency_us` from the configuration:
+    /// idle CPUs halt during the run (the kernel's default).
+    #[arg(long)]
+    no_cpu_latency: bool,
     /// Sets `photodiode.sampling = "dm-triggered"`: the photodiode's ADC
     /// clock restarts when a DM state takes effect (a DAQ start trigger on
     /// the DM driver's settled signal), so a reading has no sampling phase.
@@ -153,6 +157,11 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             i64::from(us).into(),
         );
     }
+    if a.no_cpu_latency
+        && let Some(s) = t.get_mut("supervisor").and_then(|s| s.as_table_mut())
+    {
+        s.remove("cpu_wakeup_latency_us");
+    }
     if let Some(n) = a.pupil_samples {
         set(&mut t, "optics", "pupil_samples", (n as i64).into());
     }
@@ -240,20 +249,14 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     let reader = RecordingReader::new(std::io::BufReader::new(std::fs::File::open(
         dir.join("run/bus.efcrec"),
     )?))?;
-    let mut marks: Vec<u64> = Vec::new();
     let mut plant: Vec<(u64, f64)> = Vec::new();
-    let mut pd: Vec<(u64, f64)> = Vec::new();
+    // Readings: (t_write, integration [s], DM state, first sample's start).
+    let mut pd: Vec<(u64, f64, u64, u64)> = Vec::new();
     let mut tr = Trace::default();
     for rec in reader {
         let rec = rec?;
         tr.add(&rec);
         match rec.topic {
-            id if id == Status::ID => {
-                let s: LoopStatus = bytemuck::pod_read_unaligned(&rec.header);
-                if s.ni_smf.is_finite() {
-                    marks.push(s.t_write_ns);
-                }
-            }
             id if id == SimState::ID => {
                 let h: SimStateHeader = bytemuck::pod_read_unaligned(&rec.header);
                 // Once per state: its first message (fiber powers alone).
@@ -263,21 +266,72 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             }
             id if id == PdReading::ID => {
                 let r: PhotodiodeReading = bytemuck::pod_read_unaligned(&rec.header);
-                pd.push((r.t_write_ns, integration_s(&r)));
+                pd.push((r.t_write_ns, integration_s(&r), r.dm_applied_seq, r.t0_ns));
             }
             _ => {}
         }
     }
-    let (mut wall, mut optics, mut integ, mut over) = (vec![], vec![], vec![], vec![]);
-    for w in marks.windows(2) {
+    // An iteration: from one unprobed reading to the next. Everything of
+    // the iteration starts after the first (its probe plan) and the next
+    // one's integration ends before the second; the status the supervisor
+    // publishes after the first probe can be late by a CPU's wait.
+    let mut marks: Vec<u64> = tr
+        .readings
+        .values()
+        .filter(|r| {
+            r.flags == 0
+                && tr
+                    .requests
+                    .get(&r.req_seq)
+                    .is_some_and(|m| m.role == MeasureRole::Unprobed as u32)
+        })
+        .map(|r| r.t_write_ns)
+        .collect();
+    marks.sort_unstable();
+    let (mut wall, mut optics, mut integ, mut phase) = (vec![], vec![], vec![], vec![]);
+    let (mut over, mut with_phase) = (vec![], vec![]);
+    // Windows whose DM states or readings are not one iteration's (a retry,
+    // two states the plant took as one): listed, still counted.
+    let mut irregular = Vec::new();
+    for (k, w) in marks.windows(2).enumerate() {
         let within = |t: u64| t > w[0] && t <= w[1];
         let dt = (w[1] - w[0]) as f64 * 1e-9;
-        let p: f64 = plant.iter().filter(|(t, _)| within(*t)).map(|x| x.1).sum();
-        let i: f64 = pd.iter().filter(|(t, _)| within(*t)).map(|x| x.1).sum();
+        let states: Vec<f64> = plant
+            .iter()
+            .filter(|(t, _)| within(*t))
+            .map(|x| x.1)
+            .collect();
+        // (integration, the ADC's wait for its first whole sample after the
+        // state's light took effect: a free-running clock's phase) [s].
+        let reads: Vec<(f64, f64)> = pd
+            .iter()
+            .filter(|x| within(x.0))
+            .map(|&(_, i, state, t0)| {
+                let phase = tr
+                    .sim_state
+                    .get(&state)
+                    .map_or(0.0, |&(t, _)| t0.saturating_sub(t) as f64 * 1e-9);
+                (i, phase)
+            })
+            .collect();
+        let p: f64 = states.iter().sum();
+        let i: f64 = reads.iter().map(|x| x.0).sum();
+        let f: f64 = reads.iter().map(|x| x.1).sum();
         wall.push(dt * 1e3);
         optics.push(p * 1e3);
         integ.push(i * 1e3);
-        over.push((dt - p - i) * 1e3);
+        phase.push(f * 1e3);
+        over.push((dt - p - i - f) * 1e3);
+        with_phase.push((dt - p - i) * 1e3);
+        if states.len() != 6 || reads.len() != 5 || dt < p + i + f {
+            irregular.push(format!(
+                "iteration {k}: {} DM states, {} readings, wall {:.3} ms, optics {:.3} ms",
+                states.len(),
+                reads.len(),
+                dt * 1e3,
+                p * 1e3
+            ));
+        }
     }
     if wall.is_empty() {
         anyhow::bail!("no iterations recorded");
@@ -300,9 +354,23 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
         quantiles(integ)
     );
     println!(
+        "photodiode sampling phase (ADC clock)     {}",
+        quantiles(phase)
+    );
+    println!(
         "software overhead (the rest)              {}",
         quantiles(over.clone())
     );
+    println!(
+        "  the same, with the sampling phase       {}",
+        quantiles(with_phase)
+    );
+    if !irregular.is_empty() {
+        println!("irregular iterations (counted above):");
+        for l in &irregular {
+            println!("  {l}");
+        }
+    }
     let steps: Vec<f64> = over.iter().map(|o| 6.0 / (o * 1e-3)).collect();
     println!(
         "probe-step rate without optics/integration [Hz] (6 DM states per iteration): median {:.0}",

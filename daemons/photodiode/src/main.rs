@@ -62,11 +62,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         // Start of the next sample not read yet [ns], once one was read.
         let mut sample_end: Option<u64> = None;
         let mut next = now_ns() + block_period.as_nanos() as u64;
+        // Woken this long ahead of a pending reading's due time [ns].
+        let mut ahead = 0u64;
+        let wake_ahead_ns = (p.wake_ahead_us * 1e3) as u64;
         loop {
             // Woken by `dm/applied` only while a request waits for its state.
             let waiting = trigger.is_waiting();
             tokio::select! {
-                r = timer.sleep_until(next) => r?,
+                r = timer.sleep_until_ahead(next, ahead) => r?,
                 r = requests.ready() => r?,
                 r = applied.ready(), if waiting => r?,
                 _ = beat.tick() => { hb.beat(0)?; continue; }
@@ -146,6 +149,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 }
                 .clamp(now, block_end)
             };
+            // Waking ahead pays only for a reading's end, not for a block's.
+            ahead = if next < block_end { wake_ahead_ns } else { 0 };
             for mut r in integ.expire(now_ns()) {
                 r.t_write_ns = now_ns();
                 tracing::warn!(

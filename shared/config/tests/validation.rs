@@ -308,25 +308,29 @@ fn missing_keys_are_named_wherever_the_table_is() {
 
 #[test]
 fn the_supervisors_wakeup_latency_bound_is_checked() {
+    // The shipped bench holds 0 µs during runs; each case rewrites that line.
     let t = shipped();
-    let ok = Config::from_toml(
-        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = 0\n"),
-        "x.toml",
-    )
-    .unwrap();
-    assert_eq!(ok.supervisor.cpu_wakeup_latency_us, Some(0));
+    let line = "cpu_wakeup_latency_us = 0\n";
+    assert!(t.contains(line), "the shipped [supervisor] holds 0 µs");
+    let with = |l: &str| replace(&t, line, l);
+    let shipped_cfg = Config::from_toml(&t, "x.toml").unwrap();
+    assert_eq!(shipped_cfg.supervisor.cpu_wakeup_latency_us, Some(0));
+    let off = Config::from_toml(&with(""), "x.toml").unwrap();
+    assert_eq!(off.supervisor.cpu_wakeup_latency_us, None, "key removed");
+    let ok = Config::from_toml(&with("cpu_wakeup_latency_us = 20\n"), "x.toml").unwrap();
+    assert_eq!(ok.supervisor.cpu_wakeup_latency_us, Some(20));
     rejects(
-        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = 2000000\n"),
+        &with("cpu_wakeup_latency_us = 2000000\n"),
         "supervisor.cpu_wakeup_latency_us",
         "at most 1000000",
     );
     rejects(
-        &format!("{t}\n[supervisor]\ncpu_wakeup_latency_us = -1\n"),
+        &with("cpu_wakeup_latency_us = -1\n"),
         "supervisor.cpu_wakeup_latency_us",
         "",
     );
     rejects(
-        &format!("{t}\n[supervisor]\nlatency = 0\n"),
+        &with("latency = 0\n"),
         "supervisor.latency",
         "unknown field",
     );

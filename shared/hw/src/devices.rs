@@ -242,6 +242,14 @@ pub struct PhotodiodeParams {
     /// How the ADC's sample clock runs.
     #[serde(default)]
     pub sampling: Sampling,
+    /// How long before a pending reading's last sample is due the sampler
+    /// wakes [µs]: it waits the rest on the clock, so the reading goes out
+    /// within about a microsecond of its integration's end rather than a
+    /// timer wake-up's latency later (20–60 µs on a VM). Costs at most this
+    /// much CPU per reading, none while no reading is pending; 0 sleeps to
+    /// the due time.
+    #[serde(default = "default_wake_ahead")]
+    pub wake_ahead_us: f64,
 }
 
 /// How a photodiode's ADC clocks its samples.
@@ -271,6 +279,9 @@ fn default_spr() -> usize {
 fn default_timeout() -> f64 {
     2000.0
 }
+fn default_wake_ahead() -> f64 {
+    50.0
+}
 
 impl Default for PhotodiodeParams {
     fn default() -> Self {
@@ -280,6 +291,7 @@ impl Default for PhotodiodeParams {
             samples_per_reading: default_spr(),
             request_timeout_ms: default_timeout(),
             sampling: Sampling::default(),
+            wake_ahead_us: default_wake_ahead(),
         }
     }
 }
@@ -384,6 +396,11 @@ impl PhotodiodeParams {
             "request_timeout_ms",
             "must be > 0",
         )?;
+        check(
+            self.wake_ahead_us.is_finite() && (0.0..=1000.0).contains(&self.wake_ahead_us),
+            "wake_ahead_us",
+            "must be in [0, 1000] µs",
+        )?;
         // A reading must be able to complete before its request times out.
         // (A count beyond the bus's u32 is efc-config's error, with its key.)
         let reading_ms = self.samples_per_reading as f64 / self.rate_hz * 1e3;
@@ -428,5 +445,25 @@ mod tests {
             ..PhotodiodeParams::default()
         };
         assert!(just.validate().is_ok());
+    }
+
+    /// The sampler's early wake-up is bounded: a negative, NaN or
+    /// millisecond-long spin is refused under its key.
+    #[test]
+    fn the_photodiode_wake_ahead_is_bounded() {
+        for bad in [-1.0, f64::NAN, 1000.5] {
+            let p = PhotodiodeParams {
+                wake_ahead_us: bad,
+                ..PhotodiodeParams::default()
+            };
+            assert_eq!(p.validate().unwrap_err().key, "wake_ahead_us", "{bad}");
+        }
+        for ok in [0.0, 50.0, 1000.0] {
+            let p = PhotodiodeParams {
+                wake_ahead_us: ok,
+                ..PhotodiodeParams::default()
+            };
+            assert!(p.validate().is_ok(), "{ok}");
+        }
     }
 }
