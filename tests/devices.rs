@@ -771,3 +771,52 @@ fn a_held_probe_is_applied_by_the_reading_it_names_and_no_other() {
     send_probe(&probe, 9, 111, &p);
     applied_where(&applied, Duration::from_secs(10), |h| probe_seq(h) == 9);
 }
+
+/// The CPUs the kernel lets each thread of process `pid` run on
+/// (`Cpus_allowed_list` of /proc/PID/task/*/status), as written there.
+fn allowed_cpus(pid: u32) -> Vec<String> {
+    let mut out = Vec::new();
+    for t in std::fs::read_dir(format!("/proc/{pid}/task")).unwrap() {
+        let status = std::fs::read_to_string(t.unwrap().path().join("status")).unwrap();
+        let line = status
+            .lines()
+            .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+            .unwrap();
+        out.push(line.trim().to_string());
+    }
+    out
+}
+
+/// `[cpus]`: a daemon confines all its threads to its set once it is up;
+/// one whose set names a CPU the machine lacks logs it and runs anyway, on
+/// every CPU it had. (The last CPU of this process's own set is the one
+/// used, so the test holds on a one-CPU machine too.)
+#[test]
+fn each_daemon_runs_on_the_cpus_of_its_cpus_entry() {
+    let tb = TestBus::new("cpus");
+    let mine = allowed_cpus(std::process::id());
+    let last = rustix::thread::sched_getaffinity(None)
+        .map(|s| (0..1024).rev().find(|&c| s.is_set(c)).unwrap())
+        .unwrap();
+    let cfg_path = config(
+        &tb,
+        &format!("[cpus]\nphotodiode = [{last}]\ncamera = [1023]\n"),
+    );
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let bus = Bus::open(&tb.params, "test-cpus", cfg.bus_sizing()).unwrap();
+    let mut mon = Monitor::new(&bus).unwrap();
+    let pd = daemon("efc-photodiode", &cfg_path, &tb);
+    let cam = daemon("efc-camera", &cfg_path, &tb);
+    wait_alive(&mut mon, &["efc-photodiode", "efc-camera"]);
+    let pd_cpus = allowed_cpus(pd.0.id());
+    assert!(
+        pd_cpus.iter().all(|c| *c == last.to_string()),
+        "photodiode threads on {pd_cpus:?}, not CPU {last}"
+    );
+    let cam_cpus = allowed_cpus(cam.0.id());
+    assert!(
+        cam_cpus.iter().all(|c| Some(c) == mine.first()),
+        "camera threads on {cam_cpus:?}, not left on {mine:?}"
+    );
+    let _ = std::fs::remove_file(&cfg_path);
+}

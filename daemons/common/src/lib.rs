@@ -4,6 +4,7 @@
 
 pub mod ahead;
 pub mod cpu_latency;
+pub mod cpus;
 pub mod darkhole;
 pub mod timer;
 
@@ -92,8 +93,10 @@ impl DaemonArgs {
 }
 
 impl Setup {
-    /// Opens the bus as node `name` with a heartbeat of `period`.
+    /// Opens the bus as node `name` with a heartbeat of `period`, after
+    /// confining the process to its `[cpus]` entry, if it has one.
     pub fn open(&self, name: &str, period: Duration) -> anyhow::Result<(Bus, HeartbeatSender)> {
+        cpus::place(name, &self.config.cpus);
         let bus = Bus::open(&self.bus_params, name, self.sizing)
             .with_context(|| format!("opening the bus of instance {}", self.bus_params.instance))?;
         let hb = HeartbeatSender::new(&bus, period)?;

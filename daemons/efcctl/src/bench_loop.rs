@@ -34,9 +34,10 @@ pub struct BenchLoopArgs {
     /// Pupil samples (overrides the config; smaller = faster plant).
     #[arg(long)]
     pupil_samples: Option<usize>,
-    /// Pin the loop's chain (supervisor, DM writer, photodiode, estimator,
-    /// controller) to CPU 0 and the simulated bench (plant, camera) to CPU 1
-    /// (`taskset`), as `CPUAffinity=` would on the testbed.
+    /// Place the processes on the CPUs as the two-CPU `[cpus]` example of
+    /// `config/hcst-t.toml` does: the DM writer and the plant (the
+    /// simulated DM's device side) on CPU 1, every other daemon and this
+    /// `efcctl run` on CPU 0.
     #[arg(long)]
     pin: bool,
     /// Run the loop's daemons as SCHED_FIFO (`chrt`): the DM writer at this
@@ -69,6 +70,19 @@ pub struct BenchLoopArgs {
 /// given one: the DM writer first (a probe step starts with it), then the
 /// supervisor and the photodiode, then the estimator and the controller,
 /// whose work at a reading can wait for the supervisor's next probe.
+/// `--pin`: the CPU of each process on a two-CPU machine (`[cpus]`).
+const TWO_CPU_PLACEMENT: &[(&str, u8)] = &[
+    ("dm", 1),
+    ("plant", 1),
+    ("photodiode", 0),
+    ("camera", 0),
+    ("estimator", 0),
+    ("controller", 0),
+    ("supervisor", 0),
+    ("recorder", 0),
+    ("efcctl", 0),
+];
+
 const CHAIN_RT: [(&str, u8); 5] = [
     ("efc-dm", 0),
     ("efc-supervisor", 1),
@@ -162,6 +176,11 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     {
         s.remove("cpu_wakeup_latency_us");
     }
+    if a.pin {
+        for (key, cpu) in TWO_CPU_PLACEMENT {
+            set(&mut t, "cpus", key, vec![i64::from(*cpu)].into());
+        }
+    }
     if let Some(n) = a.pupil_samples {
         set(&mut t, "optics", "pupil_samples", (n as i64).into());
     }
@@ -183,27 +202,6 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             .args(["down", "--config", &cfg_s])
             .status();
         anyhow::bail!("efcctl up failed");
-    }
-    if a.pin {
-        // This process (efcctl run: progress and the run's recording) is an
-        // observer: with the simulated bench.
-        let mut procs = daemons(&prefix);
-        procs.push((std::process::id(), "efcctl".into()));
-        for (pid, name) in procs {
-            let cpu = if ["efc-plant", "efc-camera", "efcctl"].contains(&name.as_str()) {
-                "1"
-            } else {
-                "0"
-            };
-            let ok = Command::new("taskset")
-                .args(["-a", "-p", "-c", cpu, &pid.to_string()])
-                .stdout(std::process::Stdio::null())
-                .status()
-                .is_ok_and(|s| s.success());
-            if !ok {
-                eprintln!("could not pin {name} (pid {pid}) to CPU {cpu}");
-            }
-        }
     }
     if let Some(prio) = a.rt_priority {
         for (pid, name) in daemons(&prefix) {

@@ -77,6 +77,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         ..a.opts.clone()
     };
     let cfg = efc_config::Config::load(&config_path).map_err(|e| InputError(e.to_string()))?;
+    // Following and recording the run, on the CPUs the bench gives it.
+    efc_daemon::cpus::place("efcctl", &cfg.cpus);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     std::fs::copy(&config_path, a.out.join("config.toml"))?;
     let bus = opts.open(&format!("efcctl-run-{}", std::process::id()))?;

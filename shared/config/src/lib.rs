@@ -99,6 +99,94 @@ pub struct Config {
     /// `[supervisor]`: the loop supervisor (what it asks of the machine during a run).
     #[serde(default)]
     pub supervisor: SupervisorParams,
+    /// `[cpus]`: which CPUs each daemon runs on (absent: wherever the kernel puts it).
+    #[serde(default)]
+    pub cpus: CpuPlacement,
+}
+
+/// `[cpus]`: the CPUs each process is confined to, by daemon (the CPU
+/// numbers of `/proc/cpuinfo`). A daemon applies its own set to all its
+/// threads at start (`sched_setaffinity`), as `CPUAffinity=` of its
+/// systemd unit would; a set the machine cannot honour (a CPU it lacks) is
+/// logged and the daemon runs where the kernel puts it. Absent: no
+/// confinement.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CpuPlacement {
+    /// efc-dm, the DM writer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dm: Option<Vec<usize>>,
+    /// efc-plant, the simulated bench (the simulated DM's device side).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plant: Option<Vec<usize>>,
+    /// efc-photodiode, the sampler.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub photodiode: Option<Vec<usize>>,
+    /// efc-camera, the grabber.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<Vec<usize>>,
+    /// efc-estimator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estimator: Option<Vec<usize>>,
+    /// efc-controller.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<Vec<usize>>,
+    /// efc-supervisor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub supervisor: Option<Vec<usize>>,
+    /// efc-recorder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recorder: Option<Vec<usize>>,
+    /// `efcctl run` (and `demo`) while it follows and records a run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub efcctl: Option<Vec<usize>>,
+}
+
+/// The highest CPU number a placement may name (the kernel's `CPU_SETSIZE` − 1).
+pub const MAX_CPU: usize = 1023;
+
+impl CpuPlacement {
+    /// Every entry, by its key (the daemon's name without `efc-`).
+    fn entries(&self) -> [(&'static str, &Option<Vec<usize>>); 9] {
+        [
+            ("dm", &self.dm),
+            ("plant", &self.plant),
+            ("photodiode", &self.photodiode),
+            ("camera", &self.camera),
+            ("estimator", &self.estimator),
+            ("controller", &self.controller),
+            ("supervisor", &self.supervisor),
+            ("recorder", &self.recorder),
+            ("efcctl", &self.efcctl),
+        ]
+    }
+
+    /// The set of the process named `name` (`efc-dm`, `efcctl`, …), if placed.
+    pub fn of(&self, name: &str) -> Option<&[usize]> {
+        let key = name.strip_prefix("efc-").unwrap_or(name);
+        self.entries()
+            .into_iter()
+            .find(|(k, _)| *k == key)
+            .and_then(|(_, set)| set.as_deref())
+    }
+
+    /// Checks every set (keys relative to `[cpus]`): not empty, CPU numbers
+    /// up to [`MAX_CPU`].
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for (key, set) in self.entries() {
+            let Some(set) = set else { continue };
+            if set.is_empty() {
+                return Err(ParamError::new(key, "must name at least one CPU"));
+            }
+            if let Some(c) = set.iter().find(|&&c| c > MAX_CPU) {
+                return Err(ParamError::new(
+                    key,
+                    format!("CPU {c} is beyond the kernel's CPU numbers (0–{MAX_CPU})"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// `[supervisor]`: the loop supervisor.
@@ -235,6 +323,7 @@ impl Config {
             ));
         }
         self.camera.validate().map_err(|e| e.prefixed("camera"))?;
+        self.cpus.validate().map_err(|e| e.prefixed("cpus"))?;
         if let Some(us) = self.supervisor.cpu_wakeup_latency_us
             && us > MAX_WAKEUP_LATENCY_US
         {

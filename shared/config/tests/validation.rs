@@ -335,3 +335,33 @@ fn the_supervisors_wakeup_latency_bound_is_checked() {
         "unknown field",
     );
 }
+
+#[test]
+fn a_cpu_placement_is_checked_under_its_key() {
+    let t = shipped();
+    let cfg = Config::from_toml(
+        &format!("{t}\n[cpus]\ndm = [1]\nplant = [1, 2]\n"),
+        "x.toml",
+    )
+    .unwrap();
+    assert_eq!(cfg.cpus.of("efc-dm"), Some(&[1][..]));
+    assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1, 2][..]));
+    assert_eq!(cfg.cpus.of("efc-photodiode"), None, "not placed");
+    assert_eq!(cfg.cpus.of("efcctl"), None);
+    rejects(
+        &format!("{t}\n[cpus]\ndm = []\n"),
+        "cpus.dm",
+        "at least one CPU",
+    );
+    rejects(
+        &format!("{t}\n[cpus]\nsupervisor = [0, 4096]\n"),
+        "cpus.supervisor",
+        "CPU 4096",
+    );
+    rejects(
+        &format!("{t}\n[cpus]\ndaemon = [0]\n"),
+        "cpus.daemon",
+        "unknown field",
+    );
+    rejects(&format!("{t}\n[cpus]\ndm = [-1]\n"), "cpus.dm", "");
+}
