@@ -798,10 +798,14 @@ fn each_daemon_runs_on_the_cpus_of_its_cpus_entry() {
     let last = rustix::thread::sched_getaffinity(None)
         .map(|s| (0..1024).rev().find(|&c| s.is_set(c)).unwrap())
         .unwrap();
-    let cfg_path = config(
-        &tb,
-        &format!("[cpus]\nphotodiode = [{last}]\ncamera = [1023]\n"),
+    // The shipped [cpus] entries replaced by this test's.
+    let cfg_path = config(&tb, "");
+    let text = std::fs::read_to_string(&cfg_path).unwrap().replace(
+        "dm = [1]\nplant = [1]\n",
+        &format!("photodiode = [{last}]\ncamera = [1023]\n"),
     );
+    assert!(text.contains("camera = [1023]"), "the shipped [cpus] moved");
+    std::fs::write(&cfg_path, text).unwrap();
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let bus = Bus::open(&tb.params, "test-cpus", cfg.bus_sizing()).unwrap();
     let mut mon = Monitor::new(&bus).unwrap();

@@ -338,30 +338,27 @@ fn the_supervisors_wakeup_latency_bound_is_checked() {
 
 #[test]
 fn a_cpu_placement_is_checked_under_its_key() {
+    // The shipped bench places the DM writer and the plant on CPU 1; each
+    // case rewrites those lines.
     let t = shipped();
-    let cfg = Config::from_toml(
-        &format!("{t}\n[cpus]\ndm = [1]\nplant = [1, 2]\n"),
-        "x.toml",
-    )
-    .unwrap();
+    let lines = "dm = [1]\nplant = [1]\n";
+    let with = |l: &str| replace(&t, lines, l);
+    let cfg = Config::from_toml(&t, "x.toml").unwrap();
     assert_eq!(cfg.cpus.of("efc-dm"), Some(&[1][..]));
-    assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1, 2][..]));
+    assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1][..]));
     assert_eq!(cfg.cpus.of("efc-photodiode"), None, "not placed");
     assert_eq!(cfg.cpus.of("efcctl"), None);
+    let cfg = Config::from_toml(&with("dm = [2]\nplant = [1, 2]\n"), "x.toml").unwrap();
+    assert_eq!(cfg.cpus.of("efc-dm"), Some(&[2][..]));
+    assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1, 2][..]));
+    let none = Config::from_toml(&with(""), "x.toml").unwrap();
+    assert_eq!(none.cpus, efc_config::CpuPlacement::default());
+    rejects(&with("dm = []\n"), "cpus.dm", "at least one CPU");
     rejects(
-        &format!("{t}\n[cpus]\ndm = []\n"),
-        "cpus.dm",
-        "at least one CPU",
-    );
-    rejects(
-        &format!("{t}\n[cpus]\nsupervisor = [0, 4096]\n"),
+        &with("supervisor = [0, 4096]\n"),
         "cpus.supervisor",
         "CPU 4096",
     );
-    rejects(
-        &format!("{t}\n[cpus]\ndaemon = [0]\n"),
-        "cpus.daemon",
-        "unknown field",
-    );
-    rejects(&format!("{t}\n[cpus]\ndm = [-1]\n"), "cpus.dm", "");
+    rejects(&with("daemon = [0]\n"), "cpus.daemon", "unknown field");
+    rejects(&with("dm = [-1]\n"), "cpus.dm", "");
 }
