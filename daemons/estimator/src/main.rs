@@ -115,45 +115,57 @@ fn feed(
     }
 }
 
-/// Takes in the controller's new commands: `command` [m] is what the next
-/// iteration starts from, and (after an estimate in `last_mode`) its
-/// linearisation is computed now, while the DM applies it.
-fn take_controls(
-    control: &efc_bus::SliceSubscriber<DmControl>,
-    command: &mut DVector<f64>,
-    fiber: &mut Feed,
-    pixel: &mut Feed,
+/// What the estimator carries from one measurement to the next: the DM
+/// command the current iteration starts from, each mode's estimation
+/// state, and the mode of the last estimate.
+struct Estimation {
+    /// The command [m] the iteration being estimated starts from.
+    command: DVector<f64>,
+    fiber: Feed,
+    pixel: Feed,
+    /// The mode of the last estimate: the controller's next command is its answer.
     last_mode: Option<Mode>,
-    kits: &Kits,
-) -> anyhow::Result<()> {
-    while let Some(c) = control.receive()? {
-        if c.payload().len() != command.len() {
-            continue;
+}
+
+impl Estimation {
+    /// Takes in the controller's new commands: `command` [m] is what the
+    /// next iteration starts from, and (after an estimate in `last_mode`)
+    /// its linearisation is computed now, while the DM applies it.
+    fn take_controls(
+        &mut self,
+        control: &efc_bus::SliceSubscriber<DmControl>,
+        kits: &Kits,
+    ) -> anyhow::Result<()> {
+        while let Some(c) = control.receive()? {
+            if c.payload().len() != self.command.len() {
+                continue;
+            }
+            self.command.copy_from_slice(c.payload());
+            let h = c.header();
+            if h.seq == NO_SEQ {
+                // A (re)started controller zeroed the correction.
+                self.fiber.lin.forget();
+                self.pixel.lin.forget();
+            } else if let Some(mode) = self.last_mode
+                && let Some(kit) = kits.get(mode)
+            {
+                // The next iteration starts from this command: its
+                // Jacobian is computed now, while the DM applies it.
+                let f = if mode == Mode::Pixel {
+                    &mut self.pixel
+                } else {
+                    &mut self.fiber
+                };
+                let command = &self.command;
+                f.lin.prepare(
+                    h.iteration + 1,
+                    |i, had| kit.relinearize(i, had),
+                    || kit.engine.linearize(command),
+                )?;
+            }
         }
-        command.copy_from_slice(c.payload());
-        let h = c.header();
-        if h.seq == NO_SEQ {
-            // A (re)started controller zeroed the correction.
-            fiber.lin.forget();
-            pixel.lin.forget();
-        } else if let Some(mode) = last_mode
-            && let Some(kit) = kits.get(mode)
-        {
-            // The next iteration starts from this command: its
-            // Jacobian is computed now, while the DM applies it.
-            let f = if mode == Mode::Pixel {
-                &mut *pixel
-            } else {
-                &mut *fiber
-            };
-            f.lin.prepare(
-                h.iteration + 1,
-                |i, had| kit.relinearize(i, had),
-                || kit.engine.linearize(command),
-            )?;
-        }
+        Ok(())
     }
-    Ok(())
 }
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
@@ -165,15 +177,16 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let mut frames = bus.subscriber::<Frame>()?;
     let mut control = bus.subscriber::<DmControl>()?;
     let out = bus.publisher::<Estimate>()?;
-    let mut command = DVector::zeros(kits.fiber().n_actuators());
-    let mut fiber = Feed::default();
-    let mut pixel = Feed::default();
+    let mut est = Estimation {
+        command: DVector::zeros(kits.fiber().n_actuators()),
+        fiber: Feed::default(),
+        pixel: Feed::default(),
+        last_mode: None,
+    };
     let mut asked: BTreeMap<u64, MeasureRequest> = BTreeMap::new();
     // Pixel-mode frames (by request) waiting for the pixel model to be built.
     let mut pending: BTreeMap<u64, (FrameHeader, Vec<f32>)> = BTreeMap::new();
     let mut seq = 0u64;
-    // The mode of the last estimate: the controller's next command is its answer.
-    let mut last_mode: Option<Mode> = None;
     let rt = runtime()?;
     rt.block_on(async {
         let mut beat = tokio::time::interval(hb.period());
@@ -191,14 +204,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 _ = beat.tick() => hb.beat(0)?,
                 _ = &mut stop => break,
             }
-            take_controls(
-                &control,
-                &mut command,
-                &mut fiber,
-                &mut pixel,
-                last_mode,
-                &kits,
-            )?;
+            est.take_controls(&control, &kits)?;
             // A request is published before its answers: drained again
             // before each answer is looked up.
             let drain = |asked: &mut BTreeMap<u64, MeasureRequest>,
@@ -231,14 +237,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 // published before the reading: taken in first, so that a
                 // pass begun before it arrived never estimates at the
                 // command before it.
-                take_controls(
-                    &control,
-                    &mut command,
-                    &mut fiber,
-                    &mut pixel,
-                    last_mode,
-                    &kits,
-                )?;
+                est.take_controls(&control, &kits)?;
                 drain(&mut asked, &mut kits)?;
                 let Some(mut req) = asked.get(&reading.req_seq).copied() else {
                     continue;
@@ -251,24 +250,19 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 asked.remove(&reading.req_seq);
                 let kit = kits.fiber();
                 let value = kit.model_power(reading.mean);
-                if let Some((mut h, data)) = feed(kit, &mut fiber, &command, &req, vec![value])? {
+                if let Some((mut h, data)) =
+                    feed(kit, &mut est.fiber, &est.command, &req, vec![value])?
+                {
                     h.seq = seq;
                     out.send(&h, &data)?;
-                    last_mode = Some(Mode::Fiber);
+                    est.last_mode = Some(Mode::Fiber);
                     seq += 1;
                 }
             }
             if pending.is_empty() || !kits.prepare(Mode::Pixel)? {
                 continue;
             }
-            take_controls(
-                &control,
-                &mut command,
-                &mut fiber,
-                &mut pixel,
-                last_mode,
-                &kits,
-            )?;
+            est.take_controls(&control, &kits)?;
             let Some(kit) = kits.get(Mode::Pixel) else {
                 continue;
             };
@@ -294,10 +288,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     continue;
                 }
                 let values = kit.frame_power(&frame)?;
-                if let Some((mut e, data)) = feed(kit, &mut pixel, &command, &req, values)? {
+                if let Some((mut e, data)) = feed(kit, &mut est.pixel, &est.command, &req, values)?
+                {
                     e.seq = seq;
                     out.send(&e, &data)?;
-                    last_mode = Some(Mode::Pixel);
+                    est.last_mode = Some(Mode::Pixel);
                     seq += 1;
                 }
             }
