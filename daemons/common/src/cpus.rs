@@ -41,7 +41,11 @@ pub fn confine(cpus: &[usize]) -> std::io::Result<()> {
         return Ok(sched_setaffinity(None, &set)?);
     }
     for tid in tids {
-        sched_setaffinity(Some(tid), &set)?;
+        match sched_setaffinity(Some(tid), &set) {
+            // A thread that ended since the listing needs no placement.
+            Ok(()) | Err(rustix::io::Errno::SRCH) => {}
+            Err(e) => return Err(e.into()),
+        }
     }
     Ok(())
 }
