@@ -6,8 +6,9 @@
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{ChannelRole, DmChannelHeader, NO_SEQ};
-use efc_bus::topics::{DmControl, Estimate};
+use efc_bus::schema::{APPLIED_TRIPPED, ChannelRole, DmChannelHeader, NO_SEQ};
+use efc_bus::topics::{DmApplied, DmControl, Estimate};
+use efc_bus::{SlicePublisher, SliceSubscriber};
 use efc_daemon::ahead::Ahead;
 use efc_daemon::{
     ConfigInvalid, DaemonArgs, Kits, Mode, exit, init_logging, mode_of_kind, runtime,
@@ -24,6 +25,37 @@ const NAME: &str = "efc-controller";
 fn main() -> std::process::ExitCode {
     init_logging();
     exit(NAME, run(&DaemonArgs::parse()))
+}
+
+/// Publishes a zero correction of `n` actuators with seq [`NO_SEQ`] ("not
+/// set", answering no estimate): at start-up, and after a trip.
+fn publish_zero(control: &SlicePublisher<DmControl>, n: usize) -> anyhow::Result<()> {
+    let t = now_ns();
+    let zeros = vec![0.0; n];
+    control.send(
+        &DmChannelHeader {
+            seq: NO_SEQ,
+            iteration: 0,
+            cause_seq: NO_SEQ,
+            t_acq_ns: t,
+            t_write_ns: t,
+            role: ChannelRole::Control as u32,
+            probe_index: -1,
+            probe_sign: 0,
+            n: n as u32,
+        },
+        &zeros,
+    )?;
+    Ok(())
+}
+
+/// Whether the newest `dm/applied` state (drained) is flagged tripped.
+fn tripped(applied: &SliceSubscriber<DmApplied>) -> anyhow::Result<bool> {
+    let mut newest = None;
+    while let Some(s) = applied.receive()? {
+        newest = Some(s.header().flags);
+    }
+    Ok(newest.is_some_and(|f| f & APPLIED_TRIPPED != 0))
 }
 
 /// Index of a mode's linearisation.
@@ -102,24 +134,11 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     // "not set", answering no estimate), so the DM writer (within its step
     // limit), the estimator and the supervisor all start from the same
     // command as the controller. On a first start the channel is zero anyway.
-    {
-        let t = now_ns();
-        control.send(
-            &DmChannelHeader {
-                seq: NO_SEQ,
-                iteration: 0,
-                cause_seq: NO_SEQ,
-                t_acq_ns: t,
-                t_write_ns: t,
-                role: ChannelRole::Control as u32,
-                probe_index: -1,
-                probe_sign: 0,
-                n: command.len() as u32,
-            },
-            command.as_slice(),
-        )?;
-        tracing::info!("control channel set to zero: a controller starts from no correction");
-    }
+    publish_zero(&control, command.len())?;
+    tracing::info!("control channel set to zero: a controller starts from no correction");
+    // The DM's states, read on the heartbeat tick (never woken by them): a
+    // trip zeroes the DM's correction, and the controller follows.
+    let applied = bus.subscriber::<DmApplied>()?;
     let mut said_pixel = false;
     let mut seq = 0u64;
     let rt = runtime()?;
@@ -130,7 +149,24 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         loop {
             tokio::select! {
                 r = estimates.ready() => r?,
-                _ = beat.tick() => { hb.beat(0)?; continue; }
+                _ = beat.tick() => {
+                    hb.beat(0)?;
+                    if tripped(&applied)? && command.iter().any(|&u| u != 0.0) {
+                        command.fill(0.0);
+                        lins.iter_mut().for_each(Ahead::forget);
+                        publish_zero(&control, command.len())?;
+                        tracing::warn!(
+                            "the DM writer tripped the loop open and dropped the correction: \
+                             the controller starts again from zero"
+                        );
+                    }
+                    // A DM writer or estimator (re)started since the last
+                    // command gets it from the channel's history now, not
+                    // at the next command: a restarted DM writer restores
+                    // the correction instead of applying none.
+                    control.update_connections()?;
+                    continue;
+                }
                 _ = &mut stop => break,
             }
             while let Some(s) = estimates.receive()? {

@@ -11,14 +11,16 @@
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, DmAppliedHeader, NO_SEQ,
+    APPLIED_RAMPING, APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlRequest,
+    ControlResponse, DmAppliedHeader, DmCommand, NO_SEQ,
 };
 use efc_bus::schema::{TtmApplied, TtmCommand};
 use efc_bus::topics::SliceTopic;
 use efc_bus::topics::{
-    DmApplied, DmControl, DmFlat, DmProbe, DmUser, PdReading, TtmAppliedTopic, TtmCommandTopic,
+    DmApplied, DmControl, DmFlat, DmProbe, DmRequest, DmResponse, DmUser, PdReading,
+    TtmAppliedTopic, TtmCommandTopic,
 };
-use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
+use efc_bus::{Liveness, Monitor, MsgPublisher, SlicePublisher, SliceSubscriber};
 use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::devices::{DeformableMirror, TipTiltMirror};
@@ -76,10 +78,99 @@ impl<D: DeformableMirror> Writer<D> {
         Ok(())
     }
 
+    /// Writes safe state `state` (flagged tripped while the loop is).
     async fn safe(&mut self, state: SafeState, why: &str) -> anyhow::Result<()> {
         let heights = self.guard.safe_command(state);
         tracing::warn!(?state, "DM to its safe state: {why}");
-        self.write(&heights, APPLIED_SAFE, 0, now_ns()).await
+        let tripped = if self.guard.tripped() {
+            APPLIED_TRIPPED
+        } else {
+            0
+        };
+        self.write(&heights, APPLIED_SAFE | tripped, 0, now_ns())
+            .await
+    }
+
+    /// Writes the guard's next command; true while it is a step of a ramp
+    /// (step-limited: the writer goes on until it holds the commanded
+    /// heights). A command that trips the loop puts the DM in its safe state.
+    async fn apply(&mut self, safe_state: SafeState, t_acq: u64) -> anyhow::Result<bool> {
+        let cmd = self.guard.command();
+        if cmd.tripped {
+            let n = self.guard.limits().n_actuators;
+            let why = format!(
+                "the loop tripped open: {} of {n} actuators at their stroke limits for {} \
+                 consecutive commands; `efcctl dm reset` closes it again",
+                cmd.clipped_stroke,
+                self.guard.limits().trip_updates
+            );
+            tracing::error!("{why}");
+            self.safe(safe_state, &why).await?;
+            return Ok(false);
+        }
+        let clipped = cmd.clipped_stroke + cmd.clipped_step + cmd.non_finite_sum;
+        if clipped > 0 {
+            tracing::warn!(
+                stroke = cmd.clipped_stroke,
+                step = cmd.clipped_step,
+                non_finite = cmd.non_finite_sum,
+                "command clipped"
+            );
+        }
+        let ramping = cmd.clipped_step > 0;
+        let flags = if ramping { APPLIED_RAMPING } else { 0 };
+        if let Err(e) = self.write(&cmd.heights_m, flags, clipped, t_acq).await {
+            tracing::error!("DM write failed: {e:#}");
+            return Err(e);
+        }
+        Ok(ramping)
+    }
+
+    /// Answers an operator's request on `dm/request`; true if the DM must
+    /// be written again (a trip was reset).
+    fn operator(
+        &mut self,
+        req: &ControlRequest,
+        resp: &MsgPublisher<DmResponse>,
+    ) -> anyhow::Result<bool> {
+        let (code, text, again) = match DmCommand::from_u32(req.command) {
+            Some(DmCommand::ResetTrip) => match self.guard.try_reset_trip() {
+                Ok(()) => {
+                    tracing::warn!(
+                        req = req.seq,
+                        "trip reset by the operator: the loop may close again"
+                    );
+                    (
+                        0,
+                        "trip reset: control commands are accepted again".to_string(),
+                        true,
+                    )
+                }
+                Err(e) => {
+                    tracing::warn!(req = req.seq, "trip reset refused: {e}");
+                    (1, format!("trip reset refused: {e}"), false)
+                }
+            },
+            Some(DmCommand::Status) => (
+                0,
+                if self.guard.tripped() {
+                    "tripped"
+                } else {
+                    "not tripped"
+                }
+                .to_string(),
+                false,
+            ),
+            None => (1, format!("unknown DM command {}", req.command), false),
+        };
+        resp.send(&ControlResponse {
+            request_seq: req.seq,
+            iteration: self.iteration,
+            state: u32::from(self.guard.tripped()),
+            code,
+            message: ControlResponse::encode_message(&text),
+        })?;
+        Ok(again)
     }
 }
 
@@ -254,6 +345,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     );
     // Readings release a held probe (fiber-mode probe sequences).
     let mut readings = bus.msg_subscriber::<PdReading>()?;
+    // Operators' requests (a trip reset) and their answers.
+    let mut requests = bus.msg_subscriber::<DmRequest>()?;
+    let responses = bus.msg_publisher::<DmResponse>()?;
     let mut hold = Hold::new();
     let mut monitor = Monitor::new(&bus)?;
     let deadline = Duration::from_secs_f64(p.deadline_ms * 1e-3);
@@ -291,6 +385,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         let mut tick = tokio::time::interval(hb.period().min(deadline / 4));
         let stop = shutdown_signal();
         tokio::pin!(stop);
+        // A step-limited write goes on towards the commanded heights, one
+        // step per pass through the select (the heartbeat keeps its turn).
+        let (mut ramping, mut ramp_now) = (false, false);
         loop {
             let t_acq = now_ns();
             let mut iteration = w.iteration;
@@ -309,6 +406,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             got |= drain_probe(&subs.2, &mut w.guard, &mut hold, &mut iteration)?;
             got |= drain(&subs.3, ChannelRole::User, &mut w.guard, &mut iteration)?;
             w.iteration = iteration;
+            while let Some(req) = requests.receive()? {
+                got |= w.operator(&req, &responses)?;
+            }
+            got |= std::mem::take(&mut ramp_now);
             while let Some(cmd) = ttm_sub.receive()? {
                 if lost {
                     tracing::warn!("a watched daemon is not alive: tip-tilt command held");
@@ -331,22 +432,15 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 }
                 if lost {
                     tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
+                    ramping = false;
+                } else if w.guard.tripped() {
+                    tracing::warn!(
+                        "the loop is tripped open: command held, the DM stays in its safe \
+                         state until `efcctl dm reset`"
+                    );
+                    ramping = false;
                 } else {
-                    let cmd = w.guard.command();
-                    let flags = if cmd.tripped { APPLIED_TRIPPED } else { 0 };
-                    let clipped = cmd.clipped_stroke + cmd.clipped_step + cmd.non_finite_sum;
-                    if clipped > 0 {
-                        tracing::warn!(
-                            stroke = cmd.clipped_stroke,
-                            step = cmd.clipped_step,
-                            non_finite = cmd.non_finite_sum,
-                            "command clipped"
-                        );
-                    }
-                    if let Err(e) = w.write(&cmd.heights_m, flags, clipped, t_acq).await {
-                        tracing::error!("DM write failed: {e:#}");
-                        return Err(e);
-                    }
+                    ramping = w.apply(safe_state, t_acq).await?;
                 }
                 continue;
             }
@@ -357,6 +451,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 r = subs.3.ready() => r?,
                 r = ttm_sub.ready() => r?,
                 r = readings.ready(), if hold.is_holding() => r?,
+                r = requests.ready() => r?,
+                _ = std::future::ready(()), if ramping => ramp_now = true,
                 _ = tick.tick() => {
                     hb.beat(if lost { 1 } else { 0 })?;
                     w.applied.update_connections()?;
@@ -368,6 +464,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         drop_hold(&mut hold);
                         w.safe(safe_state, &why).await?;
                         ttm_move(&TtmCommand::default(), &mut ttm)?;
+                        ramping = false;
                     }
                 }
                 _ = &mut stop => break,

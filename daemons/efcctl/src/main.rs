@@ -61,6 +61,9 @@ enum Command {
     Poke(dmtools::PokeArgs),
     /// Set the DM's flat channel (from a FITS file, or zero).
     Flat(dmtools::FlatArgs),
+    /// The DM writer's trip: `efcctl dm reset` closes the loop again,
+    /// `efcctl dm status` says whether it is tripped open.
+    Dm(dmtools::DmArgs),
     /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
     Run(run::RunArgs),
     /// Pause the running loop after its current step.
@@ -157,6 +160,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Poke(args) => dmtools::poke(&args),
         Command::Flat(args) => dmtools::flat(&args),
+        Command::Dm(args) => dmtools::dm(&args),
         Command::Run(args) => run::run(&args).map(|_| ()),
         Command::Demo(args) => run::demo(&args),
         Command::Pause(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Pause),

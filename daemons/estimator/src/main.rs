@@ -9,13 +9,16 @@
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{EstimateHeader, FrameHeader, MeasureRequest, MeasureRole, NO_SEQ};
+use efc_bus::schema::{
+    ChannelRole, EstimateHeader, FrameHeader, MeasureRequest, MeasureRole, NO_SEQ,
+};
 use efc_bus::topics::{DmControl, Estimate, Frame, Measure, PdReading};
 use efc_daemon::ahead::Ahead;
 use efc_daemon::{
     DaemonArgs, Kits, LoopKit, Mode, estimate_kind, exit, init_logging, mode_from_wire, runtime,
     shutdown_signal,
 };
+use efc_hw::dm_guard::check_command;
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use nalgebra::DVector;
@@ -125,6 +128,8 @@ struct Estimation {
     pixel: Feed,
     /// The mode of the last estimate: the controller's next command is its answer.
     last_mode: Option<Mode>,
+    /// Control commands refused (the DM writer's validity rule) since start.
+    rejected: u64,
 }
 
 impl Estimation {
@@ -137,11 +142,19 @@ impl Estimation {
         kits: &Kits,
     ) -> anyhow::Result<()> {
         while let Some(c) = control.receive()? {
-            if c.payload().len() != self.command.len() {
+            let h = c.header();
+            // The DM writer's rule: a command it refuses never reaches the
+            // DM, so it must not move the point the estimate linearises at.
+            if let Err(e) = check_command(ChannelRole::Control, c.payload(), self.command.len()) {
+                self.rejected += 1;
+                tracing::error!(
+                    seq = h.seq,
+                    rejected = self.rejected,
+                    "control command ignored, as the DM writer refuses it: {e}"
+                );
                 continue;
             }
             self.command.copy_from_slice(c.payload());
-            let h = c.header();
             if h.seq == NO_SEQ {
                 // A (re)started controller zeroed the correction.
                 self.fiber.lin.forget();
@@ -182,6 +195,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         fiber: Feed::default(),
         pixel: Feed::default(),
         last_mode: None,
+        rejected: 0,
     };
     let mut asked: BTreeMap<u64, MeasureRequest> = BTreeMap::new();
     // Pixel-mode frames (by request) waiting for the pixel model to be built.

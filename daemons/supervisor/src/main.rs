@@ -35,6 +35,7 @@ use efc_daemon::{
     DaemonArgs, DarkHoleFrame, Kits, Mode, RunEvent, RunState, exit, init_logging, mode_from_wire,
     mode_name, mode_to_wire, runtime, shutdown_signal,
 };
+use efc_hw::dm_guard::check_command;
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
 use std::collections::BTreeMap;
@@ -51,6 +52,12 @@ const NEEDED: [&str; 5] = [
 ];
 /// Needed in pixel mode as well.
 const CAMERA: &str = "efc-camera";
+/// Why a run ends on a trip (fits a control response: ≤ 111 bytes).
+const TRIPPED: &str = "the DM writer tripped the loop open (DM in its safe state); \
+                       clear the cause, then `efcctl dm reset`";
+/// How long a retried iteration waits for the DM to hold the loop's
+/// channels again (a restarted DM writer restoring the control command).
+const RESTORE_GRACE: Duration = Duration::from_secs(3);
 /// How long fiber mode waits for a PSF frame after the reading.
 const PSF_GRACE: Duration = Duration::from_secs(2);
 
@@ -177,6 +184,8 @@ struct Sup {
     disturbed: Option<String>,
     /// `supervisor.cpu_wakeup_latency_us`: the PM QoS bound held during a run [µs].
     wakeup_latency: Option<u32>,
+    /// Control commands ignored since start (the DM writer's validity rule).
+    rejected_controls: u64,
 }
 
 impl Sup {
@@ -306,6 +315,7 @@ impl Sup {
     /// safe (the newest `dm/applied` seen) for 500 ms since `since`, the
     /// iteration restarts and sends its command again.
     fn safe_too_long(&self, since: &mut Option<Instant>) -> Result<(), Abort> {
+        self.tripped()?;
         if self
             .last_applied
             .is_some_and(|h| h.flags & APPLIED_SAFE != 0)
@@ -320,7 +330,17 @@ impl Sup {
         Ok(())
     }
 
-    /// Waits for the `dm/applied` that `accept` takes (settled).
+    /// A run ends when the DM writer has tripped the loop open (the DM is
+    /// in its safe state until an operator resets the trip).
+    fn tripped(&self) -> Result<(), Abort> {
+        match self.last_applied {
+            Some(h) if h.flags & APPLIED_TRIPPED != 0 => Err(Abort::Failed(TRIPPED.into())),
+            _ => Ok(()),
+        }
+    }
+
+    /// Waits for the `dm/applied` that `accept` takes (settled, not a step
+    /// of a ramp).
     async fn wait_applied(
         &mut self,
         accept: impl Fn(&DmAppliedHeader) -> bool,
@@ -332,7 +352,7 @@ impl Sup {
         // are those of the newest command of each channel.
         if let Some(h) = &self.last_applied
             && h.flags & APPLIED_SETTLED != 0
-            && h.flags & APPLIED_SAFE == 0
+            && h.flags & (APPLIED_SAFE | APPLIED_RAMPING) == 0
             && accept(h)
         {
             return Ok(*h);
@@ -341,7 +361,8 @@ impl Sup {
             while let Some(s) = self.applied.receive()? {
                 let h = *s.header();
                 self.last_applied = Some(h);
-                if h.flags & APPLIED_SETTLED != 0 && accept(&h) {
+                self.tripped()?;
+                if h.flags & APPLIED_SETTLED != 0 && h.flags & APPLIED_RAMPING == 0 && accept(&h) {
                     if h.flags & APPLIED_SAFE != 0 {
                         // A watched daemon was lost: once it is back
                         // (checkpoint), the iteration starts again.
@@ -586,6 +607,25 @@ impl Sup {
         }
     }
 
+    /// Whether control command `h`, `u` [m] passes the DM writer's validity
+    /// rule ([`check_command`]); one it refuses never reaches the DM, so it
+    /// is ignored here too (logged and counted).
+    fn valid_control(&mut self, h: &DmChannelHeader, u: &[f64]) -> bool {
+        let n = self.kits.fiber().n_actuators();
+        match check_command(ChannelRole::Control, u, n) {
+            Ok(()) => true,
+            Err(e) => {
+                self.rejected_controls += 1;
+                tracing::error!(
+                    seq = h.seq,
+                    rejected = self.rejected_controls,
+                    "control command ignored, as the DM writer refuses it: {e}"
+                );
+                false
+            }
+        }
+    }
+
     /// Takes control command `h`, `u` [m] as the loop's correction.
     fn set_control(&mut self, h: DmChannelHeader, u: &[f64]) {
         let bench = self.kits.fiber().engine.bench();
@@ -666,7 +706,7 @@ impl Sup {
         // controller zeroed it since the last run, say).
         let mut newest = None;
         while let Some(c) = self.control.receive()? {
-            if c.payload().len() == n {
+            if self.valid_control(c.header(), c.payload()) {
                 newest = Some((*c.header(), c.payload().to_vec()));
             }
         }
@@ -684,7 +724,11 @@ impl Sup {
         let mut exposure_s = self.kits.fiber().dark_hole.exposure_s();
         // Start from a settled state without probe; each later iteration's
         // unprobed measurement is armed on its control update.
-        let mut unprobed = Target::State(self.settle_without_probe(&zeros).await?.applied_seq);
+        let start = self.settle_without_probe(&zeros).await?;
+        // The flat and user channels the run starts with: a DM writer that
+        // restarts during the run must still hold them.
+        let baseline = start.channel_seq;
+        let mut unprobed = Target::State(start.applied_seq);
         let _ = self.transition(RunEvent::Calibrated);
         let (mut it, mut retries) = (0, 0);
         loop {
@@ -844,7 +888,10 @@ impl Sup {
                     let mut got = None;
                     while let Some(c) = self.control.receive()? {
                         // A controller's start-up zero (seq NO_SEQ) answers no estimate.
-                        if c.header().iteration == it && c.header().seq != NO_SEQ {
+                        if c.header().iteration == it
+                            && c.header().seq != NO_SEQ
+                            && self.valid_control(c.header(), c.payload())
+                        {
                             got = Some(*c.header());
                             self.set_control(*c.header(), c.payload());
                             command = DVector::from_column_slice(c.payload());
@@ -899,14 +946,80 @@ impl Sup {
                     // the abandoned attempt.
                     while self.readings.receive()?.is_some() {}
                     while self.frames.receive()?.is_some() {}
+                    // The controller's answer to this iteration, if it came
+                    // in meanwhile, is on the DM: the loop's command, and
+                    // the iteration is done (not corrected twice).
+                    let mut answered = false;
+                    while let Some(c) = self.control.receive()? {
+                        let h = *c.header();
+                        if h.iteration == it
+                            && h.seq != NO_SEQ
+                            && self.valid_control(&h, c.payload())
+                        {
+                            self.set_control(h, c.payload());
+                            command = DVector::from_column_slice(c.payload());
+                            answered = true;
+                        }
+                    }
+                    if answered {
+                        tracing::warn!(
+                            it,
+                            "iteration {it} was corrected before the fault: going on"
+                        );
+                        it += 1;
+                    }
                     // A new DM state (it also takes the DM out of a safe
-                    // state into the loop's command).
-                    unprobed = Target::State(self.settle_without_probe(&zeros).await?.applied_seq);
+                    // state into the loop's command), which must hold the
+                    // loop's command: a restarted DM writer that lost it
+                    // ends the run.
+                    let h = self.settle_without_probe(&zeros).await?;
+                    unprobed = Target::State(self.restored(h, &baseline).await?.applied_seq);
                 }
                 Err(e) => return Err(e),
             }
         }
         Ok(())
+    }
+
+    /// After a retry: `h` (the DM state with the probe cleared), or a later
+    /// state, must hold the loop's control command and the run's flat and
+    /// user channels (`baseline`, the channel sequence numbers the run
+    /// started with). A restarted DM writer takes the control command from
+    /// the channel's history within a few of the controller's heartbeats;
+    /// the flat and user channels of short-lived publishers (`efcctl flat`,
+    /// `poke`) died with the old writer. If the DM does not hold them within
+    /// [`RESTORE_GRACE`] the run ends, saying so, instead of measuring and
+    /// correcting a DM state the loop did not command.
+    async fn restored(
+        &mut self,
+        h: DmAppliedHeader,
+        baseline: &[u64; 4],
+    ) -> Result<DmAppliedHeader, Abort> {
+        let want = self.last_control.as_ref().map_or(NO_SEQ, |(c, _)| c.seq);
+        let holds = |h: &DmAppliedHeader| {
+            let c = &h.channel_seq;
+            c[ChannelRole::Control as usize] == want
+                && c[ChannelRole::Flat as usize] == baseline[ChannelRole::Flat as usize]
+                && c[ChannelRole::User as usize] == baseline[ChannelRole::User as usize]
+        };
+        if holds(&h) {
+            return Ok(h);
+        }
+        let probe = h.channel_seq[ChannelRole::Probe as usize];
+        tracing::warn!(
+            have = ?h.channel_seq,
+            control = want,
+            "the DM does not hold the loop's channels (a restarted DM writer?): waiting for them"
+        );
+        let wait = self
+            .wait_applied(move |a| a.channel_seq[ChannelRole::Probe as usize] == probe && holds(a));
+        match tokio::time::timeout(RESTORE_GRACE, wait).await {
+            Ok(r) => r,
+            Err(_) => {
+                let have = self.last_applied.map_or(h.channel_seq, |a| a.channel_seq);
+                Err(Abort::Failed(lost_channels(&have, want, baseline)))
+            }
+        }
     }
 
     /// Clears the probe and waits until that state is applied, starting
@@ -927,6 +1040,29 @@ impl Sup {
             }
         }
     }
+}
+
+/// Why a run ends when the DM lost channels the loop set (fits a control
+/// response: ≤ 111 bytes): `have` the DM's channel sequence numbers, `want`
+/// the loop's control command, `baseline` the run's start.
+fn lost_channels(have: &[u64; 4], want: u64, baseline: &[u64; 4]) -> String {
+    let lost: Vec<&str> = ChannelRole::ALL
+        .iter()
+        .filter(|&&r| {
+            let i = r as usize;
+            let expected = if r == ChannelRole::Control {
+                want
+            } else {
+                baseline[i]
+            };
+            r != ChannelRole::Probe && have[i] != expected
+        })
+        .map(|r| r.name())
+        .collect();
+    format!(
+        "efc-dm lost the {} channel (restarted?): the run ends, its DM state is not the loop's",
+        lost.join("+")
+    )
 }
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
@@ -975,6 +1111,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         restarts: BTreeMap::new(),
         disturbed: None,
         wakeup_latency: setup.config.supervisor.cpu_wakeup_latency_us,
+        rejected_controls: 0,
     };
     let rt = runtime()?;
     rt.block_on(async {
@@ -999,6 +1136,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                             sup.respond(&req, 1, &why)?;
                             continue;
                         };
+                        // The newest DM state: no run while the loop is tripped open.
+                        while let Some(a) = sup.applied.receive()? {
+                            sup.last_applied = Some(*a.header());
+                        }
+                        if sup.tripped().is_err() {
+                            sup.respond(&req, 1, TRIPPED)?;
+                            continue;
+                        }
                         if let Err(why) = sup.transition(RunEvent::Start) {
                             sup.respond(&req, 1, why)?;
                             continue;

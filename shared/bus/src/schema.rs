@@ -113,7 +113,8 @@ pub struct DmAppliedHeader {
     pub clipped: u32,
     /// Commands rejected since start (non-finite or wrong length).
     pub rejected: u32,
-    /// Bit set: [`APPLIED_SETTLED`], [`APPLIED_SAFE`], [`APPLIED_TRIPPED`].
+    /// Bit set: [`APPLIED_SETTLED`], [`APPLIED_SAFE`], [`APPLIED_TRIPPED`],
+    /// [`APPLIED_RAMPING`].
     pub flags: u32,
     /// Number of heights in the payload.
     pub n: u32,
@@ -123,8 +124,13 @@ pub struct DmAppliedHeader {
 pub const APPLIED_SETTLED: u32 = 1;
 /// [`DmAppliedHeader::flags`]: this is the safe state (loop commands are ignored).
 pub const APPLIED_SAFE: u32 = 2;
-/// [`DmAppliedHeader::flags`]: too many actuators saturated for too long; the loop is open.
+/// [`DmAppliedHeader::flags`]: too many actuators saturated for too long; the loop is open
+/// (the DM is put in its safe state, [`APPLIED_SAFE`], until an operator resets the trip).
 pub const APPLIED_TRIPPED: u32 = 4;
+/// [`DmAppliedHeader::flags`]: a step towards the commanded heights, limited by
+/// `[dm] max_step_nm`; the DM writer goes on writing until it holds them (no
+/// measurement is of such a state).
+pub const APPLIED_RAMPING: u32 = 8;
 
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
@@ -255,10 +261,11 @@ impl MeasureRequest {
     }
 
     /// Whether the applied DM state `a` is the one an armed request asks
-    /// for: settled, not the safe state, and including every command named.
+    /// for: settled, not the safe state nor a step of a ramp, and including
+    /// every command named.
     pub fn fires_on(&self, a: &DmAppliedHeader) -> bool {
         a.flags & APPLIED_SETTLED != 0
-            && a.flags & APPLIED_SAFE == 0
+            && a.flags & (APPLIED_SAFE | APPLIED_RAMPING) == 0
             && self
                 .after_channel_seq
                 .iter()
@@ -502,6 +509,23 @@ impl ControlCommand {
         ]
         .get(v as usize)
         .copied()
+    }
+}
+
+/// Operator commands of the DM writer (`dm/request`, [`ControlRequest::command`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum DmCommand {
+    /// Report the writer's state only (tripped or not).
+    Status = 0,
+    /// Close the loop again after a trip (refused while its cause persists).
+    ResetTrip = 1,
+}
+
+impl DmCommand {
+    /// The command of a wire value, if valid.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        [Self::Status, Self::ResetTrip].get(v as usize).copied()
     }
 }
 

@@ -177,6 +177,8 @@ macro_rules! for_each_topic {
             $slice!(SimState),
             $msg!(ControlIn),
             $msg!(ControlOut),
+            $msg!(DmRequest),
+            $msg!(DmResponse),
         ]
     };
 }

@@ -186,6 +186,19 @@ topic!(
     /// `control/response`: supervisor → efcctl.
     ControlOut, "control/response", 19, qos(2, 8, 16, 0));
 
+topic!(
+    /// `dm/request`: efcctl → DM writer (operator commands: reset a trip, status).
+    DmRequest, "dm/request", 20, qos(4, 4, 16, 0));
+topic!(
+    /// `dm/response`: DM writer → efcctl.
+    DmResponse, "dm/response", 21, qos(2, 8, 16, 0));
+
+impl MsgTopic for DmRequest {
+    type Msg = ControlRequest;
+}
+impl MsgTopic for DmResponse {
+    type Msg = ControlResponse;
+}
 impl MsgTopic for ControlIn {
     type Msg = ControlRequest;
 }
@@ -339,5 +352,7 @@ pub fn all_topics() -> Vec<TopicDesc> {
         slice_desc::<SimState>(),
         msg_desc::<ControlIn>(),
         msg_desc::<ControlOut>(),
+        msg_desc::<DmRequest>(),
+        msg_desc::<DmResponse>(),
     ]
 }

@@ -16,7 +16,9 @@
 //!    `±max_step`, so a big request ramps over several writes;
 //! 5. too many stroke-clipped actuators in too many consecutive commands
 //!    *trip* the loop open: the control channel is zeroed and refused until
-//!    the operator calls [`DmGuard::reset_trip`].
+//!    the operator resets the trip ([`DmGuard::try_reset_trip`], refused
+//!    while the other channels alone would still clip too many); the DM
+//!    writer puts the DM in its safe state meanwhile.
 //!
 //! Safe states ([`SafeState`]) bypass the step limit: they must be reachable
 //! at once. Everything here is pure (no I/O, no clocks), so the DM writer
@@ -335,18 +337,7 @@ impl DmGuard {
         if self.tripped && role == ChannelRole::Control {
             return Err(Rejection::Tripped { role });
         }
-        let expected = self.limits.n_actuators;
-        if heights_m.len() != expected {
-            return Err(Rejection::WrongLength {
-                role,
-                got: heights_m.len(),
-                expected,
-            });
-        }
-        if let Some((index, &value)) = heights_m.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-            return Err(Rejection::NonFinite { role, index, value });
-        }
-        Ok(())
+        check_command(role, heights_m, self.limits.n_actuators)
     }
 
     /// The current actuator heights [m] of a channel (zeros until its first
@@ -499,6 +490,65 @@ impl DmGuard {
         self.tripped = false;
         self.over_count = 0;
     }
+
+    /// [`DmGuard::reset_trip`] as an operator asks for it: refused when the
+    /// loop is not tripped, or while the cause persists — the channels
+    /// without the (zeroed) control correction would still put more than
+    /// `trip_fraction` of the actuators at their stroke limits. Nothing
+    /// changes on `Err`.
+    pub fn try_reset_trip(&mut self) -> Result<(), ResetRefused> {
+        if !self.tripped {
+            return Err(ResetRefused::NotTripped);
+        }
+        let clipped = self.compose().clipped_stroke;
+        let n = self.limits.n_actuators;
+        if f64::from(clipped) > self.limits.trip_fraction * n as f64 {
+            return Err(ResetRefused::CausePersists { clipped, n });
+        }
+        self.reset_trip();
+        Ok(())
+    }
+}
+
+/// Why [`DmGuard::try_reset_trip`] refused to close the loop.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ResetRefused {
+    /// The loop is not tripped: there is nothing to reset.
+    #[error("the loop is not tripped: nothing to reset")]
+    NotTripped,
+    /// The flat, probe and user channels alone clip too many actuators.
+    #[error(
+        "the cause persists: the flat, probe and user channels alone put {clipped} of {n} \
+         actuators at their stroke limits; clear them first"
+    )]
+    CausePersists {
+        /// Actuators the channels without control put at a stroke limit.
+        clipped: u32,
+        /// Actuators of the DM.
+        n: usize,
+    },
+}
+
+/// The validity rule of a channel command, the same for the DM writer and
+/// for every other consumer of a command channel (the estimator, the
+/// supervisor): exactly `n_actuators` heights [m], all finite. A command
+/// that fails it is refused whole and changes nobody's state.
+pub fn check_command(
+    role: ChannelRole,
+    heights_m: &[f64],
+    n_actuators: usize,
+) -> Result<(), Rejection> {
+    if heights_m.len() != n_actuators {
+        return Err(Rejection::WrongLength {
+            role,
+            got: heights_m.len(),
+            expected: n_actuators,
+        });
+    }
+    if let Some((index, &value)) = heights_m.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(Rejection::NonFinite { role, index, value });
+    }
+    Ok(())
 }
 
 /// Zero height [m] on every actuator, clamped into its stroke limits.

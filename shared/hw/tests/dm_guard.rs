@@ -1,7 +1,9 @@
 //! Tests of the DM writer's safety logic (`efc_hw::dm_guard`), public API only.
 
 use efc_bus::schema::ChannelRole;
-use efc_hw::dm_guard::{Command, DmGuard, DmLimits, LimitsError, Rejection, SafeState};
+use efc_hw::dm_guard::{
+    Command, DmGuard, DmLimits, LimitsError, Rejection, ResetRefused, SafeState, check_command,
+};
 use proptest::prelude::*;
 
 /// Slack on the step limit [m] (one rounding of `last ± max_step`).
@@ -526,6 +528,64 @@ fn trip_counter_restarts_after_reset() {
     assert!(!g.command().tripped);
     assert!(!g.command().tripped);
     assert!(g.command().tripped);
+}
+
+#[test]
+fn an_operators_reset_is_refused_while_the_cause_persists_and_changes_nothing() {
+    let n = 4;
+    let mut g = guard(trip_limits(n));
+    assert_eq!(g.try_reset_trip(), Err(ResetRefused::NotTripped));
+    g.set_channel(ChannelRole::Control, &[2e-6; 4], 1).unwrap();
+    for _ in 0..3 {
+        g.command();
+    }
+    assert!(g.tripped());
+    // The user channel alone clips 3 of 4 actuators (> 0.5 · 4): refused.
+    g.set_channel(ChannelRole::User, &[5e-6, -5e-6, 5e-6, 0.0], 2)
+        .unwrap();
+    assert_eq!(
+        g.try_reset_trip(),
+        Err(ResetRefused::CausePersists { clipped: 3, n: 4 })
+    );
+    assert!(g.tripped(), "a refused reset changes nothing");
+    // Two of four is not more than half: accepted, the counter from 0.
+    g.set_channel(ChannelRole::User, &[5e-6, -5e-6, 0.0, 0.0], 3)
+        .unwrap();
+    assert_eq!(g.try_reset_trip(), Ok(()));
+    assert!(!g.tripped());
+    assert_eq!(g.try_reset_trip(), Err(ResetRefused::NotTripped));
+    let msg = ResetRefused::CausePersists { clipped: 3, n: 4 }.to_string();
+    assert!(
+        msg.contains("cause persists") && msg.contains("3 of 4"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn the_shared_command_rule_is_the_guards() {
+    // What `check_command` refuses, the guard refuses with the same error,
+    // and what it accepts the guard takes (not tripped).
+    let cases: [&[f64]; 4] = [
+        &[0.0; 4],
+        &[1.0, 2.0, 3.0, 4.0],
+        &[0.0; 3],
+        &[0.0, f64::NAN, 0.0, 0.0],
+    ];
+    for u in cases {
+        for role in ChannelRole::ALL {
+            let mut g = guard(trip_limits(4));
+            // (Debug: a NaN in the error is not equal to itself.)
+            assert_eq!(
+                format!("{:?}", check_command(role, u, 4)),
+                format!("{:?}", g.set_channel(role, u, 0)),
+                "{role:?} {u:?}"
+            );
+        }
+    }
+    assert!(matches!(
+        check_command(ChannelRole::Control, &[f64::INFINITY; 4], 4),
+        Err(Rejection::NonFinite { index: 0, .. })
+    ));
 }
 
 #[test]
