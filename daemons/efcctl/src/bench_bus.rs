@@ -26,8 +26,8 @@ const BYE: u64 = u64::MAX - 1;
 #[derive(clap::Args, Debug)]
 pub struct BenchBusArgs {
     /// Measured round trips per case (after 1000 warm-up ones).
-    #[arg(long, default_value_t = 10_000)]
-    count: usize,
+    #[arg(long, default_value_t = 10_000, allow_negative_numbers = true, value_parser = clap::value_parser!(u32).range(1..=100_000_000))]
+    count: u32,
     /// Write the table (markdown) here too.
     #[arg(long)]
     out: Option<std::path::PathBuf>,
@@ -38,7 +38,7 @@ pub struct BenchBusArgs {
     cpu_latency_us: Option<u32>,
     /// Idle time between round trips [µs] (both processes asleep), as
     /// between the loop's messages; 0: back to back.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = crate::flags::count_in(0..=1_000_000))]
     gap_us: u64,
 }
 
@@ -354,21 +354,21 @@ pub fn run(a: &BenchBusArgs) -> anyhow::Result<()> {
                     ping.msg_publisher::<TtmCommandTopic>()?,
                     pong.msg_subscriber::<TtmCommandTopic>()?,
                     wait,
-                    a.count,
+                    a.count as usize,
                     Duration::from_micros(a.gap_us),
                 ))?,
                 "dm" => rt.block_on(ping_loop(
                     ping.publisher::<DmControl>()?,
                     pong.subscriber::<DmControl>()?,
                     wait,
-                    a.count,
+                    a.count as usize,
                     Duration::from_micros(a.gap_us),
                 ))?,
                 _ => rt.block_on(ping_loop(
                     ping.publisher::<Frame>()?,
                     pong.subscriber::<Frame>()?,
                     wait,
-                    a.count,
+                    a.count as usize,
                     Duration::from_micros(a.gap_us),
                 ))?,
             };

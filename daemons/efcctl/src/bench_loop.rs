@@ -29,11 +29,13 @@ pub struct BenchLoopArgs {
     #[arg(long, default_value = "config/hcst-t.toml")]
     config: PathBuf,
     /// Iterations.
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 30, allow_negative_numbers = true,
+          value_parser = crate::flags::count_in(1..=crate::flags::MAX_ITERATIONS))]
     iterations: u64,
     /// Pupil samples (overrides the config; smaller = faster plant).
-    #[arg(long)]
-    pupil_samples: Option<usize>,
+    #[arg(long, allow_negative_numbers = true,
+          value_parser = clap::value_parser!(u16).range(16..=2048))]
+    pupil_samples: Option<u16>,
     /// Place the processes on the CPUs as the two-CPU `[cpus]` example of
     /// `config/hcst-t.toml` does: the DM writer and the plant (the
     /// simulated DM's device side) on CPU 1, every other daemon and this
@@ -182,7 +184,7 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
         }
     }
     if let Some(n) = a.pupil_samples {
-        set(&mut t, "optics", "pupil_samples", (n as i64).into());
+        set(&mut t, "optics", "pupil_samples", i64::from(n).into());
     }
     if a.triggered_photodiode {
         set(&mut t, "photodiode", "sampling", "dm-triggered".into());

@@ -78,13 +78,14 @@ enum BusCommand {
     /// topic, or one: message k of each topic, k = 0..count.
     Send {
         /// Messages per topic.
-        #[arg(long, default_value_t = 10)]
+        #[arg(long, default_value_t = 10, allow_negative_numbers = true, value_parser = crate::flags::count_in(0..=1_000_000_000))]
         count: u64,
         /// Only this topic (e.g. camera/frame).
         #[arg(long)]
         topic: Option<String>,
         /// Pause between rounds [ms].
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0,
+              allow_negative_numbers = true, value_parser = crate::flags::ms_in(0..=crate::flags::MAX_WAIT_MS))]
         interval_ms: u64,
     },
     /// Publish this process's heartbeat and a loop/status message every
@@ -94,7 +95,7 @@ enum BusCommand {
         #[arg(long)]
         name: String,
         /// Period [ms].
-        #[arg(long, default_value_t = 100)]
+        #[arg(long, default_value_t = 100, allow_negative_numbers = true, value_parser = crate::flags::ms_in(1..=60_000))]
         period_ms: u64,
         /// Stop after this many beats.
         #[arg(long)]
@@ -103,7 +104,8 @@ enum BusCommand {
     /// Show the health of every daemon heard within `--listen-ms`.
     Health {
         /// How long to listen [ms].
-        #[arg(long, default_value_t = 500)]
+        #[arg(long, default_value_t = 500,
+              allow_negative_numbers = true, value_parser = crate::flags::ms_in(0..=crate::flags::MAX_WAIT_MS))]
         listen_ms: u64,
     },
 }
@@ -241,10 +243,10 @@ pub struct RecordArgs {
     #[arg(long)]
     out: PathBuf,
     /// Stop after this many seconds (default: at SIGINT/SIGTERM).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true, value_parser = crate::flags::f64_in(0.0..=crate::flags::MAX_RECORD_S, "s"))]
     duration_s: Option<f64>,
     /// Polling period of the subscribers [ms].
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = crate::flags::ms_in(1..=60_000))]
     poll_ms: u64,
     /// Topics to record, comma-separated (default: every topic).
     #[arg(long, value_delimiter = ',')]
@@ -306,7 +308,8 @@ pub struct ReplayArgs {
     fast: bool,
     /// Keep the publishers open this long after the last message, so
     /// consumers can take what is still in their buffers [ms].
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500,
+          allow_negative_numbers = true, value_parser = crate::flags::ms_in(0..=crate::flags::MAX_WAIT_MS))]
     linger_ms: u64,
 }
 

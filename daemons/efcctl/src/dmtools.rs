@@ -21,13 +21,14 @@ pub struct PokeArgs {
     #[arg(long, conflicts_with_all = ["sine", "zero"])]
     actuator: Option<usize>,
     /// A sinusoid of (fx, fy) cycles per pupil diameter, e.g. `--sine 3,2`.
-    #[arg(long, value_delimiter = ',', conflicts_with = "zero")]
+    #[arg(long, value_delimiter = ',', conflicts_with = "zero",
+          allow_negative_numbers = true, value_parser = crate::flags::finite("cycles/D"))]
     sine: Option<Vec<f64>>,
     /// Clear the user channel.
     #[arg(long)]
     zero: bool,
     /// Height of the poke or amplitude of the sinusoid [nm].
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = 5.0, allow_negative_numbers = true, value_parser = crate::flags::finite("nm"))]
     nm: f64,
 }
 

@@ -93,7 +93,8 @@ pub struct UpArgs {
     only: Vec<String>,
     /// Give up waiting for the heartbeats after this long [s] (exit 1; the
     /// launcher keeps running).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0,
+          allow_negative_numbers = true, value_parser = crate::flags::f64_in(0.0..=crate::flags::MAX_WAIT_S, "s"))]
     timeout_s: f64,
     /// Start the installed systemd units (`systemctl start efc.target`)
     /// instead of the launcher; `--config` defaults to /etc/efc/efc.toml.
@@ -118,7 +119,8 @@ pub struct StatusArgs {
     #[command(flatten)]
     opts: BusOpts,
     /// How long to listen to the heartbeats [ms].
-    #[arg(long, default_value_t = 500)]
+    #[arg(long, default_value_t = 500,
+          allow_negative_numbers = true, value_parser = crate::flags::ms_in(0..=crate::flags::MAX_WAIT_MS))]
     listen_ms: u64,
     /// Show the systemd units (`systemctl show`: active state, main pid,
     /// restarts) instead of the launcher; `--config` defaults to

@@ -9,6 +9,7 @@ mod bench_loop;
 mod bus;
 mod calibrate;
 mod dmtools;
+mod flags;
 mod install;
 mod launch;
 mod maps;

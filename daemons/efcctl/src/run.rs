@@ -29,7 +29,8 @@ pub struct RunArgs {
     #[command(flatten)]
     pub opts: BusOpts,
     /// Control iterations.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true,
+          value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
     pub iterations: u64,
     /// What is sensed and nulled: the fibxel (fiber: the photodiode) or the
     /// camera's dark-hole pixels around the fiber (pixel: conventional EFC).
@@ -39,7 +40,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Give up if the loop makes no progress for this long [s].
-    #[arg(long, default_value_t = 120.0)]
+    #[arg(long, default_value_t = 120.0, allow_negative_numbers = true,
+          value_parser = crate::flags::f64_in(0.1..=crate::flags::MAX_WAIT_S, "s"))]
     pub stall_s: f64,
 }
 
@@ -423,7 +425,8 @@ pub struct DemoArgs {
     #[arg(long, default_value = "config/hcst-t.toml")]
     pub config: PathBuf,
     /// Control iterations.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true,
+          value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
     pub iterations: u64,
     /// Run directory.
     #[arg(long, default_value = "runs/demo")]
