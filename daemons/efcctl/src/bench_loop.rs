@@ -29,12 +29,10 @@ pub struct BenchLoopArgs {
     #[arg(long, default_value = "config/hcst-t.toml")]
     config: PathBuf,
     /// Iterations.
-    #[arg(long, default_value_t = 30, allow_negative_numbers = true,
-          value_parser = crate::flags::count_in(1..=crate::flags::MAX_ITERATIONS))]
+    #[arg(long, default_value_t = 30, allow_negative_numbers = true, value_parser = crate::flags::count_in(1..=crate::flags::MAX_ITERATIONS))]
     iterations: u64,
     /// Pupil samples (overrides the config; smaller = faster plant).
-    #[arg(long, allow_negative_numbers = true,
-          value_parser = clap::value_parser!(u16).range(16..=2048))]
+    #[arg(long, allow_negative_numbers = true, value_parser = clap::value_parser!(u16).range(16..=2048))]
     pupil_samples: Option<u16>,
     /// Place the processes on the CPUs as the two-CPU `[cpus]` example of
     /// `config/hcst-t.toml` does: the DM writer and the plant (the
@@ -228,7 +226,8 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
         },
         iterations: a.iterations,
         mode: "fiber".into(),
-        out: dir.join("run"),
+        out: Some(dir.join("run")),
+        force: true,
         stall_s: 60.0,
     });
     // Idle: the loop is done, the daemons wait for events.

@@ -14,7 +14,9 @@ mod install;
 mod launch;
 mod maps;
 mod model;
+mod record_file;
 mod run;
+mod rundir;
 mod simulate;
 mod systemd;
 
@@ -114,7 +116,9 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("efcctl: error: {e:#}");
-            if e.downcast_ref::<InputError>().is_some() {
+            if let Some(x) = e.downcast_ref::<run::Exit>() {
+                ExitCode::from(x.code)
+            } else if e.downcast_ref::<InputError>().is_some() {
                 ExitCode::from(2)
             } else {
                 ExitCode::FAILURE

@@ -5,10 +5,29 @@
 //! surface (FITS, PNG), the PSF before and after (FITS, PNG: the unprobed
 //! frames of the first and last iteration) and the bus recording
 //! `bus.efcrec`.
+//!
+//! The loop belongs to the run, and `efcctl run` is its observer
+//! ([`efc_daemon::observer`]): it beats on the bus for the whole run, and
+//! when it cannot follow the run any more — SIGTERM, SIGHUP, its stdout
+//! closed (`| head`), a write error of a product (a full disk) — it stops
+//! the loop (the DM keeps its last correction), takes in what the loop
+//! sent until it is idle, and closes its files: `iterations.csv` (a row
+//! written as each iteration is reported) and the recording (flushed at
+//! record boundaries, cut back to one after a write error) stay valid, and
+//! the other products are written where possible. A killed `efcctl run`
+//! (SIGKILL) has its run stopped by the supervisor. Ctrl-C pauses the loop
+//! and lets go of it (`efcctl resume`, `efcctl stop`). Errors name the file.
+//!
+//! The observer protocol (efc-supervisor has the same constants): `efcctl
+//! run` opens its node as [`observer::name`]`(start request seq)` and beats
+//! every [`observer::PERIOD`]; the supervisor ends the run when that process
+//! is gone, pauses the loop while its heartbeat is overdue, and forgets it
+//! after a heartbeat of state [`observer::DETACHED`] (Ctrl-C).
 
 use crate::InputError;
 use crate::bus::BusOpts;
 use crate::maps::{card, to_image, write_fits};
+use crate::record_file::RecordFile;
 use anyhow::{Context, bail};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ControlCommand, ControlRequest, LoopStatus, MeasureRole};
@@ -19,8 +38,10 @@ use efc_io::fits::CardValue;
 use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
 use efc_io::render::{Colormap, Scale, write_png};
 use nalgebra::{DMatrix, DVector};
-use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::{Duration, Instant};
 
 /// Arguments of `efcctl run`.
@@ -29,19 +50,24 @@ pub struct RunArgs {
     #[command(flatten)]
     pub opts: BusOpts,
     /// Control iterations.
-    #[arg(long, default_value_t = 10, allow_negative_numbers = true,
-          value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true, value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
     pub iterations: u64,
     /// What is sensed and nulled: the fibxel (fiber: the photodiode) or the
     /// camera's dark-hole pixels around the fiber (pixel: conventional EFC).
     #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
     pub mode: String,
-    /// Run directory (created).
+    /// Run directory: created, or an empty one; a non-empty one is refused
+    /// unless `--force`. Default: a new `runs/YYYYMMDD-HHMMSS[-n]` (UTC)
+    /// in the working directory.
     #[arg(long)]
-    pub out: PathBuf,
+    pub out: Option<PathBuf>,
+    /// Take a non-empty `--out`: the products of the earlier run in it are
+    /// removed first (its other files are kept).
+    #[arg(long)]
+    pub force: bool,
     /// Give up if the loop makes no progress for this long [s].
-    #[arg(long, default_value_t = 120.0, allow_negative_numbers = true,
-          value_parser = crate::flags::f64_in(0.1..=crate::flags::MAX_WAIT_S, "s"))]
+    #[arg(long, default_value_t = 120.0,
+          allow_negative_numbers = true, value_parser = crate::flags::f64_in(0.1..=crate::flags::MAX_WAIT_S, "s"))]
     pub stall_s: f64,
 }
 
@@ -62,6 +88,272 @@ pub struct Row {
     pub t_s: f64,
 }
 
+/// The run's observer on the bus (see the module doc).
+pub mod observer {
+    use std::time::Duration;
+
+    /// Heartbeat state of an observer that let go of its run on purpose
+    /// (efc-supervisor's `OBSERVER_DETACHED`).
+    pub const DETACHED: u32 = 3;
+
+    /// Heartbeat period of `efcctl run` (the supervisor's deadline is 3 s).
+    pub const PERIOD: Duration = Duration::from_millis(100);
+
+    /// Node and heartbeat name of the observer of the run started by the
+    /// control request of sequence number `start_seq` (efc-supervisor's
+    /// `observer_name`): at most 31 bytes, so it fits a heartbeat.
+    pub fn name(start_seq: u64) -> String {
+        format!("efcctl-run-{start_seq}")
+    }
+
+    #[cfg(test)]
+    mod tests {
+        #[test]
+        fn the_name_fits_a_heartbeat() {
+            let n = super::name(u64::MAX);
+            assert!(n.len() < efc_bus::schema::NAME_LEN, "{n}");
+        }
+    }
+}
+
+/// An end of `efcctl run` with an exit code of its own: 128 + the signal's
+/// number after SIGTERM/SIGHUP, 141 after its stdout closed, 1 after a
+/// write error.
+#[derive(Debug, thiserror::Error)]
+#[error("{message}")]
+pub struct Exit {
+    /// The process's exit code.
+    pub code: u8,
+    /// What happened, and where the products are.
+    pub message: String,
+}
+
+/// Why `efcctl run` stopped following its run before the end.
+#[derive(Debug)]
+enum Loss {
+    /// A signal (its number): SIGTERM or SIGHUP.
+    Signal(i32),
+    /// stdout's reader went away (`| head`).
+    Stdout(std::io::Error),
+    /// Writing a product failed (the message names the file).
+    Write(String),
+}
+
+impl Loss {
+    fn describe(&self) -> String {
+        match self {
+            Loss::Signal(n) => signal_name(*n).to_string(),
+            Loss::Stdout(e) => format!("stdout closed ({e})"),
+            Loss::Write(e) => format!("write error: {e}"),
+        }
+    }
+
+    fn code(&self) -> u8 {
+        match self {
+            Loss::Signal(n) => 128u8.saturating_add(u8::try_from(*n).unwrap_or(0)),
+            Loss::Stdout(_) => 141,
+            Loss::Write(_) => 1,
+        }
+    }
+}
+
+fn signal_name(n: i32) -> &'static str {
+    match n {
+        SIGHUP => "SIGHUP",
+        SIGINT => "SIGINT",
+        SIGTERM => "SIGTERM",
+        _ => "a signal",
+    }
+}
+
+const SIGHUP: i32 = 1;
+const SIGINT: i32 = 2;
+const SIGTERM: i32 = 15;
+/// A write beyond the file-size limit (RLIMIT_FSIZE): taken, so the write
+/// fails with EFBIG (a write error naming the file) instead of killing.
+const SIGXFSZ: i32 = 25;
+
+/// The first of SIGINT, SIGTERM, SIGHUP received (its number; 0: none),
+/// watched by a thread of its own.
+fn watch_signals() -> Arc<AtomicI32> {
+    let got = Arc::new(AtomicI32::new(0));
+    let flag = got.clone();
+    std::thread::spawn(move || {
+        use tokio::signal::unix::{SignalKind, signal};
+        let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        else {
+            return;
+        };
+        rt.block_on(async {
+            let (Ok(mut int), Ok(mut term), Ok(mut hup), Ok(mut xfsz)) = (
+                signal(SignalKind::interrupt()),
+                signal(SignalKind::terminate()),
+                signal(SignalKind::hangup()),
+                signal(SignalKind::from_raw(SIGXFSZ)),
+            ) else {
+                tracing::error!(
+                    "cannot watch the signals: SIGTERM and SIGHUP end efcctl run at once"
+                );
+                return;
+            };
+            loop {
+                let n = tokio::select! {
+                    _ = int.recv() => SIGINT,
+                    _ = term.recv() => SIGTERM,
+                    _ = hup.recv() => SIGHUP,
+                    _ = xfsz.recv() => continue,
+                };
+                let _ = flag.compare_exchange(0, n, Ordering::SeqCst, Ordering::SeqCst);
+            }
+        });
+    });
+    got
+}
+
+/// stdout, line by line, remembering that its reader went away.
+#[derive(Default)]
+struct Say {
+    broken: Option<std::io::Error>,
+}
+
+impl Say {
+    /// Writes `text` and a newline; false once stdout failed.
+    fn line(&mut self, text: &str) -> bool {
+        if self.broken.is_some() {
+            return false;
+        }
+        let mut out = std::io::stdout().lock();
+        if let Err(e) = writeln!(out, "{text}").and_then(|()| out.flush()) {
+            self.broken = Some(e);
+            return false;
+        }
+        true
+    }
+
+    /// Writes `text` to stdout, or to stderr once stdout failed.
+    fn last(&mut self, text: &str) {
+        if !self.line(text) {
+            eprintln!("{text}");
+        }
+    }
+}
+
+/// `iterations.csv`, a row appended as each iteration is reported; a row
+/// that cannot be written whole is cut off again.
+struct Csv {
+    file: std::fs::File,
+    path: PathBuf,
+    len: u64,
+}
+
+/// The first line of `iterations.csv`.
+const CSV_HEADER: &str = "iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s\n";
+
+impl Csv {
+    fn create(path: PathBuf) -> anyhow::Result<Csv> {
+        let mut file =
+            std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        file.write_all(CSV_HEADER.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(Csv {
+            file,
+            path,
+            len: CSV_HEADER.len() as u64,
+        })
+    }
+
+    fn append(&mut self, r: &Row) -> Result<(), String> {
+        let line = format!(
+            "{},{:e},{:e},{},{},{}\n",
+            r.iteration,
+            r.ni_smf,
+            r.ni_camera,
+            r.dm_rms_m * 1e9,
+            r.dm_pv_m * 1e9,
+            r.t_s
+        );
+        match self.file.write_all(line.as_bytes()) {
+            Ok(()) => {
+                self.len += line.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                let _ = self.file.set_len(self.len);
+                Err(format!(
+                    "{}: {e} (it ends with the row of the iteration before)",
+                    self.path.display()
+                ))
+            }
+        }
+    }
+}
+
+/// How the following of the run ended.
+enum End {
+    /// The supervisor went idle: the run completed or ended early.
+    Done,
+    /// Ctrl-C: the loop is paused and let go of.
+    Interrupted,
+    /// The observer cannot go on: the loop is stopped.
+    Lost(Loss),
+    /// The supervisor died or restarted (the message says which).
+    Supervisor(String),
+}
+
+/// What `efcctl run` takes in while it follows the run.
+struct Follow {
+    roles: Roles,
+    first_frame: Option<FrameData>,
+    last_frame: Option<FrameData>,
+    last_dm: Option<Vec<f64>>,
+    rows: Vec<Row>,
+}
+
+impl Follow {
+    /// Takes in measurement requests, frames and DM states.
+    fn take(
+        &mut self,
+        measure: &efc_bus::MsgSubscriber<Measure>,
+        frames: &efc_bus::SliceSubscriber<Frame>,
+        applied: &efc_bus::SliceSubscriber<DmApplied>,
+    ) -> anyhow::Result<()> {
+        while let Some(r) = measure.receive()? {
+            self.roles
+                .insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+        }
+        while let Some(f) = frames.receive()? {
+            let frame = (*f.header(), f.payload().to_vec());
+            keep_frame(
+                frame,
+                &self.roles,
+                &mut self.first_frame,
+                &mut self.last_frame,
+            );
+        }
+        while let Some(s) = applied.receive()? {
+            self.last_dm = Some(s.payload().to_vec());
+        }
+        Ok(())
+    }
+}
+
+/// The recording: polled and flushed (at a record boundary) together; a
+/// failure ends it, named.
+fn record(recorder: &mut Option<Recorder<RecordFile>>, path: &Path) -> Result<(), String> {
+    let Some(r) = recorder.as_mut() else {
+        return Ok(());
+    };
+    match r.poll().and_then(|_| r.flush()) {
+        Ok(()) => Ok(()),
+        Err(e) => {
+            *recorder = None;
+            Err(format!("{}: {e}", path.display()))
+        }
+    }
+}
+
 /// Runs the loop and writes the products; returns the telemetry.
 pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let mode = match a.mode.as_str() {
@@ -79,13 +371,32 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         ..a.opts.clone()
     };
     let cfg = efc_config::Config::load(&config_path).map_err(|e| InputError(e.to_string()))?;
+    // Before anything is created: the bus options, and the directory.
+    opts.resolve()?;
+    let unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let dir = crate::rundir::prepare(a.out.as_deref(), a.force, Path::new("runs"), unix_s)?;
+    let mut say = Say::default();
+    say.line(&format!("run directory: {}", dir.display()));
+    let signals = watch_signals();
     // Following and recording the run, on the CPUs the bench gives it.
     efc_daemon::cpus::place("efcctl", &cfg.cpus);
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    std::fs::copy(&config_path, a.out.join("config.toml"))?;
-    let bus = opts.open(&format!("efcctl-run-{}", std::process::id()))?;
-    let file = std::fs::File::create(a.out.join("bus.efcrec"))?;
-    let mut recorder = Recorder::new(&bus, std::io::BufWriter::new(file))?;
+    let config_copy = dir.join("config.toml");
+    std::fs::copy(&config_path, &config_copy)
+        .with_context(|| format!("writing {}", config_copy.display()))?;
+    // The observer's node and heartbeat are named after the start request.
+    let seq = now_ns();
+    let bus = opts.open(&observer::name(seq))?;
+    let mut hb = efc_bus::HeartbeatSender::new(&bus, observer::PERIOD)?;
+    hb.beat(0)?;
+    let mut csv = Csv::create(dir.join("iterations.csv"))?;
+    let rec_path = dir.join("bus.efcrec");
+    let file = RecordFile::create(&rec_path)
+        .with_context(|| format!("creating {}", rec_path.display()))?;
+    let mut recorder = Some(
+        Recorder::new(&bus, file).map_err(|e| anyhow::anyhow!("{}: {e}", rec_path.display()))?,
+    );
     let status = bus.msg_subscriber::<Status>()?;
     let frames = bus.subscriber::<Frame>()?;
     let measure = bus.msg_subscriber::<Measure>()?;
@@ -93,7 +404,6 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let requests = bus.msg_publisher::<ControlIn>()?;
     let responses = bus.msg_subscriber::<ControlOut>()?;
     while status.receive()?.is_some() {}
-    let seq = now_ns();
     requests.send(&ControlRequest {
         seq,
         iterations: a.iterations,
@@ -103,6 +413,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let t0 = Instant::now();
     let mut answered = false;
     while !answered {
+        hb.beat_if_due(0)?;
         if let Some(r) = responses.receive()? {
             if r.request_seq == seq {
                 let msg = r.message_str();
@@ -118,157 +429,262 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         }
         responses.wait(Duration::from_millis(50))?;
     }
-    println!(
+    say.line(&format!(
         "{}: {} EFC over the bus, {} iterations (instance {})",
         cfg.bench.name,
         a.mode,
         a.iterations,
         bus.params().instance
-    );
-    let mut rows: Vec<Row> = Vec::new();
+    ));
     // The PSF before: the last unprobed frame of iteration 0 (a saturated
     // one is retaken); after: the last unprobed frame. Frames are matched to
     // their requests; without the request, the first and the last frame.
-    let mut roles = Roles::new();
-    let mut first_frame: Option<FrameData> = None;
-    let mut last_frame = None;
-    let mut last_dm: Option<Vec<f64>> = None;
+    let mut f = Follow {
+        roles: Roles::new(),
+        first_frame: None,
+        last_frame: None,
+        last_dm: None,
+        rows: Vec::new(),
+    };
     let mut last_progress = Instant::now();
-    // Ctrl-C pauses the loop (the supervisor holds its state); `efcctl
-    // resume` continues it, `efcctl stop` ends it.
-    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        std::thread::spawn(move || {
-            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            {
-                rt.block_on(async {
-                    if tokio::signal::ctrl_c().await.is_ok() {
-                        flag.store(true, std::sync::atomic::Ordering::SeqCst);
-                    }
-                });
-            }
-        });
-    }
     // The supervisor holds the run: if it dies or restarts, the run is lost.
     let mut supervisor = efc_bus::Monitor::new(&bus)?;
     supervisor.watch("efc-supervisor", Duration::from_secs(1));
     let mut last_check = Instant::now();
-    let mut lost: Option<String> = None;
-    let done = loop {
+    let end = loop {
+        hb.beat_if_due(0)?;
         if last_check.elapsed() > Duration::from_millis(200) {
             last_check = Instant::now();
             if let Some(how) = supervisor_lost(&mut supervisor)? {
-                lost = Some(lost_message(how, rows.last().map_or(0, |r| r.iteration), a));
-                break true;
+                let done = f.rows.last().map_or(0, |r| r.iteration);
+                break End::Supervisor(lost_message(how, done, a.iterations, &dir));
             }
         }
-        recorder.poll()?;
-        while let Some(r) = measure.receive()? {
-            roles.insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+        if let Err(e) = record(&mut recorder, &rec_path) {
+            break End::Lost(Loss::Write(e));
         }
-        while let Some(f) = frames.receive()? {
-            let frame = (*f.header(), f.payload().to_vec());
-            keep_frame(frame, &roles, &mut first_frame, &mut last_frame);
-        }
-        while let Some(s) = applied.receive()? {
-            last_dm = Some(s.payload().to_vec());
-        }
+        f.take(&measure, &frames, &applied)?;
         let mut finished = false;
+        let mut lost = None;
         while let Some(s) = status.receive()? {
             if s.ni_smf.is_finite() {
-                print_row(&s, t0);
-                rows.push(Row {
-                    iteration: s.iteration,
-                    ni_smf: s.ni_smf,
-                    ni_camera: s.ni_camera,
-                    dm_rms_m: s.dm_rms_m,
-                    dm_pv_m: s.dm_pv_m,
-                    t_s: t0.elapsed().as_secs_f64(),
-                });
+                let row = row_of(&s, t0);
+                if let Err(e) = csv.append(&row) {
+                    lost = Some(Loss::Write(e));
+                }
+                f.rows.push(row);
+                if !say.line(&row_text(&s, t0)) {
+                    lost = lost.or(say.broken.take().map(Loss::Stdout));
+                }
                 last_progress = Instant::now();
             }
             if efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle) {
                 // Without a row yet, an idle status may be an earlier
                 // run's: the supervisor confirms.
-                finished = !rows.is_empty()
+                finished = !f.rows.is_empty()
                     || control(&bus, ControlCommand::Status)
                         .is_ok_and(|m| m.contains("state idle"));
             }
         }
         if finished {
-            break true;
+            break End::Done;
         }
-        if interrupted.load(std::sync::atomic::Ordering::SeqCst) {
-            break false;
+        if let Some(l) = lost {
+            break End::Lost(l);
+        }
+        match signals.load(Ordering::SeqCst) {
+            0 => {}
+            SIGINT => break End::Interrupted,
+            n => break End::Lost(Loss::Signal(n)),
         }
         if last_progress.elapsed() > Duration::from_secs_f64(a.stall_s) {
             bail!("no progress for {} s; see `efcctl status`", a.stall_s);
         }
         status.wait(Duration::from_millis(5))?;
     };
-    // The final PSF is exposed with the last measurement: let it arrive.
-    let t_wait = Instant::now();
-    // An iteration restarted after a fault has two rows (both kept in
-    // iterations.csv): completion is the last iteration's row.
-    let done_iterations = rows.last().map_or(0, |r| r.iteration);
-    let complete = rows.last().is_some_and(|r| r.iteration == a.iterations);
-    while done && complete && last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
-        recorder.poll()?;
-        while let Some(r) = measure.receive()? {
-            roles.insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+    let done_iterations = |f: &Follow| f.rows.last().map_or(0, |r| r.iteration);
+    match end {
+        End::Lost(loss) => {
+            // Stop the loop, then take in what it sends until it is idle.
+            let stop = control(&bus, ControlCommand::Stop);
+            let t_stop = Instant::now();
+            let mut idle = false;
+            let mut late = Vec::new();
+            while !idle && t_stop.elapsed() < Duration::from_secs(15) {
+                hb.beat_if_due(0)?;
+                if let Err(e) = record(&mut recorder, &rec_path) {
+                    late.push(e);
+                }
+                f.take(&measure, &frames, &applied)?;
+                while let Some(s) = status.receive()? {
+                    if s.ni_smf.is_finite() {
+                        let row = row_of(&s, t0);
+                        if let Err(e) = csv.append(&row) {
+                            late.push(e);
+                        }
+                        f.rows.push(row);
+                    }
+                    idle |=
+                        efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle);
+                }
+                status.wait(Duration::from_millis(5))?;
+            }
+            let mut problems = late;
+            if let Err(e) = stop {
+                problems.push(format!("stopping the loop: {e:#}"));
+            } else if !idle {
+                problems.push("the loop did not report idle within 15 s".into());
+            }
+            if let Some(r) = recorder.take()
+                && let Err(e) = r.finish()
+            {
+                problems.push(format!("{}: {e}", rec_path.display()));
+            }
+            let done = done_iterations(&f);
+            problems.extend(write_products(
+                &dir,
+                &cfg,
+                &a.mode,
+                &f.rows,
+                f.first_frame,
+                f.last_frame,
+                f.last_dm,
+            ));
+            let mut message = format!(
+                "{}: the loop was stopped after {} of {} iterations (the DM keeps its last \
+                 correction); products so far in {}",
+                loss.describe(),
+                done,
+                a.iterations,
+                dir.display()
+            );
+            for p in problems {
+                message.push_str(&format!("; {p}"));
+            }
+            Err(Exit {
+                code: loss.code(),
+                message,
+            }
+            .into())
         }
-        while let Some(f) = frames.receive()? {
-            let frame = (*f.header(), f.payload().to_vec());
-            keep_frame(frame, &roles, &mut first_frame, &mut last_frame);
+        End::Interrupted => {
+            // Ctrl-C: pause, and let go of the paused run on purpose.
+            let paused = control(&bus, ControlCommand::Pause);
+            hb.beat(observer::DETACHED)?;
+            let mut problems = Vec::new();
+            if let Some(r) = recorder.take()
+                && let Err(e) = r.finish()
+            {
+                problems.push(format!("{}: {e}", rec_path.display()));
+            }
+            problems.extend(write_products(
+                &dir,
+                &cfg,
+                &a.mode,
+                &f.rows,
+                f.first_frame,
+                f.last_frame,
+                f.last_dm,
+            ));
+            if !problems.is_empty() {
+                bail!("{}", problems.join("; "));
+            }
+            let r = paused?;
+            say.last(&format!(
+                "interrupted: {r}; `efcctl resume` continues the run, `efcctl stop` ends it (products so far in {})",
+                dir.display()
+            ));
+            Ok(f.rows)
         }
-        frames.wait(Duration::from_millis(20))?;
-    }
-    recorder.poll()?;
-    let counts = recorder.counts().values().sum::<u64>();
-    recorder.finish()?;
-    write_products(a, &cfg, &rows, first_frame, last_frame, last_dm)?;
-    if let Some(why) = lost {
-        bail!(why);
-    }
-    if done && !complete {
-        // Why the supervisor ended the run early.
-        let why = control(&bus, ControlCommand::Status).unwrap_or_else(|e| e.to_string());
-        // A supervisor terminated mid-run says "idle" as it exits, and the
-        // one restarted in its place answers the status: the run was lost
-        // with the first, and the message says so.
-        if let Some(how) = supervisor_lost(&mut supervisor)? {
-            bail!(lost_message(how, done_iterations, a));
+        End::Supervisor(why) => {
+            let mut problems = Vec::new();
+            if let Some(r) = recorder.take()
+                && let Err(e) = r.finish()
+            {
+                problems.push(format!("{}: {e}", rec_path.display()));
+            }
+            problems.extend(write_products(
+                &dir,
+                &cfg,
+                &a.mode,
+                &f.rows,
+                f.first_frame,
+                f.last_frame,
+                f.last_dm,
+            ));
+            let mut message = why;
+            for p in problems {
+                message.push_str(&format!("; {p}"));
+            }
+            bail!(message)
         }
-        let msg = format!(
-            "the run ended after {} of {} iterations: {why} (products so far in {})",
-            done_iterations,
-            a.iterations,
-            a.out.display()
-        );
-        if why.contains("stopped by the operator") {
-            println!("{msg}");
-        } else {
-            bail!(msg);
+        End::Done => {
+            // The final PSF is exposed with the last measurement: let it arrive.
+            let t_wait = Instant::now();
+            // An iteration restarted after a fault has two rows (both kept in
+            // iterations.csv): completion is the last iteration's row.
+            let done = done_iterations(&f);
+            let complete = f.rows.last().is_some_and(|r| r.iteration == a.iterations);
+            while complete && f.last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
+                hb.beat_if_due(0)?;
+                if let Err(e) = record(&mut recorder, &rec_path) {
+                    bail!(e);
+                }
+                f.take(&measure, &frames, &applied)?;
+                frames.wait(Duration::from_millis(20))?;
+            }
+            let counts = recorder
+                .as_ref()
+                .map_or(0, |r| r.counts().values().sum::<u64>());
+            let mut problems = Vec::new();
+            if let Some(r) = recorder.take()
+                && let Err(e) = r.finish()
+            {
+                problems.push(format!("{}: {e}", rec_path.display()));
+            }
+            problems.extend(write_products(
+                &dir,
+                &cfg,
+                &a.mode,
+                &f.rows,
+                f.first_frame,
+                f.last_frame,
+                f.last_dm,
+            ));
+            if !problems.is_empty() {
+                bail!("{}", problems.join("; "));
+            }
+            if !complete {
+                // Why the supervisor ended the run early.
+                let why = control(&bus, ControlCommand::Status).unwrap_or_else(|e| e.to_string());
+                // A supervisor terminated mid-run says "idle" as it exits, and the
+                // one restarted in its place answers the status: the run was lost
+                // with the first, and the message says so.
+                if let Some(how) = supervisor_lost(&mut supervisor)? {
+                    bail!(lost_message(how, done, a.iterations, &dir));
+                }
+                let msg = format!(
+                    "the run ended after {} of {} iterations: {why} (products so far in {})",
+                    done,
+                    a.iterations,
+                    dir.display()
+                );
+                if why.contains("stopped by the operator") {
+                    say.last(&msg);
+                } else {
+                    bail!(msg);
+                }
+            }
+            say.last(&format!(
+                "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
+                done,
+                t0.elapsed().as_secs_f64(),
+                dir.display(),
+                counts
+            ));
+            Ok(f.rows)
         }
     }
-    println!(
-        "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
-        done_iterations,
-        t0.elapsed().as_secs_f64(),
-        a.out.display(),
-        counts
-    );
-    if !done {
-        let r = control(&bus, ControlCommand::Pause)?;
-        println!(
-            "interrupted: {r}; `efcctl resume` continues the run, `efcctl stop` ends it (products so far in {})",
-            a.out.display()
-        );
-    }
-    Ok(rows)
 }
 
 /// Iteration and role of each measurement request, by `req_seq`.
@@ -296,13 +712,13 @@ fn supervisor_lost(mon: &mut efc_bus::Monitor) -> anyhow::Result<Option<&'static
         }))
 }
 
-/// Why a run whose supervisor was lost (`how`) after `done` iterations ended.
-fn lost_message(how: &str, done: u64, a: &RunArgs) -> String {
+/// Why a run (of `total` iterations, products in `dir`) whose supervisor
+/// was lost (`how`) after `done` iterations ended.
+fn lost_message(how: &str, done: u64, total: u64, dir: &Path) -> String {
     format!(
-        "efc-supervisor {how} during the run after {done} of {} iterations: the run is lost \
+        "efc-supervisor {how} during the run after {done} of {total} iterations: the run is lost \
          (the DM writer put the DM in its safe state); products so far in {}",
-        a.iterations,
-        a.out.display()
+        dir.display()
     )
 }
 
@@ -321,43 +737,60 @@ fn keep_frame(
     }
 }
 
-fn print_row(s: &LoopStatus, t0: Instant) {
+/// The row of iteration status `s`, `t0` being the run's start.
+fn row_of(s: &LoopStatus, t0: Instant) -> Row {
+    Row {
+        iteration: s.iteration,
+        ni_smf: s.ni_smf,
+        ni_camera: s.ni_camera,
+        dm_rms_m: s.dm_rms_m,
+        dm_pv_m: s.dm_pv_m,
+        t_s: t0.elapsed().as_secs_f64(),
+    }
+}
+
+/// The progress line of iteration status `s`.
+fn row_text(s: &LoopStatus, t0: Instant) -> String {
     let camera = if s.ni_camera.is_finite() {
         format!("  camera NI {:.3e}", s.ni_camera)
     } else {
         String::new()
     };
-    println!(
+    format!(
         "it {:3}  SMF NI {:.3e}{camera}  DM rms {:6.2} nm  t {:7.2} s",
         s.iteration,
         s.ni_smf,
         s.dm_rms_m * 1e9,
         t0.elapsed().as_secs_f64()
-    );
+    )
 }
 
+/// Writes the products other than `iterations.csv` (written row by row)
+/// and the recording into `dir`, each where possible; returns what failed,
+/// each naming its file.
 fn write_products(
-    a: &RunArgs,
+    dir: &Path,
     cfg: &efc_config::Config,
+    mode: &str,
     rows: &[Row],
-    before: Option<(efc_bus::schema::FrameHeader, Vec<f32>)>,
-    after: Option<(efc_bus::schema::FrameHeader, Vec<f32>)>,
+    before: Option<FrameData>,
+    after: Option<FrameData>,
     dm: Option<Vec<f64>>,
-) -> anyhow::Result<()> {
-    let mut csv = String::from("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s\n");
-    for r in rows {
-        writeln!(
-            csv,
-            "{},{:e},{:e},{},{},{}",
-            r.iteration,
-            r.ni_smf,
-            r.ni_camera,
-            r.dm_rms_m * 1e9,
-            r.dm_pv_m * 1e9,
-            r.t_s
-        )?;
-    }
-    std::fs::write(a.out.join("iterations.csv"), csv)?;
+) -> Vec<String> {
+    let mut problems = Vec::new();
+    let bench =
+        match efc_optics::Bench::new(&cfg.optics, &efc_optics::Band::mono(cfg.optics.lambda0_nm)) {
+            Ok(b) => Some(b),
+            Err(e) => {
+                problems.push(format!("the bench model for dm.fits and the PSFs: {e}"));
+                None
+            }
+        };
+    let mut attempt = |what: &str, r: anyhow::Result<()>| {
+        if let Err(e) = r {
+            problems.push(format!("{}: {e:#}", dir.join(what).display()));
+        }
+    };
     if !rows.is_empty() {
         let mut series = vec![Series {
             label: "SMF NI (photodiode)".into(),
@@ -379,32 +812,43 @@ fn write_products(
         let opts = PlotOptions {
             width: 800,
             height: 560,
-            title: format!("{}: {} EFC over the bus", cfg.bench.name, a.mode),
+            title: format!("{}: {mode} EFC over the bus", cfg.bench.name),
             x_label: "iteration".into(),
             y_label: "normalized intensity".into(),
             log_y: true,
         };
-        write_line_plot(&a.out.join("ni.png"), &series, &opts)?;
+        attempt(
+            "ni.png",
+            write_line_plot(&dir.join("ni.png"), &series, &opts).map_err(Into::into),
+        );
     }
-    let bench =
-        efc_optics::Bench::new(&cfg.optics, &efc_optics::Band::mono(cfg.optics.lambda0_nm))?;
+    let Some(bench) = bench else {
+        return problems;
+    };
     if let Some(u) = dm {
         let surface = bench.dm().surface(&DVector::from_column_slice(&u));
         let nm = surface.map(|v| v * 1e9);
-        write_fits(
-            &a.out.join("dm.fits"),
-            &nm,
-            &[card("BUNIT", CardValue::Str("nm".into()), "DM surface")],
-        )?;
+        attempt(
+            "dm.fits",
+            write_fits(
+                &dir.join("dm.fits"),
+                &nm,
+                &[card("BUNIT", CardValue::Str("nm".into()), "DM surface")],
+            ),
+        );
         let max_abs = nm.amax().max(1e-3);
-        write_png(
-            &a.out.join("dm.png"),
-            &to_image(&nm),
-            Scale::SymmetricLinear { max_abs },
-            Colormap::Diverging,
-            &[],
-            4,
-        )?;
+        attempt(
+            "dm.png",
+            write_png(
+                &dir.join("dm.png"),
+                &to_image(&nm),
+                Scale::SymmetricLinear { max_abs },
+                Colormap::Diverging,
+                &[],
+                4,
+            )
+            .map_err(Into::into),
+        );
     }
     let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);
     for (name, frame) in [("psf_before", before), ("psf_after", after)] {
@@ -413,9 +857,12 @@ fn write_products(
         let e_peak = cam.electrons_at_peak(h.exposure_s);
         let off = cam.offset_adu();
         let img = DMatrix::from_fn(n, n, |i, j| (px[i * n + j] as f64 - off) / e_peak);
-        crate::simulate::save_psf(&a.out, name, &bench, &img)?;
+        attempt(
+            &format!("{name}.fits"),
+            crate::simulate::save_psf(dir, name, &bench, &img),
+        );
     }
-    Ok(())
+    problems
 }
 
 /// Arguments of `efcctl demo`.
@@ -425,12 +872,16 @@ pub struct DemoArgs {
     #[arg(long, default_value = "config/hcst-t.toml")]
     pub config: PathBuf,
     /// Control iterations.
-    #[arg(long, default_value_t = 10, allow_negative_numbers = true,
-          value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true, value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
     pub iterations: u64,
-    /// Run directory.
-    #[arg(long, default_value = "runs/demo")]
-    pub out: PathBuf,
+    /// Run directory (default `runs/demo`, which each demo replaces: the
+    /// earlier demo's products are removed first). Another directory must
+    /// be new or empty unless `--force`, as for `efcctl run`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Take a non-empty `--out`, replacing the earlier run's products.
+    #[arg(long)]
+    pub force: bool,
     /// Instance name (default: the config's).
     #[arg(long)]
     pub instance: Option<String>,
@@ -445,6 +896,12 @@ pub struct DemoArgs {
 
 /// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
 pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
+    // The run directory is checked before anything starts.
+    let (out, force) = match &a.out {
+        Some(o) => (o.clone(), a.force),
+        None => (PathBuf::from("runs/demo"), true),
+    };
+    crate::rundir::prepare(Some(&out), force, Path::new("runs"), 0)?;
     let exe = std::env::current_exe().context("locating efcctl")?;
     let mut bus_args = vec!["--config".to_string(), a.config.display().to_string()];
     if let Some(i) = &a.instance {
@@ -473,7 +930,8 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         },
         iterations: a.iterations,
         mode: a.mode.clone(),
-        out: a.out.clone(),
+        out: Some(out),
+        force,
         stall_s: 120.0,
     });
     let down = std::process::Command::new(&exe)
