@@ -10,7 +10,11 @@
 //! request armed on it: from one integration to the next the DM writer
 //! follows the photodiode alone. It answers `control/request` (start,
 //! stop, pause, resume, status) and pauses the loop while a daemon it needs
-//! is unhealthy.
+//! is unhealthy. The run's observer, the `efcctl run` that asked for it
+//! (its node `efcctl-run-<start request seq>`, [`observer_name`]), is watched too: gone without a word, the run
+//! ends; overdue, the loop waits for it. Every loop/status states the DM
+//! RMS and P-V of a state `dm/applied` held: an iteration's, that of the
+//! state its unprobed reading was taken of.
 //!
 //! Fiber mode measures with the photodiode (plus PSF frames at 1 % of the
 //! configured exposure before and after). Pixel mode measures the
@@ -37,7 +41,7 @@ use efc_daemon::{
 };
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant};
 
 const NAME: &str = "efc-supervisor";
@@ -72,6 +76,20 @@ enum Abort {
     /// may have lost a message, so the iteration starts again.
     #[error("{0}")]
     Retry(String),
+}
+
+/// Heartbeat state of a run's observer that let go of the run on purpose
+/// (Ctrl-C in `efcctl run`; efcctl's `OBSERVER_DETACHED`).
+const OBSERVER_DETACHED: u32 = 3;
+/// How long the run's observer may be unheard before it counts as overdue
+/// (it beats every 100 ms), and for its first heartbeat after the start.
+const OBSERVER_DEADLINE: Duration = Duration::from_secs(3);
+
+/// Node (and heartbeat) name of the observer of the run started by the
+/// control request of sequence number `start_seq` (efcctl's
+/// `observer::name`).
+fn observer_name(start_seq: u64) -> String {
+    format!("efcctl-run-{start_seq}")
 }
 
 /// Times one run restarts an iteration after a fault before it gives up.
@@ -159,10 +177,11 @@ struct Sup {
     status_seq: u64,
     last_applied: Option<DmAppliedHeader>,
     last_control: Option<(DmChannelHeader, Vec<f64>)>,
-    /// RMS and PV of the DM surface of `last_control` [m], computed when
-    /// it arrives (the DM surface on the pupil grid is not free), not when
-    /// a status is published after a reading.
-    control_stats: (f64, f64),
+    /// The newest states of `dm/applied` seen: applied_seq, heights [m],
+    /// and once computed the RMS and PV of their DM surface [m].
+    applied_states: VecDeque<AppliedState>,
+    /// The run's observer (node name) and when the run started.
+    observer: Option<(String, Instant)>,
     samples: u32,
     psf_exposure_s: f64,
     timeout: Duration,
@@ -226,7 +245,7 @@ impl Sup {
                 self.status.update_connections()?;
                 let report = self.monitor.poll()?;
                 let camera = (self.mode == Mode::Pixel).then_some(CAMERA);
-                let sick: Vec<String> = NEEDED
+                let mut sick: Vec<String> = NEEDED
                     .iter()
                     .copied()
                     .chain(camera)
@@ -249,6 +268,9 @@ impl Sup {
                     }
                 }
                 let running = !matches!(self.state, RunState::Idle | RunState::Stopping);
+                if let Some(why) = self.observer_check(&report, &mut sick) {
+                    return Err(Abort::Failed(why));
+                }
                 if running
                     && let Some(n) = restarted.iter().find(|n| STATEFUL.contains(&n.as_str()))
                 {
@@ -341,6 +363,7 @@ impl Sup {
             while let Some(s) = self.applied.receive()? {
                 let h = *s.header();
                 self.last_applied = Some(h);
+                keep_applied(&mut self.applied_states, &h, s.payload());
                 if h.flags & APPLIED_SETTLED != 0 && accept(&h) {
                     if h.flags & APPLIED_SAFE != 0 {
                         // A watched daemon was lost: once it is back
@@ -464,6 +487,7 @@ impl Sup {
                 // lost daemon is back (checkpoint), the iteration restarts.
                 while let Some(a) = self.applied.receive()? {
                     self.last_applied = Some(*a.header());
+                    keep_applied(&mut self.applied_states, a.header(), a.payload());
                 }
                 self.safe_too_long(&mut safe_since)?;
             }
@@ -588,20 +612,84 @@ impl Sup {
 
     /// Takes control command `h`, `u` [m] as the loop's correction.
     fn set_control(&mut self, h: DmChannelHeader, u: &[f64]) {
-        let bench = self.kits.fiber().engine.bench();
-        let s = dm_stats(
-            &bench.dm().surface(&DVector::from_column_slice(u)),
-            bench.pupil(),
-        );
-        self.control_stats = (s.rms_m, s.pv_m);
         self.last_control = Some((h, u.to_vec()));
     }
 
+    /// The run's observer: `None` while it is there (or let go of the run
+    /// on purpose: then it is forgotten), added to `sick` while its
+    /// heartbeat is overdue, or why the run ends: its process is gone, or
+    /// it never beat within [`OBSERVER_DEADLINE`] of the start.
+    fn observer_check(
+        &mut self,
+        report: &[efc_bus::DaemonHealth],
+        sick: &mut Vec<String>,
+    ) -> Option<String> {
+        let (name, since) = self.observer.as_ref()?;
+        let d = report.iter().find(|d| &d.name == name);
+        let pid = d
+            .and_then(|d| d.last)
+            .map_or("unknown".to_string(), |h| h.pid.to_string());
+        match d.map(|d| (d.liveness, d.last.map(|h| h.state))) {
+            Some((_, Some(OBSERVER_DETACHED))) => {
+                tracing::info!("{name} (pid {pid}) let go of the run: the operator holds it");
+                self.observer = None;
+                None
+            }
+            Some((Liveness::Dead, _)) => {
+                tracing::warn!("the run's efcctl run (pid {pid}) is gone: the run ends");
+                Some(format!(
+                    "its efcctl run (pid {pid}) is gone: the loop stops (the DM keeps its last correction)"
+                ))
+            }
+            Some((Liveness::Silent, _)) => {
+                sick.push(format!("efcctl run (pid {pid}, heartbeat overdue)"));
+                None
+            }
+            Some((Liveness::Alive, _)) => None,
+            _ if since.elapsed() > OBSERVER_DEADLINE => Some(format!(
+                "no heartbeat from its efcctl run ({name}) within {} s: the loop stops",
+                OBSERVER_DEADLINE.as_secs()
+            )),
+            _ => None,
+        }
+    }
+
+    /// RMS and PV [m] of the DM surface of applied state `seq` (default:
+    /// the newest seen) as `dm/applied` held it; NaN when that state was
+    /// not seen.
+    fn applied_stats(&mut self, seq: Option<u64>) -> Result<(f64, f64), Abort> {
+        let Some(seq) = seq.or(self.last_applied.map(|h| h.applied_seq)) else {
+            return Ok((f64::NAN, f64::NAN));
+        };
+        if !self.applied_states.iter().any(|e| e.0 == seq) {
+            // Published before the reading of it, maybe not yet taken in.
+            while let Some(a) = self.applied.receive()? {
+                self.last_applied = Some(*a.header());
+                keep_applied(&mut self.applied_states, a.header(), a.payload());
+            }
+        }
+        let bench = self.kits.fiber().engine.bench();
+        Ok(match self.applied_states.iter_mut().find(|e| e.0 == seq) {
+            Some((_, u, stats)) => *stats.get_or_insert_with(|| {
+                let s = dm_stats(
+                    &bench.dm().surface(&DVector::from_column_slice(u)),
+                    bench.pupil(),
+                );
+                (s.rms_m, s.pv_m)
+            }),
+            None => {
+                tracing::warn!(seq, "DM state not seen: its RMS is not reported");
+                (f64::NAN, f64::NAN)
+            }
+        })
+    }
+
     /// Publishes and logs an iteration's result — SMF NI, camera NI, the
-    /// PSF exposure [s] — once (`report` is taken).
-    fn report(&mut self, report: &mut Option<(f64, f64, f64)>) -> Result<(), Abort> {
-        if let Some((ni, ni_camera, exposure)) = report.take() {
-            self.publish_status(ni, ni_camera)?;
+    /// PSF exposure [s], the applied state measured — once (`report` is
+    /// taken).
+    fn report(&mut self, report: &mut Option<(f64, f64, f64, u64)>) -> Result<(), Abort> {
+        if let Some((ni, ni_camera, exposure, state)) = report.take() {
+            self.publish_status_of(ni, ni_camera, Some(state))?;
             tracing::info!(
                 it = self.iteration,
                 smf_ni = ni,
@@ -613,8 +701,20 @@ impl Sup {
         Ok(())
     }
 
+    /// Publishes a loop/status with the DM of the newest applied state.
     fn publish_status(&mut self, ni: f64, ni_camera: f64) -> Result<(), Abort> {
-        let (rms, pv) = self.control_stats;
+        self.publish_status_of(ni, ni_camera, None)
+    }
+
+    /// Publishes a loop/status with the DM RMS and PV of applied state
+    /// `state` (default: the newest seen).
+    fn publish_status_of(
+        &mut self,
+        ni: f64,
+        ni_camera: f64,
+        state: Option<u64>,
+    ) -> Result<(), Abort> {
+        let (rms, pv) = self.applied_stats(state)?;
         self.status.send(&LoopStatus {
             seq: self.status_seq,
             iteration: self.iteration,
@@ -740,7 +840,7 @@ impl Sup {
                 // The iteration's result, published once the next DM state
                 // is on its way: its followers (efcctl run, the recorder)
                 // wake on it and would take the CPUs from the next probe.
-                let mut report = Some((ni, ni_camera, exposure));
+                let mut report = Some((ni, ni_camera, exposure, r0.dm_applied_seq));
                 if it == iterations {
                     self.report(&mut report)?;
                     return Ok(true);
@@ -929,6 +1029,21 @@ impl Sup {
     }
 }
 
+/// A state of `dm/applied`: its applied_seq, heights [m], and once
+/// computed the RMS and PV of its DM surface [m].
+type AppliedState = (u64, Vec<f64>, Option<(f64, f64)>);
+
+/// Keeps applied state `h` with heights `u` [m] among the newest 32.
+fn keep_applied(states: &mut VecDeque<AppliedState>, h: &DmAppliedHeader, u: &[f64]) {
+    if states.back().is_some_and(|e| e.0 == h.applied_seq) {
+        return;
+    }
+    if states.len() >= 32 {
+        states.pop_front();
+    }
+    states.push_back((h.applied_seq, u.to_vec(), None));
+}
+
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let kits = Kits::new(&setup.config)?;
@@ -965,7 +1080,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         status_seq: 0,
         last_applied: None,
         last_control: None,
-        control_stats: (0.0, 0.0),
+        applied_states: VecDeque::new(),
+        observer: None,
         samples: setup.config.photodiode.samples_per_reading as u32,
         psf_exposure_s: setup.config.camera.exposure_s * 1e-2,
         timeout: Duration::from_secs(60),
@@ -1004,6 +1120,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                             continue;
                         }
                         sup.mode = mode;
+                        // Its observer: the efcctl run that sent the request.
+                        let watcher = observer_name(req.seq);
+                        sup.monitor.watch(&watcher, OBSERVER_DEADLINE);
+                        sup.observer = Some((watcher, Instant::now()));
                         tracing::info!(?mode, iterations = req.iterations, "run started");
                         sup.respond(&req, 0, "started")?;
                         sup.stop_requested = false;
@@ -1019,6 +1139,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                             Ok(()) => "last run completed".into(),
                             Err(e) => format!("last run ended: {e}"),
                         });
+                        sup.observer = None;
                         if sup.state != RunState::Stopping {
                             sup.state = RunState::Stopping;
                         }
