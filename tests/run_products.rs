@@ -417,8 +417,8 @@ impl Drop for SmallDisk {
 fn a_full_disk_stops_the_loop_names_the_file_and_keeps_valid_products() {
     let mut b = Bench::up("fulldisk");
     let mnt = b.dir("disk");
-    // ≈ 3 iterations of the recording (≈ 0.4 MB each at N = 64).
-    let disk = SmallDisk::new(&mnt, 1 << 20);
+    // A few iterations of the recording (0.5 to 1 MB each at N = 64).
+    let disk = SmallDisk::new(&mnt, 3 << 20);
     let out = mnt.join("run");
     let bus = b.tb.open("run-products-test");
     let status = bus.msg_subscriber::<Status>().unwrap();
@@ -443,8 +443,8 @@ fn a_full_disk_stops_the_loop_names_the_file_and_keeps_valid_products() {
         seen.iterations
     );
     assert!(
-        seen.iterations.len() < 200,
-        "the disk never filled: {:?}",
+        !seen.iterations.is_empty() && seen.iterations.len() < 200,
+        "the disk filled before the first iteration or never: {:?}",
         seen.iterations
     );
     assert!(!st.success() && !err.contains("panicked"), "{st}: {err}");
@@ -456,7 +456,7 @@ fn a_full_disk_stops_the_loop_names_the_file_and_keeps_valid_products() {
     let rows: Vec<u64> = csv_rows(&out).iter().map(|r| r.0).collect();
     assert_eq!(rows, seen.iterations, "iterations.csv: {err}");
     println!(
-        "| run directory on a full 1 MiB tmpfs | {} iterations, then stopped | recording {} records, \
+        "| run directory on a full 3 MiB tmpfs | {} iterations, then stopped | recording {} records, \
          reads cleanly | {} rows | exit {st} | {} |",
         seen.iterations.len(),
         records.len(),

@@ -788,7 +788,13 @@ fn write_products(
         };
     let mut attempt = |what: &str, r: anyhow::Result<()>| {
         if let Err(e) = r {
-            problems.push(format!("{}: {e:#}", dir.join(what).display()));
+            let (path, e) = (dir.join(what).display().to_string(), format!("{e:#}"));
+            // Named once: some writers name their file themselves.
+            problems.push(if e.contains(&path) {
+                e
+            } else {
+                format!("{path}: {e}")
+            });
         }
     };
     if !rows.is_empty() {
