@@ -1,15 +1,41 @@
 //! The closed loop over the bus against the in-process simulation: every
 //! daemon as its own process (`efcctl up`), 5 noiseless fiber-EFC iterations
-//! with truth = model (`efcctl run`), the same per-iteration SMF NI as
-//! efc-wfsc's `Simulation` with the same config and seed, to 1e-9 relative
-//! while the NI is above 1e-14: the bus adds no error. Pixel mode likewise,
-//! to the f32 quantisation of the camera frames; and both modes with the
-//! shipped, noisy HCST-T config (`efcctl demo`).
+//! with truth = model (`efcctl run`): every row of `iterations.csv` (SMF NI,
+//! DM RMS and P-V) bit for bit equal to efc-wfsc's `Simulation` with the same
+//! config and seed, and every control command of the run's recording equal
+//! bit for bit to the simulation's DM command after the same iteration: the
+//! bus adds no error. Pixel mode likewise, to the f32 quantisation of the
+//! camera frames; and both modes with the shipped, noisy HCST-T config
+//! (`efcctl demo`).
 
 mod common;
 use common::*;
+use efc_bus::recording;
+use efc_bus::schema::{DmChannelHeader, NO_SEQ};
+use efc_bus::topics::{DmControl, Topic};
 use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, SimSettings, Simulation};
 use std::process::Command;
+
+/// The fields `names` of each row of a CSV text, by header name.
+fn csv_columns(csv: &str, names: &[&str]) -> Vec<Vec<String>> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let idx: Vec<usize> = names
+        .iter()
+        .map(|n| {
+            header
+                .iter()
+                .position(|h| h == n)
+                .unwrap_or_else(|| panic!("no column {n}"))
+        })
+        .collect();
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            idx.iter().map(|&i| f[i].to_string()).collect()
+        })
+        .collect()
+}
 
 /// `efcctl down`, then the removal of the config it needs: always, even
 /// when the test fails.
@@ -80,38 +106,101 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     }
 
     let band = cfg.band(efc_config::BandKind::Mono).unwrap();
-    let settings = SimSettings {
-        mode: Mode::Fiber,
-        estimator: EstimatorKind::Pairwise,
-        iterations: 5,
-        control: cfg.control.clone(),
-        plant: PlantParams::default(),
-        seed: 1,
-    };
-    let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
-    let sim_ni: Vec<f64> = sim
-        .run(|_| {})
-        .unwrap()
-        .iter()
-        .map(|r| r.band.smf_ni[0])
-        .collect();
+    // The in-process loop after k = 0..=5 iterations (a run of k iterations
+    // ends in the same state as the first k of a longer one): its records
+    // and the DM command it leaves.
+    let mut sim_recs = Vec::new();
+    let mut sim_cmds = Vec::new();
+    for k in 0..=5 {
+        let settings = SimSettings {
+            mode: Mode::Fiber,
+            estimator: EstimatorKind::Pairwise,
+            iterations: k,
+            control: cfg.control.clone(),
+            plant: PlantParams::default(),
+            seed: 1,
+        };
+        let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
+        let recs = sim.run(|_| {}).unwrap();
+        if k == 5 {
+            sim_recs = recs;
+        }
+        sim_cmds.push(sim.command.as_slice().to_vec());
+    }
+    let sim_ni: Vec<f64> = sim_recs.iter().map(|r| r.band.smf_ni[0]).collect();
     eprintln!("bus {bus_ni:?}\nsim {sim_ni:?}");
     assert_eq!(bus_ni.len(), 6);
     assert!(sim_ni[0] / sim_ni[2] > 1e4, "the loop converges");
-    for (i, (b, s)) in bus_ni.iter().zip(&sim_ni).enumerate() {
-        if *s > 1e-14 {
-            assert!(
-                (b - s).abs() <= 1e-9 * s,
-                "iteration {i}: bus {b:e}, in-process {s:e}"
-            );
+    // Every row, bit for bit (efcctl writes shortest round-trip decimals):
+    // the SMF NI, and the DM RMS and P-V [nm] as efcctl computes them from
+    // the supervisor's [m].
+    let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let rows = csv_columns(&csv, &["iteration", "smf_ni", "dm_rms_nm", "dm_pv_nm"]);
+    assert_eq!(rows.len(), sim_recs.len(), "{csv}");
+    let mut differ = Vec::new();
+    for (row, rec) in rows.iter().zip(&sim_recs) {
+        assert_eq!(row[0], rec.iteration.to_string(), "iteration column");
+        let want = [rec.band.smf_ni[0], rec.dm.rms_m * 1e9, rec.dm.pv_m * 1e9];
+        for (name, (text, w)) in ["smf_ni", "dm_rms_nm", "dm_pv_nm"]
+            .iter()
+            .zip(row[1..].iter().zip(want))
+        {
+            let got: f64 = text.parse().unwrap();
+            if got.to_bits() != w.to_bits() {
+                differ.push(format!(
+                    "iteration {}: {name} bus {got:e}, in-process {w:e}",
+                    rec.iteration
+                ));
+            }
         }
+    }
+    assert!(differ.is_empty(), "rows differ:\n{}", differ.join("\n"));
+    // The control commands of the recording (the controller's start-up
+    // zero aside), one per iteration, against the simulation's command
+    // after that iteration.
+    let controls: Vec<(u64, Vec<f64>)> = recording::open_file(&out.join("bus.efcrec"))
+        .unwrap()
+        .map(|r| r.expect("a valid recording"))
+        .filter(|r| r.topic == DmControl::ID)
+        .filter_map(|r| {
+            let h: DmChannelHeader = bytemuck::pod_read_unaligned(&r.header);
+            (h.seq != NO_SEQ).then(|| {
+                let u = r
+                    .payload
+                    .chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                    .collect();
+                (h.iteration, u)
+            })
+        })
+        .collect();
+    assert_eq!(
+        controls.iter().map(|c| c.0).collect::<Vec<_>>(),
+        (0..5).collect::<Vec<u64>>(),
+        "one control command per iteration"
+    );
+    for (it, u) in &controls {
+        let want = &sim_cmds[*it as usize + 1];
+        assert_eq!(u.len(), want.len(), "iteration {it}: command length");
+        let n_diff = u
+            .iter()
+            .zip(want)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(
+            n_diff,
+            0,
+            "iteration {it}: {n_diff} of {} heights differ from the in-process command",
+            u.len()
+        );
     }
     let _ = std::fs::remove_dir_all(&out);
 }
 
 /// `efcctl demo` with the shipped HCST-T config (its noisy, mismatched
 /// [plant] with the lab's limits): every daemon runs as its own process, the
-/// SMF NI falls ≥ 100× (the paper's lab factor) within 10 iterations, the
+/// SMF NI after 10 iterations is ≥ 100× below the start (the paper's lab
+/// factor), the
 /// run directory holds every product, and after `down` nothing is left.
 #[test]
 fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
@@ -151,8 +240,14 @@ fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
     assert_eq!(pids.len(), 7, "{stdout}");
     let (ni, _) = ni_columns(&out);
     assert_eq!(ni.len(), 11);
-    let best = ni.iter().copied().fold(f64::INFINITY, f64::min);
-    assert!(ni[0] / best >= 100.0, "SMF NI {:e} → best {best:e}", ni[0]);
+    // The final NI, not the best one: the loop must hold its gain
+    // (RESULTS.md: 1.42e-4 → 1.02e-6 at iteration 10, 140×).
+    assert!(
+        ni[0] / ni[10] >= 100.0,
+        "SMF NI {:e} → {:e} after 10 iterations",
+        ni[0],
+        ni[10]
+    );
     for f in [
         "config.toml",
         "iterations.csv",

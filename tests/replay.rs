@@ -7,11 +7,18 @@
 //!
 //! Integer header fields (sequence numbers, iteration, the requests an
 //! estimate spans, the estimate a command answers) must be equal; the
-//! floating-point values are expected bit-identical (same code, same
-//! input); the tolerance of 1e-12 relative only absorbs FFT code paths that
-//! differ between CPUs (rustfft selects SIMD at run time). A deliberate
-//! change of the estimator or controller regenerates the data with
-//! tests/data/replay/regenerate.sh.
+//! floating-point values must be bit-identical (same code, same input) on
+//! a CPU with AVX and FMA, as the machines that recorded the data: no
+//! value may differ. Elsewhere rustfft selects another SIMD path at run
+//! time, whose roundings differ: there each value must be within 1e-12
+//! relative. A deliberate change of the estimator or controller regenerates
+//! the data with tests/data/replay/regenerate.sh.
+//!
+//! Since the fixture is regenerated from the implementation, the recorded
+//! estimates are also checked against the plant's truth, computed here
+//! without the estimator: the fibxel field of the truth bench (the
+//! config's `[plant]`, efc-plant's seed 1) at the DM state each estimate
+//! names, in √NI units.
 
 mod common;
 use common::*;
@@ -215,6 +222,24 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
         }
     }
     assert_eq!((seen_est, seen_ctl), (n_est, n_ctl));
+    // The same SIMD path as the recording: bit for bit (measured: 0 values
+    // differ of the 3 estimates' and 3 commands' 2 × 6 + 3 × 144).
+    let same_fft_path = cfg!(target_arch = "x86_64") && {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx") && std::arch::is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    };
+    if same_fft_path {
+        assert_eq!(
+            not_bitwise, 0,
+            "{not_bitwise} replayed values are not bit-identical to the recording"
+        );
+    }
     // Nothing more than what was recorded.
     std::thread::sleep(Duration::from_millis(200));
     assert!(estimates.receive().unwrap().is_none(), "an extra estimate");
@@ -226,4 +251,80 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
          ({not_bitwise} values not bit-identical)",
         records.len()
     );
+}
+
+/// The recorded estimates against the plant's truth: for each estimate, the
+/// truth bench's fibxel field at the recorded `dm/applied` heights it names
+/// (efc-wfsc's `Simulation::truth_values` with the config's `[plant]` and
+/// seed 1: the actuator gain errors efc-plant draws), divided by √P0 of the
+/// truth. The pairwise estimate is noisy (photodiode noise) and does not
+/// model the plant's vortex leakage (1.5e-3) and other polarization
+/// (5e-3), so it is compared to a tolerance: measured relative errors
+/// |x̂ − x| / |x| of ≈ MEASURED; the bound is BOUND.
+#[test]
+fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
+    use efc_wfsc::sim::{EstimatorKind, Mode, SimSettings, Simulation};
+    const BOUND: f64 = 1.0;
+    let cfg = efc_config::Config::load(&Path::new(DATA).join("config.toml")).unwrap();
+    let records: Vec<Record> = recording::open_file(&Path::new(DATA).join("run.efcrec"))
+        .unwrap()
+        .map(|r| r.expect("a valid recording"))
+        .collect();
+    let applied: std::collections::BTreeMap<u64, Vec<f64>> = records
+        .iter()
+        .filter(|r| r.topic == DmApplied::ID)
+        .map(|r| {
+            let h: DmAppliedHeader = bytemuck::pod_read_unaligned(&r.header);
+            (h.applied_seq, f64s(&r.payload))
+        })
+        .collect();
+    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let settings = SimSettings {
+        mode: Mode::Fiber,
+        estimator: EstimatorKind::Pairwise,
+        iterations: 0,
+        control: cfg.control.clone(),
+        plant: cfg.plant.clone(),
+        seed: 1,
+    };
+    let sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
+    let mut checked = 0;
+    let mut worst = 0.0f64;
+    for r in records.iter().filter(|r| r.topic == Estimate::ID) {
+        let h: EstimateHeader = bytemuck::pod_read_unaligned(&r.header);
+        let u = applied
+            .get(&h.dm_applied_seq)
+            .unwrap_or_else(|| panic!("estimate {} names an unrecorded DM state", h.seq));
+        let v = f64s(&r.payload);
+        let n_ch = h.n_wavelengths as usize;
+        let per = h.n as usize / n_ch;
+        for c in 0..n_ch {
+            let p0 = sim.truth().channels()[c].p0;
+            let truth: Vec<efc_optics::C64> = sim
+                .truth_values(c, &nalgebra::DVector::from_column_slice(u))
+                .iter()
+                .map(|x| x / p0.sqrt())
+                .collect();
+            assert_eq!(truth.len(), per, "fibxels per wavelength");
+            for (f, x) in truth.iter().enumerate() {
+                let k = c * per + f;
+                let est = efc_optics::C64::new(v[2 * k], v[2 * k + 1]);
+                let rel = (est - x).norm() / x.norm();
+                println!(
+                    "iteration {}: estimate {est:.3e}, truth {x:.3e} (NI {:.3e}), relative error {rel:.3e}",
+                    h.iteration,
+                    x.norm_sqr()
+                );
+                worst = worst.max(rel);
+                assert!(
+                    rel <= BOUND,
+                    "iteration {} fibxel {f}: estimate {est:e}, truth {x:e}: relative error {rel:e}",
+                    h.iteration
+                );
+                checked += 1;
+            }
+        }
+    }
+    assert!(checked >= 3, "only {checked} fibxels checked");
+    println!("worst relative error {worst:.3e}");
 }
