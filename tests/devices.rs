@@ -66,6 +66,25 @@ fn applied_where(
     }
 }
 
+/// The first write the simulated DM (`sim/dm`, what the device received)
+/// got after `t_ns` [ns, efc-bus clock], within `within`.
+fn device_write_after(
+    sub: &efc_bus::SliceSubscriber<efc_bus::topics::SimDm>,
+    t_ns: u64,
+    within: Duration,
+) -> (SimDmHeader, Vec<f64>) {
+    let t0 = Instant::now();
+    loop {
+        while let Some(s) = sub.receive().unwrap() {
+            if s.header().t_write_ns > t_ns {
+                return (*s.header(), s.payload().to_vec());
+            }
+        }
+        assert!(t0.elapsed() < within, "no device write within {within:?}");
+        sub.wait(Duration::from_millis(20)).unwrap();
+    }
+}
+
 /// The DM writer's start-up state on `sub`: its safe command, settled.
 fn safe_start(sub: &efc_bus::SliceSubscriber<DmApplied>) -> (DmAppliedHeader, Vec<f64>) {
     applied_where(sub, Duration::from_secs(30), |h| {
@@ -380,7 +399,12 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
         (2, range, 1)
     );
 
-    // SIGTERM: the DM writer publishes its safe state and exits cleanly.
+    // SIGTERM: the DM writer publishes its safe state and exits cleanly,
+    // and the device's first write after the signal is the safe command
+    // (flat, no flat file: zeros), the one of that safe state.
+    let device = bus.subscriber::<efc_bus::topics::SimDm>().unwrap();
+    while device.receive().unwrap().is_some() {}
+    let t_term = efc_bus::clock::now_ns();
     let pid = devices.dm.pid().to_string();
     assert!(
         std::process::Command::new("kill")
@@ -393,6 +417,15 @@ fn a_poke_shows_satellites_and_changes_the_photodiode_as_predicted() {
         h.flags & APPLIED_SAFE != 0
     });
     assert!(hs.applied_seq > h2.applied_seq && us.iter().all(|&v| v == 0.0));
+    let (dh, du) = device_write_after(&device, t_term, Duration::from_secs(10));
+    assert_eq!(
+        dh.applied_seq, hs.applied_seq,
+        "the device's first write after SIGTERM is not the safe state"
+    );
+    assert!(
+        du.len() == n * n && du.iter().all(|v| v.to_bits() == 0.0f64.to_bits()),
+        "the device received {du:?}, not the safe command"
+    );
     assert!(devices.dm.0.wait().unwrap().success());
     let _ = std::fs::remove_file(&cfg_path);
 }
@@ -441,19 +474,33 @@ fn losing_the_commanding_daemon_puts_the_dm_in_its_safe_state() {
     .unwrap();
     let (h1, u1) = applied_where(&applied, Duration::from_secs(30), |h| h.channel_seq[3] == 0);
     assert!(h1.flags & APPLIED_SAFE == 0 && u1 == u);
+    let device = bus.subscriber::<efc_bus::topics::SimDm>().unwrap();
+    while device.receive().unwrap().is_some() {}
 
+    let t_kill = efc_bus::clock::now_ns();
     sup.0.kill().unwrap();
-    let t_kill = Instant::now();
     sup.0.wait().unwrap();
     let (hs, us) = applied_where(&applied, Duration::from_secs(10), |h| {
         h.flags & APPLIED_SAFE != 0
     });
-    let took = t_kill.elapsed();
-    assert!(
-        took < Duration::from_secs_f64(2.0 * deadline_ms * 1e-3),
-        "safe state after {took:?}, deadline {deadline_ms} ms"
-    );
     assert!(hs.applied_seq > h1.applied_seq && us.iter().all(|&v| v == 0.0));
+    // What the device received: its first write after the loss is the
+    // safe state's, the safe command (`safe_state = "zero"`: zeros), bit
+    // for bit; the time is the device topic's own stamp.
+    let (dh, du) = device_write_after(&device, t_kill, Duration::from_secs(10));
+    assert_eq!(
+        dh.applied_seq, hs.applied_seq,
+        "the device's first write after the loss is not the safe state"
+    );
+    assert!(
+        du.len() == n * n && du.iter().all(|v| v.to_bits() == 0.0f64.to_bits()),
+        "the device received {du:?}, not the safe command"
+    );
+    let took_ms = (dh.t_write_ns - t_kill) as f64 * 1e-6;
+    assert!(
+        took_ms < 2.0 * deadline_ms,
+        "safe command at the device {took_ms:.0} ms after the kill, deadline {deadline_ms} ms"
+    );
     // Commands are held while the supervisor is gone.
     user.send(
         &DmChannelHeader {

@@ -154,7 +154,11 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
     );
     let bus = tb.open("fault-test");
     let status = bus.msg_subscriber::<Status>().unwrap();
-    std::thread::sleep(Duration::from_millis(500));
+    // The recorder records from its first heartbeat (its subscribers are
+    // open by then).
+    let mut mon = efc_bus::Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-recorder"]);
+    drop(mon);
     let run = Command::new(efcctl)
         .arg("run")
         .args(&args)
@@ -204,7 +208,7 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
         use std::io::Read;
         let _ = e.read_to_string(&mut run_err);
     }
-    std::thread::sleep(Duration::from_millis(300));
+    // SIGTERM: the recorder drains its subscribers before it exits.
     signal(recorder.pid(), Signal::TERM);
     let _ = recorder.0.wait();
     // The test's own node goes before `down` removes the instance's files.
@@ -229,9 +233,21 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
     let mut safe_after: Option<u64> = None;
     let mut faulted_after: Option<u64> = None;
     let mut seqs: [Vec<u64>; 6] = Default::default();
+    // What the device received: (applied_seq, write time [ns], heights [m]).
+    let mut device: Vec<(u64, u64, Vec<f64>)> = Vec::new();
+    let mut safe_seq: Option<u64> = None;
     for r in &records {
         match r.topic {
             id if id == SimDm::ID => {
+                let h: SimDmHeader = header(r);
+                device.push((
+                    h.applied_seq,
+                    h.t_write_ns,
+                    r.payload
+                        .chunks_exact(8)
+                        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ));
                 for c in r.payload.chunks_exact(8) {
                     let h = f64::from_le_bytes(c.try_into().unwrap());
                     assert!(
@@ -245,6 +261,7 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
                 let a: DmAppliedHeader = header(r);
                 if a.flags & APPLIED_SAFE != 0 && a.t_write_ns > t_signal && safe_after.is_none() {
                     safe_after = Some(a.t_write_ns - t_signal);
+                    safe_seq = Some(a.applied_seq);
                 }
                 seqs[0].push(a.applied_seq);
             }
@@ -303,6 +320,40 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
             "{daemon} {sig_name}: DM safe {:?} ms after the signal (limit {} ms)",
             safe_after.map(|t| t as f64 * 1e-6),
             2.0 * DM_DEADLINE_MS
+        );
+        // What the device received: the first write after the DM writer
+        // declared its safe state is that state's, the safe command itself
+        // (`[dm] safe_state` = flat, no flat file: zeros within the
+        // stroke), bit for bit, written within the same limit (the device
+        // topic's own stamp).
+        let safe = vec![0.0f64.clamp(lo, hi); cfg.optics.dm.n_act.pow(2)];
+        let seq = safe_seq.unwrap();
+        let (i, (_, t_write, heights)) = device
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.0 >= seq)
+            .unwrap_or_else(|| {
+                panic!("{daemon} {sig_name}: the device never received safe state {seq}")
+            });
+        assert_eq!(
+            device[i].0, seq,
+            "{daemon} {sig_name}: the device's first write after the safe state is of state {}",
+            device[i].0
+        );
+        let n_diff = heights
+            .iter()
+            .zip(&safe)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert!(
+            heights.len() == safe.len() && n_diff == 0,
+            "{daemon} {sig_name}: the device received {} heights, {n_diff} of them not the safe command",
+            heights.len()
+        );
+        assert!(
+            within(t_write.checked_sub(t_signal), 2.0 * DM_DEADLINE_MS),
+            "{daemon} {sig_name}: the device got the safe command {:.0} ms after the signal",
+            (*t_write as f64 - t_signal as f64) * 1e-6
         );
     }
     if [
