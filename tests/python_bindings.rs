@@ -1,8 +1,11 @@
 //! The Python bindings on efc's bus: `examples/python/camera_frames.py`
 //! subscribes to `camera/frame` and prints the frames an `efcctl bus send`
 //! process publishes; every printed field must be efc's test pattern for
-//! that message. Skipped (and passing) where `python3 -c "import iceoryx2"`
-//! fails, so machines without the bindings still pass.
+//! that message, the pixels by the CRC-32 of their bytes. Skipped (and
+//! passing) where `python3 -c "import iceoryx2"` fails, so machines without
+//! the bindings still pass — unless `EFC_REQUIRE_PYTHON=1` (CI: `.ci/run`
+//! sets it after installing the bindings), where missing bindings fail the
+//! test.
 
 use efc_bus::testdata::{max_len, pattern};
 use efc_bus::topics::all_topics;
@@ -73,6 +76,8 @@ struct Frame {
     height: u32,
     saturated: u32,
     n_pixels: usize,
+    /// CRC-32 (IEEE, zlib's) of the pixels' bytes.
+    pixels_crc32: u32,
 }
 
 impl PartialEq for Frame {
@@ -92,6 +97,7 @@ impl PartialEq for Frame {
                 self.height,
                 self.saturated,
                 self.n_pixels,
+                self.pixels_crc32,
             ) == (
                 o.frame_seq,
                 o.req_seq,
@@ -100,6 +106,7 @@ impl PartialEq for Frame {
                 o.height,
                 o.saturated,
                 o.n_pixels,
+                o.pixels_crc32,
             )
     }
 }
@@ -124,6 +131,7 @@ fn expected(k: u64) -> Frame {
         height: u32_at(52),
         saturated: u32_at(56),
         n_pixels: p.len() / t.element_size,
+        pixels_crc32: crc32fast::hash(&p),
     }
 }
 
@@ -155,6 +163,8 @@ fn parse(line: &str) -> Frame {
         height: small("height"),
         saturated: small("saturated"),
         n_pixels: int("n_pixels") as usize,
+        pixels_crc32: u32::from_str_radix(get("pixels_crc32"), 16)
+            .unwrap_or_else(|e| panic!("pixels_crc32 in {line:?}: {e}")),
     }
 }
 
@@ -180,6 +190,12 @@ fn lines(
 #[test]
 fn python_subscriber_receives_efc_camera_frames() {
     if let Some(reason) = bindings_missing() {
+        // CI installs the bindings and says so: there a skip would hide a
+        // broken install.
+        assert!(
+            std::env::var("EFC_REQUIRE_PYTHON").as_deref() != Ok("1"),
+            "EFC_REQUIRE_PYTHON=1 but the Python bindings are missing: {reason}"
+        );
         eprintln!("SKIPPED python_bindings: {reason}; install with pip install 'iceoryx2==0.10.*'");
         return;
     }

@@ -2,6 +2,8 @@
 //! installed units pass `systemd-analyze verify` without a word, and each
 //! unit's `systemd-analyze security --offline=yes` exposure stays at or
 //! below [`MAX_EXPOSURE`]. `efcctl install` refuses when a binary is missing.
+//! The units carry the directives the README documents (start order,
+//! restart policy and limits, watchdogs, `RemoveIPC=no`).
 //!
 //! Needs `systemd-analyze` (Debian's `systemd` package; `.ci/run` installs
 //! it where it is missing) but not a running systemd.
@@ -22,8 +24,10 @@ const UNITS: [&str; 8] = [
 ];
 
 /// The highest `systemd-analyze security` exposure a unit may have (0 is
-/// best, 10 worst; the units measured 0.2 when written).
-const MAX_EXPOSURE: f64 = 1.0;
+/// best, 10 worst). Every unit measures 0.2 (systemd 252, README's table;
+/// the tool prints one decimal): 0.3 leaves room for one more finding of
+/// the smallest weight, no more.
+const MAX_EXPOSURE: f64 = 0.3;
 
 /// A temporary directory, removed on drop.
 struct TempDir(PathBuf);
@@ -305,5 +309,171 @@ fn install_refuses_a_missing_binary_follows_the_prefix_and_keeps_an_edited_confi
         String::from_utf8_lossy(&out.stdout).contains("kept"),
         "{}",
         text(&out)
+    );
+}
+
+/// A unit file's directives: (section, key) → the values of every line of
+/// that key, in order (comments and blank lines skipped).
+fn directives(text: &str) -> std::collections::BTreeMap<(String, String), Vec<String>> {
+    let mut out: std::collections::BTreeMap<(String, String), Vec<String>> = Default::default();
+    let mut section = String::new();
+    for l in text.lines().map(str::trim) {
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        if let Some(name) = l.strip_prefix('[').and_then(|l| l.strip_suffix(']')) {
+            section = name.to_string();
+        } else if let Some((k, v)) = l.split_once('=') {
+            out.entry((section.clone(), k.trim().to_string()))
+                .or_default()
+                .push(v.trim().to_string());
+        }
+    }
+    out
+}
+
+/// What the README's "Running as systemd services" promises of the units
+/// `units` (name → text), the drop-in `dropin` and `target`; each broken
+/// promise as a line.
+fn broken_promises(units: &[(String, String)], dropin: &str, target: &str) -> Vec<String> {
+    let mut bad = Vec::new();
+    let mut after: std::collections::BTreeMap<String, Vec<String>> = Default::default();
+    for (name, text) in units {
+        let d = directives(text);
+        let one = |sec: &str, key: &str| -> Option<String> {
+            d.get(&(sec.to_string(), key.to_string()))
+                .map(|v| v.join(" "))
+        };
+        let mut want = |sec: &str, key: &str, value: &str| {
+            if one(sec, key).as_deref() != Some(value) {
+                bad.push(format!(
+                    "{name}: {key}={:?}, documented {value}",
+                    one(sec, key)
+                ));
+            }
+        };
+        want("Unit", "PartOf", "efc.target");
+        want("Service", "Type", "notify");
+        want("Service", "NotifyAccess", "main");
+        want("Service", "Restart", "on-failure");
+        want("Service", "RestartPreventExitStatus", "2");
+        want("Unit", "StartLimitBurst", "3");
+        // efc-dm: 3 starts in 5 minutes; the others 3 a minute.
+        let interval = if name == "efc-dm" { "300" } else { "60" };
+        want("Unit", "StartLimitIntervalSec", interval);
+        // The plant 5 s, the camera 10 s (an exposure blocks its loop), 3 s.
+        let watchdog = match name.as_str() {
+            "efc-plant" => "5",
+            "efc-camera" => "10",
+            _ => "3",
+        };
+        want("Service", "WatchdogSec", watchdog);
+        if name == "efc-dm" {
+            want("Service", "WatchdogSignal", "SIGTERM");
+        }
+        let mut deps: Vec<String> = one("Unit", "After")
+            .unwrap_or_default()
+            .split_whitespace()
+            .map(|u| u.trim_end_matches(".service").to_string())
+            .collect();
+        // `Before=` of another unit orders it the same way.
+        for b in one("Unit", "Before").unwrap_or_default().split_whitespace() {
+            after
+                .entry(b.trim_end_matches(".service").to_string())
+                .or_default()
+                .push(name.clone());
+        }
+        after.entry(name.clone()).or_default().append(&mut deps);
+    }
+    // Order: efc-plant, then efc-dm, then the loop's daemons and the
+    // recorder, efc-supervisor last (systemd stops in the reverse order).
+    let ordered = |a: &str, b: &str| after.get(b).is_some_and(|v| v.iter().any(|x| x == a));
+    if !ordered("efc-plant", "efc-dm") {
+        bad.push("efc-dm is not ordered after efc-plant".into());
+    }
+    for (name, _) in units {
+        if name != "efc-plant" && name != "efc-dm" && !ordered("efc-dm", name) {
+            bad.push(format!("{name} is not ordered after efc-dm"));
+        }
+        if name != "efc-supervisor"
+            && name != "efc-plant"
+            && name != "efc-dm"
+            && !ordered(name, "efc-supervisor")
+        {
+            bad.push(format!("efc-supervisor is not ordered after {name}"));
+        }
+    }
+    let d = directives(dropin);
+    for (key, value) in [
+        ("RemoveIPC", "no"),
+        ("User", "efc"),
+        ("PrivateTmp", "yes"),
+        ("PrivateDevices", "yes"),
+        ("ProtectSystem", "strict"),
+        ("ReadWritePaths", "/run/efc/iceoryx2"),
+        ("RestrictAddressFamilies", "AF_UNIX"),
+        ("NoNewPrivileges", "yes"),
+    ] {
+        let got = d.get(&("Service".to_string(), key.to_string()));
+        if got.map(|v| v.join(" ")).as_deref() != Some(value) {
+            bad.push(format!("10-efc.conf: {key}={got:?}, documented {value}"));
+        }
+    }
+    let wants: Vec<String> = directives(target)
+        .get(&("Unit".to_string(), "Wants".to_string()))
+        .map(|v| v.join(" "))
+        .unwrap_or_default()
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    for (name, _) in units {
+        if !wants.contains(&format!("{name}.service")) {
+            bad.push(format!("efc.target does not want {name}.service"));
+        }
+    }
+    bad
+}
+
+/// The directives README documents, read from the shipped files (the ones
+/// `efcctl install` writes, byte for byte, as the test above checks). A
+/// copy with one directive changed shows the check can fail.
+#[test]
+fn the_units_carry_the_documented_order_restart_policy_and_watchdogs() {
+    let units: Vec<(String, String)> = UNITS
+        .iter()
+        .map(|u| {
+            let t = std::fs::read_to_string(repo(&format!("systemd/{u}.service"))).unwrap();
+            (u.to_string(), t)
+        })
+        .collect();
+    let dropin = std::fs::read_to_string(repo("systemd/efc-.service.d/10-efc.conf")).unwrap();
+    let target = std::fs::read_to_string(repo("systemd/efc.target")).unwrap();
+    let bad = broken_promises(&units, &dropin, &target);
+    assert!(bad.is_empty(), "{}", bad.join("\n"));
+    // Each mutation is caught.
+    let swap = |i: usize, from: &str, to: &str| {
+        let mut u = units.clone();
+        assert!(u[i].1.contains(from), "{} has no {from}", u[i].0);
+        u[i].1 = u[i].1.replace(from, to);
+        broken_promises(&u, &dropin, &target)
+    };
+    assert!(
+        !swap(
+            1,
+            "RestartPreventExitStatus=2",
+            "RestartPreventExitStatus=3"
+        )
+        .is_empty()
+    );
+    assert!(!swap(1, "StartLimitIntervalSec=300", "StartLimitIntervalSec=60").is_empty());
+    assert!(!swap(7, "efc-estimator.service ", "").is_empty());
+    assert!(!swap(0, "WatchdogSec=5", "WatchdogSec=30").is_empty());
+    assert!(
+        !broken_promises(
+            &units,
+            &dropin.replace("RemoveIPC=no", "RemoveIPC=yes"),
+            &target
+        )
+        .is_empty()
     );
 }

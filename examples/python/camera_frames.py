@@ -32,6 +32,7 @@ import ctypes
 import signal
 import sys
 import time
+import zlib
 
 import iceoryx2 as iox2
 
@@ -172,7 +173,8 @@ def print_frame(sample) -> None:
     print(
         f"frame_seq={h.frame_seq} req_seq={h.req_seq} dm_applied_seq={h.dm_applied_seq} "
         f"exposure_s={h.exposure_s!r} width={h.width} height={h.height} "
-        f"saturated={h.saturated} n_pixels={len(px)}",
+        f"saturated={h.saturated} n_pixels={len(px)} "
+        f"pixels_crc32={zlib.crc32(px.cast('B')):08x}",
         flush=True,
     )
 
