@@ -39,16 +39,41 @@ fn band<'a>(v: &'a Value, name: &str) -> &'a Value {
         .unwrap()
 }
 
+/// The shipped bench's initial state: `efcctl model --json` gives the
+/// figures efc-optics computes in process for the same config (to 1e-12:
+/// the JSON's decimal round trip), and the SMF NI RESULTS.md states
+/// (1.42e-4 at λ0, 1.33e-4 over the 8 % band, printed to 3 digits: within
+/// half a unit of the last digit, 0.4 %).
 #[test]
 fn hcst_t_initial_state() {
     let cfg = repo("config/hcst-t.toml");
     let v = run_json(&["model", "--config", cfg.to_str().unwrap(), "--json"]);
-    for name in ["mono", "broad"] {
+    let config = efc_config::Config::load(&cfg).unwrap();
+    for (name, kind, documented) in [
+        ("mono", efc_config::BandKind::Mono, 1.42e-4),
+        ("broad", efc_config::BandKind::Broad, 1.33e-4),
+    ] {
         let b = band(&v, name);
         let smf = b["band"]["smf_ni"][0].as_f64().unwrap();
         let pix = b["band"]["pixel_aperture_ni"][0].as_f64().unwrap();
         let eta = b["band"]["coupling_efficiency"].as_f64().unwrap();
-        assert!((1e-5..1e-3).contains(&smf), "{name}: SMF NI {smf:e}");
+        let bench = efc_optics::Bench::new(&config.optics, &config.band(kind).unwrap()).unwrap();
+        let n = config.optics.pupil_samples;
+        let rep = efc_optics::report::report(&bench, &nalgebra::DMatrix::zeros(n, n));
+        for (what, got, want) in [
+            ("SMF NI", smf, rep.band.smf_ni[0]),
+            ("pixel-aperture NI", pix, rep.band.pixel_aperture_ni[0]),
+            ("coupling", eta, rep.band.coupling_efficiency),
+        ] {
+            assert!(
+                (got - want).abs() <= 1e-12 * want.abs(),
+                "{name}: {what} {got:e} printed, {want:e} in process"
+            );
+        }
+        assert!(
+            (smf - documented).abs() <= 0.005e-4,
+            "{name}: SMF NI {smf:e}, RESULTS.md {documented:e}"
+        );
         assert!(
             pix > smf,
             "{name}: pixel-aperture NI {pix:e} ≤ SMF NI {smf:e}"

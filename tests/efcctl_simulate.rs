@@ -17,6 +17,12 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
+/// The largest relative spread of (NI(r) − NI(0))/r² over the displacements
+/// of one direction (placeholder: measured below).
+const QUAD_SPREAD: f64 = 1.0;
+/// a(0°)/a(90°) (placeholder: measured below).
+const RADIAL_OVER_ACROSS: f64 = 17.0;
+
 fn column(csv: &str, name: &str) -> Vec<f64> {
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
@@ -107,6 +113,63 @@ fn tiptilt_study_writes_eight_directions() {
     let csv = std::fs::read_to_string(out.join("tiptilt.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 8 * 11);
     assert!(out.join("tiptilt.png").is_file());
+    // The content (paper §5.1, Fig. 5; RESULTS.md): at λ0 the null is
+    // quadratic in the displacement r, NI(r) = NI(0) + a_d r², a_d
+    // depending on the direction d, largest along the fiber's radial
+    // direction (x) and smallest across it (y).
+    let dirs = column(&csv, "direction_deg");
+    let offs = column(&csv, "offset_lam0_d");
+    let ni = column(&csv, "smf_ni_635.0nm");
+    let mut a = Vec::new();
+    for d in 0..8 {
+        let rows: Vec<usize> = (0..dirs.len())
+            .filter(|&i| dirs[i] == (d * 45) as f64)
+            .collect();
+        assert_eq!(rows.len(), 11, "direction {}", d * 45);
+        let null = ni[rows[0]];
+        assert_eq!(offs[rows[0]], 0.0);
+        // Every direction starts from the same null.
+        assert_eq!(null, ni[0], "direction {}: null {null:e}", d * 45);
+        // a_d from each displacement ≥ 0.2 % λ0/D: equal to QUAD_SPREAD.
+        let k: Vec<f64> = rows[2..]
+            .iter()
+            .map(|&i| (ni[i] - null) / (offs[i] * offs[i]))
+            .collect();
+        let (lo, hi) = k
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(l, h), v| (l.min(*v), h.max(*v)));
+        eprintln!(
+            "direction {}: null {null:e}, a {lo:e} .. {hi:e} ({:.2e})",
+            d * 45,
+            hi / lo - 1.0
+        );
+        assert!(
+            lo > 0.0 && hi / lo - 1.0 <= QUAD_SPREAD,
+            "direction {}: NI − null over r² from {lo:e} to {hi:e}: not quadratic",
+            d * 45
+        );
+        a.push(hi);
+    }
+    // Directions: x (0°, 180°) the steepest, y (90°, 270°) the flattest,
+    // mirror-symmetric pairs alike.
+    eprintln!("a per direction {a:?}");
+    let (x, y, diag) = (a[0], a[2], a[1]);
+    assert!(
+        (x / y - RADIAL_OVER_ACROSS).abs() <= 0.1 * RADIAL_OVER_ACROSS,
+        "x over y {:.2}, measured {RADIAL_OVER_ACROSS}",
+        x / y
+    );
+    assert!(y < diag && diag < x, "x {x:e}, diagonal {diag:e}, y {y:e}");
+    for (i, j) in [(0, 4), (2, 6), (1, 7), (3, 5)] {
+        assert!(
+            (a[i] / a[j] - 1.0).abs() <= 0.1,
+            "directions {} and {}: {:e} vs {:e}",
+            i * 45,
+            j * 45,
+            a[i],
+            a[j]
+        );
+    }
     std::fs::remove_dir_all(&out).unwrap();
 }
 

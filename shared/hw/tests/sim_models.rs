@@ -106,6 +106,54 @@ fn polarizations_agree_for_a_symmetric_pupil_and_leakage_adds_the_unmodulated_be
     assert!(got > 10.0 * base.light(&vec![0.0; 144], [0.0, 0.0]).fiber_power[0]);
 }
 
+/// A fraction η of the light in the other circular polarization sees the
+/// opposite charge: on the aberrated optics with an asymmetric DM shape,
+/// where the two charges couple very differently, the plant's SMF NI is
+/// (1−η)·NI(+l) + η·NI(−l), each computed here on its own bench (the model
+/// with charge +4 and with charge −4). Fails if the plant ignored η (it
+/// would give NI(+l)).
+#[test]
+fn the_other_polarization_adds_its_share_of_the_opposite_charge() {
+    let p = optics(64, true);
+    let band = Band::mono(635.0);
+    let eta = 0.25;
+    let plant = Plant::new(
+        &p,
+        &band,
+        &PlantParams {
+            opposite_polarization: eta,
+            ..PlantParams::default()
+        },
+        1,
+    )
+    .unwrap();
+    let mut rng = SeededRng::new(11);
+    let u: Vec<f64> = (0..144).map(|_| 2e-9 * rng.normal()).collect();
+    let ni_of = |charge: i32| {
+        let mut q = p.clone();
+        q.coronagraph.vortex.charge = charge;
+        let bench = Bench::new(&q, &band).unwrap();
+        let surface = bench
+            .dm()
+            .surface(&nalgebra::DVector::from_column_slice(&u));
+        let out = bench.propagate(0, &surface);
+        bench.normalized_intensities(0, &out).smf[0]
+    };
+    let charge = p.coronagraph.vortex.charge;
+    let (plus, minus) = (ni_of(charge), ni_of(-charge));
+    // The two charges must differ for the test to see η at all.
+    assert!(
+        (plus - minus).abs() > 0.5 * plus.max(minus),
+        "NI(+l) {plus:e} and NI(−l) {minus:e} too close to tell η"
+    );
+    let want = (1.0 - eta) * plus + eta * minus;
+    let got = plant.light(&u, [0.0, 0.0]).fiber_power[0];
+    assert!(
+        (got - want).abs() <= 1e-9 * want,
+        "plant {got:e}, (1−η)·NI(+l) + η·NI(−l) = {want:e} (NI(+l) {plus:e}, NI(−l) {minus:e})"
+    );
+}
+
 #[test]
 fn tip_tilt_moves_the_psf_by_the_commanded_amount() {
     // With the coronagraph's light, a TTM offset of the PSF by (4, 0) λ0/D

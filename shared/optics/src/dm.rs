@@ -239,8 +239,20 @@ mod tests {
                 assert_eq!(ill[r * 12 + c], ill[c * 12 + (11 - r)]);
             }
         }
+        // The illuminated actuators are exactly those whose centre lies in
+        // the pupil (within 0.5 D of its centre; pitch D/10, centres at
+        // ((c − 5.5)/10, (r − 5.5)/10) D): 80 of them (π·5² ≈ 79).
+        let inside: Vec<bool> = (0..144)
+            .map(|k| {
+                let (r, c) = ((k / 12) as f64 - 5.5, (k % 12) as f64 - 5.5);
+                r * r + c * c <= 25.0
+            })
+            .collect();
         let count = ill.iter().filter(|&&b| b).count();
-        // Actuators with centre within ~0.5 D: about π·5² ≈ 79 of them.
-        assert!((70..=96).contains(&count), "{count} illuminated");
+        assert_eq!(count, 80, "{count} illuminated");
+        assert_eq!(
+            ill, inside,
+            "the illuminated set is not the pupil's actuators"
+        );
     }
 }

@@ -119,7 +119,18 @@ mod tests {
         let n = 20_000;
         let ni = 1e-4; // 1e5 e⁻
         let mean = (0..n).map(|_| pd.read(&mut rng, ni)).sum::<f64>() / n as f64;
-        assert!((mean / ni - 1.0).abs() < 2e-3, "mean {mean:e}");
+        // σ of one reading: photon, read and dark noise and the ADC's
+        // quantisation (1e6 e⁻ / 2¹⁶ per step); the mean of n is within
+        // 5 σ/√n of the truth (σ/√n/signal ≈ 2.3e-5 here).
+        let step: f64 = 1e6 / 65536.0;
+        let sigma_e = (1e5 + 25.0 + 10.0 + step * step / 12.0).sqrt();
+        let bound = 5.0 * sigma_e / (n as f64).sqrt() / 1e5;
+        let err = (mean / ni - 1.0).abs();
+        eprintln!("relative error of the mean {err:.2e}, bound {bound:.2e}");
+        assert!(
+            err < bound,
+            "mean {mean:e}: relative error {err:e} > {bound:e}"
+        );
         // Above full scale the reading clips at the full scale.
         let sat = pd.read(&mut rng, 1e-2);
         assert!((sat - (1e6 - 10.0) / 1e9).abs() < 1e-12);

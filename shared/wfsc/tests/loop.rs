@@ -27,14 +27,24 @@ fn noiseless_fiber_efc_pairwise_reaches_1e10() {
             )
         })
         .unwrap();
+    // Measured (N = 64, truth = model, noiseless; deterministic): initial
+    // SMF NI 4.774e-4, estimate error 1.06e-3 at iteration 0, 1.340e-9
+    // after one step, and the floor 5.574e-17 from iteration 3 on (the
+    // model's numerical floor: FFT rounding). The bounds leave 3× to 20×
+    // for rounding that differs between CPUs (rustfft's SIMD paths).
     let first = recs[0].band.smf_ni[0];
-    assert!((3e-5..1e-3).contains(&first), "initial SMF NI {first:e}");
-    // Estimate within 1 % of the truth at the first iteration (noiseless, truth = model).
     assert!(
-        recs[0].estimate_error < 0.01,
+        (first / 4.774e-4 - 1.0).abs() < 1e-3,
+        "initial SMF NI {first:e}, measured 4.774e-4"
+    );
+    // Estimate within 0.3 % of the truth at the first iteration.
+    assert!(
+        recs[0].estimate_error < 3e-3,
         "estimate error {}",
         recs[0].estimate_error
     );
+    let second = recs[1].band.smf_ni[0];
+    assert!(second <= 5e-9, "SMF NI after one step {second:e}");
     let last = recs.last().unwrap().band.smf_ni[0];
-    assert!(last <= 1e-10, "final SMF NI {last:e}");
+    assert!(last <= 1e-15, "final SMF NI {last:e}");
 }

@@ -70,9 +70,12 @@ fn fiber_versus_pixel_in_a_10_percent_band() {
     assert!(fiber_multi.1 > fiber_multi.0 && fiber_mono.1 > fiber_mono.0);
 }
 
-/// After a monochromatic fiber-EFC null, displacing the fiber degrades the
-/// SMF NI more for larger displacements, and by different amounts in
-/// different directions (paper §5.1, Fig. 5).
+/// After a monochromatic fiber-EFC null, displacing the fiber by r degrades
+/// the SMF NI quadratically, NI(r) = NI(0) + a_d r² (the null is a zero of
+/// the fibxel, which is linear in r near it), with a_d depending on the
+/// direction d (paper §5.1, Fig. 5): the coefficient from r = 0.2 %, 0.5 %
+/// and 1 % λ0/D agrees to QUAD_SPREAD, and the steepest direction's is
+/// RADIAL_OVER_ACROSS times the flattest's.
 #[test]
 fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mono = Band::mono(635.0);
@@ -85,16 +88,36 @@ fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
     sim.run(|_| {}).unwrap();
     let null = sim.displaced_smf_ni([0.0, 0.0])[0];
-    let mut at_1pct = Vec::new();
+    // Measured (N = 64, 6 perfect-estimator iterations): PLACEHOLDER.
+    const QUAD_SPREAD: f64 = 1.0;
+    const RADIAL_OVER_ACROSS: f64 = 17.0;
+    let mut coef = Vec::new();
     for d in 0..8 {
         let th = d as f64 * std::f64::consts::FRAC_PI_4;
         let ni = |r: f64| sim.displaced_smf_ni([r * th.cos(), r * th.sin()])[0];
-        let (a, b) = (ni(0.002), ni(0.01));
-        assert!(a > null && b > a, "direction {d}: {null:e} → {a:e} → {b:e}");
-        at_1pct.push(b);
+        let k: Vec<f64> = [0.002, 0.005, 0.01]
+            .iter()
+            .map(|&r| (ni(r) - null) / (r * r))
+            .collect();
+        let (lo, hi) = k
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(l, h), v| (l.min(*v), h.max(*v)));
+        eprintln!("direction {d}: a {k:?} (spread {:.2e})", hi / lo - 1.0);
+        assert!(
+            lo > 0.0 && hi / lo - 1.0 <= QUAD_SPREAD,
+            "direction {d}: (NI − null)/r² = {k:?}: not quadratic (null {null:e})"
+        );
+        coef.push(k[2]);
     }
-    let max = at_1pct.iter().cloned().fold(0.0, f64::max);
-    let min = at_1pct.iter().cloned().fold(f64::INFINITY, f64::min);
-    eprintln!("null {null:e}; at 1 % λ0/D per direction {at_1pct:?}");
-    assert!(max > 3.0 * min, "no direction dependence: {at_1pct:?}");
+    let max = coef.iter().cloned().fold(0.0, f64::max);
+    let min = coef.iter().cloned().fold(f64::INFINITY, f64::min);
+    eprintln!(
+        "null {null:e}; a per direction {coef:?}; max/min {:.2}",
+        max / min
+    );
+    assert!(
+        (max / min / RADIAL_OVER_ACROSS - 1.0).abs() <= 0.1,
+        "direction dependence max/min {:.2}, measured {RADIAL_OVER_ACROSS}",
+        max / min
+    );
 }
