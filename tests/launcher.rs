@@ -298,3 +298,136 @@ fn up_refuses_an_unknown_daemon_and_a_missing_config() {
         .exists()
     );
 }
+
+/// The launcher restarts a daemon that dies at most 3 times a minute, then
+/// gives up on it (README: "3 times per minute at most"); `down` stops the
+/// others in the reverse start order (the supervisor first, the DM writer
+/// after the loop's daemons, the plant last), each one gone before the
+/// next is signalled (seen as the order in which their processes vanish).
+#[test]
+fn the_launcher_gives_up_after_three_restarts_and_down_stops_in_reverse_order() {
+    const ALL: [&str; 7] = [
+        "efc-plant",
+        "efc-dm",
+        "efc-photodiode",
+        "efc-camera",
+        "efc-estimator",
+        "efc-controller",
+        "efc-supervisor",
+    ];
+    let tb = TestBus::new("limit");
+    let cfg = config(&tb);
+    let mut bus = tb.args();
+    bus.extend(s(&["--config", cfg.to_str().unwrap()]));
+    let state = PathBuf::from(format!(
+        "/tmp/efc-{}-{}",
+        tb.params.instance, tb.params.prefix
+    ));
+    let mut guard = Guard {
+        bus: bus.clone(),
+        cfg: cfg.clone(),
+        state,
+        passed: false,
+    };
+    let out = efcctl("up", &bus, &["--timeout-s", "120"]);
+    assert_eq!(out.status.code(), Some(0), "efcctl up failed");
+    let (text, r) = status(&bus);
+    let mut pids = BTreeMap::new();
+    for d in ALL {
+        let pid = r
+            .get(d)
+            .and_then(|row| row.pid)
+            .unwrap_or_else(|| panic!("{d} has no pid: {text}"));
+        pids.insert(d, pid);
+    }
+
+    // Four kills of the camera within a minute: three restarts, then none.
+    let mut camera = pids["efc-camera"];
+    let t_first = Instant::now();
+    for k in 1..=4u32 {
+        assert!(
+            Command::new("kill")
+                .args(["-KILL", &camera.to_string()])
+                .status()
+                .unwrap()
+                .success()
+        );
+        let t_kill = Instant::now();
+        if k <= 3 {
+            camera = loop {
+                let (text, r) = status(&bus);
+                if let Some(row) = r.get("efc-camera")
+                    && row.state == "alive"
+                    && row.pid.is_some_and(|p| p != camera)
+                {
+                    assert_eq!(row.restarts, k, "{text}");
+                    break row.pid.unwrap();
+                }
+                assert!(
+                    t_kill.elapsed() < Duration::from_secs(30),
+                    "restart {k}: no new efc-camera 30 s after kill -9: {text}"
+                );
+                std::thread::sleep(Duration::from_millis(100));
+            };
+        } else {
+            // The launcher records that it gave up.
+            loop {
+                let (text, r) = status(&bus);
+                if text.contains("gave-up") {
+                    let row = &r["efc-camera"];
+                    assert_eq!(row.restarts, 3, "{text}");
+                    assert!(
+                        !text
+                            .lines()
+                            .any(|l| l.starts_with("efc-camera") && l.contains(" alive ")),
+                        "{text}"
+                    );
+                    break;
+                }
+                assert!(
+                    t_kill.elapsed() < Duration::from_secs(30),
+                    "the launcher did not give up on efc-camera: {text}"
+                );
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+    }
+    assert!(
+        t_first.elapsed() < Duration::from_secs(60),
+        "the four kills took {:?}: outside the restart window",
+        t_first.elapsed()
+    );
+    assert!(!alive(camera), "efc-camera still running after the give-up");
+
+    // `down`: the order in which the other six vanish.
+    pids.remove("efc-camera");
+    let mut down = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("down")
+        .args(&bus)
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut gone: Vec<&str> = Vec::new();
+    let end = Instant::now() + Duration::from_secs(120);
+    while gone.len() < pids.len() {
+        for (d, pid) in &pids {
+            if !gone.contains(d) && !alive(*pid) {
+                gone.push(d);
+            }
+        }
+        assert!(
+            Instant::now() < end,
+            "down: still running after 120 s: {gone:?}"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(down.wait().unwrap().success(), "efcctl down");
+    let want: Vec<&str> = ALL
+        .iter()
+        .rev()
+        .copied()
+        .filter(|d| *d != "efc-camera")
+        .collect();
+    assert_eq!(gone, want, "stop order");
+    guard.passed = true;
+}

@@ -1,22 +1,14 @@
 //! Arbitrary UTF-8 as a configuration file: `Config::from_toml` (what
 //! `Config::load` runs on the file's text) must never panic, and every
-//! error must name the origin and a key.
+//! error must name the origin and a key (the rules:
+//! `fuzz/bodies/config_parse.rs`, also run over the seeds by
+//! `tests/fuzz_targets.rs`).
 
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|text: &str| {
-    match efc_config::Config::from_toml(text, "fuzz.toml") {
-        Ok(cfg) => {
-            // Accepted means valid: the same rules pass again.
-            assert!(cfg.validate().is_ok());
-            let _ = cfg.bus_sizing();
-        }
-        Err(e) => {
-            let msg = e.to_string();
-            assert!(msg.starts_with("fuzz.toml: "), "{msg}");
-            assert!(!e.key().is_empty(), "{msg}");
-        }
-    }
-});
+#[path = "../bodies/config_parse.rs"]
+mod body;
+
+fuzz_target!(|text: &str| body::check(text));
