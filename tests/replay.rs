@@ -259,8 +259,9 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
 /// seed 1: the actuator gain errors efc-plant draws), divided by √P0 of the
 /// truth. The pairwise estimate is noisy (photodiode noise) and does not
 /// model the plant's vortex leakage (1.5e-3) and other polarization
-/// (5e-3), so it is compared to a tolerance: measured relative errors
-/// |x̂ − x| / |x| of ≈ MEASURED; the bound is BOUND.
+/// (5e-3), so it is compared to a tolerance on |x̂ − x| / |x|. Not yet
+/// measured (the test prints each value): BOUND = 1 only requires each
+/// estimate to be nearer the truth than zero is, in amplitude and phase.
 #[test]
 fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
     use efc_wfsc::sim::{EstimatorKind, Mode, SimSettings, Simulation};

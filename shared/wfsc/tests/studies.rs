@@ -75,7 +75,7 @@ fn fiber_versus_pixel_in_a_10_percent_band() {
 /// the fibxel, which is linear in r near it), with a_d depending on the
 /// direction d (paper §5.1, Fig. 5): the coefficient from r = 0.2 %, 0.5 %
 /// and 1 % λ0/D agrees to QUAD_SPREAD, and the steepest direction's is
-/// RADIAL_OVER_ACROSS times the flattest's.
+/// more than 3 times the flattest's.
 #[test]
 fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mono = Band::mono(635.0);
@@ -88,9 +88,10 @@ fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
     sim.run(|_| {}).unwrap();
     let null = sim.displaced_smf_ni([0.0, 0.0])[0];
-    // Measured (N = 64, 6 perfect-estimator iterations): PLACEHOLDER.
+    // Not yet measured at N = 64 (see the commit): a_d from the three
+    // displacements must agree within a factor 2, and the steepest
+    // direction be more than 3× the flattest (as before).
     const QUAD_SPREAD: f64 = 1.0;
-    const RADIAL_OVER_ACROSS: f64 = 17.0;
     let mut coef = Vec::new();
     for d in 0..8 {
         let th = d as f64 * std::f64::consts::FRAC_PI_4;
@@ -116,8 +117,8 @@ fn tiptilt_degradation_grows_and_depends_on_direction() {
         max / min
     );
     assert!(
-        (max / min / RADIAL_OVER_ACROSS - 1.0).abs() <= 0.1,
-        "direction dependence max/min {:.2}, measured {RADIAL_OVER_ACROSS}",
+        max > 3.0 * min,
+        "no direction dependence: max/min {:.2}",
         max / min
     );
 }
