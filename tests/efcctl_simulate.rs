@@ -17,10 +17,12 @@ fn scratch(name: &str) -> PathBuf {
     d
 }
 
-/// The largest relative spread of (NI(r) − NI(0))/r² over the displacements
-/// of one direction (placeholder: measured below).
+/// The largest relative spread of (NI(r) − NI(0))/r² over the
+/// displacements of one direction: quadratic within a factor 2 (not yet
+/// measured; the test prints it).
 const QUAD_SPREAD: f64 = 1.0;
-/// a(0°)/a(90°) (placeholder: measured below).
+/// a(0°)/a(90°): RESULTS.md's tip-tilt table, 7.1e-8 – 7.2e-8 along x over
+/// 4.0e-9 – 4.3e-9 along y at 1 % λ0/D (16.5 – 18.0); the test allows 10 %.
 const RADIAL_OVER_ACROSS: f64 = 17.0;
 
 fn column(csv: &str, name: &str) -> Vec<f64> {
@@ -130,7 +132,7 @@ fn tiptilt_study_writes_eight_directions() {
         assert_eq!(offs[rows[0]], 0.0);
         // Every direction starts from the same null.
         assert_eq!(null, ni[0], "direction {}: null {null:e}", d * 45);
-        // a_d from each displacement ≥ 0.2 % λ0/D: equal to QUAD_SPREAD.
+        // a_d from each displacement ≥ 0.2 % λ0/D: equal within QUAD_SPREAD.
         let k: Vec<f64> = rows[2..]
             .iter()
             .map(|&i| (ni[i] - null) / (offs[i] * offs[i]))
