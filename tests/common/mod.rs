@@ -61,8 +61,7 @@ impl Drop for TestBus {
         // The launcher's log directory (`efcctl up`): kept when the test
         // failed, for its logs.
         if !std::thread::panicking() {
-            let dir = format!("/tmp/efc-{}-{}", self.params.instance, self.params.prefix);
-            let _ = std::fs::remove_dir_all(dir);
+            let _ = std::fs::remove_dir_all(efc_daemon::instance::state_dir(&self.params));
         }
     }
 }

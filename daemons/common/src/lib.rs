@@ -6,6 +6,7 @@ pub mod ahead;
 pub mod cpu_latency;
 pub mod cpus;
 pub mod darkhole;
+pub mod instance;
 pub mod timer;
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};
@@ -23,6 +24,12 @@ pub struct DaemonArgs {
     /// Bench configuration (TOML).
     #[arg(long)]
     pub config: PathBuf,
+    /// Directory that the configuration's relative paths (`dm.flat_file`,
+    /// `control.jacobian_file`) are relative to (default: the
+    /// configuration's own). The launcher hands its daemons a copy of the
+    /// configuration and the original's directory here.
+    #[arg(long)]
+    pub config_dir: Option<PathBuf>,
     /// Override `bus.instance`.
     #[arg(long)]
     pub instance: Option<String>,
@@ -64,12 +71,44 @@ pub struct Setup {
     pub bus_params: BusParams,
     /// Slice sizes of the bench.
     pub sizing: Sizing,
+    /// The digest of the configuration file's bytes, stated in every
+    /// heartbeat.
+    pub config_digest: instance::ConfigDigest,
 }
 
 impl DaemonArgs {
-    /// Loads and validates the configuration (errors are [`ConfigInvalid`]).
+    /// Where the configuration's relative paths start: `--config-dir`, or
+    /// the configuration file's directory.
+    pub fn config_dir(&self) -> PathBuf {
+        self.config_dir.clone().unwrap_or_else(|| {
+            self.config
+                .parent()
+                .unwrap_or(std::path::Path::new("."))
+                .to_path_buf()
+        })
+    }
+
+    /// Loads and validates the configuration (errors are [`ConfigInvalid`]);
+    /// its bytes are read once, and their digest is the one the heartbeat
+    /// states.
     pub fn setup(&self) -> anyhow::Result<Setup> {
-        let config = Config::load(&self.config).map_err(|e| ConfigInvalid(e.to_string()))?;
+        let origin = self.config.display().to_string();
+        let bytes = std::fs::read(&self.config).map_err(|source| {
+            ConfigInvalid(
+                efc_config::ConfigError::Io {
+                    path: origin.clone(),
+                    source,
+                }
+                .to_string(),
+            )
+        })?;
+        let config_digest = instance::ConfigDigest::of(&bytes);
+        let text = String::from_utf8(bytes).map_err(|_| {
+            ConfigInvalid(format!(
+                "{origin}: cannot read: stream did not contain valid UTF-8"
+            ))
+        })?;
+        let config = Config::from_toml(&text, &origin).map_err(|e| ConfigInvalid(e.to_string()))?;
         let mut bus_params = config.bus.clone();
         if let Some(i) = &self.instance {
             bus_params.instance = i.clone();
@@ -88,18 +127,20 @@ impl DaemonArgs {
             config,
             bus_params,
             sizing,
+            config_digest,
         })
     }
 }
 
 impl Setup {
-    /// Opens the bus as node `name` with a heartbeat of `period`, after
-    /// confining the process to its `[cpus]` entry, if it has one.
+    /// Opens the bus as node `name` with a heartbeat of `period` that
+    /// states the configuration's digest, after confining the process to its
+    /// `[cpus]` entry, if it has one.
     pub fn open(&self, name: &str, period: Duration) -> anyhow::Result<(Bus, HeartbeatSender)> {
         cpus::place(name, &self.config.cpus);
         let bus = Bus::open(&self.bus_params, name, self.sizing)
             .with_context(|| format!("opening the bus of instance {}", self.bus_params.instance))?;
-        let hb = HeartbeatSender::new(&bus, period)?;
+        let hb = HeartbeatSender::new(&bus, period)?.with_config_sha256(self.config_digest.0);
         Ok((bus, hb))
     }
 }

@@ -47,12 +47,12 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     // one: `efcctl calibrate` writes fibxel Jacobians; a pixel one (its rows
     // the dark-hole pixels) is kept for the pixel model.
     let mut pixel_file: Option<JacobianFile> = None;
-    let file_path = setup.config.control.jacobian_file.as_ref().map(|f| {
-        args.config
-            .parent()
-            .unwrap_or(std::path::Path::new("."))
-            .join(f)
-    });
+    let file_path = setup
+        .config
+        .control
+        .jacobian_file
+        .as_ref()
+        .map(|f| args.config_dir().join(f));
     if let Some(path) = &file_path {
         let bad = |why: String| {
             ConfigInvalid(format!(

@@ -204,11 +204,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     );
     let mut guard = DmGuard::new(limits).map_err(|e| ConfigInvalid(format!("dm: {e}")))?;
     if let Some(f) = &p.flat_file {
-        let path = args
-            .config
-            .parent()
-            .unwrap_or(std::path::Path::new("."))
-            .join(f);
+        let path = args.config_dir().join(f);
         let flat = load_flat(&path, setup.config.optics.dm.n_act)
             .map_err(|e| ConfigInvalid(format!("dm.flat_file {}: {e}", path.display())))?;
         guard

@@ -12,8 +12,12 @@
 //!
 //! Its state lives in [`state_dir`] (`/tmp/efc-<instance>-<prefix>/`):
 //! `launcher.pid`, `daemons.state` (pid, restarts and state of each daemon,
-//! for `status` and for `down` after a launcher crash), `launcher.log` and
-//! one `<daemon>.log` per daemon (stdout and stderr, appended).
+//! for `status` and for `down` after a launcher crash), `launcher.log`,
+//! one `<daemon>.log` per daemon (stdout and stderr, appended), and
+//! `config.toml`, the launcher's copy of the configuration made at `up`,
+//! which every daemon it starts or restarts runs with (their heartbeats
+//! state its digest). A daemon that exits with code 2 (a bad configuration
+//! or input) is not restarted, as systemd's `RestartPreventExitStatus=2`.
 //!
 //! With `--systemd`, `up`, `down` and `status` leave the processes to
 //! systemd instead (the units of `efcctl install`; the `systemctl` calls are
@@ -68,6 +72,8 @@ pub const DEFAULT_CONFIG: &str = "config/hcst-t.toml";
 const PID_FILE: &str = "launcher.pid";
 const STATE_FILE: &str = "daemons.state";
 const LAUNCHER_LOG: &str = "launcher.log";
+/// The state of a daemon in `daemons.state` that exited with code 2.
+const EXITED_2: &str = "exited-2";
 
 /// Arguments of the hidden `efcctl launcher` (started by `efcctl up`).
 #[derive(clap::Args, Debug)]
@@ -127,9 +133,11 @@ pub struct StatusArgs {
     systemd: bool,
 }
 
-/// The launcher's state directory of an instance: `/tmp/efc-<instance>-<prefix>/`.
+/// The launcher's state directory of an instance: `/tmp/efc-<instance>-<prefix>/`
+/// (a `-` of the prefix written `%2D`, so that no two instances share one:
+/// [`efc_daemon::instance::state_dir`]).
 pub fn state_dir(p: &BusParams) -> PathBuf {
-    PathBuf::from(format!("/tmp/efc-{}-{}", p.instance, p.prefix))
+    efc_daemon::instance::state_dir(p)
 }
 
 /// The daemons `--only` selects, in start order (all without `--only`).
@@ -234,6 +242,82 @@ pub fn running_launcher(dir: &Path) -> Option<u32> {
         .parse()
         .ok()?;
     is_launcher(pid).then_some(pid)
+}
+
+/// What `status` and `run` say when the launcher of an instance is gone
+/// while its daemons run.
+fn launcher_gone(params: &BusParams, dir: &Path) -> String {
+    let pid = fs::read_to_string(dir.join(PID_FILE))
+        .ok()
+        .and_then(|s| s.trim().parse::<u32>().ok())
+        .map_or(String::new(), |p| format!(" (pid {p})"));
+    format!(
+        "launcher: GONE{pid}, instance {}: it was killed or crashed, so a daemon that exits is \
+         no longer restarted; `efcctl down` stops the daemons in order, `efcctl up` then starts \
+         a supervised instance",
+        params.instance
+    )
+}
+
+/// Watches the launcher of an instance during `efcctl run`: says once, on
+/// stderr, when it is gone (a crash of a daemon is then not restarted). The
+/// watch ends when dropped.
+pub struct LauncherWatch {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// How often [`LauncherWatch`] looks at the launcher's process.
+pub const LAUNCHER_WATCH_PERIOD: Duration = Duration::from_millis(250);
+
+impl LauncherWatch {
+    /// Starts watching the launcher of `params`' instance. With no
+    /// launcher and no daemon of one (systemd, or daemons started by
+    /// hand) there is nothing to watch; with daemons but no launcher it
+    /// says so at once.
+    pub fn start(params: &BusParams) -> LauncherWatch {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let dir = state_dir(params);
+        let thread = match running_launcher(&dir) {
+            Some(pid) => {
+                let (stop, params) = (stop.clone(), params.clone());
+                std::thread::Builder::new()
+                    .name("launcher-watch".into())
+                    .spawn(move || {
+                        while !stop.load(Ordering::Relaxed) {
+                            if !is_launcher(pid) {
+                                let msg = launcher_gone(&params, &dir);
+                                tracing::warn!("{msg}");
+                                eprintln!("efcctl: warning: {msg}; the run goes on");
+                                return;
+                            }
+                            std::thread::sleep(LAUNCHER_WATCH_PERIOD);
+                        }
+                    })
+                    .ok()
+            }
+            None => {
+                if !orphans(&dir).is_empty() {
+                    eprintln!(
+                        "efcctl: warning: {}; the run goes on",
+                        launcher_gone(params, &dir)
+                    );
+                }
+                None
+            }
+        };
+        LauncherWatch { stop, thread }
+    }
+}
+
+impl Drop for LauncherWatch {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
 }
 
 // ------------------------------------------------------------------- state
@@ -361,6 +445,8 @@ struct Supervised {
     recent: VecDeque<Instant>,
     restarts: u32,
     gave_up: bool,
+    /// Exited with code 2: not restarted.
+    bad_input: bool,
 }
 
 /// The launcher's children. Dropping it stops them (also on an error).
@@ -439,7 +525,19 @@ impl Launcher {
             let now = Instant::now();
             d.recent.retain(|t| now.duration_since(*t) < RESTART_WINDOW);
             let log = self.dir.join(format!("{}.log", d.name));
-            if d.recent.len() >= MAX_RESTARTS {
+            if status.code() == Some(2) {
+                // A bad configuration or input: a restart would fail the
+                // same way (systemd's RestartPreventExitStatus=2).
+                tracing::error!(
+                    daemon = d.name,
+                    pid,
+                    "exited with code 2 (bad configuration or input); not restarting it (see {})",
+                    log.display()
+                );
+                d.gave_up = true;
+                d.bad_input = true;
+                self.save();
+            } else if d.recent.len() >= MAX_RESTARTS {
                 tracing::error!(
                     daemon = d.name,
                     pid,
@@ -497,6 +595,8 @@ impl Launcher {
                 restarts: d.restarts,
                 state: if d.child.is_some() {
                     "running"
+                } else if d.bad_input {
+                    EXITED_2
                 } else if d.gave_up {
                     "gave-up"
                 } else {
@@ -568,10 +668,29 @@ pub fn launcher(a: &LauncherArgs) -> anyhow::Result<()> {
     if !left.is_empty() {
         return Err(orphan_error(&params, &left).into());
     }
+    // The configuration is fixed now: every start and restart uses this copy
+    // (relative paths in it stay relative to the original's directory).
+    let fixed = efc_daemon::instance::fix_config(&dir, &config).map_err(|e| match e {
+        efc_daemon::instance::FixError::Read { .. } => {
+            anyhow::Error::new(InputError(e.to_string()))
+        }
+        other => anyhow::Error::new(other),
+    })?;
+    tracing::info!(
+        "configuration fixed: {} is the copy of {} (sha256 {})",
+        fixed.path.display(),
+        config.display(),
+        fixed.digest.hex()
+    );
+    let config_dir = config
+        .parent()
+        .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
 
     let mut args: Vec<OsString> = vec![
         "--config".into(),
-        config.into(),
+        fixed.path.clone().into(),
+        "--config-dir".into(),
+        config_dir.into(),
         "--instance".into(),
         params.instance.clone().into(),
         "--prefix".into(),
@@ -593,6 +712,7 @@ pub fn launcher(a: &LauncherArgs) -> anyhow::Result<()> {
                 recent: VecDeque::new(),
                 restarts: 0,
                 gave_up: false,
+                bad_input: false,
             })
             .collect(),
     };
@@ -919,7 +1039,25 @@ pub fn up(a: &UpArgs) -> anyhow::Result<()> {
         &names,
         timeout,
         || match child.try_wait()? {
-            None => Ok(()),
+            None => match read_state(&dir)
+                .into_iter()
+                .find(|r| r.state == EXITED_2 && names.contains(&r.name.as_str()))
+            {
+                // Its restart would fail the same way: no use waiting.
+                Some(r) => {
+                    let log = dir.join(format!("{}.log", r.name));
+                    Err(InputError(format!(
+                        "{} exited with code 2 (a bad configuration or input), so the launcher \
+                         does not restart it; {}:\n{}\n(the launcher, pid {child_id}, keeps the \
+                         other daemons running: `efcctl down` stops it)",
+                        r.name,
+                        log.display(),
+                        tail(&log, 5)
+                    ))
+                    .into())
+                }
+                None => Ok(()),
+            },
             Some(status) => {
                 let msg = format!(
                     "the launcher exited ({status}) before every daemon was alive; {}:\n{}",
@@ -1026,7 +1164,8 @@ pub fn down(a: &DownArgs) -> anyhow::Result<()> {
         if left.is_empty() {
             println!("launcher of instance {} not running", params.instance);
         } else {
-            // The launcher died without stopping its daemons (SIGKILL?).
+            // The launcher died without stopping its daemons (SIGKILL?):
+            // stop them in its order.
             println!(
                 "launcher of instance {} not running, but {} of its daemons are: stopping them",
                 params.instance,
@@ -1035,8 +1174,16 @@ pub fn down(a: &DownArgs) -> anyhow::Result<()> {
             for (name, pid) in &left {
                 stop_foreign(name, *pid);
             }
-            let n = params.remove_files();
-            println!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
+        }
+        // Whatever is left of this instance (a launcher or daemons killed
+        // with SIGKILL leave their files): only its own files, and only
+        // those of no live process.
+        let n = params.remove_files();
+        if n > 0 {
+            println!(
+                "removed {n} iceoryx2 files left by instance {} (prefix {:?})",
+                params.instance, params.prefix
+            );
         }
         let _ = fs::remove_file(dir.join(STATE_FILE));
         if dir.join(PID_FILE).exists() {
@@ -1118,17 +1265,26 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
             dir.display()
         ),
         None => {
-            println!("launcher: not running (instance {})", params.instance);
             let left = orphans(&dir);
-            if !left.is_empty() {
+            if left.is_empty() {
+                println!("launcher: not running (instance {})", params.instance);
+            } else {
                 let list: Vec<String> =
                     left.iter().map(|(n, p)| format!("{n} (pid {p})")).collect();
-                println!(
-                    "  but daemons of a previous launcher still run: {}; `efcctl down` stops them",
-                    list.join(", ")
-                );
+                println!("{}", launcher_gone(&params, &dir));
+                println!("  its daemons still run: {}", list.join(", "));
             }
         }
+    }
+    if let Some((fixed, origin)) = efc_daemon::instance::fixed_config(&dir)
+        && (launcher.is_some() || !orphans(&dir).is_empty())
+    {
+        println!(
+            "config: {} (sha256 {}{}), fixed at `efcctl up`",
+            fixed.path.display(),
+            fixed.digest,
+            origin.map_or(String::new(), |o| format!(", a copy of {}", o.display()))
+        );
     }
     let records = || -> BTreeMap<String, Record> {
         if launcher.is_some() {
@@ -1176,8 +1332,8 @@ fn bus_view(
         }
         let records = records();
         println!(
-            "{:<24} {:<8} {:>10} {:>8} {:>8}",
-            "daemon", "state", "age [ms]", "pid", "restarts"
+            "{:<24} {:<8} {:>10} {:>8} {:>8}  {:<16}",
+            "daemon", "state", "age [ms]", "pid", "restarts", "config sha256"
         );
         let mut heard = BTreeSet::new();
         for d in &report {
@@ -1185,23 +1341,27 @@ fn bus_view(
             let state = d.liveness.label();
             let restarts = records.get(&d.name).map_or(d.restarts, |r| r.restarts);
             println!(
-                "{:<24} {:<8} {:>10} {:>8} {:>8}",
+                "{:<24} {:<8} {:>10} {:>8} {:>8}  {:<16}",
                 d.name,
                 state,
                 d.age
                     .map_or("-".into(), |a| format!("{:.1}", a.as_secs_f64() * 1e3)),
                 d.last.map_or("-".into(), |h| h.pid.to_string()),
-                restarts
+                restarts,
+                d.last.map_or("-".into(), |h| {
+                    efc_daemon::instance::ConfigDigest(h.config_sha256).to_string()
+                })
             );
         }
         for r in records.values().filter(|r| !heard.contains(&r.name)) {
             println!(
-                "{:<24} {:<8} {:>10} {:>8} {:>8}   (launcher: {})",
+                "{:<24} {:<8} {:>10} {:>8} {:>8}  {:<16}   (launcher: {})",
                 r.name,
                 "unheard",
                 "-",
                 r.pid.map_or("-".into(), |p| p.to_string()),
                 r.restarts,
+                "-",
                 r.state
             );
         }
@@ -1221,6 +1381,91 @@ fn bus_view(
         tree.len(),
         params.root_dir().display(),
         if n_files == 0 { " (nothing left)" } else { "" }
+    );
+    Ok(())
+}
+
+// ------------------------------------------------------------------- run
+
+/// How long `efcctl run` listens for the daemons' heartbeats (and the
+/// configuration digests they state) before it starts, at most.
+pub const CONFIG_LISTEN: Duration = Duration::from_secs(3);
+
+/// The configuration digest each daemon of [`DAEMONS`] heard on the bus of
+/// `params` states, listening until every expected daemon was heard or
+/// [`CONFIG_LISTEN`] passed. Expected: the daemons the launcher runs, or
+/// all of them.
+fn daemon_digests(
+    params: &BusParams,
+    sizing: Sizing,
+) -> anyhow::Result<Vec<(String, efc_daemon::instance::ConfigDigest)>> {
+    let dir = state_dir(params);
+    let records = read_state(&dir);
+    let expected: Vec<&str> = DAEMONS
+        .into_iter()
+        .filter(|d| records.is_empty() || records.iter().any(|r| r.name == *d))
+        .collect();
+    let bus = Bus::open(
+        params,
+        &format!("efcctl-config-{}", std::process::id()),
+        sizing,
+    )?;
+    let mut mon = Monitor::new(&bus)?;
+    for d in &expected {
+        mon.watch(d, Duration::from_secs(2));
+    }
+    let end = Instant::now() + CONFIG_LISTEN;
+    loop {
+        let heard: Vec<(String, efc_daemon::instance::ConfigDigest)> = mon
+            .poll()?
+            .into_iter()
+            .filter(|d| DAEMONS.contains(&d.name.as_str()))
+            .filter_map(|d| {
+                d.last
+                    .map(|h| (d.name, efc_daemon::instance::ConfigDigest(h.config_sha256)))
+            })
+            .collect();
+        let now = Instant::now();
+        if now >= end
+            || expected
+                .iter()
+                .all(|e| heard.iter().any(|(n, _)| n.as_str() == *e))
+        {
+            return Ok(heard);
+        }
+        mon.wait((end - now).min(Duration::from_millis(50)))?;
+    }
+}
+
+/// `efcctl run`'s record of the configuration: checks that every daemon
+/// heard runs `config` (the digests of their heartbeats equal the file's,
+/// and the launcher's copy fixed at `up` is the same file), then writes
+/// the bytes checked to `out/config.toml` and their SHA-256 to
+/// `out/config.sha256` (`sha256sum -c` format). A mismatch is an
+/// [`InputError`] naming each daemon's digest and the launcher's copy.
+pub fn record_config(opts: &BusOpts, config: &Path, out: &Path) -> anyhow::Result<()> {
+    let (params, sizing) = opts.resolve()?;
+    let bytes = fs::read(config)
+        .map_err(|e| InputError(format!("--config {}: cannot read: {e}", config.display())))?;
+    let digest = efc_daemon::instance::ConfigDigest::of(&bytes);
+    let dir = state_dir(&params);
+    let supervised = running_launcher(&dir).is_some() || !orphans(&dir).is_empty();
+    let launcher = supervised
+        .then(|| efc_daemon::instance::fixed_config(&dir))
+        .flatten()
+        .map(|(f, _)| f);
+    let heard = daemon_digests(&params, sizing)?;
+    efc_daemon::instance::check_config(config, digest, launcher.as_ref(), &heard)
+        .map_err(|e| InputError(e.0))?;
+    let path = out.join("config.toml");
+    fs::write(&path, &bytes).with_context(|| format!("writing {}", path.display()))?;
+    let sum = out.join("config.sha256");
+    fs::write(&sum, format!("{}  config.toml\n", digest.hex()))
+        .with_context(|| format!("writing {}", sum.display()))?;
+    println!(
+        "configuration {} (sha256 {digest}): the one {} daemons heard run with",
+        config.display(),
+        heard.len()
     );
     Ok(())
 }

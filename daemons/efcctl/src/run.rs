@@ -80,7 +80,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     // Following and recording the run, on the CPUs the bench gives it.
     efc_daemon::cpus::place("efcctl", &cfg.cpus);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    std::fs::copy(&config_path, a.out.join("config.toml"))?;
+    // The configuration every daemon runs (checked), and a word if the
+    // launcher that restarts them is gone during the run.
+    crate::launch::record_config(&opts, &config_path, &a.out)?;
+    let _launcher_watch = crate::launch::LauncherWatch::start(&opts.resolve()?.0);
     let bus = opts.open(&format!("efcctl-run-{}", std::process::id()))?;
     let file = std::fs::File::create(a.out.join("bus.efcrec"))?;
     let mut recorder = Recorder::new(&bus, std::io::BufWriter::new(file))?;

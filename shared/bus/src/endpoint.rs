@@ -173,6 +173,15 @@ impl BusParams {
                 "1 to 48 characters of [A-Za-z0-9_.-]",
             ));
         }
+        if self.prefix.ends_with(|c: char| c.is_ascii_digit()) {
+            // iceoryx2 appends decimal ids: `p_1` + `23.data` would be
+            // `p_` + `123.data`, and the two buses could not be told apart.
+            return Err(bad(
+                "prefix",
+                &self.prefix,
+                "must not end with a digit (iceoryx2 appends numeric ids to it; end it with `_`)",
+            ));
+        }
         if let Some(r) = &self.root
             && !r.is_absolute()
         {
@@ -220,61 +229,185 @@ impl BusParams {
     /// Every file iceoryx2 made for this prefix: shared memory in
     /// `/dev/shm`, and service, node, tag and event-socket files anywhere
     /// under the root directory.
+    ///
+    /// A file is the prefix's when its name is exactly what iceoryx2 makes
+    /// of it: the prefix, then one of iceoryx2's own names (a decimal id, a
+    /// 40-digit hash, `node`, joined as iceoryx2 joins them), then the
+    /// suffix that kind of name takes (`FileNames`). So prefix `relA_`
+    /// does not take the files of prefix `relA_c` (`relA_c` + a 40-digit
+    /// hash is not `relA_` + a 40-digit hash + `_`, and a decimal id does
+    /// not start with `c`); [`BusParams::validate`] refuses a prefix that
+    /// ends with a digit, the one case no pattern could tell apart (`p_1` +
+    /// `23.event` = `p_` + `123.event`).
     pub fn files(&self) -> Vec<PathBuf> {
-        fn walk(dir: &std::path::Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        if self.validate().is_err() {
+            return Vec::new();
+        }
+        let names = FileNames::of(&self.prefix);
+        fn walk(dir: &std::path::Path, names: &FileNames, deep: bool, out: &mut Vec<PathBuf>) {
             let Ok(rd) = std::fs::read_dir(dir) else {
                 return;
             };
             for e in rd.flatten() {
                 let Ok(ft) = e.file_type() else { continue };
                 if ft.is_dir() {
-                    walk(&e.path(), prefix, out);
-                } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                    if deep {
+                        walk(&e.path(), names, deep, out);
+                    }
+                } else if names.matches(&e.file_name().to_string_lossy()) {
                     out.push(e.path());
                 }
             }
         }
-        let mut out: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
-            .map(|rd| {
-                rd.flatten()
-                    .filter(|e| e.file_name().to_string_lossy().starts_with(&self.prefix))
-                    .map(|e| e.path())
-                    .collect()
-            })
-            .unwrap_or_default();
-        walk(&self.root_dir(), &self.prefix, &mut out);
+        let mut out = Vec::new();
+        walk(std::path::Path::new("/dev/shm"), &names, false, &mut out);
+        walk(&self.root_dir(), &names, true, &mut out);
         out
     }
 
-    /// Removes every file of [`BusParams::files`], and the directories below
-    /// the root that this empties (only those that held our files: another
-    /// process may be filling a fresh one). Only for a prefix no live
-    /// process uses: tests call it when they end; iceoryx2 itself leaves a
-    /// `*global_mgmt` file per prefix even after a clean exit. Returns how
-    /// many files were removed.
+    /// Removes what this instance left on the bus, and nothing any live
+    /// process uses, whichever instance it belongs to:
+    /// 1. the stale resources of the prefix's dead nodes, by iceoryx2's own
+    ///    cleanup (exactly the ports, connections and services each dead
+    ///    node recorded, as [`crate::Monitor`] does);
+    /// 2. then, only when no node of the prefix is alive any more (another
+    ///    instance on the same prefix keeps it in use), every remaining file
+    ///    of [`BusParams::files`] (iceoryx2 leaves a `*global_mgmt` file per
+    ///    prefix even after a clean exit), and the directories below the
+    ///    root that this empties (only those that held such files).
+    ///
+    /// Returns how many files are gone.
     pub fn remove_files(&self) -> usize {
-        let root = self.root_dir();
-        let keep = [root.clone(), root.join("services"), root.join("nodes")];
-        let mut n = 0;
-        for f in self.files() {
-            if std::fs::remove_file(&f).is_err() {
-                continue;
+        let Ok(cfg) = self.iceoryx_config() else {
+            return 0;
+        };
+        let before = self.files().len();
+        let mut live = 0usize;
+        let mut dead = Vec::new();
+        let _ = Node::<ipc::Service>::list(&cfg, |state| {
+            match state {
+                NodeState::Dead(view) => dead.push(view),
+                // Inaccessible (another user's) and undefined (being
+                // created) nodes count as live.
+                _ => live += 1,
             }
-            n += 1;
-            if let Some(d) = f.parent()
-                && d.starts_with(&root)
-                && !keep.iter().any(|k| k == d)
-                && std::fs::read_dir(d).is_ok_and(|mut r| r.next().is_none())
-            {
-                let _ = std::fs::remove_dir(d);
+            CallbackProgression::Continue
+        });
+        for view in dead {
+            if let Err(e) = view.try_remove_stale_resources() {
+                tracing::debug!(?e, "stale resources of a dead node not removed");
             }
         }
-        n
+        if live == 0 {
+            let root = self.root_dir();
+            let keep = [root.clone(), root.join("services"), root.join("nodes")];
+            for f in self.files() {
+                if std::fs::remove_file(&f).is_err() {
+                    continue;
+                }
+                if let Some(d) = f.parent()
+                    && d.starts_with(&root)
+                    && !keep.iter().any(|k| k == d)
+                    && std::fs::read_dir(d).is_ok_and(|mut r| r.next().is_none())
+                {
+                    let _ = std::fs::remove_dir(d);
+                }
+            }
+        } else {
+            tracing::info!(
+                prefix = %self.prefix,
+                live,
+                "the prefix has live nodes: only the dead nodes' resources were removed"
+            );
+        }
+        before.saturating_sub(self.files().len())
     }
 
     /// The service name of `topic` in this instance.
     pub fn service_name(&self, topic: &str) -> String {
         format!("efc/{}/{}", self.instance, topic)
+    }
+}
+
+/// The file names iceoryx2 (0.10) makes for one prefix ([`BusParams::files`]),
+/// as they are in `/dev/shm` and under the root after `efcctl up`, `H` 40
+/// lowercase hexadecimal digits (a SHA-1), `N` a decimal id:
+/// - shared memory: `<prefix>H_N.dynamic`, `H_N.event_mgmt`, `H_N.data`,
+///   `H_N_N.connection`, `H_node.<version>.global_mgmt` (and the
+///   blackboard's `H_N.blackboard_mgmt`, `H_N.blackboard_data`);
+/// - under the root: `services/<prefix>H.service`, `<prefix>N.event`,
+///   `nodes/<prefix>N.node_monitor` (`_owner_lock`, `_context`), and in
+///   `nodes/N/`: `<prefix>node.details`, `<prefix>H.service_tag`,
+///   `<prefix>N.port_tag`.
+///
+/// The unit test `removal_takes_only_what_no_live_node_uses` checks on a
+/// live bus that every file whose name starts with the prefix is matched.
+struct FileNames {
+    prefix: String,
+}
+
+impl FileNames {
+    fn of(prefix: &str) -> FileNames {
+        FileNames {
+            prefix: prefix.to_string(),
+        }
+    }
+
+    /// Whether `name` is one of the prefix's files.
+    fn matches(&self, name: &str) -> bool {
+        let Some(rest) = name.strip_prefix(&self.prefix) else {
+            return false;
+        };
+        let id = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+        let hash = |s: &str| {
+            s.len() == 40
+                && s.bytes()
+                    .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+        };
+        // `<core>.<suffix>` with the suffixes each kind of core takes.
+        let named = |s: &str, ids: &[&str], hashes: &[&str]| {
+            s.split_once('.').is_some_and(|(core, suffix)| {
+                (id(core) && ids.contains(&suffix)) || (hash(core) && hashes.contains(&suffix))
+            })
+        };
+        if let Some((h, tail)) = rest.split_once('_')
+            && hash(h)
+        {
+            // Shared memory: the 40-digit namespace, then the segment.
+            if let Some(version) = tail
+                .strip_prefix("node.")
+                .and_then(|v| v.strip_suffix(".global_mgmt"))
+            {
+                let parts: Vec<&str> = version.split('_').collect();
+                return parts.len() == 3 && parts.iter().all(|p| id(p));
+            }
+            if let Some(pair) = tail.strip_suffix(".connection") {
+                return pair.split_once('_').is_some_and(|(a, b)| id(a) && id(b));
+            }
+            return named(
+                tail,
+                &[
+                    "dynamic",
+                    "event_mgmt",
+                    "data",
+                    "blackboard_mgmt",
+                    "blackboard_data",
+                ],
+                &[],
+            );
+        }
+        rest == "node.details"
+            || named(
+                rest,
+                &[
+                    "event",
+                    "node_monitor",
+                    "node_monitor_owner_lock",
+                    "node_monitor_context",
+                    "port_tag",
+                ],
+                &["service", "service_tag", "type_definition"],
+            )
     }
 }
 
@@ -866,5 +999,132 @@ impl Wake {
                 return Ok(());
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(instance: &str, prefix: &str) -> BusParams {
+        BusParams {
+            instance: instance.into(),
+            prefix: prefix.into(),
+            root: None,
+        }
+    }
+
+    #[test]
+    fn file_names_are_matched_exactly() {
+        let a = FileNames::of("relA_");
+        let h = "b9fc73e5c1f646968758453273c6c65cb372831b";
+        let n = "554597707643726232572143864678";
+        let ours = [
+            format!("relA_{h}.service"),
+            format!("relA_{h}.service_tag"),
+            format!("relA_{h}_{n}.dynamic"),
+            format!("relA_{h}_{n}.event_mgmt"),
+            format!("relA_{h}_{n}.data"),
+            format!("relA_{h}_{n}_{n}.connection"),
+            format!("relA_{h}_node.0_10_0.global_mgmt"),
+            format!("relA_{n}.event"),
+            format!("relA_{n}.node_monitor"),
+            format!("relA_{n}.node_monitor_owner_lock"),
+            format!("relA_{n}.node_monitor_context"),
+            format!("relA_{n}.port_tag"),
+            "relA_node.details".to_string(),
+        ];
+        for f in &ours {
+            assert!(a.matches(f), "{f}");
+        }
+        // The same files of prefixes that extend relA_ are not relA_'s.
+        for ext in ["c", "c_", "ab", "1a", "_", ".", "-", "node", "node.", "x-"] {
+            for f in &ours {
+                let theirs = f.replacen("relA_", &format!("relA_{ext}"), 1);
+                assert!(!a.matches(&theirs), "{theirs}");
+            }
+        }
+        for other in [
+            format!("relA_{n}.unknown"),
+            format!("relA_{h}.event"),
+            format!("relA_{n}.service"),
+            format!("relA_{h}_{n}.event"),
+            format!("relA_{}.service", &h[..39]),
+            format!("relA_{}.service", h.to_uppercase()),
+            "relA_.event".into(),
+            format!("relB_{n}.event"),
+            format!("iox2_{n}.event"),
+        ] {
+            assert!(!a.matches(&other), "{other}");
+        }
+        // The one ambiguity of a pattern is refused by validate.
+        let e = params("i", "p_1").validate().unwrap_err().to_string();
+        assert!(
+            e.contains("prefix") && e.contains("must not end with a digit"),
+            "{e}"
+        );
+        assert!(params("i", "p_1_").validate().is_ok());
+    }
+
+    #[test]
+    fn removal_takes_only_what_no_live_node_uses() {
+        let pid = std::process::id();
+        let short = params(&format!("u{pid}a"), &format!("efcrm{pid}_"));
+        let long = params(&format!("u{pid}b"), &format!("efcrm{pid}_c_"));
+        let same = params(&format!("u{pid}c"), &format!("efcrm{pid}_"));
+        let open = |p: &BusParams, node: &str| {
+            let bus = Bus::open(p, node, Sizing::default()).unwrap();
+            let publisher = bus.msg_publisher::<crate::topics::Health>().unwrap();
+            let subscriber = bus.msg_subscriber::<crate::topics::Health>().unwrap();
+            (bus, publisher, subscriber)
+        };
+        let a = open(&short, "unit-a");
+        let b = open(&long, "unit-b");
+        let files_b = long.files();
+        let files_a = short.files();
+        assert!(!files_a.is_empty() && !files_b.is_empty());
+        assert!(
+            files_a.iter().all(|f| !files_b.contains(f)),
+            "{files_a:?} {files_b:?}"
+        );
+        // Every file whose name starts with the short prefix is one of the
+        // two: the exact match misses none of iceoryx2's files.
+        fn plain(dir: &std::path::Path, prefix: &str, out: &mut Vec<PathBuf>) {
+            for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+                if e.file_type().is_ok_and(|t| t.is_dir()) {
+                    plain(&e.path(), prefix, out);
+                } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                    out.push(e.path());
+                }
+            }
+        }
+        let mut all = Vec::new();
+        plain(std::path::Path::new("/dev/shm"), &short.prefix, &mut all);
+        plain(&short.root_dir(), &short.prefix, &mut all);
+        all.sort();
+        let mut both: Vec<PathBuf> = files_a.iter().chain(&files_b).cloned().collect();
+        both.sort();
+        assert_eq!(all, both);
+        let c = open(&same, "unit-c");
+        drop(a);
+        // The short prefix still has a live node (c): nothing of it, and
+        // nothing of the long prefix, goes.
+        short.remove_files();
+        assert!(
+            files_b.iter().all(|f| f.exists()),
+            "the long prefix lost files"
+        );
+        let files_c = same.files();
+        assert!(!files_c.is_empty());
+        drop(c);
+        short.remove_files();
+        assert!(short.files().is_empty(), "{:?}", short.files());
+        assert!(
+            files_b.iter().all(|f| f.exists()),
+            "the long prefix lost files"
+        );
+        drop(b);
+        long.remove_files();
+        assert!(long.files().is_empty(), "{:?}", long.files());
     }
 }

@@ -31,6 +31,7 @@ pub struct HeartbeatSender {
     last: Option<Instant>,
     name: [u8; crate::schema::NAME_LEN],
     period: Duration,
+    config_sha256: [u8; 32],
     systemd: crate::notify::ServiceNotifier,
 }
 
@@ -43,8 +44,16 @@ impl HeartbeatSender {
             last: None,
             name: encode_name(bus.name()),
             period,
+            config_sha256: [0; 32],
             systemd: crate::notify::ServiceNotifier::from_env(),
         })
+    }
+
+    /// States `digest` (the SHA-256 of the configuration file this daemon
+    /// runs with) in every heartbeat from now on ([`Heartbeat::config_sha256`]).
+    pub fn with_config_sha256(mut self, digest: [u8; 32]) -> Self {
+        self.config_sha256 = digest;
+        self
     }
 
     /// The promised period.
@@ -63,6 +72,7 @@ impl HeartbeatSender {
             name: self.name,
             state,
             pid: std::process::id(),
+            config_sha256: self.config_sha256,
         };
         self.publisher.send(&hb)?;
         self.seq += 1;

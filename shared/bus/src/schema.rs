@@ -20,8 +20,10 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this schema. It is part of every type name and a required
 /// attribute of every service, so that processes of mismatched builds fail
-/// to connect with [`crate::BusError::SchemaMismatch`].
-pub const SCHEMA_VERSION: u32 = 2;
+/// to connect with [`crate::BusError::SchemaMismatch`]. v3: a
+/// [`Heartbeat`] states the digest of the configuration its daemon runs with
+/// ([`Heartbeat::config_sha256`]).
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -64,7 +66,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_DmChannelHeader")]
+#[type_name("efc_v3_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -92,7 +94,7 @@ pub struct DmChannelHeader {
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_DmAppliedHeader")]
+#[type_name("efc_v3_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -129,7 +131,7 @@ pub const APPLIED_TRIPPED: u32 = 4;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_TtmCommand")]
+#[type_name("efc_v3_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -144,7 +146,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_TtmApplied")]
+#[type_name("efc_v3_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -203,7 +205,7 @@ pub const DEVICE_CAMERA: u32 = 2;
 /// a round trip through the supervisor; its answers carry the state measured.
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_MeasureRequest")]
+#[type_name("efc_v3_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
@@ -272,7 +274,7 @@ impl MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_PhotodiodeBlockHeader")]
+#[type_name("efc_v3_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (samples are numbered from 0).
     pub first_seq: u64,
@@ -293,7 +295,7 @@ pub struct PhotodiodeBlockHeader {
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_PhotodiodeReading")]
+#[type_name("efc_v3_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -330,7 +332,7 @@ pub const READING_TIMEOUT: u32 = 2;
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_FrameHeader")]
+#[type_name("efc_v3_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -370,7 +372,7 @@ pub enum EstimateKind {
 /// cov re-im).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_EstimateHeader")]
+#[type_name("efc_v3_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -401,7 +403,7 @@ pub struct EstimateHeader {
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_LoopStatus")]
+#[type_name("efc_v3_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -441,7 +443,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_Heartbeat")]
+#[type_name("efc_v3_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -455,6 +457,10 @@ pub struct Heartbeat {
     pub state: u32,
     /// Process id.
     pub pid: u32,
+    /// SHA-256 of the bytes of the configuration file the daemon loaded at
+    /// its start (the launcher's copy, fixed at `efcctl up`), or all zero
+    /// when the sender states none (a stand-in, `efcctl bus heartbeat`).
+    pub config_sha256: [u8; 32],
 }
 
 impl Heartbeat {
@@ -508,7 +514,7 @@ impl ControlCommand {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_ControlRequest")]
+#[type_name("efc_v3_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -523,7 +529,7 @@ pub struct ControlRequest {
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_ControlResponse")]
+#[type_name("efc_v3_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -568,7 +574,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_SimDmHeader")]
+#[type_name("efc_v3_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -583,7 +589,7 @@ pub struct SimDmHeader {
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_SimTtm")]
+#[type_name("efc_v3_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -602,7 +608,7 @@ pub struct SimTtm {
 /// the non-coronagraphic PSF peak (row-major, row 0 at the bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v2_SimStateHeader")]
+#[type_name("efc_v3_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,
