@@ -1219,20 +1219,30 @@ pub fn down(a: &DownArgs) -> anyhow::Result<()> {
 }
 
 /// Stops a daemon that is not our child: SIGTERM, [`STOP_GRACE`], SIGKILL.
+/// Once signalled it is waited for by its pid alone: an exiting process's
+/// command line reads empty before the process is gone, so its name would
+/// say "stopped" too early.
 fn stop_foreign(name: &str, pid: u32) {
+    if !is_daemon(pid, name) {
+        return;
+    }
     let _ = send_signal(pid, Signal::TERM);
     let end = Instant::now() + STOP_GRACE;
-    while is_daemon(pid, name) && Instant::now() < end {
+    while pid_alive(pid) && Instant::now() < end {
         std::thread::sleep(Duration::from_millis(20));
     }
-    if is_daemon(pid, name) {
+    if pid_alive(pid) {
         let _ = send_signal(pid, Signal::KILL);
-        let end = Instant::now() + Duration::from_secs(2);
-        while is_daemon(pid, name) && Instant::now() < end {
+        let end = Instant::now() + Duration::from_secs(5);
+        while pid_alive(pid) && Instant::now() < end {
             std::thread::sleep(Duration::from_millis(20));
         }
     }
-    println!("stopped {name} (pid {pid})");
+    if pid_alive(pid) {
+        println!("{name} (pid {pid}) still runs after SIGKILL");
+    } else {
+        println!("stopped {name} (pid {pid})");
+    }
 }
 
 // ---------------------------------------------------------------- status
