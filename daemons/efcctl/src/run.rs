@@ -382,9 +382,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let signals = watch_signals();
     // Following and recording the run, on the CPUs the bench gives it.
     efc_daemon::cpus::place("efcctl", &cfg.cpus);
-    let config_copy = dir.join("config.toml");
-    std::fs::copy(&config_path, &config_copy)
-        .with_context(|| format!("writing {}", config_copy.display()))?;
+    // The configuration every daemon runs (checked), and a word if the
+    // launcher that restarts them is gone during the run.
+    crate::launch::record_config(&opts, &config_path, &dir)?;
+    let _launcher_watch = crate::launch::LauncherWatch::start(&opts.resolve()?.0);
     // The observer's node and heartbeat are named after the start request.
     let seq = now_ns();
     let bus = opts.open(&observer::name(seq))?;
