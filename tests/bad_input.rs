@@ -285,6 +285,14 @@ fn cases(base: &str) -> Vec<Case> {
         ("DM too big", "optics.dm.n_act", 129.into(), "must be in 1..=128"),
         ("DM too big", "optics.dm.act_across_pupil", 13.0.into(), "do not fit on a 12×12 DM"),
         ("DM too big", "control.frozen_actuators", Value::Array(vec![144.into()]), "actuator 144 does not exist"),
+        // Issue 14: DM limits beyond any DM, numbers a Duration cannot
+        // hold, and a watch deadline shorter than the watched heartbeats.
+        ("absurd DM limit", "dm.stroke_max_nm", 1e9.into(), "must be within ±100000 nm"),
+        ("absurd DM limit", "dm.stroke_min_nm", (-1e9).into(), "must be within ±100000 nm"),
+        ("absurd DM limit", "dm.max_step_nm", 1e9.into(), "must be within ±100000 nm"),
+        ("too big", "dm.settle_ms", 1e300.into(), "must be in [0, 1000] ms"),
+        ("too big", "dm.deadline_ms", 1e300.into(), "must be in (0, 60000] ms"),
+        ("heartbeat too fast", "dm.heartbeat_ms", 0.5.into(), "must be at least 5 ms"),
     ];
     let mut v: Vec<Case> = one
         .into_iter()
@@ -312,6 +320,21 @@ fn cases(base: &str) -> Vec<Case> {
             "optics.pupil_samples", "fewer than 3 per actuator pitch"),
         case("stroke range upside down", vec![set("dm.stroke_min_nm", 100.0), set("dm.stroke_max_nm", -100.0)],
             "dm.stroke_max_nm", "above stroke_min_nm"),
+        // Issue 14's case: the DM writer never saw a commander alive.
+        case("the issue's tiny watch deadline", vec![set("dm.heartbeat_ms", 0.001), set("dm.deadline_ms", 0.002)],
+            "dm.deadline_ms", "0.002 ms is shorter than 3 heartbeat periods of efc-supervisor"),
+        case("the issue's flapping watch deadline", vec![set("dm.heartbeat_ms", 10.0), set("dm.deadline_ms", 20.0)],
+            "dm.deadline_ms", "20 ms is shorter than 3 heartbeat periods of efc-supervisor (its heartbeat period is 50 ms"),
+        case("DM heartbeat too slow for the supervisor's deadline",
+            vec![set("dm.heartbeat_ms", 400.0), set("dm.deadline_ms", 2000.0)],
+            "dm.heartbeat_ms", "efc-supervisor declares efc-dm lost after 1000 ms"),
+        case("the camera watched without its exposures",
+            vec![set("dm.watch", Value::Array(vec!["efc-camera".into()])), set("dm.deadline_ms", 310.0)],
+            "dm.deadline_ms", "plus its exposures"),
+        case("an unknown daemon watched", vec![set("dm.watch", Value::Array(vec!["efc-supervisr".into()]))],
+            "dm.watch[0]", "`efc-supervisr` is no daemon of efc"),
+        case("the DM writer watching itself", vec![set("dm.watch", Value::Array(vec!["efc-dm".into()]))],
+            "dm.watch[0]", "efc-dm cannot watch itself"),
     ]);
     // An unknown key in every section, and at the top level.
     for section in [

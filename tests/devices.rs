@@ -107,7 +107,9 @@ struct Measurer<'a> {
 /// and this test's connection to the bus.
 fn bench(name: &str) -> (TestBus, PathBuf, efc_config::Config, Bus) {
     let tb = TestBus::new(name);
-    let cfg_path = config(&tb, "");
+    // No commander runs here: a DM writer watching one would hold every
+    // command once its deadline passed without hearing it.
+    let cfg_path = config(&tb, "[dm]\nwatch = []\n");
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let bus = Bus::open(&tb.params, &format!("test-{name}"), cfg.bus_sizing()).unwrap();
     (tb, cfg_path, cfg, bus)

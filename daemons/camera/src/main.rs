@@ -12,7 +12,6 @@ use efc_hw::detectors::CameraModel;
 use efc_hw::devices::{Camera, HwError};
 use efc_hw::sim::SimCamera;
 use efc_hw::trigger::Trigger;
-use std::time::Duration;
 
 const NAME: &str = "efc-camera";
 
@@ -25,7 +24,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let cam = setup.config.camera.clone();
     let size = setup.config.optics.camera.n_pixels;
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(100))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::CAMERA)?;
     let model = CameraModel::new(setup.config.plant.camera.as_ref(), cam.exposure_s);
     let mut device = SimCamera::new(&bus, size, model, args.seed.wrapping_add(2))?;
     let mut requests = bus.msg_subscriber::<Measure>()?;

@@ -93,7 +93,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         }
     }
     // The bus only once the configuration (and its Jacobian file) is good.
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::CONTROLLER)?;
     let mut estimates = bus.subscriber::<Estimate>()?;
     let control = bus.publisher::<DmControl>()?;
     // The correction a predecessor left on the control channel died with

@@ -18,14 +18,14 @@ use efc_bus::topics::SliceTopic;
 use efc_bus::topics::{
     DmApplied, DmControl, DmFlat, DmProbe, DmUser, PdReading, TtmAppliedTopic, TtmCommandTopic,
 };
-use efc_bus::{Liveness, Monitor, SlicePublisher, SliceSubscriber};
+use efc_bus::{Monitor, SlicePublisher, SliceSubscriber};
 use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::devices::{DeformableMirror, TipTiltMirror};
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
 use efc_hw::hold::{HeldProbe, Hold};
 use efc_hw::sim::{SimDeformableMirror, SimTipTilt};
-use std::collections::BTreeMap;
+use efc_hw::watch::Watch;
 use std::time::Duration;
 
 const NAME: &str = "efc-dm";
@@ -219,6 +219,16 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let (bus, mut hb) = setup.open(NAME, Duration::from_secs_f64(p.heartbeat_ms * 1e-3))?;
     let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
     let device = SimDeformableMirror::new(&bus, n, settle, Duration::from_secs(30))?;
+    // `[dm]` may only narrow the device's physical limits (checked before
+    // anything is written to it).
+    device.physical_limits().admit(p).map_err(|e| {
+        ConfigInvalid(format!(
+            "{}: dm.{}: {}",
+            args.config.display(),
+            e.key,
+            e.reason
+        ))
+    })?;
     let mut ttm = SimTipTilt::new(&bus, p.ttm_range_lam0_d, Duration::from_secs(30))?;
     let mut ttm_sub = bus.msg_subscriber::<TtmCommandTopic>()?;
     let ttm_pub = bus.msg_publisher::<TtmAppliedTopic>()?;
@@ -275,7 +285,6 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         iteration: 0,
     };
     let safe_state = p.safe_state;
-    let watch = p.watch.clone();
     let result = rt.block_on(async {
         // The first heartbeat (systemd's READY, `efcctl up`'s "alive")
         // only once the device holds the safe state: a DM writer whose
@@ -284,9 +293,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         // writer silent while its first write waited for a late plant.
         w.safe(safe_state, "start-up").await?;
         hb.beat(0)?;
-        // Watched daemons ever seen alive, and whether one was lost since.
-        let mut seen: BTreeMap<String, bool> = BTreeMap::new();
-        let mut lost = false;
+        // The watched daemons, from now: one never heard within the
+        // deadline is lost too (efc-hw's `watch`).
+        let mut watch = Watch::new(&p.watch, deadline, now_ns());
         let mut last_health = std::time::Instant::now() - Duration::from_secs(1);
         let mut tick = tokio::time::interval(hb.period().min(deadline / 4));
         let stop = shutdown_signal();
@@ -310,7 +319,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             got |= drain(&subs.3, ChannelRole::User, &mut w.guard, &mut iteration)?;
             w.iteration = iteration;
             while let Some(cmd) = ttm_sub.receive()? {
-                if lost {
+                if watch.is_lost() {
                     tracing::warn!("a watched daemon is not alive: tip-tilt command held");
                 } else {
                     ttm_move(&cmd, &mut ttm)?;
@@ -321,7 +330,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 // ≈ 1 ms): a command must not slip through before the loss of
                 // its commander is noticed.
                 let due = last_health.elapsed() > Duration::from_millis(20);
-                if due && let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                if due && let Some(why) = watch.update(&monitor.poll()?, now_ns()) {
                     drop_hold(&mut hold);
                     w.safe(safe_state, &why).await?;
                     ttm_move(&TtmCommand::default(), &mut ttm)?;
@@ -329,7 +338,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if due {
                     last_health = std::time::Instant::now();
                 }
-                if lost {
+                if watch.is_lost() {
                     tracing::warn!("a watched daemon is not alive: command held, DM stays safe");
                 } else {
                     let cmd = w.guard.command();
@@ -358,13 +367,13 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 r = ttm_sub.ready() => r?,
                 r = readings.ready(), if hold.is_holding() => r?,
                 _ = tick.tick() => {
-                    hb.beat(if lost { 1 } else { 0 })?;
+                    hb.beat(u32::from(watch.is_lost()))?;
                     w.applied.update_connections()?;
                     last_health = std::time::Instant::now();
                     for p in hold.expire(now_ns()) {
                         tracing::warn!(seq = p.seq, req = p.after_req, "held probe dropped: no reading of its request");
                     }
-                    if let Some(why) = health(&mut monitor, &watch, &mut seen, &mut lost)? {
+                    if let Some(why) = watch.update(&monitor.poll()?, now_ns()) {
                         drop_hold(&mut hold);
                         w.safe(safe_state, &why).await?;
                         ttm_move(&TtmCommand::default(), &mut ttm)?;
@@ -414,40 +423,4 @@ fn load_flat(path: &std::path::Path, n: usize) -> anyhow::Result<Vec<f64>> {
         }
     }
     Ok(out)
-}
-
-/// Polls the health of the watched daemons. A daemon once seen alive and
-/// now silent or dead is a loss (a transient silence too: the commander may
-/// be hung); returns the reason when the loss is new. Clears the loss once
-/// every watched daemon is alive again.
-fn health(
-    monitor: &mut Monitor,
-    watch: &[String],
-    seen: &mut BTreeMap<String, bool>,
-    lost: &mut bool,
-) -> anyhow::Result<Option<String>> {
-    let report = monitor.poll()?;
-    let mut newly = None;
-    for d in &report {
-        if !watch.contains(&d.name) {
-            continue;
-        }
-        let alive = d.liveness == Liveness::Alive;
-        let ever = seen.entry(d.name.clone()).or_insert(false);
-        *ever |= alive;
-        if *ever && !alive && !*lost {
-            *lost = true;
-            newly = Some(format!("{} is {:?}", d.name, d.liveness));
-        }
-    }
-    let all_alive = watch.iter().all(|n| {
-        report
-            .iter()
-            .any(|d| &d.name == n && d.liveness == Liveness::Alive)
-    });
-    if *lost && newly.is_none() && all_alive {
-        tracing::info!("watched daemons alive again: accepting commands");
-        *lost = false;
-    }
-    Ok(newly)
 }

@@ -41,6 +41,17 @@ pub struct FlatArgs {
     file: Option<PathBuf>,
 }
 
+/// The DM's stroke `[dm] stroke_min_nm, stroke_max_nm` [nm] of the config
+/// `opts` names.
+fn stroke_nm(opts: &BusOpts) -> anyhow::Result<(f64, f64)> {
+    let path = opts
+        .config
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml"));
+    let cfg = efc_config::Config::load(&path).map_err(|e| InputError(e.to_string()))?;
+    Ok((cfg.dm.stroke_min_nm, cfg.dm.stroke_max_nm))
+}
+
 fn geometry(opts: &BusOpts) -> anyhow::Result<(usize, f64)> {
     let path = opts
         .config
@@ -123,6 +134,14 @@ fn send_and_wait<T: SliceTopic<Header = DmChannelHeader, Elem = f64>>(
 /// Run `efcctl poke`.
 pub fn poke(a: &PokeArgs) -> anyhow::Result<()> {
     let (n, across) = geometry(&a.opts)?;
+    let (lo, hi) = stroke_nm(&a.opts)?;
+    if !a.zero && a.nm.is_finite() && !(lo..=hi).contains(&a.nm) && !(lo..=hi).contains(&-a.nm) {
+        eprintln!(
+            "efcctl poke: --nm {} is beyond the DM's stroke ({lo} … {hi} nm, [dm] stroke_min_nm, \
+             stroke_max_nm): the DM writer clips it",
+            a.nm
+        );
+    }
     let h = a.nm * 1e-9;
     let heights: Vec<f64> = if a.zero {
         vec![0.0; n * n]

@@ -27,7 +27,7 @@ fn main() -> std::process::ExitCode {
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let p = setup.config.photodiode.clone();
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::PHOTODIODE)?;
     let model = PhotodiodeModel::new(
         setup.config.plant.photodiode.as_ref(),
         p.samples_per_reading,

@@ -11,7 +11,7 @@ use efc_bus::topics::{SimDm, SimState, SimTtmTopic};
 use efc_config::BandKind;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::plant::Plant;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 const NAME: &str = "efc-plant";
 
@@ -37,7 +37,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         t0.elapsed().as_secs_f64(),
         band.wavelengths_m.len()
     );
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(100))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::PLANT)?;
     let mut dm_sub = bus.subscriber::<SimDm>()?;
     let mut ttm_sub = bus.msg_subscriber::<SimTtmTopic>()?;
     let state_pub = bus.publisher::<SimState>()?;

@@ -108,7 +108,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         topic_filter(&args.topics).map_err(|why| ConfigInvalid(format!("--topics: {why}")))?;
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating the record directory {}", args.dir.display()))?;
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(100))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::RECORDER)?;
     let (mut rec, mut path) = open(&bus, &args.dir, 0, &select)?;
     let mut k = 0;
     let max_bytes = args.max_mb.max(1) * 1024 * 1024;

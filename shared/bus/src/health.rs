@@ -17,6 +17,63 @@ use iceoryx2::prelude::*;
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+/// The heartbeat periods of efc's daemons, and the deadlines fixed in code.
+///
+/// A daemon promises a heartbeat every period; a watcher's deadline must
+/// span several periods ([`MIN_PERIODS_PER_DEADLINE`]) or the daemon is
+/// declared lost between two healthy beats. The periods fixed here are the
+/// ones the daemons pass to their [`HeartbeatSender`]; efc-dm's is
+/// configured (`[dm] heartbeat_ms`). `efc-config` checks every configured
+/// deadline and period against these.
+pub mod periods {
+    use std::time::Duration;
+
+    /// efc-plant's heartbeat period (it beats between optics updates).
+    pub const PLANT: Duration = Duration::from_millis(100);
+    /// efc-photodiode's heartbeat period.
+    pub const PHOTODIODE: Duration = Duration::from_millis(50);
+    /// efc-camera's heartbeat period between exposures (an exposure blocks
+    /// its loop: a watcher adds the exposures to its deadline).
+    pub const CAMERA: Duration = Duration::from_millis(100);
+    /// efc-estimator's heartbeat period.
+    pub const ESTIMATOR: Duration = Duration::from_millis(50);
+    /// efc-controller's heartbeat period.
+    pub const CONTROLLER: Duration = Duration::from_millis(50);
+    /// efc-supervisor's heartbeat period.
+    pub const SUPERVISOR: Duration = Duration::from_millis(50);
+    /// efc-recorder's heartbeat period.
+    pub const RECORDER: Duration = Duration::from_millis(100);
+
+    /// The deadline efc-supervisor applies to the daemons the loop needs
+    /// (efc-dm among them), `efcctl up` to every daemon it starts and
+    /// `efcctl run` to the supervisor.
+    pub const SUPERVISOR_DEADLINE: Duration = Duration::from_millis(1000);
+
+    /// The fewest heartbeat periods a deadline may span (dimensionless): a
+    /// shorter deadline declares a healthy daemon lost at the first late beat.
+    pub const MIN_PERIODS_PER_DEADLINE: u32 = 3;
+
+    /// The daemon that owns the DM, whose period is `[dm] heartbeat_ms`.
+    pub const DM_WRITER: &str = "efc-dm";
+
+    /// Every daemon with a period fixed in code, by node name.
+    pub const FIXED: [(&str, Duration); 7] = [
+        ("efc-plant", PLANT),
+        ("efc-photodiode", PHOTODIODE),
+        ("efc-camera", CAMERA),
+        ("efc-estimator", ESTIMATOR),
+        ("efc-controller", CONTROLLER),
+        ("efc-supervisor", SUPERVISOR),
+        ("efc-recorder", RECORDER),
+    ];
+
+    /// The fixed heartbeat period of daemon `name`; `None` for efc-dm (see
+    /// [`DM_WRITER`]) and for a name that is no efc daemon.
+    pub fn fixed(name: &str) -> Option<Duration> {
+        FIXED.iter().find(|(n, _)| *n == name).map(|&(_, p)| p)
+    }
+}
+
 /// Publishes this daemon's heartbeat, and tells systemd about it when the
 /// daemon runs as a `Type=notify` service ([`crate::notify`]).
 ///

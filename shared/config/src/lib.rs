@@ -323,6 +323,7 @@ impl Config {
             ));
         }
         self.camera.validate().map_err(|e| e.prefixed("camera"))?;
+        self.validate_deadlines()?;
         self.cpus.validate().map_err(|e| e.prefixed("cpus"))?;
         if let Some(us) = self.supervisor.cpu_wakeup_latency_us
             && us > MAX_WAKEUP_LATENCY_US
@@ -338,6 +339,98 @@ impl Config {
             }
             other => ParamError::new("bus", other.to_string()),
         })?;
+        Ok(())
+    }
+
+    /// The heartbeat deadlines against the periods they watch (efc-bus's
+    /// `health::periods`; a deadline must span
+    /// `MIN_PERIODS_PER_DEADLINE` of them):
+    ///
+    /// * every `dm.watch` entry is a daemon of efc other than efc-dm;
+    /// * `dm.deadline_ms` spans 3 heartbeat periods of every watched daemon
+    ///   (efc-camera's exposures, `camera.exposure_s` × (`camera.retries` +
+    ///   1), block its heartbeats and count on top);
+    /// * 3 × (`dm.heartbeat_ms` + `dm.settle_ms`) fits in the 1 s within
+    ///   which efc-supervisor and `efcctl` declare a silent efc-dm lost
+    ///   (a write and its settle time delay the writer's next beat);
+    /// * a photodiode request waits long enough for its DM state to settle
+    ///   and its reading to complete (`photodiode.request_timeout_ms` >
+    ///   `dm.settle_ms` + `samples_per_reading` / `rate_hz`).
+    fn validate_deadlines(&self) -> Result<(), ParamError> {
+        use efc_bus::health::periods;
+        let beats = f64::from(periods::MIN_PERIODS_PER_DEADLINE);
+        let dm = &self.dm;
+        for (i, name) in dm.watch.iter().enumerate() {
+            let key = format!("dm.watch[{i}]");
+            if name == periods::DM_WRITER {
+                return Err(ParamError::new(key, "efc-dm cannot watch itself"));
+            }
+            let Some(period) = periods::fixed(name) else {
+                let known: Vec<&str> = periods::FIXED.iter().map(|(n, _)| *n).collect();
+                return Err(ParamError::new(
+                    key,
+                    format!("`{name}` is no daemon of efc (one of {})", known.join(", ")),
+                ));
+            };
+            let period_ms = period.as_secs_f64() * 1e3;
+            let (least, why) = if name == "efc-camera" {
+                let exposures_ms =
+                    self.camera.exposure_s * f64::from(self.camera.retries + 1) * 1e3;
+                (
+                    beats * period_ms + exposures_ms,
+                    format!(
+                        "{beats} heartbeat periods of efc-camera ({period_ms} ms each, fixed in \
+                         code) plus its exposures (camera.exposure_s × (camera.retries + 1) = \
+                         {exposures_ms} ms)"
+                    ),
+                )
+            } else {
+                (
+                    beats * period_ms,
+                    format!(
+                        "{beats} heartbeat periods of {name} (its heartbeat period is \
+                         {period_ms} ms, fixed in code)"
+                    ),
+                )
+            };
+            if dm.deadline_ms < least {
+                return Err(ParamError::new(
+                    "dm.deadline_ms",
+                    format!(
+                        "{} ms is shorter than {why}, the daemon {key} names: it would be \
+                         declared lost between two healthy heartbeats; at least {least} ms",
+                        dm.deadline_ms
+                    ),
+                ));
+            }
+        }
+        let sup_ms = periods::SUPERVISOR_DEADLINE.as_secs_f64() * 1e3;
+        if beats * (dm.heartbeat_ms + dm.settle_ms) > sup_ms {
+            return Err(ParamError::new(
+                "dm.heartbeat_ms",
+                format!(
+                    "{} ms (plus dm.settle_ms = {} ms) is too long: efc-supervisor declares \
+                     efc-dm lost after {sup_ms} ms without a heartbeat (its deadline, fixed in \
+                     code), which must span {beats} periods; at most {} ms",
+                    dm.heartbeat_ms,
+                    dm.settle_ms,
+                    sup_ms / beats - dm.settle_ms
+                ),
+            ));
+        }
+        let pd = &self.photodiode;
+        let reading_ms = pd.samples_per_reading as f64 / pd.rate_hz * 1e3;
+        if pd.request_timeout_ms <= dm.settle_ms + reading_ms {
+            return Err(ParamError::new(
+                "photodiode.request_timeout_ms",
+                format!(
+                    "{} ms does not exceed dm.settle_ms ({} ms) plus a reading's duration \
+                     (samples_per_reading / rate_hz = {reading_ms} ms): a request could never \
+                     be answered",
+                    pd.request_timeout_ms, dm.settle_ms
+                ),
+            ));
+        }
         Ok(())
     }
 

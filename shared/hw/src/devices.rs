@@ -54,10 +54,101 @@ pub struct DmCapabilities {
     pub settle: Duration,
 }
 
+/// The physical limits of a deformable mirror, as its vendor states them,
+/// in efc's height convention: a height [m] is the actuator's surface
+/// displacement from the device's zero command, which a driver maps to the
+/// bias the DM is operated around (mid-stroke for a MEMS DM, whose
+/// electrostatic actuators only pull), so heights of both signs reach.
+/// `[dm]`'s limits may only narrow these: the DM writer refuses to start
+/// otherwise ([`DmPhysicalLimits::admit`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DmPhysicalLimits {
+    /// The device's name, for messages.
+    pub device: &'static str,
+    /// Lowest height any actuator reaches [m].
+    pub stroke_min_m: f64,
+    /// Highest height any actuator reaches [m].
+    pub stroke_max_m: f64,
+    /// Largest change of one actuator in one write that the device takes
+    /// [m] (a MEMS DM moves its whole stroke in one write).
+    pub max_step_m: f64,
+}
+
+impl DmPhysicalLimits {
+    /// A Boston Micromachines Multi-3.5 (HCST-T's DM, 12×12 actuators):
+    /// 3.5 µm of stroke (the "3.5" of the name, BMC's Multi-DM data
+    /// sheet). Assumed, as the bench runs it: biased at mid-stroke, so
+    /// efc's zero height is the middle of the stroke and heights span
+    /// −1.75 µm … +1.75 µm; one write may move an actuator across the whole
+    /// stroke (3.5 µm), its response being tens of µs. The simulated DM
+    /// declares these.
+    pub const BMC_MULTI_3_5: DmPhysicalLimits = DmPhysicalLimits {
+        device: "BMC Multi-3.5 (3.5 µm stroke, ±1.75 µm about mid-stroke)",
+        stroke_min_m: -1.75e-6,
+        stroke_max_m: 1.75e-6,
+        max_step_m: 3.5e-6,
+    };
+
+    /// Checks that `[dm]`'s stroke and step limits `p` lie within the
+    /// device's; the error names the `[dm]` key (relative to `[dm]`) and
+    /// the device's limit.
+    pub fn admit(&self, p: &DmWriterParams) -> Result<(), efc_optics::ParamError> {
+        let nm = |m: f64| m * 1e9;
+        let beyond = |key: &str, got: f64, limit: f64, what: &str| {
+            Err(efc_optics::ParamError::new(
+                key,
+                format!(
+                    "{got} nm is beyond the device's {what} of {limit} nm ({}): \
+                     the configuration may only narrow the DM's physical limits",
+                    self.device
+                ),
+            ))
+        };
+        if p.stroke_min_nm.is_nan() || p.stroke_min_nm < nm(self.stroke_min_m) {
+            return beyond(
+                "stroke_min_nm",
+                p.stroke_min_nm,
+                nm(self.stroke_min_m),
+                "lowest height",
+            );
+        }
+        if p.stroke_max_nm.is_nan() || p.stroke_max_nm > nm(self.stroke_max_m) {
+            return beyond(
+                "stroke_max_nm",
+                p.stroke_max_nm,
+                nm(self.stroke_max_m),
+                "highest height",
+            );
+        }
+        if p.max_step_nm.is_nan() || p.max_step_nm > nm(self.max_step_m) {
+            return beyond(
+                "max_step_nm",
+                p.max_step_nm,
+                nm(self.max_step_m),
+                "largest step per write",
+            );
+        }
+        Ok(())
+    }
+
+    /// The first height of `heights_m` [m] outside the stroke, with its
+    /// index; `None` when all are finite and within it.
+    pub fn outside(&self, heights_m: &[f64]) -> Option<(usize, f64)> {
+        heights_m
+            .iter()
+            .copied()
+            .enumerate()
+            .find(|&(_, h)| !(self.stroke_min_m..=self.stroke_max_m).contains(&h))
+    }
+}
+
 /// A deformable mirror. Only the DM writer (efc-dm) owns one.
 pub trait DeformableMirror {
     /// Capabilities.
     fn capabilities(&self) -> DmCapabilities;
+    /// The device's physical limits (its vendor's): what `[dm]`'s limits
+    /// may narrow, never widen.
+    fn physical_limits(&self) -> DmPhysicalLimits;
     /// Sets the actuator heights [m] (already validated by the DM guard);
     /// `applied_seq` identifies the state (a real device ignores it, the
     /// simulated one tags the light with it). Returns when the device has
@@ -332,38 +423,71 @@ fn check(ok: bool, key: &str, reason: &str) -> Result<(), efc_optics::ParamError
     }
 }
 
+/// The longest `[dm] settle_ms` accepted [ms].
+pub const MAX_SETTLE_MS: f64 = 1000.0;
+/// The largest `[dm]` stroke limit or step accepted by validation [nm]
+/// (100 µm, beyond any deformable mirror's stroke; the DM writer holds
+/// them to its device's [`DmPhysicalLimits`]).
+pub const MAX_PLAUSIBLE_STROKE_NM: f64 = 100_000.0;
+/// The longest `[dm] deadline_ms` accepted [ms].
+pub const MAX_DEADLINE_MS: f64 = 60_000.0;
+/// The shortest `[dm] heartbeat_ms` accepted [ms]: the DM writer polls the
+/// health of the daemons it watches at this period (or a quarter of its
+/// deadline, if shorter).
+pub const MIN_HEARTBEAT_MS: f64 = 5.0;
+
 impl DmWriterParams {
     /// Checks the values (the key in the error is relative to `[dm]`).
     pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
         let pos = |v: f64| v.is_finite() && v > 0.0;
         check(
-            self.settle_ms.is_finite() && self.settle_ms >= 0.0,
+            self.settle_ms.is_finite() && (0.0..=MAX_SETTLE_MS).contains(&self.settle_ms),
             "settle_ms",
-            "must be ≥ 0",
+            "must be in [0, 1000] ms",
         )?;
+        let plausible = |v: f64| v.is_finite() && v.abs() <= MAX_PLAUSIBLE_STROKE_NM;
+        let beyond = "must be within ±100000 nm (100 µm, beyond any deformable mirror's stroke; \
+                      the DM writer further refuses limits beyond its device's)";
         check(
             self.stroke_min_nm.is_finite(),
             "stroke_min_nm",
             "must be finite",
         )?;
+        check(plausible(self.stroke_min_nm), "stroke_min_nm", beyond)?;
+        check(plausible(self.stroke_max_nm), "stroke_max_nm", beyond)?;
         check(
             self.stroke_max_nm.is_finite() && self.stroke_max_nm > self.stroke_min_nm,
             "stroke_max_nm",
             "must be finite and above stroke_min_nm",
         )?;
         check(pos(self.max_step_nm), "max_step_nm", "must be > 0")?;
+        check(plausible(self.max_step_nm), "max_step_nm", beyond)?;
         check(
             self.trip_fraction > 0.0 && self.trip_fraction <= 1.0,
             "trip_fraction",
             "must be in (0, 1]",
         )?;
         check(self.trip_updates > 0, "trip_updates", "must be ≥ 1")?;
-        check(pos(self.deadline_ms), "deadline_ms", "must be > 0")?;
+        check(
+            pos(self.deadline_ms) && self.deadline_ms <= MAX_DEADLINE_MS,
+            "deadline_ms",
+            "must be in (0, 60000] ms",
+        )?;
         check(
             pos(self.heartbeat_ms) && self.heartbeat_ms < self.deadline_ms,
             "heartbeat_ms",
             "must be > 0 and below deadline_ms",
         )?;
+        if self.heartbeat_ms < MIN_HEARTBEAT_MS {
+            return Err(efc_optics::ParamError::new(
+                "heartbeat_ms",
+                format!(
+                    "must be at least {MIN_HEARTBEAT_MS} ms (the DM writer polls the watched \
+                     daemons' health at this period), got {}",
+                    self.heartbeat_ms
+                ),
+            ));
+        }
         check(
             pos(self.ttm_range_lam0_d) && self.ttm_range_lam0_d <= 100.0,
             "ttm_range_lam0_d",
@@ -445,6 +569,66 @@ mod tests {
             ..PhotodiodeParams::default()
         };
         assert!(just.validate().is_ok());
+    }
+
+    /// `[dm]`'s limits may narrow the BMC Multi-3.5's, never widen them;
+    /// the error names the key and the device's limit.
+    #[test]
+    fn dm_limits_only_narrow_the_devices() {
+        let dev = DmPhysicalLimits::BMC_MULTI_3_5;
+        assert!(dev.admit(&DmWriterParams::default()).is_ok());
+        let edge = DmWriterParams {
+            stroke_min_nm: -1750.0,
+            stroke_max_nm: 1750.0,
+            max_step_nm: 3500.0,
+            ..DmWriterParams::default()
+        };
+        assert!(dev.admit(&edge).is_ok());
+        for (p, key, limit) in [
+            (
+                DmWriterParams {
+                    stroke_max_nm: 1750.5,
+                    ..edge.clone()
+                },
+                "stroke_max_nm",
+                "1750 nm",
+            ),
+            (
+                DmWriterParams {
+                    stroke_min_nm: -1e9,
+                    ..edge.clone()
+                },
+                "stroke_min_nm",
+                "-1750 nm",
+            ),
+            (
+                DmWriterParams {
+                    max_step_nm: 3501.0,
+                    ..edge.clone()
+                },
+                "max_step_nm",
+                "3500 nm",
+            ),
+            (
+                DmWriterParams {
+                    max_step_nm: f64::NAN,
+                    ..edge.clone()
+                },
+                "max_step_nm",
+                "3500 nm",
+            ),
+        ] {
+            let e = dev.admit(&p).unwrap_err();
+            assert_eq!(e.key, key);
+            assert!(
+                e.reason.contains(limit) && e.reason.contains("BMC"),
+                "{}",
+                e.reason
+            );
+        }
+        assert_eq!(dev.outside(&[0.0, 1.75e-6, -1.75e-6]), None);
+        assert_eq!(dev.outside(&[0.0, 1.76e-6]), Some((1, 1.76e-6)));
+        assert!(dev.outside(&[f64::NAN]).is_some());
     }
 
     /// The sampler's early wake-up is bounded: a negative, NaN or

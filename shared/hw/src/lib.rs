@@ -10,3 +10,4 @@ pub mod integrator;
 pub mod plant;
 pub mod sim;
 pub mod trigger;
+pub mod watch;

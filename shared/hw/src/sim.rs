@@ -99,6 +99,10 @@ impl DeformableMirror for SimDeformableMirror {
         }
     }
 
+    fn physical_limits(&self) -> DmPhysicalLimits {
+        DmPhysicalLimits::BMC_MULTI_3_5
+    }
+
     fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
         if heights_m.len() != self.actuators {
             return Err(HwError::Invalid {
@@ -107,6 +111,17 @@ impl DeformableMirror for SimDeformableMirror {
                     "{} heights for {} actuators",
                     heights_m.len(),
                     self.actuators
+                ),
+            });
+        }
+        // As a vendor driver would: a height beyond the physical stroke is
+        // refused, not sent (the DM guard never lets one through).
+        if let Some((k, h)) = self.physical_limits().outside(heights_m) {
+            return Err(HwError::Invalid {
+                device: "dm",
+                reason: format!(
+                    "actuator {k}: height {h:e} m beyond the stroke of the {}",
+                    self.physical_limits().device
                 ),
             });
         }
