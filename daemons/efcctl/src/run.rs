@@ -178,10 +178,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         while let Some(s) = status.receive()? {
             if s.ni_smf.is_finite() {
                 print_row(&s, t0);
+                // A negative NI is no result: written as NaN (printed with why).
+                let valid = |ni: f64| efc_wfsc::metrics::reportable_ni(ni).unwrap_or(f64::NAN);
                 rows.push(Row {
                     iteration: s.iteration,
-                    ni_smf: s.ni_smf,
-                    ni_camera: s.ni_camera,
+                    ni_smf: valid(s.ni_smf),
+                    ni_camera: valid(s.ni_camera),
                     dm_rms_m: s.dm_rms_m,
                     dm_pv_m: s.dm_pv_m,
                     t_s: t0.elapsed().as_secs_f64(),
@@ -320,15 +322,19 @@ fn keep_frame(
 }
 
 fn print_row(s: &LoopStatus, t0: Instant) {
-    let camera = if s.ni_camera.is_finite() {
-        format!("  camera NI {:.3e}", s.ni_camera)
-    } else {
-        String::new()
+    use efc_wfsc::metrics::{InvalidNi, reportable_ni};
+    let camera = match reportable_ni(s.ni_camera) {
+        Ok(ni) => format!("  camera NI {ni:.3e}"),
+        Err(InvalidNi::NonFinite(_)) => String::new(),
+        Err(e) => format!("  camera NI invalid, {e}"),
+    };
+    let smf = match reportable_ni(s.ni_smf) {
+        Ok(ni) => format!("{ni:.3e}"),
+        Err(e) => format!("invalid, {e}"),
     };
     println!(
-        "it {:3}  SMF NI {:.3e}{camera}  DM rms {:6.2} nm  t {:7.2} s",
+        "it {:3}  SMF NI {smf}{camera}  DM rms {:6.2} nm  t {:7.2} s",
         s.iteration,
-        s.ni_smf,
         s.dm_rms_m * 1e9,
         t0.elapsed().as_secs_f64()
     );

@@ -20,7 +20,6 @@ use efc_wfsc::engine::Linearization;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use nalgebra::DVector;
 use std::collections::BTreeMap;
-use std::time::Duration;
 
 const NAME: &str = "efc-estimator";
 
@@ -171,7 +170,7 @@ impl Estimation {
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let mut kits = Kits::new(&setup.config)?;
-    let (bus, mut hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::ESTIMATOR)?;
     let requests = bus.msg_subscriber::<Measure>()?;
     let mut readings = bus.msg_subscriber::<PdReading>()?;
     let mut frames = bus.subscriber::<Frame>()?;
@@ -187,6 +186,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     // Pixel-mode frames (by request) waiting for the pixel model to be built.
     let mut pending: BTreeMap<u64, (FrameHeader, Vec<f32>)> = BTreeMap::new();
     let mut seq = 0u64;
+    // Readings refused (saturated) since start.
+    let mut refused = 0u64;
     let rt = runtime()?;
     rt.block_on(async {
         let mut beat = tokio::time::interval(hb.period());
@@ -248,6 +249,20 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     continue; // a pixel-mode request is answered by its frame
                 }
                 asked.remove(&reading.req_seq);
+                // Saturated samples measure the ADC's range, not the light:
+                // the iteration's estimate is abandoned (the supervisor,
+                // which applies the same rule to the same reading, ends
+                // the run saying so).
+                if let Err(e) = efc_hw::integrator::check_reading(&reading) {
+                    refused += 1;
+                    est.fiber.current = None;
+                    tracing::error!(
+                        req = reading.req_seq,
+                        refused,
+                        "{e}: reading not used, no estimate from it"
+                    );
+                    continue;
+                }
                 let kit = kits.fiber();
                 let value = kit.model_power(reading.mean);
                 if let Some((mut h, data)) =

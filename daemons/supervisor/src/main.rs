@@ -478,6 +478,13 @@ impl Sup {
                             r.flags
                         )));
                     }
+                    // Saturated samples (the estimator refuses them too).
+                    efc_hw::integrator::check_reading(&r).map_err(|e| {
+                        Abort::Failed(format!(
+                            "{e} (it {}): too much light for its range",
+                            self.iteration
+                        ))
+                    })?;
                     reading = Some(r);
                 }
             }
@@ -932,16 +939,16 @@ impl Sup {
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let kits = Kits::new(&setup.config)?;
-    let (bus, hb) = setup.open(NAME, Duration::from_millis(50))?;
+    let (bus, hb) = setup.open(NAME, efc_bus::health::periods::SUPERVISOR)?;
     let mut monitor = Monitor::new(&bus)?;
     for n in NEEDED {
-        monitor.watch(n, Duration::from_millis(1000));
+        monitor.watch(n, efc_bus::health::periods::SUPERVISOR_DEADLINE);
     }
     // The camera beats between exposures (each possibly retried).
     let cam = &setup.config.camera;
     monitor.watch(
         CAMERA,
-        Duration::from_millis(1000)
+        efc_bus::health::periods::SUPERVISOR_DEADLINE
             + Duration::from_secs_f64(cam.exposure_s * f64::from(cam.retries + 1)),
     );
     let mut sup = Sup {
@@ -980,7 +987,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     rt.block_on(async {
         let stop = shutdown_signal();
         tokio::pin!(stop);
-        let mut beat = tokio::time::interval(Duration::from_millis(50));
+        let mut beat = tokio::time::interval(efc_bus::health::periods::SUPERVISOR);
         loop {
             tokio::select! {
                 r = sup.ctrl_in.ready() => r?,

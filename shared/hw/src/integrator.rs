@@ -16,6 +16,32 @@
 use efc_bus::schema::{MeasureRequest, PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT};
 use std::collections::VecDeque;
 
+/// Why a reading cannot be used as a measurement of the light.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Unusable {
+    /// Samples at the ADC's full scale: the mean is clipped, not the light.
+    #[error("photodiode saturated: {saturated}/{n} samples at full scale")]
+    Saturated {
+        /// Samples at full scale.
+        saturated: u32,
+        /// Samples integrated.
+        n: u32,
+    },
+}
+
+/// The rule every consumer of a reading applies (the estimator, the
+/// supervisor): a reading with a saturated sample measures the ADC's range,
+/// not the light, and is no measurement.
+pub fn check_reading(r: &PhotodiodeReading) -> Result<(), Unusable> {
+    if r.saturated > 0 {
+        return Err(Unusable::Saturated {
+            saturated: r.saturated,
+            n: r.n,
+        });
+    }
+    Ok(())
+}
+
 #[derive(Debug, Clone)]
 struct Pending {
     req: MeasureRequest,

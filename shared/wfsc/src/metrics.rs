@@ -80,3 +80,43 @@ mod tests {
         assert!((estimate_error(&e, &x) - 0.1).abs() < 1e-12);
     }
 }
+
+/// Why a measured normalized intensity is not a result.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum InvalidNi {
+    /// Below zero: detector noise below its floor after the dark is
+    /// subtracted, or a wrong calibration; never an intensity.
+    #[error("negative ({0:.3e}): below the detector's noise floor or a bad calibration")]
+    Negative(f64),
+    /// NaN or infinite.
+    #[error("not finite ({0})")]
+    NonFinite(f64),
+}
+
+/// A measured normalized intensity `ni` (dimensionless) as a result: a
+/// negative or non-finite one is not, and says why.
+pub fn reportable_ni(ni: f64) -> Result<f64, InvalidNi> {
+    if !ni.is_finite() {
+        Err(InvalidNi::NonFinite(ni))
+    } else if ni < 0.0 {
+        Err(InvalidNi::Negative(ni))
+    } else {
+        Ok(ni)
+    }
+}
+
+#[cfg(test)]
+mod reportable_tests {
+    use super::*;
+
+    #[test]
+    fn only_finite_non_negative_ni_is_a_result() {
+        assert_eq!(reportable_ni(1e-8), Ok(1e-8));
+        assert_eq!(reportable_ni(0.0), Ok(0.0));
+        assert_eq!(reportable_ni(-9.9e-8), Err(InvalidNi::Negative(-9.9e-8)));
+        assert!(reportable_ni(f64::NAN).is_err());
+        assert!(reportable_ni(f64::INFINITY).is_err());
+        let why = reportable_ni(-9.9e-8).unwrap_err().to_string();
+        assert!(why.starts_with("negative (-9.900e-8)"), "{why}");
+    }
+}
