@@ -469,6 +469,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         let mut lost = None;
         while let Some(s) = status.receive()? {
             if s.ni_smf.is_finite() {
+                // A negative NI is no result: written as NaN (printed with why).
                 let row = row_of(&s, t0);
                 if let Err(e) = csv.append(&row) {
                     lost = Some(Loss::Write(e));
@@ -740,27 +741,33 @@ fn keep_frame(
 
 /// The row of iteration status `s`, `t0` being the run's start.
 fn row_of(s: &LoopStatus, t0: Instant) -> Row {
+    let valid = |ni: f64| efc_wfsc::metrics::reportable_ni(ni).unwrap_or(f64::NAN);
     Row {
         iteration: s.iteration,
-        ni_smf: s.ni_smf,
-        ni_camera: s.ni_camera,
+        ni_smf: valid(s.ni_smf),
+        ni_camera: valid(s.ni_camera),
         dm_rms_m: s.dm_rms_m,
         dm_pv_m: s.dm_pv_m,
         t_s: t0.elapsed().as_secs_f64(),
     }
 }
 
-/// The progress line of iteration status `s`.
+/// The progress line of iteration status `s` (a negative NI printed as
+/// invalid, saying why).
 fn row_text(s: &LoopStatus, t0: Instant) -> String {
-    let camera = if s.ni_camera.is_finite() {
-        format!("  camera NI {:.3e}", s.ni_camera)
-    } else {
-        String::new()
+    use efc_wfsc::metrics::{InvalidNi, reportable_ni};
+    let camera = match reportable_ni(s.ni_camera) {
+        Ok(ni) => format!("  camera NI {ni:.3e}"),
+        Err(InvalidNi::NonFinite(_)) => String::new(),
+        Err(e) => format!("  camera NI invalid, {e}"),
+    };
+    let smf = match reportable_ni(s.ni_smf) {
+        Ok(ni) => format!("{ni:.3e}"),
+        Err(e) => format!("invalid, {e}"),
     };
     format!(
-        "it {:3}  SMF NI {:.3e}{camera}  DM rms {:6.2} nm  t {:7.2} s",
+        "it {:3}  SMF NI {smf}{camera}  DM rms {:6.2} nm  t {:7.2} s",
         s.iteration,
-        s.ni_smf,
         s.dm_rms_m * 1e9,
         t0.elapsed().as_secs_f64()
     )
