@@ -404,6 +404,19 @@ impl Config {
                 ));
             }
         }
+        // After the deadlines: the issue's 0.001 ms heartbeat with its
+        // 0.002 ms deadline is refused for the deadline first.
+        let min_hb = efc_hw::devices::MIN_HEARTBEAT_MS;
+        if dm.heartbeat_ms < min_hb {
+            return Err(ParamError::new(
+                "dm.heartbeat_ms",
+                format!(
+                    "must be at least {min_hb} ms (the DM writer polls the watched daemons' \
+                     health at this period), got {}",
+                    dm.heartbeat_ms
+                ),
+            ));
+        }
         let sup_ms = periods::SUPERVISOR_DEADLINE.as_secs_f64() * 1e3;
         if beats * (dm.heartbeat_ms + dm.settle_ms) > sup_ms {
             return Err(ParamError::new(

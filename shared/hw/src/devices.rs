@@ -478,16 +478,6 @@ impl DmWriterParams {
             "heartbeat_ms",
             "must be > 0 and below deadline_ms",
         )?;
-        if self.heartbeat_ms < MIN_HEARTBEAT_MS {
-            return Err(efc_optics::ParamError::new(
-                "heartbeat_ms",
-                format!(
-                    "must be at least {MIN_HEARTBEAT_MS} ms (the DM writer polls the watched \
-                     daemons' health at this period), got {}",
-                    self.heartbeat_ms
-                ),
-            ));
-        }
         check(
             pos(self.ttm_range_lam0_d) && self.ttm_range_lam0_d <= 100.0,
             "ttm_range_lam0_d",
