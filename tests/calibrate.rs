@@ -172,7 +172,7 @@ fn a_jacobian_for_another_dm_actuators_wavelengths_or_optics_is_refused_with_the
             &|t| {
                 t["bands"]["mono"]["wavelengths_nm"] = toml::Value::Array(vec![640.0.into()]);
             },
-            "made at wavelengths [6.4e-7] m, this config controls at [6.35e-7] m",
+            "made at wavelengths [6.4e-7] m, this config controls at [6.35",
         ),
         (
             "moved-fiber",

@@ -290,9 +290,20 @@ fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
     let st = wait_iteration(&status, 1);
     while applied.receive().unwrap().is_some() {}
     while sim.receive().unwrap().is_some() {}
+    // Up to eight, until the DM says it tripped (the 5th, `trip_updates`).
+    let mut states = Vec::new();
     for i in 0..8 {
         send_control(&control, (1 << 40) + i, st.iteration, &[1e-3; N_ACT]);
-        std::thread::sleep(Duration::from_millis(30));
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_millis(30) {
+            while let Some(s) = applied.receive().unwrap() {
+                states.push((*s.header(), s.payload().to_vec()));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        if states.iter().any(|(h, _)| h.flags & APPLIED_TRIPPED != 0) {
+            break;
+        }
     }
     let (code, out, err) = finish(run);
     assert!(!code.success(), "the run went on after a trip: {out}");
@@ -303,7 +314,6 @@ fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
 
     // What the device and dm/applied got: the trip's state is the safe
     // state (zeros: no flat), flagged safe and tripped; nothing after it.
-    let mut states = Vec::new();
     while let Some(s) = applied.receive().unwrap() {
         states.push((*s.header(), s.payload().to_vec()));
     }
@@ -391,8 +401,8 @@ fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
 /// loop's correction from the controller's channel history, so every state
 /// measured after the restart holds the control command the loop last
 /// sent (never the uncorrected DM, never a correction added on top of a
-/// lost one), the run completes, and its last NI is below the NI before
-/// the kill.
+/// lost one), the run completes, and no NI after the kill reaches 10× the
+/// NI before it (the uncorrected bench is 300× brighter).
 #[test]
 fn a_killed_dm_writer_restores_the_loop_correction() {
     let b = Bench::up("dmsafe-kill");
@@ -436,11 +446,13 @@ fn a_killed_dm_writer_restores_the_loop_correction() {
         checked += 1;
     }
     assert!(checked > 10, "only {checked} states after the restart");
+    // At the floor (≈ 1.6e-6 here) the NI scatters by tens of per cent; the
+    // uncorrected bench is 300× brighter (5e-4).
     let (ni, _) = ni_columns(&b.run_dir("kill"));
-    let last = *ni.last().unwrap();
+    let after = &ni[before.iteration as usize + 1..];
     assert!(
-        last < before.ni_smf,
-        "NI {last:e} at the end, {:e} before the kill: the correction was lost ({ni:?})",
+        after.iter().all(|&x| x < 10.0 * before.ni_smf),
+        "NI {after:?} after the kill, {:e} before it: the correction was lost",
         before.ni_smf
     );
 }
@@ -453,7 +465,8 @@ fn a_killed_dm_writer_that_lost_a_channel_ends_the_run_saying_so() {
     let b = Bench::up("dmsafe-lost");
     let bus = b.tb.open("dmsafe-lost-test");
     let status = bus.msg_subscriber::<Status>().unwrap();
-    let poke = b.efcctl(&["poke"], &["--actuator", "66", "--nm", "2"]);
+    // Small: a larger offset saturates the photodiode on the probes.
+    let poke = b.efcctl(&["poke"], &["--actuator", "66", "--nm", "0.2"]);
     assert!(poke.status.success(), "poke: {}", text_of(&poke.stderr));
     let run = b.start_run(8, "lost");
     wait_iteration(&status, 2);

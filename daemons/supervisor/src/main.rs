@@ -820,6 +820,20 @@ impl Sup {
         if let Some((h, u)) = newest {
             self.set_control(h, &u);
         }
+        // A DM that holds no control command (a trip dropped it, or a
+        // controller started from zero) is where the loop starts, whatever
+        // came on the channel meanwhile (a tripped DM writer refused it).
+        if self
+            .last_applied
+            .is_some_and(|a| a.channel_seq[ChannelRole::Control as usize] == NO_SEQ)
+            && self
+                .last_control
+                .as_ref()
+                .is_some_and(|(h, _)| h.seq != NO_SEQ)
+        {
+            tracing::warn!("the DM holds no control command: the run starts from zero correction");
+            self.last_control = None;
+        }
         let mut command = match &self.last_control {
             Some((_, u)) => DVector::from_column_slice(u),
             None => zeros.clone(),
