@@ -166,25 +166,6 @@ fn wait_iteration(status: &efc_bus::MsgSubscriber<Status>, it: u64) -> LoopStatu
     }
 }
 
-/// The pid of daemon `name` of the instance with `prefix`.
-fn pid_of(name: &str, prefix: &str) -> Option<u32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-        if args.first().is_some_and(|a| a.ends_with(name.as_bytes()))
-            && args.contains(&prefix.as_bytes())
-        {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 /// Sends control command `u` [m] as if from a controller (seq `seq`, for
 /// iteration `it`).
 fn send_control(p: &SlicePublisher<DmControl>, seq: u64, it: u64, u: &[f64]) {

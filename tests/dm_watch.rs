@@ -82,25 +82,6 @@ fn signal(pid: u32, sig: Signal) {
     let _ = kill_process(Pid::from_raw(pid as i32).unwrap(), sig);
 }
 
-/// The pid of daemon `name` of the instance with iceoryx2 prefix `prefix`.
-fn pid_of(name: &str, prefix: &str) -> Option<u32> {
-    for e in std::fs::read_dir("/proc").ok()?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
-        if args.first().is_some_and(|a| a.ends_with(name.as_bytes()))
-            && args.contains(&prefix.as_bytes())
-        {
-            return Some(pid);
-        }
-    }
-    None
-}
-
 /// User + system CPU time of process `pid` [s].
 fn cpu_s(pid: u32) -> f64 {
     let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();

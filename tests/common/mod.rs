@@ -132,3 +132,23 @@ pub fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
         })
         .unzip()
 }
+
+/// The pid of daemon `name` of the instance with iceoryx2 prefix `prefix`
+/// (its command line names the prefix).
+pub fn pid_of(name: &str, prefix: &str) -> Option<u32> {
+    for e in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|&b| b == 0).collect();
+        if args.first().is_some_and(|a| a.ends_with(name.as_bytes()))
+            && args.contains(&prefix.as_bytes())
+        {
+            return Some(pid);
+        }
+    }
+    None
+}
