@@ -9,9 +9,8 @@
 //! * a malformed recording makes `efcctl replay` exit with code 2 and name
 //!   the byte offset of the bad point, replaying every record before it.
 
-mod common;
-
-use common::s;
+use crate::common;
+use crate::common::s;
 use efc_bus::recording::{RecordingHeader, RecordingReader, RecordingWriter};
 use efc_bus::topics::all_topics;
 use efc_bus::{BusParams, SCHEMA_VERSION, Sizing, tap, testdata};

@@ -4,8 +4,7 @@
 //! deadlines and its restart is heard again; a recording replays
 //! byte-identically and a truncated one is reported with its offset.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{RecordingReader, RecordingWriter};
 use efc_bus::tap::{self, Recorder, Timing};
 use efc_bus::testdata::{max_len, pattern};

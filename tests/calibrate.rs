@@ -8,8 +8,7 @@
 //! controller's first heartbeat on the bus, which it opens only once the
 //! config and its Jacobian file are good.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{self, Record};
 use efc_bus::schema::{DmChannelHeader, NO_SEQ};
 use efc_bus::tap::sink;

@@ -7,8 +7,7 @@
 //! or splitting a record. Every wait is for an observable state (a message,
 //! a file, an exit), with a generous deadline.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, SimDm, Status};
@@ -17,18 +16,6 @@ use rustix::process::{Pid, Signal, kill_process};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
-
-/// HCST-T at N = 64 with `edit` applied, in a temp file of this test's bus.
-fn config(tb: &TestBus, edit: impl Fn(&mut toml::Table)) -> PathBuf {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-        .unwrap();
-    let mut t: toml::Table = toml::from_str(&text).unwrap();
-    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
-    edit(&mut t);
-    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
-    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
-    path
-}
 
 fn efcctl(args: &[String]) -> Output {
     let out = Command::new(env!("CARGO_BIN_EXE_efcctl"))
@@ -42,27 +29,6 @@ fn efcctl(args: &[String]) -> Output {
         String::from_utf8_lossy(&out.stderr)
     );
     out
-}
-
-/// Files removed and `efcctl down` run at the end, however the test ends.
-struct Cleanup {
-    down: Option<Vec<String>>,
-    files: Vec<PathBuf>,
-}
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        if let Some(args) = &self.down {
-            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-                .arg("down")
-                .args(args)
-                .output();
-        }
-        for p in &self.files {
-            let _ = std::fs::remove_dir_all(p);
-            let _ = std::fs::remove_file(p);
-        }
-    }
 }
 
 fn daemon(exe: &str, cfg: &Path, tb: &TestBus, extra: &[&str]) -> Proc {
@@ -128,7 +94,7 @@ fn through_the_device(
 fn poke_and_flat_reach_the_device_as_sent() {
     let tb = TestBus::new("poke");
     // No watched daemon: the DM writer takes the operator's channels alone.
-    let cfg_path = config(&tb, |t| {
+    let cfg_path = n64_config(&tb, |t| {
         let mut dm = toml::Table::new();
         dm.insert("watch".into(), toml::Value::Array(vec![]));
         t.insert("dm".into(), toml::Value::Table(dm));
@@ -136,8 +102,9 @@ fn poke_and_flat_reach_the_device_as_sent() {
     let dir = std::env::temp_dir().join(format!("{}flat", tb.params.prefix));
     std::fs::create_dir_all(&dir).unwrap();
     let _cleanup = Cleanup {
-        down: None,
+        args: Vec::new(),
         files: vec![cfg_path.clone(), dir.clone()],
+        stopped: Vec::new(),
     };
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let _plant = daemon(env!("CARGO_BIN_EXE_efc-plant"), &cfg_path, &tb, &[]);
@@ -267,18 +234,18 @@ const IDLE: u32 = 0;
 /// `/dev/cpu_dma_latency` open from the start of the run (the shipped
 /// `cpu_wakeup_latency_us = 0`) until it ends, and not before or after.
 #[test]
-#[ignore = "open: no loop/status with state Paused within 60 s after `efcctl pause` (whether the supervisor publishes one on a pause is not yet looked into)"]
 fn pause_resume_ctrl_c_and_stop_drive_the_loop_and_the_pm_qos_request_lasts_the_run() {
     let tb = TestBus::new("claims-run");
-    let cfg_path = config(&tb, |_| {});
+    let cfg_path = n64_config(&tb, |_| {});
     let out_dir = std::env::temp_dir().join(format!("{}run", tb.params.prefix));
     let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
     args.extend(tb.args());
     let mut up = s(&["up"]);
     up.extend(args.clone());
     let _cleanup = Cleanup {
-        down: Some(args.clone()),
+        args: args.clone(),
         files: vec![cfg_path.clone(), out_dir.clone()],
+        stopped: Vec::new(),
     };
     assert!(efcctl(&up).status.success(), "efcctl up");
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
@@ -398,14 +365,15 @@ type Message = (Vec<u8>, Vec<u8>);
 /// valid recording read to its end, the first closed just past 1 MiB (at a
 /// record boundary), and together they hold every message sent, once.
 #[test]
-#[ignore = "open: a rotated file measured 6.78 MB for --max-mb 1 (the recorder's rotation rule or this bound is wrong; not yet looked into)"]
+
 fn the_recorder_rotates_at_max_mb_without_losing_a_message() {
     let tb = TestBus::new("rotate");
-    let cfg_path = config(&tb, |_| {});
+    let cfg_path = n64_config(&tb, |_| {});
     let dir = std::env::temp_dir().join(format!("{}rec", tb.params.prefix));
     let _cleanup = Cleanup {
-        down: None,
+        args: Vec::new(),
         files: vec![cfg_path.clone(), dir.clone()],
+        stopped: Vec::new(),
     };
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let bus = Bus::open(&tb.params, "test-rotate", cfg.bus_sizing()).unwrap();

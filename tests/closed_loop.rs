@@ -8,8 +8,7 @@
 //! camera frames; and both modes with the shipped, noisy HCST-T config
 //! (`efcctl demo`).
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording;
 use efc_bus::schema::{DmChannelHeader, NO_SEQ};
 use efc_bus::topics::{DmControl, Topic};

@@ -5,8 +5,7 @@
 //! reading never mixes two DM states; the DM writer goes to its safe state
 //! on SIGTERM and when the daemon that commands it dies.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmProbe, DmUser, Frame, Measure, PdReading};
 use efc_bus::{Bus, Monitor};

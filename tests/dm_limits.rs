@@ -7,8 +7,7 @@
 //! exit 2 naming the key and the device's limit; and `poke --nm 1e6` on
 //! the shipped limits gives the device no height beyond the stroke.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::Bus;
 use efc_bus::topics::SimDm;
 use std::path::PathBuf;

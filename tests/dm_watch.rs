@@ -14,8 +14,7 @@
 //!   the DM in its safe state within its deadline plus 500 ms, and the DM writer's CPU
 //!   use stays small.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmUser, SimDm, Status};
 use efc_bus::{Bus, Monitor};
@@ -26,21 +25,16 @@ use std::time::{Duration, Instant};
 
 /// The HCST-T config at N = 64 with `[dm]` keys `dm` set, in a temp file.
 fn config(tb: &TestBus, dm: &[(&str, toml::Value)]) -> PathBuf {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-        .unwrap();
-    let mut t: toml::Table = toml::from_str(&text).unwrap();
-    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
-    let section = t
-        .entry("dm")
-        .or_insert_with(|| toml::Value::Table(Default::default()))
-        .as_table_mut()
-        .unwrap();
-    for (k, v) in dm {
-        section.insert(k.to_string(), v.clone());
-    }
-    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
-    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
-    path
+    n64_config(tb, |t| {
+        let section = t
+            .entry("dm")
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .unwrap();
+        for (k, v) in dm {
+            section.insert(k.to_string(), v.clone());
+        }
+    })
 }
 
 fn efcctl(cmd: &str, args: &[String], extra: &[&str]) -> Output {
@@ -51,31 +45,6 @@ fn efcctl(cmd: &str, args: &[String], extra: &[&str]) -> Output {
         .stdin(Stdio::null())
         .output()
         .unwrap()
-}
-
-/// `efcctl down` and the temp files, always.
-struct Cleanup {
-    args: Vec<String>,
-    files: Vec<PathBuf>,
-    stopped: Vec<u32>,
-}
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        for &pid in &self.stopped {
-            signal(pid, Signal::CONT);
-        }
-        let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-            .arg("down")
-            .args(&self.args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status();
-        for p in &self.files {
-            let _ = std::fs::remove_dir_all(p);
-            let _ = std::fs::remove_file(p);
-        }
-    }
 }
 
 fn signal(pid: u32, sig: Signal) {

@@ -18,9 +18,9 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// The largest relative spread of (NI(r) − NI(0))/r² over the
-/// displacements of one direction: quadratic within a factor 2 (not yet
-/// measured; the test prints it).
-const QUAD_SPREAD: f64 = 1.0;
+/// displacements of one direction (measured: 1.7e-3 to 2.9e-2, largest
+/// across the fiber's radial direction where a is smallest).
+const QUAD_SPREAD: f64 = 0.1;
 /// a(0°)/a(90°): RESULTS.md's tip-tilt table, 7.1e-8 – 7.2e-8 along x over
 /// 4.0e-9 – 4.3e-9 along y at 1 % λ0/D (16.5 – 18.0); the test allows 10 %.
 const RADIAL_OVER_ACROSS: f64 = 17.0;
@@ -38,8 +38,10 @@ fn column(csv: &str, name: &str) -> Vec<f64> {
 }
 
 /// The default (noisy, mismatched) plant: fiber EFC with pairwise probing
-/// lowers the SMF NI by more than 100× in 4 iterations, the run directory has
-/// every product, and the pixel-aperture NI stays above the SMF NI.
+/// lowers the SMF NI by more than 1e5× in 4 iterations (measured 4.0e5×:
+/// 1.37e-4 → 3.4e-10, where the shipped photodiode noise stalls it), the run
+/// directory has every product, and the pixel-aperture NI, which fiber EFC
+/// does not dig, stays more than 1e5× above the SMF NI (measured 5.2e5×).
 #[test]
 fn closed_loop_writes_products_and_converges() {
     let out = scratch("loop");
@@ -77,9 +79,9 @@ fn closed_loop_writes_products_and_converges() {
     let smf = column(&csv, "smf_ni_f0");
     let pix = column(&csv, "pixel_aperture_ni_f0");
     assert_eq!(smf.len(), 5);
-    assert!(smf[4] < smf[0] / 100.0, "SMF NI {smf:?}");
+    assert!(smf[4] < smf[0] / 1e5, "SMF NI {smf:?}");
     assert!(
-        pix[4] > 10.0 * smf[4],
+        pix[4] > 1e5 * smf[4],
         "pixel-aperture {pix:?} vs SMF {smf:?}"
     );
     // The DM map written is the one the loop left (nonzero, finite).

@@ -17,12 +17,11 @@
 //!
 //! RELIABILITY.md has the table of outcomes.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{self, Record};
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmControl, Estimate, Measure, PdReading, SimDm, Status, Topic};
-use rustix::process::{Pid, Signal, kill_process};
+use rustix::process::Signal;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -33,20 +32,6 @@ const DM_DEADLINE_MS: f64 = 300.0;
 /// The supervisor's deadline for the daemons it needs.
 const SUP_DEADLINE_MS: f64 = 1000.0;
 
-fn config(tb: &TestBus) -> PathBuf {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-        .unwrap();
-    let mut t: toml::Table = toml::from_str(&text).unwrap();
-    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
-    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
-    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
-    path
-}
-
-fn signal(pid: u32, sig: Signal) {
-    let _ = kill_process(Pid::from_raw(pid as i32).unwrap(), sig);
-}
-
 /// Files and directories removed at the end of a case, always.
 struct Files(Vec<PathBuf>);
 
@@ -56,26 +41,6 @@ impl Drop for Files {
             let _ = std::fs::remove_dir_all(p);
             let _ = std::fs::remove_file(p);
         }
-    }
-}
-
-/// `efcctl down` (continuing a stopped daemon first), always.
-struct Cleanup {
-    args: Vec<String>,
-    stopped: Option<u32>,
-}
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        if let Some(pid) = self.stopped {
-            signal(pid, Signal::CONT);
-        }
-        let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-            .arg("down")
-            .args(&self.args)
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status();
     }
 }
 
@@ -95,7 +60,7 @@ fn header<T: bytemuck::Pod>(r: &Record) -> T {
 
 fn case(daemon: &str, sig: Signal, sig_name: &str) {
     let tb = TestBus::new(&format!("fault-{}", &daemon[4..]));
-    let cfg_path = config(&tb);
+    let cfg_path = n64_config(&tb, |_| {});
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let rec_dir = std::env::temp_dir().join(format!("{}rec", tb.params.prefix));
     let run_dir = std::env::temp_dir().join(format!("{}run", tb.params.prefix));
@@ -111,7 +76,8 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
     ]);
     let mut cleanup = Cleanup {
         args: args.clone(),
-        stopped: None,
+        files: Vec::new(),
+        stopped: Vec::new(),
     };
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
     let up = Command::new(efcctl)
@@ -167,10 +133,10 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
     let t_signal = efc_bus::clock::now_ns();
     signal(pid, sig);
     if sig == Signal::STOP {
-        cleanup.stopped = Some(pid);
+        cleanup.stopped = vec![pid];
         std::thread::sleep(Duration::from_millis(1500));
         signal(pid, Signal::CONT);
-        cleanup.stopped = None;
+        cleanup.stopped.clear();
     }
     // The run ends by itself: completed or failed, never hung.
     let end = Instant::now() + Duration::from_secs(90);
@@ -366,10 +332,31 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
             log.display()
         );
     }
-    let sup_log = std::fs::read_to_string(log_dir.join("efc-supervisor.log")).unwrap_or_default();
+    // The end of every daemon's log (the supervisor's longer), for a failure.
     let sup_tail: String = {
-        let lines: Vec<&str> = sup_log.lines().collect();
-        lines[lines.len().saturating_sub(25)..].join("\n")
+        let mut names: Vec<PathBuf> = std::fs::read_dir(&log_dir)
+            .map(|d| d.flatten().map(|e| e.path()).collect())
+            .unwrap_or_default();
+        names.sort();
+        names
+            .iter()
+            .filter(|p| p.extension().is_some_and(|e| e == "log"))
+            .map(|p| {
+                let text = std::fs::read_to_string(p).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
+                let keep = if p.ends_with("efc-supervisor.log") {
+                    25
+                } else {
+                    8
+                };
+                format!(
+                    "--- {}:\n{}",
+                    p.display(),
+                    lines[lines.len().saturating_sub(keep)..].join("\n")
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("\n")
     };
     // Stateless daemons and hangs: the run completes. The estimator,
     // controller or supervisor restarted: the run ends saying who.
@@ -378,13 +365,13 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
         assert!(
             !run_status.success() && run_err.contains(daemon),
             "{daemon} {sig_name}: the run should end naming {daemon}: {run_err}\n\
-             supervisor's log:\n{sup_tail}"
+             the daemons' logs:\n{sup_tail}"
         );
     } else {
         assert!(
             run_status.success(),
             "{daemon} {sig_name}: the run should complete: {run_err}\n\
-             supervisor's log:\n{sup_tail}"
+             the daemons' logs:\n{sup_tail}"
         );
     }
     let rows = std::fs::read_to_string(run_dir.join("iterations.csv"))
@@ -446,7 +433,7 @@ cases! {
 #[test]
 fn a_restarted_controller_zeroes_the_correction_and_the_next_run_starts_from_it() {
     let tb = TestBus::new("ctlrestart");
-    let cfg_path = config(&tb);
+    let cfg_path = n64_config(&tb, |_| {});
     let run1 = std::env::temp_dir().join(format!("{}run1", tb.params.prefix));
     let run2 = std::env::temp_dir().join(format!("{}run2", tb.params.prefix));
     let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
@@ -454,7 +441,8 @@ fn a_restarted_controller_zeroes_the_correction_and_the_next_run_starts_from_it(
     let _files = Files(vec![cfg_path.clone(), run1.clone(), run2.clone()]);
     let _cleanup = Cleanup {
         args: args.clone(),
-        stopped: None,
+        files: Vec::new(),
+        stopped: Vec::new(),
     };
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
     let ok = |c: &mut Command, what: &str| {

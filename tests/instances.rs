@@ -16,8 +16,7 @@
 //! Every step waits for an observable state (an exit, a line, a file, a
 //! heartbeat), with generous deadlines: the machine is shared.
 
-mod common;
-use common::*;
+use crate::common::*;
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};

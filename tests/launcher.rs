@@ -3,8 +3,7 @@
 //! daemon is restarted, and `down` leaves no process, pid file or iceoryx2
 //! file of the instance behind.
 
-mod common;
-use common::*;
+use crate::common::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

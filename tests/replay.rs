@@ -20,8 +20,7 @@
 //! config's `[plant]`, efc-plant's seed 1) at the DM state each estimate
 //! names, in √NI units.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{self, Record};
 use efc_bus::schema::*;
 use efc_bus::tap::sink;
@@ -253,20 +252,27 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
     );
 }
 
-/// The recorded estimates against the plant's truth: for each estimate, the
-/// truth bench's fibxel field at the recorded `dm/applied` heights it names
-/// (efc-wfsc's `Simulation::truth_values` with the config's `[plant]` and
-/// seed 1: the actuator gain errors efc-plant draws), divided by √P0 of the
-/// truth. The pairwise estimate is noisy (photodiode noise) and does not
-/// model the plant's vortex leakage (1.5e-3) and other polarization
-/// (5e-3), so it is compared to a tolerance on |x̂ − x| / |x|. Not yet
-/// measured (the test prints each value): BOUND = 1 only requires each
-/// estimate to be nearer the truth than zero is, in amplitude and phase.
+/// The recorded estimates against the plant's truth. For each estimate,
+/// the truth is the truth bench's fibxel field at the `dm/applied` heights
+/// of the unprobed state the estimate names (efc-wfsc's
+/// `Simulation::truth_values` with the config's `[plant]` and seed 1: the
+/// actuator gain errors efc-plant draws), divided by √P0 of the truth.
+///
+/// Two checks, with what was measured on the fixture (3 iterations, N = 64):
+/// - the truth is the light the photodiode measured: the recorded SMF NI of
+///   each iteration is the truth's |x|² plus the plant's incoherent floor
+///   (the other polarization, the leakage: 1.7–1.8e-6 where the coherent
+///   truth is 2e-7), within `0.1·|x|² + FLOOR` (measured: 8 % at 4.7e-4,
+///   +1.0e-6 at 4.9e-6, +1.5e-6 at 2.0e-7);
+/// - where the coherent truth dominates (|x|² ≥ 2·FLOOR), the pairwise
+///   estimate is within `BOUND` of it in |x̂ − x| / |x| (measured 0.24 and
+///   0.36: the model lacks the plant's gain errors, Lyot shift and fiber
+///   offset). Below that the estimate measures the floor, not the field.
 #[test]
-#[ignore = "open: the recorded estimate differs from this truth computation by a relative error of 1.1 (iteration 1, fibxel 0): the truth's normalisation or phase reference against the model's units is not yet settled"]
 fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
     use efc_wfsc::sim::{EstimatorKind, Mode, SimSettings, Simulation};
-    const BOUND: f64 = 1.0;
+    const BOUND: f64 = 0.5;
+    const FLOOR: f64 = 2e-6;
     let cfg = efc_config::Config::load(&Path::new(DATA).join("config.toml")).unwrap();
     let records: Vec<Record> = recording::open_file(&Path::new(DATA).join("run.efcrec"))
         .unwrap()
@@ -280,6 +286,17 @@ fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
             (h.applied_seq, f64s(&r.payload))
         })
         .collect();
+    // The SMF NI measured at each iteration's unprobed state.
+    let mut measured = std::collections::BTreeMap::new();
+    for r in records
+        .iter()
+        .filter(|r| r.topic == efc_bus::topics::Status::ID)
+    {
+        let st: LoopStatus = bytemuck::pod_read_unaligned(&r.header);
+        if st.ni_smf.is_finite() {
+            measured.entry(st.iteration).or_insert(st.ni_smf);
+        }
+    }
     let band = cfg.band(efc_config::BandKind::Mono).unwrap();
     let settings = SimSettings {
         mode: Mode::Fiber,
@@ -290,43 +307,43 @@ fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
         seed: 1,
     };
     let sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
-    let mut checked = 0;
-    let mut worst = 0.0f64;
+    let p0 = sim.truth().channels()[0].p0;
+    let (mut against_light, mut against_estimate) = (0, 0);
     for r in records.iter().filter(|r| r.topic == Estimate::ID) {
         let h: EstimateHeader = bytemuck::pod_read_unaligned(&r.header);
+        assert_eq!(h.n_wavelengths, 1, "the fixture is monochromatic");
+        assert_eq!(h.n, 1, "the fixture has one fiber");
         let u = applied
             .get(&h.dm_applied_seq)
             .unwrap_or_else(|| panic!("estimate {} names an unrecorded DM state", h.seq));
+        let x = sim.truth_values(0, &nalgebra::DVector::from_column_slice(u))[0] / p0.sqrt();
         let v = f64s(&r.payload);
-        let n_ch = h.n_wavelengths as usize;
-        let per = h.n as usize / n_ch;
-        for c in 0..n_ch {
-            let p0 = sim.truth().channels()[c].p0;
-            let truth: Vec<efc_optics::C64> = sim
-                .truth_values(c, &nalgebra::DVector::from_column_slice(u))
-                .iter()
-                .map(|x| x / p0.sqrt())
-                .collect();
-            assert_eq!(truth.len(), per, "fibxels per wavelength");
-            for (f, x) in truth.iter().enumerate() {
-                let k = c * per + f;
-                let est = efc_optics::C64::new(v[2 * k], v[2 * k + 1]);
-                let rel = (est - x).norm() / x.norm();
-                println!(
-                    "iteration {}: estimate {est:.3e}, truth {x:.3e} (NI {:.3e}), relative error {rel:.3e}",
-                    h.iteration,
-                    x.norm_sqr()
-                );
-                worst = worst.max(rel);
-                assert!(
-                    rel <= BOUND,
-                    "iteration {} fibxel {f}: estimate {est:e}, truth {x:e}: relative error {rel:e}",
-                    h.iteration
-                );
-                checked += 1;
-            }
+        let est = efc_optics::C64::new(v[0], v[1]);
+        let rel = (est - x).norm() / x.norm();
+        let ni = x.norm_sqr();
+        let m = measured[&h.iteration];
+        println!(
+            "iteration {}: truth NI {ni:.3e}, measured {m:.3e}; estimate {est:.3e}, \
+             truth {x:.3e}, relative error {rel:.3e}",
+            h.iteration
+        );
+        assert!(
+            (m - ni).abs() <= 0.1 * ni + FLOOR,
+            "iteration {}: measured NI {m:e} is not the truth's {ni:e} plus the floor",
+            h.iteration
+        );
+        against_light += 1;
+        if ni >= 2.0 * FLOOR {
+            assert!(
+                rel <= BOUND,
+                "iteration {}: estimate {est:e}, truth {x:e}: relative error {rel:e}",
+                h.iteration
+            );
+            against_estimate += 1;
         }
     }
-    assert!(checked >= 3, "only {checked} fibxels checked");
-    println!("worst relative error {worst:.3e}");
+    assert!(
+        against_light >= 3 && against_estimate >= 2,
+        "only {against_light} estimates checked against the light, {against_estimate} against the field"
+    );
 }

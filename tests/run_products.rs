@@ -17,8 +17,7 @@
 //! the daemons, e.g. a build of an earlier commit) instead of this build's.
 //! RELIABILITY.md has the outcomes.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{self, Record};
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, Measure, PdReading, Status, Topic};

@@ -8,49 +8,12 @@
 //! bad calibration, never a physical intensity) is never reported as a
 //! result: `efcctl run` writes it as NaN and says why.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::recording::{self, Record};
 use efc_bus::schema::*;
 use efc_bus::topics::{ControlIn, ControlOut, Estimate, PdReading, Status, Topic};
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// The HCST-T config at N = 64 with `edit` applied, in a temp file.
-fn config(tb: &TestBus, edit: impl Fn(&mut toml::Table)) -> PathBuf {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-        .unwrap();
-    let mut t: toml::Table = toml::from_str(&text).unwrap();
-    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
-    edit(&mut t);
-    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
-    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
-    path
-}
-
-/// `efcctl down` and the temp files, always.
-struct Cleanup {
-    args: Vec<String>,
-    files: Vec<PathBuf>,
-}
-
-impl Drop for Cleanup {
-    fn drop(&mut self) {
-        if !self.args.is_empty() {
-            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-                .arg("down")
-                .args(&self.args)
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .status();
-        }
-        for p in &self.files {
-            let _ = std::fs::remove_dir_all(p);
-            let _ = std::fs::remove_file(p);
-        }
-    }
-}
 
 fn header<T: bytemuck::Pod>(r: &Record) -> T {
     bytemuck::pod_read_unaligned(&r.header[..std::mem::size_of::<T>()])
@@ -69,7 +32,7 @@ fn smf_ni(out: &std::path::Path) -> Vec<f64> {
 #[test]
 fn a_saturated_photodiode_ends_the_run_saying_so() {
     let tb = TestBus::new("sat");
-    let cfg_path = config(&tb, |t| {
+    let cfg_path = n64_config(&tb, |t| {
         t["plant"]["photodiode"]["full_scale_e"] = toml::Value::Float(1.0);
     });
     let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
@@ -80,6 +43,7 @@ fn a_saturated_photodiode_ends_the_run_saying_so() {
     let _cleanup = Cleanup {
         args: args.clone(),
         files: vec![cfg_path.clone(), run_dir.clone(), log_dir.clone()],
+        stopped: Vec::new(),
     };
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
     let up = Command::new(efcctl)
@@ -151,13 +115,14 @@ fn a_saturated_photodiode_ends_the_run_saying_so() {
 #[test]
 fn a_negative_ni_is_never_reported_as_a_result() {
     let tb = TestBus::new("negni");
-    let cfg_path = config(&tb, |_| {});
+    let cfg_path = n64_config(&tb, |_| {});
     let mut args = s(&["--config", cfg_path.to_str().unwrap()]);
     args.extend(tb.args());
     let run_dir = std::env::temp_dir().join(format!("{}run", tb.params.prefix));
     let _cleanup = Cleanup {
         args: Vec::new(),
         files: vec![cfg_path.clone(), run_dir.clone()],
+        stopped: Vec::new(),
     };
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
     let bus = efc_bus::Bus::open(&tb.params, "efc-supervisor", cfg.bus_sizing()).unwrap();

@@ -152,3 +152,52 @@ pub fn pid_of(name: &str, prefix: &str) -> Option<u32> {
     }
     None
 }
+
+/// HCST-T (`config/hcst-t.toml`) at N = 64 with `edit` applied, written
+/// to a temp file named after `tb`'s prefix.
+pub fn n64_config(tb: &TestBus, edit: impl FnOnce(&mut toml::Table)) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
+        .unwrap();
+    let mut t: toml::Table = toml::from_str(&text).unwrap();
+    t["optics"]["pupil_samples"] = toml::Value::Integer(64);
+    edit(&mut t);
+    let path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
+    std::fs::write(&path, toml::to_string(&t).unwrap()).unwrap();
+    path
+}
+
+/// Sends `sig` to process `pid` (an error, such as a process gone, is ignored).
+pub fn signal(pid: u32, sig: rustix::process::Signal) {
+    if let Some(p) = rustix::process::Pid::from_raw(pid as i32) {
+        let _ = rustix::process::kill_process(p, sig);
+    }
+}
+
+/// What a test leaves behind, undone however it ends: the `stopped`
+/// processes continued (SIGCONT), then `efcctl down <args>` (when `args`
+/// is not empty), then `files` (files or directories) removed.
+pub struct Cleanup {
+    pub args: Vec<String>,
+    pub files: Vec<std::path::PathBuf>,
+    pub stopped: Vec<u32>,
+}
+
+impl Drop for Cleanup {
+    fn drop(&mut self) {
+        for &pid in &self.stopped {
+            signal(pid, rustix::process::Signal::CONT);
+        }
+        if !self.args.is_empty() {
+            let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+                .arg("down")
+                .args(&self.args)
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .status();
+        }
+        for p in &self.files {
+            let _ = std::fs::remove_dir_all(p);
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}

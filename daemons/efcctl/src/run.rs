@@ -448,6 +448,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         rows: Vec::new(),
     };
     let mut last_progress = Instant::now();
+    let mut paused = false;
     // The supervisor holds the run: if it dies or restarts, the run is lost.
     let mut supervisor = efc_bus::Monitor::new(&bus)?;
     supervisor.watch("efc-supervisor", Duration::from_secs(1));
@@ -480,6 +481,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
                 }
                 last_progress = Instant::now();
             }
+            // Paused by an operator: waiting is no stall.
+            paused = efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Paused);
             if efc_daemon::RunState::from_u32(s.state) == Some(efc_daemon::RunState::Idle) {
                 // Without a row yet, an idle status may be an earlier
                 // run's: the supervisor confirms.
@@ -498,6 +501,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
             0 => {}
             SIGINT => break End::Interrupted,
             n => break End::Lost(Loss::Signal(n)),
+        }
+        if paused {
+            last_progress = Instant::now();
         }
         if last_progress.elapsed() > Duration::from_secs_f64(a.stall_s) {
             bail!("no progress for {} s; see `efcctl status`", a.stall_s);

@@ -40,8 +40,9 @@ struct Feed {
     /// The Jacobian at the command of the iteration being estimated,
     /// computed when that command was published.
     lin: Ahead<Linearization>,
-    /// (iteration, estimator, first request).
-    current: Option<(u64, PairwiseEstimator, u64)>,
+    /// (iteration, estimator, first request, the unprobed DM state it
+    /// estimates: its `dm/applied` sequence number).
+    current: Option<(u64, PairwiseEstimator, u64, u64)>,
 }
 
 /// Feeds one measurement (`values` in model units, one per sensed element)
@@ -68,11 +69,11 @@ fn feed(
                 step: Step::Unprobed,
                 values,
             })?;
-            f.current = Some((req.iteration, est, req.req_seq));
+            f.current = Some((req.iteration, est, req.req_seq, req.dm_applied_seq));
             Ok(None)
         }
         Some(MeasureRole::Probe) => {
-            let Some((it, est, first)) = f.current.as_mut() else {
+            let Some((it, est, first, unprobed)) = f.current.as_mut() else {
                 return Ok(None);
             };
             if *it != req.iteration || req.probe_index < 0 {
@@ -101,7 +102,9 @@ fn feed(
                 t_write_ns: now_ns(),
                 first_req_seq: *first,
                 last_req_seq: req.req_seq,
-                dm_applied_seq: req.dm_applied_seq,
+                // The field estimated is the unprobed state's, not the
+                // last probe's.
+                dm_applied_seq: *unprobed,
                 condition: q.map_or(f64::NAN, |q| q.condition),
                 residual: q.map_or(f64::NAN, |q| q.residual),
                 kind: estimate_kind(kit.mode()) as u32,

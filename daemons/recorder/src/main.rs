@@ -10,11 +10,12 @@
 use anyhow::Context;
 use clap::Parser;
 use efc_bus::clock::unix_ns;
-use efc_bus::tap::{Recorder, topic_filter};
+use efc_bus::recording::RecordingError;
+use efc_bus::tap::{Recorder, Rotation, TapError, topic_filter};
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::BufWriter;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 const NAME: &str = "efc-recorder";
@@ -44,61 +45,54 @@ fn main() -> std::process::ExitCode {
     exit(NAME, run(&Args::parse()))
 }
 
-/// A `Write` that counts the bytes through it (for the rotation).
-struct Counting<W: Write> {
-    inner: W,
-    bytes: u64,
-}
-
-impl<W: Write> Write for Counting<W> {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.inner.write(buf)?;
-        self.bytes += n as u64;
-        Ok(n)
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
-    }
-}
-
-type FileRecorder = Recorder<Counting<BufWriter<File>>>;
-
-fn open(
-    bus: &efc_bus::Bus,
-    dir: &Path,
+/// The recorder's files: `<dir>/<instance>-<unix seconds>-<k>.efcrec`.
+struct Files {
+    dir: PathBuf,
+    instance: String,
+    /// The number of the file open now.
     k: u32,
-    select: &dyn Fn(&str) -> bool,
-) -> anyhow::Result<(FileRecorder, PathBuf)> {
-    let path = dir.join(format!(
-        "{}-{}-{k}.efcrec",
-        bus.params().instance,
-        unix_ns() / 1_000_000_000
-    ));
-    let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-    let out = Counting {
-        inner: BufWriter::new(file),
-        bytes: 0,
-    };
-    let rec = Recorder::with_topics(bus, out, select)?;
-    tracing::info!("recording to {}", path.display());
-    Ok((rec, path))
 }
 
-/// Drains, flushes and syncs a recorder's file; logs what it holds.
-fn close(rec: FileRecorder, path: &Path) -> anyhow::Result<()> {
-    let total: u64 = rec.counts().values().sum();
-    let out = rec.finish()?;
-    let file = out
-        .inner
-        .into_inner()
-        .map_err(|e| anyhow::anyhow!("flushing {}: {}", path.display(), e.error()))?;
-    file.sync_all()?;
-    tracing::info!(
-        "closed {} ({total} messages, {} bytes)",
-        path.display(),
-        out.bytes
-    );
-    Ok(())
+impl Files {
+    fn create(&self) -> Result<BufWriter<File>, TapError> {
+        let path = self.path();
+        let file = File::create(&path).map_err(|e| {
+            TapError::Recording(RecordingError::Io {
+                offset: 0,
+                source: std::io::Error::new(e.kind(), format!("creating {}: {e}", path.display())),
+            })
+        })?;
+        tracing::info!("recording to {}", path.display());
+        Ok(BufWriter::new(file))
+    }
+
+    fn path(&self) -> PathBuf {
+        self.dir.join(format!(
+            "{}-{}-{}.efcrec",
+            self.instance,
+            unix_ns() / 1_000_000_000,
+            self.k
+        ))
+    }
+}
+
+/// Syncs a finished file to disk.
+fn sync(full: BufWriter<File>) -> Result<(), TapError> {
+    let io = |source| TapError::Recording(RecordingError::Io { offset: 0, source });
+    let file = full.into_inner().map_err(|e| io(e.into_error()))?;
+    file.sync_all().map_err(io)
+}
+
+impl Rotation<BufWriter<File>> for Files {
+    fn next(&mut self) -> Result<BufWriter<File>, TapError> {
+        self.k += 1;
+        self.create()
+    }
+    fn close(&mut self, full: BufWriter<File>) -> Result<(), TapError> {
+        sync(full)?;
+        tracing::info!("closed file {} of the recording", self.k - 1);
+        Ok(())
+    }
 }
 
 fn run(args: &Args) -> anyhow::Result<()> {
@@ -109,9 +103,15 @@ fn run(args: &Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating the record directory {}", args.dir.display()))?;
     let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::RECORDER)?;
-    let (mut rec, mut path) = open(&bus, &args.dir, 0, &select)?;
-    let mut k = 0;
+    let files = Files {
+        dir: args.dir.clone(),
+        instance: bus.params().instance.clone(),
+        k: 0,
+    };
+    let first = files.create()?;
     let max_bytes = args.max_mb.max(1) * 1024 * 1024;
+    let mut rec =
+        Recorder::with_topics(&bus, first, &select)?.rotate_at(max_bytes, Box::new(files));
     let rt = runtime()?;
     rt.block_on(async {
         let stop = shutdown_signal();
@@ -132,15 +132,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
                 _ = beat.tick() => hb.beat(0)?,
                 _ = &mut stop => break,
             }
-            if rec.bytes_written() >= max_bytes {
-                k += 1;
-                let (next, next_path) = open(&bus, &args.dir, k, &select)?;
-                let old = std::mem::replace(&mut rec, next);
-                close(old, &path)?;
-                path = next_path;
-            }
         }
         anyhow::Ok(())
     })?;
-    close(rec, &path)
+    let total: u64 = rec.counts().values().sum();
+    let bytes = rec.bytes_written();
+    sync(rec.finish()?)?;
+    tracing::info!("recording closed: {total} messages, {bytes} message bytes");
+    Ok(())
 }

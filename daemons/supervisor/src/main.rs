@@ -205,6 +205,22 @@ struct Sup {
     wakeup_latency: Option<u32>,
     /// Control commands ignored since start (the DM writer's validity rule).
     rejected_controls: u64,
+    /// Readings that came before their request's wait began, by request.
+    early_readings: BTreeMap<u64, PhotodiodeReading>,
+    /// Camera frames (header, pixels) likewise.
+    early_frames: BTreeMap<u64, (FrameHeader, Vec<f32>)>,
+}
+
+/// Answers kept for waits to come: at most this many of a kind.
+const MAX_EARLY: usize = 16;
+
+/// Keeps the answer `v` of request `req` for its wait, and drops the
+/// oldest kept when there are more than [`MAX_EARLY`].
+fn keep_early<V>(kept: &mut BTreeMap<u64, V>, req: u64, v: V) {
+    kept.insert(req, v);
+    while kept.len() > MAX_EARLY {
+        kept.pop_first();
+    }
 }
 
 impl Sup {
@@ -240,7 +256,12 @@ impl Sup {
                 };
                 match ev.map(|e| self.transition(e)) {
                     None => self.respond(&req, 0, "status")?,
-                    Some(Ok(())) => self.respond(&req, 0, "ok")?,
+                    Some(Ok(())) => {
+                        self.respond(&req, 0, "ok")?;
+                        // Whoever follows the loop sees the new state now,
+                        // not at the next iteration (none comes while paused).
+                        self.publish_status(f64::NAN, f64::NAN)?;
+                    }
                     Some(Err(why)) => self.respond(&req, 1, why)?,
                 }
                 if self.state == RunState::Stopping {
@@ -369,17 +390,18 @@ impl Sup {
     ) -> Result<DmAppliedHeader, Abort> {
         let end = Instant::now() + self.timeout;
         let mut safe_since: Option<Instant> = None;
-        // The latest state may already be it (a command applied while an
-        // earlier wait drained the subscriber): channel sequence numbers
-        // are those of the newest command of each channel.
-        if let Some(h) = &self.last_applied
-            && h.flags & APPLIED_SETTLED != 0
-            && h.flags & (APPLIED_SAFE | APPLIED_RAMPING) == 0
-            && accept(h)
-        {
-            return Ok(*h);
-        }
         loop {
+            // The latest state may already be it: a command applied while
+            // something else drained the subscriber (an earlier wait, or a
+            // status published while the loop was paused). Channel sequence
+            // numbers are those of the newest command of each channel.
+            if let Some(h) = &self.last_applied
+                && h.flags & APPLIED_SETTLED != 0
+                && h.flags & (APPLIED_SAFE | APPLIED_RAMPING) == 0
+                && accept(h)
+            {
+                return Ok(*h);
+            }
             while let Some(s) = self.applied.receive()? {
                 let h = *s.header();
                 self.last_applied = Some(h);
@@ -401,6 +423,24 @@ impl Sup {
             }
             let _ = tokio::time::timeout(Duration::from_millis(20), self.applied.ready()).await;
         }
+    }
+
+    /// The request a probe is to be held for, `after_req`, or [`NO_SEQ`]
+    /// (apply at once) when its reading is already in: the DM writer
+    /// remembers a reading for a probe that comes after it only briefly
+    /// (efc-hw's `hold::READING_MEMORY_NS`), and a wait held up (a pause)
+    /// can take longer.
+    fn unless_read(&mut self, after_req: u64) -> Result<u64, Abort> {
+        while let Some(r) = self.readings.receive()? {
+            if r.req_seq >= after_req {
+                keep_early(&mut self.early_readings, r.req_seq, r);
+            }
+        }
+        Ok(if self.early_readings.contains_key(&after_req) {
+            NO_SEQ
+        } else {
+            after_req
+        })
     }
 
     /// Sends probe `k` of `sign` (k = −1: no probe); `after_req` names the
@@ -501,6 +541,9 @@ impl Sup {
         let mut frame = None;
         let mut grace_end: Option<Instant> = None;
         let mut safe_since: Option<Instant> = None;
+        // Answers of earlier requests are of no wait any more.
+        self.early_readings.retain(|&k, _| k >= req_seq);
+        self.early_frames.retain(|&k, _| k >= req_seq);
         loop {
             if matches!(target, Target::After(_)) {
                 // The DM writer holds commands while it is in its safe
@@ -512,40 +555,50 @@ impl Sup {
                 }
                 self.safe_too_long(&mut safe_since)?;
             }
+            // Answers of later requests (in flight, pipelined) are kept for
+            // their own wait: one that came while this wait was held up (a
+            // pause, a busy CPU) is not lost.
             while let Some(r) = self.readings.receive()? {
-                if r.req_seq == req_seq {
-                    if r.flags != 0 {
-                        // The DM state changed under the reading (a safe
-                        // state, a restarted writer) or it timed out: the
-                        // iteration starts again (bounded by MAX_RETRIES).
-                        return Err(Abort::Retry(format!(
-                            "reading {req_seq} flagged {:#x}",
-                            r.flags
-                        )));
-                    }
-                    // Saturated samples (the estimator refuses them too).
-                    efc_hw::integrator::check_reading(&r).map_err(|e| {
-                        Abort::Failed(format!(
-                            "{e} (it {}): too much light for its range",
-                            self.iteration
-                        ))
-                    })?;
-                    reading = Some(r);
+                if r.req_seq >= req_seq {
+                    keep_early(&mut self.early_readings, r.req_seq, r);
                 }
+            }
+            if reading.is_none()
+                && let Some(r) = self.early_readings.remove(&req_seq)
+            {
+                if r.flags != 0 {
+                    // The DM state changed under the reading (a safe
+                    // state, a restarted writer) or it timed out: the
+                    // iteration starts again (bounded by MAX_RETRIES).
+                    return Err(Abort::Retry(format!(
+                        "reading {req_seq} flagged {:#x}",
+                        r.flags
+                    )));
+                }
+                // Saturated samples (the estimator refuses them too).
+                efc_hw::integrator::check_reading(&r).map_err(|e| {
+                    Abort::Failed(format!(
+                        "{e} (it {}): too much light for its range",
+                        self.iteration
+                    ))
+                })?;
+                reading = Some(r);
             }
             if camera {
                 while let Some(f) = self.frames.receive()? {
-                    if f.header().req_seq == req_seq {
-                        let reduced = self
-                            .kits
-                            .fiber()
-                            .dark_hole
-                            .reduce(f.header(), f.payload())
-                            .map_err(|e| {
-                                Abort::Failed(format!("frame of request {req_seq}: {e}"))
-                            })?;
-                        frame = Some(reduced);
+                    if f.header().req_seq >= req_seq {
+                        let raw = (*f.header(), f.payload().to_vec());
+                        keep_early(&mut self.early_frames, f.header().req_seq, raw);
                     }
+                }
+                if frame.is_none()
+                    && let Some((h, px)) = self.early_frames.remove(&req_seq)
+                {
+                    let reduced =
+                        self.kits.fiber().dark_hole.reduce(&h, &px).map_err(|e| {
+                            Abort::Failed(format!("frame of request {req_seq}: {e}"))
+                        })?;
+                    frame = Some(reduced);
                 }
             }
             if let Some(r) = reading {
@@ -963,7 +1016,8 @@ impl Sup {
                         let mut in_flight: Option<(u64, Ask)> = None;
                         for &(k, sign) in &steps {
                             let p = plan.probe(k, sign as f64);
-                            let seq = self.set_probe(&p, k as i32, sign, after)?;
+                            let hold = self.unless_read(after)?;
+                            let seq = self.set_probe(&p, k as i32, sign, hold)?;
                             let ask = Ask {
                                 target: Target::after(&[(ChannelRole::Probe, seq)]),
                                 role: MeasureRole::Probe,
@@ -981,7 +1035,8 @@ impl Sup {
                             after = req;
                         }
                         self.report(&mut report)?;
-                        let clear_seq = self.set_probe(&zeros, -1, 0, after)?;
+                        let hold = self.unless_read(after)?;
+                        let clear_seq = self.set_probe(&zeros, -1, 0, hold)?;
                         if let Some((r, a)) = in_flight {
                             self.answer(r, &a).await?;
                         }
@@ -1249,6 +1304,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         disturbed: None,
         wakeup_latency: setup.config.supervisor.cpu_wakeup_latency_us,
         rejected_controls: 0,
+        early_readings: BTreeMap::new(),
+        early_frames: BTreeMap::new(),
     };
     let rt = runtime()?;
     rt.block_on(async {

@@ -897,6 +897,15 @@ impl<W: Write> RecordingWriter<W> {
         })
     }
 
+    /// Goes on in a new output `inner`, as a new recording with `header`
+    /// (record sequence numbers start again at 0); returns the old output,
+    /// flushed. On error the old output is kept.
+    pub fn restart(&mut self, inner: W, header: &RecordingHeader) -> Result<W, RecordingError> {
+        self.flush()?;
+        let next = RecordingWriter::new(inner, header)?;
+        Ok(std::mem::replace(self, next).inner)
+    }
+
     /// Flushes and returns the underlying writer.
     pub fn into_inner(mut self) -> Result<W, RecordingError> {
         self.flush()?;

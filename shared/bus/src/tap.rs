@@ -270,6 +270,15 @@ pub struct Recorder<W: Write> {
     t0_ns: u64,
     counts: BTreeMap<u16, u64>,
     bytes: u64,
+    rotation: Option<(u64, Box<dyn Rotation<W>>)>,
+}
+
+/// Where a [`Recorder`] with a size limit goes on ([`Recorder::rotate_at`]).
+pub trait Rotation<W> {
+    /// Opens the next output.
+    fn next(&mut self) -> Result<W, TapError>;
+    /// Closes a full output (flushed already): sync it, say what it holds.
+    fn close(&mut self, full: W) -> Result<(), TapError>;
 }
 
 impl<W: Write> Recorder<W> {
@@ -294,7 +303,24 @@ impl<W: Write> Recorder<W> {
             t0_ns: now_ns(),
             counts: BTreeMap::new(),
             bytes: 0,
+            rotation: None,
         })
+    }
+
+    /// Splits the recording into files of about `max_bytes` each: after the
+    /// record that brings the current file to `max_bytes` or more, the file
+    /// is flushed and handed to `next`, which closes it and returns the next
+    /// output. Each file starts with its own header (record sequence numbers
+    /// start again at 0), so each is a complete recording; the subscribers
+    /// are kept, so no message is lost or written twice at a rotation.
+    pub fn rotate_at(mut self, max_bytes: u64, files: Box<dyn Rotation<W>>) -> Self {
+        self.rotation = Some((max_bytes, files));
+        self
+    }
+
+    /// Bytes in the current file (its header plus complete records).
+    pub fn file_bytes(&self) -> u64 {
+        self.writer.bytes_written()
     }
 
     /// Writes every pending message of every topic; returns how many.
@@ -303,11 +329,20 @@ impl<W: Write> Recorder<W> {
         for tap in &mut self.taps {
             let id = tap.desc().id;
             let writer = &mut self.writer;
+            let rotation = &mut self.rotation;
             let t0 = self.t0_ns;
             let bytes = &mut self.bytes;
             let n = tap.drain(&mut |h, p| {
                 writer.write(id, now_ns().saturating_sub(t0), h, p)?;
                 *bytes += (h.len() + p.len()) as u64;
+                if let Some((max_bytes, files)) = rotation.as_mut()
+                    && writer.bytes_written() >= *max_bytes
+                {
+                    let mut header = writer.header().clone();
+                    header.start_unix_ns = unix_ns();
+                    let full = writer.restart(files.next()?, &header)?;
+                    files.close(full)?;
+                }
                 Ok(())
             })?;
             *self.counts.entry(id).or_default() += n as u64;

@@ -9,8 +9,9 @@ use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, Simulation};
 
 /// With photon, read and dark noise, the pairwise estimate error falls as the
 /// photon count grows (mean over seeds; ~1/√N: 100× more photons must give
-/// at least 3× less error). The ADC (32 bits over NI = 1) is far below the
-/// photon noise here.
+/// at least 5× less error; measured 6.7× and 8.5×, 0.081 → 0.012 → 0.0014,
+/// short of 10× as the read and dark noise add). The ADC (32 bits over
+/// NI = 1) is far below the photon noise here.
 #[test]
 fn pairwise_error_shrinks_with_photons() {
     let mono = Band::mono(635.0);
@@ -37,7 +38,7 @@ fn pairwise_error_shrinks_with_photons() {
     }
     eprintln!("estimate errors {errs:?}");
     assert!(
-        errs[0] > 3.0 * errs[1] && errs[1] > 3.0 * errs[2],
+        errs[0] > 5.0 * errs[1] && errs[1] > 5.0 * errs[2],
         "errors {errs:?}"
     );
 }
@@ -54,7 +55,9 @@ fn final_band(mode: Mode, control: &Band, eval: &Band) -> (f64, f64) {
 /// only and with the Jacobian stacked over the band, fiber and pixel mode.
 /// Multi-wavelength fiber EFC reaches a lower band-averaged SMF NI than pixel
 /// EFC (either way), and after fiber EFC the pixel-aperture NI stays above
-/// the SMF NI.
+/// the SMF NI. Measured (RESULTS.md): fiber multi-λ 5.6e-10, pixel
+/// multi-λ 7.7e-9 (14×), pixel λ0 3.6e-8, fiber λ0 3.6e-6 (6400×: a null
+/// made at λ0 only is chromatic); the test asks for 5× and 1000×.
 #[test]
 fn fiber_versus_pixel_in_a_10_percent_band() {
     let eval = band(603.25, 666.75, 5);
@@ -66,7 +69,8 @@ fn fiber_versus_pixel_in_a_10_percent_band() {
     eprintln!(
         "band SMF NI, pixel-aperture NI: fiber λ0 {fiber_mono:?}, fiber multi-λ {fiber_multi:?}, pixel λ0 {pixel_mono:?}, pixel multi-λ {pixel_multi:?}"
     );
-    assert!(fiber_multi.0 < pixel_mono.0 && fiber_multi.0 < pixel_multi.0);
+    assert!(fiber_multi.0 < pixel_mono.0 / 5.0 && fiber_multi.0 < pixel_multi.0 / 5.0);
+    assert!(fiber_mono.0 > 1000.0 * fiber_multi.0);
     assert!(fiber_multi.1 > fiber_multi.0 && fiber_mono.1 > fiber_mono.0);
 }
 
@@ -75,7 +79,7 @@ fn fiber_versus_pixel_in_a_10_percent_band() {
 /// the fibxel, which is linear in r near it), with a_d depending on the
 /// direction d (paper §5.1, Fig. 5): the coefficient from r = 0.2 %, 0.5 %
 /// and 1 % λ0/D agrees to QUAD_SPREAD, and the steepest direction's is
-/// more than 3 times the flattest's.
+/// 4.82 times the flattest's (measured at N = 64; the test allows 10 %).
 #[test]
 fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mono = Band::mono(635.0);
@@ -88,10 +92,9 @@ fn tiptilt_degradation_grows_and_depends_on_direction() {
     let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
     sim.run(|_| {}).unwrap();
     let null = sim.displaced_smf_ni([0.0, 0.0])[0];
-    // Not yet measured at N = 64 (see the commit): a_d from the three
-    // displacements must agree within a factor 2, and the steepest
-    // direction be more than 3× the flattest (as before).
-    const QUAD_SPREAD: f64 = 1.0;
+    // Measured at N = 64: a_d from the three displacements agree within
+    // 5.5e-3 to 1.4e-2.
+    const QUAD_SPREAD: f64 = 0.05;
     let mut coef = Vec::new();
     for d in 0..8 {
         let th = d as f64 * std::f64::consts::FRAC_PI_4;
@@ -117,8 +120,8 @@ fn tiptilt_degradation_grows_and_depends_on_direction() {
         max / min
     );
     assert!(
-        max > 3.0 * min,
-        "no direction dependence: max/min {:.2}",
+        (max / min / 4.82 - 1.0).abs() <= 0.1,
+        "direction dependence: max/min {:.2}, measured 4.82",
         max / min
     );
 }
