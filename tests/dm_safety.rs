@@ -17,8 +17,7 @@
 //!
 //! RELIABILITY.md has the rows.
 
-mod common;
-use common::*;
+use crate::common::*;
 use efc_bus::SlicePublisher;
 use efc_bus::schema::*;
 use efc_bus::topics::{DmApplied, DmControl, SimDm, Status};
@@ -233,7 +232,8 @@ fn a_nan_control_message_mid_run_is_refused_by_every_consumer() {
 /// here) at once, `dm/applied` says safe and tripped, the run ends saying
 /// so, a new run is refused, `efcctl dm reset` is refused while a user
 /// offset alone would clip every actuator and accepted once it is gone;
-/// then runs work again. A 450 nm offset, 4.5 steps of `max_step_nm`,
+/// then runs work again, the estimator linearising at what the DM holds,
+/// not at a command sent while it was tripped. A 450 nm offset, 4.5 steps of `max_step_nm`,
 /// is reached by the ramp without another command.
 #[test]
 fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
@@ -344,6 +344,21 @@ fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
         text_of(&st.stdout)
     );
 
+    // A valid command while tripped (30 nm, a different sign on each
+    // actuator): the DM writer holds it back, so nobody may take it as
+    // what the DM holds — the estimator linearises at the DM's state.
+    let injected: Vec<f64> = (0..N_ACT)
+        .map(|k| {
+            if (k * 7 + k / 12) % 3 == 0 {
+                30e-9
+            } else {
+                -30e-9
+            }
+        })
+        .collect();
+    send_control(&control, 1 << 41, 0, &injected);
+    std::thread::sleep(Duration::from_millis(300));
+
     // The cause persisting: a user offset clipping every actuator.
     let poke = b.efcctl(&["poke"], &["--sine", "0,0", "--nm", "900"]);
     assert!(poke.status.success(), "poke: {}", text_of(&poke.stderr));
@@ -370,12 +385,20 @@ fn a_trip_puts_the_device_in_its_safe_state_until_an_operator_resets_it() {
     assert!(!again.status.success(), "a second reset was accepted");
     assert!(text_of(&again.stderr).contains("not tripped"));
 
-    // Runs work again, from no correction.
+    // Runs work again, from no correction (the command injected while
+    // tripped is not where the DM is, and not where the estimate starts).
     let (code, out, err) = finish(b.start_run(2, "after"));
     assert!(
         code.success(),
         "the run after the reset failed: {err}\n{out}"
     );
+    assert!(
+        b.log("efc-estimator")
+            .contains("the DM does not hold the last control command"),
+        "the estimator did not follow the DM's state"
+    );
+    let (ni, _) = ni_columns(&b.run_dir("after"));
+    assert!(ni[2] < ni[0] / 10.0, "NI {ni:?}");
 }
 
 /// Defect 5: `kill -9` of the DM writer mid-run. The new writer takes the

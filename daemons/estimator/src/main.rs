@@ -6,13 +6,15 @@
 //! recursive Kalman estimator can replace it), and publishes
 //! `estimate/field` when an iteration's probes are complete. A frame whose
 //! dark-hole pixels saturated is not used (the supervisor retakes it).
+//! Each iteration linearises at the control command that the measured
+//! DM state holds (`dm/applied`), not merely the newest one sent.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
     ChannelRole, EstimateHeader, FrameHeader, MeasureRequest, MeasureRole, NO_SEQ,
 };
-use efc_bus::topics::{DmControl, Estimate, Frame, Measure, PdReading};
+use efc_bus::topics::{DmApplied, DmControl, Estimate, Frame, Measure, PdReading};
 use efc_daemon::ahead::Ahead;
 use efc_daemon::{
     DaemonArgs, Kits, LoopKit, Mode, estimate_kind, exit, init_logging, mode_from_wire, runtime,
@@ -22,7 +24,7 @@ use efc_hw::dm_guard::check_command;
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use nalgebra::DVector;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 
 const NAME: &str = "efc-estimator";
 
@@ -132,7 +134,15 @@ struct Estimation {
     last_mode: Option<Mode>,
     /// Control commands refused (the DM writer's validity rule) since start.
     rejected: u64,
+    /// The newest control commands taken: (channel seq, heights [m]).
+    taken: VecDeque<(u64, Vec<f64>)>,
+    /// The newest DM states seen: (`dm/applied` seq, the control channel
+    /// seq it holds).
+    states: VecDeque<(u64, u64)>,
 }
+
+/// Control commands and DM states remembered, at most.
+const REMEMBER: usize = 32;
 
 impl Estimation {
     /// Takes in the controller's new commands: `command` [m] is what the
@@ -157,6 +167,10 @@ impl Estimation {
                 continue;
             }
             self.command.copy_from_slice(c.payload());
+            self.taken.push_back((h.seq, c.payload().to_vec()));
+            while self.taken.len() > REMEMBER {
+                self.taken.pop_front();
+            }
             if h.seq == NO_SEQ {
                 // A (re)started controller zeroed the correction.
                 self.fiber.lin.forget();
@@ -181,6 +195,52 @@ impl Estimation {
         }
         Ok(())
     }
+
+    /// Makes the iteration that measured DM state `applied_seq` start
+    /// from the control command that state holds (`dm/applied` is the
+    /// truth of what the DM holds): a command the DM writer did not apply
+    /// (it was tripped, say) never becomes the linearisation point. A state
+    /// not seen, or a command not remembered, leaves the point as it is.
+    fn follow_dm(
+        &mut self,
+        applied: &efc_bus::SliceSubscriber<DmApplied>,
+        applied_seq: u64,
+    ) -> anyhow::Result<()> {
+        while let Some(a) = applied.receive()? {
+            let h = a.header();
+            self.states
+                .push_back((h.applied_seq, h.channel_seq[ChannelRole::Control as usize]));
+            while self.states.len() > REMEMBER {
+                self.states.pop_front();
+            }
+        }
+        let Some(&(_, held)) = self.states.iter().rev().find(|s| s.0 == applied_seq) else {
+            return Ok(());
+        };
+        let target = if held == NO_SEQ {
+            DVector::zeros(self.command.len())
+        } else if let Some((_, u)) = self.taken.iter().rev().find(|t| t.0 == held) {
+            DVector::from_column_slice(u)
+        } else {
+            tracing::warn!(
+                held,
+                "the DM holds a control command this estimator never took"
+            );
+            return Ok(());
+        };
+        if target != self.command {
+            tracing::warn!(
+                applied_seq,
+                held,
+                "the DM does not hold the last control command: the estimate linearises at \
+                 the command it holds"
+            );
+            self.command = target;
+            self.fiber.lin.forget();
+            self.pixel.lin.forget();
+        }
+        Ok(())
+    }
 }
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
@@ -191,6 +251,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let mut readings = bus.msg_subscriber::<PdReading>()?;
     let mut frames = bus.subscriber::<Frame>()?;
     let mut control = bus.subscriber::<DmControl>()?;
+    let applied = bus.subscriber::<DmApplied>()?;
     let out = bus.publisher::<Estimate>()?;
     let mut est = Estimation {
         command: DVector::zeros(kits.fiber().n_actuators()),
@@ -198,6 +259,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         pixel: Feed::default(),
         last_mode: None,
         rejected: 0,
+        taken: VecDeque::new(),
+        states: VecDeque::new(),
     };
     let mut asked: BTreeMap<u64, MeasureRequest> = BTreeMap::new();
     // Pixel-mode frames (by request) waiting for the pixel model to be built.
@@ -280,6 +343,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     );
                     continue;
                 }
+                if MeasureRole::from_u32(req.role) == Some(MeasureRole::Unprobed) {
+                    est.follow_dm(&applied, req.dm_applied_seq)?;
+                }
                 let kit = kits.fiber();
                 let value = kit.model_power(reading.mean);
                 if let Some((mut h, data)) =
@@ -318,6 +384,9 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         "frame with saturated dark-hole pixels not used"
                     );
                     continue;
+                }
+                if MeasureRole::from_u32(req.role) == Some(MeasureRole::Unprobed) {
+                    est.follow_dm(&applied, req.dm_applied_seq)?;
                 }
                 let values = kit.frame_power(&frame)?;
                 if let Some((mut e, data)) = feed(kit, &mut est.pixel, &est.command, &req, values)?
