@@ -7,6 +7,7 @@ pub mod cpu_latency;
 pub mod cpus;
 pub mod darkhole;
 pub mod instance;
+pub mod observer;
 pub mod timer;
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};

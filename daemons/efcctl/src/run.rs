@@ -1,6 +1,6 @@
 //! `efcctl run`: asks the supervisor of a running instance for a closed-loop
 //! run in fiber or pixel mode, shows its progress, records the bus, and
-//! writes the run products (ARCHITECTURE §5): the config used,
+//! writes the run products (docs/ARCHITECTURE.md §10): the config used,
 //! `iterations.csv` (SMF NI and camera dark-hole NI), `ni.png`, the DM
 //! surface (FITS, PNG), the PSF before and after (FITS, PNG: the unprobed
 //! frames of the first and last iteration) and the bus recording
@@ -19,10 +19,10 @@
 //! and lets go of it (`efcctl resume`, `efcctl stop`). Errors name the file.
 //!
 //! The observer protocol (efc-supervisor has the same constants): `efcctl
-//! run` opens its node as [`observer::name`]`(start request seq)` and beats
-//! every [`observer::PERIOD`]; the supervisor ends the run when that process
+//! run` opens its node as [`efc_daemon::observer::name`]`(start request seq)` and beats
+//! every [`efc_daemon::observer::PERIOD`]; the supervisor ends the run when that process
 //! is gone, pauses the loop while its heartbeat is overdue, and forgets it
-//! after a heartbeat of state [`observer::DETACHED`] (Ctrl-C).
+//! after a heartbeat of state [`efc_daemon::observer::DETACHED`] (Ctrl-C).
 
 use crate::InputError;
 use crate::bus::BusOpts;
@@ -86,34 +86,6 @@ pub struct Row {
     pub dm_pv_m: f64,
     /// Seconds since the start.
     pub t_s: f64,
-}
-
-/// The run's observer on the bus (see the module doc).
-pub mod observer {
-    use std::time::Duration;
-
-    /// Heartbeat state of an observer that let go of its run on purpose
-    /// (efc-supervisor's `OBSERVER_DETACHED`).
-    pub const DETACHED: u32 = 3;
-
-    /// Heartbeat period of `efcctl run` (the supervisor's deadline is 3 s).
-    pub const PERIOD: Duration = Duration::from_millis(100);
-
-    /// Node and heartbeat name of the observer of the run started by the
-    /// control request of sequence number `start_seq` (efc-supervisor's
-    /// `observer_name`): at most 31 bytes, so it fits a heartbeat.
-    pub fn name(start_seq: u64) -> String {
-        format!("efcctl-run-{start_seq}")
-    }
-
-    #[cfg(test)]
-    mod tests {
-        #[test]
-        fn the_name_fits_a_heartbeat() {
-            let n = super::name(u64::MAX);
-            assert!(n.len() < efc_bus::schema::NAME_LEN, "{n}");
-        }
-    }
 }
 
 /// An end of `efcctl run` with an exit code of its own: 128 + the signal's
@@ -388,8 +360,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     let _launcher_watch = crate::launch::LauncherWatch::start(&opts.resolve()?.0);
     // The observer's node and heartbeat are named after the start request.
     let seq = now_ns();
-    let bus = opts.open(&observer::name(seq))?;
-    let mut hb = efc_bus::HeartbeatSender::new(&bus, observer::PERIOD)?;
+    let bus = opts.open(&efc_daemon::observer::name(seq))?;
+    let mut hb = efc_bus::HeartbeatSender::new(&bus, efc_daemon::observer::PERIOD)?;
     hb.beat(0)?;
     let mut csv = Csv::create(dir.join("iterations.csv"))?;
     let rec_path = dir.join("bus.efcrec");
@@ -578,7 +550,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         End::Interrupted => {
             // Ctrl-C: pause, and let go of the paused run on purpose.
             let paused = control(&bus, ControlCommand::Pause);
-            hb.beat(observer::DETACHED)?;
+            hb.beat(efc_daemon::observer::DETACHED)?;
             let mut problems = Vec::new();
             if let Some(r) = recorder.take()
                 && let Err(e) = r.finish()

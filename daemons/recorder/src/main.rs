@@ -1,5 +1,5 @@
 //! efc-recorder: writes an instance's bus traffic to disk for as long as it
-//! runs, so every run on the bench has its recording (ARCHITECTURE §5).
+//! runs, so every run on the bench has its recording (docs/ARCHITECTURE.md §6).
 //!
 //! Files are `<dir>/<instance>-<unix seconds>-<k>.efcrec` in efc's
 //! recording format (efc-bus `recording`: CRC per record, readable up to

@@ -11,7 +11,7 @@
 //! follows the photodiode alone. It answers `control/request` (start,
 //! stop, pause, resume, status) and pauses the loop while a daemon it needs
 //! is unhealthy. The run's observer, the `efcctl run` that asked for it
-//! (its node `efcctl-run-<start request seq>`, [`observer_name`]), is watched too: gone without a word, the run
+//! (its node `efcctl-run-<start request seq>`, [`efc_daemon::observer::name`]), is watched too: gone without a word, the run
 //! ends; overdue, the loop waits for it. Every loop/status states the DM
 //! RMS and P-V of a state `dm/applied` held: an iteration's, that of the
 //! state its unprobed reading was taken of.
@@ -83,20 +83,6 @@ enum Abort {
     /// may have lost a message, so the iteration starts again.
     #[error("{0}")]
     Retry(String),
-}
-
-/// Heartbeat state of a run's observer that let go of the run on purpose
-/// (Ctrl-C in `efcctl run`; efcctl's `OBSERVER_DETACHED`).
-const OBSERVER_DETACHED: u32 = 3;
-/// How long the run's observer may be unheard before it counts as overdue
-/// (it beats every 100 ms), and for its first heartbeat after the start.
-const OBSERVER_DEADLINE: Duration = Duration::from_secs(3);
-
-/// Node (and heartbeat) name of the observer of the run started by the
-/// control request of sequence number `start_seq` (efcctl's
-/// `observer::name`).
-fn observer_name(start_seq: u64) -> String {
-    format!("efcctl-run-{start_seq}")
 }
 
 /// Times one run restarts an iteration after a fault before it gives up.
@@ -718,7 +704,7 @@ impl Sup {
     /// The run's observer: `None` while it is there (or let go of the run
     /// on purpose: then it is forgotten), added to `sick` while its
     /// heartbeat is overdue, or why the run ends: its process is gone, or
-    /// it never beat within [`OBSERVER_DEADLINE`] of the start.
+    /// it never beat within [`efc_daemon::observer::DEADLINE`] of the start.
     fn observer_check(
         &mut self,
         report: &[efc_bus::DaemonHealth],
@@ -730,7 +716,7 @@ impl Sup {
             .and_then(|d| d.last)
             .map_or("unknown".to_string(), |h| h.pid.to_string());
         match d.map(|d| (d.liveness, d.last.map(|h| h.state))) {
-            Some((_, Some(OBSERVER_DETACHED))) => {
+            Some((_, Some(efc_daemon::observer::DETACHED))) => {
                 tracing::info!("{name} (pid {pid}) let go of the run: the operator holds it");
                 self.observer = None;
                 None
@@ -746,9 +732,9 @@ impl Sup {
                 None
             }
             Some((Liveness::Alive, _)) => None,
-            _ if since.elapsed() > OBSERVER_DEADLINE => Some(format!(
+            _ if since.elapsed() > efc_daemon::observer::DEADLINE => Some(format!(
                 "no heartbeat from its efcctl run ({name}) within {} s: the loop stops",
-                OBSERVER_DEADLINE.as_secs()
+                efc_daemon::observer::DEADLINE.as_secs()
             )),
             _ => None,
         }
@@ -1344,8 +1330,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         }
                         sup.mode = mode;
                         // Its observer: the efcctl run that sent the request.
-                        let watcher = observer_name(req.seq);
-                        sup.monitor.watch(&watcher, OBSERVER_DEADLINE);
+                        let watcher = efc_daemon::observer::name(req.seq);
+                        sup.monitor.watch(&watcher, efc_daemon::observer::DEADLINE);
                         sup.observer = Some((watcher, Instant::now()));
                         tracing::info!(?mode, iterations = req.iterations, "run started");
                         sup.respond(&req, 0, "started")?;

@@ -177,7 +177,7 @@ pub struct ChannelOutput {
     pub lyot: Field,
 }
 
-/// Normalized intensities at one wavelength (paper §4, ARCHITECTURE §3).
+/// Normalized intensities at one wavelength (paper §4, docs/ARCHITECTURE.md §9).
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct NormalizedIntensities {
     /// SMF NI per fiber: |x|² / P0.

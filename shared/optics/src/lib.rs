@@ -7,7 +7,7 @@
 //! photodiodes behind them measure) and a camera. The same model serves as
 //! the controller's Jacobian source and as the simulated bench.
 //!
-//! Conventions (ARCHITECTURE §3): pupil coordinates in D, focal coordinates in
+//! Conventions (docs/ARCHITECTURE.md §9): pupil coordinates in D, focal coordinates in
 //! λ0/D, arrays `[row][col] = [y][x]`, actuator k = row·n + col, DM heights
 //! and surfaces in metres with a reflective phase 4π s/λ, fiber mode with
 //! ∫|Ψ|² = 1 and fibxel x = ∫ conj(Ψ) E da.
