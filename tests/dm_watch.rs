@@ -387,7 +387,7 @@ fn the_smallest_valid_deadline_neither_flaps_nor_misses_a_stop() {
         std::env::temp_dir().join(format!("efc-{}-{}", tb.params.instance, tb.params.prefix));
     let mut cleanup = Cleanup {
         args: args.clone(),
-        files: vec![cfg_path.clone(), log_dir],
+        files: vec![cfg_path.clone(), log_dir.clone()],
         stopped: Vec::new(),
     };
     let up = efcctl("up", &args, &[]);
@@ -415,7 +415,8 @@ fn the_smallest_valid_deadline_neither_flaps_nor_misses_a_stop() {
     );
     assert!(
         st.success(),
-        "the run did not complete after SIGCONT: {err}"
+        "the run did not complete after SIGCONT: {err}\nthe daemons' logs:\n{}",
+        log_tails(&log_dir, 8)
     );
     assert!(cpu < 0.25, "efc-dm used {:.0} % CPU", cpu * 100.0);
 }

@@ -332,32 +332,8 @@ fn case(daemon: &str, sig: Signal, sig_name: &str) {
             log.display()
         );
     }
-    // The end of every daemon's log (the supervisor's longer), for a failure.
-    let sup_tail: String = {
-        let mut names: Vec<PathBuf> = std::fs::read_dir(&log_dir)
-            .map(|d| d.flatten().map(|e| e.path()).collect())
-            .unwrap_or_default();
-        names.sort();
-        names
-            .iter()
-            .filter(|p| p.extension().is_some_and(|e| e == "log"))
-            .map(|p| {
-                let text = std::fs::read_to_string(p).unwrap_or_default();
-                let lines: Vec<&str> = text.lines().collect();
-                let keep = if p.ends_with("efc-supervisor.log") {
-                    25
-                } else {
-                    8
-                };
-                format!(
-                    "--- {}:\n{}",
-                    p.display(),
-                    lines[lines.len().saturating_sub(keep)..].join("\n")
-                )
-            })
-            .collect::<Vec<_>>()
-            .join("\n")
-    };
+    // The end of every daemon's log, for a failure.
+    let sup_tail = log_tails(&log_dir, 8);
     // Stateless daemons and hangs: the run completes. The estimator,
     // controller or supervisor restarted: the run ends saying who.
     let stateful = ["efc-supervisor", "efc-estimator", "efc-controller"].contains(&daemon);

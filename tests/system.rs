@@ -30,6 +30,8 @@ mod dm_watch;
 mod efcctl_model;
 #[path = "efcctl_simulate.rs"]
 mod efcctl_simulate;
+#[path = "estimator.rs"]
+mod estimator;
 #[path = "faults.rs"]
 mod faults;
 #[path = "fuzz_targets.rs"]

@@ -201,3 +201,31 @@ impl Drop for Cleanup {
         }
     }
 }
+
+/// The end of every `.log` file in `dir` (the launcher's daemon logs),
+/// `keep` lines each (`efc-supervisor.log`: 25), for a failure message.
+pub fn log_tails(dir: &std::path::Path, keep: usize) -> String {
+    let mut names: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .map(|d| d.flatten().map(|e| e.path()).collect())
+        .unwrap_or_default();
+    names.sort();
+    names
+        .iter()
+        .filter(|p| p.extension().is_some_and(|e| e == "log"))
+        .map(|p| {
+            let text = std::fs::read_to_string(p).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            let keep = if p.ends_with("efc-supervisor.log") {
+                25
+            } else {
+                keep
+            };
+            format!(
+                "--- {}:\n{}",
+                p.display(),
+                lines[lines.len().saturating_sub(keep)..].join("\n")
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}

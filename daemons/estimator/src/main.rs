@@ -67,10 +67,12 @@ fn feed(
             let plan = kit.engine.probe_plan(&l.blocks[0], &values);
             let mut est = PairwiseEstimator::new(values.len(), pairs);
             est.begin(plan.responses.clone());
-            est.update(&Measurement::Intensity {
+            if let Err(e) = est.update(&Measurement::Intensity {
                 step: Step::Unprobed,
                 values,
-            })?;
+            }) {
+                return dropped(f, req, &e);
+            }
             f.current = Some((req.iteration, est, req.req_seq, req.dm_applied_seq));
             Ok(None)
         }
@@ -81,22 +83,36 @@ fn feed(
             if *it != req.iteration || req.probe_index < 0 {
                 return Ok(None);
             }
+            if req.req_seq < *first {
+                // Asked before this iteration's unprobed measurement: a
+                // probe of an attempt the supervisor started again.
+                tracing::info!(
+                    req = req.req_seq,
+                    "probe reading of an abandoned attempt ignored"
+                );
+                return Ok(None);
+            }
             let sign = if req.probe_sign > 0 {
                 Sign::Plus
             } else {
                 Sign::Minus
             };
-            est.update(&Measurement::Intensity {
+            if let Err(e) = est.update(&Measurement::Intensity {
                 step: Step::Probe {
                     k: req.probe_index as usize,
                     sign,
                 },
                 values,
-            })?;
+            }) {
+                return dropped(f, req, &e);
+            }
             if req.probe_index as usize != pairs - 1 || sign != Sign::Minus {
                 return Ok(None);
             }
-            let e = est.estimate()?;
+            let e = match est.estimate() {
+                Ok(e) => e,
+                Err(e) => return dropped(f, req, &e),
+            };
             let q = e.quality.first().copied();
             let h = EstimateHeader {
                 seq: 0,
@@ -120,6 +136,25 @@ fn feed(
         }
         _ => Ok(None),
     }
+}
+
+/// A measurement that does not fit the iteration being estimated (a probe
+/// of another plan, a pair missing after a retried step, a non-finite
+/// value): the iteration's estimate is abandoned, saying why, and the
+/// estimator goes on with the next unprobed measurement (the supervisor,
+/// which then hears no control update, says so).
+fn dropped(
+    f: &mut Feed,
+    req: &MeasureRequest,
+    why: &efc_wfsc::estimator::EstimatorError,
+) -> anyhow::Result<Option<(EstimateHeader, Vec<f64>)>> {
+    tracing::error!(
+        req = req.req_seq,
+        iteration = req.iteration,
+        "no estimate for this iteration: {why}"
+    );
+    f.current = None;
+    Ok(None)
 }
 
 /// What the estimator carries from one measurement to the next: the DM
