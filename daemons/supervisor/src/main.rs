@@ -417,16 +417,23 @@ impl Sup {
     /// (efc-hw's `hold::READING_MEMORY_NS`), and a wait held up (a pause)
     /// can take longer.
     fn unless_read(&mut self, after_req: u64) -> Result<u64, Abort> {
-        while let Some(r) = self.readings.receive()? {
-            if r.req_seq >= after_req {
-                keep_early(&mut self.early_readings, r.req_seq, r);
-            }
-        }
+        self.take_readings(after_req)?;
         Ok(if self.early_readings.contains_key(&after_req) {
             NO_SEQ
         } else {
             after_req
         })
+    }
+
+    /// Takes the pending readings in, keeping those of request `from` and
+    /// later ones (each for its own wait) and dropping older ones.
+    fn take_readings(&mut self, from: u64) -> Result<(), Abort> {
+        while let Some(r) = self.readings.receive()? {
+            if r.req_seq >= from {
+                keep_early(&mut self.early_readings, r.req_seq, r);
+            }
+        }
+        Ok(())
     }
 
     /// Sends probe `k` of `sign` (k = −1: no probe); `after_req` names the
@@ -544,11 +551,7 @@ impl Sup {
             // Answers of later requests (in flight, pipelined) are kept for
             // their own wait: one that came while this wait was held up (a
             // pause, a busy CPU) is not lost.
-            while let Some(r) = self.readings.receive()? {
-                if r.req_seq >= req_seq {
-                    keep_early(&mut self.early_readings, r.req_seq, r);
-                }
-            }
+            self.take_readings(req_seq)?;
             if reading.is_none()
                 && let Some(r) = self.early_readings.remove(&req_seq)
             {
