@@ -56,6 +56,24 @@ pub struct DarkHoleFrame {
     pub exposure_s: f64,
 }
 
+impl efc_sequencer::model::DarkHoleStats for DarkHoleFrame {
+    fn saturated(&self) -> usize {
+        self.saturated
+    }
+    fn pixels(&self) -> usize {
+        self.ni.len()
+    }
+    fn mean_ni(&self) -> f64 {
+        DarkHoleFrame::mean_ni(self)
+    }
+    fn max_ni(&self) -> f64 {
+        DarkHoleFrame::max_ni(self)
+    }
+    fn exposure_s(&self) -> f64 {
+        self.exposure_s
+    }
+}
+
 impl DarkHoleFrame {
     /// Mean normalized intensity over the dark hole (NaN if it is empty).
     pub fn mean_ni(&self) -> f64 {

@@ -1,0 +1,141 @@
+//! The sequencer's model over the supervisor's model kits: pairwise
+//! probing's plan (the probes of the Jacobian at the iteration's command,
+//! scaled to the unprobed intensity; in pixel mode, each pair's exposure
+//! from its predicted brightest pixel), linearised ahead of the iteration.
+
+use efc_bus::schema::{FrameHeader, PhotodiodeReading};
+use efc_daemon::ahead::Ahead;
+use efc_daemon::darkhole::probed_peak_ni;
+use efc_daemon::{DarkHoleFrame, Kits, Mode, mode_name};
+use efc_sequencer::ProbeId;
+use efc_sequencer::model::{Model, Plan, Step};
+use efc_wfsc::engine::Linearization;
+use efc_wfsc::metrics::dm_stats;
+use nalgebra::DVector;
+
+/// The kits, the run's mode and its look-ahead linearisation.
+pub struct KitModel {
+    kits: Kits,
+    mode: Mode,
+    lin: Ahead<Linearization>,
+}
+
+impl KitModel {
+    /// Over `kits` (the fiber kit built; the pixel one on first use).
+    pub fn new(kits: Kits) -> Self {
+        KitModel {
+            kits,
+            mode: Mode::Fiber,
+            lin: Ahead::new(),
+        }
+    }
+}
+
+impl Model for KitModel {
+    type Frame = DarkHoleFrame;
+
+    fn ready(&mut self, mode: Mode) -> Result<bool, String> {
+        self.kits.prepare(mode).map_err(|e| format!("{e:#}"))
+    }
+
+    fn n_actuators(&self) -> usize {
+        self.kits.fiber().n_actuators()
+    }
+
+    fn smf_ni(&self, mean_adu: f64) -> f64 {
+        self.kits.fiber().ni(mean_adu)
+    }
+
+    fn reduce(&self, h: &FrameHeader, px: &[f32]) -> Result<DarkHoleFrame, String> {
+        let dark_hole = &self.kits.fiber().dark_hole;
+        dark_hole.reduce(h, px).map_err(|e| e.to_string())
+    }
+
+    fn dm_stats(&self, heights: &[f64]) -> (f64, f64) {
+        let bench = self.kits.fiber().engine.bench();
+        let surface = bench.dm().surface(&DVector::from_column_slice(heights));
+        let s = dm_stats(&surface, bench.pupil());
+        (s.rms_m, s.pv_m)
+    }
+
+    fn exposure_s(&self) -> f64 {
+        self.kits.fiber().dark_hole.exposure_s()
+    }
+
+    fn min_exposure_s(&self) -> f64 {
+        self.kits.fiber().dark_hole.min_exposure_s()
+    }
+
+    fn begin_run(&mut self, mode: Mode) {
+        self.mode = mode;
+        self.lin = Ahead::new();
+    }
+
+    fn plan(
+        &mut self,
+        it: u64,
+        command: &[f64],
+        reading: &PhotodiodeReading,
+        frame: Option<&DarkHoleFrame>,
+    ) -> Result<Plan, String> {
+        let kit = self
+            .kits
+            .get(self.mode)
+            .ok_or_else(|| format!("no {}-mode model", mode_name(self.mode)))?;
+        let command = DVector::from_column_slice(command);
+        let l = self
+            .lin
+            .for_iteration(
+                it,
+                |i, h| kit.relinearize(i, h),
+                || kit.engine.linearize(&command),
+            )
+            .map_err(|e| e.to_string())?;
+        let (plan, exposures, next_exposure_s) = match (frame, self.mode) {
+            (Some(f), Mode::Pixel) => {
+                let i0 = kit.frame_power(f).map_err(|e| e.to_string())?;
+                let plan = kit.engine.probe_plan(&l.blocks[0], &i0);
+                let peaks = probed_peak_ni(&i0, &plan, kit.engine.norm(0));
+                let t = peaks
+                    .iter()
+                    .map(|&p| kit.dark_hole.exposure_for(p))
+                    .collect();
+                // The next unprobed frame: room for the correction to
+                // double the brightest pixel (a retake covers worse).
+                let next = kit.dark_hole.exposure_for(2.0 * f.max_ni());
+                (plan, t, Some(next))
+            }
+            _ => {
+                let i0 = [kit.model_power(reading.mean)];
+                (kit.engine.probe_plan(&l.blocks[0], &i0), Vec::new(), None)
+            }
+        };
+        let steps = (0..plan.shapes.len())
+            .flat_map(|k| [(k, 1i32), (k, -1)])
+            .map(|(k, sign)| Step {
+                probe: ProbeId { k, sign },
+                heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
+                exposure_s: exposures.get(k).copied().unwrap_or(0.0),
+            })
+            .collect();
+        Ok(Plan {
+            steps,
+            next_exposure_s,
+        })
+    }
+
+    fn look_ahead(&mut self, next: u64, command: &[f64]) -> Result<(), String> {
+        let kit = self
+            .kits
+            .get(self.mode)
+            .ok_or_else(|| format!("no {}-mode model", mode_name(self.mode)))?;
+        let command = DVector::from_column_slice(command);
+        self.lin
+            .prepare(
+                next,
+                |i, h| kit.relinearize(i, h),
+                || kit.engine.linearize(&command),
+            )
+            .map_err(|e| e.to_string())
+    }
+}

@@ -1,0 +1,192 @@
+//! One iteration: the unprobed measurement, the strategy's plan, its
+//! probes (fiber mode: each next DM state sent ahead; pixel mode: each
+//! frame retaken while it saturates), the probe cleared, the controller's
+//! update.
+
+use efc_bus::schema::{ChannelRole, DEVICE_PHOTODIODE, MeasureRole, NO_SEQ, PhotodiodeReading};
+use efc_wfsc::sim::Mode;
+
+use crate::core::{Abort, Core, Shot};
+use crate::io::{Ask, Target};
+use crate::model::{DarkHoleStats, Model, Plan};
+
+/// An iteration's result: SMF NI, camera NI, the PSF exposure [s], the
+/// applied state measured; published once the next DM state is on its
+/// way (its followers, `efcctl run` and the recorder, wake on it and would
+/// take the CPUs from the next probe).
+type Report = Option<(f64, f64, f64, u64)>;
+
+impl<M: Model> Core<M> {
+    /// Iteration `it` of `iterations`, its unprobed measurement of
+    /// `unprobed`: `Ok(None)` after the last measurement, else the target of
+    /// the next unprobed measurement. `command` [m] is the control command
+    /// (updated), `exposure_s` the next unprobed dark-hole exposure [s].
+    pub(crate) async fn iteration(
+        &mut self,
+        it: u64,
+        iterations: u64,
+        unprobed: Target,
+        command: &mut Vec<f64>,
+        exposure_s: &mut f64,
+    ) -> Result<Option<Target>, Abort> {
+        self.checkpoint().await?;
+        let ask = self.unprobed_ask(unprobed, it, iterations, *exposure_s);
+        let Shot { reading, frame } = match self.mode {
+            Mode::Fiber => self.measure(ask).await?,
+            Mode::Pixel => {
+                let (reading, frame) = self.measure_dark_hole(ask).await?;
+                Shot {
+                    reading,
+                    frame: Some(frame),
+                }
+            }
+        };
+        let mut report = Some(self.result(it, &reading, frame.as_ref()));
+        if it == iterations {
+            self.report(&mut report);
+            return Ok(None);
+        }
+        let plan = self
+            .model
+            .plan(it, command, &reading, frame.as_ref())
+            .map_err(Abort::Failed)?;
+        if let Some(t) = plan.next_exposure_s {
+            *exposure_s = t;
+        }
+        // The probe cleared while the estimator and the controller work;
+        // the next unprobed measurement is of the state with both the clear
+        // and the control update.
+        let clear_seq = match self.mode {
+            Mode::Fiber => self.fiber_probes(&plan, &mut report).await?,
+            Mode::Pixel => self.pixel_probes(&plan, &mut report).await?,
+        };
+        let ctrl_seq = self.control_update(it, command).await?;
+        // The next iteration's linearisation, at the command now being
+        // applied: computed while the DM and the plant work.
+        if it + 1 < iterations {
+            self.model
+                .look_ahead(it + 1, command)
+                .map_err(Abort::Failed)?;
+        }
+        Ok(Some(Target::after(&[
+            (ChannelRole::Control, ctrl_seq),
+            (ChannelRole::Probe, clear_seq),
+        ])))
+    }
+
+    /// The result of iteration `it`'s unprobed measurement (see [`Report`]).
+    fn result(&self, it: u64, r: &PhotodiodeReading, f: Option<&M::Frame>) -> (f64, f64, f64, u64) {
+        let ni = self.model.smf_ni(r.mean);
+        let ni_camera = match f {
+            Some(f) if f.saturated() == 0 => f.mean_ni(),
+            Some(f) => {
+                tracing::warn!(
+                    it,
+                    saturated = f.saturated(),
+                    "PSF frame saturated in the dark hole"
+                );
+                f64::NAN
+            }
+            None => f64::NAN,
+        };
+        let exposure = f.map_or(f64::NAN, |f| f.exposure_s());
+        (ni, ni_camera, exposure, r.dm_applied_seq)
+    }
+
+    /// Publishes and logs an iteration's result, once (`report` is taken).
+    fn report(&mut self, report: &mut Report) {
+        if let Some((ni, ni_camera, exposure, state)) = report.take() {
+            self.publish_status_of(ni, ni_camera, Some(state));
+            tracing::info!(
+                it = self.iteration,
+                smf_ni = ni,
+                camera_ni = ni_camera,
+                camera_exposure_s = exposure,
+                "iteration"
+            );
+        }
+    }
+
+    /// Fiber mode's probes: each next DM state (the next probe, then the
+    /// clear) is sent ahead, held by the DM writer until the photodiode's
+    /// reading of the current one, and its measurement armed on it: the
+    /// supervisor is off the path from one integration to the next.
+    /// Returns the clear's sequence number.
+    async fn fiber_probes(&mut self, plan: &Plan, report: &mut Report) -> Result<u64, Abort> {
+        let mut after = NO_SEQ;
+        let mut in_flight: Option<(u64, Ask)> = None;
+        for step in &plan.steps {
+            let hold = self.unless_read(after);
+            let seq = self.set_probe(step.heights.clone(), Some(step.probe), hold);
+            let ask = Ask {
+                target: Target::after(&[(ChannelRole::Probe, seq)]),
+                role: MeasureRole::Probe,
+                probe: Some(step.probe),
+                devices: DEVICE_PHOTODIODE,
+                mode: Mode::Fiber,
+                exposure_s: 0.0,
+            };
+            let req = self.request(&ask);
+            self.report(report);
+            if let Some((r, a)) = in_flight.replace((req, ask)) {
+                self.answer(r, &a).await?;
+            }
+            after = req;
+        }
+        self.report(report);
+        let hold = self.unless_read(after);
+        let clear_seq = self.set_probe(self.zeros(), None, hold);
+        if let Some((r, a)) = in_flight {
+            self.answer(r, &a).await?;
+        }
+        Ok(clear_seq)
+    }
+
+    /// Pixel mode's probes: each probe, and its measurement armed on it
+    /// (the devices start when the DM has settled), at the plan's exposure.
+    /// Returns the clear's sequence number.
+    async fn pixel_probes(&mut self, plan: &Plan, report: &mut Report) -> Result<u64, Abort> {
+        self.report(report);
+        for step in &plan.steps {
+            let seq = self.set_probe(step.heights.clone(), Some(step.probe), NO_SEQ);
+            let ask = Ask {
+                target: Target::after(&[(ChannelRole::Probe, seq)]),
+                role: MeasureRole::Probe,
+                probe: Some(step.probe),
+                devices: 0,
+                mode: Mode::Pixel,
+                exposure_s: step.exposure_s,
+            };
+            self.measure_dark_hole(ask).await?;
+        }
+        Ok(self.set_probe(self.zeros(), None, NO_SEQ))
+    }
+
+    /// Waits for the controller's answer to iteration `it`'s estimate on
+    /// the control channel; takes it as the loop's command (`command`, [m])
+    /// and returns its sequence number.
+    async fn control_update(&mut self, it: u64, command: &mut Vec<f64>) -> Result<u64, Abort> {
+        let end = self.now() + self.params.timeout;
+        loop {
+            let mut got = None;
+            while let Some((h, u)) = self.controls.pop_front() {
+                // A controller's start-up zero (seq NO_SEQ) answers no estimate.
+                if h.iteration == it && h.seq != NO_SEQ && self.valid_control(&h, &u) {
+                    got = Some(h.seq);
+                    command.clone_from(&u);
+                    self.last_control = Some((h, u));
+                }
+            }
+            if let Some(seq) = got {
+                return Ok(seq);
+            }
+            self.checkpoint().await?;
+            if self.now() > end {
+                return Err(Abort::Failed(format!(
+                    "no control update for iteration {it}"
+                )));
+            }
+            self.step(end).await;
+        }
+    }
+}

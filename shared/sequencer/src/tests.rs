@@ -1,0 +1,782 @@
+//! Unit tests: whole runs against a scripted bench (a DM writer that holds
+//! probes for a reading, a photodiode and a camera that answer armed
+//! requests, a controller that answers each iteration, a health monitor),
+//! in simulated time.
+
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::time::Duration;
+
+use efc_bus::schema::{
+    APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlCommand, ControlRequest,
+    DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, FrameHeader, Heartbeat, MeasureRole, NO_SEQ,
+    PhotodiodeReading,
+};
+use efc_bus::{DaemonHealth, Liveness};
+use efc_wfsc::sim::Mode;
+
+use crate::health::Needs;
+use crate::model::{DarkHoleStats, Model, Plan, Step};
+use crate::{Action, Ask, Event, Params, ProbeId, RunState, Sequencer, Target, observer};
+
+const N: usize = 4;
+const PAIRS: usize = 2;
+const MS: Duration = Duration::from_millis(1);
+
+#[derive(Debug, Clone)]
+struct Frame {
+    saturated: usize,
+    exposure_s: f64,
+}
+
+impl DarkHoleStats for Frame {
+    fn saturated(&self) -> usize {
+        self.saturated
+    }
+    fn pixels(&self) -> usize {
+        10
+    }
+    fn mean_ni(&self) -> f64 {
+        1e-8
+    }
+    fn max_ni(&self) -> f64 {
+        1e-7
+    }
+    fn exposure_s(&self) -> f64 {
+        self.exposure_s
+    }
+}
+
+/// A model whose plan has `PAIRS` pairs (or `steps` steps), and which
+/// records what it was asked.
+#[derive(Default)]
+struct Scripted {
+    log: Rc<RefCell<Log>>,
+    steps: Option<usize>,
+}
+
+/// What the model was asked: the iterations planned and looked ahead for.
+#[derive(Default)]
+struct Log {
+    planned: Vec<u64>,
+    looked_ahead: Vec<u64>,
+}
+
+impl Model for Scripted {
+    type Frame = Frame;
+    fn ready(&mut self, _: Mode) -> Result<bool, String> {
+        Ok(true)
+    }
+    fn n_actuators(&self) -> usize {
+        N
+    }
+    fn smf_ni(&self, mean: f64) -> f64 {
+        mean * 1e-9
+    }
+    fn reduce(&self, h: &FrameHeader, px: &[f32]) -> Result<Frame, String> {
+        Ok(Frame {
+            saturated: px.iter().filter(|&&v| v >= 1.0).count(),
+            exposure_s: h.exposure_s,
+        })
+    }
+    fn dm_stats(&self, u: &[f64]) -> (f64, f64) {
+        (u.iter().map(|v| v * v).sum::<f64>().sqrt(), 0.0)
+    }
+    fn exposure_s(&self) -> f64 {
+        1.0
+    }
+    fn min_exposure_s(&self) -> f64 {
+        1e-3
+    }
+    fn begin_run(&mut self, _: Mode) {}
+    fn plan(
+        &mut self,
+        it: u64,
+        _: &[f64],
+        _: &PhotodiodeReading,
+        _: Option<&Frame>,
+    ) -> Result<Plan, String> {
+        self.log.borrow_mut().planned.push(it);
+        let n = self.steps.unwrap_or(2 * PAIRS);
+        let steps = (0..n)
+            .map(|i| Step {
+                probe: ProbeId {
+                    k: i / 2,
+                    sign: if i % 2 == 0 { 1 } else { -1 },
+                },
+                heights: vec![1e-9 * (i + 1) as f64; N],
+                exposure_s: 0.5,
+            })
+            .collect();
+        Ok(Plan {
+            steps,
+            next_exposure_s: None,
+        })
+    }
+    fn look_ahead(&mut self, next: u64, _: &[f64]) -> Result<(), String> {
+        self.log.borrow_mut().looked_ahead.push(next);
+        Ok(())
+    }
+}
+
+fn needs() -> Needs {
+    let s = |v: &[&str]| v.iter().map(|s| s.to_string()).collect();
+    Needs {
+        always: s(&[
+            "efc-dm",
+            "efc-photodiode",
+            "efc-estimator",
+            "efc-controller",
+        ]),
+        pixel: s(&["efc-camera"]),
+        stateful: s(&["efc-estimator", "efc-controller"]),
+    }
+}
+
+/// The scripted bench around a sequencer.
+struct Bench {
+    seq: Sequencer,
+    log: Rc<RefCell<Log>>,
+    now: Duration,
+    /// Events due, by time.
+    due: Vec<(Duration, Event)>,
+    /// Every action, with its time.
+    actions: Vec<(Duration, Action)>,
+    applied: DmAppliedHeader,
+    /// Probes held for a reading: (after_req, probe seq).
+    held: Vec<(u64, u64)>,
+    /// Armed requests waiting for their DM state.
+    armed: Vec<(u64, Ask)>,
+    read: Vec<u64>,
+    /// Probe readings per iteration.
+    probe_reads: Vec<usize>,
+    ctrl_seq: u64,
+    /// Liveness and restarts of each needed daemon.
+    daemons: Vec<(String, Liveness, u32)>,
+    /// The observer's liveness and heartbeat state.
+    observer: Option<(String, Liveness, u32)>,
+    next_health: Duration,
+    /// Frames of the camera saturate at exposures above this [s].
+    saturate_above_s: f64,
+    /// The photodiode answers (false: it drops every request).
+    photodiode_on: bool,
+    steps: usize,
+}
+
+impl Bench {
+    fn new(model: Scripted) -> Self {
+        let steps = model.steps.unwrap_or(2 * PAIRS);
+        let log = Rc::clone(&model.log);
+        let mut b = Bench {
+            log,
+            seq: Sequencer::new(model, Params::new(needs(), 100, 1e-3)),
+            now: Duration::ZERO,
+            due: Vec::new(),
+            actions: Vec::new(),
+            applied: DmAppliedHeader {
+                applied_seq: 0,
+                channel_seq: [0, NO_SEQ, NO_SEQ, NO_SEQ],
+                flags: APPLIED_SETTLED,
+                n: N as u32,
+                ..Default::default()
+            },
+            held: Vec::new(),
+            armed: Vec::new(),
+            read: Vec::new(),
+            probe_reads: Vec::new(),
+            ctrl_seq: 0,
+            daemons: needs()
+                .of_run(true)
+                .map(|n| (n.to_string(), Liveness::Alive, 0))
+                .collect(),
+            observer: None,
+            next_health: Duration::ZERO,
+            saturate_above_s: f64::INFINITY,
+            photodiode_on: true,
+            steps,
+        };
+        b.feed(Event::Applied(b.applied, vec![0.0; N]));
+        b
+    }
+
+    fn feed(&mut self, ev: Event) {
+        let out = self.seq.on(ev, self.now);
+        for a in out {
+            self.act(&a);
+            self.actions.push((self.now, a));
+        }
+    }
+
+    fn at(&mut self, dt: Duration, ev: Event) {
+        self.due.push((self.now + dt, ev));
+    }
+
+    fn report(&self) -> Vec<DaemonHealth> {
+        let mut r: Vec<DaemonHealth> = self
+            .daemons
+            .iter()
+            .map(|(n, l, restarts)| health(n, *l, *restarts, 0))
+            .collect();
+        if let Some((n, l, state)) = &self.observer {
+            r.push(health(n, *l, 0, *state));
+        }
+        r
+    }
+
+    /// The scripted devices' answer to an action.
+    fn act(&mut self, a: &Action) {
+        match a {
+            Action::Probe { seq, after_req, .. } => {
+                if *after_req == NO_SEQ || self.read.contains(after_req) {
+                    self.apply(ChannelRole::Probe, *seq);
+                } else {
+                    self.held.push((*after_req, *seq));
+                }
+            }
+            Action::Measure { req_seq, ask, .. } => match ask.target {
+                Target::State(s) => self.answer(*req_seq, ask, s),
+                Target::After(_) => {
+                    self.armed.push((*req_seq, *ask));
+                    self.fire_armed();
+                }
+            },
+            Action::Watch(name) => {
+                self.observer = Some((name.clone(), Liveness::Alive, 0));
+            }
+            _ => {}
+        }
+    }
+
+    fn apply(&mut self, role: ChannelRole, seq: u64) {
+        self.applied.applied_seq += 1;
+        self.applied.channel_seq[role as usize] = seq;
+        self.at(MS, Event::Applied(self.applied, vec![0.0; N]));
+        self.fire_armed();
+    }
+
+    fn fire_armed(&mut self) {
+        let have = self.applied.channel_seq;
+        let (ready, wait): (Vec<_>, Vec<_>) = self.armed.drain(..).partition(|(_, ask)| {
+            let Target::After(a) = ask.target else {
+                return true;
+            };
+            (0..4).all(|i| a[i] == NO_SEQ || (have[i] != NO_SEQ && have[i] >= a[i]))
+        });
+        self.armed = wait;
+        let s = self.applied.applied_seq;
+        for (req, ask) in ready {
+            self.answer(req, &ask, s);
+        }
+    }
+
+    /// The photodiode's (and camera's) answer to request `req` of state `s`.
+    fn answer(&mut self, req: u64, ask: &Ask, s: u64) {
+        if !self.photodiode_on {
+            return;
+        }
+        let r = PhotodiodeReading {
+            req_seq: req,
+            dm_applied_seq: s,
+            mean: 1000.0,
+            n: 100,
+            ..Default::default()
+        };
+        let it = self.seq.iteration() as usize;
+        self.at(5 * MS, Event::Reading(r));
+        if ask.devices & DEVICE_CAMERA != 0 {
+            let saturated = usize::from(ask.exposure_s > self.saturate_above_s) * 3;
+            let mut px = vec![0.0f32; 10];
+            px[..saturated].fill(1.0);
+            let h = FrameHeader {
+                req_seq: req,
+                dm_applied_seq: s,
+                exposure_s: ask.exposure_s,
+                ..Default::default()
+            };
+            self.at(6 * MS, Event::Frame(h, px));
+        }
+        if ask.role == MeasureRole::Probe {
+            if self.probe_reads.len() <= it {
+                self.probe_reads.resize(it + 1, 0);
+            }
+            self.probe_reads[it] += 1;
+            if self.probe_reads[it] == self.steps {
+                // The estimator and the controller answer the iteration.
+                let h = DmChannelHeader {
+                    seq: self.ctrl_seq,
+                    iteration: it as u64,
+                    role: ChannelRole::Control as u32,
+                    n: N as u32,
+                    ..Default::default()
+                };
+                self.ctrl_seq += 1;
+                self.at(20 * MS, Event::Control(h, vec![1e-10; N]));
+            }
+        }
+    }
+
+    /// Delivers events (and ticks, and health every 50 ms) until `until`.
+    fn run_for(&mut self, dt: Duration) {
+        let end = self.now + dt;
+        for n in 0.. {
+            assert!(
+                n < 1_000_000,
+                "stuck at {:?}: due {:?}, tick {:?}, state {:?}",
+                self.now,
+                self.due.first().map(|e| e.0),
+                self.seq.poll_timeout(),
+                self.seq.state()
+            );
+            self.due.sort_by_key(|e| e.0);
+            let next_due = self.due.first().map(|e| e.0);
+            let tick = self.seq.poll_timeout();
+            let t = [next_due, tick, Some(self.next_health)]
+                .into_iter()
+                .flatten()
+                .min()
+                .unwrap();
+            if t > end || self.seq.finished() {
+                self.now = end;
+                return;
+            }
+            self.now = self.now.max(t);
+            if next_due == Some(t) {
+                let (_, ev) = self.due.remove(0);
+                if let Event::Reading(r) = &ev {
+                    let req = r.req_seq;
+                    self.read.push(req);
+                    let (go, stay): (Vec<_>, Vec<_>) =
+                        self.held.drain(..).partition(|(a, _)| *a == req);
+                    self.held = stay;
+                    self.feed(ev);
+                    for (_, p) in go {
+                        self.apply(ChannelRole::Probe, p);
+                    }
+                    continue;
+                }
+                if let Event::Control(h, _) = &ev {
+                    self.apply(ChannelRole::Control, h.seq);
+                }
+                self.feed(ev);
+            } else if t == self.next_health {
+                self.next_health = t + 50 * MS;
+                let r = self.report();
+                self.feed(Event::Health(r));
+            } else {
+                self.feed(Event::Tick);
+            }
+        }
+    }
+
+    fn request(&mut self, command: ControlCommand, iterations: u64, mode: Mode) -> u64 {
+        let seq = self.actions.len() as u64 + 1000;
+        self.feed(Event::Request(ControlRequest {
+            seq,
+            iterations,
+            command: command as u32,
+            mode: crate::mode_to_wire(mode),
+        }));
+        seq
+    }
+
+    fn start(&mut self, iterations: u64, mode: Mode) {
+        self.request(ControlCommand::Start, iterations, mode);
+    }
+
+    /// The texts of the responses to requests, in order.
+    fn responses(&self) -> Vec<String> {
+        self.actions
+            .iter()
+            .filter_map(|(_, a)| match a {
+                Action::Respond { text, .. } => Some(text.clone()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// How the last run ended, as a status request tells.
+    fn outcome(&mut self) -> String {
+        self.request(ControlCommand::Status, 0, Mode::Fiber);
+        self.responses().pop().unwrap()
+    }
+
+    fn measures(&self) -> Vec<(u64, Ask)> {
+        self.actions
+            .iter()
+            .filter_map(|(_, a)| match a {
+                Action::Measure { req_seq, ask, .. } => Some((*req_seq, *ask)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn states(&self) -> Vec<RunState> {
+        let mut v: Vec<RunState> = self
+            .actions
+            .iter()
+            .filter_map(|(_, a)| match a {
+                Action::Status(s) => RunState::from_u32(s.state),
+                _ => None,
+            })
+            .collect();
+        v.dedup();
+        v
+    }
+
+    fn set(&mut self, name: &str, liveness: Liveness) {
+        let d = self.daemons.iter_mut().find(|d| d.0 == name).unwrap();
+        d.1 = liveness;
+    }
+}
+
+fn health(name: &str, liveness: Liveness, restarts: u32, state: u32) -> DaemonHealth {
+    let mut hb = Heartbeat {
+        state,
+        pid: 42,
+        ..Default::default()
+    };
+    hb.name[..name.len()].copy_from_slice(name.as_bytes());
+    DaemonHealth {
+        name: name.to_string(),
+        liveness,
+        age: Some(Duration::ZERO),
+        deadline: Duration::from_secs(1),
+        last: Some(hb),
+        restarts,
+    }
+}
+
+const ITS: u64 = 3;
+/// Iterations that take longer than the faults' times.
+const LONG: u64 = 20;
+
+#[test]
+fn a_fiber_run_sends_each_probe_ahead() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.seq.state(), RunState::Idle);
+    assert_eq!(b.outcome(), "idle; last run completed");
+    assert_eq!(b.log.borrow().planned, vec![0, 1, 2]);
+    assert_eq!(b.log.borrow().looked_ahead, vec![1, 2]);
+    let m = b.measures();
+    // ITS + 1 unprobed, 2·PAIRS probes per iteration.
+    assert_eq!(m.len() as u64, ITS + 1 + ITS * 2 * PAIRS as u64);
+    let unprobed: Vec<_> = m.iter().filter(|(_, a)| a.probe.is_none()).collect();
+    // The PSF frame first and last only.
+    let cams: Vec<bool> = unprobed
+        .iter()
+        .map(|(_, a)| a.devices & DEVICE_CAMERA != 0)
+        .collect();
+    assert_eq!(cams, [true, false, false, true]);
+    // Each probe after the first is held for the reading of the one
+    // before it, and sent before that reading came.
+    let probes: Vec<(Duration, u64, Option<ProbeId>)> = b
+        .actions
+        .iter()
+        .filter_map(|(t, a)| match a {
+            Action::Probe {
+                after_req, probe, ..
+            } => Some((*t, *after_req, *probe)),
+            _ => None,
+        })
+        .collect();
+    let it0: Vec<_> = probes.iter().skip(1).take(2 * PAIRS + 1).collect();
+    assert_eq!(it0[0].1, NO_SEQ);
+    for w in it0.windows(2) {
+        assert_ne!(w[1].1, NO_SEQ, "{w:?}");
+    }
+    assert!(
+        it0.last().unwrap().2.is_none(),
+        "the clear ends the iteration"
+    );
+    // Iteration results, then the final idle status.
+    let ni: Vec<f64> = b
+        .actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Status(s) if s.ni_smf.is_finite() => Some(s.ni_smf),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(ni.len() as u64, ITS + 1);
+    assert!((ni[0] - 1e-6).abs() < 1e-18);
+}
+
+#[test]
+fn plans_of_any_length() {
+    for steps in [0, 1, 3] {
+        let mut b = Bench::new(Scripted {
+            steps: Some(steps),
+            ..Default::default()
+        });
+        if steps == 0 {
+            // No probe reading comes to answer: the controller answers at once.
+            b.steps = usize::MAX;
+        }
+        b.start(2, Mode::Fiber);
+        if steps == 0 {
+            for it in 0..2 {
+                let h = DmChannelHeader {
+                    seq: it,
+                    iteration: it,
+                    n: N as u32,
+                    ..Default::default()
+                };
+                b.at(
+                    Duration::from_millis(100 + 200 * it),
+                    Event::Control(h, vec![0.0; N]),
+                );
+            }
+        }
+        b.run_for(Duration::from_secs(5));
+        assert_eq!(b.outcome(), "idle; last run completed", "{steps} steps");
+        let probes = b
+            .measures()
+            .iter()
+            .filter(|(_, a)| a.probe.is_some())
+            .count();
+        assert_eq!(probes, 2 * steps);
+    }
+}
+
+#[test]
+fn a_pixel_run_retakes_saturated_frames_shorter() {
+    let mut b = Bench::new(Scripted::default());
+    b.saturate_above_s = 0.2;
+    b.start(1, Mode::Pixel);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    let m = b.measures();
+    // Unprobed at 1 s saturates: retaken at 0.1 s, of the same DM state.
+    assert_eq!(m[0].1.exposure_s, 1.0);
+    assert_eq!(m[1].1.exposure_s, 0.1);
+    assert!(matches!(m[1].1.target, Target::State(_)));
+    assert!(m.iter().all(|(_, a)| a.devices & DEVICE_CAMERA != 0));
+    // Each probe at 0.5 s saturates too, retaken at 0.05 s.
+    let probes: Vec<f64> = m
+        .iter()
+        .filter(|(_, a)| a.probe.is_some())
+        .map(|(_, a)| a.exposure_s)
+        .collect();
+    assert_eq!(probes.len(), 2 * 2 * PAIRS);
+    assert!(probes.chunks(2).all(|c| c == [0.5, 0.05]), "{probes:?}");
+}
+
+#[test]
+fn a_pixel_run_fails_saturated_at_the_shortest_exposure() {
+    let mut b = Bench::new(Scripted::default());
+    b.saturate_above_s = 0.0;
+    b.start(2, Mode::Pixel);
+    b.run_for(Duration::from_secs(5));
+    let o = b.outcome();
+    assert!(
+        o.contains("dark hole saturated: 3/10 px at the shortest exposure"),
+        "{o}"
+    );
+    assert_eq!(b.measures().len(), 4, "1, 0.1, 0.01 and 0.001 s");
+}
+
+#[test]
+fn a_lost_daemon_pauses_the_loop_and_the_iteration_starts_again() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(LONG, Mode::Fiber);
+    b.run_for(Duration::from_millis(120));
+    assert_eq!(b.seq.state(), RunState::Running);
+    b.set("efc-photodiode", Liveness::Silent);
+    b.run_for(Duration::from_millis(200));
+    assert_eq!(b.seq.state(), RunState::Faulted);
+    let before = b.measures().len();
+    b.run_for(Duration::from_secs(1));
+    assert_eq!(
+        b.measures().len(),
+        before,
+        "nothing is measured while faulted"
+    );
+    b.set("efc-photodiode", Liveness::Alive);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    assert_eq!(
+        b.states(),
+        [
+            RunState::Running,
+            RunState::Faulted,
+            RunState::Running,
+            RunState::Idle
+        ]
+    );
+    // The iteration started again from a DM settled without probe: one
+    // clear more than the run's start, its iterations and its end.
+    let clears = b
+        .actions
+        .iter()
+        .filter(|(_, a)| matches!(a, Action::Probe { probe: None, .. }))
+        .count() as u64;
+    assert_eq!(clears, 1 + LONG + 1 + 1);
+}
+
+#[test]
+fn a_restarted_stateless_daemon_restarts_the_iteration() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(LONG, Mode::Fiber);
+    b.run_for(Duration::from_millis(120));
+    b.daemons.iter_mut().find(|d| d.0 == "efc-dm").unwrap().2 += 1;
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    assert!(b.states().contains(&RunState::Faulted));
+}
+
+#[test]
+fn a_restarted_stateful_daemon_ends_the_run() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(LONG, Mode::Fiber);
+    b.run_for(Duration::from_millis(120));
+    b.daemons
+        .iter_mut()
+        .find(|d| d.0 == "efc-estimator")
+        .unwrap()
+        .2 += 1;
+    b.run_for(Duration::from_secs(1));
+    let o = b.outcome();
+    assert!(o.contains("efc-estimator restarted during the run"), "{o}");
+    // The last probe action clears the probe.
+    let last_probe = b.actions.iter().rev().find_map(|(_, a)| match a {
+        Action::Probe { probe, heights, .. } => Some((*probe, heights.clone())),
+        _ => None,
+    });
+    assert_eq!(last_probe, Some((None, vec![0.0; N])));
+}
+
+#[test]
+fn too_many_faults_end_the_run() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(100, Mode::Fiber);
+    for _ in 0..=crate::MAX_RETRIES {
+        b.run_for(Duration::from_millis(120));
+        b.daemons.iter_mut().find(|d| d.0 == "efc-dm").unwrap().2 += 1;
+    }
+    b.run_for(Duration::from_secs(1));
+    let o = b.outcome();
+    assert!(
+        o.contains("gave up after restarting iterations 10 times"),
+        "{o}"
+    );
+}
+
+#[test]
+fn pause_and_resume() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_millis(60));
+    b.request(ControlCommand::Pause, 0, Mode::Fiber);
+    assert_eq!(b.seq.state(), RunState::Paused);
+    b.run_for(Duration::from_millis(200));
+    let before = b.measures().len();
+    b.run_for(Duration::from_secs(2));
+    assert_eq!(b.measures().len(), before, "nothing new while paused");
+    b.request(ControlCommand::Resume, 0, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    assert_eq!(
+        b.states(),
+        [
+            RunState::Running,
+            RunState::Paused,
+            RunState::Running,
+            RunState::Idle
+        ]
+    );
+    assert_eq!(b.log.borrow().planned, vec![0, 1, 2], "no retry");
+}
+
+#[test]
+fn stop_ends_the_run_and_clears_the_probe() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(100, Mode::Fiber);
+    b.run_for(Duration::from_millis(100));
+    b.request(ControlCommand::Stop, 0, Mode::Fiber);
+    b.run_for(Duration::from_millis(100));
+    assert_eq!(b.seq.state(), RunState::Idle);
+    assert_eq!(b.outcome(), "idle; last run ended: stopped by the operator");
+}
+
+#[test]
+fn a_trip_ends_the_run_and_refuses_the_next() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(100, Mode::Fiber);
+    b.run_for(Duration::from_millis(100));
+    b.applied.flags |= APPLIED_TRIPPED | APPLIED_SAFE;
+    b.applied.applied_seq += 1;
+    b.at(MS, Event::Applied(b.applied, vec![0.0; N]));
+    b.run_for(Duration::from_millis(200));
+    assert!(b.outcome().contains("tripped the loop open"));
+    b.start(1, Mode::Fiber);
+    assert!(
+        b.responses()
+            .last()
+            .unwrap()
+            .contains("tripped the loop open")
+    );
+    assert_eq!(b.seq.state(), RunState::Idle);
+}
+
+#[test]
+fn a_lost_observer_ends_the_run_and_a_detached_one_is_forgotten() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(1000, Mode::Fiber);
+    b.run_for(Duration::from_millis(100));
+    let name = b.observer.as_ref().unwrap().0.clone();
+    assert!(name.starts_with("efcctl-run-"), "{name}");
+    b.observer.as_mut().unwrap().1 = Liveness::Dead;
+    b.run_for(Duration::from_millis(100));
+    assert!(b.outcome().contains("its efcctl run (pid 42) is gone"));
+
+    let mut b = Bench::new(Scripted::default());
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_millis(100));
+    b.observer.as_mut().unwrap().2 = observer::DETACHED;
+    b.run_for(Duration::from_millis(100));
+    b.observer.as_mut().unwrap().1 = Liveness::Dead;
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+}
+
+#[test]
+fn a_silent_photodiode_times_the_run_out() {
+    let mut b = Bench::new(Scripted::default());
+    b.photodiode_on = false;
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_secs(59));
+    assert_eq!(b.seq.state(), RunState::Running);
+    b.run_for(Duration::from_secs(2));
+    assert_eq!(
+        b.outcome(),
+        "idle; last run ended: no reading for request 1"
+    );
+}
+
+#[test]
+fn requests_between_runs() {
+    let mut b = Bench::new(Scripted::default());
+    assert_eq!(b.outcome(), "idle");
+    b.request(ControlCommand::Pause, 0, Mode::Fiber);
+    assert_eq!(b.responses().last().unwrap(), "no run in progress");
+    b.feed(Event::Request(ControlRequest {
+        seq: 1,
+        iterations: 1,
+        command: ControlCommand::Start as u32,
+        mode: 7,
+    }));
+    assert_eq!(
+        b.responses().last().unwrap(),
+        "unknown mode 7 (0 fiber, 1 pixel)"
+    );
+    b.start(1, Mode::Fiber);
+    b.request(ControlCommand::Start, 1, Mode::Fiber);
+    assert_eq!(
+        b.responses().last().unwrap(),
+        "a run is already in progress"
+    );
+    b.feed(Event::Shutdown);
+    assert!(b.seq.finished());
+}
