@@ -362,3 +362,39 @@ fn a_cpu_placement_is_checked_under_its_key() {
     rejects(&with("daemon = [0]\n"), "cpus.daemon", "unknown field");
     rejects(&with("dm = [-1]\n"), "cpus.dm", "");
 }
+
+#[test]
+fn every_device_backend_defaults_to_the_simulation_and_is_checked() {
+    let t = shipped();
+    let cfg = Config::from_toml(&t, "x.toml").unwrap();
+    assert_eq!(cfg.dm.backend, "sim");
+    assert_eq!(cfg.dm.ttm_backend, "sim");
+    assert_eq!(cfg.camera.backend, "sim");
+    assert_eq!(cfg.photodiode.backend, "sim");
+    let named = Config::from_toml(
+        &format!(
+            "{t}\n[dm]\nbackend = \"sim\"\nttm_backend = \"sim\"\n[camera]\nbackend = \"sim\"\n"
+        ),
+        "x.toml",
+    )
+    .unwrap();
+    assert_eq!(named.dm, cfg.dm);
+    // An unknown driver is refused under its key, with the known ones.
+    for (section, key, device) in [
+        ("dm", "backend", "DM"),
+        ("dm", "ttm_backend", "tip-tilt mirror"),
+        ("camera", "backend", "camera"),
+        ("photodiode", "backend", "photodiode"),
+    ] {
+        rejects(
+            &format!("{t}\n[{section}]\n{key} = \"bmc\"\n"),
+            &format!("{section}.{key}"),
+            &format!("`bmc` is no {device} backend of efc (one of sim)"),
+        );
+    }
+    rejects(
+        &format!("{t}\n[camera]\nbackend = 3\n"),
+        "camera.backend",
+        "invalid type",
+    );
+}

@@ -40,6 +40,22 @@ pub enum HwError {
         /// At the end.
         after: u64,
     },
+    /// The device's thread has ended (its driver panicked, or it was shut
+    /// down): a driver fault.
+    #[error("{device}: the device thread has ended (driver fault)")]
+    ThreadGone {
+        /// Which device.
+        device: &'static str,
+    },
+    /// The device's command queue is full: the caller is ahead of the
+    /// device by more than the queue holds.
+    #[error("{device}: {capacity} commands already wait for the device")]
+    Busy {
+        /// Which device.
+        device: &'static str,
+        /// The queue's length [commands].
+        capacity: usize,
+    },
     /// The bus to the simulated bench failed.
     #[error(transparent)]
     Bus(#[from] efc_bus::BusError),
@@ -218,6 +234,14 @@ pub trait Photodiode {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DmWriterParams {
+    /// The DM's driver, one of [`DM_BACKENDS`] (`"sim"`: the simulated
+    /// DM, whose surface efc-plant turns into light).
+    #[serde(default = "default_backend")]
+    pub backend: String,
+    /// The tip-tilt mirror's driver, one of [`TTM_BACKENDS`] (the DM
+    /// writer drives it beside the DM).
+    #[serde(default = "default_backend")]
+    pub ttm_backend: String,
     /// Settle time after a write [ms].
     #[serde(default = "default_settle")]
     pub settle_ms: f64,
@@ -261,6 +285,10 @@ fn default_ttm_range() -> f64 {
     2.0
 }
 
+fn default_backend() -> String {
+    SIM_BACKEND.to_string()
+}
+
 fn default_settle() -> f64 {
     2.0
 }
@@ -297,6 +325,8 @@ fn default_period() -> f64 {
 impl Default for DmWriterParams {
     fn default() -> Self {
         DmWriterParams {
+            backend: default_backend(),
+            ttm_backend: default_backend(),
             settle_ms: default_settle(),
             stroke_min_nm: default_min(),
             stroke_max_nm: default_max(),
@@ -317,6 +347,10 @@ impl Default for DmWriterParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PhotodiodeParams {
+    /// The photodiode's driver (its ADC), one of [`PHOTODIODE_BACKENDS`]
+    /// (`"sim"`: samples of efc-plant's fiber power).
+    #[serde(default = "default_backend")]
+    pub backend: String,
     /// Sample rate [Hz].
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
@@ -377,6 +411,7 @@ fn default_wake_ahead() -> f64 {
 impl Default for PhotodiodeParams {
     fn default() -> Self {
         PhotodiodeParams {
+            backend: default_backend(),
             rate_hz: default_rate(),
             block: default_block(),
             samples_per_reading: default_spr(),
@@ -391,6 +426,10 @@ impl Default for PhotodiodeParams {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CameraParams {
+    /// The camera's driver, one of [`CAMERA_BACKENDS`] (`"sim"`: frames
+    /// of efc-plant's image).
+    #[serde(default = "default_backend")]
+    pub backend: String,
     /// Default exposure [s]; `[plant.camera]`'s flux is per this exposure.
     #[serde(default = "default_exposure")]
     pub exposure_s: f64,
@@ -409,10 +448,41 @@ fn default_retries() -> u32 {
 impl Default for CameraParams {
     fn default() -> Self {
         CameraParams {
+            backend: default_backend(),
             exposure_s: default_exposure(),
             retries: default_retries(),
         }
     }
+}
+
+/// The simulated backend of every device: it talks to efc-plant over the
+/// bus ([`crate::sim`]).
+pub const SIM_BACKEND: &str = "sim";
+/// The DM drivers `[dm] backend` may name.
+pub const DM_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The tip-tilt mirror drivers `[dm] ttm_backend` may name.
+pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The camera drivers `[camera] backend` may name.
+pub const CAMERA_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The photodiode drivers `[photodiode] backend` may name.
+pub const PHOTODIODE_BACKENDS: &[&str] = &[SIM_BACKEND];
+
+/// Checks that `name`, the value of `key`, is one of the `known` backends
+/// of a `device`; the error lists them.
+fn check_backend(
+    key: &str,
+    name: &str,
+    device: &str,
+    known: &[&str],
+) -> Result<(), efc_optics::ParamError> {
+    check(
+        known.contains(&name),
+        key,
+        &format!(
+            "`{name}` is no {device} backend of efc (one of {})",
+            known.join(", ")
+        ),
+    )
 }
 
 fn check(ok: bool, key: &str, reason: &str) -> Result<(), efc_optics::ParamError> {
@@ -439,6 +509,13 @@ pub const MIN_HEARTBEAT_MS: f64 = 5.0;
 impl DmWriterParams {
     /// Checks the values (the key in the error is relative to `[dm]`).
     pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        check_backend("backend", &self.backend, "DM", DM_BACKENDS)?;
+        check_backend(
+            "ttm_backend",
+            &self.ttm_backend,
+            "tip-tilt mirror",
+            TTM_BACKENDS,
+        )?;
         let pos = |v: f64| v.is_finite() && v > 0.0;
         check(
             self.settle_ms.is_finite() && (0.0..=MAX_SETTLE_MS).contains(&self.settle_ms),
@@ -490,6 +567,7 @@ impl DmWriterParams {
 impl PhotodiodeParams {
     /// Checks the values (keys relative to `[photodiode]`).
     pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        check_backend("backend", &self.backend, "photodiode", PHOTODIODE_BACKENDS)?;
         check(
             self.rate_hz.is_finite() && (1.0..=1e6).contains(&self.rate_hz),
             "rate_hz",
@@ -530,6 +608,7 @@ impl PhotodiodeParams {
 impl CameraParams {
     /// Checks the values (keys relative to `[camera]`).
     pub fn validate(&self) -> Result<(), efc_optics::ParamError> {
+        check_backend("backend", &self.backend, "camera", CAMERA_BACKENDS)?;
         check(
             self.exposure_s.is_finite() && self.exposure_s > 0.0 && self.exposure_s <= 60.0,
             "exposure_s",
