@@ -1,16 +1,18 @@
 //! efc-camera: exposes the science camera on `measure/request`, tags each
 //! frame with the DM state it was taken under, and discards (and retakes)
 //! frames whose exposure spans a DM change. An armed request is exposed
-//! once `dm/applied` shows its DM state.
+//! once `dm/applied` shows its DM state. The camera of `[camera] backend`
+//! runs on a thread of its own (efc-hw's `threaded`): the loop awaits each
+//! frame without blocking.
 
 use clap::Parser;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{DEVICE_CAMERA, FrameHeader, MeasureRequest, NO_SEQ};
+use efc_bus::schema::{DEVICE_CAMERA, FrameHeader, NO_SEQ};
 use efc_bus::topics::{DmApplied, Frame, Measure};
 use efc_daemon::{DaemonArgs, exit, init_logging, runtime, shutdown_signal};
 use efc_hw::detectors::CameraModel;
-use efc_hw::devices::{Camera, HwError};
-use efc_hw::sim::SimCamera;
+use efc_hw::devices::HwError;
+use efc_hw::threaded::{BenchLink, CameraThread};
 use efc_hw::trigger::Trigger;
 
 const NAME: &str = "efc-camera";
@@ -26,7 +28,12 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let size = setup.config.optics.camera.n_pixels;
     let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::CAMERA)?;
     let model = CameraModel::new(setup.config.plant.camera.as_ref(), cam.exposure_s);
-    let mut device = SimCamera::new(&bus, size, model, args.seed.wrapping_add(2))?;
+    let link = BenchLink {
+        params: setup.bus_params.clone(),
+        sizing: setup.sizing,
+        daemon: NAME.into(),
+    };
+    let device = CameraThread::open(&cam, size, model, args.seed.wrapping_add(2), link)?;
     let mut requests = bus.msg_subscriber::<Measure>()?;
     let mut applied = bus.subscriber::<DmApplied>()?;
     let frames = bus.publisher::<Frame>()?;
@@ -69,13 +76,16 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             }
             for req in due {
                 hb.beat(0)?;
-                match expose(&mut device, &req, cam.exposure_s, cam.retries) {
+                let exposure = if req.exposure_s > 0.0 {
+                    req.exposure_s
+                } else {
+                    cam.exposure_s
+                };
+                let frame = device
+                    .expose_for(req.dm_applied_seq, exposure, cam.retries)
+                    .await;
+                match frame {
                     Ok(f) => {
-                        let exposure = if req.exposure_s > 0.0 {
-                            req.exposure_s
-                        } else {
-                            cam.exposure_s
-                        };
                         let h = FrameHeader {
                             frame_seq,
                             req_seq: req.req_seq,
@@ -94,55 +104,12 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                         })?;
                         frame_seq += 1;
                     }
+                    // A driver fault: the daemon ends (and is restarted).
+                    Err(e @ HwError::ThreadGone { .. }) => return Err(e.into()),
                     Err(e) => tracing::error!(req = req.req_seq, "no frame: {e}"),
                 }
             }
         }
         anyhow::Ok(())
     })
-}
-
-/// Exposes until a frame was taken entirely under the requested DM state
-/// (or a later one), retrying up to `retries` times.
-fn expose(
-    device: &mut SimCamera,
-    req: &MeasureRequest,
-    default_exposure_s: f64,
-    retries: u32,
-) -> Result<efc_hw::devices::RawFrame, HwError> {
-    let exposure = if req.exposure_s > 0.0 {
-        req.exposure_s
-    } else {
-        default_exposure_s
-    };
-    let mut last = None;
-    for _ in 0..=retries {
-        match device.expose(exposure) {
-            Ok(f) => {
-                let state = f.dm_state.unwrap_or(NO_SEQ);
-                if req.dm_applied_seq == NO_SEQ || (state != NO_SEQ && state >= req.dm_applied_seq)
-                {
-                    return Ok(f);
-                }
-                tracing::debug!(
-                    state,
-                    want = req.dm_applied_seq,
-                    "frame of an older DM state discarded"
-                );
-                last = Some(HwError::StateChanged {
-                    before: state,
-                    after: req.dm_applied_seq,
-                });
-            }
-            Err(e @ HwError::StateChanged { .. }) => {
-                tracing::info!("frame discarded: {e}");
-                last = Some(e);
-            }
-            Err(e) => return Err(e),
-        }
-    }
-    Err(last.unwrap_or(HwError::Invalid {
-        device: "camera",
-        reason: "no exposure".into(),
-    }))
 }

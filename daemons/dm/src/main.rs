@@ -23,10 +23,9 @@ use efc_bus::topics::{
 use efc_bus::{Monitor, MsgPublisher, SlicePublisher, SliceSubscriber};
 use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
-use efc_hw::devices::{DeformableMirror, TipTiltMirror};
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
 use efc_hw::hold::{HeldProbe, Hold};
-use efc_hw::sim::{SimDeformableMirror, SimTipTilt};
+use efc_hw::threaded::{BenchLink, DmThread, TtmThread};
 use efc_hw::watch::Watch;
 use std::time::Duration;
 
@@ -37,9 +36,10 @@ fn main() -> std::process::ExitCode {
     exit(NAME, run(&DaemonArgs::parse()))
 }
 
-/// The device, the guard and the applied state.
-struct Writer<D: DeformableMirror> {
-    device: D,
+/// The device (`[dm] backend`, on its own thread), the guard and the
+/// applied state.
+struct Writer {
+    device: DmThread,
     guard: DmGuard,
     applied: SlicePublisher<DmApplied>,
     seq: u64,
@@ -49,7 +49,7 @@ struct Writer<D: DeformableMirror> {
     iteration: u64,
 }
 
-impl<D: DeformableMirror> Writer<D> {
+impl Writer {
     async fn write(
         &mut self,
         heights: &[f64],
@@ -58,7 +58,7 @@ impl<D: DeformableMirror> Writer<D> {
         t_acq_ns: u64,
     ) -> anyhow::Result<()> {
         let seq = self.seq;
-        self.device.write(heights, seq)?;
+        self.device.write(heights, seq).await?;
         let t_write_ns = now_ns();
         self.timer.sleep(self.settle).await?;
         let h = DmAppliedHeader {
@@ -171,6 +171,42 @@ impl<D: DeformableMirror> Writer<D> {
             message: ControlResponse::encode_message(&text),
         })?;
         Ok(again)
+    }
+}
+
+/// The tip-tilt mirror (`[dm] ttm_backend`, on its own thread) and its
+/// applied state.
+struct Ttm {
+    device: TtmThread,
+    applied: MsgPublisher<TtmAppliedTopic>,
+    seq: u64,
+}
+
+impl Ttm {
+    /// Moves to `cmd` clamped to the range (a non-finite command is
+    /// rejected) and publishes `ttm/applied`.
+    async fn apply(&mut self, cmd: &TtmCommand) -> anyhow::Result<()> {
+        let r = self.device.range_lam0_d();
+        let finite = cmd.tip.is_finite() && cmd.tilt.is_finite();
+        if !finite {
+            tracing::error!(seq = cmd.seq, "non-finite tip-tilt command rejected");
+            return Ok(());
+        }
+        let (tip, tilt) = (cmd.tip.clamp(-r, r), cmd.tilt.clamp(-r, r));
+        self.device.write(tip, tilt, self.seq).await?;
+        let t_write_ns = now_ns();
+        self.applied.send(&TtmApplied {
+            applied_seq: self.seq,
+            command_seq: cmd.seq,
+            t_write_ns,
+            t_settled_ns: now_ns(),
+            tip,
+            tilt,
+            clipped: u32::from(tip != cmd.tip || tilt != cmd.tilt),
+            settled: 1,
+        })?;
+        self.seq += 1;
+        Ok(())
     }
 }
 
@@ -305,7 +341,14 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     }
     let (bus, mut hb) = setup.open(NAME, Duration::from_secs_f64(p.heartbeat_ms * 1e-3))?;
     let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
-    let device = SimDeformableMirror::new(&bus, n, settle, Duration::from_secs(30))?;
+    // The devices of `[dm] backend` and `ttm_backend`, each on a thread of
+    // its own (after the CPU placement of `setup.open`: they inherit it).
+    let link = BenchLink {
+        params: setup.bus_params.clone(),
+        sizing: setup.sizing,
+        daemon: NAME.into(),
+    };
+    let device = DmThread::open(p, n, link.clone())?;
     // `[dm]` may only narrow the device's physical limits (checked before
     // anything is written to it).
     device.physical_limits().admit(p).map_err(|e| {
@@ -316,33 +359,12 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
             e.reason
         ))
     })?;
-    let mut ttm = SimTipTilt::new(&bus, p.ttm_range_lam0_d, Duration::from_secs(30))?;
-    let mut ttm_sub = bus.msg_subscriber::<TtmCommandTopic>()?;
-    let ttm_pub = bus.msg_publisher::<TtmAppliedTopic>()?;
-    let mut ttm_seq = 0u64;
-    let mut ttm_move = |cmd: &TtmCommand, ttm: &mut SimTipTilt| -> anyhow::Result<()> {
-        let r = ttm.range_lam0_d();
-        let finite = cmd.tip.is_finite() && cmd.tilt.is_finite();
-        if !finite {
-            tracing::error!(seq = cmd.seq, "non-finite tip-tilt command rejected");
-            return Ok(());
-        }
-        let (tip, tilt) = (cmd.tip.clamp(-r, r), cmd.tilt.clamp(-r, r));
-        ttm.write(tip, tilt, ttm_seq)?;
-        let t_write_ns = now_ns();
-        ttm_pub.send(&TtmApplied {
-            applied_seq: ttm_seq,
-            command_seq: cmd.seq,
-            t_write_ns,
-            t_settled_ns: now_ns(),
-            tip,
-            tilt,
-            clipped: u32::from(tip != cmd.tip || tilt != cmd.tilt),
-            settled: 1,
-        })?;
-        ttm_seq += 1;
-        Ok(())
+    let mut ttm = Ttm {
+        device: TtmThread::open(p, link)?,
+        applied: bus.msg_publisher::<TtmAppliedTopic>()?,
+        seq: 0,
     };
+    let mut ttm_sub = bus.msg_subscriber::<TtmCommandTopic>()?;
     let mut subs = (
         bus.subscriber::<DmFlat>()?,
         bus.subscriber::<DmControl>()?,
@@ -419,7 +441,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if watch.is_lost() {
                     tracing::warn!("a watched daemon is not alive: tip-tilt command held");
                 } else {
-                    ttm_move(&cmd, &mut ttm)?;
+                    ttm.apply(&cmd).await?;
                 }
             }
             if got {
@@ -430,7 +452,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                 if due && let Some(why) = watch.update(&monitor.poll()?, now_ns()) {
                     drop_hold(&mut hold);
                     w.safe(safe_state, &why).await?;
-                    ttm_move(&TtmCommand::default(), &mut ttm)?;
+                    ttm.apply(&TtmCommand::default()).await?;
                 }
                 if due {
                     last_health = std::time::Instant::now();
@@ -468,7 +490,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
                     if let Some(why) = watch.update(&monitor.poll()?, now_ns()) {
                         drop_hold(&mut hold);
                         w.safe(safe_state, &why).await?;
-                        ttm_move(&TtmCommand::default(), &mut ttm)?;
+                        ttm.apply(&TtmCommand::default()).await?;
                         ramping = false;
                     }
                 }
@@ -478,7 +500,7 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         anyhow::Ok(())
     });
     // Whatever happened, leave the DM (and the TTM, centred) in their safe state.
-    if let Err(e) = ttm_move(&TtmCommand::default(), &mut ttm) {
+    if let Err(e) = rt.block_on(ttm.apply(&TtmCommand::default())) {
         tracing::error!("could not centre the tip-tilt mirror: {e:#}");
     }
     let end = rt.block_on(w.safe(
@@ -492,7 +514,8 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     if let Err(e) = end {
         tracing::error!("could not write the safe state: {e:#}");
     }
-    w.device.close()?;
+    rt.block_on(w.device.close())?;
+    w.device.shutdown()?;
     result
 }
 

@@ -10,10 +10,9 @@ use efc_bus::schema::{DEVICE_PHOTODIODE, NO_SEQ, PhotodiodeBlockHeader, READING_
 use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples};
 use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{DaemonArgs, exit, init_logging, runtime, shutdown_signal};
+use efc_hw::backend::open_photodiode;
 use efc_hw::detectors::PhotodiodeModel;
-use efc_hw::devices::Photodiode;
 use efc_hw::integrator::Integrator;
-use efc_hw::sim::SimPhotodiode;
 use efc_hw::trigger::Trigger;
 use std::time::Duration;
 
@@ -33,8 +32,10 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         p.samples_per_reading,
     );
     let full_scale_adu = model.full_scale_e / model.electrons_per_adu();
-    let mut device = SimPhotodiode::new(&bus, 0, p.rate_hz, model, args.seed.wrapping_add(1))?
-        .with_sampling(p.sampling);
+    // The photodiode of `[photodiode] backend`, read on this loop's thread:
+    // `read_block` returns what the ADC's buffer holds without waiting, so
+    // a device thread would only add its two wake-ups to every reading.
+    let mut device = open_photodiode(&p, 0, model, args.seed.wrapping_add(1), &bus)?;
     let mut requests = bus.msg_subscriber::<Measure>()?;
     let mut applied = bus.subscriber::<DmApplied>()?;
     let samples_pub = bus.publisher::<PdSamples>()?;
