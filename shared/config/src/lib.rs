@@ -26,7 +26,8 @@
 use efc_bus::{BusParams, Sizing};
 use efc_hw::devices::{CameraParams, DmWriterParams, PhotodiodeParams};
 use efc_optics::{Band, BandParams, BenchParams, ParamError};
-use efc_wfsc::sim::{ControlParams, PlantParams};
+use efc_wfsc::plant::PlantParams;
+use efc_wfsc::sim::ControlParams;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 

@@ -1,5 +1,6 @@
 //! The true bench of a simulation (what efc-plant computes): the config's
-//! `[plant]` errors on top of the model, plus two limits of the paper's lab
+//! `[plant]` errors (efc-wfsc's [`PlantParams`], with its rules and the
+//! actuator gain draw the in-process loop shares) on top of the model, plus two limits of the paper's lab
 //! (§7.4) that the model does not know: vortex leakage and the second
 //! circular polarization, which sees the opposite charge.
 //!
@@ -19,7 +20,7 @@
 
 use efc_optics::rng::SeededRng;
 use efc_optics::{Band, Bench, BenchParams, C64, Field, LinearOperator, Vortex};
-use efc_wfsc::sim::PlantParams;
+use efc_wfsc::plant::PlantParams;
 use nalgebra::{DMatrix, DVector};
 
 /// Errors building the plant.
@@ -68,31 +69,18 @@ impl Plant {
         plant: &PlantParams,
         seed: u64,
     ) -> Result<Self, PlantError> {
-        if !(0.0..1.0).contains(&plant.vortex_leakage) {
-            return Err(PlantError::Param {
-                key: "vortex_leakage".into(),
-                reason: format!(
-                    "{} is not an intensity fraction in [0, 1)",
-                    plant.vortex_leakage
-                ),
-            });
-        }
+        plant.validate().map_err(|e| PlantError::Param {
+            key: e.key,
+            reason: e.reason,
+        })?;
         let truth = Bench::new(&plant.truth_params(model), band)?;
         let eta = plant.opposite_polarization;
-        if !(0.0..=0.5).contains(&eta) {
-            return Err(PlantError::Param {
-                key: "opposite_polarization".into(),
-                reason: format!("{eta} is not a fraction in [0, 0.5]"),
-            });
-        }
         let opposite = (eta > 0.0).then(|| {
             let mut vp = truth.params().coronagraph.vortex.clone();
             vp.charge = -vp.charge;
             (Vortex::new(&vp, *truth.grid()), eta)
         });
-        let n_act = truth.dm().n_actuators();
-        let mut rng = SeededRng::new(seed);
-        let gains = DVector::from_fn(n_act, |_, _| 1.0 + plant.actuator_gain_rms * rng.normal());
+        let gains = plant.actuator_gains(truth.dm().n_actuators(), &mut SeededRng::new(seed));
         Ok(Plant {
             lambda0_m: model.lambda0_nm * 1e-9,
             truth,

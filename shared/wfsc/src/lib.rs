@@ -28,5 +28,6 @@ pub mod jacobian;
 pub mod jacobian_file;
 pub mod metrics;
 pub mod noise;
+pub mod plant;
 pub mod probes;
 pub mod sim;
