@@ -196,6 +196,9 @@ impl<C: Send + 'static, R: Send + 'static> DeviceThread<C, R> {
 
     /// Submits `cmd` and awaits its answer (no other command may be
     /// waiting for its answer: answers come in the order of the commands).
+    /// Not cancel-safe: a call dropped before its answer came leaves that
+    /// answer to the next [`DeviceThread::reply`], so the daemons await
+    /// every call to its end (never as a `select!` branch).
     pub async fn call(&self, cmd: C) -> Result<R, HwError> {
         self.submit(cmd)?;
         self.reply().await
