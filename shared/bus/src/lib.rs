@@ -16,6 +16,7 @@ pub mod schema;
 pub mod tap;
 pub mod testdata;
 pub mod topics;
+pub mod wire;
 
 pub use endpoint::{
     Bus, BusError, BusParams, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSample,

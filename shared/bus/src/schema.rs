@@ -28,29 +28,21 @@ pub const SCHEMA_VERSION: u32 = 3;
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
 
-/// The four DM channels summed by the DM writer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum ChannelRole {
-    /// The flat map (from a file), owned by the operator.
-    Flat = 0,
-    /// The control correction, owned by the controller.
-    Control = 1,
-    /// The probe, owned by the supervisor.
-    Probe = 2,
-    /// Free user offsets (`efcctl poke`).
-    User = 3,
+crate::wire_enum! {
+    /// The four DM channels summed by the DM writer.
+    pub enum ChannelRole {
+        /// The flat map (from a file), owned by the operator.
+        Flat = 0,
+        /// The control correction, owned by the controller.
+        Control = 1,
+        /// The probe, owned by the supervisor.
+        Probe = 2,
+        /// Free user offsets (`efcctl poke`).
+        User = 3,
+    }
 }
 
 impl ChannelRole {
-    /// All channels, in the order of [`DmAppliedHeader::channel_seq`].
-    pub const ALL: [ChannelRole; 4] = [Self::Flat, Self::Control, Self::Probe, Self::User];
-
-    /// The role of a wire value, if valid.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Self::ALL.get(v as usize).copied()
-    }
-
     /// Topic name component (`dm/channel/<name>`).
     pub fn name(self) -> &'static str {
         match self {
@@ -172,26 +164,17 @@ pub struct TtmApplied {
     pub settled: u32,
 }
 
-/// What a measurement is for ([`MeasureRequest::role`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum MeasureRole {
-    /// Unprobed measurement of the current DM state.
-    Unprobed = 0,
-    /// A probed measurement (probe index and sign in the request).
-    Probe = 1,
-    /// Measurement after a control update (the iteration's result).
-    Result = 2,
-    /// Calibration (P0, dark, flat).
-    Calibration = 3,
-}
-
-impl MeasureRole {
-    /// The role of a wire value, if valid.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        [Self::Unprobed, Self::Probe, Self::Result, Self::Calibration]
-            .get(v as usize)
-            .copied()
+crate::wire_enum! {
+    /// What a measurement is for ([`MeasureRequest::role`]).
+    pub enum MeasureRole {
+        /// Unprobed measurement of the current DM state.
+        Unprobed = 0,
+        /// A probed measurement (probe index and sign in the request).
+        Probe = 1,
+        /// Measurement after a control update (the iteration's result).
+        Result = 2,
+        /// Calibration (P0, dark, flat).
+        Calibration = 3,
     }
 }
 
@@ -363,14 +346,14 @@ pub struct FrameHeader {
     pub reserved: u32,
 }
 
-/// What an estimate estimates ([`EstimateHeader::kind`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum EstimateKind {
-    /// Fibxels: one overlap integral per fiber and wavelength.
-    Fibxel = 0,
-    /// Camera pixels of the dark hole, per wavelength.
-    Pixel = 1,
+crate::wire_enum! {
+    /// What an estimate estimates ([`EstimateHeader::kind`]).
+    pub enum EstimateKind {
+        /// Fibxels: one overlap integral per fiber and wavelength.
+        Fibxel = 0,
+        /// Camera pixels of the dark hole, per wavelength.
+        Pixel = 1,
+    }
 }
 
 /// Header of `estimate/field`; payload `[f64]`: `n` complex values
@@ -487,51 +470,29 @@ pub fn encode_name(name: &str) -> [u8; NAME_LEN] {
     out
 }
 
-/// Commands of the `control` service ([`ControlRequest::command`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum ControlCommand {
-    /// Report the state only.
-    Status = 0,
-    /// Start a run with the request's parameters.
-    Start = 1,
-    /// Stop the run.
-    Stop = 2,
-    /// Pause after the current step.
-    Pause = 3,
-    /// Resume a paused run.
-    Resume = 4,
-}
-
-impl ControlCommand {
-    /// The command of a wire value, if valid.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        [
-            Self::Status,
-            Self::Start,
-            Self::Stop,
-            Self::Pause,
-            Self::Resume,
-        ]
-        .get(v as usize)
-        .copied()
+crate::wire_enum! {
+    /// Commands of the `control` service ([`ControlRequest::command`]).
+    pub enum ControlCommand {
+        /// Report the state only.
+        Status = 0,
+        /// Start a run with the request's parameters.
+        Start = 1,
+        /// Stop the run.
+        Stop = 2,
+        /// Pause after the current step.
+        Pause = 3,
+        /// Resume a paused run.
+        Resume = 4,
     }
 }
 
-/// Operator commands of the DM writer (`dm/request`, [`ControlRequest::command`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum DmCommand {
-    /// Report the writer's state only (tripped or not).
-    Status = 0,
-    /// Close the loop again after a trip (refused while its cause persists).
-    ResetTrip = 1,
-}
-
-impl DmCommand {
-    /// The command of a wire value, if valid.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        [Self::Status, Self::ResetTrip].get(v as usize).copied()
+crate::wire_enum! {
+    /// Operator commands of the DM writer (`dm/request`, [`ControlRequest::command`]).
+    pub enum DmCommand {
+        /// Report the writer's state only (tripped or not).
+        Status = 0,
+        /// Close the loop again after a trip (refused while its cause persists).
+        ResetTrip = 1,
     }
 }
 

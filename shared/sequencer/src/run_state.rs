@@ -1,22 +1,22 @@
 //! The run state machine: the states a run goes through (as published in
 //! `loop/status`) and the events that move it.
 
-/// The supervisor's run state (as published in `loop/status`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum RunState {
-    /// No run.
-    Idle = 0,
-    /// Measuring calibrations (P0, dark) before a run.
-    Calibrating = 1,
-    /// Iterating.
-    Running = 2,
-    /// Paused by the operator or by a fault; resumes where it stopped.
-    Paused = 3,
-    /// Finishing the current step, then idle.
-    Stopping = 4,
-    /// A daemon is unhealthy: the loop waits for it.
-    Faulted = 5,
+efc_bus::wire_enum! {
+    /// The supervisor's run state (as published in `loop/status`).
+    pub enum RunState {
+        /// No run.
+        Idle = 0,
+        /// Measuring calibrations (P0, dark) before a run.
+        Calibrating = 1,
+        /// Iterating.
+        Running = 2,
+        /// Paused by the operator or by a fault; resumes where it stopped.
+        Paused = 3,
+        /// Finishing the current step, then idle.
+        Stopping = 4,
+        /// A daemon is unhealthy: the loop waits for it.
+        Faulted = 5,
+    }
 }
 
 /// What drives the run state.
@@ -62,30 +62,6 @@ impl RunState {
             }
             _ => Err("not possible in this state"),
         }
-    }
-
-    /// Every state, in wire order.
-    pub const ALL: [RunState; 6] = [
-        RunState::Idle,
-        RunState::Calibrating,
-        RunState::Running,
-        RunState::Paused,
-        RunState::Stopping,
-        RunState::Faulted,
-    ];
-
-    /// The state of a wire value.
-    pub fn from_u32(v: u32) -> Option<RunState> {
-        Self::ALL.get(v as usize).copied()
-    }
-}
-
-impl TryFrom<u32> for RunState {
-    type Error = u32;
-
-    /// The state of wire value `v`; Err(v) if it is none.
-    fn try_from(v: u32) -> Result<Self, u32> {
-        Self::from_u32(v).ok_or(v)
     }
 }
 
