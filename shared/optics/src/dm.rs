@@ -7,7 +7,8 @@
 //! poke seen at the next actuator, 0.15 for Boston Micromachines DMs). The
 //! surface is s = Σ u_k h_k; the Gaussian is separable, so s = G_y U G_xᵀ with
 //! U the n×n actuator array (actuator k = row·n + col, row = y).
-//! A reflective DM adds the phase 4π s/λ to the field.
+//! A reflective DM adds the phase 4π s/λ to the field; linearised at a pupil
+//! field E that is the operator [`LinearizedDm`], u ↦ (4π i/λ) E·(D u).
 
 use crate::grid::{C64, Field, Grid};
 use crate::operator::{InnerProduct, LinearOperator};
@@ -173,11 +174,94 @@ impl LinearOperator for Dm {
     }
 }
 
+/// The DM's reflective phase linearised at the pupil field E (wavelength λ):
+/// δE = (4π i/λ) E·(D u) for a change u of the actuator heights [m].
+///
+/// The domain is the actuator heights extended to complex values, so that
+/// the adjoint of a complex functional exists: for a functional ⟨m, ·⟩ on the
+/// pupil plane, ⟨m, L u⟩ = Σ_k J_k u_k with Jacobian row J = conj(Lᴴ m)
+/// ([`LinearizedDm::jacobian_row`]).
+#[derive(Clone, Copy, Debug)]
+pub struct LinearizedDm<'a> {
+    dm: &'a Dm,
+    field: &'a Field,
+    wavelength_m: f64,
+}
+
+impl<'a> LinearizedDm<'a> {
+    /// `dm` linearised at pupil field `field` (the field with the current DM
+    /// surface applied) at wavelength `wavelength_m` [m].
+    pub fn new(dm: &'a Dm, field: &'a Field, wavelength_m: f64) -> Self {
+        LinearizedDm {
+            dm,
+            field,
+            wavelength_m,
+        }
+    }
+
+    /// The derivative of the phase with respect to the surface, 4π i/λ [rad/m].
+    fn k(&self) -> C64 {
+        C64::new(0.0, 4.0 * std::f64::consts::PI / self.wavelength_m)
+    }
+
+    /// The Jacobian row of the pupil-plane functional ⟨m, ·⟩ with respect to
+    /// the actuator heights [field units / m]: J = conj(Lᴴ m), one DM adjoint.
+    pub fn jacobian_row(&self, m: &Field) -> DVector<C64> {
+        let mut row = self.adjoint(m);
+        row.iter_mut().for_each(|v| *v = v.conj());
+        row
+    }
+}
+
+impl LinearOperator for LinearizedDm<'_> {
+    type Domain = DVector<C64>;
+    type Range = Field;
+
+    /// u ↦ (4π i/λ) E·(D u), D applied to the real and imaginary parts.
+    fn forward(&self, u: &DVector<C64>) -> Field {
+        let re = self.dm.surface(&u.map(|v| v.re));
+        let im = self.dm.surface(&u.map(|v| v.im));
+        let k = self.k();
+        Field {
+            grid: self.field.grid,
+            data: self
+                .field
+                .data
+                .zip_zip_map(&re, &im, |e, r, i| e * C64::new(r, i) * k),
+        }
+    }
+
+    /// y ↦ conj(4π i/λ) Dᴴ(conj(E)·y) (the scalar applied last).
+    fn adjoint(&self, y: &Field) -> DVector<C64> {
+        debug_assert_eq!(y.grid, self.field.grid);
+        let prod = self.field.data.zip_map(&y.data, |e, y| e.conj() * y);
+        self.dm.adjoint_complex(&prod) * self.k().conj()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::operator::dot_test;
     use crate::rng::SeededRng;
+
+    /// The linearised DM passes the dot-product test on complex actuator
+    /// vectors, and its Jacobian row of ⟨m, ·⟩ equals ⟨m, L e_k⟩ for a poke.
+    #[test]
+    fn linearized_dm_dot_product_test_and_row() {
+        let grid = Grid::pupil(40);
+        let dm = Dm::new(&hcst(), grid);
+        let mut rng = SeededRng::new(6);
+        let (e, m) = (rng.complex_field(grid), rng.complex_field(grid));
+        let lin = LinearizedDm::new(&dm, &e, 635e-9);
+        let u = rng.complex_vector(144);
+        assert!(dot_test(&lin, &u, &m) < 1e-12);
+        let row = lin.jacobian_row(&m);
+        let mut poke = DVector::zeros(144);
+        poke[37] = C64::new(1.0, 0.0);
+        let direct = m.inner(&lin.forward(&poke));
+        assert!((row[37] - direct).norm() < 1e-12 * direct.norm());
+    }
 
     fn hcst() -> DmParams {
         DmParams {

@@ -35,8 +35,14 @@ impl FiberParams {
     }
 }
 
+/// Samples across the window of a fiber mode in the bench model.
+pub const MODE_SAMPLES: usize = 64;
+
+/// Half-width of that window [waists w]: ±6 w, where Ψ has fallen to e⁻³⁶.
+pub const MODE_HALF_WIDTH_WAISTS: f64 = 6.0;
+
 /// The fiber mode sampled on a focal window around the fiber, and the overlap
-/// integral as a linear functional (field → fibxel).
+/// integral as a linear functional (focal field → fibxel [√power]).
 #[derive(Clone, Debug)]
 pub struct FiberMode {
     /// The mode Ψ on the window.
@@ -56,6 +62,12 @@ impl FiberMode {
         }
     }
 
+    /// The mode as the bench model samples it: [`MODE_SAMPLES`] samples
+    /// across ±[`MODE_HALF_WIDTH_WAISTS`] waists.
+    pub fn standard(fiber: &FiberParams) -> Self {
+        Self::new(fiber, MODE_SAMPLES, MODE_HALF_WIDTH_WAISTS)
+    }
+
     /// The focal window the mode is sampled on.
     pub fn grid(&self) -> &Grid {
         &self.mode.grid
@@ -72,18 +84,38 @@ pub fn gaussian(fiber: &FiberParams, x: f64, y: f64) -> f64 {
 
 impl LinearOperator for FiberMode {
     type Domain = Field;
-    type Range = nalgebra::DVector<C64>;
+    type Range = C64;
 
-    /// The fibxel x = ∫ conj(Ψ) E da (a one-element vector).
-    fn forward(&self, e: &Field) -> Self::Range {
-        nalgebra::DVector::from_element(1, self.mode.inner(e))
+    /// The fibxel x = ∫ conj(Ψ) E da [√power].
+    fn forward(&self, e: &Field) -> C64 {
+        self.mode.inner(e)
     }
 
     /// a ↦ a·Ψ.
-    fn adjoint(&self, a: &Self::Range) -> Field {
+    fn adjoint(&self, a: &C64) -> Field {
         Field {
             grid: self.mode.grid,
-            data: self.mode.data.map(|v| v * a[0]),
+            data: self.mode.data.map(|v| v * *a),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::dot_test;
+    use crate::rng::SeededRng;
+
+    #[test]
+    fn overlap_dot_product_test() {
+        let fiber = FiberParams {
+            position_lam0_d: [3.0, -1.0],
+            mode_fwhm_lam0_d: 1.4,
+        };
+        let mode = FiberMode::standard(&fiber);
+        let e = SeededRng::new(2).complex_field(*mode.grid());
+        assert!(dot_test(&mode, &e, &C64::new(0.3, -1.7)) < 1e-13);
+        // ∫|Ψ|² da = 1 on the standard window.
+        assert!((mode.mode.power() - 1.0).abs() < 1e-9);
     }
 }

@@ -13,7 +13,8 @@
 //! ∫|Ψ|² = 1 and fibxel x = ∫ conj(Ψ) E da.
 //!
 //! Every element is a [`LinearOperator`] with `forward` and `adjoint` (with
-//! respect to area-weighted inner products), verified by dot-product tests.
+//! respect to area-weighted inner products), verified by dot-product tests;
+//! elements compose into chains ([`Then`]) whose adjoint is the chain reversed.
 //!
 //! ```
 //! use efc_optics::{Grid, Mft, LinearOperator, C64};
@@ -36,17 +37,20 @@ pub mod grid;
 pub mod mft;
 pub mod operator;
 pub mod params;
+pub mod pixel;
 pub mod report;
 pub mod rng;
 pub mod stops;
 pub mod vortex;
 
 pub use bench::{Aberrations, Bench, BenchError, Channel, ChannelOutput, NormalizedIntensities};
-pub use dm::{Dm, DmParams, RealMap};
+pub use dm::{Dm, DmParams, LinearizedDm, RealMap};
 pub use fiber::{FiberMode, FiberParams};
 pub use grid::{C64, Field, Grid};
 pub use mft::Mft;
-pub use operator::{InnerProduct, LinearOperator, dot_test};
+pub use operator::{InnerProduct, LinearOperator, Then, dot_test};
 pub use params::{Band, BandParams, BenchParams, ParamError};
+pub use pixel::Pixel;
 pub use report::{ModelReport, report};
+pub use stops::Stop;
 pub use vortex::{Vortex, VortexParams};

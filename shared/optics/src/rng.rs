@@ -2,6 +2,9 @@
 //! aberration maps are reproducible bit for bit across platforms and crate
 //! versions for a given seed.
 
+use crate::grid::{C64, Field, Grid};
+use nalgebra::DVector;
+
 /// Deterministic pseudo-random generator (SplitMix64).
 #[derive(Clone, Debug)]
 pub struct SeededRng {
@@ -41,6 +44,23 @@ impl SeededRng {
         let t = 2.0 * std::f64::consts::PI * self.uniform();
         self.spare = Some(r * t.sin());
         r * t.cos()
+    }
+
+    /// Complex normal deviate: real and imaginary parts each standard normal.
+    pub fn complex_normal(&mut self) -> C64 {
+        let re = self.normal();
+        C64::new(re, self.normal())
+    }
+
+    /// A field of independent [`SeededRng::complex_normal`] samples on
+    /// `grid` (test input for dot-product tests).
+    pub fn complex_field(&mut self, grid: Grid) -> Field {
+        grid.field(|_, _| self.complex_normal())
+    }
+
+    /// A vector of `n` independent [`SeededRng::complex_normal`] samples.
+    pub fn complex_vector(&mut self, n: usize) -> DVector<C64> {
+        DVector::from_fn(n, |_, _| self.complex_normal())
     }
 }
 

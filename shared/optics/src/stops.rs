@@ -1,10 +1,11 @@
 //! Pupil-plane apertures: the circular entrance pupil and the Lyot stop.
 //!
 //! Both are real transmission masks on the pupil grid, so each is its own
-//! adjoint. Edge samples get their geometric area fraction (supersampled
-//! 8 × 8), which keeps the discrete pupil close to a true circle.
+//! adjoint ([`Stop`]). Edge samples get their geometric area fraction
+//! (supersampled 8 × 8), which keeps the discrete pupil close to a true circle.
 
-use crate::grid::Grid;
+use crate::grid::{Field, Grid};
+use crate::operator::LinearOperator;
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
@@ -53,9 +54,81 @@ pub fn lyot_stop(params: &LyotParams, grid: &Grid) -> DMatrix<f64> {
     circle(grid, params.diameter, params.offset[0], params.offset[1])
 }
 
+/// A real transmission mask T on a grid as an operator, E ↦ T·E (a Lyot
+/// stop, an entrance pupil). T is real, so the operator is its own adjoint.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Stop {
+    grid: Grid,
+    transmission: DMatrix<f64>,
+}
+
+impl Stop {
+    /// The mask of `transmission` (amplitude, 0 to 1) sampled on `grid`.
+    pub fn new(grid: Grid, transmission: DMatrix<f64>) -> Self {
+        debug_assert_eq!(transmission.shape(), (grid.n, grid.n));
+        Stop { grid, transmission }
+    }
+
+    /// The grid the mask is sampled on.
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    /// The amplitude transmission T per sample.
+    pub fn transmission(&self) -> &DMatrix<f64> {
+        &self.transmission
+    }
+
+    /// T·E in place.
+    pub fn apply(&self, e: &mut Field) {
+        debug_assert_eq!(e.grid, self.grid);
+        e.mul_real(&self.transmission);
+    }
+
+    fn applied(&self, mut e: Field) -> Field {
+        self.apply(&mut e);
+        e
+    }
+}
+
+impl LinearOperator for Stop {
+    type Domain = Field;
+    type Range = Field;
+
+    fn forward(&self, e: &Field) -> Field {
+        self.applied(e.clone())
+    }
+
+    /// T is real: the adjoint is the mask again.
+    fn adjoint(&self, e: &Field) -> Field {
+        self.applied(e.clone())
+    }
+
+    fn forward_owned(&self, e: Field) -> Field {
+        self.applied(e)
+    }
+
+    fn adjoint_owned(&self, e: Field) -> Field {
+        self.applied(e)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::operator::dot_test;
+    use crate::rng::SeededRng;
+
+    #[test]
+    fn stop_is_self_adjoint() {
+        let g = Grid::pupil(48);
+        let stop = Stop::new(g, circle(&g, 0.9, 0.02, 0.0));
+        let mut rng = SeededRng::new(11);
+        let (x, y) = (rng.complex_field(g), rng.complex_field(g));
+        assert!(dot_test(&stop, &x, &y) < 1e-14);
+        assert_eq!(stop.forward(&x), stop.adjoint(&x));
+        assert_eq!(stop.forward_owned(x.clone()), stop.forward(&x));
+    }
 
     #[test]
     fn circle_area() {

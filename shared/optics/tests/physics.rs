@@ -84,7 +84,7 @@ fn airy_coupling_into_gaussian_mode() {
             position_lam0_d: [0.0, 0.0],
             mode_fwhm_lam0_d: fwhm,
         };
-        let mode = FiberMode::new(&fiber, 64, 6.0);
+        let mode = FiberMode::standard(&fiber);
         let x = Mft::new(pupil, *mode.grid(), 1.0)
             .forward(&e)
             .inner(&mode.mode);
