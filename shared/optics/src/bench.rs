@@ -1,26 +1,30 @@
 //! The bench model: DM surface → pupil field → vortex → Lyot stop → fibxels
 //! and camera fields, per wavelength.
 //!
-//! The train is the composition of the element operators of this crate:
+//! The train is a chain of the element operators of this crate
+//! ([`crate::chain`]):
 //!
 //! E_pup = A (1 + a) e^{iβ λ0/λ} e^{i 4π s/λ}  →  V (vortex)  →  L (Lyot stop)
 //! →  F_λ (MFT to the focal plane, λ0/D units)  →  ⟨Ψ, ·⟩ (fiber overlap).
 //!
 //! Fibxels are evaluated in the Lyot plane with the back-propagated mode
-//! b = L F_λᴴ Ψ (Parseval: ⟨Ψ, F_λ L E⟩ = ⟨b, E⟩), precomputed per fiber and
-//! wavelength, so one fibxel costs one vortex propagation and an inner
-//! product. The pupil-plane adjoint Cᴴ Ψ = Vᴴ b is also precomputed: the
+//! b = L F_λᴴ Ψ, the adjoint of the fiber read-out (Parseval:
+//! ⟨Ψ, F_λ L E⟩ = ⟨b, E⟩), precomputed per fiber and wavelength, so one
+//! fibxel costs one vortex propagation and an inner product. The pupil-plane
+//! adjoint Cᴴ Ψ = Vᴴ b is the whole train's adjoint, also precomputed: the
 //! Jacobian of a fibxel with respect to the actuators at any linearisation
-//! point is then (4π i/λ) Dᴴ(conj(Cᴴ Ψ) · E_pup), one DM adjoint.
+//! point is then conj(Lᴴ_E Cᴴ Ψ) = (4π i/λ) Dᴴ(conj(Cᴴ Ψ) · E_pup), one DM
+//! adjoint ([`crate::dm::LinearizedDm`]).
 
 use crate::aberrations::{power_law_map, scale_to_rms};
+use crate::chain::{ONE, fiber_readout, lyot_mode};
 use crate::dm::Dm;
-use crate::fiber::{FiberMode, FiberParams};
+use crate::fiber::FiberMode;
 use crate::grid::{C64, Field, Grid};
 use crate::mft::Mft;
 use crate::operator::LinearOperator;
 use crate::params::{Band, BenchParams, ParamError};
-use crate::stops::{circle, lyot_stop};
+use crate::stops::{Stop, circle, lyot_stop};
 use crate::vortex::Vortex;
 use nalgebra::{DMatrix, DVector};
 
@@ -161,7 +165,7 @@ pub struct Bench {
     params: BenchParams,
     grid: Grid,
     pupil: DMatrix<f64>,
-    stop: DMatrix<f64>,
+    stop: Stop,
     dm: Dm,
     vortex: Vortex,
     channels: Vec<Channel>,
@@ -213,7 +217,7 @@ impl Bench {
         ab.check(n)?;
         let grid = Grid::pupil(n);
         let pupil = circle(&grid, 1.0, 0.0, 0.0);
-        let stop = lyot_stop(&params.coronagraph.lyot, &grid);
+        let stop = Stop::new(grid, lyot_stop(&params.coronagraph.lyot, &grid));
         let dm = Dm::new(&params.dm, grid);
         let vortex = Vortex::new(&params.coronagraph.vortex, grid);
         let lambda0 = params.lambda0_nm * 1e-9;
@@ -235,18 +239,20 @@ impl Bench {
                     )
                 }),
             };
-            let back = |fiber: &FiberParams| -> Field {
-                let mode = FiberMode::new(fiber, 64, 6.0);
-                let mft = Mft::new(grid, *mode.grid(), scale);
-                let mut b = mft.adjoint(&mode.mode);
-                b.mul_real(&stop);
-                b
-            };
-            let lyot_modes: Vec<Field> = params.fibers.iter().map(back).collect();
-            let pupil_modes = lyot_modes.iter().map(|b| vortex.adjoint(b)).collect();
-            let lyot_mode_on_axis = back(&params.fibers[0].at(0.0, 0.0));
-            let mut noncoro = pupil_field.clone();
-            noncoro.mul_real(&stop);
+            // Per fiber, the train's adjoint of 1 in the Lyot and pupil planes.
+            let (lyot_modes, pupil_modes): (Vec<Field>, Vec<Field>) = params
+                .fibers
+                .iter()
+                .map(|fiber| {
+                    let mode = FiberMode::standard(fiber);
+                    (&vortex)
+                        .then(fiber_readout(&stop, &mode, scale))
+                        .adjoint_stages(&ONE)
+                })
+                .unzip();
+            let on_axis = FiberMode::standard(&params.fibers[0].at(0.0, 0.0));
+            let lyot_mode_on_axis = lyot_mode(&fiber_readout(&stop, &on_axis, scale));
+            let noncoro = stop.forward(&pupil_field);
             let p0 = lyot_mode_on_axis.inner(&pupil_field).norm_sqr();
             // On-axis field: E_f(0) = s ∫ L E da.
             let peak = (noncoro.data.sum() * grid.area() * scale).norm_sqr();
@@ -315,6 +321,11 @@ impl Bench {
 
     /// Lyot-stop transmission L.
     pub fn lyot_stop(&self) -> &DMatrix<f64> {
+        self.stop.transmission()
+    }
+
+    /// The Lyot stop L as an operator.
+    pub fn stop(&self) -> &Stop {
         &self.stop
     }
 
@@ -344,20 +355,16 @@ impl Bench {
 
     /// Coronagraphic Lyot-plane field after the stop, L·V(E), for pupil field `e`.
     pub fn coronagraph(&self, e: &Field) -> Field {
-        let mut l = self.vortex.forward(e);
-        l.mul_real(&self.stop);
-        l
+        (&self.vortex).then(&self.stop).forward(e)
     }
 
     /// Non-coronagraphic Lyot-plane field (no mask, same stop), L·E.
     pub fn noncoronagraphic(&self, e: &Field) -> Field {
-        let mut l = e.clone();
-        l.mul_real(&self.stop);
-        l
+        self.stop.forward(e)
     }
 
-    /// Fibxels at channel `c` of a Lyot-plane field taken *before* the stop
-    /// (the stop is folded into the back-propagated modes: ⟨F_λᴴΨ, L E⟩ = ⟨L F_λᴴΨ, E⟩).
+    /// Fibxels at channel `c` of a Lyot-plane field taken *before* the stop:
+    /// each fiber's read-out through its Lyot mode, ⟨Ψ, F_λ L E⟩ = ⟨b, E⟩.
     pub fn fibxels(&self, c: usize, unstopped_lyot: &Field) -> Vec<C64> {
         self.channels[c]
             .lyot_modes
@@ -371,8 +378,7 @@ impl Bench {
         let e = self.pupil_field(c, surface);
         let unstopped = self.vortex.forward(&e);
         let fibxels = self.fibxels(c, &unstopped);
-        let mut lyot = unstopped;
-        lyot.mul_real(&self.stop);
+        let lyot = self.stop.forward_owned(unstopped);
         ChannelOutput { fibxels, lyot }
     }
 
@@ -405,17 +411,13 @@ impl Bench {
 
     /// Jacobian of the fibxels at channel `c` with respect to the actuator
     /// heights [1/m · √power], linearised at pupil field `e`: row f is
-    /// ∂x_f/∂u = (4π i/λ) Dᴴ(conj(Cᴴ Ψ_f) · E).
+    /// ∂x_f/∂u = conj(Lᴴ_E Cᴴ Ψ_f) = (4π i/λ) Dᴴ(conj(Cᴴ Ψ_f) · E).
     pub fn fibxel_jacobian(&self, c: usize, e: &Field) -> DMatrix<C64> {
-        let ch = &self.channels[c];
-        let k = C64::new(0.0, 4.0 * std::f64::consts::PI / ch.wavelength_m);
-        let rows: Vec<DVector<C64>> = ch
+        let lin = self.linearized_dm(c, e);
+        let rows: Vec<DVector<C64>> = self.channels[c]
             .pupil_modes
             .iter()
-            .map(|b| {
-                let m = b.data.zip_map(&e.data, |b, e| b.conj() * e);
-                self.dm.adjoint_complex(&m) * k
-            })
+            .map(|m| lin.jacobian_row(m))
             .collect();
         DMatrix::from_fn(rows.len(), self.dm.n_actuators(), |f, a| rows[f][a])
     }

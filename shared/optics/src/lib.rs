@@ -14,7 +14,8 @@
 //!
 //! Every element is a [`LinearOperator`] with `forward` and `adjoint` (with
 //! respect to area-weighted inner products), verified by dot-product tests;
-//! elements compose into chains ([`Then`]) whose adjoint is the chain reversed.
+//! the bench is a chain of them ([`Then`], [`chain`]) whose adjoint, the
+//! chain reversed, gives the back-propagated modes and the Jacobians.
 //!
 //! ```
 //! use efc_optics::{Grid, Mft, LinearOperator, C64};
@@ -30,6 +31,7 @@
 
 pub mod aberrations;
 pub mod bench;
+pub mod chain;
 pub mod dm;
 pub mod fft2;
 pub mod fiber;
@@ -44,6 +46,7 @@ pub mod stops;
 pub mod vortex;
 
 pub use bench::{Aberrations, Bench, BenchError, Channel, ChannelOutput, NormalizedIntensities};
+pub use chain::{CameraReadout, FiberReadout, PixelReadout, Train};
 pub use dm::{Dm, DmParams, LinearizedDm, RealMap};
 pub use fiber::{FiberMode, FiberParams};
 pub use grid::{C64, Field, Grid};

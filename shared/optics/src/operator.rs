@@ -8,7 +8,8 @@
 //!
 //! A train is a composition [`Then`]: `a.then(b)` applies `a`, then `b`, and
 //! its adjoint is `b`'s adjoint, then `a`'s (the chain run backwards), so a
-//! Jacobian is the same list of elements as the forward model. Elements are borrowed into a train (`&T` is an
+//! Jacobian is the same list of elements as the forward model (see
+//! [`crate::chain`]). Elements are borrowed into a train (`&T` is an
 //! operator wherever `T` is), so building one costs nothing.
 //!
 //! ```

@@ -1,8 +1,9 @@
 //! Checks of the assembled bench: adjoint of the whole chain, linear response
 //! of the fibxel to a DM poke, Jacobian against finite differences.
 
+use efc_optics::chain::ONE;
 use efc_optics::dm::DmParams;
-use efc_optics::fiber::FiberParams;
+use efc_optics::fiber::{FiberMode, FiberParams};
 use efc_optics::params::{
     AberrationParams, CameraParams, CoronagraphParams, MetricParams, SurfaceMapParams,
 };
@@ -56,40 +57,31 @@ fn params(n: usize) -> BenchParams {
     }
 }
 
-/// The whole coronagraphic chain, pupil field → camera field, as an operator
-/// built from the bench's parts: C = F_cam · L · V.
-struct CameraChain<'a> {
-    bench: &'a Bench,
-    c: usize,
-}
-
-impl LinearOperator for CameraChain<'_> {
-    type Domain = Field;
-    type Range = Field;
-    fn forward(&self, e: &Field) -> Field {
-        self.bench.camera_field(self.c, &self.bench.coronagraph(e))
-    }
-    fn adjoint(&self, y: &Field) -> Field {
-        let mut l = self.bench.channels()[self.c].camera.adjoint(y);
-        l.mul_real(self.bench.lyot_stop());
-        self.bench.vortex().adjoint(&l)
-    }
-}
-
 fn random_field(grid: efc_optics::Grid, seed: u64) -> Field {
     let mut rng = efc_optics::rng::SeededRng::new(seed);
     grid.field(|_, _| C64::new(rng.normal(), rng.normal()))
 }
 
-#[test]
-fn whole_chain_dot_product_test() {
+/// The bench at 600 and 650 nm.
+fn two_wavelength_bench() -> Bench {
     let band = Band {
         wavelengths_m: vec![600e-9, 650e-9],
         weights: vec![0.5, 0.5],
     };
-    let bench = Bench::new(&params(64), &band).unwrap();
+    Bench::new(&params(64), &band).unwrap()
+}
+
+#[test]
+fn whole_chain_dot_product_test() {
+    let bench = two_wavelength_bench();
     for c in 0..2 {
-        let chain = CameraChain { bench: &bench, c };
+        // The coronagraphic chain, pupil field → camera field: F_cam · L · V.
+        let chain = bench.train(bench.camera_readout(c));
+        let e = random_field(*bench.grid(), 4);
+        assert_eq!(
+            chain.forward(&e),
+            bench.camera_field(c, &bench.coronagraph(&e))
+        );
         let cam_grid = bench.channels()[c].camera.output().to_owned();
         let rel = dot_test(
             &chain,
@@ -111,6 +103,49 @@ fn whole_chain_dot_product_test() {
             });
             let rel = (lhs - rhs).norm() / (lhs.norm() + rhs.norm());
             assert!(rel < 1e-10, "fibxel chain fiber {f}: {rel:e}");
+        }
+    }
+}
+
+/// The dot-product test over the whole linearised train, actuators → DM
+/// (linearised at an aberrated, non-flat pupil field) → vortex → Lyot stop →
+/// camera field or fibxel, at each wavelength and for each fiber: the
+/// relative mismatch is < 1e-10 (measured 1e-16 to 7e-15 at N = 64, the
+/// rounding of the FFTs and MFT sums). The fibxel Jacobian is that train's
+/// adjoint of 1, conjugated, bit for bit.
+#[test]
+fn whole_train_dot_product_test() {
+    const TOLERANCE: f64 = 1e-10;
+    let bench = two_wavelength_bench();
+    let mut rng = efc_optics::rng::SeededRng::new(12);
+    // A non-flat linearisation point: 2 nm rms of random actuator heights.
+    let s0 = bench
+        .dm()
+        .surface(&rng.complex_vector(144).map(|v| 2e-9 * v.re));
+    for c in 0..2 {
+        let e = bench.pupil_field(c, &s0);
+        let camera = bench
+            .linearized_dm(c, &e)
+            .then(bench.train(bench.camera_readout(c)));
+        let cam_grid = *bench.channels()[c].camera.output();
+        let rel = dot_test(
+            &camera,
+            &rng.complex_vector(144),
+            &rng.complex_field(cam_grid),
+        );
+        eprintln!("channel {c}, camera train: {rel:.1e}");
+        assert!(rel < TOLERANCE, "channel {c}, camera train: {rel:e}");
+        let jac = bench.fibxel_jacobian(c, &e);
+        for (f, fiber) in bench.params().fibers.iter().enumerate() {
+            let mode = FiberMode::standard(fiber);
+            let train = bench
+                .linearized_dm(c, &e)
+                .then(bench.train(bench.fiber_readout(c, &mode)));
+            let rel = dot_test(&train, &rng.complex_vector(144), &rng.complex_normal());
+            eprintln!("channel {c}, fiber {f} train: {rel:.1e}");
+            assert!(rel < TOLERANCE, "channel {c}, fiber {f} train: {rel:e}");
+            let row = train.adjoint(&ONE).map(|v| v.conj());
+            assert_eq!(jac.row(f).transpose(), row, "channel {c}, fiber {f}");
         }
     }
 }

@@ -1,13 +1,16 @@
 //! Jacobians of fibxels and camera pixels with respect to actuator heights.
 //!
-//! Each *element* (a fibxel, or a camera pixel's field) is a linear
-//! functional of the Lyot-plane field, y = ⟨b, V E⟩, so its pupil-plane
-//! adjoint m = Vᴴ b is computed once per element and wavelength (one adjoint
-//! vortex propagation) and does not depend on the DM. At any linearisation
-//! point E (the pupil field with the current DM), the Jacobian row is then
-//! ∂y/∂u = (4π i/λ) Dᴴ(conj(m) · E): one DM adjoint per row. Central finite
+//! Each *element* (a fibxel, or a camera pixel's field) is a scalar read-out
+//! of the bench's train (`efc_optics::chain`), a linear functional of the
+//! Lyot-plane field, y = ⟨b, V E⟩ with b = Rᴴ 1, so its pupil-plane adjoint
+//! m = Vᴴ b (the train's adjoint) is computed once per element and
+//! wavelength (one adjoint vortex propagation) and does not depend on the
+//! DM. At any linearisation point E (the pupil field with the current DM),
+//! the Jacobian row is then the linearised DM's conj(Lᴴ_E m) =
+//! (4π i/λ) Dᴴ(conj(m) · E): one DM adjoint per row. Central finite
 //! differences of the full nonlinear model are provided for checking.
 
+use efc_optics::chain::{ONE, lyot_mode};
 use efc_optics::{Bench, C64, Field, LinearOperator};
 use nalgebra::{DMatrix, DVector};
 
@@ -70,19 +73,17 @@ impl Elements {
     }
 
     fn pixels_with(bench: &Bench, c: usize, pixels: &[(usize, usize)], adjoints: bool) -> Self {
-        let cam = &bench.channels()[c].camera;
-        let grid = *cam.output();
         let mut lyot_modes = Vec::with_capacity(pixels.len());
         let mut pupil_modes = Vec::with_capacity(pixels.len());
         for &(r, col) in pixels {
-            let mut delta = Field::zeros(grid);
-            delta.data[(r, col)] = C64::new(1.0 / grid.area(), 0.0);
-            let mut b = cam.adjoint(&delta);
-            b.mul_real(bench.lyot_stop());
+            let readout = bench.pixel_readout(c, r, col);
             if adjoints {
-                pupil_modes.push(bench.vortex().adjoint(&b));
+                let (b, m) = bench.train(readout).adjoint_stages(&ONE);
+                lyot_modes.push(b);
+                pupil_modes.push(m);
+            } else {
+                lyot_modes.push(lyot_mode(&readout));
             }
-            lyot_modes.push(b);
         }
         Elements {
             channel: c,
@@ -116,14 +117,12 @@ impl Elements {
     /// Jacobian rows (elements × `actuators`) [√power / m] at pupil field `e`
     /// (no rows for a [`Elements::pixel_readout`]).
     pub fn jacobian(&self, bench: &Bench, e: &Field, actuators: &[usize]) -> DMatrix<C64> {
-        let lambda = bench.channels()[self.channel].wavelength_m;
-        let k = C64::new(0.0, 4.0 * std::f64::consts::PI / lambda);
+        let lin = bench.linearized_dm(self.channel, e);
         let mut jac = DMatrix::zeros(self.pupil_modes.len(), actuators.len());
         for (r, m) in self.pupil_modes.iter().enumerate() {
-            let prod = m.data.zip_map(&e.data, |m, e| m.conj() * e);
-            let row = bench.dm().adjoint_complex(&prod);
+            let row = lin.jacobian_row(m);
             for (j, &a) in actuators.iter().enumerate() {
-                jac[(r, j)] = row[a] * k;
+                jac[(r, j)] = row[a];
             }
         }
         jac

@@ -18,11 +18,12 @@ use crate::jacobian::{Elements, pixels_in_disc};
 use crate::metrics::{DmStats, dm_stats, estimate_error};
 use crate::noise::{CameraNoise, PhotodiodeNoise};
 use crate::probes::ProbeParams;
+use efc_optics::chain::lyot_mode;
 use efc_optics::params::AberrationParams;
 use efc_optics::report::{Figures, report};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
-    Band, Bench, BenchError, BenchParams, C64, FiberParams, LinearOperator, Mft, ParamError,
+    Band, Bench, BenchError, BenchParams, C64, FiberParams, LinearOperator, ParamError,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -625,9 +626,8 @@ impl Simulation {
                     ],
                     ..f0.clone()
                 };
-                let mode = efc_optics::FiberMode::new(&fiber, 64, 6.0);
-                let mut b = Mft::new(*bench.grid(), *mode.grid(), ch.scale).adjoint(&mode.mode);
-                b.mul_real(bench.lyot_stop());
+                let mode = efc_optics::FiberMode::standard(&fiber);
+                let b = lyot_mode(&bench.fiber_readout(c, &mode));
                 b.inner(&vout).norm_sqr() / ch.p0
             })
             .collect()
