@@ -13,7 +13,9 @@
 //! ∫|Ψ|² = 1 and fibxel x = ∫ conj(Ψ) E da.
 //!
 //! Every element is a [`LinearOperator`] with `forward` and `adjoint` (with
-//! respect to area-weighted inner products), verified by dot-product tests.
+//! respect to area-weighted inner products), verified by dot-product tests;
+//! the bench is a chain of them ([`Then`], [`chain`]) whose adjoint, the
+//! chain reversed, gives the back-propagated modes and the Jacobians.
 //!
 //! ```
 //! use efc_optics::{Grid, Mft, LinearOperator, C64};
@@ -29,6 +31,7 @@
 
 pub mod aberrations;
 pub mod bench;
+pub mod chain;
 pub mod dm;
 pub mod fft2;
 pub mod fiber;
@@ -36,17 +39,21 @@ pub mod grid;
 pub mod mft;
 pub mod operator;
 pub mod params;
+pub mod pixel;
 pub mod report;
 pub mod rng;
 pub mod stops;
 pub mod vortex;
 
 pub use bench::{Aberrations, Bench, BenchError, Channel, ChannelOutput, NormalizedIntensities};
-pub use dm::{Dm, DmParams, RealMap};
+pub use chain::{CameraReadout, FiberReadout, PixelReadout, Train};
+pub use dm::{Dm, DmParams, LinearizedDm, RealMap};
 pub use fiber::{FiberMode, FiberParams};
 pub use grid::{C64, Field, Grid};
 pub use mft::Mft;
-pub use operator::{InnerProduct, LinearOperator, dot_test};
+pub use operator::{InnerProduct, LinearOperator, Then, dot_test};
 pub use params::{Band, BandParams, BenchParams, ParamError};
+pub use pixel::Pixel;
 pub use report::{ModelReport, report};
+pub use stops::Stop;
 pub use vortex::{Vortex, VortexParams};
