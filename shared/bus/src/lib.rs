@@ -5,13 +5,15 @@
 //! consumers through iceoryx2 events ([`endpoint`]), the daemons' heartbeats
 //! and a health monitor ([`health`]), and recording and replay of an
 //! instance's traffic ([`recording`] is the file format, [`tap`] the bridge
-//! between the bus and the file).
+//! between the bus and the file), and the roster of the daemons that talk on
+//! it ([`roster`]).
 
 pub mod clock;
 pub mod endpoint;
 pub mod health;
 pub mod notify;
 pub mod recording;
+pub mod roster;
 pub mod schema;
 pub mod tap;
 pub mod testdata;
@@ -22,5 +24,6 @@ pub use endpoint::{
     SliceSubscriber,
 };
 pub use health::{DaemonHealth, HeartbeatSender, Liveness, Monitor};
+pub use roster::Daemon;
 pub use schema::SCHEMA_VERSION;
 pub use topics::{Sizing, Topic};
