@@ -11,17 +11,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-/// The daemons' units, as `efcctl install` writes them.
-const UNITS: [&str; 8] = [
-    "efc-plant",
-    "efc-dm",
-    "efc-photodiode",
-    "efc-camera",
-    "efc-estimator",
-    "efc-controller",
-    "efc-recorder",
-    "efc-supervisor",
-];
+/// The daemons' units, as `efcctl install` writes them: one per daemon of
+/// the roster.
+const UNITS: [&str; 8] = efc_bus::roster::Daemon::ALL_NAMES;
 
 /// The highest `systemd-analyze security` exposure a unit may have (0 is
 /// best, 10 worst). Every unit measures 0.2 (systemd 252, README's table;

@@ -1,24 +1,30 @@
 //! `efcctl`: the operator's command-line tool for an efc bench.
 //!
 //! `model` evaluates the optical model of a bench configuration, `simulate`
-//! runs the wavefront-control loop in one process against a simulated truth. Exit codes: 0 on
-//! success, 2 for a bad configuration, map or usage, 1 for other failures.
+//! runs the wavefront-control loop in one process against a simulated truth,
+//! `up`/`run`/`down` operate the daemons. The logic is in the library crates
+//! (efc-launch: processes and systemd; efc-runs: run directories, products
+//! and recordings); efcctl parses the arguments, calls them and prints.
+//! Exit codes: 0 on success, 2 for a bad configuration, map or usage, 1 for
+//! other failures.
 
 mod bench_bus;
 mod bench_loop;
 mod bus;
 mod calibrate;
+mod control;
+mod demo;
 mod dmtools;
 mod flags;
+mod follow;
 mod install;
 mod launch;
-mod maps;
 mod model;
-mod record_file;
 mod run;
-mod rundir;
+mod run_config;
 mod simulate;
-mod systemd;
+mod status;
+mod up_systemd;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -52,9 +58,9 @@ enum Command {
     /// and wait until every heartbeat is alive.
     Up(launch::UpArgs),
     /// Stop an instance's launcher and its daemons.
-    Down(launch::DownArgs),
+    Down(status::DownArgs),
     /// The launcher, daemons, loop status and iceoryx2 files of an instance.
-    Status(launch::StatusArgs),
+    Status(status::StatusArgs),
     /// Install the daemons as systemd services: binaries, units, sysusers and
     /// tmpfiles snippets, the configuration (then the commands to run).
     Install(install::InstallArgs),
@@ -70,13 +76,13 @@ enum Command {
     /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
     Run(run::RunArgs),
     /// Pause the running loop after its current step.
-    Pause(run::ControlArgs),
+    Pause(control::ControlArgs),
     /// Resume a paused loop.
-    Resume(run::ControlArgs),
+    Resume(control::ControlArgs),
     /// Stop the running loop (the DM keeps its last control command).
-    Stop(run::ControlArgs),
+    Stop(control::ControlArgs),
     /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
-    Demo(run::DemoArgs),
+    Demo(demo::DemoArgs),
     /// The supervisor of the daemons' processes (started by `efcctl up`).
     #[command(hide = true)]
     Launcher(launch::LauncherArgs),
@@ -121,13 +127,23 @@ fn main() -> ExitCode {
             eprintln!("efcctl: error: {e:#}");
             if let Some(x) = e.downcast_ref::<run::Exit>() {
                 ExitCode::from(x.code)
-            } else if e.downcast_ref::<InputError>().is_some() {
+            } else if is_input(&e) {
                 ExitCode::from(2)
             } else {
                 ExitCode::FAILURE
             }
         }
     }
+}
+
+/// Whether `e` is the user's input's fault (exit code 2): an
+/// [`InputError`], or a library's error that says so.
+fn is_input(e: &anyhow::Error) -> bool {
+    e.downcast_ref::<InputError>().is_some()
+        || e.downcast_ref::<efc_launch::LaunchError>()
+            .is_some_and(efc_launch::LaunchError::is_input)
+        || e.downcast_ref::<efc_runs::RunsError>()
+            .is_some_and(efc_runs::RunsError::is_input)
 }
 
 /// `println!`'s panic when stdout is a closed pipe.
@@ -167,13 +183,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Flat(args) => dmtools::flat(&args),
         Command::Dm(args) => dmtools::dm(&args),
         Command::Run(args) => run::run(&args).map(|_| ()),
-        Command::Demo(args) => run::demo(&args),
-        Command::Pause(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Pause),
-        Command::Resume(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Resume),
-        Command::Stop(args) => run::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
+        Command::Demo(args) => demo::demo(&args),
+        Command::Pause(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Pause),
+        Command::Resume(args) => {
+            control::control_cmd(&args, efc_bus::schema::ControlCommand::Resume)
+        }
+        Command::Stop(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
         Command::Up(args) => launch::up(&args),
-        Command::Down(args) => launch::down(&args),
-        Command::Status(args) => launch::status(&args),
+        Command::Down(args) => status::down(&args),
+        Command::Status(args) => status::status(&args),
         Command::Install(args) => install::run(&args),
         Command::Launcher(args) => launch::launcher(&args),
     }

@@ -1,13 +1,13 @@
 //! `efcctl model`: evaluate the optical model of a bench configuration.
 
 use crate::InputError;
-use crate::maps::{card, from_image, write_fits};
 use anyhow::Context;
 use efc_config::{BandKind, Config};
 use efc_io::fits::CardValue;
-use efc_io::render::{Colormap, Marker, Scale, write_png};
+use efc_io::render::{Colormap, Scale, write_png};
 use efc_optics::report::Figures;
 use efc_optics::{Aberrations, Bench, ModelReport, report};
+use efc_runs::maps::{card, from_image, write_fits};
 use nalgebra::DMatrix;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -227,54 +227,21 @@ fn save_products(
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let npix = bench.params().camera.n_pixels;
-    let mut coro = DMatrix::<f64>::zeros(npix, npix);
+    let coro = efc_runs::sim_run::camera_ni(bench, surface);
     let mut noncoro = DMatrix::<f64>::zeros(npix, npix);
     for (c, ch) in bench.channels().iter().enumerate() {
-        let out = bench.propagate(c, surface);
-        coro += bench.camera_field(c, &out.lyot).intensity() * (ch.weight / ch.peak);
         let e = bench.pupil_field(c, surface);
         noncoro += bench
             .camera_field(c, &bench.noncoronagraphic(&e))
             .intensity()
             * (ch.weight / ch.peak);
     }
-    let ppl = bench.params().camera.pixels_per_lam0_d;
-    let markers: Vec<Marker> = bench
-        .params()
-        .fibers
-        .iter()
-        .map(|f| Marker {
-            x: (npix / 2) as f64 + f.position_lam0_d[0] * ppl,
-            y: (npix / 2) as f64 + f.position_lam0_d[1] * ppl,
-            radius: bench.params().metrics.aperture_radius_lam0_d * ppl,
-        })
-        .collect();
+    let markers = efc_runs::products::fiber_markers(bench);
     let tag = match kind {
         BandKind::Mono => "mono",
         BandKind::Broad => "broad",
     };
-    let cards = [
-        card(
-            "BUNIT",
-            CardValue::Str("NI".into()),
-            "intensity / non-coronagraphic peak",
-        ),
-        card(
-            "PIXSCALE",
-            CardValue::Float(1.0 / ppl),
-            "pixel pitch [lambda0/D]",
-        ),
-        card(
-            "CRPIX1",
-            CardValue::Int((npix / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-        card(
-            "CRPIX2",
-            CardValue::Int((npix / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-    ];
+    let cards = efc_runs::products::psf_cards(bench);
     for (name, img) in [
         ("psf_coronagraphic", &coro),
         ("psf_noncoronagraphic", &noncoro),
@@ -283,7 +250,7 @@ fn save_products(
         let png = dir.join(format!("{name}_{tag}.png"));
         write_png(
             &png,
-            &crate::maps::to_image(img),
+            &efc_runs::maps::to_image(img),
             Scale::Log10 {
                 min: -8.0,
                 max: 0.0,

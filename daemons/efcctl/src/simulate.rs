@@ -1,18 +1,13 @@
 //! `efcctl simulate`: the in-process closed loop of efc-wfsc on a bench
-//! configuration, and the tip-tilt sensitivity study.
+//! configuration, and the tip-tilt sensitivity study (their products are
+//! [`efc_runs::sim_run`]'s).
 
 use crate::InputError;
-use crate::maps::{card, to_image, write_fits};
 use anyhow::Context;
 use efc_config::{BandKind, Config};
-use efc_io::fits::CardValue;
-use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
-use efc_io::render::{Colormap, Marker, Scale, write_png};
-use efc_optics::{Band, Bench};
+use efc_optics::Band;
 use efc_wfsc::sim::{EstimatorKind, IterationRecord, Mode, PlantParams, SimSettings, Simulation};
-use nalgebra::DMatrix;
-use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// Arguments shared by the closed loop and the studies.
@@ -179,201 +174,28 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<(Simulation, Vec<IterationRecord>
         sim.controlled().len(),
         t0.elapsed().as_secs_f64()
     );
-    let before = camera_ni(sim.truth(), &sim.true_surface(&sim.command));
+    let before = efc_runs::sim_run::camera_ni(sim.truth(), &sim.true_surface(&sim.command));
     let recs = sim
         .run(|r| println!("{}", line(r)))
         .map_err(|e| anyhow::anyhow!("simulation failed: {e}"))?;
-    let after = camera_ni(sim.truth(), &sim.true_surface(&sim.command));
-    write_csv(&a.out.join("iterations.csv"), &recs)?;
-    plot_ni(
-        &a.out.join("ni.png"),
-        &recs,
-        &format!("{} {} EFC, {} light", p.cfg.bench.name, a.mode, a.band),
-    )?;
+    let after = efc_runs::sim_run::camera_ni(sim.truth(), &sim.true_surface(&sim.command));
+    let title = format!("{} {} EFC, {} light", p.cfg.bench.name, a.mode, a.band);
     let surface = sim.true_surface(&sim.command);
-    let nm = surface.map(|v| v * 1e9);
-    let unit = card("BUNIT", CardValue::Str("nm".into()), "DM surface");
-    write_fits(&a.out.join("dm.fits"), &nm, &[unit])?;
-    let max_abs = nm.amax().max(1e-3);
-    write_png(
-        &a.out.join("dm.png"),
-        &to_image(&nm),
-        Scale::SymmetricLinear { max_abs },
-        Colormap::Diverging,
-        &[],
-        4,
+    efc_runs::sim_run::write_products(
+        &a.out,
+        &title,
+        &recs,
+        sim.truth(),
+        &surface,
+        &before,
+        &after,
     )?;
-    save_psf(&a.out, "psf_before", sim.truth(), &before)?;
-    save_psf(&a.out, "psf_after", sim.truth(), &after)?;
     println!(
         "wrote {} ({:.2} s)",
         a.out.display(),
         t0.elapsed().as_secs_f64()
     );
     Ok((sim, recs))
-}
-
-/// Band-averaged camera image in normalized intensity for DM surface `s`.
-fn camera_ni(bench: &Bench, s: &DMatrix<f64>) -> DMatrix<f64> {
-    let n = bench.params().camera.n_pixels;
-    let mut img = DMatrix::zeros(n, n);
-    for (c, ch) in bench.channels().iter().enumerate() {
-        let out = bench.propagate(c, s);
-        img += bench.camera_field(c, &out.lyot).intensity() * (ch.weight / ch.peak);
-    }
-    img
-}
-
-pub(crate) fn save_psf(
-    dir: &Path,
-    name: &str,
-    bench: &Bench,
-    img: &DMatrix<f64>,
-) -> anyhow::Result<()> {
-    let ppl = bench.params().camera.pixels_per_lam0_d;
-    let n = bench.params().camera.n_pixels;
-    let cards = [
-        card(
-            "BUNIT",
-            CardValue::Str("NI".into()),
-            "intensity / non-coronagraphic peak",
-        ),
-        card(
-            "PIXSCALE",
-            CardValue::Float(1.0 / ppl),
-            "pixel pitch [lambda0/D]",
-        ),
-        card(
-            "CRPIX1",
-            CardValue::Int((n / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-        card(
-            "CRPIX2",
-            CardValue::Int((n / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-    ];
-    write_fits(&dir.join(format!("{name}.fits")), img, &cards)?;
-    let markers: Vec<Marker> = bench
-        .params()
-        .fibers
-        .iter()
-        .map(|f| Marker {
-            x: (n / 2) as f64 + f.position_lam0_d[0] * ppl,
-            y: (n / 2) as f64 + f.position_lam0_d[1] * ppl,
-            radius: bench.params().metrics.aperture_radius_lam0_d * ppl,
-        })
-        .collect();
-    write_png(
-        &dir.join(format!("{name}.png")),
-        &to_image(img),
-        Scale::Log10 {
-            min: -10.0,
-            max: -2.0,
-        },
-        Colormap::Inferno,
-        &markers,
-        4,
-    )?;
-    Ok(())
-}
-
-fn write_csv(path: &Path, recs: &[IterationRecord]) -> anyhow::Result<()> {
-    let mut s = String::new();
-    let nf = recs[0].band.smf_ni.len();
-    let mut header = vec!["iteration".to_string()];
-    for f in 0..nf {
-        header.extend([
-            format!("smf_ni_f{f}"),
-            format!("pixel_aperture_ni_f{f}"),
-            format!("mean_ni_f{f}"),
-        ]);
-    }
-    for (wl, _) in &recs[0].per_wavelength {
-        for f in 0..nf {
-            header.extend([
-                format!("smf_ni_f{f}_{wl:.1}nm"),
-                format!("pixel_aperture_ni_f{f}_{wl:.1}nm"),
-                format!("mean_ni_f{f}_{wl:.1}nm"),
-            ]);
-        }
-    }
-    header.extend(
-        [
-            "dm_rms_nm",
-            "dm_pv_nm",
-            "estimate_error",
-            "log10reg",
-            "beta",
-            "clipped",
-            "probe_amplitude_nm",
-            "worst_condition",
-        ]
-        .map(String::from),
-    );
-    writeln!(s, "{}", header.join(","))?;
-    for r in recs {
-        let mut row = vec![r.iteration.to_string()];
-        let push = |row: &mut Vec<String>, fig: &efc_optics::report::Figures| {
-            for f in 0..nf {
-                row.extend(
-                    [fig.smf_ni[f], fig.pixel_aperture_ni[f], fig.mean_disc_ni[f]]
-                        .map(|v| format!("{v:e}")),
-                );
-            }
-        };
-        push(&mut row, &r.band);
-        for (_, fig) in &r.per_wavelength {
-            push(&mut row, fig);
-        }
-        row.extend(
-            [
-                r.dm.rms_m * 1e9,
-                r.dm.pv_m * 1e9,
-                r.estimate_error,
-                r.log10reg,
-                r.beta,
-                r.clipped as f64,
-                r.probe_amplitude_m * 1e9,
-                r.worst_condition,
-            ]
-            .map(|v| format!("{v:e}")),
-        );
-        writeln!(s, "{}", row.join(","))?;
-    }
-    std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
-}
-
-fn plot_ni(path: &Path, recs: &[IterationRecord], title: &str) -> anyhow::Result<()> {
-    let x: Vec<f64> = recs.iter().map(|r| r.iteration as f64).collect();
-    let series = vec![
-        Series {
-            label: "SMF NI".into(),
-            x: x.clone(),
-            y: recs.iter().map(|r| r.band.smf_ni[0]).collect(),
-            color: PALETTE[0],
-            marker: true,
-        },
-        Series {
-            label: "pixel-aperture NI".into(),
-            x,
-            y: recs.iter().map(|r| r.band.pixel_aperture_ni[0]).collect(),
-            color: PALETTE[1],
-            marker: true,
-        },
-    ];
-    let opts = PlotOptions {
-        width: 800,
-        height: 560,
-        title: title.into(),
-        x_label: "iteration".into(),
-        y_label: "normalized intensity".into(),
-        log_y: true,
-    };
-    write_line_plot(path, &series, &opts)?;
-    Ok(())
 }
 
 /// The tip-tilt study (paper §5.1, Fig. 5).
@@ -404,43 +226,9 @@ fn tiptilt(a: &LoopArgs) -> anyhow::Result<()> {
     let mut study = Simulation::new(&p.cfg.optics, &study_band, &p.control, p.settings.clone())
         .map_err(|e| InputError(e.to_string()))?;
     study.command = sim.command.clone();
-    let offsets: Vec<f64> = (0..=10).map(|i| i as f64 * 0.001).collect();
-    let mut csv = String::from("direction_deg,offset_lam0_d");
-    for wl in wls {
-        write!(csv, ",smf_ni_{:.1}nm", wl * 1e9)?;
-    }
-    csv.push('\n');
-    let mut series = Vec::new();
-    for d in 0..8 {
-        let th = d as f64 * std::f64::consts::FRAC_PI_4;
-        let mut at_lam0 = Vec::new();
-        for &r in &offsets {
-            let ni = study.displaced_smf_ni([r * th.cos(), r * th.sin()]);
-            write!(csv, "{},{r}", d * 45)?;
-            for v in &ni {
-                write!(csv, ",{v:e}")?;
-            }
-            csv.push('\n');
-            at_lam0.push(ni[1]);
-        }
-        series.push(Series {
-            label: format!("{} deg", d * 45),
-            x: offsets.iter().map(|o| o * 100.0).collect(),
-            y: at_lam0,
-            color: PALETTE[d % PALETTE.len()],
-            marker: true,
-        });
-    }
+    let (csv, series) = efc_runs::sim_run::tiptilt(&study, &wls);
     std::fs::write(a.out.join("tiptilt.csv"), csv)?;
-    let opts = PlotOptions {
-        width: 800,
-        height: 560,
-        title: format!("SMF NI at {:.0} nm vs fiber displacement", lam0 * 1e9),
-        x_label: "displacement [% lambda0/D]".into(),
-        y_label: "SMF NI".into(),
-        log_y: true,
-    };
-    write_line_plot(&a.out.join("tiptilt.png"), &series, &opts)?;
+    efc_runs::sim_run::tiptilt_plot(&a.out, &series, lam0)?;
     println!("wrote {}/tiptilt.csv and tiptilt.png", a.out.display());
     Ok(())
 }

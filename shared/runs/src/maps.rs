@@ -28,12 +28,26 @@ pub fn from_image(img: &Image) -> DMatrix<f64> {
 }
 
 /// Write `m` as a 64-bit float FITS image with header `cards`.
-pub fn write_fits(path: &Path, m: &DMatrix<f64>, cards: &[Card]) -> anyhow::Result<()> {
-    fits::write(path, &to_image(m), Bitpix::F64, cards)?;
-    Ok(())
+pub fn write_fits(path: &Path, m: &DMatrix<f64>, cards: &[Card]) -> Result<(), fits::FitsError> {
+    fits::write(path, &to_image(m), Bitpix::F64, cards)
 }
 
 /// A header card (convenience).
 pub fn card(key: &str, value: CardValue, comment: &str) -> Card {
     Card::new(key, value, comment)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_matrix_round_trips_through_the_fits_order() {
+        let m = DMatrix::from_fn(2, 3, |r, c| (10 * r + c) as f64);
+        let img = to_image(&m);
+        assert_eq!((img.width, img.height), (3, 2));
+        // Row 0 (smallest y) first, x fastest.
+        assert_eq!(img.data, [0.0, 1.0, 2.0, 10.0, 11.0, 12.0]);
+        assert_eq!(from_image(&img), m);
+    }
 }

@@ -5,7 +5,7 @@
 //! a new directory `runs/YYYYMMDD-HHMMSS` (UTC, the start time), with
 //! `-1`, `-2`, … when that name is taken.
 
-use crate::InputError;
+use crate::RunsError;
 use std::path::{Path, PathBuf};
 
 /// The files a run writes into its directory.
@@ -30,19 +30,18 @@ pub fn prepare(
     force: bool,
     base: &Path,
     unix_s: u64,
-) -> anyhow::Result<PathBuf> {
+) -> Result<PathBuf, RunsError> {
     let Some(out) = out else {
         return new_dated(base, unix_s);
     };
     match std::fs::metadata(out) {
-        Ok(m) if !m.is_dir() => Err(InputError(format!(
+        Ok(m) if !m.is_dir() => Err(RunsError::Input(format!(
             "--out {}: exists and is not a directory",
             out.display()
-        ))
-        .into()),
+        ))),
         Ok(_) => {
             let entries: Vec<String> = std::fs::read_dir(out)
-                .map_err(|e| anyhow::anyhow!("reading {}: {e}", out.display()))?
+                .map_err(RunsError::io(format!("reading {}", out.display())))?
                 .flatten()
                 .map(|e| e.file_name().to_string_lossy().into_owned())
                 .collect();
@@ -53,7 +52,7 @@ pub fn prepare(
                 let mut shown = entries.clone();
                 shown.sort();
                 shown.truncate(3);
-                return Err(InputError(format!(
+                return Err(RunsError::Input(format!(
                     "--out {}: the directory is not empty ({} entries: {}{}); a run never mixes \
                      its files with another's: give a new or empty directory, none (a new dated \
                      one under runs/), or --force to replace the earlier run's products",
@@ -61,32 +60,34 @@ pub fn prepare(
                     entries.len(),
                     shown.join(", "),
                     if entries.len() > 3 { ", …" } else { "" }
-                ))
-                .into());
+                )));
             }
             for name in PRODUCTS {
                 let p = out.join(name);
                 match std::fs::remove_file(&p) {
                     Ok(()) => {}
                     Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                    Err(e) => anyhow::bail!("--force: removing {}: {e}", p.display()),
+                    Err(e) => {
+                        return Err(RunsError::io(format!("--force: removing {}", p.display()))(
+                            e,
+                        ));
+                    }
                 }
             }
             Ok(out.to_path_buf())
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
             std::fs::create_dir_all(out)
-                .map_err(|e| anyhow::anyhow!("creating {}: {e}", out.display()))?;
+                .map_err(RunsError::io(format!("creating {}", out.display())))?;
             Ok(out.to_path_buf())
         }
-        Err(e) => Err(anyhow::anyhow!("--out {}: {e}", out.display())),
+        Err(e) => Err(RunsError::io(format!("--out {}", out.display()))(e)),
     }
 }
 
 /// Creates `base/YYYYMMDD-HHMMSS[-n]` (the first free name) and returns it.
-fn new_dated(base: &Path, unix_s: u64) -> anyhow::Result<PathBuf> {
-    std::fs::create_dir_all(base)
-        .map_err(|e| anyhow::anyhow!("creating {}: {e}", base.display()))?;
+fn new_dated(base: &Path, unix_s: u64) -> Result<PathBuf, RunsError> {
+    std::fs::create_dir_all(base).map_err(RunsError::io(format!("creating {}", base.display())))?;
     let stamp = dated_name(unix_s);
     for n in 0..1000 {
         let name = if n == 0 {
@@ -98,10 +99,13 @@ fn new_dated(base: &Path, unix_s: u64) -> anyhow::Result<PathBuf> {
         match std::fs::create_dir(&dir) {
             Ok(()) => return Ok(dir),
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
-            Err(e) => anyhow::bail!("creating {}: {e}", dir.display()),
+            Err(e) => return Err(RunsError::io(format!("creating {}", dir.display()))(e)),
         }
     }
-    anyhow::bail!("{}: 1000 runs named {stamp}-n already", base.display())
+    Err(RunsError::Failed(format!(
+        "{}: 1000 runs named {stamp}-n already",
+        base.display()
+    )))
 }
 
 /// `YYYYMMDD-HHMMSS` of `unix_s` [s since the Unix epoch], UTC.
@@ -157,7 +161,7 @@ mod tests {
         std::fs::write(out.join("iterations.csv"), "old").unwrap();
         std::fs::write(out.join("notes.txt"), "mine").unwrap();
         let e = prepare(Some(&out), false, &base, 0).unwrap_err();
-        assert!(e.downcast_ref::<InputError>().is_some(), "{e}");
+        assert!(e.is_input(), "{e}");
         let text = e.to_string();
         assert!(text.contains("--out") && text.contains("--force") && text.contains("2 entries"));
         assert!(out.join("iterations.csv").exists());

@@ -1,0 +1,103 @@
+//! `efcctl demo`: `up`, `run`, `down` on the simulated HCST-T bench.
+
+use crate::bus::BusOpts;
+use crate::run::{RunArgs, run};
+use anyhow::{Context, bail};
+use std::path::{Path, PathBuf};
+
+/// Arguments of `efcctl demo`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct DemoArgs {
+    /// Bench configuration.
+    #[arg(long, default_value = "config/hcst-t.toml")]
+    pub config: PathBuf,
+    /// Control iterations.
+    #[arg(long, default_value_t = 10, allow_negative_numbers = true, value_parser = crate::flags::count_in(0..=crate::flags::MAX_ITERATIONS))]
+    pub iterations: u64,
+    /// Run directory (default `runs/demo`, which each demo replaces: the
+    /// earlier demo's products are removed first). Another directory must
+    /// be new or empty unless `--force`, as for `efcctl run`.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Take a non-empty `--out`, replacing the earlier run's products.
+    #[arg(long)]
+    pub force: bool,
+    /// Instance name (default: the config's).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// iceoryx2 prefix (default: the config's).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// What is sensed and nulled: fiber (the photodiode) or pixel (the
+    /// camera's dark hole around the fiber).
+    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
+    pub mode: String,
+}
+
+/// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
+pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
+    // The run directory is checked before anything starts.
+    let (out, force) = match &a.out {
+        Some(o) => (o.clone(), a.force),
+        None => (PathBuf::from("runs/demo"), true),
+    };
+    efc_runs::rundir::prepare(Some(&out), force, Path::new("runs"), 0)?;
+    let exe = std::env::current_exe().context("locating efcctl")?;
+    let mut bus_args = vec!["--config".to_string(), a.config.display().to_string()];
+    if let Some(i) = &a.instance {
+        bus_args.extend(["--instance".into(), i.clone()]);
+    }
+    if let Some(p) = &a.prefix {
+        bus_args.extend(["--prefix".into(), p.clone()]);
+    }
+    let status = std::process::Command::new(&exe)
+        .arg("up")
+        .args(&bus_args)
+        .status()?;
+    if !status.success() {
+        let _ = std::process::Command::new(&exe)
+            .arg("down")
+            .args(&bus_args)
+            .status();
+        bail!("efcctl up failed ({status})");
+    }
+    let result = run(&RunArgs {
+        opts: BusOpts {
+            config: Some(a.config.clone()),
+            instance: a.instance.clone(),
+            prefix: a.prefix.clone(),
+            root: None,
+        },
+        iterations: a.iterations,
+        mode: a.mode.clone(),
+        out: Some(out),
+        force,
+        stall_s: 120.0,
+    });
+    let down = std::process::Command::new(&exe)
+        .arg("down")
+        .args(&bus_args)
+        .status()?;
+    let rows = result?;
+    if !down.success() {
+        bail!("efcctl down failed ({down})");
+    }
+    if let (Some(f), Some(l)) = (rows.first(), rows.last()) {
+        println!(
+            "demo: SMF NI {:.2e} → {:.2e} ({:.0}× in {} iterations)",
+            f.ni_smf,
+            l.ni_smf,
+            f.ni_smf / l.ni_smf,
+            l.iteration
+        );
+        if f.ni_camera.is_finite() && l.ni_camera.is_finite() {
+            println!(
+                "demo: camera dark-hole NI {:.2e} → {:.2e} ({:.0}×)",
+                f.ni_camera,
+                l.ni_camera,
+                f.ni_camera / l.ni_camera
+            );
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,314 @@
+//! The products of a run over the bus (`efcctl run`): the telemetry of
+//! `loop/status` ([`Row`], written to `iterations.csv` row by row, [`Csv`]),
+//! the PSF before and after (the unprobed camera frames of the first and
+//! the last iteration, [`Follow`]), the last DM state, and the products
+//! written from them at the end ([`write_products`]).
+
+use crate::RunsError;
+use crate::products;
+use efc_bus::schema::{FrameHeader, LoopStatus, MeasureRole};
+use efc_bus::topics::{DmApplied, Frame, Measure};
+use efc_bus::{BusError, MsgSubscriber, SliceSubscriber};
+use efc_io::plot::{PALETTE, Series};
+use nalgebra::{DMatrix, DVector};
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+
+/// One line of telemetry (one `loop/status` of an iteration).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// Iteration.
+    pub iteration: u64,
+    /// SMF NI measured (NaN: no valid value).
+    pub ni_smf: f64,
+    /// Mean camera NI over the dark-hole pixels (NaN without a frame).
+    pub ni_camera: f64,
+    /// DM RMS [m].
+    pub dm_rms_m: f64,
+    /// DM P-V [m].
+    pub dm_pv_m: f64,
+    /// Time since the start of the run [s].
+    pub t_s: f64,
+}
+
+impl Row {
+    /// The row of iteration status `s`, `t_s` [s] after the run's start (a
+    /// negative NI, no result, is NaN).
+    pub fn of(s: &LoopStatus, t_s: f64) -> Row {
+        let valid = |ni: f64| efc_wfsc::metrics::reportable_ni(ni).unwrap_or(f64::NAN);
+        Row {
+            iteration: s.iteration,
+            ni_smf: valid(s.ni_smf),
+            ni_camera: valid(s.ni_camera),
+            dm_rms_m: s.dm_rms_m,
+            dm_pv_m: s.dm_pv_m,
+            t_s,
+        }
+    }
+
+    /// Its line of `iterations.csv` (heights in nm), with its newline.
+    pub fn csv_line(&self) -> String {
+        format!(
+            "{},{:e},{:e},{},{},{}\n",
+            self.iteration,
+            self.ni_smf,
+            self.ni_camera,
+            self.dm_rms_m * 1e9,
+            self.dm_pv_m * 1e9,
+            self.t_s
+        )
+    }
+}
+
+/// The progress line of iteration status `s`, `t_s` [s] after the start
+/// (a negative NI printed as invalid, saying why).
+pub fn progress_line(s: &LoopStatus, t_s: f64) -> String {
+    use efc_wfsc::metrics::{InvalidNi, reportable_ni};
+    let camera = match reportable_ni(s.ni_camera) {
+        Ok(ni) => format!("  camera NI {ni:.3e}"),
+        Err(InvalidNi::NonFinite(_)) => String::new(),
+        Err(e) => format!("  camera NI invalid, {e}"),
+    };
+    let smf = match reportable_ni(s.ni_smf) {
+        Ok(ni) => format!("{ni:.3e}"),
+        Err(e) => format!("invalid, {e}"),
+    };
+    format!(
+        "it {:3}  SMF NI {smf}{camera}  DM rms {:6.2} nm  t {:7.2} s",
+        s.iteration,
+        s.dm_rms_m * 1e9,
+        t_s
+    )
+}
+
+/// The first line of `iterations.csv`.
+pub const CSV_HEADER: &str = "iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s\n";
+
+/// `iterations.csv`, a row appended as each iteration is reported; a row
+/// that cannot be written whole is cut off again.
+#[derive(Debug)]
+pub struct Csv {
+    file: std::fs::File,
+    path: PathBuf,
+    len: u64,
+}
+
+impl Csv {
+    /// Creates the file at `path` with its header.
+    pub fn create(path: PathBuf) -> Result<Csv, RunsError> {
+        let mut file = std::fs::File::create(&path)
+            .map_err(RunsError::io(format!("creating {}", path.display())))?;
+        file.write_all(CSV_HEADER.as_bytes())
+            .map_err(RunsError::io(format!("writing {}", path.display())))?;
+        Ok(Csv {
+            file,
+            path,
+            len: CSV_HEADER.len() as u64,
+        })
+    }
+
+    /// Appends row `r`; on a failure the file ends with the row before, and
+    /// the message names the file.
+    pub fn append(&mut self, r: &Row) -> Result<(), String> {
+        let line = r.csv_line();
+        match self.file.write_all(line.as_bytes()) {
+            Ok(()) => {
+                self.len += line.len() as u64;
+                Ok(())
+            }
+            Err(e) => {
+                let _ = self.file.set_len(self.len);
+                Err(format!(
+                    "{}: {e} (it ends with the row of the iteration before)",
+                    self.path.display()
+                ))
+            }
+        }
+    }
+}
+
+/// Iteration and role of each measurement request, by `req_seq`.
+pub type Roles = std::collections::BTreeMap<u64, (u64, Option<MeasureRole>)>;
+/// A frame's header and pixels [ADU].
+pub type FrameData = (FrameHeader, Vec<f32>);
+
+/// What a run's observer takes in from the bus while it follows the run.
+#[derive(Debug, Default)]
+pub struct Follow {
+    /// The measurement requests seen.
+    pub roles: Roles,
+    /// The PSF before: the last unprobed frame of iteration 0.
+    pub first_frame: Option<FrameData>,
+    /// The PSF after: the last unprobed frame of a later iteration.
+    pub last_frame: Option<FrameData>,
+    /// The last DM state applied [m per actuator].
+    pub last_dm: Option<Vec<f64>>,
+    /// The telemetry so far.
+    pub rows: Vec<Row>,
+}
+
+impl Follow {
+    /// Takes in measurement requests, frames and DM states.
+    pub fn take(
+        &mut self,
+        measure: &MsgSubscriber<Measure>,
+        frames: &SliceSubscriber<Frame>,
+        applied: &SliceSubscriber<DmApplied>,
+    ) -> Result<(), BusError> {
+        while let Some(r) = measure.receive()? {
+            self.roles
+                .insert(r.req_seq, (r.iteration, MeasureRole::from_u32(r.role)));
+        }
+        while let Some(f) = frames.receive()? {
+            self.keep_frame((*f.header(), f.payload().to_vec()));
+        }
+        while let Some(s) = applied.receive()? {
+            self.last_dm = Some(s.payload().to_vec());
+        }
+        Ok(())
+    }
+
+    /// Keeps `frame` as the PSF before (an unprobed frame of iteration 0)
+    /// or after (a later unprobed frame); by arrival when its request is
+    /// unknown.
+    pub fn keep_frame(&mut self, frame: FrameData) {
+        match self.roles.get(&frame.0.req_seq) {
+            Some((0, Some(MeasureRole::Unprobed))) => self.first_frame = Some(frame),
+            Some((_, Some(MeasureRole::Unprobed))) => self.last_frame = Some(frame),
+            Some(_) => {}
+            None if self.first_frame.is_none() => self.first_frame = Some(frame),
+            None => self.last_frame = Some(frame),
+        }
+    }
+
+    /// The last iteration reported (0 before any).
+    pub fn done(&self) -> u64 {
+        self.rows.last().map_or(0, |r| r.iteration)
+    }
+}
+
+/// Writes the products other than `iterations.csv` (written row by row)
+/// and the recording into `dir` from what `f` took in, each where
+/// possible; returns what failed, each naming its file.
+pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follow) -> Vec<String> {
+    let mut problems = Vec::new();
+    let band = efc_optics::Band::mono(cfg.optics.lambda0_nm);
+    let bench = match efc_optics::Bench::new(&cfg.optics, &band) {
+        Ok(b) => Some(b),
+        Err(e) => {
+            problems.push(format!("the bench model for dm.fits and the PSFs: {e}"));
+            None
+        }
+    };
+    let mut attempt = |what: &str, r: Result<(), RunsError>| {
+        if let Err(e) = r {
+            let (path, e) = (dir.join(what).display().to_string(), crate::chain(&e));
+            // Named once: some writers name their file themselves.
+            problems.push(if e.contains(&path) {
+                e
+            } else {
+                format!("{path}: {e}")
+            });
+        }
+    };
+    let rows = &f.rows;
+    if !rows.is_empty() {
+        let mut series = vec![Series {
+            label: "SMF NI (photodiode)".into(),
+            x: rows.iter().map(|r| r.iteration as f64).collect(),
+            y: rows.iter().map(|r| r.ni_smf.max(1e-30)).collect(),
+            color: PALETTE[0],
+            marker: true,
+        }];
+        let cam: Vec<&Row> = rows.iter().filter(|r| r.ni_camera.is_finite()).collect();
+        if !cam.is_empty() {
+            series.push(Series {
+                label: "camera NI (dark-hole mean)".into(),
+                x: cam.iter().map(|r| r.iteration as f64).collect(),
+                y: cam.iter().map(|r| r.ni_camera.max(1e-30)).collect(),
+                color: PALETTE[1],
+                marker: true,
+            });
+        }
+        let title = format!("{}: {mode} EFC over the bus", cfg.bench.name);
+        attempt(products::NI_PLOT, products::ni_plot(dir, &title, &series));
+    }
+    let Some(bench) = bench else {
+        return problems;
+    };
+    if let Some(u) = f.last_dm {
+        let surface = bench.dm().surface(&DVector::from_column_slice(&u));
+        let nm = surface.map(|v| v * 1e9);
+        attempt(products::DM_FITS, products::dm_fits(dir, &nm));
+        attempt(products::DM_PNG, products::dm_png(dir, &nm));
+    }
+    let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);
+    for (name, frame) in [("psf_before", f.first_frame), ("psf_after", f.last_frame)] {
+        let Some((h, px)) = frame else { continue };
+        let n = h.width as usize;
+        let e_peak = cam.electrons_at_peak(h.exposure_s);
+        let off = cam.offset_adu();
+        let img = DMatrix::from_fn(n, n, |i, j| (px[i * n + j] as f64 - off) / e_peak);
+        attempt(
+            &format!("{name}.fits"),
+            products::psf(dir, name, &bench, &img),
+        );
+    }
+    problems
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(req_seq: u64) -> FrameData {
+        let h = FrameHeader {
+            req_seq,
+            ..Default::default()
+        };
+        (h, vec![req_seq as f32])
+    }
+
+    #[test]
+    fn the_psfs_are_the_unprobed_frames_of_the_first_and_the_last_iteration() {
+        let mut f = Follow::default();
+        f.roles.insert(1, (0, Some(MeasureRole::Unprobed)));
+        f.roles.insert(2, (0, Some(MeasureRole::Probe)));
+        f.roles.insert(3, (1, Some(MeasureRole::Unprobed)));
+        f.roles.insert(4, (2, Some(MeasureRole::Unprobed)));
+        for s in [1, 2, 3, 4] {
+            f.keep_frame(frame(s));
+        }
+        assert_eq!(f.first_frame.as_ref().unwrap().0.req_seq, 1);
+        assert_eq!(f.last_frame.as_ref().unwrap().0.req_seq, 4);
+        // Unknown requests: by arrival.
+        let mut g = Follow::default();
+        g.keep_frame(frame(9));
+        g.keep_frame(frame(8));
+        assert_eq!(g.first_frame.unwrap().0.req_seq, 9);
+        assert_eq!(g.last_frame.unwrap().0.req_seq, 8);
+    }
+
+    #[test]
+    fn a_row_is_one_csv_line_in_nm_and_a_negative_ni_is_nan() {
+        let s = LoopStatus {
+            iteration: 3,
+            ni_smf: -1e-9,
+            ni_camera: 2e-8,
+            dm_rms_m: 1.5e-9,
+            dm_pv_m: 4e-9,
+            ..Default::default()
+        };
+        let r = Row::of(&s, 0.5);
+        assert!(r.ni_smf.is_nan());
+        assert_eq!(r.csv_line(), "3,NaN,2e-8,1.5,4,0.5\n");
+        assert!(progress_line(&s, 0.5).contains("SMF NI invalid"));
+        let dir = std::env::temp_dir().join(format!("efc-csv-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut csv = Csv::create(dir.join("iterations.csv")).unwrap();
+        csv.append(&r).unwrap();
+        let text = std::fs::read_to_string(dir.join("iterations.csv")).unwrap();
+        assert_eq!(text, format!("{CSV_HEADER}3,NaN,2e-8,1.5,4,0.5\n"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,80 @@
+//! efc-runs: a closed-loop run as it is kept on disk.
+//!
+//! A run writes one directory ([`rundir`]: new for each run, never mixed
+//! with another's files) holding its products ([`products`]: the
+//! configuration, `iterations.csv`, the NI plot, the DM surface, the PSF
+//! before and after, as FITS and PNG), written by one writer for the loop
+//! over the bus (`efcctl run`, [`bus_run`]) and the loop in one process
+//! (`efcctl simulate`, [`sim_run`]), and its bus recording, a file that only
+//! ever holds whole records ([`record_file`]). [`analysis`] reads a
+//! recording back: where an iteration's time went, hop by hop.
+//!
+//! ```
+//! use efc_runs::rundir::dated_name;
+//!
+//! // A run without `--out` gets a directory named by its start (UTC).
+//! assert_eq!(dated_name(951_868_799), "20000229-235959");
+//! ```
+
+pub mod analysis;
+pub mod bus_run;
+pub mod maps;
+pub mod products;
+pub mod record_file;
+pub mod rundir;
+pub mod sim_run;
+pub mod trace;
+
+/// An error of writing or reading a run's files.
+#[derive(Debug, thiserror::Error)]
+pub enum RunsError {
+    /// The operator's input is at fault (a usage error, exit code 2).
+    #[error("{0}")]
+    Input(String),
+    /// An I/O operation failed; `what` says which, naming its file.
+    #[error("{what}: {err}")]
+    Io {
+        /// What was being done (`creating runs/x`).
+        what: String,
+        /// The failure.
+        err: std::io::Error,
+    },
+    /// A FITS file could not be written or read.
+    #[error(transparent)]
+    Fits(#[from] efc_io::fits::FitsError),
+    /// A PNG could not be rendered or written.
+    #[error(transparent)]
+    Render(#[from] efc_io::render::RenderError),
+    /// A recording could not be read.
+    #[error(transparent)]
+    Recording(#[from] efc_bus::recording::RecordingError),
+    /// Any other failure, said in full.
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl RunsError {
+    /// Whether the operator's input is at fault.
+    pub fn is_input(&self) -> bool {
+        matches!(self, RunsError::Input(_))
+    }
+
+    /// A mapper of an I/O error to [`RunsError::Io`] saying `what`.
+    pub fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> RunsError {
+        let what = what.into();
+        move |err| RunsError::Io { what, err }
+    }
+}
+
+/// `e` and each of its sources, joined by `": "` (as `anyhow` shows an error
+/// with `{:#}`).
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        cur = c.source();
+    }
+    s
+}
