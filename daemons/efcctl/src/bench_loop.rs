@@ -9,6 +9,7 @@
 use crate::bus::BusOpts;
 use crate::run::{RunArgs, run};
 use anyhow::Context;
+use efc_bench::loop_config::{LoopBench, chain_rt, loop_config};
 use efc_bus::recording::RecordingReader;
 use efc_bus::roster::Daemon;
 use efc_launch::procs::{cpu_seconds, daemons_with_arg};
@@ -61,80 +62,28 @@ pub struct BenchLoopArgs {
     triggered_photodiode: bool,
 }
 
-/// `--pin`: the CPU of each process on a two-CPU machine (`[cpus]`): the
-/// device side of the simulated DM on CPU 1, every other process on CPU 0.
-fn two_cpu_placement() -> impl Iterator<Item = (&'static str, u8)> {
-    Daemon::ALL
-        .into_iter()
-        .map(|d| (d.key(), u8::from(d.device_side())))
-        .chain([("efcctl", 0)])
-}
-
-/// The loop's daemons made SCHED_FIFO by `--rt-priority`, by their
-/// priority below the given one: the DM writer first (a probe step starts
-/// with it), then the supervisor and the photodiode, then the estimator and
-/// the controller, whose work at a reading can wait for the supervisor's
-/// next probe.
-fn chain_rt(d: Daemon) -> Option<u8> {
-    match d {
-        Daemon::Dm => Some(0),
-        Daemon::Supervisor => Some(1),
-        Daemon::Photodiode => Some(2),
-        Daemon::Controller => Some(3),
-        Daemon::Estimator => Some(4),
-        Daemon::Plant | Daemon::Camera | Daemon::Recorder => None,
-    }
-}
-
 /// Run `efcctl bench loop`.
 pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
     let pid = std::process::id();
     let (instance, prefix) = (format!("benchloop{pid}"), format!("efcbl{pid}_"));
     let text = std::fs::read_to_string(&a.config)
         .with_context(|| format!("reading {}", a.config.display()))?;
-    let mut t: toml::Table = toml::from_str(&text)?;
-    let set = |t: &mut toml::Table, sec: &str, key: &str, v: toml::Value| {
-        let s = t
-            .entry(sec)
-            .or_insert(toml::Value::Table(Default::default()));
-        if let Some(s) = s.as_table_mut() {
-            s.insert(key.into(), v);
-        }
+    let bench = LoopBench {
+        instance,
+        prefix: prefix.clone(),
+        cpu_latency_us: a.cpu_latency_us,
+        no_cpu_latency: a.no_cpu_latency,
+        pin: a.pin,
+        pupil_samples: a.pupil_samples,
+        triggered_photodiode: a.triggered_photodiode,
     };
-    set(&mut t, "dm", "settle_ms", 0.0.into());
-    set(&mut t, "photodiode", "rate_hz", 10_000.0.into());
-    set(&mut t, "photodiode", "block", 10.into());
-    set(&mut t, "photodiode", "samples_per_reading", 10.into());
-    set(&mut t, "bus", "instance", instance.clone().into());
-    set(&mut t, "bus", "prefix", prefix.clone().into());
+    let t = loop_config(&text, &bench)?;
     if let Some(us) = a.cpu_latency_us {
         // Refused here, not only logged by the supervisor: a bench that
         // asked for it must not silently measure without it.
         efc_daemon::cpu_latency::CpuLatencyRequest::new(us).with_context(|| {
             format!("--cpu-latency-us {us}: {}", efc_daemon::cpu_latency::DEVICE)
         })?;
-        set(
-            &mut t,
-            "supervisor",
-            "cpu_wakeup_latency_us",
-            i64::from(us).into(),
-        );
-    }
-    if a.no_cpu_latency
-        && let Some(s) = t.get_mut("supervisor").and_then(|s| s.as_table_mut())
-    {
-        s.remove("cpu_wakeup_latency_us");
-    }
-    if a.pin {
-        for (key, cpu) in two_cpu_placement() {
-            set(&mut t, "cpus", key, vec![i64::from(cpu)].into());
-        }
-    }
-    if let Some(n) = a.pupil_samples {
-        set(&mut t, "optics", "pupil_samples", i64::from(n).into());
-    }
-    if a.triggered_photodiode {
-        set(&mut t, "photodiode", "sampling", "dm-triggered".into());
     }
     let dir = std::env::temp_dir().join(format!("efc-bench-loop-{pid}"));
     std::fs::create_dir_all(&dir)?;

@@ -1,6 +1,5 @@
-//! `efcctl up` and the hidden `launcher`: the daemons of an instance as
-//! supervised child processes, when systemd is not used (the supervision
-//! itself is [`efc_launch::supervise`]).
+//! `efcctl up`: the daemons of an instance as supervised child processes
+//! of a launcher ([`crate::launcher`]), when systemd is not used.
 //!
 //! `up` starts `efcctl launcher` detached (in its own process group) and
 //! waits until every daemon's heartbeat is alive on the bus. The launcher
@@ -20,25 +19,14 @@ use anyhow::Context;
 use efc_bus::BusParams;
 use efc_launch::state::{self, EXITED_2, LAUNCHER_LOG, orphan_error, orphans, running_launcher};
 use efc_launch::{alive, select};
-use std::ffi::OsString;
 use std::fs::{self, OpenOptions};
 use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 /// The configuration `efcctl up` uses without `--config`.
 pub const DEFAULT_CONFIG: &str = "config/hcst-t.toml";
-
-/// Arguments of the hidden `efcctl launcher` (started by `efcctl up`).
-#[derive(clap::Args, Debug)]
-pub struct LauncherArgs {
-    #[command(flatten)]
-    opts: BusOpts,
-    /// Only these daemons (comma-separated), started in the usual order.
-    #[arg(long, value_delimiter = ',')]
-    only: Vec<String>,
-}
 
 /// Arguments of `efcctl up`.
 #[derive(clap::Args, Debug)]
@@ -70,77 +58,12 @@ pub fn state_dir(p: &BusParams) -> PathBuf {
 }
 
 /// The directory of the running efcctl, where the daemons are built.
-fn exe_dir() -> anyhow::Result<PathBuf> {
+pub fn exe_dir() -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the efcctl executable")?;
     Ok(exe
         .parent()
         .context("the efcctl executable has no directory")?
         .to_path_buf())
-}
-
-/// Run the hidden `efcctl launcher`: start, supervise and stop the daemons.
-pub fn launcher(a: &LauncherArgs) -> anyhow::Result<()> {
-    let config = a
-        .opts
-        .config
-        .clone()
-        .ok_or_else(|| InputError("the launcher needs --config FILE".into()))?;
-    let (params, _) = a.opts.resolve()?;
-    let names = select::selection(&a.only)?;
-    let exes = select::binaries(&exe_dir()?, &names)?;
-    let dir = state_dir(&params);
-    fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let pid_file = state::PidFile::acquire(&dir)?;
-    let left = orphans(&dir);
-    if !left.is_empty() {
-        return Err(orphan_error(&params.instance, &left).into());
-    }
-    // The configuration is fixed now: every start and restart uses this copy
-    // (relative paths in it stay relative to the original's directory).
-    let fixed = efc_daemon::instance::fix_config(&dir, &config).map_err(|e| match e {
-        efc_daemon::instance::FixError::Read { .. } => {
-            anyhow::Error::new(InputError(e.to_string()))
-        }
-        other => anyhow::Error::new(other),
-    })?;
-    tracing::info!(
-        "configuration fixed: {} is the copy of {} (sha256 {})",
-        fixed.path.display(),
-        config.display(),
-        fixed.digest.hex()
-    );
-    let config_dir = config
-        .parent()
-        .map_or_else(|| PathBuf::from("."), Path::to_path_buf);
-    let mut args: Vec<OsString> = vec![
-        "--config".into(),
-        fixed.path.clone().into(),
-        "--config-dir".into(),
-        config_dir.into(),
-        "--instance".into(),
-        params.instance.clone().into(),
-        "--prefix".into(),
-        params.prefix.clone().into(),
-    ];
-    if let Some(r) = &params.root {
-        args.extend(["--root".into(), r.clone().into()]);
-    }
-    let mut l = efc_launch::supervise::Launcher::new(dir.clone(), args, &names, exes);
-    tracing::info!(
-        instance = %params.instance,
-        prefix = %params.prefix,
-        "launcher (pid {}) starting {}",
-        std::process::id(),
-        names.join(", ")
-    );
-    l.run()?;
-    drop(l);
-    let n = params.remove_files();
-    tracing::info!("removed {n} iceoryx2 files of prefix {:?}", params.prefix);
-    let _ = fs::remove_file(dir.join(state::STATE_FILE));
-    drop(pid_file);
-    tracing::info!("launcher stopped");
-    Ok(())
 }
 
 /// The timeout of `up`, checked.

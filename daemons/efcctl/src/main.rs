@@ -14,14 +14,20 @@ mod bus;
 mod calibrate;
 mod control;
 mod demo;
+mod dm_trip;
 mod dmtools;
+mod down;
 mod flags;
 mod follow;
 mod install;
 mod launch;
+mod launcher;
 mod model;
+mod record;
 mod run;
 mod run_config;
+mod run_end;
+mod signals;
 mod simulate;
 mod status;
 mod up_systemd;
@@ -48,9 +54,9 @@ enum Command {
     /// Tools on an instance's bus: topics, test traffic, heartbeats, health.
     Bus(bus::BusArgs),
     /// Record every topic of an instance into a file.
-    Record(bus::RecordArgs),
+    Record(record::RecordArgs),
     /// Replay a recording into a live instance.
-    Replay(bus::ReplayArgs),
+    Replay(record::ReplayArgs),
     /// Benchmarks of the running system.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -58,7 +64,7 @@ enum Command {
     /// and wait until every heartbeat is alive.
     Up(launch::UpArgs),
     /// Stop an instance's launcher and its daemons.
-    Down(status::DownArgs),
+    Down(down::DownArgs),
     /// The launcher, daemons, loop status and iceoryx2 files of an instance.
     Status(status::StatusArgs),
     /// Install the daemons as systemd services: binaries, units, sysusers and
@@ -72,7 +78,7 @@ enum Command {
     Flat(dmtools::FlatArgs),
     /// The DM writer's trip: `efcctl dm reset` closes the loop again,
     /// `efcctl dm status` says whether it is tripped open.
-    Dm(dmtools::DmArgs),
+    Dm(dm_trip::DmArgs),
     /// Ask the supervisor for a closed-loop run; show progress; write the run directory.
     Run(run::RunArgs),
     /// Pause the running loop after its current step.
@@ -85,7 +91,7 @@ enum Command {
     Demo(demo::DemoArgs),
     /// The supervisor of the daemons' processes (started by `efcctl up`).
     #[command(hide = true)]
-    Launcher(launch::LauncherArgs),
+    Launcher(launcher::LauncherArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -173,15 +179,15 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Model(args) => model::run(&args),
         Command::Simulate(args) => simulate::run(&args),
         Command::Bus(args) => bus::run(&args),
-        Command::Record(args) => bus::record(&args),
-        Command::Replay(args) => bus::replay(&args),
+        Command::Record(args) => record::record(&args),
+        Command::Replay(args) => record::replay(&args),
         Command::Bench(BenchCommand::Bus(args)) => bench_bus::run(&args),
         Command::Bench(BenchCommand::BusEcho(args)) => bench_bus::echo(&args),
         Command::Bench(BenchCommand::Loop(args)) => bench_loop::bench(&args),
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Poke(args) => dmtools::poke(&args),
         Command::Flat(args) => dmtools::flat(&args),
-        Command::Dm(args) => dmtools::dm(&args),
+        Command::Dm(args) => dm_trip::dm(&args),
         Command::Run(args) => run::run(&args).map(|_| ()),
         Command::Demo(args) => demo::demo(&args),
         Command::Pause(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Pause),
@@ -190,9 +196,9 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Stop(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
         Command::Up(args) => launch::up(&args),
-        Command::Down(args) => status::down(&args),
+        Command::Down(args) => down::down(&args),
         Command::Status(args) => status::status(&args),
         Command::Install(args) => install::run(&args),
-        Command::Launcher(args) => launch::launcher(&args),
+        Command::Launcher(args) => launcher::launcher(&args),
     }
 }

@@ -7,7 +7,7 @@ use efc_io::fits::CardValue;
 use efc_io::render::{Colormap, Scale, write_png};
 use efc_optics::report::Figures;
 use efc_optics::{Aberrations, Bench, ModelReport, report};
-use efc_runs::maps::{card, from_image, write_fits};
+use efc_runs::maps::{card, read_pupil_map, write_fits};
 use nalgebra::DMatrix;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -61,22 +61,6 @@ struct Output {
     total_seconds: f64,
 }
 
-fn read_map(path: &Path, what: &str, n: usize) -> anyhow::Result<DMatrix<f64>> {
-    let (img, _) = efc_io::fits::read(path)
-        .map_err(|e| InputError(format!("{what} map {}: {e}", path.display())))?;
-    if img.width != n || img.height != n {
-        return Err(InputError(format!(
-            "{what} map {} is {}×{} (width×height) but optics.pupil_samples is {n}: \
-             the map must sample the pupil grid, {n}×{n} cell-centred samples spanning D",
-            path.display(),
-            img.width,
-            img.height
-        ))
-        .into());
-    }
-    Ok(from_image(&img))
-}
-
 /// Run `efcctl model`.
 pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
@@ -84,9 +68,9 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
     let n = cfg.optics.pupil_samples;
     let (ab, ab_desc) = match &args.aberrations {
         Some(p) => {
-            let phase = read_map(p, "phase", n)?;
+            let phase = read_pupil_map(p, "phase", n)?;
             let amplitude = match &args.amplitude {
-                Some(a) => read_map(a, "amplitude", n)?,
+                Some(a) => read_pupil_map(a, "amplitude", n)?,
                 None => DMatrix::zeros(n, n),
             };
             (

@@ -19,7 +19,8 @@
 
 use crate::InputError;
 use crate::bus::BusOpts;
-use crate::follow::{Observer, Say, watch_signals};
+use crate::follow::Observer;
+use crate::signals::{Say, watch_signals};
 use anyhow::{Context, bail};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ControlCommand, ControlRequest};

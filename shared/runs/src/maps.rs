@@ -4,6 +4,7 @@
 //! a FITS image stores NAXIS1 = x fastest with its first row at the bottom,
 //! so row 0 of the matrix is the FITS file's first row.
 
+use crate::RunsError;
 use efc_io::Image;
 use efc_io::fits::{self, Bitpix, Card, CardValue};
 use nalgebra::DMatrix;
@@ -25,6 +26,24 @@ pub fn to_image(m: &DMatrix<f64>) -> Image {
 /// A FITS-ordered image as a matrix.
 pub fn from_image(img: &Image) -> DMatrix<f64> {
     DMatrix::from_fn(img.height, img.width, |r, c| img.data[r * img.width + c])
+}
+
+/// The map of `what` (`phase`, `amplitude`) in the FITS file at `path`, which
+/// must sample the pupil grid of `n` × `n` cell-centred samples spanning D;
+/// a [`RunsError::Input`] names the file and says why not.
+pub fn read_pupil_map(path: &Path, what: &str, n: usize) -> Result<DMatrix<f64>, RunsError> {
+    let (img, _) = fits::read(path)
+        .map_err(|e| RunsError::Input(format!("{what} map {}: {e}", path.display())))?;
+    if img.width != n || img.height != n {
+        return Err(RunsError::Input(format!(
+            "{what} map {} is {}×{} (width×height) but optics.pupil_samples is {n}: \
+             the map must sample the pupil grid, {n}×{n} cell-centred samples spanning D",
+            path.display(),
+            img.width,
+            img.height
+        )));
+    }
+    Ok(from_image(&img))
 }
 
 /// Write `m` as a 64-bit float FITS image with header `cards`.
@@ -49,5 +68,12 @@ mod tests {
         // Row 0 (smallest y) first, x fastest.
         assert_eq!(img.data, [0.0, 1.0, 2.0, 10.0, 11.0, 12.0]);
         assert_eq!(from_image(&img), m);
+        let dir = std::env::temp_dir().join(format!("efc-maps-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("m.fits");
+        write_fits(&path, &m, &[]).unwrap();
+        let e = read_pupil_map(&path, "phase", 3).unwrap_err();
+        assert!(e.is_input() && e.to_string().contains("3×2"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -1,0 +1,72 @@
+//! `efcctl dm reset` and `efcctl dm status`: the DM writer's trip (the loop
+//! opened by too many actuators at their stroke limits), asked on
+//! `dm/request` and answered on `dm/response`.
+
+use crate::bus::BusOpts;
+use crate::dmtools::with_default_config;
+use anyhow::bail;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{ControlRequest, DmCommand};
+use efc_bus::topics::{DmRequest, DmResponse};
+use std::time::{Duration, Instant};
+
+/// Arguments of `efcctl dm`.
+#[derive(clap::Args, Debug)]
+pub struct DmArgs {
+    #[command(subcommand)]
+    command: DmSub,
+}
+
+/// `efcctl dm` subcommands.
+#[derive(clap::Subcommand, Debug)]
+enum DmSub {
+    /// Close the loop again after a trip (refused while the other channels
+    /// alone would still put too many actuators at their stroke limits).
+    Reset(DmOpts),
+    /// Whether the loop is tripped open.
+    Status(DmOpts),
+}
+
+/// The options of every `efcctl dm` subcommand.
+#[derive(clap::Args, Debug)]
+struct DmOpts {
+    #[command(flatten)]
+    opts: BusOpts,
+}
+
+/// Run `efcctl dm reset|status`: the DM writer's answer, or an error
+/// (exit 1) if it refuses or does not answer within 5 s.
+pub fn dm(a: &DmArgs) -> anyhow::Result<()> {
+    let (command, what, o) = match &a.command {
+        DmSub::Reset(o) => (DmCommand::ResetTrip, "trip reset", o),
+        DmSub::Status(o) => (DmCommand::Status, "status", o),
+    };
+    let opts = with_default_config(&o.opts);
+    let bus = opts.open(&format!("efcctl-dm-{}", std::process::id()))?;
+    let requests = bus.msg_publisher::<DmRequest>()?;
+    let responses = bus.msg_subscriber::<DmResponse>()?;
+    let seq = now_ns();
+    requests.send(&ControlRequest {
+        seq,
+        iterations: 0,
+        command: command as u32,
+        mode: 0,
+    })?;
+    let t0 = Instant::now();
+    loop {
+        while let Some(r) = responses.receive()? {
+            if r.request_seq == seq {
+                let msg = r.message_str();
+                if r.code != 0 {
+                    bail!("the DM writer refused the {what}: {msg}");
+                }
+                println!("{msg}");
+                return Ok(());
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            bail!("no answer from efc-dm within 5 s (is the instance up? `efcctl status`)");
+        }
+        responses.wait(Duration::from_millis(50))?;
+    }
+}
