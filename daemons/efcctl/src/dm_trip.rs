@@ -3,12 +3,12 @@
 //! `dm/request` and answered on `dm/response`.
 
 use crate::bus::BusOpts;
+use crate::control::ask;
 use crate::dmtools::with_default_config;
 use anyhow::bail;
-use efc_bus::clock::now_ns;
-use efc_bus::schema::{ControlRequest, DmCommand};
+use efc_bus::schema::DmCommand;
 use efc_bus::topics::{DmRequest, DmResponse};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Arguments of `efcctl dm`.
 #[derive(clap::Args, Debug)]
@@ -43,30 +43,14 @@ pub fn dm(a: &DmArgs) -> anyhow::Result<()> {
     };
     let opts = with_default_config(&o.opts);
     let bus = opts.open(&format!("efcctl-dm-{}", std::process::id()))?;
-    let requests = bus.msg_publisher::<DmRequest>()?;
-    let responses = bus.msg_subscriber::<DmResponse>()?;
-    let seq = now_ns();
-    requests.send(&ControlRequest {
-        seq,
-        iterations: 0,
-        command: command as u32,
-        mode: 0,
-    })?;
-    let t0 = Instant::now();
-    loop {
-        while let Some(r) = responses.receive()? {
-            if r.request_seq == seq {
-                let msg = r.message_str();
-                if r.code != 0 {
-                    bail!("the DM writer refused the {what}: {msg}");
-                }
-                println!("{msg}");
-                return Ok(());
-            }
-        }
-        if t0.elapsed() > Duration::from_secs(5) {
-            bail!("no answer from efc-dm within 5 s (is the instance up? `efcctl status`)");
-        }
-        responses.wait(Duration::from_millis(50))?;
+    let Some(r) = ask::<DmRequest, DmResponse>(&bus, command as u32, Duration::from_secs(5))?
+    else {
+        bail!("no answer from efc-dm within 5 s (is the instance up? `efcctl status`)");
+    };
+    let msg = r.message_str();
+    if r.code != 0 {
+        bail!("the DM writer refused the {what}: {msg}");
     }
+    println!("{msg}");
+    Ok(())
 }
