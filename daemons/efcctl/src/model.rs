@@ -1,13 +1,13 @@
 //! `efcctl model`: evaluate the optical model of a bench configuration.
 
 use crate::InputError;
-use crate::maps::{card, from_image, write_fits};
 use anyhow::Context;
 use efc_config::{BandKind, Config};
 use efc_io::fits::CardValue;
-use efc_io::render::{Colormap, Marker, Scale, write_png};
+use efc_io::render::{Colormap, Scale, write_png};
 use efc_optics::report::Figures;
 use efc_optics::{Aberrations, Bench, ModelReport, report};
+use efc_runs::maps::{card, read_pupil_map, write_fits};
 use nalgebra::DMatrix;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -61,22 +61,6 @@ struct Output {
     total_seconds: f64,
 }
 
-fn read_map(path: &Path, what: &str, n: usize) -> anyhow::Result<DMatrix<f64>> {
-    let (img, _) = efc_io::fits::read(path)
-        .map_err(|e| InputError(format!("{what} map {}: {e}", path.display())))?;
-    if img.width != n || img.height != n {
-        return Err(InputError(format!(
-            "{what} map {} is {}×{} (width×height) but optics.pupil_samples is {n}: \
-             the map must sample the pupil grid, {n}×{n} cell-centred samples spanning D",
-            path.display(),
-            img.width,
-            img.height
-        ))
-        .into());
-    }
-    Ok(from_image(&img))
-}
-
 /// Run `efcctl model`.
 pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
     let t0 = Instant::now();
@@ -84,9 +68,9 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
     let n = cfg.optics.pupil_samples;
     let (ab, ab_desc) = match &args.aberrations {
         Some(p) => {
-            let phase = read_map(p, "phase", n)?;
+            let phase = read_pupil_map(p, "phase", n)?;
             let amplitude = match &args.amplitude {
-                Some(a) => read_map(a, "amplitude", n)?,
+                Some(a) => read_pupil_map(a, "amplitude", n)?,
                 None => DMatrix::zeros(n, n),
             };
             (
@@ -227,54 +211,21 @@ fn save_products(
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let npix = bench.params().camera.n_pixels;
-    let mut coro = DMatrix::<f64>::zeros(npix, npix);
+    let coro = efc_runs::sim_run::camera_ni(bench, surface);
     let mut noncoro = DMatrix::<f64>::zeros(npix, npix);
     for (c, ch) in bench.channels().iter().enumerate() {
-        let out = bench.propagate(c, surface);
-        coro += bench.camera_field(c, &out.lyot).intensity() * (ch.weight / ch.peak);
         let e = bench.pupil_field(c, surface);
         noncoro += bench
             .camera_field(c, &bench.noncoronagraphic(&e))
             .intensity()
             * (ch.weight / ch.peak);
     }
-    let ppl = bench.params().camera.pixels_per_lam0_d;
-    let markers: Vec<Marker> = bench
-        .params()
-        .fibers
-        .iter()
-        .map(|f| Marker {
-            x: (npix / 2) as f64 + f.position_lam0_d[0] * ppl,
-            y: (npix / 2) as f64 + f.position_lam0_d[1] * ppl,
-            radius: bench.params().metrics.aperture_radius_lam0_d * ppl,
-        })
-        .collect();
+    let markers = efc_runs::products::fiber_markers(bench);
     let tag = match kind {
         BandKind::Mono => "mono",
         BandKind::Broad => "broad",
     };
-    let cards = [
-        card(
-            "BUNIT",
-            CardValue::Str("NI".into()),
-            "intensity / non-coronagraphic peak",
-        ),
-        card(
-            "PIXSCALE",
-            CardValue::Float(1.0 / ppl),
-            "pixel pitch [lambda0/D]",
-        ),
-        card(
-            "CRPIX1",
-            CardValue::Int((npix / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-        card(
-            "CRPIX2",
-            CardValue::Int((npix / 2 + 1) as i64),
-            "optical axis (1-based)",
-        ),
-    ];
+    let cards = efc_runs::products::psf_cards(bench);
     for (name, img) in [
         ("psf_coronagraphic", &coro),
         ("psf_noncoronagraphic", &noncoro),
@@ -283,7 +234,7 @@ fn save_products(
         let png = dir.join(format!("{name}_{tag}.png"));
         write_png(
             &png,
-            &crate::maps::to_image(img),
+            &efc_runs::maps::to_image(img),
             Scale::Log10 {
                 min: -8.0,
                 max: 0.0,

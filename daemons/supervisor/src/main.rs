@@ -28,26 +28,19 @@ mod model;
 use clap::Parser;
 use efc_bus::Monitor;
 use efc_bus::health::periods::{SUPERVISOR, SUPERVISOR_DEADLINE};
+use efc_bus::roster::Daemon;
 use efc_daemon::{DaemonArgs, Kits, exit, init_logging, runtime};
 use efc_sequencer::health::Needs;
 use efc_sequencer::{Params, Sequencer};
 use std::time::Duration;
 
-const NAME: &str = "efc-supervisor";
-/// Daemons the loop needs.
-const NEEDED: [&str; 5] = [
-    "efc-dm",
-    "efc-plant",
-    "efc-photodiode",
-    "efc-estimator",
-    "efc-controller",
-];
-/// Needed in pixel mode as well.
-const CAMERA: &str = "efc-camera";
-/// Daemons that hold state of the run (the estimator: the command it
-/// linearises at; the controller: the command it corrects): their restart
-/// ends the run instead of restarting the iteration.
-const STATEFUL: [&str; 2] = ["efc-estimator", "efc-controller"];
+const NAME: &str = Daemon::Supervisor.name();
+
+/// The roster's daemons that `keep` takes, by name.
+fn names(keep: impl Fn(Daemon) -> bool) -> Vec<String> {
+    let kept = Daemon::ALL.into_iter().filter(|&d| keep(d));
+    kept.map(|d| d.name().to_string()).collect()
+}
 
 fn main() -> std::process::ExitCode {
     init_logging();
@@ -58,23 +51,24 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
     let kits = Kits::new(&setup.config)?;
     let (bus, hb) = setup.open(NAME, SUPERVISOR)?;
+    // What a run needs, from the roster: the daemons of the loop (the
+    // camera in pixel mode only), and which of them hold its state.
+    let needs = Needs {
+        always: names(Daemon::needed_by_loop),
+        pixel: names(Daemon::needed_in_pixel_mode_only),
+        stateful: names(Daemon::stateful),
+    };
     let mut monitor = Monitor::new(&bus)?;
-    for n in NEEDED {
+    for n in &needs.always {
         monitor.watch(n, SUPERVISOR_DEADLINE);
     }
     // The camera beats between exposures (each possibly retried).
     let cam = &setup.config.camera;
     let exposures = cam.exposure_s * f64::from(cam.retries + 1);
-    monitor.watch(
-        CAMERA,
-        SUPERVISOR_DEADLINE + Duration::from_secs_f64(exposures),
-    );
-    let names = |v: &[&str]| v.iter().map(|n| n.to_string()).collect();
-    let needs = Needs {
-        always: names(&NEEDED),
-        pixel: names(&[CAMERA]),
-        stateful: names(&STATEFUL),
-    };
+    let camera_deadline = SUPERVISOR_DEADLINE + Duration::from_secs_f64(exposures);
+    for n in &needs.pixel {
+        monitor.watch(n, camera_deadline);
+    }
     let samples = setup.config.photodiode.samples_per_reading as u32;
     // PSF exposures short enough that the speckle field (1e-4 of the peak)
     // stays far below the full well.

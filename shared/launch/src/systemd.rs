@@ -1,27 +1,15 @@
 //! The daemons as systemd services: the `systemctl` calls of `efcctl up`,
-//! `down` and `status` with `--systemd` (the units are in `systemd/`,
-//! installed by `efcctl install`).
+//! `down` and `status` with `--systemd` (one unit per daemon of the roster,
+//! in `systemd/`, installed by [`crate::install`]).
 //!
 //! The command lines are built by pure functions ([`systemctl_args`]) and
 //! `systemctl show`'s output is parsed by one ([`parse_show`]), so both are
 //! tested without systemd; [`explain`] turns a failed call into an error
 //! that says what to do, above all on a machine not run by systemd.
 
-use crate::InputError;
+use crate::LaunchError;
+use efc_bus::roster::Daemon;
 use std::process::Command;
-
-/// The daemons' units (without `.service`), in start order: the simulated
-/// plant, the DM writer, the loop's daemons, the supervisor last.
-pub const UNITS: [&str; 8] = [
-    "efc-plant",
-    "efc-dm",
-    "efc-photodiode",
-    "efc-camera",
-    "efc-estimator",
-    "efc-controller",
-    "efc-recorder",
-    "efc-supervisor",
-];
 
 /// The target that wants every unit.
 pub const TARGET: &str = "efc.target";
@@ -82,7 +70,7 @@ pub fn systemctl_args(action: Action) -> Vec<String> {
                 format!("--property={}", PROPERTIES.join(",")),
                 TARGET.to_string(),
             ];
-            v.extend(UNITS.iter().map(|u| format!("{u}.service")));
+            v.extend(Daemon::ALL.map(Daemon::unit));
             v
         }
     }
@@ -156,17 +144,16 @@ pub fn not_run_by_systemd(stderr: &str) -> bool {
 
 /// The error of a failed `systemctl` call for `action`: `code` its exit
 /// code (`None`: killed by a signal), `stderr` what it said.
-pub fn explain(action: Action, code: Option<i32>, stderr: &str) -> anyhow::Error {
+pub fn explain(action: Action, code: Option<i32>, stderr: &str) -> LaunchError {
     let said = stderr.trim();
     let cmd = format!("systemctl {}", systemctl_args(action).join(" "));
     if not_run_by_systemd(said) {
-        return InputError(format!(
+        return LaunchError::Input(format!(
             "`{}`: this system is not run by systemd (`{cmd}` said: {}); without --systemd, {}",
             action.with_systemd(),
             said.lines().next().unwrap_or(""),
             action.without_systemd()
-        ))
-        .into();
+        ));
     }
     let hint = if said.contains("not found") || said.contains("not loaded") {
         "; are the units installed? `efcctl install`, then `systemctl daemon-reload`"
@@ -175,27 +162,26 @@ pub fn explain(action: Action, code: Option<i32>, stderr: &str) -> anyhow::Error
     } else {
         "; `systemctl status 'efc-*'` and `journalctl -u 'efc-*'` tell more"
     };
-    anyhow::anyhow!(
+    LaunchError::Failed(format!(
         "`{cmd}` failed ({}): {said}{hint}",
         code.map_or("killed by a signal".to_string(), |c| format!("exit {c}"))
-    )
+    ))
 }
 
 /// Runs `systemctl` for `action`; its standard output.
-pub fn systemctl(action: Action) -> anyhow::Result<String> {
+pub fn systemctl(action: Action) -> Result<String, LaunchError> {
     let args = systemctl_args(action);
     let out = match Command::new("systemctl").args(&args).output() {
         Ok(o) => o,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(InputError(format!(
+            return Err(LaunchError::Input(format!(
                 "`{}`: systemctl is not installed, this system is not run by systemd; \
                  without --systemd, {}",
                 action.with_systemd(),
                 action.without_systemd()
-            ))
-            .into());
+            )));
         }
-        Err(e) => return Err(anyhow::Error::new(e).context("running systemctl")),
+        Err(e) => return Err(LaunchError::io("running systemctl")(e)),
     };
     if !out.status.success() {
         return Err(explain(
@@ -207,8 +193,9 @@ pub fn systemctl(action: Action) -> anyhow::Result<String> {
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
-/// The target's and every unit's state (target first, then [`UNITS`]).
-pub fn states() -> anyhow::Result<Vec<UnitState>> {
+/// The target's and every unit's state (target first, then the units of
+/// [`Daemon::ALL`]).
+pub fn states() -> Result<Vec<UnitState>, LaunchError> {
     Ok(parse_show(&systemctl(Action::Show)?))
 }
 
@@ -253,7 +240,7 @@ mod tests {
                 "efc.target"
             ]
         );
-        assert_eq!(show.len(), 3 + UNITS.len());
+        assert_eq!(show.len(), 3 + Daemon::ALL.len());
         assert_eq!(show[3], "efc-plant.service");
         assert_eq!(show[10], "efc-supervisor.service");
     }
@@ -296,7 +283,7 @@ mod tests {
                       Failed to connect to bus: Host is down\n";
         let e = explain(Action::Start, Some(1), stderr);
         let msg = e.to_string();
-        assert!(e.downcast_ref::<InputError>().is_some());
+        assert!(e.is_input());
         assert!(msg.contains("`efcctl up --systemd`"), "{msg}");
         assert!(
             msg.contains("without --systemd, `efcctl up` runs the daemons"),
@@ -309,7 +296,7 @@ mod tests {
             "{msg}"
         );
         let e = explain(Action::Stop, Some(5), "Unit efc.target not loaded.");
-        assert!(e.downcast_ref::<InputError>().is_none());
+        assert!(!e.is_input());
         assert!(e.to_string().contains("efcctl install"), "{e}");
         assert!(e.to_string().contains("exit 5"), "{e}");
     }
