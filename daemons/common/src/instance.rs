@@ -5,7 +5,6 @@
 //! run on one configuration, the one it was given ([`check_config`]).
 
 use efc_bus::BusParams;
-use sha2::{Digest, Sha256};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -35,43 +34,7 @@ pub fn state_dir(p: &BusParams) -> PathBuf {
     ))
 }
 
-/// The SHA-256 of a configuration file's bytes; all zero means "not stated"
-/// (a heartbeat of a stand-in, or of a build before bus schema v3).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
-pub struct ConfigDigest(pub [u8; 32]);
-
-impl ConfigDigest {
-    /// The digest of `bytes`.
-    pub fn of(bytes: &[u8]) -> ConfigDigest {
-        ConfigDigest(Sha256::digest(bytes).into())
-    }
-
-    /// The digest of the file at `path`.
-    pub fn of_file(path: &Path) -> std::io::Result<ConfigDigest> {
-        Ok(Self::of(&std::fs::read(path)?))
-    }
-
-    /// Whether a digest is stated (not all zero).
-    pub fn is_stated(&self) -> bool {
-        self.0 != [0; 32]
-    }
-
-    /// The 64 hexadecimal digits (as `sha256sum` prints them).
-    pub fn hex(&self) -> String {
-        self.0.iter().map(|b| format!("{b:02x}")).collect()
-    }
-}
-
-impl std::fmt::Display for ConfigDigest {
-    /// The first 16 hexadecimal digits, or `none` when not stated.
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        if self.is_stated() {
-            f.write_str(&self.hex()[..16])
-        } else {
-            f.write_str("none")
-        }
-    }
-}
+pub use efc_runtime::ConfigDigest;
 
 /// The configuration an instance's launcher hands its daemons.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -1,192 +1,25 @@
-//! What every efc daemon does the same way: its command line (`--config`
-//! plus bus overrides), logging, the bus, the heartbeat, and shutdown on
-//! SIGTERM/SIGINT. Daemons stay thin: parse config, open the bus, run the loop.
+//! What the efc daemons share beyond their runtime: the loop model kits
+//! ([`LoopKit`], [`Kits`]), the dark hole, the run observer, and the
+//! generic skeleton re-exported from efc-runtime ([`efc_runtime::serve`],
+//! [`DaemonArgs`], [`Setup`], [`exit`], …), so that older code compiles
+//! unchanged.
 
 pub mod ahead;
 pub mod cpu_latency;
-pub mod cpus;
 pub mod darkhole;
 pub mod instance;
 pub mod timer;
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};
+pub use efc_runtime::cpus;
+pub use efc_runtime::{
+    ConfigInvalid, DaemonArgs, Node, Setup, exit, init_logging, runtime, shutdown_signal,
+};
 pub use efc_sequencer::observer;
 pub use efc_sequencer::{RunEvent, RunState, mode_from_wire, mode_name, mode_to_wire};
 pub use efc_wfsc::sim::Mode;
 
-use anyhow::Context;
-use efc_bus::{Bus, BusParams, HeartbeatSender, Sizing};
 use efc_config::Config;
-use std::path::PathBuf;
-use std::time::Duration;
-
-/// The command line of a daemon.
-#[derive(clap::Parser, Debug, Clone)]
-pub struct DaemonArgs {
-    /// Bench configuration (TOML).
-    #[arg(long)]
-    pub config: PathBuf,
-    /// Directory that the configuration's relative paths (`dm.flat_file`,
-    /// `control.jacobian_file`) are relative to (default: the
-    /// configuration's own). The launcher hands its daemons a copy of the
-    /// configuration and the original's directory here.
-    #[arg(long)]
-    pub config_dir: Option<PathBuf>,
-    /// Override `bus.instance`.
-    #[arg(long)]
-    pub instance: Option<String>,
-    /// Override `bus.prefix`.
-    #[arg(long)]
-    pub prefix: Option<String>,
-    /// Override `bus.root`.
-    #[arg(long)]
-    pub root: Option<PathBuf>,
-    /// Seed of the simulated detectors' noise and the plant's gain errors.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Light the plant is evaluated in (efc-plant only).
-    #[arg(long, default_value = "mono", value_parser = ["mono", "broad"])]
-    pub band: String,
-}
-
-/// A configuration error: the daemon exits with code 2.
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct ConfigInvalid(pub String);
-
-/// Starts logging to stderr (`RUST_LOG`, default info).
-pub fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-}
-
-/// The loaded configuration with the bus overrides applied.
-pub struct Setup {
-    /// The configuration.
-    pub config: Config,
-    /// The bus of the instance.
-    pub bus_params: BusParams,
-    /// Slice sizes of the bench.
-    pub sizing: Sizing,
-    /// The digest of the configuration file's bytes, stated in every
-    /// heartbeat.
-    pub config_digest: instance::ConfigDigest,
-}
-
-impl DaemonArgs {
-    /// Where the configuration's relative paths start: `--config-dir`, or
-    /// the configuration file's directory.
-    pub fn config_dir(&self) -> PathBuf {
-        self.config_dir.clone().unwrap_or_else(|| {
-            self.config
-                .parent()
-                .unwrap_or(std::path::Path::new("."))
-                .to_path_buf()
-        })
-    }
-
-    /// Loads and validates the configuration (errors are [`ConfigInvalid`]);
-    /// its bytes are read once, and their digest is the one the heartbeat
-    /// states.
-    pub fn setup(&self) -> anyhow::Result<Setup> {
-        let origin = self.config.display().to_string();
-        let bytes = std::fs::read(&self.config).map_err(|source| {
-            ConfigInvalid(
-                efc_config::ConfigError::Io {
-                    path: origin.clone(),
-                    source,
-                }
-                .to_string(),
-            )
-        })?;
-        let config_digest = instance::ConfigDigest::of(&bytes);
-        let text = String::from_utf8(bytes).map_err(|_| {
-            ConfigInvalid(format!(
-                "{origin}: cannot read: stream did not contain valid UTF-8"
-            ))
-        })?;
-        let config = Config::from_toml(&text, &origin).map_err(|e| ConfigInvalid(e.to_string()))?;
-        let mut bus_params = config.bus.clone();
-        if let Some(i) = &self.instance {
-            bus_params.instance = i.clone();
-        }
-        if let Some(p) = &self.prefix {
-            bus_params.prefix = p.clone();
-        }
-        if let Some(r) = &self.root {
-            bus_params.root = Some(r.clone());
-        }
-        bus_params
-            .validate()
-            .map_err(|e| ConfigInvalid(format!("{}: {e}", self.config.display())))?;
-        let sizing = config.bus_sizing();
-        Ok(Setup {
-            config,
-            bus_params,
-            sizing,
-            config_digest,
-        })
-    }
-}
-
-impl Setup {
-    /// Opens the bus as node `name` with a heartbeat of `period` that
-    /// states the configuration's digest, after confining the process to its
-    /// `[cpus]` entry, if it has one.
-    pub fn open(&self, name: &str, period: Duration) -> anyhow::Result<(Bus, HeartbeatSender)> {
-        cpus::place(name, &self.config.cpus);
-        let bus = Bus::open(&self.bus_params, name, self.sizing)
-            .with_context(|| format!("opening the bus of instance {}", self.bus_params.instance))?;
-        let hb = HeartbeatSender::new(&bus, period)?.with_config_sha256(self.config_digest.0);
-        Ok((bus, hb))
-    }
-}
-
-/// Resolves on SIGTERM or SIGINT.
-pub async fn shutdown_signal() {
-    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
-    match term {
-        Ok(mut t) => {
-            tokio::select! {
-                _ = t.recv() => {}
-                _ = tokio::signal::ctrl_c() => {}
-            }
-        }
-        Err(e) => {
-            tracing::error!("cannot watch SIGTERM: {e}; stopping on SIGINT only");
-            let _ = tokio::signal::ctrl_c().await;
-        }
-    }
-}
-
-/// A current-thread tokio runtime (the bus's ports are not `Send`).
-pub fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
-    Ok(tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()?)
-}
-
-/// Runs a daemon's `main` body and maps errors to exit codes (2 for a bad
-/// configuration, 1 otherwise), logging them.
-pub fn exit(name: &str, result: anyhow::Result<()>) -> std::process::ExitCode {
-    match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!("{name}: {e:#}");
-            eprintln!("{name}: error: {e:#}");
-            if e.downcast_ref::<ConfigInvalid>().is_some() {
-                std::process::ExitCode::from(2)
-            } else {
-                std::process::ExitCode::FAILURE
-            }
-        }
-    }
-}
 
 /// What an estimate of `mode` estimates (`EstimateHeader.kind`).
 pub fn estimate_kind(mode: Mode) -> efc_bus::schema::EstimateKind {
