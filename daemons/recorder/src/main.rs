@@ -9,10 +9,12 @@
 
 use anyhow::Context;
 use clap::Parser;
+use efc_bus::HeartbeatSender;
 use efc_bus::clock::unix_ns;
 use efc_bus::recording::RecordingError;
 use efc_bus::tap::{Recorder, Rotation, TapError, topic_filter};
-use efc_daemon::{ConfigInvalid, DaemonArgs, exit, init_logging, runtime, shutdown_signal};
+use efc_daemon::{ConfigInvalid, DaemonArgs};
+use efc_runtime::{Daemon, Node, Startup, serve};
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::PathBuf;
@@ -41,8 +43,13 @@ struct Args {
 }
 
 fn main() -> std::process::ExitCode {
-    init_logging();
-    exit(NAME, run(&Args::parse()))
+    serve(NAME, Recording::build)
+}
+
+impl AsRef<DaemonArgs> for Args {
+    fn as_ref(&self) -> &DaemonArgs {
+        &self.daemon
+    }
 }
 
 /// The recorder's files: `<dir>/<instance>-<unix seconds>-<k>.efcrec`.
@@ -95,49 +102,66 @@ impl Rotation<BufWriter<File>> for Files {
     }
 }
 
-fn run(args: &Args) -> anyhow::Result<()> {
-    let setup = args.daemon.setup()?;
-    // Checked before the bus opens.
-    let select =
-        topic_filter(&args.topics).map_err(|why| ConfigInvalid(format!("--topics: {why}")))?;
-    std::fs::create_dir_all(&args.dir)
-        .with_context(|| format!("creating the record directory {}", args.dir.display()))?;
-    let (bus, mut hb) = setup.open(NAME, efc_bus::health::periods::RECORDER)?;
-    let files = Files {
-        dir: args.dir.clone(),
-        instance: bus.params().instance.clone(),
-        k: 0,
-    };
-    let first = files.create()?;
-    let max_bytes = args.max_mb.max(1) * 1024 * 1024;
-    let mut rec =
-        Recorder::with_topics(&bus, first, &select)?.rotate_at(max_bytes, Box::new(files));
-    let rt = runtime()?;
-    rt.block_on(async {
-        let stop = shutdown_signal();
-        tokio::pin!(stop);
+/// The recorder of the instance's traffic and its polling timer.
+struct Recording {
+    rec: Recorder<BufWriter<File>>,
+    /// Drains the subscribers every `--poll-ms`.
+    tick: tokio::time::Interval,
+    last_flush: Instant,
+}
+
+impl Recording {
+    fn build(s: &Startup<'_, Args>) -> anyhow::Result<(Recording, Node)> {
+        let args = s.args;
+        // Checked before the bus opens.
+        let select =
+            topic_filter(&args.topics).map_err(|why| ConfigInvalid(format!("--topics: {why}")))?;
+        std::fs::create_dir_all(&args.dir)
+            .with_context(|| format!("creating the record directory {}", args.dir.display()))?;
+        let node = s.node(efc_bus::health::periods::RECORDER)?;
+        let files = Files {
+            dir: args.dir.clone(),
+            instance: node.bus.params().instance.clone(),
+            k: 0,
+        };
+        let first = files.create()?;
+        let max_bytes = args.max_mb.max(1) * 1024 * 1024;
+        let rec =
+            Recorder::with_topics(&node.bus, first, &select)?.rotate_at(max_bytes, Box::new(files));
         let mut tick = tokio::time::interval(Duration::from_millis(args.poll_ms.max(1)));
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut beat = tokio::time::interval(hb.period());
-        let mut last_flush = Instant::now();
-        loop {
-            tokio::select! {
-                _ = tick.tick() => {
-                    rec.poll()?;
-                    if last_flush.elapsed() > Duration::from_millis(200) {
-                        rec.flush()?;
-                        last_flush = Instant::now();
-                    }
-                }
-                _ = beat.tick() => hb.beat(0)?,
-                _ = &mut stop => break,
-            }
+        let r = Recording {
+            rec,
+            tick,
+            last_flush: Instant::now(),
+        };
+        Ok((r, node))
+    }
+}
+
+impl Daemon for Recording {
+    type Wake = ();
+
+    async fn ready(&mut self) -> anyhow::Result<()> {
+        self.tick.tick().await;
+        Ok(())
+    }
+
+    async fn on_ready(&mut self, (): (), _: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.rec.poll()?;
+        if self.last_flush.elapsed() > Duration::from_millis(200) {
+            self.rec.flush()?;
+            self.last_flush = Instant::now();
         }
-        anyhow::Ok(())
-    })?;
-    let total: u64 = rec.counts().values().sum();
-    let bytes = rec.bytes_written();
-    sync(rec.finish()?)?;
-    tracing::info!("recording closed: {total} messages, {bytes} message bytes");
-    Ok(())
+        Ok(())
+    }
+
+    async fn on_shutdown(self, outcome: anyhow::Result<()>) -> anyhow::Result<()> {
+        outcome?;
+        let total: u64 = self.rec.counts().values().sum();
+        let bytes = self.rec.bytes_written();
+        sync(self.rec.finish()?)?;
+        tracing::info!("recording closed: {total} messages, {bytes} message bytes");
+        Ok(())
+    }
 }

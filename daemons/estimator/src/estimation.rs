@@ -1,0 +1,148 @@
+//! What the estimator carries from one measurement to the next: the DM
+//! command the iteration starts from, and how it follows the controller and
+//! the DM writer.
+
+use crate::feed::Feed;
+use efc_bus::schema::{ChannelRole, NO_SEQ};
+use efc_bus::topics::{DmApplied, DmControl};
+use efc_daemon::{Kits, Mode};
+use efc_hw::dm_guard::check_command;
+use nalgebra::DVector;
+use std::collections::VecDeque;
+
+/// What the estimator carries from one measurement to the next: the DM
+/// command the current iteration starts from, each mode's estimation
+/// state, and the mode of the last estimate.
+pub struct Estimation {
+    /// The command [m] the iteration being estimated starts from.
+    pub command: DVector<f64>,
+    pub fiber: Feed,
+    pub pixel: Feed,
+    /// The mode of the last estimate: the controller's next command is its answer.
+    pub last_mode: Option<Mode>,
+    /// Control commands refused (the DM writer's validity rule) since start.
+    rejected: u64,
+    /// The newest control commands taken: (channel seq, heights [m]).
+    taken: VecDeque<(u64, Vec<f64>)>,
+    /// The newest DM states seen: (`dm/applied` seq, the control channel
+    /// seq it holds).
+    states: VecDeque<(u64, u64)>,
+}
+
+/// Control commands and DM states remembered, at most.
+const REMEMBER: usize = 32;
+
+impl Estimation {
+    /// Takes in the controller's new commands: `command` [m] is what the
+    /// next iteration starts from, and (after an estimate in `last_mode`)
+    /// its linearisation is computed now, while the DM applies it.
+    pub fn take_controls(
+        &mut self,
+        control: &efc_bus::SliceSubscriber<DmControl>,
+        kits: &Kits,
+    ) -> anyhow::Result<()> {
+        while let Some(c) = control.receive()? {
+            let h = c.header();
+            // The DM writer's rule: a command it refuses never reaches the
+            // DM, so it must not move the point the estimate linearises at.
+            if let Err(e) = check_command(ChannelRole::Control, c.payload(), self.command.len()) {
+                self.rejected += 1;
+                tracing::error!(
+                    seq = h.seq,
+                    rejected = self.rejected,
+                    "control command ignored, as the DM writer refuses it: {e}"
+                );
+                continue;
+            }
+            self.command.copy_from_slice(c.payload());
+            self.taken.push_back((h.seq, c.payload().to_vec()));
+            while self.taken.len() > REMEMBER {
+                self.taken.pop_front();
+            }
+            if h.seq == NO_SEQ {
+                // A (re)started controller zeroed the correction.
+                self.fiber.lin.forget();
+                self.pixel.lin.forget();
+            } else if let Some(mode) = self.last_mode
+                && let Some(kit) = kits.get(mode)
+            {
+                // The next iteration starts from this command: its
+                // Jacobian is computed now, while the DM applies it.
+                let f = if mode == Mode::Pixel {
+                    &mut self.pixel
+                } else {
+                    &mut self.fiber
+                };
+                let command = &self.command;
+                f.lin.prepare(
+                    h.iteration + 1,
+                    |i, had| kit.relinearize(i, had),
+                    || kit.engine.linearize(command),
+                )?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Makes the iteration that measured DM state `applied_seq` start
+    /// from the control command that state holds (`dm/applied` is the
+    /// truth of what the DM holds): a command the DM writer did not apply
+    /// (it was tripped, say) never becomes the linearisation point. A state
+    /// not seen, or a command not remembered, leaves the point as it is.
+    pub fn follow_dm(
+        &mut self,
+        applied: &efc_bus::SliceSubscriber<DmApplied>,
+        applied_seq: u64,
+    ) -> anyhow::Result<()> {
+        while let Some(a) = applied.receive()? {
+            let h = a.header();
+            self.states
+                .push_back((h.applied_seq, h.channel_seq[ChannelRole::Control as usize]));
+            while self.states.len() > REMEMBER {
+                self.states.pop_front();
+            }
+        }
+        let Some(&(_, held)) = self.states.iter().rev().find(|s| s.0 == applied_seq) else {
+            return Ok(());
+        };
+        let target = if held == NO_SEQ {
+            DVector::zeros(self.command.len())
+        } else if let Some((_, u)) = self.taken.iter().rev().find(|t| t.0 == held) {
+            DVector::from_column_slice(u)
+        } else {
+            tracing::warn!(
+                held,
+                "the DM holds a control command this estimator never took"
+            );
+            return Ok(());
+        };
+        if target != self.command {
+            tracing::warn!(
+                applied_seq,
+                held,
+                "the DM does not hold the last control command: the estimate linearises at \
+                 the command it holds"
+            );
+            self.command = target;
+            self.fiber.lin.forget();
+            self.pixel.lin.forget();
+        }
+        Ok(())
+    }
+}
+
+impl Estimation {
+    /// The state of an estimator of `n` actuators at start: zero command,
+    /// nothing estimated, nothing remembered.
+    pub fn new(n: usize) -> Estimation {
+        Estimation {
+            command: DVector::zeros(n),
+            fiber: Feed::default(),
+            pixel: Feed::default(),
+            last_mode: None,
+            rejected: 0,
+            taken: VecDeque::new(),
+            states: VecDeque::new(),
+        }
+    }
+}

@@ -1,0 +1,141 @@
+//! One mode's estimation: the pairwise estimator fed one measurement at a
+//! time, and the linearisation it estimates at.
+
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{EstimateHeader, MeasureRequest, MeasureRole};
+use efc_daemon::ahead::Ahead;
+use efc_daemon::{LoopKit, estimate_kind};
+use efc_wfsc::engine::Linearization;
+use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
+use nalgebra::DVector;
+
+/// The estimation state of one mode.
+#[derive(Default)]
+pub struct Feed {
+    /// The Jacobian at the command of the iteration being estimated,
+    /// computed when that command was published.
+    pub lin: Ahead<Linearization>,
+    /// (iteration, estimator, first request, the unprobed DM state it
+    /// estimates: its `dm/applied` sequence number).
+    pub current: Option<(u64, PairwiseEstimator, u64, u64)>,
+}
+
+/// An estimate: its header (`seq` still 0) and the field, (re, im) pairs.
+pub type Answer = Option<(EstimateHeader, Vec<f64>)>;
+
+/// Feeds one measurement (`values` in model units, one per sensed element)
+/// of request `req`; returns the estimate when it completes an iteration.
+pub fn feed(
+    kit: &LoopKit,
+    f: &mut Feed,
+    command: &DVector<f64>,
+    req: &MeasureRequest,
+    values: Vec<f64>,
+) -> anyhow::Result<Answer> {
+    match MeasureRole::from_u32(req.role) {
+        Some(MeasureRole::Unprobed) => {
+            let l = f.lin.for_iteration(
+                req.iteration,
+                |i, h| kit.relinearize(i, h),
+                || kit.engine.linearize(command),
+            )?;
+            let plan = kit.engine.probe_plan(&l.blocks[0], &values);
+            let mut est = PairwiseEstimator::new(values.len(), kit.engine.pairs());
+            est.begin(plan.responses.clone());
+            if let Err(e) = est.update(&Measurement::Intensity {
+                step: Step::Unprobed,
+                values,
+            }) {
+                return dropped(f, req, &e);
+            }
+            f.current = Some((req.iteration, est, req.req_seq, req.dm_applied_seq));
+            Ok(None)
+        }
+        Some(MeasureRole::Probe) => probe(kit, f, req, values),
+        _ => Ok(None),
+    }
+}
+
+/// Feeds a probed measurement; the estimate when it is the last probe's.
+fn probe(
+    kit: &LoopKit,
+    f: &mut Feed,
+    req: &MeasureRequest,
+    values: Vec<f64>,
+) -> anyhow::Result<Answer> {
+    let pairs = kit.engine.pairs();
+    let Some((it, est, first, unprobed)) = f.current.as_mut() else {
+        return Ok(None);
+    };
+    if *it != req.iteration || req.probe_index < 0 {
+        return Ok(None);
+    }
+    if req.req_seq < *first {
+        // Asked before this iteration's unprobed measurement: a probe of an
+        // attempt the supervisor started again.
+        tracing::info!(
+            req = req.req_seq,
+            "probe reading of an abandoned attempt ignored"
+        );
+        return Ok(None);
+    }
+    let sign = if req.probe_sign > 0 {
+        Sign::Plus
+    } else {
+        Sign::Minus
+    };
+    if let Err(e) = est.update(&Measurement::Intensity {
+        step: Step::Probe {
+            k: req.probe_index as usize,
+            sign,
+        },
+        values,
+    }) {
+        return dropped(f, req, &e);
+    }
+    if req.probe_index as usize != pairs - 1 || sign != Sign::Minus {
+        return Ok(None);
+    }
+    let e = match est.estimate() {
+        Ok(e) => e,
+        Err(e) => return dropped(f, req, &e),
+    };
+    let q = e.quality.first().copied();
+    let h = EstimateHeader {
+        seq: 0,
+        iteration: *it,
+        t_write_ns: now_ns(),
+        first_req_seq: *first,
+        last_req_seq: req.req_seq,
+        // The field estimated is the unprobed state's, not the last probe's.
+        dm_applied_seq: *unprobed,
+        condition: q.map_or(f64::NAN, |q| q.condition),
+        residual: q.map_or(f64::NAN, |q| q.residual),
+        kind: estimate_kind(kit.mode()) as u32,
+        n: e.field.len() as u32,
+        n_wavelengths: 1,
+        has_covariance: 0,
+    };
+    let data: Vec<f64> = e.field.iter().flat_map(|z| [z.re, z.im]).collect();
+    f.current = None;
+    Ok(Some((h, data)))
+}
+
+/// A measurement that does not fit the iteration being estimated (a probe
+/// of another plan, a pair missing after a retried step, a non-finite
+/// value): the iteration's estimate is abandoned, saying why, and the
+/// estimator goes on with the next unprobed measurement (the supervisor,
+/// which then hears no control update, says so).
+fn dropped(
+    f: &mut Feed,
+    req: &MeasureRequest,
+    why: &efc_wfsc::estimator::EstimatorError,
+) -> anyhow::Result<Answer> {
+    tracing::error!(
+        req = req.req_seq,
+        iteration = req.iteration,
+        "no estimate for this iteration: {why}"
+    );
+    f.current = None;
+    Ok(None)
+}
