@@ -14,8 +14,9 @@ use efc_bus::topics::{DmApplied, Frame, Measure, Status};
 use efc_bus::{HeartbeatSender, Monitor, MsgSubscriber, SliceSubscriber};
 use efc_daemon::RunState;
 use efc_runs::bus_run::{Csv, Follow, Row, progress_line};
+use efc_runs::observe::{self, lost_message};
 use efc_runs::record_file::RecordFile;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI32, Ordering};
 use std::time::{Duration, Instant};
@@ -35,29 +36,7 @@ pub enum End {
 /// "restarted" or "died" if the supervisor watched by `mon` did since the
 /// run started.
 pub fn supervisor_lost(mon: &mut Monitor) -> anyhow::Result<Option<&'static str>> {
-    Ok(mon
-        .poll()?
-        .into_iter()
-        .find(|d| d.name == "efc-supervisor")
-        .and_then(|d| {
-            if d.restarts > 0 {
-                Some("restarted")
-            } else if d.liveness == efc_bus::Liveness::Dead {
-                Some("died")
-            } else {
-                None
-            }
-        }))
-}
-
-/// Why a run (of `total` iterations, products in `dir`) whose supervisor
-/// was lost (`how`) after `done` iterations ended.
-pub fn lost_message(how: &str, done: u64, total: u64, dir: &Path) -> String {
-    format!(
-        "efc-supervisor {how} during the run after {done} of {total} iterations: the run is lost \
-         (the DM writer put the DM in its safe state); products so far in {}",
-        dir.display()
-    )
+    Ok(observe::supervisor_lost(&mon.poll()?))
 }
 
 /// `efcctl run` while it follows its run: its bus endpoints, its files and

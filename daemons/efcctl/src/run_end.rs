@@ -2,13 +2,17 @@
 //! the products written where possible (one writer,
 //! [`efc_runs::bus_run::write_products`]), the message and exit code.
 
-use crate::follow::{End, Observer, lost_message, supervisor_lost};
+use crate::follow::{End, Observer, supervisor_lost};
 use crate::run::{Exit, control};
 use crate::signals::Loss;
 use anyhow::bail;
 use efc_bus::schema::ControlCommand;
 use efc_daemon::RunState;
 use efc_runs::bus_run::{Row, write_products};
+use efc_runs::observe::{
+    complete, done_message, ended_early_message, interrupted_message, lost_message,
+    stopped_by_operator, stopped_message,
+};
 use std::time::{Duration, Instant};
 
 impl Observer<'_> {
@@ -40,10 +44,7 @@ impl Observer<'_> {
                     bail!("{}", problems.join("; "));
                 }
                 let r = paused?;
-                self.say.last(&format!(
-                    "interrupted: {r}; `efcctl resume` continues the run, `efcctl stop` ends it (products so far in {})",
-                    self.dir.display()
-                ));
+                self.say.last(&interrupted_message(&r, &self.dir));
                 Ok(self.f.rows)
             }
             End::Supervisor(why) => {
@@ -87,17 +88,7 @@ impl Observer<'_> {
         }
         let done = self.f.done();
         problems.extend(self.close());
-        let mut message = format!(
-            "{}: the loop was stopped after {} of {} iterations (the DM keeps its last \
-             correction); products so far in {}",
-            loss.describe(),
-            done,
-            self.iterations,
-            self.dir.display()
-        );
-        for p in problems {
-            message.push_str(&format!("; {p}"));
-        }
+        let message = stopped_message(&loss, done, self.iterations, &self.dir, &problems);
         Err(Exit {
             code: loss.code(),
             message,
@@ -109,14 +100,8 @@ impl Observer<'_> {
     fn done(mut self) -> anyhow::Result<Vec<Row>> {
         // The final PSF is exposed with the last measurement: let it arrive.
         let t_wait = Instant::now();
-        // An iteration restarted after a fault has two rows (both kept in
-        // iterations.csv): completion is the last iteration's row.
         let done = self.f.done();
-        let complete = self
-            .f
-            .rows
-            .last()
-            .is_some_and(|r| r.iteration == self.iterations);
+        let complete = complete(&self.f.rows, self.iterations);
         while complete && self.f.last_frame.is_none() && t_wait.elapsed() < Duration::from_secs(5) {
             self.hb.beat_if_due(0)?;
             if let Err(e) = self.record() {
@@ -142,25 +127,16 @@ impl Observer<'_> {
             if let Some(how) = supervisor_lost(&mut self.supervisor)? {
                 bail!(lost_message(how, done, self.iterations, &self.dir));
             }
-            let msg = format!(
-                "the run ended after {} of {} iterations: {why} (products so far in {})",
-                done,
-                self.iterations,
-                self.dir.display()
-            );
-            if why.contains("stopped by the operator") {
+            let msg = ended_early_message(done, self.iterations, &why, &self.dir);
+            if stopped_by_operator(&why) {
                 self.say.last(&msg);
             } else {
                 bail!(msg);
             }
         }
-        self.say.last(&format!(
-            "{} iterations in {:.1} s; wrote {} ({} messages recorded)",
-            done,
-            self.t0.elapsed().as_secs_f64(),
-            self.dir.display(),
-            counts
-        ));
+        let elapsed_s = self.t0.elapsed().as_secs_f64();
+        self.say
+            .last(&done_message(done, elapsed_s, &self.dir, counts));
         Ok(self.f.rows)
     }
 }

@@ -1,54 +1,16 @@
 //! What ends `efcctl run`'s following from outside: the signals it watches
 //! ([`watch_signals`]), its stdout closing ([`Say`]), and why it stopped
-//! ([`Loss`], with its exit code).
+//! ([`Loss`], with its exit code: efc-runs's).
 
 use std::io::Write as _;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI32, Ordering};
 
-/// SIGHUP's number.
-pub const SIGHUP: i32 = 1;
-/// SIGINT's number.
-pub const SIGINT: i32 = 2;
-/// SIGTERM's number.
-pub const SIGTERM: i32 = 15;
+pub use efc_runs::observe::{Loss, SIGHUP, SIGINT, SIGTERM};
+
 /// A write beyond the file-size limit (RLIMIT_FSIZE): taken, so the write
 /// fails with EFBIG (a write error naming the file) instead of killing.
 const SIGXFSZ: i32 = 25;
-
-/// Why `efcctl run` stopped following its run before the end.
-#[derive(Debug)]
-pub enum Loss {
-    /// A signal (its number): SIGTERM or SIGHUP.
-    Signal(i32),
-    /// stdout's reader went away (`| head`).
-    Stdout(std::io::Error),
-    /// Writing a product failed (the message names the file).
-    Write(String),
-}
-
-impl Loss {
-    /// What happened, for the message.
-    pub fn describe(&self) -> String {
-        match self {
-            Loss::Signal(SIGHUP) => "SIGHUP".into(),
-            Loss::Signal(SIGINT) => "SIGINT".into(),
-            Loss::Signal(SIGTERM) => "SIGTERM".into(),
-            Loss::Signal(_) => "a signal".into(),
-            Loss::Stdout(e) => format!("stdout closed ({e})"),
-            Loss::Write(e) => format!("write error: {e}"),
-        }
-    }
-
-    /// The exit code.
-    pub fn code(&self) -> u8 {
-        match self {
-            Loss::Signal(n) => 128u8.saturating_add(u8::try_from(*n).unwrap_or(0)),
-            Loss::Stdout(_) => 141,
-            Loss::Write(_) => 1,
-        }
-    }
-}
 
 /// The first of SIGINT, SIGTERM, SIGHUP received (its number; 0: none),
 /// watched by a thread of its own.

@@ -8,6 +8,8 @@
 //! (`efcctl simulate`, [`sim_run`]), and its bus recording, a file that only
 //! ever holds whole records ([`record_file`]). [`analysis`] reads a
 //! recording back: where an iteration's time went, hop by hop.
+//! [`observe`] is what `efcctl run` decides while it follows a run: why it
+//! stopped, whether the supervisor was lost, the messages of each end.
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -19,6 +21,7 @@
 pub mod analysis;
 pub mod bus_run;
 pub mod maps;
+pub mod observe;
 pub mod products;
 pub mod record_file;
 pub mod rundir;
