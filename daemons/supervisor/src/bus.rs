@@ -137,10 +137,16 @@ impl BusIo {
 
     /// Hands `ev` to `seq` and carries out its actions.
     fn feed(&mut self, seq: &mut Sequencer, ev: Event) -> anyhow::Result<()> {
-        for a in seq.on(ev, self.epoch.elapsed()) {
-            self.act(a)?;
+        let mut actions = seq.on(ev, self.epoch.elapsed());
+        loop {
+            for a in actions {
+                self.act(a)?;
+            }
+            if !seq.must_resume() {
+                return Ok(());
+            }
+            actions = seq.resume(self.epoch.elapsed());
         }
-        Ok(())
     }
 
     fn act(&mut self, a: Action) -> anyhow::Result<()> {

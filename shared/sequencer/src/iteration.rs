@@ -43,7 +43,7 @@ impl<M: Model> Core<M> {
         };
         let mut report = Some(self.result(it, &reading, frame.as_ref()));
         if it == iterations {
-            self.report(&mut report);
+            self.report(&mut report).await;
             return Ok(None);
         }
         let plan = self
@@ -93,9 +93,12 @@ impl<M: Model> Core<M> {
         (ni, ni_camera, exposure, r.dm_applied_seq)
     }
 
-    /// Publishes and logs an iteration's result, once (`report` is taken).
-    fn report(&mut self, report: &mut Report) {
+    /// Publishes and logs an iteration's result, once (`report` is taken),
+    /// after the actions before it went out (the status's DM statistics
+    /// take tens of µs: not before the first probe).
+    async fn report(&mut self, report: &mut Report) {
         if let Some((ni, ni_camera, exposure, state)) = report.take() {
+            self.port.flush().await;
             self.publish_status_of(ni, ni_camera, Some(state));
             tracing::info!(
                 it = self.iteration,
@@ -127,13 +130,13 @@ impl<M: Model> Core<M> {
                 exposure_s: 0.0,
             };
             let req = self.request(&ask);
-            self.report(report);
+            self.report(report).await;
             if let Some((r, a)) = in_flight.replace((req, ask)) {
                 self.answer(r, &a).await?;
             }
             after = req;
         }
-        self.report(report);
+        self.report(report).await;
         let hold = self.unless_read(after);
         let clear_seq = self.set_probe(self.zeros(), None, hold);
         if let Some((r, a)) = in_flight {
@@ -146,7 +149,7 @@ impl<M: Model> Core<M> {
     /// (the devices start when the DM has settled), at the plan's exposure.
     /// Returns the clear's sequence number.
     async fn pixel_probes(&mut self, plan: &Plan, report: &mut Report) -> Result<u64, Abort> {
-        self.report(report);
+        self.report(report).await;
         for step in &plan.steps {
             let seq = self.set_probe(step.heights.clone(), Some(step.probe), NO_SEQ);
             let ask = Ask {

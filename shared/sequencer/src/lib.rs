@@ -129,18 +129,33 @@ impl Sequencer {
 
     /// Handles `ev`, which happened at `now` (since any fixed epoch, the
     /// same for every call); returns what to do, in order.
+    ///
+    /// When [`Sequencer::must_resume`] then holds, carry the actions out
+    /// and call [`Sequencer::resume`]: the logic stopped so that they go
+    /// out before the work that follows them.
     pub fn on(&mut self, ev: Event, now: Duration) -> Vec<Action> {
-        self.port.set_now(now.max(self.port.now()));
         self.port.push(ev);
+        self.resume(now)
+    }
+
+    /// Goes on after a flush point (see [`Sequencer::on`]), at `now`.
+    pub fn resume(&mut self, now: Duration) -> Vec<Action> {
+        self.port.set_now(now.max(self.port.now()));
         let mut cx = Context::from_waker(Waker::noop());
         while let Some(logic) = self.logic.as_mut() {
             if logic.as_mut().poll(&mut cx) == Poll::Ready(()) {
                 self.logic = None;
-            } else if !self.port.has_events() {
+            } else if self.port.flushing() || !self.port.has_events() {
                 break;
             }
         }
         self.port.take_actions()
+    }
+
+    /// Whether the logic stopped at a flush point: [`Sequencer::resume`]
+    /// once the actions are carried out.
+    pub fn must_resume(&self) -> bool {
+        self.logic.is_some() && self.port.flushing()
     }
 
     /// When to send an [`Event::Tick`] if nothing else comes (None: not

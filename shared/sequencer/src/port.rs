@@ -19,6 +19,9 @@ pub(crate) struct Port {
     outbox: RefCell<Vec<Action>>,
     now: Cell<Duration>,
     wake: Cell<Option<Duration>>,
+    /// The logic waits at a flush point: the actions so far are to be
+    /// carried out before it goes on.
+    flushing: Cell<bool>,
 }
 
 impl Port {
@@ -28,6 +31,7 @@ impl Port {
             outbox: RefCell::new(Vec::new()),
             now: Cell::new(Duration::ZERO),
             wake: Cell::new(None),
+            flushing: Cell::new(false),
         }
     }
 
@@ -61,6 +65,18 @@ impl Port {
         self.wake.get()
     }
 
+    /// Whether the logic waits at a flush point.
+    pub(crate) fn flushing(&self) -> bool {
+        self.flushing.get()
+    }
+
+    /// A flush point: the logic stops once, so that the actions it has
+    /// emitted (a probe, a request) are carried out before the work that
+    /// follows (a status).
+    pub(crate) fn flush(&self) -> Flush<'_> {
+        Flush(self, false)
+    }
+
     /// The next event; a [`Event::Tick`] is due at `until` if none comes.
     pub(crate) fn next(&self, until: Duration) -> NextEvent<'_> {
         self.wake.set(Some(until));
@@ -81,6 +97,24 @@ impl Future for NextEvent<'_> {
                 Poll::Ready(e)
             }
             None => Poll::Pending,
+        }
+    }
+}
+
+/// Resolves on its second poll (see [`Port::flush`]).
+pub(crate) struct Flush<'a>(&'a Port, bool);
+
+impl Future for Flush<'_> {
+    type Output = ();
+
+    fn poll(mut self: Pin<&mut Self>, _: &mut Context<'_>) -> Poll<()> {
+        if self.1 {
+            self.0.flushing.set(false);
+            Poll::Ready(())
+        } else {
+            self.1 = true;
+            self.0.flushing.set(true);
+            Poll::Pending
         }
     }
 }

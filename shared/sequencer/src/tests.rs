@@ -200,10 +200,16 @@ impl Bench {
     }
 
     fn feed(&mut self, ev: Event) {
-        let out = self.seq.on(ev, self.now);
-        for a in out {
-            self.act(&a);
-            self.actions.push((self.now, a));
+        let mut out = self.seq.on(ev, self.now);
+        loop {
+            for a in out {
+                self.act(&a);
+                self.actions.push((self.now, a));
+            }
+            if !self.seq.must_resume() {
+                break;
+            }
+            out = self.seq.resume(self.now);
         }
     }
 
