@@ -123,7 +123,7 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
             ..BusOpts::default()
         },
         iterations: a.iterations,
-        mode: "fiber".into(),
+        mode: efc_wfsc::sim::Mode::Fiber,
         out: Some(dir.join("run")),
         force: true,
         stall_s: 60.0,

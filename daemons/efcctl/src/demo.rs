@@ -30,8 +30,8 @@ pub struct DemoArgs {
     pub prefix: Option<String>,
     /// What is sensed and nulled: fiber (the photodiode) or pixel (the
     /// camera's dark hole around the fiber).
-    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
-    pub mode: String,
+    #[arg(long, value_enum, default_value_t = efc_wfsc::sim::Mode::Fiber)]
+    pub mode: efc_wfsc::sim::Mode,
 }
 
 /// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
@@ -69,7 +69,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             root: None,
         },
         iterations: a.iterations,
-        mode: a.mode.clone(),
+        mode: a.mode,
         out: Some(out),
         force,
         stall_s: 120.0,

@@ -13,6 +13,17 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+/// Which band(s) `efcctl model` evaluates.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum BandChoice {
+    /// `[bands.mono]`.
+    Mono,
+    /// `[bands.broad]`.
+    Broad,
+    /// Both, monochromatic first.
+    Both,
+}
+
 /// Arguments of `efcctl model`.
 #[derive(clap::Args, Debug)]
 pub struct ModelArgs {
@@ -29,8 +40,8 @@ pub struct ModelArgs {
     #[arg(long, requires = "aberrations")]
     amplitude: Option<PathBuf>,
     /// Which band(s) to evaluate.
-    #[arg(long, default_value = "both", value_parser = ["mono", "broad", "both"])]
-    band: String,
+    #[arg(long, value_enum, default_value_t = BandChoice::Both)]
+    band: BandChoice,
     /// Print one JSON object instead of tables.
     #[arg(long)]
     json: bool,
@@ -86,10 +97,10 @@ pub fn run(args: &ModelArgs) -> anyhow::Result<()> {
             "generated from [optics.aberrations]".into(),
         ),
     };
-    let kinds: Vec<BandKind> = match args.band.as_str() {
-        "mono" => vec![BandKind::Mono],
-        "broad" => vec![BandKind::Broad],
-        _ => vec![BandKind::Mono, BandKind::Broad],
+    let kinds: Vec<BandKind> = match args.band {
+        BandChoice::Mono => vec![BandKind::Mono],
+        BandChoice::Broad => vec![BandKind::Broad],
+        BandChoice::Both => vec![BandKind::Mono, BandKind::Broad],
     };
     let flat = DMatrix::zeros(n, n);
     let mut bands = Vec::new();

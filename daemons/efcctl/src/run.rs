@@ -44,8 +44,8 @@ pub struct RunArgs {
     pub iterations: u64,
     /// What is sensed and nulled: the fibxel (fiber: the photodiode) or the
     /// camera's dark-hole pixels around the fiber (pixel: conventional EFC).
-    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
-    pub mode: String,
+    #[arg(long, value_enum, default_value_t = Mode::Fiber)]
+    pub mode: Mode,
     /// Run directory: created, or an empty one; a non-empty one is refused
     /// unless `--force`. Default: a new `runs/YYYYMMDD-HHMMSS[-n]` (UTC)
     /// in the working directory.
@@ -75,11 +75,7 @@ pub struct Exit {
 
 /// Runs the loop and writes the products; returns the telemetry.
 pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
-    let mode = match a.mode.as_str() {
-        "fiber" => Mode::Fiber,
-        "pixel" => Mode::Pixel,
-        other => return Err(InputError(format!("unknown mode `{other}` (fiber or pixel)")).into()),
-    };
+    let mode = a.mode;
     let config_path = a
         .opts
         .config
@@ -179,7 +175,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         signals,
         dir,
         cfg: &cfg,
-        mode: &a.mode,
+        mode: a.mode.name(),
         iterations: a.iterations,
         stall_s: a.stall_s,
         t0,

@@ -17,20 +17,20 @@ pub struct LoopArgs {
     #[arg(long)]
     config: PathBuf,
     /// Sense and null the fibxels (fiber) or camera pixels in a dark hole (pixel).
-    #[arg(long, default_value = "fiber", value_parser = ["fiber", "pixel"])]
-    mode: String,
+    #[arg(long, value_enum, default_value_t = Mode::Fiber)]
+    mode: Mode,
     /// Field estimator.
-    #[arg(long, default_value = "pairwise", value_parser = ["perfect", "pairwise"])]
-    estimator: String,
+    #[arg(long, value_enum, default_value_t = EstimatorKind::Pairwise)]
+    estimator: EstimatorKind,
     /// Number of control iterations.
     #[arg(long, default_value_t = 10)]
     iterations: usize,
     /// Light the truth is evaluated in.
-    #[arg(long, default_value = "mono", value_parser = ["mono", "broad"])]
-    band: String,
+    #[arg(long, value_enum, default_value_t = BandKind::Mono)]
+    band: BandKind,
     /// Wavelengths the Jacobian spans (and the estimator's spectral channels).
-    #[arg(long, default_value = "mono", value_parser = ["mono", "broad"])]
-    control_band: String,
+    #[arg(long, value_enum, default_value_t = BandKind::Mono)]
+    control_band: BandKind,
     /// Seed of the noise and of the actuator gain errors.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -70,30 +70,15 @@ struct Prepared {
 fn prepare(a: &LoopArgs) -> anyhow::Result<Prepared> {
     let cfg = Config::load(&a.config).map_err(|e| InputError(e.to_string()))?;
     let text = std::fs::read_to_string(&a.config)?;
-    let kind = |s: &str| {
-        if s == "broad" {
-            BandKind::Broad
-        } else {
-            BandKind::Mono
-        }
-    };
     let band = |k| {
         cfg.band(k)
             .map_err(|e| InputError(format!("{}: {e}", a.config.display())))
     };
-    let eval = band(kind(&a.band))?;
-    let control = band(kind(&a.control_band))?;
+    let eval = band(a.band)?;
+    let control = band(a.control_band)?;
     let settings = SimSettings {
-        mode: if a.mode == "pixel" {
-            Mode::Pixel
-        } else {
-            Mode::Fiber
-        },
-        estimator: if a.estimator == "perfect" {
-            EstimatorKind::Perfect
-        } else {
-            EstimatorKind::Pairwise
-        },
+        mode: a.mode,
+        estimator: a.estimator,
         iterations: a.iterations,
         control: cfg.control.clone(),
         plant: if a.ideal_plant {
@@ -200,7 +185,7 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<(Simulation, Vec<IterationRecord>
 
 /// The tip-tilt study (paper §5.1, Fig. 5).
 fn tiptilt(a: &LoopArgs) -> anyhow::Result<()> {
-    if a.mode != "fiber" {
+    if a.mode != Mode::Fiber {
         return Err(InputError(
             "the tip-tilt study runs after a fiber-EFC null: use --mode fiber".into(),
         )

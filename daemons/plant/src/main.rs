@@ -8,7 +8,6 @@ use efc_bus::clock::now_ns;
 use efc_bus::schema::{NO_SEQ, SimStateHeader};
 use efc_bus::topics::{SimDm, SimState, SimTtmTopic};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
-use efc_config::BandKind;
 use efc_daemon::{ConfigInvalid, DaemonArgs};
 use efc_hw::plant::Plant;
 use efc_runtime::{Daemon, Node, Startup, serve};
@@ -37,12 +36,9 @@ struct Bench {
 impl Bench {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Bench, Node)> {
         let cfg = &s.setup.config;
-        let kind = if s.args.band == "broad" {
-            BandKind::Broad
-        } else {
-            BandKind::Mono
-        };
-        let band = cfg.band(kind).map_err(|e| ConfigInvalid(e.to_string()))?;
+        let band = cfg
+            .band(s.args.band)
+            .map_err(|e| ConfigInvalid(e.to_string()))?;
         let t0 = Instant::now();
         let plant = Plant::new(&cfg.optics, &band, &cfg.plant, s.args.seed)
             .map_err(|e| ConfigInvalid(e.to_string()))?;

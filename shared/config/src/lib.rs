@@ -52,11 +52,21 @@ pub struct Bands {
 /// Which band to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum BandKind {
     /// `[bands.mono]`.
     Mono,
     /// `[bands.broad]`.
     Broad,
+}
+
+impl std::fmt::Display for BandKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            BandKind::Mono => "mono",
+            BandKind::Broad => "broad",
+        })
+    }
 }
 
 impl std::str::FromStr for BandKind {

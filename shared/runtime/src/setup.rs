@@ -3,7 +3,7 @@
 use crate::cpus;
 use anyhow::Context;
 use efc_bus::{Bus, BusParams, HeartbeatSender, Sizing};
-use efc_config::Config;
+use efc_config::{BandKind, Config};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -33,8 +33,8 @@ pub struct DaemonArgs {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Light the plant is evaluated in (efc-plant only).
-    #[arg(long, default_value = "mono", value_parser = ["mono", "broad"])]
-    pub band: String,
+    #[arg(long, value_enum, default_value_t = BandKind::Mono)]
+    pub band: BandKind,
 }
 
 impl AsRef<DaemonArgs> for DaemonArgs {

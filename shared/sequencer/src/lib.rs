@@ -205,8 +205,5 @@ pub fn mode_to_wire(mode: Mode) -> u32 {
 
 /// The mode's name as `efcctl run --mode` spells it.
 pub fn mode_name(mode: Mode) -> &'static str {
-    match mode {
-        Mode::Fiber => "fiber",
-        Mode::Pixel => "pixel",
-    }
+    mode.name()
 }

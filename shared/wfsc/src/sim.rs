@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 /// What is sensed and nulled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Mode {
     /// Fibxels (EFC through the single-mode fiber).
     Fiber,
@@ -41,11 +42,37 @@ pub enum Mode {
 /// How the field is estimated.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum EstimatorKind {
     /// The truth's field is read directly (simulation only).
     Perfect,
     /// Pairwise DM probing measured on the truth.
     Pairwise,
+}
+
+impl Mode {
+    /// The name in the configuration and on the command line: `fiber`, `pixel`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Fiber => "fiber",
+            Mode::Pixel => "pixel",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::fmt::Display for EstimatorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            EstimatorKind::Perfect => "perfect",
+            EstimatorKind::Pairwise => "pairwise",
+        })
+    }
 }
 
 /// Control-loop settings (the `[control]` table).
