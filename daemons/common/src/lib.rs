@@ -5,10 +5,10 @@
 //! unchanged.
 
 pub mod ahead;
-pub mod cpu_latency;
 pub mod darkhole;
-pub mod instance;
-pub mod timer;
+
+pub use efc_launch::instance;
+pub use efc_runtime::{cpu_latency, timer};
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};
 pub use efc_runtime::cpus;

@@ -23,6 +23,7 @@
 pub mod alive;
 pub mod error;
 pub mod install;
+pub mod instance;
 pub mod procs;
 pub mod select;
 pub mod state;

@@ -42,9 +42,11 @@
 //! }
 //! ```
 
+pub mod cpu_latency;
 pub mod cpus;
 mod serve;
 mod setup;
+pub mod timer;
 
 pub use serve::{Daemon, Startup, drive, serve};
 pub use setup::{ConfigDigest, ConfigInvalid, DaemonArgs, Node, Setup};
