@@ -2,7 +2,8 @@
 //! iteration: `efcctl calibrate` writes fibxel Jacobians; a pixel one (its
 //! rows the dark-hole pixels) is kept for the pixel model.
 
-use efc_daemon::{ConfigInvalid, DaemonArgs, LoopKit};
+use efc_daemon::{ConfigInvalid, DaemonArgs};
+use efc_kit::LoopKit;
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::jacobian_file::JacobianFile;
 use std::path::Path;

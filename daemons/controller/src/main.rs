@@ -12,8 +12,9 @@ use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, DmChannelHeader, EstimateHeader};
 use efc_bus::topics::{DmApplied, DmControl, Estimate};
 use efc_bus::{HeartbeatSender, SlicePublisher, SliceSubscriber};
-use efc_daemon::ahead::Ahead;
-use efc_daemon::{DaemonArgs, Kits, Mode, mode_of_kind};
+use efc_daemon::{DaemonArgs, Mode, mode_of_kind};
+use efc_kit::Kits;
+use efc_kit::ahead::Ahead;
 use efc_optics::C64;
 use efc_runtime::{Daemon, Startup, serve};
 use efc_wfsc::engine::Linearization;
@@ -64,7 +65,7 @@ struct Controller {
 impl Controller {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Controller, efc_runtime::Node)> {
         let (args, config) = (s.args, &s.setup.config);
-        let kits = Kits::new(config)?;
+        let kits = Kits::new(&efc_daemon::kit_params(config)?)?;
         let optics = serde_json::to_string(&config.optics)?;
         let mut lins: [Ahead<Linearization>; 2] = [Ahead::new(), Ahead::new()];
         let mut pixel_file = None;

@@ -5,8 +5,9 @@
 use crate::feed::Feed;
 use efc_bus::schema::{ChannelRole, NO_SEQ};
 use efc_bus::topics::{DmApplied, DmControl};
-use efc_daemon::{Kits, Mode};
+use efc_daemon::Mode;
 use efc_hw::dm_guard::check_command;
+use efc_kit::Kits;
 use nalgebra::DVector;
 use std::collections::VecDeque;
 

@@ -3,8 +3,9 @@
 
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{EstimateHeader, MeasureRequest, MeasureRole};
-use efc_daemon::ahead::Ahead;
-use efc_daemon::{LoopKit, estimate_kind};
+use efc_daemon::estimate_kind;
+use efc_kit::LoopKit;
+use efc_kit::ahead::Ahead;
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use nalgebra::DVector;

@@ -15,7 +15,8 @@ mod feed;
 use efc_bus::schema::{FrameHeader, MeasureRequest, MeasureRole, PhotodiodeReading};
 use efc_bus::topics::{DmApplied, DmControl, Estimate, Frame, Measure, PdReading};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
-use efc_daemon::{DaemonArgs, Kits, Mode, mode_from_wire};
+use efc_daemon::{DaemonArgs, Mode, mode_from_wire};
+use efc_kit::Kits;
 use efc_runtime::{Daemon, Node, Startup, serve};
 use estimation::Estimation;
 use feed::feed;
@@ -51,7 +52,7 @@ struct Estimator {
 
 impl Estimator {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Estimator, Node)> {
-        let kits = Kits::new(&s.setup.config)?;
+        let kits = Kits::new(&efc_daemon::kit_params(&s.setup.config)?)?;
         let node = s.node(efc_bus::health::periods::ESTIMATOR)?;
         let bus = &node.bus;
         let e = Estimator {

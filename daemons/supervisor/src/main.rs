@@ -29,7 +29,8 @@ use clap::Parser;
 use efc_bus::Monitor;
 use efc_bus::health::periods::{SUPERVISOR, SUPERVISOR_DEADLINE};
 use efc_bus::roster::Daemon;
-use efc_daemon::{DaemonArgs, Kits, exit, init_logging, runtime};
+use efc_daemon::{DaemonArgs, exit, init_logging, runtime};
+use efc_kit::Kits;
 use efc_sequencer::health::Needs;
 use efc_sequencer::{Params, Sequencer};
 use std::time::Duration;
@@ -49,7 +50,7 @@ fn main() -> std::process::ExitCode {
 
 fn run(args: &DaemonArgs) -> anyhow::Result<()> {
     let setup = args.setup()?;
-    let kits = Kits::new(&setup.config)?;
+    let kits = Kits::new(&efc_daemon::kit_params(&setup.config)?)?;
     let (bus, hb) = setup.open(NAME, SUPERVISOR)?;
     // What a run needs, from the roster: the daemons of the loop (the
     // camera in pixel mode only), and which of them hold its state.

@@ -4,9 +4,10 @@
 //! from its predicted brightest pixel), linearised ahead of the iteration.
 
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
-use efc_daemon::ahead::Ahead;
-use efc_daemon::darkhole::probed_peak_ni;
-use efc_daemon::{DarkHoleFrame, Kits, Mode, mode_name};
+use efc_daemon::{Mode, mode_name};
+use efc_kit::ahead::Ahead;
+use efc_kit::darkhole::probed_peak_ni;
+use efc_kit::{DarkHoleFrame, Kits};
 use efc_sequencer::ProbeId;
 use efc_sequencer::model::{Model, Plan, Step};
 use efc_wfsc::engine::Linearization;

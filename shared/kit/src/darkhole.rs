@@ -130,20 +130,16 @@ impl DarkHole {
         }
     }
 
-    /// The dark hole of a configuration on its model bench `bench`.
-    pub fn from_config(config: &efc_config::Config, bench: &Bench) -> DarkHole {
-        let fibers: Vec<[f64; 2]> = config
-            .optics
-            .fibers
-            .iter()
-            .map(|f| f.position_lam0_d)
-            .collect();
+    /// The dark hole of kit parameters `p` on their model bench `bench`: the
+    /// pixels within the control's radius of each fiber.
+    pub fn of(bench: &Bench, p: &crate::KitParams) -> DarkHole {
+        let fibers: Vec<[f64; 2]> = p.optics.fibers.iter().map(|f| f.position_lam0_d).collect();
         DarkHole::new(
             bench,
             &fibers,
-            config.control.dark_hole_radius_lam0_d,
-            config.plant.camera.as_ref(),
-            config.camera.exposure_s,
+            p.control.dark_hole_radius_lam0_d,
+            p.camera.as_ref(),
+            p.exposure_s,
         )
     }
 
@@ -253,14 +249,29 @@ mod tests {
 
     /// HCST-T at N = 64 with truth = model, noiseless (no `[plant]`).
     fn config() -> efc_config::Config {
-        let text =
-            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
-                .expect("the shipped config");
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/hcst-t.toml"
+        ))
+        .expect("the shipped config");
         let mut table: toml::Table = toml::from_str(&text).expect("TOML");
         table.remove("plant");
         table["optics"]["pupil_samples"] = toml::Value::Integer(64);
         efc_config::Config::from_toml(&toml::to_string(&table).expect("TOML"), "test")
             .expect("valid")
+    }
+
+    /// The kit parameters of `cfg`.
+    fn params(cfg: &efc_config::Config) -> crate::KitParams {
+        let band = cfg.band(efc_config::BandKind::Mono).expect("band");
+        crate::KitParams::new(
+            &cfg.optics,
+            band,
+            &cfg.control,
+            &cfg.plant,
+            &cfg.photodiode,
+            &cfg.camera,
+        )
     }
 
     /// What efc-camera publishes for the plant's light: noiseless, the
@@ -293,7 +304,7 @@ mod tests {
         let band = efc_optics::Band::mono(cfg.optics.lambda0_nm);
         let bench = Bench::new(&cfg.optics, &band).expect("bench");
         let plant = Plant::new(&cfg.optics, &band, &cfg.plant, 1).expect("plant");
-        let dh = DarkHole::from_config(&cfg, &bench);
+        let dh = DarkHole::of(&bench, &params(&cfg));
         assert!(dh.pixels().len() > 50, "{} pixels", dh.pixels().len());
         let n_act = bench.dm().n_actuators();
         let mut u = vec![0.0; n_act];
@@ -466,15 +477,15 @@ mod tests {
     #[test]
     fn the_pixel_kit_is_built_aside_and_takes_frames_in_peak_units() {
         let cfg = config();
-        let mut kits = crate::Kits::new(&cfg).expect("fiber kit");
-        assert!(kits.get(crate::Mode::Pixel).is_none());
+        let mut kits = crate::Kits::new(&params(&cfg)).expect("fiber kit");
+        assert!(kits.get(efc_wfsc::sim::Mode::Pixel).is_none());
         let t0 = std::time::Instant::now();
-        while !kits.prepare(crate::Mode::Pixel).expect("pixel kit") {
+        while !kits.prepare(efc_wfsc::sim::Mode::Pixel).expect("pixel kit") {
             assert!(t0.elapsed().as_secs() < 120, "the pixel kit is not built");
             std::thread::sleep(std::time::Duration::from_millis(10));
         }
-        let kit = kits.get(crate::Mode::Pixel).expect("built");
-        assert_eq!(kit.mode(), crate::Mode::Pixel);
+        let kit = kits.get(efc_wfsc::sim::Mode::Pixel).expect("built");
+        assert_eq!(kit.mode(), efc_wfsc::sim::Mode::Pixel);
         assert_eq!(
             kit.engine.elements()[0].elements.len(),
             kit.dark_hole.pixels().len()

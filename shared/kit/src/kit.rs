@@ -1,0 +1,234 @@
+//! The loop kits: the model side of the loop in one mode ([`LoopKit`]) and
+//! a daemon's pair of them ([`Kits`]), built from their parameter structs
+//! ([`KitParams`]), not from the whole configuration.
+
+use crate::KitError;
+use crate::darkhole::{DarkHole, DarkHoleFrame};
+use efc_hw::devices::{CameraParams, PhotodiodeParams};
+use efc_optics::{Band, BenchParams};
+use efc_wfsc::noise::{CameraNoise, PhotodiodeNoise};
+use efc_wfsc::plant::PlantParams;
+use efc_wfsc::sim::{ControlParams, Mode};
+
+/// What a kit is built from: the model's optics, its (monochromatic) band,
+/// the control settings and the detectors' calibration.
+#[derive(Clone, Debug)]
+pub struct KitParams {
+    /// The model bench (`[optics]`).
+    pub optics: BenchParams,
+    /// The band the model spans (the mono band: one spectral channel).
+    pub band: Band,
+    /// The control settings (`[control]`): probes, regularisation, the dark
+    /// hole's radius [λ0/D], the relinearisation period.
+    pub control: ControlParams,
+    /// The photodiode's noise and calibration (`[plant.photodiode]`; none: ideal).
+    pub photodiode: Option<PhotodiodeNoise>,
+    /// Samples averaged into one photodiode reading (`[photodiode]`).
+    pub samples_per_reading: usize,
+    /// The camera's noise and calibration (`[plant.camera]`; none: ideal).
+    pub camera: Option<CameraNoise>,
+    /// The camera's configured exposure [s] (`[camera]`).
+    pub exposure_s: f64,
+}
+
+impl KitParams {
+    /// The kit parameters of a bench: its model optics, the band the model
+    /// spans, the control settings, the plant's detector calibrations and
+    /// the photodiode's and camera's settings.
+    pub fn new(
+        optics: &BenchParams,
+        band: Band,
+        control: &ControlParams,
+        plant: &PlantParams,
+        photodiode: &PhotodiodeParams,
+        camera: &CameraParams,
+    ) -> KitParams {
+        KitParams {
+            optics: optics.clone(),
+            band,
+            control: control.clone(),
+            photodiode: plant.photodiode.clone(),
+            samples_per_reading: photodiode.samples_per_reading,
+            camera: plant.camera.clone(),
+            exposure_s: camera.exposure_s,
+        }
+    }
+}
+
+/// What the supervisor, estimator and controller share: the model side of
+/// the loop (efc-wfsc's `LoopModel`, over the control band) in one mode,
+/// the photodiode calibration that turns a reading into model power, and
+/// the camera's dark hole and calibration that turn a frame into model
+/// intensities.
+pub struct LoopKit {
+    /// The model with the controlled actuators, elements and probes.
+    pub engine: efc_wfsc::engine::LoopModel,
+    /// The photodiode detector model (its calibration: ADU → power relative to P0).
+    pub photodiode: efc_hw::detectors::PhotodiodeModel,
+    /// The dark-hole pixels and the camera calibration (ADU → NI), in both
+    /// modes (the fiber loop reports the camera NI of its PSF frames).
+    pub dark_hole: DarkHole,
+    /// Relinearise every this many iterations.
+    pub relinearize_every: usize,
+    mode: Mode,
+}
+
+impl LoopKit {
+    /// Builds the model of `mode` over the mono band (one spectral channel:
+    /// the photodiode sees one band-integrated power, the camera one image).
+    pub fn new(p: &KitParams, mode: Mode) -> Result<LoopKit, KitError> {
+        let engine = efc_wfsc::engine::LoopModel::new(&p.optics, &p.band, &p.control, mode)
+            .map_err(|e| KitError::Model(e.to_string()))?;
+        let dark_hole = DarkHole::of(engine.bench(), p);
+        if mode == Mode::Pixel {
+            if dark_hole.pixels().is_empty() {
+                return Err(KitError::Config(format!(
+                    "control.dark_hole_radius_lam0_d: no camera pixel within {} λ0/D of the fibers",
+                    p.control.dark_hole_radius_lam0_d
+                )));
+            }
+            // The frame reduction must give the intensities in the order of
+            // the model's sensed pixels (the Jacobian's rows).
+            let sensed: Vec<(usize, usize)> = engine.elements()[0]
+                .elements
+                .iter()
+                .filter_map(|e| match e {
+                    efc_wfsc::jacobian::Element::Pixel { row, col } => Some((*row, *col)),
+                    _ => None,
+                })
+                .collect();
+            if sensed != dark_hole.pixels() {
+                return Err(KitError::Model(
+                    "the pixel model senses other pixels than the dark hole".into(),
+                ));
+            }
+        }
+        Ok(LoopKit {
+            engine,
+            photodiode: efc_hw::detectors::PhotodiodeModel::new(
+                p.photodiode.as_ref(),
+                p.samples_per_reading,
+            ),
+            dark_hole,
+            relinearize_every: p.control.relinearize_every.max(1),
+            mode,
+        })
+    }
+
+    /// The mode the model senses.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// A reading's mean [ADU] as SMF NI (power relative to P0).
+    pub fn ni(&self, mean_adu: f64) -> f64 {
+        self.photodiode.relative_power(mean_adu)
+    }
+
+    /// A reading's mean [ADU] in the model's power units (NI × the model's P0),
+    /// what the fiber-mode pairwise estimator takes.
+    pub fn model_power(&self, mean_adu: f64) -> f64 {
+        self.ni(mean_adu) * self.engine.norm(0)
+    }
+
+    /// A reduced frame's dark-hole intensities in the pixel model's units
+    /// (NI × the model's non-coronagraphic peak, `LoopModel::norm(0)` in
+    /// pixel mode), what the pixel-mode pairwise estimator and probe plan
+    /// take. Pixel mode only: the fiber model's norm is P0.
+    pub fn frame_power(&self, frame: &DarkHoleFrame) -> Result<Vec<f64>, KitError> {
+        if self.mode != Mode::Pixel {
+            return Err(KitError::Model(
+                "camera intensities feed the pixel model only".into(),
+            ));
+        }
+        let norm = self.engine.norm(0);
+        Ok(frame.ni.iter().map(|v| v * norm).collect())
+    }
+
+    /// Number of actuators.
+    pub fn n_actuators(&self) -> usize {
+        self.engine.bench().dm().n_actuators()
+    }
+
+    /// Whether iteration `it` relinearises (the in-process simulation's rule).
+    pub fn relinearize(&self, it: u64, have: bool) -> bool {
+        !have || (it as usize).is_multiple_of(self.relinearize_every)
+    }
+}
+
+/// A daemon's kits: the fiber one, built at start-up, and the pixel one,
+/// built on first use in a thread of its own (it takes a second or more:
+/// one adjoint vortex propagation per dark-hole pixel) so that the daemon
+/// keeps its heartbeat meanwhile.
+pub struct Kits {
+    params: KitParams,
+    fiber: LoopKit,
+    pixel: Option<LoopKit>,
+    building: Option<(
+        std::time::Instant,
+        std::thread::JoinHandle<Result<LoopKit, KitError>>,
+    )>,
+}
+
+impl Kits {
+    /// Builds the fiber kit of `params` (the pixel kit is built on demand).
+    pub fn new(params: &KitParams) -> Result<Kits, KitError> {
+        Ok(Kits {
+            params: params.clone(),
+            fiber: LoopKit::new(params, Mode::Fiber)?,
+            pixel: None,
+            building: None,
+        })
+    }
+
+    /// The fiber kit.
+    pub fn fiber(&self) -> &LoopKit {
+        &self.fiber
+    }
+
+    /// The kit of `mode`, if built.
+    pub fn get(&self, mode: Mode) -> Option<&LoopKit> {
+        match mode {
+            Mode::Fiber => Some(&self.fiber),
+            Mode::Pixel => self.pixel.as_ref(),
+        }
+    }
+
+    /// Whether the kit of `mode` is ready; starts building it if not (call
+    /// again, beating, until it is). A failed build is an error.
+    pub fn prepare(&mut self, mode: Mode) -> Result<bool, KitError> {
+        if self.get(mode).is_some() {
+            return Ok(true);
+        }
+        match self.building.take() {
+            None => {
+                tracing::info!("building the {}-mode model", mode.name());
+                let params = self.params.clone();
+                let handle = std::thread::Builder::new()
+                    .name("kit".into())
+                    .spawn(move || LoopKit::new(&params, mode))
+                    .map_err(|e| KitError::Model(format!("cannot start the kit thread: {e}")))?;
+                self.building = Some((std::time::Instant::now(), handle));
+                Ok(false)
+            }
+            Some((t0, handle)) if handle.is_finished() => {
+                let name = mode.name();
+                let kit = handle.join().map_err(|_| {
+                    KitError::Model(format!("building the {name}-mode model panicked"))
+                })??;
+                tracing::info!(
+                    "{name}-mode model built in {:.2} s ({} dark-hole pixels, {} probe pairs)",
+                    t0.elapsed().as_secs_f64(),
+                    kit.engine.elements()[0].elements.len(),
+                    kit.engine.pairs()
+                );
+                self.pixel = Some(kit);
+                Ok(true)
+            }
+            Some(b) => {
+                self.building = Some(b);
+                Ok(false)
+            }
+        }
+    }
+}
