@@ -247,18 +247,7 @@ fn the_demo_reduces_the_smf_ni_100_times_and_leaves_nothing_behind() {
         ni[0],
         ni[10]
     );
-    for f in [
-        "config.toml",
-        "iterations.csv",
-        "ni.png",
-        "dm.fits",
-        "dm.png",
-        "psf_before.fits",
-        "psf_before.png",
-        "psf_after.fits",
-        "psf_after.png",
-        "bus.efcrec",
-    ] {
+    for f in efc_runs::rundir::PRODUCTS {
         assert!(out.join(f).exists(), "run product {f} missing");
     }
     let status = Command::new(env!("CARGO_BIN_EXE_efcctl"))

@@ -23,15 +23,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-const ALL: [&str; 7] = [
-    "efc-plant",
-    "efc-dm",
-    "efc-photodiode",
-    "efc-camera",
-    "efc-estimator",
-    "efc-controller",
-    "efc-supervisor",
-];
+/// The daemons `efcctl up` launches (the roster's).
+static ALL: std::sync::LazyLock<Vec<&str>> = std::sync::LazyLock::new(|| {
+    efc_bus::roster::Daemon::launched()
+        .map(|d| d.name())
+        .collect()
+});
 
 /// The HCST-T config at N = 64 (with `extra` TOML appended), in a temp file.
 fn config(name: &str, extra: &str) -> PathBuf {
@@ -98,7 +95,7 @@ impl Inst {
     fn up(&self, only: &[&str]) {
         let mut extra = vec!["--timeout-s", "180"];
         let list = only.join(",");
-        if only != ALL {
+        if only != ALL.as_slice() {
             extra.extend(["--only", &list]);
         }
         let out = efcctl("up", &self.args(), &extra);
@@ -420,7 +417,7 @@ fn the_configuration_is_the_one_of_up_for_restarts_and_runs() {
     assert_eq!(hex.len(), 64);
     // Every daemon states it in `status`.
     let (t, _) = inst.status();
-    for d in ALL {
+    for &d in ALL.iter() {
         let row = t.lines().find(|l| l.starts_with(d)).unwrap();
         assert!(row.contains(&hex[..16]), "{d} does not state {hex}: {t}");
     }
@@ -518,7 +515,7 @@ fn a_killed_launcher_is_reported_and_down_still_stops_everything() {
         t.contains("launcher: GONE") && t.contains("no longer restarted"),
         "status: {t}"
     );
-    for d in ALL {
+    for &d in ALL.iter() {
         assert_eq!(rows.get(d).map(String::as_str), Some("alive"), "{t}");
     }
     // The run goes on to its end.

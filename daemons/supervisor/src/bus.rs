@@ -1,6 +1,7 @@
 //! The sequencer's bus adapter: every message of the topics it reads
-//! becomes an [`Event`], every [`Action`] a message; the heartbeat and
-//! the health monitor run here, and the timer the sequencer asks for.
+//! becomes an [`Event`], every [`Action`] a message; the health monitor is
+//! read at each heartbeat, and the timer the sequencer asks for runs here.
+//! [`Supervisor`] is efc-runtime's [`Daemon`] around the two.
 
 use std::time::{Duration, Instant};
 
@@ -13,15 +14,90 @@ use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
 };
 use efc_daemon::cpu_latency::{self, CpuLatencyRequest};
-use efc_daemon::{mode_to_wire, observer, shutdown_signal};
+use efc_daemon::{mode_to_wire, observer};
+use efc_runtime::Daemon;
 use efc_sequencer::{Action, Ask, Event, ProbeId, Sequencer, StatusReport};
 
-/// How often the heartbeat beats and the health monitor is read.
-const HEALTH: Duration = efc_bus::health::periods::SUPERVISOR;
+/// How long the supervisor sleeps when the sequencer asks for no timer.
+const IDLE: Duration = Duration::from_secs(3600);
+
+/// What woke the supervisor: a message on a topic it reads, or the timer
+/// the sequencer asked for.
+pub enum Wake {
+    /// A subscriber has messages.
+    Input,
+    /// The sequencer's timer ran out.
+    Timer,
+}
+
+/// The supervisor daemon: the sequencer and its bus adapter.
+pub struct Supervisor {
+    io: BusIo,
+    seq: Sequencer,
+}
+
+impl Supervisor {
+    /// The daemon running `seq` over `io`.
+    pub fn new(io: BusIo, seq: Sequencer) -> Self {
+        Supervisor { io, seq }
+    }
+
+    /// Hands every pending message to the sequencer; an error if it has
+    /// finished before the daemon's shutdown.
+    fn deliver(&mut self) -> anyhow::Result<()> {
+        self.io.deliver(&mut self.seq)?;
+        anyhow::ensure!(!self.seq.finished(), "the sequencer has finished");
+        Ok(())
+    }
+}
+
+impl Daemon for Supervisor {
+    type Wake = Wake;
+
+    async fn start(&mut self, _: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.io.health(&mut self.seq)?;
+        self.deliver()
+    }
+
+    async fn ready(&mut self) -> anyhow::Result<Wake> {
+        let epoch = self.io.epoch;
+        let wake = self.seq.poll_timeout().map_or(IDLE, |t| {
+            (epoch + t).saturating_duration_since(Instant::now())
+        });
+        let io = &mut self.io;
+        tokio::select! {
+            r = io.ctrl_in.ready() => r?,
+            r = io.applied.ready() => r?,
+            r = io.readings.ready() => r?,
+            r = io.frames.ready() => r?,
+            r = io.control.ready() => r?,
+            _ = tokio::time::sleep(wake) => return Ok(Wake::Timer),
+        }
+        Ok(Wake::Input)
+    }
+
+    async fn on_ready(&mut self, wake: Wake, _: &mut HeartbeatSender) -> anyhow::Result<()> {
+        if let Wake::Timer = wake {
+            self.io.feed(&mut self.seq, Event::Tick)?;
+        }
+        self.deliver()
+    }
+
+    /// After each heartbeat: the health monitor's report.
+    async fn on_tick(&mut self, _: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.io.health(&mut self.seq)?;
+        self.deliver()
+    }
+
+    /// The run in progress ends (its last status says so).
+    async fn on_shutdown(mut self, outcome: anyhow::Result<()>) -> anyhow::Result<()> {
+        let fed = self.io.feed(&mut self.seq, Event::Shutdown);
+        outcome.and(fed)
+    }
+}
 
 /// The supervisor's endpoints and what it keeps between events.
 pub struct BusIo {
-    hb: HeartbeatSender,
     monitor: Monitor,
     probe: SlicePublisher<DmProbe>,
     measure: MsgPublisher<Measure>,
@@ -39,21 +115,17 @@ pub struct BusIo {
     latency: Option<CpuLatencyRequest>,
     status_seq: u64,
     epoch: Instant,
-    last_health: Instant,
 }
 
 impl BusIo {
     /// Opens the endpoints on `bus`.
     pub fn open(
         bus: &Bus,
-        hb: HeartbeatSender,
         monitor: Monitor,
         samples: u32,
         wakeup_latency: Option<u32>,
     ) -> Result<Self, efc_bus::BusError> {
-        let now = Instant::now();
         Ok(BusIo {
-            hb,
             monitor,
             probe: bus.publisher::<DmProbe>()?,
             measure: bus.msg_publisher::<Measure>()?,
@@ -68,43 +140,15 @@ impl BusIo {
             wakeup_latency,
             latency: None,
             status_seq: 0,
-            epoch: now,
-            last_health: now - HEALTH,
+            epoch: Instant::now(),
         })
     }
 
-    /// Runs `seq` on the bus until a shutdown signal (or a bus error).
-    pub async fn serve(&mut self, mut seq: Sequencer) -> anyhow::Result<()> {
-        let stop = shutdown_signal();
-        tokio::pin!(stop);
-        let mut beat = tokio::time::interval(HEALTH);
-        loop {
-            self.deliver(&mut seq)?;
-            if seq.finished() {
-                return Ok(());
-            }
-            let wake = seq.poll_timeout().map_or(Duration::from_secs(3600), |t| {
-                (self.epoch + t).saturating_duration_since(Instant::now())
-            });
-            tokio::select! {
-                r = self.ctrl_in.ready() => r?,
-                r = self.applied.ready() => r?,
-                r = self.readings.ready() => r?,
-                r = self.frames.ready() => r?,
-                r = self.control.ready() => r?,
-                _ = tokio::time::sleep(wake) => self.feed(&mut seq, Event::Tick)?,
-                _ = beat.tick() => {}
-                _ = &mut stop => self.feed(&mut seq, Event::Shutdown)?,
-            }
-        }
-    }
-
-    /// Hands every pending message (and, when due, the health report) to
-    /// `seq`, and carries out its actions.
+    /// Hands every pending message to `seq`, and carries out its actions.
     fn deliver(&mut self, seq: &mut Sequencer) -> anyhow::Result<()> {
         while let Some(req) = self.ctrl_in.receive()? {
             // A fresh report first: a run counts restarts from it.
-            self.health(seq, true)?;
+            self.health(seq)?;
             self.feed(seq, Event::Request(req))?;
         }
         while let Some(a) = self.applied.receive()? {
@@ -119,16 +163,11 @@ impl BusIo {
         while let Some(c) = self.control.receive()? {
             self.feed(seq, Event::Control(*c.header(), c.payload().to_vec()))?;
         }
-        self.health(seq, false)
+        Ok(())
     }
 
-    /// Beats and reads the health monitor, if due (or `now`).
-    fn health(&mut self, seq: &mut Sequencer, now: bool) -> anyhow::Result<()> {
-        if !now && self.last_health.elapsed() < HEALTH {
-            return Ok(());
-        }
-        self.last_health = Instant::now();
-        self.hb.beat(0)?;
+    /// Reads the health monitor into `seq`.
+    fn health(&mut self, seq: &mut Sequencer) -> anyhow::Result<()> {
         // A late `efcctl status` gets the latest loop status (history 1).
         self.status.update_connections()?;
         let report = self.monitor.poll()?;

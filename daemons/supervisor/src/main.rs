@@ -25,12 +25,12 @@
 mod bus;
 mod model;
 
-use clap::Parser;
 use efc_bus::Monitor;
 use efc_bus::health::periods::{SUPERVISOR, SUPERVISOR_DEADLINE};
 use efc_bus::roster::Daemon;
-use efc_daemon::{DaemonArgs, exit, init_logging, runtime};
+use efc_daemon::DaemonArgs;
 use efc_kit::Kits;
+use efc_runtime::{Node, Startup, serve};
 use efc_sequencer::health::Needs;
 use efc_sequencer::{Params, Sequencer};
 use std::time::Duration;
@@ -44,14 +44,13 @@ fn names(keep: impl Fn(Daemon) -> bool) -> Vec<String> {
 }
 
 fn main() -> std::process::ExitCode {
-    init_logging();
-    exit(NAME, run(&DaemonArgs::parse()))
+    serve(NAME, build)
 }
 
-fn run(args: &DaemonArgs) -> anyhow::Result<()> {
-    let setup = args.setup()?;
-    let kits = Kits::new(&efc_daemon::kit_params(&setup.config)?)?;
-    let (bus, hb) = setup.open(NAME, SUPERVISOR)?;
+fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(bus::Supervisor, Node)> {
+    let config = &s.setup.config;
+    let kits = Kits::new(&efc_daemon::kit_params(config)?)?;
+    let node = s.node(SUPERVISOR)?;
     // What a run needs, from the roster: the daemons of the loop (the
     // camera in pixel mode only), and which of them hold its state.
     let needs = Needs {
@@ -59,23 +58,23 @@ fn run(args: &DaemonArgs) -> anyhow::Result<()> {
         pixel: names(Daemon::needed_in_pixel_mode_only),
         stateful: names(Daemon::stateful),
     };
-    let mut monitor = Monitor::new(&bus)?;
+    let mut monitor = Monitor::new(&node.bus)?;
     for n in &needs.always {
         monitor.watch(n, SUPERVISOR_DEADLINE);
     }
     // The camera beats between exposures (each possibly retried).
-    let cam = &setup.config.camera;
+    let cam = &config.camera;
     let exposures = cam.exposure_s * f64::from(cam.retries + 1);
     let camera_deadline = SUPERVISOR_DEADLINE + Duration::from_secs_f64(exposures);
     for n in &needs.pixel {
         monitor.watch(n, camera_deadline);
     }
-    let samples = setup.config.photodiode.samples_per_reading as u32;
+    let samples = config.photodiode.samples_per_reading as u32;
     // PSF exposures short enough that the speckle field (1e-4 of the peak)
     // stays far below the full well.
     let params = Params::new(needs, samples, cam.exposure_s * 1e-2);
     let seq = Sequencer::new(model::KitModel::new(kits), params);
-    let latency = setup.config.supervisor.cpu_wakeup_latency_us;
-    let mut io = bus::BusIo::open(&bus, hb, monitor, samples, latency)?;
-    runtime()?.block_on(io.serve(seq))
+    let latency = config.supervisor.cpu_wakeup_latency_us;
+    let io = bus::BusIo::open(&node.bus, monitor, samples, latency)?;
+    Ok((bus::Supervisor::new(io, seq), node))
 }

@@ -4,7 +4,7 @@
 //! from its predicted brightest pixel), linearised ahead of the iteration.
 
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
-use efc_daemon::{Mode, mode_name};
+use efc_daemon::Mode;
 use efc_kit::ahead::Ahead;
 use efc_kit::darkhole::probed_peak_ni;
 use efc_kit::{DarkHoleFrame, Kits};
@@ -79,10 +79,7 @@ impl Model for KitModel {
         reading: &PhotodiodeReading,
         frame: Option<&DarkHoleFrame>,
     ) -> Result<Plan, String> {
-        let kit = self
-            .kits
-            .get(self.mode)
-            .ok_or_else(|| format!("no {}-mode model", mode_name(self.mode)))?;
+        let kit = self.kits.require(self.mode).map_err(|e| e.to_string())?;
         let command = DVector::from_column_slice(command);
         let l = self
             .lin
@@ -126,10 +123,7 @@ impl Model for KitModel {
     }
 
     fn look_ahead(&mut self, next: u64, command: &[f64]) -> Result<(), String> {
-        let kit = self
-            .kits
-            .get(self.mode)
-            .ok_or_else(|| format!("no {}-mode model", mode_name(self.mode)))?;
+        let kit = self.kits.require(self.mode).map_err(|e| e.to_string())?;
         let command = DVector::from_column_slice(command);
         self.lin
             .prepare(

@@ -194,6 +194,12 @@ impl Kits {
         }
     }
 
+    /// The kit of `mode`; an error if it is not built yet.
+    pub fn require(&self, mode: Mode) -> Result<&LoopKit, KitError> {
+        self.get(mode)
+            .ok_or_else(|| KitError::Model(format!("no {}-mode model", mode.name())))
+    }
+
     /// Whether the kit of `mode` is ready; starts building it if not (call
     /// again, beating, until it is). A failed build is an error.
     pub fn prepare(&mut self, mode: Mode) -> Result<bool, KitError> {
