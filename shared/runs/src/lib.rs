@@ -8,8 +8,11 @@
 //! (`efcctl simulate`, [`sim_run`]), and its bus recording, a file that only
 //! ever holds whole records ([`record_file`]). [`analysis`] reads a
 //! recording back: where an iteration's time went, hop by hop.
-//! [`observe`] is what `efcctl run` decides while it follows a run: why it
-//! stopped, whether the supervisor was lost, the messages of each end.
+//! [`observe`] is `efcctl run`'s observer: it starts the run, follows it,
+//! decides why it stopped and whether the supervisor was lost, and ends it
+//! with its products and messages; [`run_config`] checks and keeps the
+//! configuration the daemons run, and [`control`] is one request to the
+//! supervisor (pause, resume, stop, status) and its answer.
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -20,10 +23,12 @@
 
 pub mod analysis;
 pub mod bus_run;
+pub mod control;
 pub mod maps;
 pub mod observe;
 pub mod products;
 pub mod record_file;
+pub mod run_config;
 pub mod rundir;
 pub mod sim_run;
 pub mod trace;
@@ -51,6 +56,18 @@ pub enum RunsError {
     /// A recording could not be read.
     #[error(transparent)]
     Recording(#[from] efc_bus::recording::RecordingError),
+    /// The bus failed.
+    #[error(transparent)]
+    Bus(#[from] efc_bus::BusError),
+    /// `efcctl run`'s observer stopped the loop (a signal, its stdout
+    /// closed, a write error): the process exits with `code`.
+    #[error("{message}")]
+    Stopped {
+        /// The exit code ([`observe::Loss::code`]).
+        code: u8,
+        /// What happened, and where the products are.
+        message: String,
+    },
     /// Any other failure, said in full.
     #[error("{0}")]
     Failed(String),

@@ -1,8 +1,25 @@
-//! What `efcctl run`'s observer decides while it follows its run, apart
-//! from the bus endpoints it reads: why it stopped following ([`Loss`], with
-//! its exit code), whether the supervisor was lost ([`supervisor_lost`]),
-//! whether the run is complete ([`complete`]), and the messages each end
-//! prints.
+//! `efcctl run`'s observer of its run. The loop belongs to the run, and
+//! the observer beats on the bus for the whole run
+//! ([`efc_sequencer::observer`]): it starts the run ([`session`]), follows
+//! it ([`follow`]) and ends it ([`end`]). When it cannot follow the run any
+//! more — SIGTERM, SIGHUP, its stdout closed, a write error of a product
+//! ([`outside`]) — it stops the loop (the DM keeps its last correction),
+//! takes in what the loop sent until it is idle, and closes its files.
+//! Ctrl-C pauses the loop and lets go of it.
+//!
+//! This module holds what it decides apart from the bus endpoints it reads:
+//! why it stopped following ([`Loss`], with its exit code), whether the
+//! supervisor was lost ([`supervisor_lost`]), whether the run is complete
+//! ([`complete`]), and the messages each end prints.
+
+pub mod end;
+pub mod follow;
+pub mod outside;
+pub mod session;
+
+pub use follow::End;
+pub use outside::{Say, watch_signals};
+pub use session::{Observer, Plan};
 
 use crate::bus_run::Row;
 use efc_bus::{DaemonHealth, Liveness};
