@@ -11,6 +11,11 @@
 //! the `systemctl` calls, [`install`] writes the units, snippets and the
 //! configuration into a root. [`alive`] waits for an instance's heartbeats.
 //!
+//! The commands are here too, for efcctl to parse arguments and print:
+//! `up` ([`checks`], [`up`], then [`launcher`] in its own process), `down` ([`down`]),
+//! both with systemd ([`target`]), `status` ([`status`], [`status_table`]) and `install`
+//! ([`install_plan`]).
+//!
 //! ```
 //! use efc_launch::select::selection;
 //!
@@ -21,14 +26,30 @@
 //! ```
 
 pub mod alive;
+pub mod checks;
+pub mod down;
 pub mod error;
 pub mod install;
+pub mod install_plan;
 pub mod instance;
+pub mod launcher;
 pub mod procs;
 pub mod select;
 pub mod state;
+pub mod status;
+pub mod status_table;
 pub mod supervise;
 pub mod systemd;
+pub mod target;
+pub mod up;
 pub mod watch;
 
 pub use error::LaunchError;
+
+/// A directory for a unit test, named for `name` and this process.
+#[cfg(test)]
+pub(crate) fn test_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("efc-launch-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}

@@ -74,6 +74,18 @@ pub enum Stopped {
     Survived,
 }
 
+impl Stopped {
+    /// What `efcctl down` says of daemon `name` (process `pid`) stopped so
+    /// (nothing when it was not running).
+    pub fn said(self, name: &str, pid: u32) -> Option<String> {
+        match self {
+            Stopped::NotRunning => None,
+            Stopped::Gone => Some(format!("stopped {name} (pid {pid})")),
+            Stopped::Survived => Some(format!("{name} (pid {pid}) still runs after SIGKILL")),
+        }
+    }
+}
+
 /// Stops daemon `name`, process `pid`, which is not our child: SIGTERM,
 /// [`STOP_GRACE`], SIGKILL. Once signalled it is waited for by its pid
 /// alone: an exiting process's command line reads empty before the process
@@ -151,6 +163,11 @@ mod tests {
         assert_eq!(
             stop_foreign("efc-nope", std::process::id()),
             Stopped::NotRunning
+        );
+        assert_eq!(Stopped::NotRunning.said("efc-dm", 3), None);
+        assert_eq!(
+            Stopped::Gone.said("efc-dm", 3).as_deref(),
+            Some("stopped efc-dm (pid 3)")
         );
     }
 

@@ -1,4 +1,5 @@
-//! Which daemons the launcher runs (`--only`), and their executables.
+//! Which daemons the launcher runs (`--only`), and their executables
+//! (next to efcctl's, [`efcctl_exe`]).
 
 use crate::LaunchError;
 use efc_bus::roster::Daemon;
@@ -44,6 +45,17 @@ pub fn binaries(dir: &Path, names: &[&str]) -> Result<Vec<PathBuf>, LaunchError>
     Ok(paths)
 }
 
+/// The running efcctl's executable and its directory, where the daemons
+/// are built.
+pub fn efcctl_exe() -> Result<(PathBuf, PathBuf), LaunchError> {
+    let exe = std::env::current_exe().map_err(LaunchError::io("locating the efcctl executable"))?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| LaunchError::Failed("the efcctl executable has no directory".into()))?
+        .to_path_buf();
+    Ok((exe, dir))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -76,5 +88,11 @@ mod tests {
         let e = binaries(Path::new("/nonexistent"), &["efc-dm", "efc-plant"]).unwrap_err();
         assert!(e.is_input());
         assert!(e.to_string().contains("efc-dm, efc-plant"), "{e}");
+    }
+
+    #[test]
+    fn the_daemons_are_looked_for_beside_the_program() {
+        let (exe, dir) = efcctl_exe().unwrap();
+        assert_eq!(exe.parent(), Some(dir.as_path()));
     }
 }

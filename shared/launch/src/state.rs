@@ -179,12 +179,7 @@ impl Drop for PidFile {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn temp(name: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("efc-launch-{name}-{}", std::process::id()));
-        fs::create_dir_all(&dir).unwrap();
-        dir
-    }
+    use crate::test_dir as temp;
 
     #[test]
     fn the_state_file_round_trips() {
