@@ -218,5 +218,6 @@ mod tests {
         );
         assert!(text.ends_with("/iceoryx2 (nothing left)\n"), "{text}");
         assert_eq!((v.daemons, v.shm_files + v.root_files), (None, 0));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
