@@ -44,8 +44,10 @@
 
 pub mod cpu_latency;
 pub mod cpus;
+pub mod flags;
 mod serve;
 mod setup;
+pub mod ticks;
 pub mod timer;
 
 pub use serve::{Daemon, Startup, drive, serve};
