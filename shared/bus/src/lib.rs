@@ -17,6 +17,7 @@ pub mod roster;
 pub mod schema;
 pub mod tap;
 pub mod testdata;
+pub mod tools;
 pub mod topics;
 pub mod wire;
 

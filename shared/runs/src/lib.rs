@@ -10,6 +10,8 @@
 //! recording back: where an iteration's time went, hop by hop.
 //! [`observe`] is what `efcctl run` decides while it follows a run: why it
 //! stopped, whether the supervisor was lost, the messages of each end.
+//! [`tap_file`] records an instance's traffic into a file and replays one;
+//! [`bus_opts`] says which bus a tool talks on.
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -19,6 +21,7 @@
 //! ```
 
 pub mod analysis;
+pub mod bus_opts;
 pub mod bus_run;
 pub mod maps;
 pub mod observe;
@@ -26,6 +29,7 @@ pub mod products;
 pub mod record_file;
 pub mod rundir;
 pub mod sim_run;
+pub mod tap_file;
 pub mod trace;
 
 /// An error of writing or reading a run's files.
@@ -51,6 +55,12 @@ pub enum RunsError {
     /// A recording could not be read.
     #[error(transparent)]
     Recording(#[from] efc_bus::recording::RecordingError),
+    /// The bus failed.
+    #[error(transparent)]
+    Bus(#[from] efc_bus::BusError),
+    /// Recording or replaying the bus's traffic failed.
+    #[error(transparent)]
+    Tap(#[from] efc_bus::tap::TapError),
     /// Any other failure, said in full.
     #[error("{0}")]
     Failed(String),
