@@ -6,7 +6,8 @@
 //! ways to wait ([`latency::Wait`]); per message the round trip and the
 //! one-way latency of the echo. [`loop_config`] makes the configuration of
 //! `efcctl bench loop` (a fast bench, a private instance, CPU placement)
-//! from a bench configuration.
+//! from a bench configuration, [`loop_run`] starts, measures and reports
+//! it; [`bus_bench`] runs every latency case against an echo process.
 //!
 //! ```
 //! use efc_bench::latency::{Wait, stats};
@@ -17,8 +18,10 @@
 //! assert_eq!((s.median, s.max), (2.0, 3.0));
 //! ```
 
+pub mod bus_bench;
 pub mod latency;
 pub mod loop_config;
+pub mod loop_run;
 
 /// An error of a measurement.
 #[derive(Debug, thiserror::Error)]
@@ -35,4 +38,13 @@ pub enum BenchError {
     /// The configuration could not be read or made.
     #[error("{0}")]
     Config(String),
+    /// An I/O operation failed.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// A run's recording could not be read.
+    #[error(transparent)]
+    Runs(#[from] efc_runs::RunsError),
+    /// Any other failure, said in full.
+    #[error("{0}")]
+    Failed(String),
 }

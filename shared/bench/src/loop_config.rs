@@ -6,22 +6,49 @@
 use crate::BenchError;
 use efc_bus::roster::Daemon;
 
-/// What `efcctl bench loop` changes in the bench configuration.
-#[derive(Debug, Clone, Default, PartialEq, Eq)]
+/// What `efcctl bench loop` changes in the bench configuration and how it
+/// runs the loop: the flags of `efcctl bench loop` (their docs are its help)
+/// and the private instance they run on.
+#[derive(clap::Args, Debug, Clone, Default, PartialEq, Eq)]
 pub struct LoopBench {
     /// The private instance.
+    #[arg(skip)]
     pub instance: String,
     /// The private iceoryx2 prefix.
+    #[arg(skip)]
     pub prefix: String,
-    /// `supervisor.cpu_wakeup_latency_us` [µs], if set.
-    pub cpu_latency_us: Option<u32>,
-    /// Remove `supervisor.cpu_wakeup_latency_us`.
-    pub no_cpu_latency: bool,
-    /// Place the processes as [`two_cpu_placement`] does.
-    pub pin: bool,
-    /// `optics.pupil_samples`, if set.
+    /// Pupil samples (overrides the config; smaller = faster plant).
+    #[arg(long, allow_negative_numbers = true, value_parser = clap::value_parser!(u16).range(16..=2048))]
     pub pupil_samples: Option<u16>,
-    /// `photodiode.sampling = "dm-triggered"`.
+    /// Place the processes on the CPUs as the two-CPU `[cpus]` example of
+    /// `config/hcst-t.toml` does: the DM writer and the plant (the
+    /// simulated DM's device side) on CPU 1, every other daemon and this
+    /// `efcctl run` on CPU 0.
+    #[arg(long)]
+    pub pin: bool,
+    /// Run the loop's daemons as SCHED_FIFO (`chrt`): the DM writer at this
+    /// priority, the supervisor 1 below, the photodiode 2, the controller 3
+    /// and the estimator 4 below (the order a probe step needs them in), as
+    /// `CPUSchedulingPolicy=fifo` would on the testbed: they run before any
+    /// ordinary process woken with them. The simulated bench (plant) stays
+    /// an ordinary process: a FIFO plant computing for milliseconds would
+    /// hold off every FIFO daemon woken on its CPU. Needs CAP_SYS_NICE.
+    #[arg(long, value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
+    /// Sets `supervisor.cpu_wakeup_latency_us`: the supervisor holds this
+    /// PM QoS bound on the CPUs' wake-up latency [µs] during the run
+    /// (`/dev/cpu_dma_latency`; 0 keeps idle CPUs polling instead of
+    /// halting). Needs write access to the device.
+    #[arg(long, conflicts_with = "no_cpu_latency")]
+    pub cpu_latency_us: Option<u32>,
+    /// Removes `supervisor.cpu_wakeup_latency_us` from the configuration:
+    /// idle CPUs halt during the run (the kernel's default).
+    #[arg(long)]
+    pub no_cpu_latency: bool,
+    /// Sets `photodiode.sampling = "dm-triggered"`: the photodiode's ADC
+    /// clock restarts when a DM state takes effect (a DAQ start trigger on
+    /// the DM driver's settled signal), so a reading has no sampling phase.
+    #[arg(long)]
     pub triggered_photodiode: bool,
 }
 
