@@ -148,6 +148,27 @@ impl Default for BusParams {
 }
 
 impl BusParams {
+    /// These parameters with the `instance`, `prefix` and `root` given
+    /// (a command line's `--instance`, `--prefix`, `--root`) in place of
+    /// their own; not validated.
+    pub fn overridden(
+        mut self,
+        instance: Option<&str>,
+        prefix: Option<&str>,
+        root: Option<&std::path::Path>,
+    ) -> BusParams {
+        if let Some(i) = instance {
+            self.instance = i.to_string();
+        }
+        if let Some(p) = prefix {
+            self.prefix = p.to_string();
+        }
+        if let Some(r) = root {
+            self.root = Some(r.to_path_buf());
+        }
+        self
+    }
+
     /// Checks the names; the error names the key.
     pub fn validate(&self) -> Result<(), BusError> {
         let bad = |what, value: &str, reason: &str| BusError::InvalidName {
@@ -1012,6 +1033,17 @@ mod tests {
             prefix: prefix.into(),
             root: None,
         }
+    }
+
+    #[test]
+    fn overrides_replace_only_what_is_given() {
+        let p = params("a", "p_").overridden(Some("b"), None, Some(std::path::Path::new("/r")));
+        assert_eq!((p.instance.as_str(), p.prefix.as_str()), ("b", "p_"));
+        assert_eq!(p.root.as_deref(), Some(std::path::Path::new("/r")));
+        assert_eq!(
+            params("a", "p_").overridden(None, None, None),
+            params("a", "p_")
+        );
     }
 
     #[test]

@@ -27,7 +27,7 @@ impl BusOpts {
     /// loaded, or names that are not valid, are the operator's input at
     /// fault ([`RunsError::Input`]).
     pub fn resolve(&self) -> Result<(BusParams, Sizing), RunsError> {
-        let (mut params, sizing) = match &self.config {
+        let (params, sizing) = match &self.config {
             Some(path) => {
                 let cfg =
                     efc_config::Config::load(path).map_err(|e| RunsError::Input(e.to_string()))?;
@@ -36,15 +36,11 @@ impl BusOpts {
             }
             None => (BusParams::default(), Sizing::default()),
         };
-        if let Some(i) = &self.instance {
-            params.instance = i.clone();
-        }
-        if let Some(p) = &self.prefix {
-            params.prefix = p.clone();
-        }
-        if let Some(r) = &self.root {
-            params.root = Some(r.clone());
-        }
+        let params = params.overridden(
+            self.instance.as_deref(),
+            self.prefix.as_deref(),
+            self.root.as_deref(),
+        );
         params
             .validate()
             .map_err(|e| RunsError::Input(e.to_string()))?;

@@ -132,16 +132,11 @@ impl DaemonArgs {
             ))
         })?;
         let config = Config::from_toml(&text, &origin).map_err(|e| ConfigInvalid(e.to_string()))?;
-        let mut bus_params = config.bus.clone();
-        if let Some(i) = &self.instance {
-            bus_params.instance = i.clone();
-        }
-        if let Some(p) = &self.prefix {
-            bus_params.prefix = p.clone();
-        }
-        if let Some(r) = &self.root {
-            bus_params.root = Some(r.clone());
-        }
+        let bus_params = config.bus.clone().overridden(
+            self.instance.as_deref(),
+            self.prefix.as_deref(),
+            self.root.as_deref(),
+        );
         bus_params
             .validate()
             .map_err(|e| ConfigInvalid(format!("{}: {e}", self.config.display())))?;
