@@ -13,6 +13,8 @@
 //! with its products and messages; [`run_config`] checks and keeps the
 //! configuration the daemons run, and [`control`] is one request to the
 //! supervisor (pause, resume, stop, status) and its answer.
+//! [`tap_file`] records an instance's traffic into a file and replays one;
+//! [`bus_opts`] says which bus a tool talks on.
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -22,6 +24,7 @@
 //! ```
 
 pub mod analysis;
+pub mod bus_opts;
 pub mod bus_run;
 pub mod control;
 pub mod maps;
@@ -31,6 +34,7 @@ pub mod record_file;
 pub mod run_config;
 pub mod rundir;
 pub mod sim_run;
+pub mod tap_file;
 pub mod trace;
 
 /// An error of writing or reading a run's files.
@@ -68,6 +72,9 @@ pub enum RunsError {
         /// What happened, and where the products are.
         message: String,
     },
+    /// Recording or replaying the bus's traffic failed.
+    #[error(transparent)]
+    Tap(#[from] efc_bus::tap::TapError),
     /// Any other failure, said in full.
     #[error("{0}")]
     Failed(String),
