@@ -192,7 +192,7 @@ pub fn report<R: std::io::Read>(
     for (k, v) in tr.hops() {
         let _ = writeln!(s, "  {k:<58} {:5} {}", v.len(), quantiles(v));
     }
-    s += "\nidle CPU b.overhead_ms 3 s after the run [% of one core]:\n";
+    s += "\nidle CPU over 3 s after the run [% of one core]:\n";
     for (n, c) in idle {
         let _ = writeln!(s, "  {n:<16} {c:6.2}");
     }
