@@ -1,11 +1,8 @@
 //! `efcctl calibrate`: the model Jacobian of the fibxel at the flat DM,
-//! written as a file the controller can load (`[control] jacobian_file`).
+//! written as a file the controller can load (`[control] jacobian_file`;
+//! [`efc_runs::calibration`]).
 
 use crate::InputError;
-use anyhow::Context;
-use efc_wfsc::engine::LoopModel;
-use efc_wfsc::jacobian_file::JacobianFile;
-use nalgebra::DVector;
 use std::path::PathBuf;
 
 /// Arguments of `efcctl calibrate`.
@@ -22,28 +19,10 @@ pub struct CalibrateArgs {
 /// Run `efcctl calibrate`.
 pub fn run(a: &CalibrateArgs) -> anyhow::Result<()> {
     let cfg = efc_config::Config::load(&a.config).map_err(|e| InputError(e.to_string()))?;
-    let band = cfg
-        .band(efc_config::BandKind::Mono)
-        .map_err(|e| InputError(e.to_string()))?;
-    let model = LoopModel::new(&cfg.optics, &band, &cfg.control, efc_wfsc::sim::Mode::Fiber)
-        .map_err(|e| InputError(e.to_string()))?;
-    let lin = model.linearize(&DVector::zeros(model.bench().dm().n_actuators()))?;
-    let g = LoopModel::stacked(&lin);
-    let file = JacobianFile::new(
-        &model,
-        &g,
-        &cfg.bench.name,
-        &serde_json::to_string(&cfg.optics)?,
-    );
-    std::fs::write(&a.out, serde_json::to_string(&file)?)
-        .with_context(|| format!("writing {}", a.out.display()))?;
-    println!(
-        "wrote {}: {}×{} Jacobian of {} ({} actuators controlled)",
-        a.out.display(),
-        g.nrows(),
-        g.ncols(),
-        cfg.bench.name,
-        model.controlled().len()
-    );
+    let file = efc_runs::calibration::jacobian(&cfg)?;
+    efc_runs::calibration::write(&a.out, &file)?;
+    let (out, name) = (a.out.display(), &cfg.bench.name);
+    let (rows, cols) = (file.rows, file.controlled.len());
+    println!("wrote {out}: {rows}×{cols} Jacobian of {name} ({cols} actuators controlled)");
     Ok(())
 }

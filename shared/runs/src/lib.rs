@@ -5,11 +5,13 @@
 //! configuration, `iterations.csv`, the NI plot, the DM surface, the PSF
 //! before and after, as FITS and PNG), written by one writer for the loop
 //! over the bus (`efcctl run`, [`bus_run`]) and the loop in one process
-//! (`efcctl simulate`, [`sim_run`]), and its bus recording, a file that only
+//! (`efcctl simulate`, [`sim_run`], run by [`sim_loop`]), and its bus recording, a file that only
 //! ever holds whole records ([`record_file`]). [`analysis`] reads a
 //! recording back: where an iteration's time went, hop by hop.
 //! [`observe`] is what `efcctl run` decides while it follows a run: why it
 //! stopped, whether the supervisor was lost, the messages of each end.
+//! `efcctl model`'s evaluation and products are [`model_run`] and
+//! [`model_products`]; `efcctl calibrate`'s Jacobian file is [`calibration`].
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -20,11 +22,15 @@
 
 pub mod analysis;
 pub mod bus_run;
+pub mod calibration;
 pub mod maps;
+pub mod model_products;
+pub mod model_run;
 pub mod observe;
 pub mod products;
 pub mod record_file;
 pub mod rundir;
+pub mod sim_loop;
 pub mod sim_run;
 pub mod trace;
 

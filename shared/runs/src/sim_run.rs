@@ -1,5 +1,5 @@
-//! The products of the closed loop in one process (`efcctl simulate`):
-//! `iterations.csv` with every figure of each iteration ([`csv`]), and the
+//! The products of the closed loop in one process (`efcctl simulate`): the
+//! line printed per iteration ([`iteration_line`]), `iterations.csv` with every figure of each iteration ([`csv`]), and the
 //! NI plot, the DM surface and the PSFs before and after through the one
 //! writer ([`write_products`]); and the tip-tilt study's table
 //! ([`tiptilt`]).
@@ -14,16 +14,22 @@ use nalgebra::DMatrix;
 use std::fmt::Write as _;
 use std::path::Path;
 
-/// Band-averaged camera image in normalized intensity for DM surface `s`
-/// [m] on `bench`.
-pub fn camera_ni(bench: &Bench, s: &DMatrix<f64>) -> DMatrix<f64> {
-    let n = bench.params().camera.n_pixels;
-    let mut img = DMatrix::zeros(n, n);
-    for (c, ch) in bench.channels().iter().enumerate() {
-        let out = bench.propagate(c, s);
-        img += bench.camera_field(c, &out.lyot).intensity() * (ch.weight / ch.peak);
-    }
-    img
+/// One iteration's line as `efcctl simulate` prints it: the band's NI of
+/// the first fiber (SMF, pixel aperture, mean disc), the DM rms [nm], the
+/// estimate's error, the regularization and the clipped actuators.
+pub fn iteration_line(r: &IterationRecord) -> String {
+    let first = |v: &[f64]| v.first().copied().unwrap_or(f64::NAN);
+    format!(
+        "it {:3}  SMF NI {:.3e}  pix-ap NI {:.3e}  mean NI {:.3e}  DM rms {:6.2} nm  est err {:.2e}  log10reg {:5.1}  clipped {}",
+        r.iteration,
+        first(&r.band.smf_ni),
+        first(&r.band.pixel_aperture_ni),
+        first(&r.band.mean_disc_ni),
+        r.dm.rms_m * 1e9,
+        r.estimate_error,
+        r.log10reg,
+        r.clipped
+    )
 }
 
 /// The text of `iterations.csv` of records `recs`: per fiber f the SMF,
@@ -219,7 +225,7 @@ mod tests {
             probe_amplitude_m: 0.0,
             worst_condition: 4.0,
         };
-        let text = csv(&[r]);
+        let text = csv(std::slice::from_ref(&r));
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(
             lines[0],
@@ -230,6 +236,11 @@ mod tests {
         assert_eq!(
             lines[1],
             "1,1e-7,2e-7,4e-7,1e-6,2e-6,4e-6,0e0,0e0,1e-1,-3e0,1e-3,0e0,0e0,4e0"
+        );
+        assert_eq!(
+            iteration_line(&r),
+            "it   1  SMF NI 1.000e-7  pix-ap NI 2.000e-7  mean NI 4.000e-7  DM rms   0.00 nm  \
+             est err 1.00e-1  log10reg  -3.0  clipped 0"
         );
     }
 }

@@ -27,6 +27,7 @@ pub mod estimator;
 pub mod jacobian;
 pub mod jacobian_file;
 pub mod metrics;
+pub mod model_report;
 pub mod noise;
 pub mod plant;
 pub mod probes;

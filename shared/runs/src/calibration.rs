@@ -1,0 +1,68 @@
+//! `efcctl calibrate`'s file: the model Jacobian of the fibxel at the flat
+//! DM ([`jacobian`]), written as the JSON file the controller loads as
+//! `[control] jacobian_file` ([`write`]).
+
+use crate::RunsError;
+use efc_config::{BandKind, Config};
+use efc_wfsc::engine::LoopModel;
+use efc_wfsc::jacobian_file::JacobianFile;
+use efc_wfsc::sim::Mode;
+use nalgebra::DVector;
+use std::path::Path;
+
+/// The fiber-mode Jacobian of `cfg`'s model over `[bands.mono]` at the
+/// flat DM, with its provenance (a band or model the configuration cannot
+/// build is a [`RunsError::Input`]).
+pub fn jacobian(cfg: &Config) -> Result<JacobianFile, RunsError> {
+    let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
+    let band = cfg.band(BandKind::Mono).map_err(|e| input(&e))?;
+    let model =
+        LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))?;
+    let lin = model
+        .linearize(&DVector::zeros(model.bench().dm().n_actuators()))
+        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
+    let optics =
+        serde_json::to_string(&cfg.optics).map_err(|e| RunsError::Failed(e.to_string()))?;
+    let g = LoopModel::stacked(&lin);
+    Ok(JacobianFile::new(&model, &g, &cfg.bench.name, &optics))
+}
+
+/// Writes `file` as JSON at `path`.
+pub fn write(path: &Path, file: &JacobianFile) -> Result<(), RunsError> {
+    let text = serde_json::to_string(file).map_err(|e| RunsError::Failed(e.to_string()))?;
+    std::fs::write(path, text).map_err(RunsError::io(format!("writing {}", path.display())))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use efc_wfsc::jacobian_file::JACOBIAN_FILE_VERSION;
+
+    #[test]
+    fn the_file_is_read_back_as_written() {
+        let file = JacobianFile {
+            version: JACOBIAN_FILE_VERSION,
+            bench: "b".into(),
+            optics_digest: "0".into(),
+            n_act: 2,
+            controlled: vec![0, 3],
+            wavelengths_m: vec![650e-9],
+            rows: 1,
+            re: vec![0.1, -0.2],
+            im: vec![1e-3, 0.0],
+        };
+        let dir = std::env::temp_dir().join(format!("efc-calibration-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("j.json");
+        write(&path, &file).unwrap();
+        let back: JacobianFile =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back, file);
+        let e = write(&dir.join("none").join("j.json"), &file).unwrap_err();
+        assert!(
+            e.to_string().starts_with("writing ") && e.to_string().contains("none"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,247 @@
+//! `efcctl simulate`'s runs: the closed loop of efc-wfsc in one process on
+//! a bench configuration ([`closed_loop`]: its settings, its directory with
+//! `config.toml` and `run.txt`, the run and its products through
+//! [`crate::sim_run`]), and the tip-tilt study after its null ([`tiptilt`]).
+
+use crate::RunsError;
+use crate::sim_run;
+use efc_config::{BandKind, Config};
+use efc_optics::Band;
+use efc_wfsc::model_report::camera_ni;
+use efc_wfsc::sim::{EstimatorKind, IterationRecord, Mode, PlantParams, SimSettings, Simulation};
+use nalgebra::DVector;
+use std::path::Path;
+
+/// What the operator asked of a simulated run (with the `clap` feature,
+/// `efcctl simulate`'s flags: each doc line is a flag's help).
+#[derive(Clone, Debug)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
+pub struct LoopRequest {
+    /// Sense and null the fibxels (fiber) or camera pixels in a dark hole (pixel).
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Mode::Fiber))]
+    pub mode: Mode,
+    /// Field estimator.
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = EstimatorKind::Pairwise))]
+    pub estimator: EstimatorKind,
+    /// Number of control iterations.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 10))]
+    pub iterations: usize,
+    /// Light the truth is evaluated in.
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = BandKind::Mono))]
+    pub band: BandKind,
+    /// Wavelengths the Jacobian spans (and the estimator's spectral channels).
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = BandKind::Mono))]
+    pub control_band: BandKind,
+    /// Seed of the noise and of the actuator gain errors.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
+    pub seed: u64,
+    /// Ignore [plant]: truth = model, noiseless.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub ideal_plant: bool,
+}
+
+impl LoopRequest {
+    /// The text of `run.txt`: one `key value` line per setting.
+    pub fn run_txt(&self) -> String {
+        format!(
+            "mode {}\nestimator {}\niterations {}\nband {}\ncontrol_band {}\nseed {}\nideal_plant {}\n",
+            self.mode,
+            self.estimator,
+            self.iterations,
+            self.band,
+            self.control_band,
+            self.seed,
+            self.ideal_plant
+        )
+    }
+
+    /// A note if `cfg`'s `[plant]` asks for what the in-process loop does
+    /// not model (vortex leakage, the other polarization; efc-plant does).
+    pub fn plant_note(&self, cfg: &Config) -> Option<&'static str> {
+        let ignored = cfg.plant.vortex_leakage > 0.0 || cfg.plant.opposite_polarization > 0.0;
+        (!self.ideal_plant && ignored).then_some(
+            "note: efcctl simulate does not model [plant] vortex_leakage and opposite_polarization \
+             (the daemons' efc-plant does); they are ignored here",
+        )
+    }
+
+    /// The line that introduces the run of `sim` (prepared as `p` on `cfg`),
+    /// without the setup time.
+    pub fn setup_line(&self, cfg: &Config, p: &Prepared, sim: &Simulation) -> String {
+        format!(
+            "{} {} EFC, {} estimator, truth in {} light ({} λ), control over {} λ, {} actuators controlled",
+            cfg.bench.name,
+            self.mode,
+            self.estimator,
+            self.band,
+            p.eval.wavelengths_m.len(),
+            p.control.wavelengths_m.len(),
+            sim.controlled().len(),
+        )
+    }
+}
+
+/// A run's bands and settings, resolved from the configuration.
+pub struct Prepared {
+    /// The truth's band.
+    pub eval: Band,
+    /// The control band.
+    pub control: Band,
+    /// The loop's settings.
+    pub settings: SimSettings,
+}
+
+/// Resolves `req` on `cfg` (read from `config`, named in a
+/// [`RunsError::Input`] when a band is bad).
+pub fn prepare(cfg: &Config, config: &Path, req: &LoopRequest) -> Result<Prepared, RunsError> {
+    let band = |k| {
+        cfg.band(k)
+            .map_err(|e| RunsError::Input(format!("{}: {e}", config.display())))
+    };
+    let settings = SimSettings {
+        mode: req.mode,
+        estimator: req.estimator,
+        iterations: req.iterations,
+        control: cfg.control.clone(),
+        plant: if req.ideal_plant {
+            PlantParams::default()
+        } else {
+            cfg.plant.clone()
+        },
+        seed: req.seed,
+    };
+    Ok(Prepared {
+        eval: band(req.band)?,
+        control: band(req.control_band)?,
+        settings,
+    })
+}
+
+/// The closed loop and its records.
+pub struct LoopRun {
+    /// The simulation after the run (its command the last correction).
+    pub sim: Simulation,
+    /// One record per iteration.
+    pub records: Vec<IterationRecord>,
+}
+
+/// Runs the closed loop of `p` on `cfg` (read from `config`) into `out`
+/// (created): writes `config.toml` and `run.txt` of `req`, builds the
+/// simulation (a bad configuration is a [`RunsError::Input`]), calls
+/// `setup` with it, runs it calling `each` per record, and writes the
+/// products.
+pub fn closed_loop(
+    cfg: &Config,
+    config: &Path,
+    req: &LoopRequest,
+    p: &Prepared,
+    out: &Path,
+    setup: impl FnOnce(&Simulation),
+    each: impl FnMut(&IterationRecord),
+) -> Result<LoopRun, RunsError> {
+    let text = std::fs::read_to_string(config)
+        .map_err(RunsError::io(format!("cannot read {}", config.display())))?;
+    std::fs::create_dir_all(out)
+        .map_err(RunsError::io(format!("cannot create {}", out.display())))?;
+    for (name, body) in [("config.toml", text), ("run.txt", req.run_txt())] {
+        let path = out.join(name);
+        std::fs::write(&path, body)
+            .map_err(RunsError::io(format!("cannot write {}", path.display())))?;
+    }
+    let mut sim = Simulation::new(&cfg.optics, &p.eval, &p.control, p.settings.clone())
+        .map_err(|e| RunsError::Input(format!("{}: {e}", config.display())))?;
+    setup(&sim);
+    let before = camera_ni(sim.truth(), &sim.true_surface(&sim.command));
+    let records = sim
+        .run(each)
+        .map_err(|e| RunsError::Failed(format!("simulation failed: {e}")))?;
+    let surface = sim.true_surface(&sim.command);
+    let after = camera_ni(sim.truth(), &surface);
+    let title = format!("{} {} EFC, {} light", cfg.bench.name, req.mode, req.band);
+    sim_run::write_products(
+        out,
+        &title,
+        &records,
+        sim.truth(),
+        &surface,
+        &before,
+        &after,
+    )?;
+    Ok(LoopRun { sim, records })
+}
+
+/// λ0 [m] and the edges of `broad` [m], each weighed 1/3: the tip-tilt
+/// study's band (a band without wavelengths is λ0 alone, thrice).
+pub fn tiptilt_band(lambda0_nm: f64, broad: &Band) -> Band {
+    let lam0 = lambda0_nm * 1e-9;
+    let first = broad.wavelengths_m.first().copied().unwrap_or(lam0);
+    let last = broad.wavelengths_m.last().copied().unwrap_or(lam0);
+    Band {
+        wavelengths_m: vec![first, lam0, last],
+        weights: vec![1.0 / 3.0; 3],
+    }
+}
+
+/// The tip-tilt study (paper §5.1, Fig. 5) of `cfg` at the null `command`
+/// (of the run prepared as `p`): writes `tiptilt.csv` and `tiptilt.png`
+/// into `out`.
+pub fn tiptilt(
+    cfg: &Config,
+    p: &Prepared,
+    command: &DVector<f64>,
+    out: &Path,
+) -> Result<(), RunsError> {
+    let broad = cfg
+        .band(BandKind::Broad)
+        .map_err(|e| RunsError::Input(e.to_string()))?;
+    let band = tiptilt_band(cfg.optics.lambda0_nm, &broad);
+    let mut study = Simulation::new(&cfg.optics, &band, &p.control, p.settings.clone())
+        .map_err(|e| RunsError::Input(e.to_string()))?;
+    study.command = command.clone();
+    let (csv, series) = sim_run::tiptilt(&study, &band.wavelengths_m);
+    let path = out.join("tiptilt.csv");
+    std::fs::write(&path, csv)
+        .map_err(RunsError::io(format!("cannot write {}", path.display())))?;
+    sim_run::tiptilt_plot(out, &series, cfg.optics.lambda0_nm * 1e-9)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_study_band_is_the_edges_around_lambda0() {
+        let broad = Band {
+            wavelengths_m: vec![600e-9, 650e-9, 700e-9],
+            weights: vec![1.0 / 3.0; 3],
+        };
+        let b = tiptilt_band(650.0, &broad);
+        assert_eq!(b.wavelengths_m, [600e-9, 650e-9, 700e-9]);
+        assert_eq!(b.weights, [1.0 / 3.0; 3]);
+        let empty = Band {
+            wavelengths_m: vec![],
+            weights: vec![],
+        };
+        assert_eq!(tiptilt_band(650.0, &empty).wavelengths_m, [650e-9; 3]);
+    }
+
+    #[test]
+    fn run_txt_names_every_setting() {
+        let req = LoopRequest {
+            mode: Mode::Pixel,
+            estimator: EstimatorKind::Pairwise,
+            iterations: 3,
+            band: BandKind::Broad,
+            control_band: BandKind::Mono,
+            seed: 7,
+            ideal_plant: true,
+        };
+        assert_eq!(
+            req.run_txt(),
+            format!(
+                "mode pixel\nestimator {}\niterations 3\nband broad\ncontrol_band mono\nseed 7\nideal_plant true\n",
+                EstimatorKind::Pairwise
+            )
+        );
+    }
+}
