@@ -5,7 +5,7 @@
 use crate::bus::BusOpts;
 use crate::control::ask;
 use crate::dmtools::with_default_config;
-use anyhow::bail;
+use anyhow::{bail, ensure};
 use efc_bus::schema::DmCommand;
 use efc_bus::topics::{DmRequest, DmResponse};
 use std::time::Duration;
@@ -22,16 +22,9 @@ pub struct DmArgs {
 enum DmSub {
     /// Close the loop again after a trip (refused while the other channels
     /// alone would still put too many actuators at their stroke limits).
-    Reset(DmOpts),
+    Reset(BusOpts),
     /// Whether the loop is tripped open.
-    Status(DmOpts),
-}
-
-/// The options of every `efcctl dm` subcommand.
-#[derive(clap::Args, Debug)]
-struct DmOpts {
-    #[command(flatten)]
-    opts: BusOpts,
+    Status(BusOpts),
 }
 
 /// Run `efcctl dm reset|status`: the DM writer's answer, or an error
@@ -41,16 +34,13 @@ pub fn dm(a: &DmArgs) -> anyhow::Result<()> {
         DmSub::Reset(o) => (DmCommand::ResetTrip, "trip reset", o),
         DmSub::Status(o) => (DmCommand::Status, "status", o),
     };
-    let opts = with_default_config(&o.opts);
-    let bus = opts.open(&format!("efcctl-dm-{}", std::process::id()))?;
+    let bus = with_default_config(o).open(&format!("efcctl-dm-{}", std::process::id()))?;
     let Some(r) = ask::<DmRequest, DmResponse>(&bus, command as u32, Duration::from_secs(5))?
     else {
         bail!("no answer from efc-dm within 5 s (is the instance up? `efcctl status`)");
     };
     let msg = r.message_str();
-    if r.code != 0 {
-        bail!("the DM writer refused the {what}: {msg}");
-    }
+    ensure!(r.code == 0, "the DM writer refused the {what}: {msg}");
     println!("{msg}");
     Ok(())
 }

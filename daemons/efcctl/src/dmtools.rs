@@ -1,17 +1,14 @@
-//! `efcctl poke` and `efcctl flat`: the operator's DM channels (user and
-//! flat). The DM writer validates what they send like any command; these
-//! tools wait until it is applied and report what the DM did with it
-//! (`efcctl dm` is [`crate::dm_trip`]).
+//! `efcctl poke` and `efcctl flat`: the operator's DM channels (user, flat),
+//! built by [`efc_hw::dm_patterns`] and sent by [`efc_hw::dm_client`], which
+//! waits until the DM writer applied them (`efcctl dm` is [`crate::dm_trip`]).
 
 use crate::InputError;
 use crate::bus::BusOpts;
 use anyhow::bail;
-use efc_bus::SlicePublisher;
-use efc_bus::clock::now_ns;
-use efc_bus::schema::{APPLIED_SAFE, APPLIED_TRIPPED, ChannelRole, DmChannelHeader};
-use efc_bus::topics::{DmApplied, DmFlat, DmUser, SliceTopic};
+use efc_bus::schema::ChannelRole;
+use efc_hw::dm_client;
+use efc_hw::dm_patterns::{self, Pattern};
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
 /// Arguments of `efcctl poke`.
 #[derive(clap::Args, Debug)]
@@ -45,172 +42,49 @@ pub struct FlatArgs {
 
 /// `opts` with `--config` defaulting to `config/hcst-t.toml`.
 pub fn with_default_config(opts: &BusOpts) -> BusOpts {
-    BusOpts {
-        config: Some(
-            opts.config
-                .clone()
-                .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml")),
-        ),
-        ..opts.clone()
-    }
+    let mut opts = opts.clone();
+    (opts.config).get_or_insert_with(|| PathBuf::from("config/hcst-t.toml"));
+    opts
 }
 
-/// The DM's stroke `[dm] stroke_min_nm, stroke_max_nm` [nm] of the config
-/// `opts` names.
-fn stroke_nm(opts: &BusOpts) -> anyhow::Result<(f64, f64)> {
-    let path = opts
-        .config
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml"));
-    let cfg = efc_config::Config::load(&path).map_err(|e| InputError(e.to_string()))?;
-    Ok((cfg.dm.stroke_min_nm, cfg.dm.stroke_max_nm))
+/// The config `opts` names (default `config/hcst-t.toml`).
+fn dm_config(opts: &BusOpts) -> anyhow::Result<efc_config::Config> {
+    let path = with_default_config(opts).config.unwrap_or_default();
+    Ok(efc_config::Config::load(&path).map_err(|e| InputError(e.to_string()))?)
 }
 
-fn geometry(opts: &BusOpts) -> anyhow::Result<(usize, f64)> {
-    let path = opts
-        .config
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("config/hcst-t.toml"));
-    let cfg = efc_config::Config::load(&path).map_err(|e| InputError(e.to_string()))?;
-    Ok((cfg.optics.dm.n_act, cfg.optics.dm.act_across_pupil))
+fn input(e: efc_hw::devices::HwError) -> anyhow::Error {
+    InputError(e.to_string()).into()
 }
 
-fn send_and_wait<T: SliceTopic<Header = DmChannelHeader, Elem = f64>>(
-    opts: &BusOpts,
-    role: ChannelRole,
-    heights: &[f64],
-) -> anyhow::Result<()> {
-    if let Some((i, v)) = heights.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-        return Err(InputError(format!("height {i} is {v}: not sent")).into());
+fn send_and_wait(opts: &BusOpts, role: ChannelRole, heights: &[f64]) -> anyhow::Result<()> {
+    dm_patterns::check_finite(heights).map_err(input)?;
+    let node = format!("efcctl-{}-{}", role.name(), std::process::id());
+    let outcome = dm_client::send(&with_default_config(opts).open(&node)?, role, heights)?;
+    if outcome.failed() {
+        bail!("{outcome}");
     }
-    let opts = with_default_config(opts);
-    let bus = opts.open(&format!("efcctl-{}-{}", role.name(), std::process::id()))?;
-    let applied = bus.subscriber::<DmApplied>()?;
-    // The newest state's flags (a tripped writer applies nothing new).
-    let mut flags = 0;
-    while let Some(s) = applied.receive()? {
-        flags = s.header().flags;
-    }
-    let publisher: SlicePublisher<T> = bus.publisher::<T>()?;
-    let seq = now_ns();
-    publisher.send(
-        &DmChannelHeader {
-            seq,
-            iteration: 0,
-            cause_seq: u64::MAX,
-            t_acq_ns: now_ns(),
-            t_write_ns: now_ns(),
-            role: role as u32,
-            probe_index: -1,
-            probe_sign: 0,
-            n: heights.len() as u32,
-        },
-        heights,
-    )?;
-    let t0 = Instant::now();
-    let idx = ChannelRole::ALL
-        .iter()
-        .position(|r| *r == role)
-        .unwrap_or(0);
-    loop {
-        while let Some(s) = applied.receive()? {
-            let h = s.header();
-            if h.channel_seq[idx] == seq {
-                let peak = s.payload().iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                println!(
-                    "applied as state {} ({} clipped, {} rejected so far), largest height {:.2} nm",
-                    h.applied_seq,
-                    h.clipped,
-                    h.rejected,
-                    peak * 1e9
-                );
-                return Ok(());
-            }
-            flags = h.flags;
-            if h.flags & APPLIED_SAFE != 0
-                && h.flags & APPLIED_TRIPPED == 0
-                && t0.elapsed() > Duration::from_millis(500)
-            {
-                bail!(
-                    "the DM writer is in its safe state and holds commands (is efc-supervisor up?)"
-                );
-            }
-        }
-        if flags & APPLIED_TRIPPED != 0 && t0.elapsed() > Duration::from_millis(500) {
-            println!(
-                "the loop is tripped open: the DM holds its safe state; the {} channel is \
-                 taken and applied after `efcctl dm reset`",
-                role.name()
-            );
-            return Ok(());
-        }
-        if t0.elapsed() > Duration::from_secs(5) {
-            bail!(
-                "the DM writer did not apply the {} channel within 5 s (is the instance up? `efcctl status`)",
-                role.name()
-            );
-        }
-        applied.wait(Duration::from_millis(50))?;
-    }
+    println!("{outcome}");
+    Ok(())
 }
 
 /// Run `efcctl poke`.
 pub fn poke(a: &PokeArgs) -> anyhow::Result<()> {
-    let (n, across) = geometry(&a.opts)?;
-    let (lo, hi) = stroke_nm(&a.opts)?;
-    if !a.zero && a.nm.is_finite() && !(lo..=hi).contains(&a.nm) && !(lo..=hi).contains(&-a.nm) {
-        eprintln!(
-            "efcctl poke: --nm {} is beyond the DM's stroke ({lo} … {hi} nm, [dm] stroke_min_nm, \
-             stroke_max_nm): the DM writer clips it",
-            a.nm
-        );
+    let cfg = dm_config(&a.opts)?;
+    let note = dm_patterns::stroke_note(a.nm, cfg.dm.stroke_min_nm, cfg.dm.stroke_max_nm);
+    if let Some(note) = note.filter(|_| !a.zero) {
+        eprintln!("efcctl poke: {note}");
     }
-    let h = a.nm * 1e-9;
-    let heights: Vec<f64> = if a.zero {
-        vec![0.0; n * n]
-    } else if let Some(k) = a.actuator {
-        if k >= n * n {
-            return Err(InputError(format!("actuator {k} outside the {n}×{n} DM")).into());
-        }
-        (0..n * n).map(|i| if i == k { h } else { 0.0 }).collect()
-    } else if let Some(f) = &a.sine {
-        if f.len() != 2 {
-            return Err(InputError(format!("--sine takes FX,FY, got {} values", f.len())).into());
-        }
-        let c = (n as f64 - 1.0) / 2.0;
-        (0..n * n)
-            .map(|k| {
-                let (x, y) = (((k % n) as f64 - c) / across, ((k / n) as f64 - c) / across);
-                h * (2.0 * std::f64::consts::PI * (f[0] * x + f[1] * y)).cos()
-            })
-            .collect()
-    } else {
-        return Err(InputError("poke needs --actuator K, --sine FX,FY or --zero".into()).into());
-    };
-    send_and_wait::<DmUser>(&a.opts, ChannelRole::User, &heights)
+    let pattern = Pattern::from_flags(a.zero, a.actuator, a.sine.as_deref()).map_err(input)?;
+    let (n, across) = (cfg.optics.dm.n_act, cfg.optics.dm.act_across_pupil);
+    let heights = dm_patterns::heights(pattern, n, across, a.nm * 1e-9).map_err(input)?;
+    send_and_wait(&a.opts, ChannelRole::User, &heights)
 }
 
 /// Run `efcctl flat`.
 pub fn flat(a: &FlatArgs) -> anyhow::Result<()> {
-    let (n, _) = geometry(&a.opts)?;
-    let heights = match &a.file {
-        None => vec![0.0; n * n],
-        Some(f) => {
-            let (img, _) =
-                efc_io::fits::read(f).map_err(|e| InputError(format!("{}: {e}", f.display())))?;
-            if img.width != n || img.height != n {
-                return Err(InputError(format!(
-                    "{}: {}×{} image for a {n}×{n} DM",
-                    f.display(),
-                    img.width,
-                    img.height
-                ))
-                .into());
-            }
-            (0..n * n)
-                .map(|k| img.get(k % n, k / n).unwrap_or(f64::NAN))
-                .collect()
-        }
-    };
-    send_and_wait::<DmFlat>(&a.opts, ChannelRole::Flat, &heights)
+    let n = dm_config(&a.opts)?.optics.dm.n_act;
+    let file = a.file.as_deref().map(|f| dm_patterns::read_flat(f, n));
+    let heights = file.unwrap_or(Ok(vec![0.0; n * n])).map_err(input)?;
+    send_and_wait(&a.opts, ChannelRole::Flat, &heights)
 }

@@ -59,6 +59,17 @@ pub enum HwError {
     /// The bus to the simulated bench failed.
     #[error(transparent)]
     Bus(#[from] efc_bus::BusError),
+    /// The operator's request does not fit the device (a usage error, exit
+    /// code 2 of the tools).
+    #[error("{0}")]
+    Input(String),
+}
+
+impl HwError {
+    /// Whether the operator's input is at fault.
+    pub fn is_input(&self) -> bool {
+        matches!(self, HwError::Input(_))
+    }
 }
 
 /// What a DM can do.

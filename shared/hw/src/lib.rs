@@ -5,13 +5,16 @@
 //! Each device daemon drives the device its section's `backend` names
 //! ([`backend`], the factory), and a device whose calls block runs on a
 //! thread of its own ([`device_thread`], [`threaded`]), so no event loop
-//! ever blocks on a device.
+//! ever blocks on a device. The operator's DM tools build their patterns
+//! with [`dm_patterns`] and send them to the DM writer with [`dm_client`].
 
 pub mod backend;
 pub mod detectors;
 pub mod device_thread;
 pub mod devices;
+pub mod dm_client;
 pub mod dm_guard;
+pub mod dm_patterns;
 pub mod exposure;
 pub mod hold;
 pub mod integrator;
