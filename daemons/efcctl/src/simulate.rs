@@ -4,23 +4,9 @@
 use crate::InputError;
 use anyhow::{bail, ensure};
 use efc_config::Config;
-use efc_runs::sim_loop::{self, LoopRequest, LoopRun, Prepared};
+use efc_runs::sim_loop::{self, LoopRequest as LoopArgs, LoopRun, Prepared};
 use efc_wfsc::sim::Mode;
-use std::path::PathBuf;
 use std::time::Instant;
-
-/// Arguments shared by the closed loop and the studies.
-#[derive(clap::Args, Debug, Clone)]
-pub struct LoopArgs {
-    /// Bench configuration file (TOML).
-    #[arg(long)]
-    config: PathBuf,
-    #[command(flatten)]
-    req: LoopRequest,
-    /// Output directory (created).
-    #[arg(long)]
-    out: PathBuf,
-}
 
 /// Arguments of `efcctl simulate`.
 #[derive(clap::Args, Debug)]
@@ -52,8 +38,8 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
 
 fn prepare(a: &LoopArgs) -> anyhow::Result<(Config, Prepared)> {
     let cfg = Config::load(&a.config).map_err(|e| InputError(e.to_string()))?;
-    let p = sim_loop::prepare(&cfg, &a.config, &a.req)?;
-    if let Some(note) = a.req.plant_note(&cfg) {
+    let p = sim_loop::prepare(&cfg, a)?;
+    if let Some(note) = a.plant_note(&cfg) {
         eprintln!("{note}");
     }
     Ok((cfg, p))
@@ -63,10 +49,10 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<LoopRun> {
     let t0 = Instant::now();
     let (cfg, p) = prepare(a)?;
     let secs = || t0.elapsed().as_secs_f64();
-    let line = |sim: &_| a.req.setup_line(&cfg, &p, sim);
+    let line = |sim: &_| a.setup_line(&cfg, &p, sim);
     let setup = |sim: &_| println!("{} (setup {:.2} s)", line(sim), secs());
     let each = |r: &_| println!("{}", efc_runs::sim_run::iteration_line(r));
-    let run = sim_loop::closed_loop(&cfg, &a.config, &a.req, &p, &a.out, setup, each)?;
+    let run = sim_loop::closed_loop(&cfg, a, &p, setup, each)?;
     println!("wrote {} ({:.2} s)", a.out.display(), secs());
     Ok(run)
 }
@@ -74,10 +60,10 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<LoopRun> {
 /// The tip-tilt study (paper §5.1, Fig. 5).
 fn tiptilt(a: &LoopArgs) -> anyhow::Result<()> {
     let why = "the tip-tilt study runs after a fiber-EFC null: use --mode fiber";
-    ensure!(a.req.mode == Mode::Fiber, InputError(why.into()));
+    ensure!(a.mode == Mode::Fiber, InputError(why.into()));
     let null = closed_loop(a)?.sim.command;
     let (cfg, p) = prepare(a)?;
-    sim_loop::tiptilt(&cfg, &p, &null, &a.out)?;
+    sim_loop::tiptilt(&cfg, a, &p, &null)?;
     println!("wrote {}/tiptilt.csv and tiptilt.png", a.out.display());
     Ok(())
 }

@@ -51,8 +51,7 @@ mod tests {
             re: vec![0.1, -0.2],
             im: vec![1e-3, 0.0],
         };
-        let dir = std::env::temp_dir().join(format!("efc-calibration-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch("calibration");
         let path = dir.join("j.json");
         write(&path, &file).unwrap();
         let back: JacobianFile =

@@ -87,3 +87,12 @@ pub fn chain(e: &dyn std::error::Error) -> String {
     }
     s
 }
+
+/// A new scratch directory for a unit test, named by `what` and the process.
+#[cfg(test)]
+pub(crate) fn scratch(what: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("efc-runs-{what}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}

@@ -84,8 +84,7 @@ mod tests {
 
     #[test]
     fn the_maps_are_read_back_as_written() {
-        let dir = std::env::temp_dir().join(format!("efc-model-products-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::scratch("model-products");
         let ab = Aberrations {
             phase_rad: DMatrix::from_fn(4, 4, |r, c| 0.01 * (r as f64 - c as f64)),
             amplitude: DMatrix::from_fn(4, 4, |r, c| 0.001 * (r * c) as f64),

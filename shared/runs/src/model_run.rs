@@ -217,17 +217,8 @@ fn row(s: &mut String, label: &str, weight: &str, f: &Figures) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sim_run::tests::figures;
     use efc_optics::report::ChannelReport;
-
-    fn figures(ni: f64) -> Figures {
-        Figures {
-            coupling_efficiency: 0.8,
-            p0: 0.5,
-            smf_ni: vec![ni],
-            pixel_aperture_ni: vec![2.0 * ni],
-            mean_disc_ni: vec![4.0 * ni, ni],
-        }
-    }
 
     #[test]
     fn both_bands_are_mono_then_broad() {
@@ -237,6 +228,8 @@ mod tests {
 
     #[test]
     fn the_tables_have_a_row_per_wavelength_then_the_band() {
+        let mut two_fibers = figures(1e-6);
+        two_fibers.mean_disc_ni.push(1e-6);
         let out = ModelOutput {
             bench: "b".into(),
             config: "c.toml".into(),
@@ -250,9 +243,9 @@ mod tests {
                     channels: vec![ChannelReport {
                         wavelength_nm: 650.0,
                         weight: 1.0,
-                        figures: figures(1e-6),
+                        figures: two_fibers.clone(),
                     }],
-                    band: figures(1e-6),
+                    band: two_fibers,
                 },
             }],
             total_seconds: 2.0,

@@ -10,13 +10,16 @@ use efc_optics::Band;
 use efc_wfsc::model_report::camera_ni;
 use efc_wfsc::sim::{EstimatorKind, IterationRecord, Mode, PlantParams, SimSettings, Simulation};
 use nalgebra::DVector;
-use std::path::Path;
+use std::path::PathBuf;
 
 /// What the operator asked of a simulated run (with the `clap` feature,
 /// `efcctl simulate`'s flags: each doc line is a flag's help).
 #[derive(Clone, Debug)]
 #[cfg_attr(feature = "clap", derive(clap::Args))]
 pub struct LoopRequest {
+    /// Bench configuration file (TOML).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub config: PathBuf,
     /// Sense and null the fibxels (fiber) or camera pixels in a dark hole (pixel).
     #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Mode::Fiber))]
     pub mode: Mode,
@@ -38,6 +41,9 @@ pub struct LoopRequest {
     /// Ignore [plant]: truth = model, noiseless.
     #[cfg_attr(feature = "clap", arg(long))]
     pub ideal_plant: bool,
+    /// Output directory (created).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub out: PathBuf,
 }
 
 impl LoopRequest {
@@ -91,12 +97,12 @@ pub struct Prepared {
     pub settings: SimSettings,
 }
 
-/// Resolves `req` on `cfg` (read from `config`, named in a
+/// Resolves `req` on `cfg` (read from `req.config`, named in a
 /// [`RunsError::Input`] when a band is bad).
-pub fn prepare(cfg: &Config, config: &Path, req: &LoopRequest) -> Result<Prepared, RunsError> {
+pub fn prepare(cfg: &Config, req: &LoopRequest) -> Result<Prepared, RunsError> {
     let band = |k| {
         cfg.band(k)
-            .map_err(|e| RunsError::Input(format!("{}: {e}", config.display())))
+            .map_err(|e| RunsError::Input(format!("{}: {e}", req.config.display())))
     };
     let settings = SimSettings {
         mode: req.mode,
@@ -125,20 +131,19 @@ pub struct LoopRun {
     pub records: Vec<IterationRecord>,
 }
 
-/// Runs the closed loop of `p` on `cfg` (read from `config`) into `out`
-/// (created): writes `config.toml` and `run.txt` of `req`, builds the
+/// Runs the closed loop of `p` on `cfg` (read from `req.config`) into
+/// `req.out` (created): writes `config.toml` and `run.txt` of `req`, builds the
 /// simulation (a bad configuration is a [`RunsError::Input`]), calls
 /// `setup` with it, runs it calling `each` per record, and writes the
 /// products.
 pub fn closed_loop(
     cfg: &Config,
-    config: &Path,
     req: &LoopRequest,
     p: &Prepared,
-    out: &Path,
     setup: impl FnOnce(&Simulation),
     each: impl FnMut(&IterationRecord),
 ) -> Result<LoopRun, RunsError> {
+    let (config, out) = (&req.config, &req.out);
     let text = std::fs::read_to_string(config)
         .map_err(RunsError::io(format!("cannot read {}", config.display())))?;
     std::fs::create_dir_all(out)
@@ -183,14 +188,15 @@ pub fn tiptilt_band(lambda0_nm: f64, broad: &Band) -> Band {
 }
 
 /// The tip-tilt study (paper §5.1, Fig. 5) of `cfg` at the null `command`
-/// (of the run prepared as `p`): writes `tiptilt.csv` and `tiptilt.png`
-/// into `out`.
+/// (of the run `req` prepared as `p`): writes `tiptilt.csv` and
+/// `tiptilt.png` into `req.out`.
 pub fn tiptilt(
     cfg: &Config,
+    req: &LoopRequest,
     p: &Prepared,
     command: &DVector<f64>,
-    out: &Path,
 ) -> Result<(), RunsError> {
+    let out = &req.out;
     let broad = cfg
         .band(BandKind::Broad)
         .map_err(|e| RunsError::Input(e.to_string()))?;
@@ -228,6 +234,8 @@ mod tests {
     #[test]
     fn run_txt_names_every_setting() {
         let req = LoopRequest {
+            config: "c.toml".into(),
+            out: "o".into(),
             mode: Mode::Pixel,
             estimator: EstimatorKind::Pairwise,
             iterations: 3,

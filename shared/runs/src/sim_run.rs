@@ -194,10 +194,11 @@ pub fn tiptilt_plot(dir: &Path, series: &[Series], lam0_m: f64) -> Result<(), Ru
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn figures(ni: f64) -> Figures {
+    /// Figures of a single fiber with SMF NI `ni` (a test fixture).
+    pub(crate) fn figures(ni: f64) -> Figures {
         Figures {
             coupling_efficiency: 0.8,
             p0: 0.5,
