@@ -5,7 +5,7 @@
 //! configuration, `iterations.csv`, the NI plot, the DM surface, the PSF
 //! before and after, as FITS and PNG), written by one writer for the loop
 //! over the bus (`efcctl run`, [`bus_run`]) and the loop in one process
-//! (`efcctl simulate`, [`sim_run`]), and its bus recording, a file that only
+//! (`efcctl simulate`, [`sim_run`], run by [`sim_loop`]), and its bus recording, a file that only
 //! ever holds whole records ([`record_file`]). [`analysis`] reads a
 //! recording back: where an iteration's time went, hop by hop.
 //! [`observe`] is `efcctl run`'s observer: it starts the run, follows it,
@@ -15,6 +15,8 @@
 //! supervisor (pause, resume, stop, status) and its answer.
 //! [`tap_file`] records an instance's traffic into a file and replays one;
 //! [`bus_opts`] says which bus a tool talks on.
+//! `efcctl model`'s evaluation and products are [`model_run`] and
+//! [`model_products`]; `efcctl calibrate`'s Jacobian file is [`calibration`].
 //!
 //! ```
 //! use efc_runs::rundir::dated_name;
@@ -26,13 +28,17 @@
 pub mod analysis;
 pub mod bus_opts;
 pub mod bus_run;
+pub mod calibration;
 pub mod control;
 pub mod maps;
+pub mod model_products;
+pub mod model_run;
 pub mod observe;
 pub mod products;
 pub mod record_file;
 pub mod run_config;
 pub mod rundir;
+pub mod sim_loop;
 pub mod sim_run;
 pub mod tap_file;
 pub mod trace;
@@ -104,4 +110,13 @@ pub fn chain(e: &dyn std::error::Error) -> String {
         cur = c.source();
     }
     s
+}
+
+/// A new scratch directory for a unit test, named by `what` and the process.
+#[cfg(test)]
+pub(crate) fn scratch(what: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("efc-runs-{what}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
 }
