@@ -1,0 +1,363 @@
+//! The fiber path at its floor: the fibxels of a DM state without a
+//! propagation.
+//!
+//! Everything after the DM is linear in the pupil field, so any read-out of
+//! the train is a pupil-plane functional x_m = ⟨M_m, E⟩ with M_m its
+//! pupil-plane mode (for a fibxel the train's adjoint Cᴴ Ψ,
+//! [`crate::Channel::pupil_modes`]). With a DM surface s [m] and a tip-tilt
+//! (tip, tilt) [λ0/D], the pupil field at wavelength λ is
+//! E = E₀ e^{iθ}, θ = 4π s/λ + 2π (λ0/λ)(tip·x + tilt·y), so
+//!
+//! x_m = Σ_j w_mj e^{iθ_j},  w_mj = conj(M_mj) E₀_j dA,
+//!
+//! a sum over the samples j where the entrance pupil transmits (E₀ ≠ 0; the
+//! corners of the grid are dark). A [`FiberFloor`] holds the weights w of
+//! every mode and wavelength on that support in contiguous, split real and
+//! imaginary buffers; one evaluation is the phasor e^{iθ} ([`crate::phasor`])
+//! and one multiply-add per sample, mode and wavelength: O(N²) instead of a
+//! vortex propagation. The sum over j is the linear operator
+//! [`Projection`] (phasor on the support → mode values), with its adjoint.
+
+use crate::bench::Bench;
+use crate::grid::{C64, Field};
+use crate::operator::LinearOperator;
+use crate::phasor::sin_cos_into;
+use nalgebra::{DMatrix, DVector};
+
+/// Samples per block of the evaluation (its phases live on the stack).
+const BLOCK: usize = 512;
+
+/// Errors building a [`FiberFloor`] from given modes.
+#[derive(Debug, thiserror::Error)]
+pub enum FloorError {
+    /// The mode lists do not cover the bench's wavelengths.
+    #[error("{given} lists of pupil-plane modes for a bench of {channels} wavelengths")]
+    Channels {
+        /// Lists given.
+        given: usize,
+        /// The bench's wavelength channels.
+        channels: usize,
+    },
+    /// A mode is not sampled on the bench's pupil grid.
+    #[error("mode {mode} of channel {channel} is not on the bench's {n}×{n} pupil grid")]
+    Grid {
+        /// Channel index.
+        channel: usize,
+        /// Mode index in that channel.
+        mode: usize,
+        /// Pupil samples across.
+        n: usize,
+    },
+}
+
+/// The sum over the pupil's support of one wavelength: a phasor p on the
+/// support ↦ the mode values x_m = Σ_j w_mj p_j (a matrix with one row per
+/// mode), with the adjoint y ↦ Σ_m conj(w_mj) y_m. Both spaces carry the
+/// plain (unweighted) inner product: the area dA is in the weights.
+#[derive(Clone, Debug)]
+pub struct Projection {
+    /// Wavelength [m].
+    pub wavelength_m: f64,
+    /// λ0/λ (the tip-tilt phase scales with it).
+    pub scale: f64,
+    n_modes: usize,
+    n_support: usize,
+    /// Re w, mode-major: w_mj at `m * n_support + j` [field units · D²].
+    re: Vec<f64>,
+    /// Im w, same layout.
+    im: Vec<f64>,
+}
+
+impl Projection {
+    /// Number of modes (rows).
+    pub fn n_modes(&self) -> usize {
+        self.n_modes
+    }
+
+    /// Number of support samples (columns).
+    pub fn n_support(&self) -> usize {
+        self.n_support
+    }
+
+    /// x_m = Σ_j w_mj (cos θ_j + i sin θ_j) for the block of samples
+    /// starting at `j0`, added to `acc`.
+    fn accumulate(&self, j0: usize, cos: &[f64], sin: &[f64], acc: &mut [C64]) {
+        for (m, a) in acc.iter_mut().enumerate() {
+            let start = m * self.n_support + j0;
+            let re = &self.re[start..start + cos.len()];
+            let im = &self.im[start..start + cos.len()];
+            let (mut sr, mut si) = ([0.0f64; 4], [0.0f64; 4]);
+            let mut chunks = re
+                .chunks_exact(4)
+                .zip(im.chunks_exact(4))
+                .zip(cos.chunks_exact(4).zip(sin.chunks_exact(4)));
+            for ((wr, wi), (c, s)) in &mut chunks {
+                for l in 0..4 {
+                    sr[l] += wr[l] * c[l] - wi[l] * s[l];
+                    si[l] += wr[l] * s[l] + wi[l] * c[l];
+                }
+            }
+            let tail = cos.len() - cos.len() % 4;
+            for j in tail..cos.len() {
+                sr[0] += re[j] * cos[j] - im[j] * sin[j];
+                si[0] += re[j] * sin[j] + im[j] * cos[j];
+            }
+            *a += C64::new(
+                (sr[0] + sr[1]) + (sr[2] + sr[3]),
+                (si[0] + si[1]) + (si[2] + si[3]),
+            );
+        }
+    }
+}
+
+impl LinearOperator for Projection {
+    type Domain = DVector<C64>;
+    type Range = DVector<C64>;
+
+    /// p ↦ (Σ_j w_mj p_j)_m.
+    fn forward(&self, p: &DVector<C64>) -> DVector<C64> {
+        DVector::from_fn(self.n_modes, |m, _| {
+            let off = m * self.n_support;
+            (0..self.n_support)
+                .map(|j| C64::new(self.re[off + j], self.im[off + j]) * p[j])
+                .sum()
+        })
+    }
+
+    /// y ↦ (Σ_m conj(w_mj) y_m)_j.
+    fn adjoint(&self, y: &DVector<C64>) -> DVector<C64> {
+        DVector::from_fn(self.n_support, |j, _| {
+            (0..self.n_modes)
+                .map(|m| {
+                    let k = m * self.n_support + j;
+                    C64::new(self.re[k], -self.im[k]) * y[m]
+                })
+                .sum()
+        })
+    }
+}
+
+/// Pupil-plane modes of every wavelength of a bench, restricted to the
+/// entrance pupil's support, for evaluating their read-outs of a DM state
+/// without a propagation (see the module doc).
+#[derive(Clone, Debug)]
+pub struct FiberFloor {
+    n: usize,
+    lambda0_m: f64,
+    /// Column-major indices (DMatrix storage) of the support samples.
+    support: Vec<usize>,
+    /// x [D] of each support sample.
+    x: Vec<f64>,
+    /// y [D] of each support sample.
+    y: Vec<f64>,
+    channels: Vec<Projection>,
+}
+
+impl FiberFloor {
+    /// The fibxels of `bench`: its pupil-plane modes Cᴴ Ψ_f, every fiber and
+    /// wavelength (mode m of channel c is fiber m).
+    pub fn new(bench: &Bench) -> Self {
+        let modes: Vec<&[Field]> = bench
+            .channels()
+            .iter()
+            .map(|c| c.pupil_modes.as_slice())
+            .collect();
+        Self::build(bench, &modes)
+    }
+
+    /// The read-outs of the given pupil-plane modes: `modes[c]` are the
+    /// modes M_m of channel c of `bench`, on its pupil grid.
+    pub fn from_modes(bench: &Bench, modes: &[Vec<Field>]) -> Result<Self, FloorError> {
+        let n = bench.grid().n;
+        if modes.len() != bench.channels().len() {
+            return Err(FloorError::Channels {
+                given: modes.len(),
+                channels: bench.channels().len(),
+            });
+        }
+        for (channel, list) in modes.iter().enumerate() {
+            if let Some(mode) = list.iter().position(|f| f.grid != *bench.grid()) {
+                return Err(FloorError::Grid { channel, mode, n });
+            }
+        }
+        let refs: Vec<&[Field]> = modes.iter().map(|v| v.as_slice()).collect();
+        Ok(Self::build(bench, &refs))
+    }
+
+    fn build(bench: &Bench, modes: &[&[Field]]) -> Self {
+        let grid = *bench.grid();
+        let n = grid.n;
+        let lambda0_m = bench.params().lambda0_nm * 1e-9;
+        // The support: where any channel's flat-DM pupil field is non-zero
+        // (the entrance pupil; the aberrations do not change it).
+        let support: Vec<usize> = (0..n * n)
+            .filter(|&k| {
+                bench
+                    .channels()
+                    .iter()
+                    .any(|c| c.pupil_field.data.as_slice()[k] != C64::new(0.0, 0.0))
+            })
+            .collect();
+        // Column-major: k = col·n + row.
+        let x = support.iter().map(|&k| grid.x(k / n)).collect();
+        let y = support.iter().map(|&k| grid.y(k % n)).collect();
+        let da = grid.area();
+        let channels = bench
+            .channels()
+            .iter()
+            .zip(modes)
+            .map(|(ch, list)| {
+                let e0 = ch.pupil_field.data.as_slice();
+                let mut re = Vec::with_capacity(list.len() * support.len());
+                let mut im = Vec::with_capacity(list.len() * support.len());
+                for m in list.iter() {
+                    let md = m.data.as_slice();
+                    for &k in &support {
+                        let w = md[k].conj() * e0[k] * da;
+                        re.push(w.re);
+                        im.push(w.im);
+                    }
+                }
+                Projection {
+                    wavelength_m: ch.wavelength_m,
+                    scale: ch.scale,
+                    n_modes: list.len(),
+                    n_support: support.len(),
+                    re,
+                    im,
+                }
+            })
+            .collect();
+        FiberFloor {
+            n,
+            lambda0_m,
+            support,
+            x,
+            y,
+            channels,
+        }
+    }
+
+    /// Number of pupil samples in the support.
+    pub fn n_support(&self) -> usize {
+        self.support.len()
+    }
+
+    /// The per-wavelength projections, in the bench's channel order.
+    pub fn channels(&self) -> &[Projection] {
+        &self.channels
+    }
+
+    /// The mode values x_m [√power] of channel `c` for DM surface `surface`
+    /// [m] (an n×n map on the pupil grid) and tip-tilt `tip_tilt` [λ0/D];
+    /// `None` if `c` is not a channel or the surface is not n×n.
+    pub fn channel_values(
+        &self,
+        c: usize,
+        surface: &DMatrix<f64>,
+        tip_tilt: [f64; 2],
+    ) -> Option<Vec<C64>> {
+        let p = self.channels.get(c)?;
+        if surface.shape() != (self.n, self.n) {
+            return None;
+        }
+        let s = surface.as_slice();
+        let k = 4.0 * std::f64::consts::PI / p.wavelength_m;
+        let kt = 2.0 * std::f64::consts::PI * p.scale;
+        let tilted = tip_tilt != [0.0, 0.0];
+        let mut acc = vec![C64::new(0.0, 0.0); p.n_modes];
+        let (mut theta, mut sin, mut cos) = ([0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK]);
+        for j0 in (0..self.support.len()).step_by(BLOCK) {
+            let len = BLOCK.min(self.support.len() - j0);
+            let idx = &self.support[j0..j0 + len];
+            for (t, &i) in theta.iter_mut().zip(idx) {
+                *t = k * s[i];
+            }
+            if tilted {
+                let (xs, ys) = (&self.x[j0..j0 + len], &self.y[j0..j0 + len]);
+                for ((t, x), y) in theta.iter_mut().zip(xs).zip(ys) {
+                    *t += kt * (tip_tilt[0] * x + tip_tilt[1] * y);
+                }
+            }
+            sin_cos_into(&theta[..len], &mut sin[..len], &mut cos[..len]);
+            p.accumulate(j0, &cos[..len], &sin[..len], &mut acc);
+        }
+        Some(acc)
+    }
+
+    /// The mode values of every channel (outer: channel, inner: mode) for
+    /// DM surface `surface` [m] and tip-tilt `tip_tilt` [λ0/D]; empty if the
+    /// surface is not n×n.
+    pub fn values(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<Vec<C64>> {
+        (0..self.channels.len())
+            .map_while(|c| self.channel_values(c, surface, tip_tilt))
+            .collect()
+    }
+
+    /// The phasor e^{iθ} of channel `c` on the support (as
+    /// [`FiberFloor::channel_values`] forms it, for tests of [`Projection`]).
+    pub fn phasor(&self, c: usize, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> DVector<C64> {
+        let Some(p) = self.channels.get(c) else {
+            return DVector::zeros(0);
+        };
+        let k = 4.0 * std::f64::consts::PI / p.wavelength_m;
+        let kt = 2.0 * std::f64::consts::PI * p.scale;
+        DVector::from_fn(self.support.len(), |j, _| {
+            let t = k * surface.as_slice()[self.support[j]]
+                + kt * (tip_tilt[0] * self.x[j] + tip_tilt[1] * self.y[j]);
+            C64::from_polar(1.0, t)
+        })
+    }
+
+    /// λ0 [m] of the bench the floor was built from.
+    pub fn lambda0_m(&self) -> f64 {
+        self.lambda0_m
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::dot_test;
+    use crate::rng::SeededRng;
+
+    fn random(n_modes: usize, n_support: usize) -> Projection {
+        let mut rng = SeededRng::new(21);
+        let len = n_modes * n_support;
+        Projection {
+            wavelength_m: 635e-9,
+            scale: 1.0,
+            n_modes,
+            n_support,
+            re: (0..len).map(|_| rng.normal()).collect(),
+            im: (0..len).map(|_| rng.normal()).collect(),
+        }
+    }
+
+    #[test]
+    fn projection_dot_product_test() {
+        let p = random(3, 1001);
+        let mut rng = SeededRng::new(22);
+        let x = rng.complex_vector(p.n_support());
+        let y = rng.complex_vector(p.n_modes());
+        assert!(dot_test(&p, &x, &y) < 1e-12);
+    }
+
+    /// The blocked sum (four lanes and a tail) equals the projection.
+    #[test]
+    fn blocked_sum_is_the_projection() {
+        let p = random(2, 1031);
+        let t: Vec<f64> = (0..1031).map(|j| 0.01 * j as f64).collect();
+        let (cos, sin): (Vec<f64>, Vec<f64>) = t.iter().map(|t| (t.cos(), t.sin())).unzip();
+        let mut acc = vec![C64::new(0.0, 0.0); 2];
+        for j0 in (0..1031).step_by(BLOCK) {
+            let end = (j0 + BLOCK).min(1031);
+            p.accumulate(j0, &cos[j0..end], &sin[j0..end], &mut acc);
+        }
+        let phasor = DVector::from_fn(1031, |j, _| C64::new(cos[j], sin[j]));
+        let want = p.forward(&phasor);
+        for (g, w) in acc.iter().zip(want.iter()) {
+            assert!((g - w).norm() <= 1e-12 * w.norm(), "{g} vs {w}");
+        }
+    }
+}
