@@ -17,9 +17,20 @@
 //! polarization, which sees V_−l (η = ½ for unpolarized light, small behind
 //! circular polarizers); the detectors add the intensities:
 //! I = (1−η)|x_+|² + η|x_−|².
+//!
+//! The fiber powers need no propagation: a fibxel with leakage is
+//! ⟨b, √(1−ε) V_l E + √ε E⟩ = ⟨√(1−ε) V_lᴴ b + √ε b, E⟩ with b the fiber's
+//! Lyot mode, so each fiber, wavelength and polarization has one pupil-plane
+//! mode (built once, with V_l and with V_−l) and [`Plant::fiber_power`] is
+//! their inner products with the pupil field ([`FiberFloor`]). The camera
+//! image ([`Plant::camera`]) propagates; [`Plant::light`] gives both, and
+//! [`Plant::fiber_power_propagated`] the fiber powers by propagation (the
+//! reference the fast path is tested against).
 
 use efc_optics::rng::SeededRng;
-use efc_optics::{Band, Bench, BenchParams, C64, Field, LinearOperator, Vortex};
+use efc_optics::{
+    Band, Bench, BenchParams, C64, FiberFloor, Field, FloorError, LinearOperator, Vortex,
+};
 use efc_wfsc::plant::PlantParams;
 use nalgebra::{DMatrix, DVector};
 
@@ -29,6 +40,9 @@ pub enum PlantError {
     /// The truth bench could not be built.
     #[error("the plant's optics: {0}")]
     Optics(#[from] efc_optics::BenchError),
+    /// The fiber modes do not fit the truth bench (a bug, not an input).
+    #[error("the plant's fiber modes: {0}")]
+    Modes(#[from] FloorError),
     /// A parameter is out of range (key and reason).
     #[error("plant.{key}: {reason}")]
     Param {
@@ -57,6 +71,37 @@ pub struct Plant {
     leakage: f64,
     gains: DVector<f64>,
     lambda0_m: f64,
+    /// Per wavelength: the pupil-plane mode of every fiber in the first
+    /// polarization, then (with η > 0) in the other one.
+    floor: FiberFloor,
+}
+
+/// The pupil-plane modes of the plant's fibxels at every wavelength (see
+/// the module doc): √(1−ε) V_lᴴ b_f + √ε b_f for each fiber f, then the same
+/// with V_−l when `opposite` is given.
+fn fiber_modes(truth: &Bench, opposite: Option<&Vortex>, leakage: f64) -> Vec<Vec<Field>> {
+    let (a, b) = ((1.0 - leakage).sqrt(), leakage.sqrt());
+    let leaky = |mut m: Field, lyot: &Field| {
+        if leakage > 0.0 {
+            m.data.zip_apply(&lyot.data, |v, l| *v = *v * a + l * b);
+        }
+        m
+    };
+    truth
+        .channels()
+        .iter()
+        .map(|ch| {
+            let plus = ch
+                .pupil_modes
+                .iter()
+                .zip(&ch.lyot_modes)
+                .map(|(m, l)| leaky(m.clone(), l));
+            let minus = opposite
+                .into_iter()
+                .flat_map(|v| ch.lyot_modes.iter().map(move |l| leaky(v.adjoint(l), l)));
+            plus.chain(minus).collect()
+        })
+        .collect()
 }
 
 impl Plant {
@@ -80,6 +125,12 @@ impl Plant {
             vp.charge = -vp.charge;
             (Vortex::new(&vp, *truth.grid()), eta)
         });
+        let modes = fiber_modes(
+            &truth,
+            opposite.as_ref().map(|o| &o.0),
+            plant.vortex_leakage,
+        );
+        let floor = FiberFloor::from_modes(&truth, &modes)?;
         let gains = plant.actuator_gains(truth.dm().n_actuators(), &mut SeededRng::new(seed));
         Ok(Plant {
             lambda0_m: model.lambda0_nm * 1e-9,
@@ -87,6 +138,7 @@ impl Plant {
             opposite,
             leakage: plant.vortex_leakage,
             gains,
+            floor,
         })
     }
 
@@ -100,40 +152,78 @@ impl Plant {
         self.gains.len()
     }
 
-    /// The light for DM heights `heights_m` [m] (all actuators) and TTM
-    /// position `tip_tilt` [λ0/D].
-    pub fn light(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> Light {
+    /// The truth's DM surface [m] for commanded heights `heights_m` [m]
+    /// (with the actuator gain errors).
+    pub fn surface(&self, heights_m: &[f64]) -> DMatrix<f64> {
         let u = DVector::from_column_slice(heights_m).component_mul(&self.gains);
-        let surface = self.truth.dm().surface(&u);
-        let cam_n = self.truth.channels()[0].camera.output().n;
-        let mut camera = DMatrix::<f64>::zeros(cam_n, cam_n);
+        self.truth.dm().surface(&u)
+    }
+
+    /// The light for DM heights `heights_m` [m] (all actuators) and TTM
+    /// position `tip_tilt` [λ0/D]: [`Plant::fiber_power`] and [`Plant::camera`].
+    pub fn light(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> Light {
+        let surface = self.surface(heights_m);
+        let (camera, camera_size) = self.camera_of(&surface, tip_tilt);
+        Light {
+            fiber_power: self.fiber_power_of(&surface, tip_tilt),
+            camera,
+            camera_size,
+        }
+    }
+
+    /// The power coupled into each fiber relative to P0 (band-weighted, both
+    /// polarizations, leakage) for DM heights `heights_m` [m] and TTM
+    /// position `tip_tilt` [λ0/D], from the pupil-plane modes: no propagation.
+    pub fn fiber_power(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> Vec<f64> {
+        self.fiber_power_of(&self.surface(heights_m), tip_tilt)
+    }
+
+    fn fiber_power_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<f64> {
+        let n_fibers = self.truth.channels()[0].lyot_modes.len();
+        let mut fiber_power = vec![0.0; n_fibers];
+        let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
+        for (ch, x) in self
+            .truth
+            .channels()
+            .iter()
+            .zip(self.floor.values(surface, tip_tilt))
+        {
+            for (k, x) in x.iter().enumerate() {
+                let share = if k < n_fibers { 1.0 - eta } else { eta };
+                fiber_power[k % n_fibers] += ch.weight * share * x.norm_sqr() / ch.p0;
+            }
+        }
+        fiber_power
+    }
+
+    /// [`Plant::fiber_power`] by propagating the pupil field through the
+    /// vortices (the reference of the fast path; a vortex propagation per
+    /// wavelength and polarization).
+    pub fn fiber_power_propagated(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> Vec<f64> {
+        let surface = self.surface(heights_m);
         let mut fiber_power = vec![0.0; self.truth.channels()[0].lyot_modes.len()];
-        let (a, b) = ((1.0 - self.leakage).sqrt(), self.leakage.sqrt());
         for (c, ch) in self.truth.channels().iter().enumerate() {
-            let mut e = self.truth.pupil_field(c, &surface);
-            if tip_tilt != [0.0, 0.0] {
-                let k = 2.0 * std::f64::consts::PI * self.lambda0_m / ch.wavelength_m;
-                let g = e.grid;
-                for i in 0..g.n {
-                    for j in 0..g.n {
-                        let phase = k * (tip_tilt[0] * g.x(j) + tip_tilt[1] * g.y(i));
-                        e.data[(i, j)] *= C64::from_polar(1.0, phase);
-                    }
-                }
-            }
-            let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
-            let mut polarizations: Vec<(Field, f64)> =
-                vec![(self.truth.vortex().forward(&e), 1.0 - eta)];
-            if let Some((v, eta)) = &self.opposite {
-                polarizations.push((v.forward(&e), *eta));
-            }
-            for (mut lyot, share) in polarizations {
-                if self.leakage > 0.0 {
-                    lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
-                }
+            for (lyot, share) in self.lyot_fields(c, &surface, tip_tilt) {
                 for (f, x) in self.truth.fibxels(c, &lyot).iter().enumerate() {
                     fiber_power[f] += ch.weight * share * x.norm_sqr() / ch.p0;
                 }
+            }
+        }
+        fiber_power
+    }
+
+    /// The camera irradiance relative to the non-coronagraphic peak,
+    /// row-major, row 0 at the bottom, and the camera's width [px], for DM
+    /// heights `heights_m` [m] and TTM position `tip_tilt` [λ0/D].
+    pub fn camera(&self, heights_m: &[f64], tip_tilt: [f64; 2]) -> (Vec<f64>, usize) {
+        self.camera_of(&self.surface(heights_m), tip_tilt)
+    }
+
+    fn camera_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> (Vec<f64>, usize) {
+        let cam_n = self.truth.channels()[0].camera.output().n;
+        let mut camera = DMatrix::<f64>::zeros(cam_n, cam_n);
+        for (c, ch) in self.truth.channels().iter().enumerate() {
+            for (mut lyot, share) in self.lyot_fields(c, surface, tip_tilt) {
                 lyot.mul_real(self.truth.lyot_stop());
                 let img = self.truth.camera_field(c, &lyot).intensity();
                 camera += img * (ch.weight * share / ch.peak);
@@ -144,10 +234,41 @@ impl Plant {
             .flat_map(|i| (0..cam_n).map(move |j| (i, j)))
             .map(|(i, j)| camera[(i, j)])
             .collect();
-        Light {
-            fiber_power,
-            camera,
-            camera_size: cam_n,
+        (camera, cam_n)
+    }
+
+    /// The unstopped Lyot-plane field of each polarization at channel `c`
+    /// (with the leaked beam) and its share of the light.
+    fn lyot_fields(
+        &self,
+        c: usize,
+        surface: &DMatrix<f64>,
+        tip_tilt: [f64; 2],
+    ) -> Vec<(Field, f64)> {
+        let ch = &self.truth.channels()[c];
+        let mut e = self.truth.pupil_field(c, surface);
+        if tip_tilt != [0.0, 0.0] {
+            let k = 2.0 * std::f64::consts::PI * self.lambda0_m / ch.wavelength_m;
+            let g = e.grid;
+            for i in 0..g.n {
+                for j in 0..g.n {
+                    let phase = k * (tip_tilt[0] * g.x(j) + tip_tilt[1] * g.y(i));
+                    e.data[(i, j)] *= C64::from_polar(1.0, phase);
+                }
+            }
         }
+        let (a, b) = ((1.0 - self.leakage).sqrt(), self.leakage.sqrt());
+        let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
+        let mut polarizations: Vec<(Field, f64)> =
+            vec![(self.truth.vortex().forward(&e), 1.0 - eta)];
+        if let Some((v, eta)) = &self.opposite {
+            polarizations.push((v.forward(&e), *eta));
+        }
+        if self.leakage > 0.0 {
+            for (lyot, _) in &mut polarizations {
+                lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
+            }
+        }
+        polarizations
     }
 }
