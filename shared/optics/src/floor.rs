@@ -81,6 +81,7 @@ impl Projection {
 
     /// x_m = Σ_j w_mj (cos θ_j + i sin θ_j) for the block of samples
     /// starting at `j0`, added to `acc`.
+    #[inline(always)]
     fn accumulate(&self, j0: usize, cos: &[f64], sin: &[f64], acc: &mut [C64]) {
         for (m, a) in acc.iter_mut().enumerate() {
             let start = m * self.n_support + j0;
@@ -261,27 +262,20 @@ impl FiberFloor {
         if surface.shape() != (self.n, self.n) {
             return None;
         }
-        let s = surface.as_slice();
-        let k = 4.0 * std::f64::consts::PI / p.wavelength_m;
-        let kt = 2.0 * std::f64::consts::PI * p.scale;
-        let tilted = tip_tilt != [0.0, 0.0];
         let mut acc = vec![C64::new(0.0, 0.0); p.n_modes];
-        let (mut theta, mut sin, mut cos) = ([0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK]);
-        for j0 in (0..self.support.len()).step_by(BLOCK) {
-            let len = BLOCK.min(self.support.len() - j0);
-            let idx = &self.support[j0..j0 + len];
-            for (t, &i) in theta.iter_mut().zip(idx) {
-                *t = k * s[i];
-            }
-            if tilted {
-                let (xs, ys) = (&self.x[j0..j0 + len], &self.y[j0..j0 + len]);
-                for ((t, x), y) in theta.iter_mut().zip(xs).zip(ys) {
-                    *t += kt * (tip_tilt[0] * x + tip_tilt[1] * y);
-                }
-            }
-            sin_cos_into(&theta[..len], &mut sin[..len], &mut cos[..len]);
-            p.accumulate(j0, &cos[..len], &sin[..len], &mut acc);
+        let block = Block {
+            floor: self,
+            p,
+            s: surface.as_slice(),
+            tip_tilt,
+        };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            unsafe { block.run_avx2(&mut acc) };
+            return Some(acc);
         }
+        block.run(&mut acc);
         Some(acc)
     }
 
@@ -312,6 +306,54 @@ impl FiberFloor {
     /// λ0 [m] of the bench the floor was built from.
     pub fn lambda0_m(&self) -> f64 {
         self.lambda0_m
+    }
+}
+
+/// One channel's evaluation: phases, phasor and sums, block by block.
+struct Block<'a> {
+    floor: &'a FiberFloor,
+    p: &'a Projection,
+    /// The surface [m], column-major n×n.
+    s: &'a [f64],
+    tip_tilt: [f64; 2],
+}
+
+impl Block<'_> {
+    /// Adds the mode values to `acc` (one entry per mode).
+    #[inline(always)]
+    fn run(&self, acc: &mut [C64]) {
+        let (floor, p) = (self.floor, self.p);
+        let k = 4.0 * std::f64::consts::PI / p.wavelength_m;
+        let kt = 2.0 * std::f64::consts::PI * p.scale;
+        let [tip, tilt] = self.tip_tilt;
+        let tilted = self.tip_tilt != [0.0, 0.0];
+        let (mut theta, mut sin, mut cos) = ([0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK]);
+        for j0 in (0..floor.support.len()).step_by(BLOCK) {
+            let len = BLOCK.min(floor.support.len() - j0);
+            let idx = &floor.support[j0..j0 + len];
+            for (t, &i) in theta.iter_mut().zip(idx) {
+                *t = k * self.s[i];
+            }
+            if tilted {
+                let (xs, ys) = (&floor.x[j0..j0 + len], &floor.y[j0..j0 + len]);
+                for ((t, x), y) in theta.iter_mut().zip(xs).zip(ys) {
+                    *t += kt * (tip * x + tilt * y);
+                }
+            }
+            sin_cos_into(&theta[..len], &mut sin[..len], &mut cos[..len]);
+            p.accumulate(j0, &cos[..len], &sin[..len], acc);
+        }
+    }
+
+    /// [`Block::run`] compiled for AVX2 (the same operations, four lanes:
+    /// the same result to the last bit, as no multiply-add is fused).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn run_avx2(&self, acc: &mut [C64]) {
+        self.run(acc)
     }
 }
 

@@ -63,6 +63,7 @@ pub fn sin_cos(theta: f64) -> (f64, f64) {
 
 /// sin and cos of every phase in `theta` [rad] into `sin` and `cos` (the
 /// three slices have one length; extra output samples are left alone).
+#[inline(always)]
 pub fn sin_cos_into(theta: &[f64], sin: &mut [f64], cos: &mut [f64]) {
     for ((t, s), c) in theta.iter().zip(sin.iter_mut()).zip(cos.iter_mut()) {
         (*s, *c) = sin_cos(*t);
