@@ -8,7 +8,7 @@ use crate::efc::{EfcSolver, clip_to_stroke};
 use crate::jacobian::{Elements, pixels_in_disc};
 use crate::probes::{actuator_positions, fiber_probes, pixel_probes, scheduled_amplitude};
 use crate::sim::{ControlParams, Mode, SimError};
-use efc_optics::{Band, Bench, BenchParams, C64, LinearOperator};
+use efc_optics::{Band, Bench, BenchParams, C64, FiberFloor, LinearOperator};
 use nalgebra::{DMatrix, DVector};
 
 /// The model bench with what the loop controls and senses.
@@ -19,6 +19,8 @@ pub struct LoopModel {
     controlled: Vec<usize>,
     elements: Vec<Elements>,
     shapes: Vec<DVector<f64>>,
+    /// In fiber mode, the fibxels of a DM state without a propagation.
+    floor: Option<FiberFloor>,
 }
 
 /// The Jacobian blocks (one per control wavelength) and the EFC solver of
@@ -101,6 +103,7 @@ impl LoopModel {
             Mode::Fiber => fiber_probes(&pos, &controlled, fiber, p.pairs),
             Mode::Pixel => pixel_probes(&pos, &controlled, fiber, p.pixel_region_lam0_d, p.pairs),
         };
+        let floor = (mode == Mode::Fiber).then(|| FiberFloor::new(&model));
         Ok(LoopModel {
             model,
             control: control.clone(),
@@ -108,6 +111,7 @@ impl LoopModel {
             controlled,
             elements,
             shapes,
+            floor,
         })
     }
 
@@ -237,6 +241,21 @@ impl LoopModel {
         full
     }
 
+    /// The sensed elements' values [√power] at channel `c` of the model for
+    /// DM surface `surface` [m]: in fiber mode from the pupil-plane modes
+    /// (no propagation), in pixel mode by a vortex propagation.
+    pub fn element_values(&self, c: usize, surface: &DMatrix<f64>) -> Vec<C64> {
+        if let Some(x) = self
+            .floor
+            .as_ref()
+            .and_then(|f| f.channel_values(c, surface, [0.0, 0.0]))
+        {
+            return x;
+        }
+        let e = self.model.pupil_field(c, surface);
+        self.elements[c].values(&self.model.vortex().forward(&e))
+    }
+
     /// Model-predicted mean normalized intensity of the sensed elements after
     /// applying `u` (nonlinear model, control wavelengths).
     pub fn model_cost(&self, u: &DVector<f64>) -> f64 {
@@ -244,9 +263,8 @@ impl LoopModel {
         let mut total = 0.0;
         let mut count = 0.0;
         for el in &self.elements {
-            let e = self.model.pupil_field(el.channel, &surface);
             let norm = self.norm(el.channel);
-            for y in el.values(&self.model.vortex().forward(&e)) {
+            for y in self.element_values(el.channel, &surface) {
                 total += y.norm_sqr() / norm;
                 count += 1.0;
             }

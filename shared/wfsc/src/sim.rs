@@ -23,7 +23,7 @@ use efc_optics::chain::lyot_mode;
 use efc_optics::report::{Figures, report};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
-    Band, Bench, BenchError, BenchParams, C64, FiberParams, LinearOperator, ParamError,
+    Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, LinearOperator, ParamError,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -266,6 +266,9 @@ pub struct Simulation {
     rng: SeededRng,
     /// The model's sensed elements on the truth at the control wavelengths.
     truth_elements: Vec<Elements>,
+    /// In fiber mode, the truth's fibxels at the control wavelengths without
+    /// a propagation.
+    truth_floor: Option<FiberFloor>,
     /// Current DM command [m] (all actuators).
     pub command: DVector<f64>,
 }
@@ -312,6 +315,7 @@ impl Simulation {
                 Mode::Pixel => Elements::pixel_readout(&truth_ctrl, c, &dark_hole),
             })
             .collect();
+        let truth_floor = (settings.mode == Mode::Fiber).then(|| FiberFloor::new(&truth_ctrl));
         Ok(Simulation {
             command: DVector::zeros(n_act),
             engine,
@@ -321,6 +325,7 @@ impl Simulation {
             gains,
             rng,
             truth_elements,
+            truth_floor,
         })
     }
 
@@ -344,9 +349,18 @@ impl Simulation {
         self.truth_eval.dm().surface(&u.component_mul(&self.gains))
     }
 
-    /// Noiseless truth element values at control channel `c` for command `u`.
+    /// Noiseless truth element values at control channel `c` for command `u`
+    /// (fibxels from the pupil-plane modes, pixels by a propagation).
     pub fn truth_values(&self, c: usize, u: &DVector<f64>) -> Vec<C64> {
-        let e = self.truth_ctrl.pupil_field(c, &self.true_surface(u));
+        let surface = self.true_surface(u);
+        if let Some(x) = self
+            .truth_floor
+            .as_ref()
+            .and_then(|f| f.channel_values(c, &surface, [0.0, 0.0]))
+        {
+            return x;
+        }
+        let e = self.truth_ctrl.pupil_field(c, &surface);
         self.truth_elements[c].values(&self.truth_ctrl.vortex().forward(&e))
     }
 
