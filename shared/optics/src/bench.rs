@@ -147,7 +147,10 @@ pub struct Channel {
     pub p0: f64,
     /// Peak intensity of the non-coronagraphic PSF (on axis).
     pub peak: f64,
-    /// Total non-coronagraphic power through the Lyot stop.
+    /// Total non-coronagraphic power through the Lyot stop, ∫ L |E|² da:
+    /// an edge sample of grey transmission L (its area fraction inside the
+    /// stop) passes the fraction L of its power, as a continuous aperture
+    /// does (not L², the power of the discrete field L·E).
     pub total_power: f64,
     /// Aperture-window MFT at each fiber (camera sampling).
     pub aperture_at_fiber: Vec<Mft>,
@@ -256,7 +259,13 @@ impl Bench {
             let p0 = lyot_mode_on_axis.inner(&pupil_field).norm_sqr();
             // On-axis field: E_f(0) = s ∫ L E da.
             let peak = (noncoro.data.sum() * grid.area() * scale).norm_sqr();
-            let total_power = noncoro.power();
+            let total_power = stop
+                .transmission()
+                .iter()
+                .zip(pupil_field.data.iter())
+                .map(|(l, e)| l * e.norm_sqr())
+                .sum::<f64>()
+                * grid.area();
             let aperture_on_axis = Mft::new(grid, ap_grid0, scale);
             let aperture_ref_sum = aperture_on_axis
                 .forward(&noncoro)

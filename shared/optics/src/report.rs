@@ -9,7 +9,8 @@ use serde::Serialize;
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Figures {
     /// Fraction of the non-coronagraphic power (through the Lyot stop) that
-    /// couples into the fiber centred on the PSF: P0 / ∫|E|².
+    /// couples into the fiber centred on the PSF: P0 / ∫ L |E|² da
+    /// ([`crate::Channel::total_power`]); at most the Airy–Gaussian maximum 0.8145.
     pub coupling_efficiency: f64,
     /// P0, power coupled with the fiber centred on the non-coronagraphic PSF
     /// [pupil-normalised units: a unit-amplitude pupil carries π/4].
