@@ -9,10 +9,16 @@
 //! [rad] (a DM phase is tens of radians at most); beyond that the reduction
 //! loses bits and the result degrades gracefully (it stays in [−1, 1]).
 
+// The constants are written with the digits fdlibm publishes (more than a
+// double holds; each literal rounds to the double fdlibm uses).
+
 /// π/2 split in three parts (fdlibm's `pio2_1`, `pio2_2`, `pio2_2t`): the
 /// first two have 33 significant bits, so q·part is exact for |q| < 2²⁰.
+#[allow(clippy::excessive_precision)]
 const PIO2_1: f64 = 1.570_796_326_734_125_614_17e0;
+#[allow(clippy::excessive_precision)]
 const PIO2_2: f64 = 6.077_100_506_303_965_976_6e-11;
+#[allow(clippy::excessive_precision)]
 const PIO2_2T: f64 = 2.022_266_248_795_950_631_54e-21;
 /// 2/π.
 const INV_PIO2: f64 = std::f64::consts::FRAC_2_PI;
@@ -20,6 +26,7 @@ const INV_PIO2: f64 = std::f64::consts::FRAC_2_PI;
 const ROUNDER: f64 = 6_755_399_441_055_744.0;
 
 /// sin coefficients on [−π/4, π/4] (fdlibm `__kernel_sin`).
+#[allow(clippy::excessive_precision)]
 const S: [f64; 6] = [
     -1.666_666_666_666_663_243_48e-1,
     8.333_333_333_322_489_461_24e-3,
@@ -29,6 +36,7 @@ const S: [f64; 6] = [
     1.589_690_995_211_550_102_21e-10,
 ];
 /// cos coefficients on [−π/4, π/4] (fdlibm `__kernel_cos`).
+#[allow(clippy::excessive_precision)]
 const C: [f64; 6] = [
     4.166_666_666_666_660_190_37e-2,
     -1.388_888_888_887_410_957_49e-3,
