@@ -12,6 +12,8 @@ window, efc's camera grid -- and times, at each N, in HCIPy and in efc
 (``shared/wfsc/examples/time_optics.rs``, run through cargo):
 
 * one propagation of a DM command to the fiber (DM -> vortex -> Lyot -> fibxel),
+* efc's fibxel at the floor (no propagation: the pupil field's inner
+  product with the fiber's pupil-plane mode), against HCIPy's propagation,
 * one camera image,
 * the fibxel Jacobian: HCIPy by actuator pokes (one-sided, one propagation
   per controlled actuator plus the unpoked one) and by its adjoint (the
@@ -20,7 +22,8 @@ window, efc's camera grid -- and times, at each N, in HCIPy and in efc
   its adjoint (``Bench::fibxel_jacobian``),
 * one fiber-EFC iteration with the configured probe pairs: relinearisation
   (adjoint Jacobian and its SVD), 1 unprobed + 2 x pairs probed
-  propagations, probe plan, pairwise estimate, EFC step,
+  fibxels (efc at the floor, HCIPy by propagation), probe plan, pairwise
+  estimate, EFC step,
 
 and prints the medians, wall clock and CPU time, and HCIPy/efc. It also
 checks that the two benches compute the same thing: the SMF NI, camera
@@ -343,6 +346,7 @@ def main():
           f"(pokes: {args.poke_repeats} runs)")
     rows = [
         ("propagation to the fiber", "propagation", "propagation"),
+        ("fibxel at the floor (efc; HCIPy propagates)", "fibxel_floor", "propagation"),
         ("camera image", "camera_image", "camera_image"),
         ("fibxel Jacobian, HCIPy by pokes", "jacobian", "jacobian_pokes"),
         ("fibxel Jacobian, HCIPy by adjoint", "jacobian", "jacobian_adjoint"),

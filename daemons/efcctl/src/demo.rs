@@ -70,7 +70,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         },
         iterations: a.iterations,
         mode: a.mode,
-        out: Some(out),
+        out: Some(out.clone()),
         force,
         stall_s: 120.0,
     });
@@ -98,6 +98,13 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
                 f.ni_camera / l.ni_camera
             );
         }
+    }
+    // The loop's wall time against the physics it waited for.
+    let settle_s = efc_config::Config::load(&a.config).map(|c| c.dm.settle_ms * 1e-3);
+    match settle_s.map(|s| efc_runs::budget::of_run(&out, s)) {
+        Ok(Ok(b)) => println!("demo: {}", b.line()),
+        Ok(Err(e)) => eprintln!("demo: no time budget: {e}"),
+        Err(e) => eprintln!("demo: no time budget: {e}"),
     }
     Ok(())
 }

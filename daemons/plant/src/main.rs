@@ -1,12 +1,14 @@
 //! efc-plant: the simulated testbed (the optical truth). It takes the
 //! simulated DM's surface and TTM position from the bus (`sim/dm`,
-//! `sim/ttm`), recomputes the light only when one of them changed, and
-//! publishes it on `sim/state` for the simulated detectors: the fiber
-//! powers first, then the same state with the camera image.
+//! `sim/ttm`), recomputes the fiber powers when one of them changed (from
+//! the pupil-plane modes, without a propagation) and publishes them on
+//! `sim/state` for the simulated detectors; it propagates a camera image
+//! only when a camera asks for one on `sim/expose`, and publishes the
+//! current state again with it.
 
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{NO_SEQ, SimStateHeader};
-use efc_bus::topics::{SimDm, SimState, SimTtmTopic};
+use efc_bus::topics::{SimDm, SimExposeTopic, SimState, SimTtmTopic};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_daemon::{ConfigInvalid, DaemonArgs};
 use efc_hw::plant::Plant;
@@ -24,6 +26,7 @@ struct Bench {
     plant: Plant,
     dm_sub: SliceSubscriber<SimDm>,
     ttm_sub: MsgSubscriber<SimTtmTopic>,
+    expose_sub: MsgSubscriber<SimExposeTopic>,
     state_pub: SlicePublisher<SimState>,
     /// The DM surface [m], one height per actuator.
     heights: Vec<f64>,
@@ -53,6 +56,7 @@ impl Bench {
             plant,
             dm_sub: node.bus.subscriber::<SimDm>()?,
             ttm_sub: node.bus.msg_subscriber::<SimTtmTopic>()?,
+            expose_sub: node.bus.msg_subscriber::<SimExposeTopic>()?,
             state_pub: node.bus.publisher::<SimState>()?,
             heights: vec![0.0; n_act],
             tip_tilt: [0.0; 2],
@@ -62,39 +66,48 @@ impl Bench {
         Ok((b, node))
     }
 
-    /// Computes and publishes the light of the current state.
-    fn publish(&self) -> anyhow::Result<()> {
+    /// Publishes the current state: its fiber powers and, with `image`, its
+    /// camera image (propagated now).
+    fn publish(&self, image: bool) -> anyhow::Result<()> {
         let (dm_seq, ttm_seq) = (self.dm_seq, self.ttm_seq);
         let t = Instant::now();
-        let light = self.plant.light(&self.heights, self.tip_tilt);
-        let n_f = light.fiber_power.len();
-        let mut h = SimStateHeader {
+        let surface = self.plant.surface(&self.heights);
+        let fiber_power = self.plant.fiber_power_of(&surface, self.tip_tilt);
+        let (camera, size) = if image {
+            self.plant.camera_of(&surface, self.tip_tilt)
+        } else {
+            (Vec::new(), 0)
+        };
+        let h = SimStateHeader {
             dm_applied_seq: dm_seq,
             ttm_applied_seq: ttm_seq,
             t_write_ns: 0,
             compute_s: t.elapsed().as_secs_f64(),
-            n_fibers: n_f as u32,
-            width: 0,
-            height: 0,
+            n_fibers: fiber_power.len() as u32,
+            width: size as u32,
+            height: size as u32,
             reserved: 0,
         };
         let stamp = |h: &mut SimStateHeader| h.t_write_ns = now_ns();
-        // The fiber powers at once (the DM's acknowledgement and the
-        // photodiode wait for them), then the camera image (128² values to
-        // copy) in a second message of the same state.
         self.state_pub
-            .send_parts(&h, &[&light.fiber_power], stamp)?;
-        h.width = light.camera_size as u32;
-        h.height = light.camera_size as u32;
-        self.state_pub
-            .send_parts(&h, &[&light.fiber_power, &light.camera], stamp)?;
+            .send_parts(&h, &[&fiber_power, &camera], stamp)?;
         tracing::debug!(
             dm_seq,
             ttm_seq,
-            smf = light.fiber_power.first().copied().unwrap_or(0.0),
+            image,
+            smf = fiber_power.first().copied().unwrap_or(0.0),
             "state published"
         );
         Ok(())
+    }
+
+    /// Drains the cameras' requests; true if any camera asked for an image.
+    fn asked(&mut self) -> anyhow::Result<bool> {
+        let mut asked = false;
+        while self.expose_sub.receive()?.is_some() {
+            asked = true;
+        }
+        Ok(asked)
     }
 
     /// Takes in the new DM and TTM states; true if either changed.
@@ -122,16 +135,22 @@ impl Bench {
         Ok(changed)
     }
 
-    /// Recomputes the light until no new state arrived meanwhile.
+    /// Publishes the light of each new state, and an image when a camera
+    /// asked for one (of the state current then: a camera wants the light
+    /// it will expose), until nothing new arrived meanwhile.
     fn follow(&mut self, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
-        while self.take()? {
-            // Around a computation that may be long (a large pupil, a broad
-            // band), but not on every state of a fast loop.
+        loop {
+            let changed = self.take()?;
+            let image = self.asked()?;
+            if !(changed || image) {
+                return Ok(());
+            }
+            // Around a computation that may be long (an image of a large
+            // pupil, a broad band), but not on every state of a fast loop.
             hb.beat_if_due(0)?;
-            self.publish()?;
+            self.publish(image)?;
             hb.beat_if_due(0)?;
         }
-        Ok(())
     }
 }
 
@@ -139,7 +158,7 @@ impl Daemon for Bench {
     type Wake = ();
 
     async fn start(&mut self, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
-        self.publish()?;
+        self.publish(false)?;
         hb.beat(0)?;
         self.follow(hb)
     }
@@ -148,6 +167,7 @@ impl Daemon for Bench {
         tokio::select! {
             r = self.dm_sub.ready() => r?,
             r = self.ttm_sub.ready() => r?,
+            r = self.expose_sub.ready() => r?,
         }
         Ok(())
     }

@@ -586,8 +586,23 @@ pub struct SimTtm {
     pub tilt: f64,
 }
 
+/// `sim/expose`: a simulated camera asks the plant for the camera image of
+/// DM state `dm_applied_seq` (the plant computes images only when asked:
+/// it answers with a `sim/state` message of its current state carrying the
+/// image).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v3_SimExpose")]
+pub struct SimExpose {
+    /// The DM applied sequence whose image the camera waits for.
+    pub dm_applied_seq: u64,
+    /// When written [ns].
+    pub t_write_ns: u64,
+}
+
 /// Header of `sim/state`: the light the simulated bench delivers for one DM
-/// and TTM state, published by efc-plant after each change. Payload `[f64]`:
+/// and TTM state, published by efc-plant after each change and, with the
+/// camera image, when a camera asks on `sim/expose`. Payload `[f64]`:
 /// `n_fibers` powers coupled into the fibers relative to P0 (band-weighted,
 /// both polarizations), then `width × height` camera irradiances relative to
 /// the non-coronagraphic PSF peak (row-major, row 0 at the bottom).
@@ -605,8 +620,8 @@ pub struct SimStateHeader {
     pub compute_s: f64,
     /// Number of fibers.
     pub n_fibers: u32,
-    /// Camera width [px]; 0 in the first message of a state, which carries
-    /// the fiber powers alone (the camera image follows in a second one).
+    /// Camera width [px]; 0 in a state's first message, which carries the
+    /// fiber powers alone (the image follows in another one when asked for).
     pub width: u32,
     /// Camera height [px] (0 with `width`).
     pub height: u32,

@@ -179,6 +179,7 @@ macro_rules! for_each_topic {
             $msg!(ControlOut),
             $msg!(DmRequest),
             $msg!(DmResponse),
+            $msg!(SimExposeTopic),
         ]
     };
 }

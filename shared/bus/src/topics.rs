@@ -29,6 +29,7 @@
 //! | `sim/dm`, `sim/ttm` | 2 | 4 | 16 | 1 | DM writer → plant (simulation only) |
 //! | `control/request`, `control/response` | 4 / 2 | 4 / 8 | 16 | 0 | efcctl ↔ supervisor (pub-sub pairs matched by sequence number) |
 //! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
+//! | `sim/expose` | 4 | 6 | 16 | 0 | simulated camera (and replay, `bus send`) → plant, the recorders: the image of a state, asked for by an exposure |
 
 use crate::schema::*;
 use bytemuck::Pod;
@@ -193,6 +194,14 @@ topic!(
     /// `dm/response`: DM writer → efcctl.
     DmResponse, "dm/response", 21, qos(2, 8, 16, 0));
 
+topic!(
+    /// `sim/expose`: a simulated camera asks the plant for an image.
+    SimExposeTopic, "sim/expose", 22, qos(4, 6, 16, 0));
+
+impl MsgTopic for SimExposeTopic {
+    type Msg = SimExpose;
+}
+
 impl MsgTopic for DmRequest {
     type Msg = ControlRequest;
 }
@@ -354,5 +363,6 @@ pub fn all_topics() -> Vec<TopicDesc> {
         msg_desc::<ControlOut>(),
         msg_desc::<DmRequest>(),
         msg_desc::<DmResponse>(),
+        msg_desc::<SimExposeTopic>(),
     ]
 }

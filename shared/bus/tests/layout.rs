@@ -45,6 +45,7 @@ fn message_layouts_are_fixed() {
         pid = 60, config_sha256 = 64);
     layout!(SimDmHeader, 24, 8; applied_seq = 0, t_write_ns = 8, n = 16, reserved = 20);
     layout!(SimTtm, 32, 8; applied_seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
+    layout!(SimExpose, 16, 8; dm_applied_seq = 0, t_write_ns = 8);
     layout!(SimStateHeader, 48, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
         compute_s = 24, n_fibers = 32, width = 36, height = 40, reserved = 44);
     layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
@@ -55,7 +56,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 21);
+    assert_eq!(t.len(), 22);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -64,7 +65,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 21, "unique names");
+    assert_eq!(names.len(), 22, "unique names");
 }
 
 #[test]

@@ -178,7 +178,9 @@ impl Plant {
         self.fiber_power_of(&self.surface(heights_m), tip_tilt)
     }
 
-    fn fiber_power_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<f64> {
+    /// [`Plant::fiber_power`] of the truth's DM surface `surface` [m] (from
+    /// [`Plant::surface`]).
+    pub fn fiber_power_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<f64> {
         let n_fibers = self.truth.channels()[0].lyot_modes.len();
         let mut fiber_power = vec![0.0; n_fibers];
         let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
@@ -219,7 +221,9 @@ impl Plant {
         self.camera_of(&self.surface(heights_m), tip_tilt)
     }
 
-    fn camera_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> (Vec<f64>, usize) {
+    /// [`Plant::camera`] of the truth's DM surface `surface` [m] (from
+    /// [`Plant::surface`]).
+    pub fn camera_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> (Vec<f64>, usize) {
         let cam_n = self.truth.channels()[0].camera.output().n;
         let mut camera = DMatrix::<f64>::zeros(cam_n, cam_n);
         for (c, ch) in self.truth.channels().iter().enumerate() {

@@ -5,12 +5,14 @@
 //! The simulated DM's `write` returns once the plant has computed the light
 //! of the new surface (its acknowledgement is the `sim/state` of that
 //! applied sequence), so "settled" on the bus means the light has changed.
+//! The plant propagates a camera image only when asked: the simulated
+//! camera asks on `sim/expose` for the image of the state it exposes.
 
 use crate::detectors::{CameraModel, PhotodiodeModel};
 use crate::devices::*;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{NO_SEQ, SimDmHeader, SimStateHeader, SimTtm};
-use efc_bus::topics::{SimDm, SimState, SimTtmTopic};
+use efc_bus::schema::{NO_SEQ, SimDmHeader, SimExpose, SimStateHeader, SimTtm};
+use efc_bus::topics::{SimDm, SimExposeTopic, SimState, SimTtmTopic};
 use efc_bus::{Bus, MsgPublisher, SlicePublisher, SliceSubscriber};
 use efc_optics::rng::SeededRng;
 use std::collections::VecDeque;
@@ -216,6 +218,8 @@ impl TipTiltMirror for SimTipTilt {
 /// The simulated camera.
 pub struct SimCamera {
     state: SliceSubscriber<SimState>,
+    /// Asks the plant for the image of a state (it propagates none unasked).
+    ask: MsgPublisher<SimExposeTopic>,
     /// The light with the camera image of the newest state that had one.
     latest: Option<StateView>,
     /// The newest DM state the plant published (its camera image may not
@@ -231,6 +235,7 @@ impl SimCamera {
     pub fn new(bus: &Bus, size: usize, model: CameraModel, seed: u64) -> Result<Self, HwError> {
         Ok(SimCamera {
             state: bus.subscriber::<SimState>()?,
+            ask: bus.msg_publisher::<SimExposeTopic>()?,
             latest: None,
             newest: NO_SEQ,
             model,
@@ -247,20 +252,33 @@ impl SimCamera {
     }
 
     /// Waits (up to `timeout`) until the camera image of the newest state
-    /// has come.
+    /// has come, asking the plant for it (again every [`RESEND`]: a plant
+    /// that starts late or restarts still answers).
     fn current_image(&mut self, timeout: Duration) -> Result<(), HwError> {
         self.refresh()?;
-        let (mut newest, mut latest) = (self.newest, self.latest.take());
-        let got = if image_of(newest, &latest) {
-            Ok(())
-        } else {
-            wait_state(&self.state, timeout, "camera (plant)", |h, p| {
+        let end = Instant::now() + timeout;
+        while !image_of(self.newest, &self.latest) {
+            self.ask.send(&SimExpose {
+                dm_applied_seq: self.newest,
+                t_write_ns: now_ns(),
+            })?;
+            let (mut newest, mut latest) = (self.newest, self.latest.take());
+            let wait = end.saturating_duration_since(Instant::now()).min(RESEND);
+            let got = wait_state(&self.state, wait, "camera (plant)", |h, p| {
                 absorb(&mut newest, &mut latest, h, p);
                 image_of(newest, &latest).then_some(())
-            })
-        };
-        (self.newest, self.latest) = (newest, latest);
-        got
+            });
+            (self.newest, self.latest) = (newest, latest);
+            match got {
+                Ok(()) => return Ok(()),
+                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
+                Err(HwError::Timeout { device, .. }) => {
+                    return Err(HwError::Timeout { device, timeout });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
     }
 }
 

@@ -7,7 +7,8 @@
 //! over the bus (`efcctl run`, [`bus_run`]) and the loop in one process
 //! (`efcctl simulate`, [`sim_run`], run by [`sim_loop`]), and its bus recording, a file that only
 //! ever holds whole records ([`record_file`]). [`analysis`] reads a
-//! recording back: where an iteration's time went, hop by hop.
+//! recording back: where an iteration's time went, hop by hop; [`budget`]
+//! the loop's wall time against the bench's physics.
 //! [`observe`] is `efcctl run`'s observer: it starts the run, follows it,
 //! decides why it stopped and whether the supervisor was lost, and ends it
 //! with its products and messages; [`run_config`] checks and keeps the
@@ -26,6 +27,7 @@
 //! ```
 
 pub mod analysis;
+pub mod budget;
 pub mod bus_opts;
 pub mod bus_run;
 pub mod calibration;

@@ -5,6 +5,10 @@
 //!
 //! * `propagation`: DM command → surface → pupil field → vortex → fibxel
 //!   (the Lyot stop and the fiber overlap through the precomputed Lyot mode);
+//! * `fibxel_floor`: the same fibxel without a propagation — DM surface,
+//!   pupil phasor and the inner product with the fiber's pupil-plane mode
+//!   (`efc_optics::FiberFloor`), as the plant, model and estimator compute
+//!   it where no image is needed;
 //! * `camera_image`: the same plus the Lyot stop, the MFT onto the camera
 //!   grid and |E|²;
 //! * `jacobian`: the fibxel Jacobian at a DM command by efc's adjoint
@@ -13,7 +17,8 @@
 //! * `iteration`: one fiber-EFC iteration with the configured probe pairs
 //!   on the model (`engine::LoopModel`): relinearisation (Jacobian of the
 //!   controlled actuators and its SVD), the unprobed and 2·pairs probed
-//!   propagations, the probe plan, the pairwise estimate and the EFC step.
+//!   fibxels (at the floor, as the loop's model evaluates them), the probe
+//!   plan, the pairwise estimate and the EFC step.
 //!
 //! It also evaluates the aberration-free bench at the same DM command, the
 //! numbers the script checks HCIPy against: SMF NI, the camera image over the
@@ -25,7 +30,7 @@
 //! Run: `cargo run --release -p efc-wfsc --example time_optics -- --config
 //! config/hcst-t.toml --pupil-samples 128 [--repeats 15] [--warmup 3]`
 
-use efc_optics::{Aberrations, Band, Bench, BenchParams};
+use efc_optics::{Aberrations, Band, Bench, BenchParams, FiberFloor};
 use efc_wfsc::engine::LoopModel;
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use efc_wfsc::sim::{ControlParams, Mode};
@@ -153,6 +158,11 @@ fn run() -> Result<(), String> {
         let s = bench.dm().surface(&u);
         bench.propagate(0, &s).fibxels[0]
     });
+    let floor = FiberFloor::new(bench);
+    let fibxel_floor = median_time(w, r, || {
+        let s = bench.dm().surface(&u);
+        floor.channel_values(0, &s, [0.0, 0.0]).map(|x| x[0])
+    });
     let camera_image = median_time(w, r, || {
         let s = bench.dm().surface(&u);
         let out = bench.propagate(0, &s);
@@ -165,9 +175,8 @@ fn run() -> Result<(), String> {
     let p0 = bench.channels()[0].p0;
     let intensities = |cmd: &DVector<f64>| -> Vec<f64> {
         let s = bench.dm().surface(cmd);
-        bench
-            .propagate(0, &s)
-            .fibxels
+        engine
+            .element_values(0, &s)
             .iter()
             .map(|x| x.norm_sqr())
             .collect()
@@ -242,9 +251,9 @@ fn run() -> Result<(), String> {
          \"vortex\": {{\"charge\": {charge}, \"fft_pad\": {pad}, \"levels\": {lv}, \
          \"window_samples\": {ws}, \"level_scaling\": {ls}}}, \
          \"probe_pairs\": {pairs}, \"warmup\": {w}, \"repeats\": {r}, \
-         \"wall_s\": {{\"propagation\": {:e}, \"camera_image\": {:e}, \"jacobian\": {:e}, \
-         \"iteration\": {:e}}}, \"cpu_s\": {{\"propagation\": {:e}, \"camera_image\": {:e}, \
-         \"jacobian\": {:e}, \"iteration\": {:e}}}, \
+         \"wall_s\": {{\"propagation\": {:e}, \"fibxel_floor\": {:e}, \"camera_image\": {:e}, \
+         \"jacobian\": {:e}, \"iteration\": {:e}}}, \"cpu_s\": {{\"propagation\": {:e}, \
+         \"fibxel_floor\": {:e}, \"camera_image\": {:e}, \"jacobian\": {:e}, \"iteration\": {:e}}}, \
          \"iteration_smf_ni\": [{ni_before:e}, {ni_after:e}], \
          \"check\": {{\"command\": \"u_k = 1 nm sin(0.37 k)\", \"smf_ni\": {smf:e}, \
          \"fibxel_over_sqrt_p0\": [{xr:e}, {xi:e}], \"camera_sum_ni\": {cs:e}, \
@@ -252,10 +261,12 @@ fn run() -> Result<(), String> {
          \"jacobian_norm_illuminated_over_sqrt_p0_per_m\": {jni:e}, \
          \"coupling\": {cpl:e}, \"flat_floor_smf_ni\": {floor:e}}}}}",
         propagation.0,
+        fibxel_floor.0,
         camera_image.0,
         jacobian.0,
         iteration.0,
         propagation.1,
+        fibxel_floor.1,
         camera_image.1,
         jacobian.1,
         iteration.1,
