@@ -274,6 +274,26 @@ fn status_and_down_of_an_instance_not_up_leave_one_of_a_similar_name_alone() {
     live.working(launcher, &ALL, "after down of the other instance");
 }
 
+/// The files of prefix `params` once two looks 300 ms apart agree (at most
+/// 5 s): a live instance removes a finished client's files itself.
+fn settled_files(params: &efc_bus::BusParams) -> Vec<PathBuf> {
+    let t0 = Instant::now();
+    let look = || {
+        let mut f = params.files();
+        f.sort();
+        f
+    };
+    let mut last = look();
+    loop {
+        std::thread::sleep(Duration::from_millis(300));
+        let now = look();
+        if now == last || t0.elapsed() > Duration::from_secs(5) {
+            return now;
+        }
+        last = now;
+    }
+}
+
 /// Defect 1, the files: removal by plain name prefix let `down` of prefix
 /// `P` delete the files of a live instance of prefix `Pc_`; and the files of
 /// one prefix are shared by its instances.
@@ -293,7 +313,9 @@ fn down_of_one_instance_leaves_a_longer_prefix_and_its_own_prefix_working() {
     same.up(&["efc-plant"]);
 
     // Down of prefix P: the live instance of prefix Pc_ keeps its files.
-    let before = live.params.files();
+    // Its own processes remove what a finished client (`poke`) left, so the
+    // files are taken once that has settled: two looks 300 ms apart agree.
+    let before = settled_files(&live.params);
     assert!(!before.is_empty());
     let out = efcctl("down", &shorter.args(), &[]);
     assert_eq!(out.status.code(), Some(0));
@@ -481,7 +503,9 @@ fn a_killed_launcher_is_reported_and_down_still_stops_everything() {
         Command::new(env!("CARGO_BIN_EXE_efcctl"))
             .arg("run")
             .args(inst.args())
-            .args(["--iterations", "3", "--out", run_dir.to_str().unwrap()])
+            // Long enough (≈ 2.5 s at 65 ms per iteration) that the run is
+            // still going when the launcher watch (every 250 ms) looks.
+            .args(["--iterations", "40", "--out", run_dir.to_str().unwrap()])
             .stdout(std::fs::File::create(&out_path).unwrap())
             .stderr(std::fs::File::create(&err_path).unwrap())
             .spawn()

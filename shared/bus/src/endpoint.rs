@@ -305,9 +305,17 @@ impl BusParams {
         let before = self.files().len();
         let mut live = 0usize;
         let mut dead = Vec::new();
+        // Only this prefix's nodes: another prefix's dead nodes are its own.
+        use iceoryx2::node::NodeView;
+        let ours = |details: &Option<iceoryx2::node::NodeDetails>| {
+            details
+                .as_ref()
+                .is_none_or(|d| d.config().global.prefix == cfg.global.prefix)
+        };
         let _ = Node::<ipc::Service>::list(&cfg, |state| {
             match state {
-                NodeState::Dead(view) => dead.push(view),
+                NodeState::Dead(view) if ours(view.details()) => dead.push(view),
+                NodeState::Dead(_) => {}
                 // Inaccessible (another user's) and undefined (being
                 // created) nodes count as live.
                 _ => live += 1,

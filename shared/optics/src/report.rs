@@ -2,6 +2,7 @@
 //! over the band (what `efcctl model` prints).
 
 use crate::bench::Bench;
+use crate::floor::FiberFloor;
 use nalgebra::DMatrix;
 use serde::Serialize;
 
@@ -53,11 +54,26 @@ fn weighted(chs: &[ChannelReport], f: impl Fn(&Figures) -> &Vec<f64>) -> Vec<f64
 
 /// Evaluate the bench at DM surface `surface` [m].
 pub fn report(bench: &Bench, surface: &DMatrix<f64>) -> ModelReport {
+    report_with(bench, surface, None)
+}
+
+/// [`report`] with the SMF NI of every fiber from `floor` (built from
+/// `bench`: the fibxels from the pupil-plane modes, as the simulated
+/// bench computes them, equal to the propagated ones to rounding) and the
+/// camera's figures propagated.
+pub fn report_at_floor(bench: &Bench, floor: &FiberFloor, surface: &DMatrix<f64>) -> ModelReport {
+    report_with(bench, surface, Some(floor))
+}
+
+fn report_with(bench: &Bench, surface: &DMatrix<f64>, floor: Option<&FiberFloor>) -> ModelReport {
     let channels: Vec<ChannelReport> = (0..bench.channels().len())
         .map(|c| {
             let ch = &bench.channels()[c];
             let out = bench.propagate(c, surface);
-            let ni = bench.normalized_intensities(c, &out);
+            let mut ni = bench.normalized_intensities(c, &out);
+            if let Some(x) = floor.and_then(|f| f.channel_values(c, surface, [0.0, 0.0])) {
+                ni.smf = x.iter().map(|x| x.norm_sqr() / ch.p0).collect();
+            }
             ChannelReport {
                 wavelength_nm: ch.wavelength_m * 1e9,
                 weight: ch.weight,

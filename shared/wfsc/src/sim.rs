@@ -20,7 +20,7 @@ use crate::metrics::{DmStats, dm_stats, estimate_error};
 pub use crate::plant::PlantParams;
 use crate::probes::ProbeParams;
 use efc_optics::chain::lyot_mode;
-use efc_optics::report::{Figures, report};
+use efc_optics::report::{Figures, report_at_floor};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
     Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, LinearOperator, ParamError,
@@ -269,6 +269,8 @@ pub struct Simulation {
     /// In fiber mode, the truth's fibxels at the control wavelengths without
     /// a propagation.
     truth_floor: Option<FiberFloor>,
+    /// The truth's fibxels at the evaluation wavelengths (for the records).
+    eval_floor: FiberFloor,
     /// Current DM command [m] (all actuators).
     pub command: DVector<f64>,
 }
@@ -316,6 +318,7 @@ impl Simulation {
             })
             .collect();
         let truth_floor = (settings.mode == Mode::Fiber).then(|| FiberFloor::new(&truth_ctrl));
+        let eval_floor = FiberFloor::new(&truth_eval);
         Ok(Simulation {
             command: DVector::zeros(n_act),
             engine,
@@ -326,6 +329,7 @@ impl Simulation {
             rng,
             truth_elements,
             truth_floor,
+            eval_floor,
         })
     }
 
@@ -400,7 +404,13 @@ impl Simulation {
     }
 
     fn figures(&self) -> (Vec<(f64, Figures)>, Figures) {
-        let r = report(&self.truth_eval, &self.true_surface(&self.command));
+        // The SMF NI as the simulated bench computes it (efc-plant), so
+        // that the loop in one process and over the bus agree to the bit.
+        let r = report_at_floor(
+            &self.truth_eval,
+            &self.eval_floor,
+            &self.true_surface(&self.command),
+        );
         let per = r
             .channels
             .into_iter()
