@@ -334,6 +334,20 @@ fn cases(base: &str) -> Vec<Case> {
             "dm.watch[0]", "`efc-supervisr` is no daemon of efc"),
         case("the DM writer watching itself", vec![set("dm.watch", Value::Array(vec!["efc-dm".into()]))],
             "dm.watch[0]", "efc-dm cannot watch itself"),
+        // Measured aberration maps: the file is read relative to the
+        // configuration's directory, and named with the reason.
+        case("a phase map that is not there",
+            vec![set("optics.aberrations.phase_map.file", "absent.fits"), set("optics.aberrations.phase_map.unit", "rad")],
+            "optics.aberrations.phase_map.file", "absent.fits: cannot read: No such file"),
+        case("a phase map that is no FITS file (the configuration itself)",
+            vec![set("optics.aberrations.phase_map.file", "config.toml"), set("optics.aberrations.phase_map.unit", "rad")],
+            "optics.aberrations.phase_map.file", "config.toml: invalid FITS at byte 0"),
+        case("a phase map of an unknown unit",
+            vec![set("optics.aberrations.phase_map.file", "absent.fits"), set("optics.aberrations.phase_map.unit", "furlong")],
+            "optics.aberrations.phase_map.unit", "unknown variant `furlong`"),
+        case("the truth's extra amplitude map not there",
+            vec![set("plant.extra_aberrations.amplitude_map.file", "absent.fits")],
+            "plant.extra_aberrations.amplitude_map.file", "absent.fits: cannot read: No such file"),
     ]);
     // An unknown key in every section, and at the top level.
     for section in [
@@ -349,6 +363,8 @@ fn cases(base: &str) -> Vec<Case> {
         "optics.aberrations",
         "optics.aberrations.surfaces[7]",
         "optics.aberrations.amplitude",
+        "optics.aberrations.phase_map",
+        "optics.aberrations.amplitude_map",
         "optics.metrics",
         "bands",
         "bands.mono",
@@ -358,6 +374,7 @@ fn cases(base: &str) -> Vec<Case> {
         "plant",
         "plant.photodiode",
         "plant.camera",
+        "plant.extra_aberrations",
         "bus",
         "dm",
         "photodiode",

@@ -10,7 +10,9 @@
 //! keys are rejected, so a typo never silently falls back to a default. No
 //! key takes a non-finite number: a TOML `nan`, `inf` or `-inf` anywhere is
 //! rejected with its full key path (array elements as `[i]`). Syntax errors
-//! carry the line and column (1-based, columns in characters).
+//! carry the line and column (1-based, columns in characters). Files the
+//! configuration names (the measured aberration maps, [`maps`]) are read
+//! when it is loaded, relative to its directory.
 //! [`Config::from_toml`] is the entry point from text (the fuzz target
 //! `config_parse` drives it); it never panics, whatever the text.
 //!
@@ -22,6 +24,8 @@
 //! assert_eq!(broad.wavelengths_m.len(), 5);
 //! ```
 #![deny(missing_docs)]
+
+pub mod maps;
 
 use efc_bus::{BusParams, Sizing};
 use efc_hw::devices::{CameraParams, DmWriterParams, PhotodiodeParams};
@@ -263,7 +267,8 @@ impl ConfigError {
 }
 
 impl Config {
-    /// Read and validate the file at `path`.
+    /// Read and validate the file at `path`; the files it names (the
+    /// measured aberration maps) are relative to its directory.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
             path: path.display().to_string(),
@@ -272,9 +277,20 @@ impl Config {
         Self::from_toml(&text, &path.display().to_string())
     }
 
-    /// Parse and validate TOML text; `origin` names it in errors.
+    /// Parse and validate TOML text; `origin` names it in errors and is the
+    /// path the files it names are relative to (their directory is
+    /// `origin`'s, as for [`Config::load`]).
     pub fn from_toml(text: &str, origin: &str) -> Result<Config, ConfigError> {
-        let cfg: Config = toml::from_str(text).map_err(|e| {
+        let dir = Path::new(origin).parent().unwrap_or(Path::new(""));
+        Self::from_toml_in(text, origin, dir)
+    }
+
+    /// Parse TOML text, read the files it names relative to `dir` (the
+    /// aberration maps of `[optics.aberrations]`, `[plant.aberrations]` and
+    /// `[plant.extra_aberrations]`, see [`maps`]) and validate; `origin`
+    /// names the text in errors. The daemons give their `--config-dir`.
+    pub fn from_toml_in(text: &str, origin: &str, dir: &Path) -> Result<Config, ConfigError> {
+        let mut cfg: Config = toml::from_str(text).map_err(|e| {
             let key = locate_key(text, &e);
             ConfigError::Parse {
                 path: origin.to_string(),
@@ -282,11 +298,13 @@ impl Config {
                 reason: e.message().to_string() + &location(text, &e),
             }
         })?;
-        cfg.validate().map_err(|e| ConfigError::Invalid {
+        let invalid = |e: ParamError| ConfigError::Invalid {
             path: origin.to_string(),
             key: e.key,
             reason: e.reason,
-        })?;
+        };
+        maps::read_all(&mut cfg, dir).map_err(invalid)?;
+        cfg.validate().map_err(invalid)?;
         Ok(cfg)
     }
 
@@ -459,9 +477,15 @@ impl Config {
     }
 
     /// The truth bench (`[optics]` with `[plant]`'s aberrations, Lyot shift
-    /// and fiber offset) must pass the same rules as the model; the error
-    /// names the `[plant]` key that broke it.
+    /// and fiber offset) must pass the same rules as the model, and its
+    /// extra aberrations their own; the error names the `[plant]` key that
+    /// broke it.
     fn validate_truth(&self) -> Result<(), ParamError> {
+        if let Some(extra) = &self.plant.extra_aberrations {
+            extra
+                .validate(self.optics.pupil_samples)
+                .map_err(|e| e.prefixed("plant.extra_aberrations"))?;
+        }
         let Err(e) = self.plant.truth_params(&self.optics).validate() else {
             return Ok(());
         };

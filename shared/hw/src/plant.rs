@@ -118,7 +118,7 @@ impl Plant {
             key: e.key,
             reason: e.reason,
         })?;
-        let truth = Bench::new(&plant.truth_params(model), band)?;
+        let truth = plant.truth_bench(model, band)?;
         let eta = plant.opposite_polarization;
         let opposite = (eta > 0.0).then(|| {
             let mut vp = truth.params().coronagraph.vortex.clone();

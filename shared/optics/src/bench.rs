@@ -23,7 +23,7 @@ use crate::fiber::FiberMode;
 use crate::grid::{C64, Field, Grid};
 use crate::mft::Mft;
 use crate::operator::LinearOperator;
-use crate::params::{Band, BenchParams, ParamError};
+use crate::params::{AberrationParams, Band, BenchParams, ParamError};
 use crate::stops::{Stop, circle, lyot_stop};
 use crate::vortex::Vortex;
 use nalgebra::{DMatrix, DVector};
@@ -76,25 +76,50 @@ impl Aberrations {
         }
     }
 
-    /// Draw the maps described by `params.aberrations` (seeded).
-    pub fn generate(params: &BenchParams) -> Self {
-        let grid = Grid::pupil(params.pupil_samples);
+    /// The maps described by `params.aberrations` on its pupil grid: the
+    /// seeded PSD maps plus the measured ones (see [`Aberrations::of`]).
+    pub fn generate(params: &BenchParams) -> Result<Self, BenchError> {
+        Self::of(&params.aberrations, params.pupil_samples, params.lambda0_nm)
+            .map_err(|e| BenchError::Param(e.prefixed("aberrations")))
+    }
+
+    /// The maps of `ab` on the pupil grid of `n` samples, λ0 = `lambda0_nm`
+    /// [nm]: phase = Σ 4π s/λ0 over the seeded surfaces + the measured
+    /// `phase_map` at λ0; amplitude a = the seeded `amplitude` map + the
+    /// measured `amplitude_map` (each resampled as [`crate::measured`]
+    /// says). A measured map that was not read is an error (its key
+    /// relative to the aberrations' table).
+    pub fn of(ab: &AberrationParams, n: usize, lambda0_nm: f64) -> Result<Self, ParamError> {
+        let grid = Grid::pupil(n);
         let pupil = circle(&grid, 1.0, 0.0, 0.0);
-        let n = grid.n;
-        let lambda0 = params.lambda0_nm * 1e-9;
+        let lambda0 = lambda0_nm * 1e-9;
         let mut phase = DMatrix::zeros(n, n);
-        for s in &params.aberrations.surfaces {
+        for s in &ab.surfaces {
             let surf = power_law_map(&s.psd(), &grid, &pupil);
             phase += surf * (4.0 * std::f64::consts::PI / lambda0);
         }
-        let amplitude = match &params.aberrations.amplitude {
+        if let Some(m) = &ab.phase_map {
+            phase += m.phase_rad("phase_map", n, lambda0_nm)?;
+        }
+        let mut amplitude = match &ab.amplitude {
             Some(a) => power_law_map(&a.psd(), &grid, &pupil),
             None => DMatrix::zeros(n, n),
         };
-        Aberrations {
+        if let Some(m) = &ab.amplitude_map {
+            amplitude += m.amplitude("amplitude_map", n)?;
+        }
+        Ok(Aberrations {
             phase_rad: phase,
             amplitude,
-        }
+        })
+    }
+
+    /// These maps plus `other`'s (phase and fractional amplitude summed),
+    /// on the same grid.
+    pub fn plus(mut self, other: &Aberrations) -> Self {
+        self.phase_rad += &other.phase_rad;
+        self.amplitude += &other.amplitude;
+        self
     }
 
     /// Check shapes against a pupil grid of `n` samples and finiteness.
@@ -205,7 +230,7 @@ impl Bench {
     /// Build the bench for `band` with aberrations drawn from the parameters.
     pub fn new(params: &BenchParams, band: &Band) -> Result<Self, BenchError> {
         params.validate()?;
-        let ab = Aberrations::generate(params);
+        let ab = Aberrations::generate(params)?;
         Self::with_aberrations(params, band, &ab)
     }
 

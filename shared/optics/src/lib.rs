@@ -37,6 +37,7 @@ pub mod fft2;
 pub mod fiber;
 pub mod floor;
 pub mod grid;
+pub mod measured;
 pub mod mft;
 pub mod operator;
 pub mod params;

@@ -5,6 +5,7 @@
 use crate::aberrations::PsdMapParams;
 use crate::dm::DmParams;
 use crate::fiber::FiberParams;
+use crate::measured::{AmplitudeMapFile, PhaseMapFile};
 use crate::stops::LyotParams;
 use crate::vortex::VortexParams;
 use serde::{Deserialize, Serialize};
@@ -121,6 +122,65 @@ pub struct AberrationParams {
     /// Amplitude error, E = A (1 + a) e^{iφ}.
     #[serde(default)]
     pub amplitude: Option<AmplitudeMapParams>,
+    /// A measured phase map (FITS), added to the surfaces' phase.
+    #[serde(default)]
+    pub phase_map: Option<PhaseMapFile>,
+    /// A measured fractional amplitude map a (FITS), added to `amplitude`'s.
+    #[serde(default)]
+    pub amplitude_map: Option<AmplitudeMapFile>,
+}
+
+impl AberrationParams {
+    /// Check every value (keys relative to the aberrations' table) for a
+    /// pupil grid of `pupil_samples` samples across.
+    pub fn validate(&self, pupil_samples: usize) -> Result<(), ParamError> {
+        for (i, s) in self.surfaces.iter().enumerate() {
+            let key = format!("surfaces[{i}]");
+            finite_in(
+                &format!("{key}.rms_nm"),
+                s.rms_nm,
+                0.0,
+                1e4,
+                "in [0, 10000] nm",
+            )?;
+            finite_in(&format!("{key}.index"), s.index, 0.0, 6.0, "in [0, 6]")?;
+            if let Some(k) = s.knee_cycles_per_d {
+                finite_in(
+                    &format!("{key}.knee_cycles_per_d"),
+                    k,
+                    0.01,
+                    1e3,
+                    "in [0.01, 1000] cycles/D",
+                )?;
+            }
+        }
+        if let Some(a) = &self.amplitude {
+            finite_in(
+                "amplitude.rms_fraction",
+                a.rms_fraction,
+                0.0,
+                0.5,
+                "in [0, 0.5]",
+            )?;
+            finite_in("amplitude.index", a.index, 0.0, 6.0, "in [0, 6]")?;
+            if let Some(k) = a.knee_cycles_per_d {
+                finite_in(
+                    "amplitude.knee_cycles_per_d",
+                    k,
+                    0.01,
+                    1e3,
+                    "in [0.01, 1000] cycles/D",
+                )?;
+            }
+        }
+        if let Some(m) = &self.phase_map {
+            m.validate("phase_map", pupil_samples)?;
+        }
+        if let Some(m) = &self.amplitude_map {
+            m.validate("amplitude_map", pupil_samples)?;
+        }
+        Ok(())
+    }
 }
 
 /// Regions used by the normalized intensities.
@@ -449,51 +509,9 @@ impl BenchParams {
                 format!("must be in 8..=4096, got {}", c.n_pixels),
             ));
         }
-        for (i, s) in self.aberrations.surfaces.iter().enumerate() {
-            let key = format!("aberrations.surfaces[{i}]");
-            finite_in(
-                &format!("{key}.rms_nm"),
-                s.rms_nm,
-                0.0,
-                1e4,
-                "in [0, 10000] nm",
-            )?;
-            finite_in(&format!("{key}.index"), s.index, 0.0, 6.0, "in [0, 6]")?;
-            if let Some(k) = s.knee_cycles_per_d {
-                finite_in(
-                    &format!("{key}.knee_cycles_per_d"),
-                    k,
-                    0.01,
-                    1e3,
-                    "in [0.01, 1000] cycles/D",
-                )?;
-            }
-        }
-        if let Some(a) = &self.aberrations.amplitude {
-            finite_in(
-                "aberrations.amplitude.rms_fraction",
-                a.rms_fraction,
-                0.0,
-                0.5,
-                "in [0, 0.5]",
-            )?;
-            finite_in(
-                "aberrations.amplitude.index",
-                a.index,
-                0.0,
-                6.0,
-                "in [0, 6]",
-            )?;
-            if let Some(k) = a.knee_cycles_per_d {
-                finite_in(
-                    "aberrations.amplitude.knee_cycles_per_d",
-                    k,
-                    0.01,
-                    1e3,
-                    "in [0.01, 1000] cycles/D",
-                )?;
-            }
-        }
+        self.aberrations
+            .validate(self.pupil_samples)
+            .map_err(|e| e.prefixed("aberrations"))?;
         finite_in(
             "metrics.aperture_radius_lam0_d",
             self.metrics.aperture_radius_lam0_d,

@@ -50,6 +50,7 @@ fn params(n: usize) -> BenchParams {
                 knee_cycles_per_d: Some(5.0),
             }],
             amplitude: None,
+            ..Default::default()
         },
         metrics: MetricParams {
             aperture_radius_lam0_d: 0.7,

@@ -92,8 +92,24 @@ pub fn aberrations(
 ) -> Result<(Aberrations, String), RunsError> {
     let n = optics.pupil_samples;
     let Some(p) = req.phase else {
-        let desc = "generated from [optics.aberrations]".to_string();
-        return Ok((Aberrations::generate(optics), desc));
+        let ab = Aberrations::of(&optics.aberrations, n, optics.lambda0_nm).map_err(|e| {
+            let e = e.prefixed("optics.aberrations");
+            RunsError::Input(format!("{}: {e}", req.config.display()))
+        })?;
+        let files = [
+            optics.aberrations.phase_map.as_ref().map(|m| &m.file),
+            optics.aberrations.amplitude_map.as_ref().map(|m| &m.file),
+        ];
+        let files: Vec<String> = files
+            .into_iter()
+            .flatten()
+            .map(|f| f.display().to_string())
+            .collect();
+        let desc = match files.is_empty() {
+            true => "generated from [optics.aberrations]".to_string(),
+            false => format!("from [optics.aberrations] with {}", files.join(", ")),
+        };
+        return Ok((ab, desc));
     };
     let phase_rad = read_pupil_map(p, "phase", n)?;
     let amplitude = match req.amplitude {
@@ -219,6 +235,84 @@ mod tests {
     use super::*;
     use crate::sim_run::tests::figures;
     use efc_optics::report::ChannelReport;
+
+    /// `text` without the tables whose header line is one of `headers`
+    /// (a table runs to the next header line).
+    fn without_tables(text: &str, headers: &[&str]) -> String {
+        let mut keep = true;
+        let mut out = String::new();
+        for line in text.lines() {
+            if line.starts_with('[') {
+                keep = !headers.contains(&line.trim());
+            }
+            if keep {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+        out
+    }
+
+    /// The round trip of the measured maps: `efcctl model --save-dir`
+    /// writes the shipped bench's seeded maps; a configuration without the
+    /// PSD maps that names those files as `phase_map` (rad at λ0) and
+    /// `amplitude_map` gives the same bench: every SMF NI per wavelength
+    /// equal to 1e-12 relative (the maps are read back bit for bit).
+    #[test]
+    fn the_saved_maps_read_back_as_file_maps_give_the_same_bench() {
+        let dir = crate::scratch("maps-round-trip");
+        let shipped = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/hcst-t.toml"
+        ));
+        let cfg = Config::load(shipped).unwrap();
+        let req = |config, save_dir| ModelRequest {
+            config,
+            phase: None,
+            amplitude: None,
+            bands: &[BandKind::Mono],
+            save_dir,
+        };
+        let seeded = evaluate(&cfg, &req(shipped, Some(&dir))).unwrap();
+        let text = std::fs::read_to_string(shipped).unwrap();
+        let mut text = without_tables(
+            &text,
+            &[
+                "[[optics.aberrations.surfaces]]",
+                "[optics.aberrations.amplitude]",
+            ],
+        );
+        text.push_str(
+            "\n[optics.aberrations.phase_map]\nfile = \"aberration_phase.fits\"\nunit = \"rad\"\n\
+             \n[optics.aberrations.amplitude_map]\nfile = \"aberration_amplitude.fits\"\n",
+        );
+        let path = dir.join("config.toml");
+        std::fs::write(&path, text).unwrap();
+        let files = Config::load(&path).unwrap();
+        assert!(files.optics.aberrations.surfaces.is_empty());
+        assert!(files.optics.aberrations.amplitude.is_none());
+        let read = evaluate(&files, &req(&path, None)).unwrap();
+        assert_eq!(
+            read.aberrations,
+            "from [optics.aberrations] with aberration_phase.fits, aberration_amplitude.fits"
+        );
+        let ni = |o: &ModelOutput| -> Vec<f64> {
+            let r = &o.bands[0].report;
+            r.channels
+                .iter()
+                .flat_map(|c| c.figures.smf_ni.clone())
+                .chain(r.band.smf_ni.clone())
+                .collect()
+        };
+        let (a, b) = (ni(&seeded), ni(&read));
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= 1e-12 * x.abs(), "{x} vs {y}");
+        }
+        let (fa, fb) = (&seeded.bands[0].report.band, &read.bands[0].report.band);
+        assert!((fa.p0 - fb.p0).abs() <= 1e-12 * fa.p0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn both_bands_are_mono_then_broad() {

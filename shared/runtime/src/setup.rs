@@ -15,7 +15,7 @@ pub struct DaemonArgs {
     #[arg(long)]
     pub config: PathBuf,
     /// Directory that the configuration's relative paths (`dm.flat_file`,
-    /// `control.jacobian_file`) are relative to (default: the
+    /// `control.jacobian_file`, the aberration maps' `file`) are relative to (default: the
     /// configuration's own). The launcher hands its daemons a copy of the
     /// configuration and the original's directory here.
     #[arg(long)]
@@ -131,7 +131,8 @@ impl DaemonArgs {
                 "{origin}: cannot read: stream did not contain valid UTF-8"
             ))
         })?;
-        let config = Config::from_toml(&text, &origin).map_err(|e| ConfigInvalid(e.to_string()))?;
+        let config = Config::from_toml_in(&text, &origin, &self.config_dir())
+            .map_err(|e| ConfigInvalid(e.to_string()))?;
         let bus_params = config.bus.clone().overridden(
             self.instance.as_deref(),
             self.prefix.as_deref(),

@@ -9,7 +9,7 @@
 use crate::noise::{CameraNoise, PhotodiodeNoise};
 use efc_optics::params::AberrationParams;
 use efc_optics::rng::SeededRng;
-use efc_optics::{BenchParams, ParamError};
+use efc_optics::{Aberrations, Band, Bench, BenchError, BenchParams, ParamError};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
@@ -17,9 +17,15 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantParams {
-    /// The truth's own aberrations (default: the model's).
+    /// The truth's own aberrations (default: the model's), replacing them.
     #[serde(default)]
     pub aberrations: Option<AberrationParams>,
+    /// Aberrations of the truth only, added to the truth's (the model's, or
+    /// `aberrations` when given): e.g. a measured map's error, or the
+    /// seeded maps the model does not know (`[plant.extra_aberrations]`,
+    /// the same keys as `[optics.aberrations]`).
+    #[serde(default)]
+    pub extra_aberrations: Option<AberrationParams>,
     /// RMS of per-actuator gain errors (fraction; 0.05 = 5 %).
     #[serde(default)]
     pub actuator_gain_rms: f64,
@@ -152,6 +158,22 @@ impl PlantParams {
             f.position_lam0_d[1] += self.fiber_offset_lam0_d[1];
         }
         p
+    }
+
+    /// The truth bench over `band`: [`Self::truth_params`] of `model` with
+    /// the truth's aberrations plus `extra_aberrations` (an error names its
+    /// key relative to `[plant]` for the extra maps, to `[optics]` else).
+    pub fn truth_bench(&self, model: &BenchParams, band: &Band) -> Result<Bench, BenchError> {
+        let p = self.truth_params(model);
+        p.validate()?;
+        let mut ab = Aberrations::generate(&p)?;
+        if let Some(extra) = &self.extra_aberrations {
+            let n = p.pupil_samples;
+            let key = |e: ParamError| BenchError::Param(e.prefixed("extra_aberrations"));
+            extra.validate(n).map_err(key)?;
+            ab = ab.plus(&Aberrations::of(extra, n, p.lambda0_nm).map_err(key)?);
+        }
+        Bench::with_aberrations(&p, band, &ab)
     }
 
     /// The truth's DM gain per actuator (1 = the model's), `n_actuators`

@@ -285,12 +285,11 @@ impl Simulation {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
-        let truth_params = settings.plant.truth_params(model_params);
-        let truth_eval = Bench::new(&truth_params, eval_band)?;
+        let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
         let truth_ctrl = if eval_band == control_band {
             truth_eval.clone()
         } else {
-            Bench::new(&truth_params, control_band)?
+            settings.plant.truth_bench(model_params, control_band)?
         };
         let n_act = model.dm().n_actuators();
         let mut rng = SeededRng::new(settings.seed);
