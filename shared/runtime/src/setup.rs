@@ -178,3 +178,64 @@ impl Setup {
         Ok(Node { bus, heartbeat })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    /// A daemon reads the configuration's map files relative to
+    /// `--config-dir` (the launcher's copy runs beside the original's
+    /// files), else relative to the configuration's own directory.
+    #[test]
+    fn the_maps_are_read_relative_to_the_config_dir() {
+        let root = std::env::temp_dir().join(format!("efc-runtime-maps-{}", std::process::id()));
+        let (copy, orig) = (root.join("state"), root.join("orig"));
+        for d in [&copy, &orig] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        let img = efc_io::Image {
+            width: 128,
+            height: 128,
+            data: vec![0.0; 128 * 128],
+        };
+        efc_io::fits::write(&orig.join("m.fits"), &img, efc_io::fits::Bitpix::F64, &[]).unwrap();
+        let shipped = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../config/hcst-t.toml"
+        ))
+        .unwrap();
+        let config = copy.join("config.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "{shipped}\n[optics.aberrations.phase_map]\nfile = \"m.fits\"\nunit = \"rad\"\n"
+            ),
+        )
+        .unwrap();
+        let args = |dir: Option<&Path>| {
+            let mut v = vec!["efc-x".into(), "--config".into(), config.clone()];
+            if let Some(d) = dir {
+                v.extend(["--config-dir".into(), d.to_path_buf()]);
+            }
+            DaemonArgs::parse_from(v)
+        };
+        let s = args(Some(&orig)).setup().unwrap();
+        let map = s
+            .config
+            .optics
+            .aberrations
+            .phase_map
+            .unwrap()
+            .loaded
+            .unwrap();
+        assert_eq!(map.path, orig.join("m.fits"));
+        let e = args(None).setup().err().unwrap().to_string();
+        let beside = copy.join("m.fits").display().to_string();
+        assert!(
+            e.contains("optics.aberrations.phase_map.file") && e.contains(&beside),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}
