@@ -152,9 +152,19 @@ impl Dm {
     /// Apply the DM's reflective phase of surface `s` [m] to a field.
     pub fn apply(field: &mut Field, surface: &DMatrix<f64>, wavelength_m: f64) {
         let k = 4.0 * std::f64::consts::PI / wavelength_m;
-        field
-            .data
-            .zip_apply(surface, |v, s| *v *= C64::from_polar(1.0, k * s));
+        // In chunks, so that the phasor loop vectorises (crate::phasor).
+        const CHUNK: usize = 256;
+        let (mut th, mut sin, mut cos) = ([0.0; CHUNK], [0.0; CHUNK], [0.0; CHUNK]);
+        debug_assert_eq!(field.data.shape(), surface.shape());
+        let values = field.data.as_mut_slice().chunks_mut(CHUNK);
+        for (v, s) in values.zip(surface.as_slice().chunks(CHUNK)) {
+            let len = v.len();
+            th[..len].iter_mut().zip(s).for_each(|(t, s)| *t = k * s);
+            crate::phasor::sin_cos_into(&th[..len], &mut sin[..len], &mut cos[..len]);
+            for ((v, s), c) in v.iter_mut().zip(&sin[..len]).zip(&cos[..len]) {
+                *v *= C64::new(*c, *s);
+            }
+        }
     }
 }
 

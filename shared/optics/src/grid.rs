@@ -125,13 +125,22 @@ impl Field {
     /// ∫ conj(a) b da (both fields must share a grid).
     pub fn inner(&self, other: &Field) -> C64 {
         debug_assert_eq!(self.grid.n, other.grid.n);
-        let s: C64 = self
-            .data
+        // Four partial sums, so the additions do not wait on each other.
+        let mut acc = [C64::new(0.0, 0.0); 4];
+        let (a, b) = (self.data.as_slice(), other.data.as_slice());
+        let (a4, b4) = (a.chunks_exact(4), b.chunks_exact(4));
+        let tail: C64 = a4
+            .remainder()
             .iter()
-            .zip(other.data.iter())
+            .zip(b4.remainder())
             .map(|(a, b)| a.conj() * b)
             .sum();
-        s * self.grid.area()
+        for (a, b) in a4.zip(b4) {
+            for k in 0..4 {
+                acc[k] += a[k].conj() * b[k];
+            }
+        }
+        (acc[0] + acc[1] + acc[2] + acc[3] + tail) * self.grid.area()
     }
 
     /// Total power ∫|E|² da.

@@ -59,4 +59,4 @@ pub use params::{Band, BandParams, BenchParams, ParamError};
 pub use pixel::Pixel;
 pub use report::{ModelReport, report};
 pub use stops::Stop;
-pub use vortex::{Vortex, VortexParams};
+pub use vortex::{Vortex, VortexLevels, VortexParams};

@@ -16,14 +16,24 @@
 //! form a partition of unity, so the levels sum to the whole mask, each level
 //! sampling its annulus finely enough. Every level is A_iᴴ diag(M_i) A_i, so
 //! the adjoint is the same computation with the conjugate masks.
+//!
+//! [`VortexLevels`] computes the levels one by one. Each level is a
+//! convolution in the pupil plane (A_i is a Fourier transform on a uniform
+//! grid), so their sum is one convolution kernel; [`Vortex`], the operator
+//! the bench uses, is built from [`VortexLevels`] once and applies that
+//! kernel by FFTs of twice the pupil samples. Its cost (≈ 0.4 ms at N = 128,
+//! ≈ 2 ms at N = 256, one core) is the same for any sampling; only the build
+//! grows with it (`examples/vortex_sampling.rs` measures accuracy against
+//! cost).
 
 use crate::fft2::{Fft2, bin_frequency};
 use crate::grid::{C64, Field, Grid};
 use crate::mft::Mft;
 use crate::operator::LinearOperator;
 use nalgebra::DMatrix;
-use rustfft::FftDirection;
+use rustfft::{Fft, FftDirection, FftPlanner};
 use serde::{Deserialize, Serialize};
+use std::sync::{Arc, Mutex};
 
 /// Vortex mask and numerical sampling (the `[optics.coronagraph]` table's
 /// mask part).
@@ -97,10 +107,11 @@ struct Level {
     mask: DMatrix<C64>,
 }
 
-/// The vortex coronagraph's focal-plane mask as an operator from the pupil
-/// field to the Lyot-plane field (before the Lyot stop), both on the pupil grid.
+/// The multi-resolution vortex computed directly, level by level (the
+/// module doc): the reference [`Vortex`] is built from and tested against,
+/// and the cost model of the sampling study (`examples/vortex_sampling.rs`).
 #[derive(Clone, Debug)]
-pub struct Vortex {
+pub struct VortexLevels {
     grid: Grid,
     pad: usize,
     fwd: Fft2,
@@ -109,7 +120,7 @@ pub struct Vortex {
     levels: Vec<Level>,
 }
 
-impl Vortex {
+impl VortexLevels {
     /// Build the operator for pupil grid `grid` (units D, sampled across D).
     pub fn new(params: &VortexParams, grid: Grid) -> Self {
         let n = grid.n;
@@ -146,7 +157,7 @@ impl Vortex {
                 }
             })
             .collect();
-        Vortex {
+        VortexLevels {
             grid,
             pad,
             fwd: Fft2::new(pad, FftDirection::Forward),
@@ -167,7 +178,9 @@ impl Vortex {
         let lv: f64 = self
             .levels
             .iter()
-            .map(|l| 2.0 * l.mft.flops() + 6.0 * (l.mft.output().n as f64).powi(2))
+            .map(|l| {
+                l.mft.flops() + l.mft.adjoint_flops() + 6.0 * (l.mft.output().n as f64).powi(2)
+            })
             .sum();
         ffts + mask + lv
     }
@@ -202,15 +215,320 @@ impl Vortex {
     }
 }
 
-impl LinearOperator for Vortex {
-    type Domain = Field;
-    type Range = Field;
+/// The operator of a type whose `apply(e, conj)` applies the masks
+/// (`conj = false`) or their conjugates, which is the adjoint (module doc).
+macro_rules! masked_operator {
+    ($t:ty) => {
+        impl LinearOperator for $t {
+            type Domain = Field;
+            type Range = Field;
 
-    fn forward(&self, e: &Field) -> Field {
-        self.apply(e, false)
+            fn forward(&self, e: &Field) -> Field {
+                self.apply(e, false)
+            }
+
+            fn adjoint(&self, e: &Field) -> Field {
+                self.apply(e, true)
+            }
+        }
+    };
+}
+
+masked_operator!(VortexLevels);
+
+/// Rows of the Q × Q spectrum transformed at a time (a block of Q = 512 is
+/// 64 KiB: it stays in L2 between the forward and inverse row FFTs).
+const ROW_BLOCK: usize = 8;
+
+/// Padding of the column pass's leading dimension: a stride of Q complex
+/// values (a power of two) would map a row's N samples onto a few cache sets.
+const COL_PAD: usize = 8;
+
+/// Scratch of one application of [`Vortex`]: the column pass (N columns of
+/// Q samples), a block of the row pass and rustfft's scratch.
+struct Workspace {
+    cols: Vec<C64>,
+    rows: Vec<C64>,
+    fft: Vec<C64>,
+}
+
+/// The vortex coronagraph's focal-plane mask as an operator from the pupil
+/// field to the Lyot-plane field (before the Lyot stop), both on the pupil grid.
+///
+/// Every level of the multi-resolution sampling is Aᴴ diag(M) A with A a
+/// Fourier transform on a uniform grid, so the whole operator is a discrete
+/// convolution, (V E)(x) = Σ_x' k(x − x') E(x'), with a kernel k on the
+/// (2N − 1)² pupil-sample offsets. It is built once from [`VortexLevels`]
+/// (four unit impulses at the grid's corners give k over all four quadrants
+/// of offsets) and applied as a linear convolution by FFTs of Q = 2N: the
+/// input's N columns, then Q rows, the transfer function K̂ = FFT(k)/Q², then
+/// the inverse on Q rows and on the N output columns. The cost no longer
+/// depends on the sampling (only the build does); the result equals
+/// [`VortexLevels`] to rounding. The adjoint is the same convolution with
+/// conj(K̂).
+pub struct Vortex {
+    grid: Grid,
+    q: usize,
+    fwd: Arc<dyn Fft<f64>>,
+    inv: Arc<dyn Fft<f64>>,
+    /// K̂ on the Q × Q frequency grid, row-major `[fy·Q + fx]`, including 1/Q².
+    transfer: Vec<C64>,
+    scratch_len: usize,
+    pool: Mutex<Vec<Workspace>>,
+}
+
+impl Clone for Vortex {
+    fn clone(&self) -> Self {
+        Vortex {
+            grid: self.grid,
+            q: self.q,
+            fwd: Arc::clone(&self.fwd),
+            inv: Arc::clone(&self.inv),
+            transfer: self.transfer.clone(),
+            scratch_len: self.scratch_len,
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+}
+
+impl std::fmt::Debug for Vortex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "Vortex(N = {}, convolution by FFTs of {}²)",
+            self.grid.n, self.q
+        )
+    }
+}
+
+/// Transpose the first `cols` columns of the row-major `rows × stride` array
+/// `src` into the column-major `dst` (column c at `dst[c·rows ..]`), in tiles.
+fn transpose_into(src: &[C64], stride: usize, rows: usize, cols: usize, dst: &mut [C64]) {
+    const T: usize = 8;
+    for r0 in (0..rows).step_by(T) {
+        for c0 in (0..cols).step_by(T) {
+            for r in r0..(r0 + T).min(rows) {
+                let line = &src[r * stride..r * stride + cols];
+                for c in c0..(c0 + T).min(cols) {
+                    dst[c * rows + r] = line[c];
+                }
+            }
+        }
+    }
+}
+
+impl Vortex {
+    /// Build the operator for pupil grid `grid` (units D, sampled across D)
+    /// with the sampling of `params`.
+    pub fn new(params: &VortexParams, grid: Grid) -> Self {
+        Self::from_levels(&VortexLevels::new(params, grid))
     }
 
-    fn adjoint(&self, e: &Field) -> Field {
-        self.apply(e, true)
+    /// The convolution equal to the multi-resolution operator `levels`.
+    pub fn from_levels(levels: &VortexLevels) -> Self {
+        let grid = levels.grid;
+        let n = grid.n;
+        let q = 2 * n;
+        // Kernel on the Q × Q periodic offset grid (offset d at d mod Q; the
+        // offset ±N is never used and stays 0). An impulse at (r0, c0) gives
+        // k(r − r0, c − c0) at every output sample (r, c).
+        let mut k = vec![C64::new(0.0, 0.0); q * q];
+        for (r0, c0) in [(0, 0), (0, n - 1), (n - 1, 0), (n - 1, n - 1)] {
+            let mut delta = Field::zeros(grid);
+            delta.data[(r0, c0)] = C64::new(1.0, 0.0);
+            let out = levels.forward(&delta);
+            for c in 0..n {
+                for r in 0..n {
+                    let dr = (r + q - r0) % q;
+                    let dc = (c + q - c0) % q;
+                    k[dr * q + dc] = out.data[(r, c)];
+                }
+            }
+        }
+        let mut planner = FftPlanner::new();
+        let fwd = planner.plan_fft_forward(q);
+        let inv = planner.plan_fft_inverse(q);
+        let scratch_len = fwd
+            .get_inplace_scratch_len()
+            .max(inv.get_inplace_scratch_len());
+        let mut scratch = vec![C64::new(0.0, 0.0); scratch_len];
+        // 2-D FFT of k: rows (contiguous), then columns through a transpose.
+        fwd.process_with_scratch(&mut k, &mut scratch);
+        let mut t = vec![C64::new(0.0, 0.0); q * q];
+        transpose_into(&k, q, q, q, &mut t);
+        fwd.process_with_scratch(&mut t, &mut scratch);
+        let norm = 1.0 / (q as f64 * q as f64);
+        // t is column-major in (fy, fx): t[fx·Q + fy]; store row-major.
+        let mut transfer = vec![C64::new(0.0, 0.0); q * q];
+        transpose_into(&t, q, q, q, &mut transfer);
+        for v in &mut transfer {
+            *v *= norm;
+        }
+        Vortex {
+            grid,
+            q,
+            fwd,
+            inv,
+            transfer,
+            scratch_len,
+            pool: Mutex::new(Vec::new()),
+        }
+    }
+
+    /// Real floating-point operations of one application (5 Q log2 Q per
+    /// Q-point FFT: N + Q forward and Q + N inverse, and the Q² products).
+    pub fn flops(&self) -> f64 {
+        let (n, q) = (self.grid.n as f64, self.q as f64);
+        5.0 * q * q.log2() * (2.0 * n + 2.0 * q) + 6.0 * q * q
+    }
+
+    fn workspace(&self) -> Workspace {
+        let popped = self
+            .pool
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .pop();
+        popped.unwrap_or_else(|| {
+            let zero = C64::new(0.0, 0.0);
+            Workspace {
+                cols: vec![zero; (self.q + COL_PAD) * self.grid.n],
+                rows: vec![zero; ROW_BLOCK * self.q],
+                fft: vec![zero; self.scratch_len],
+            }
+        })
+    }
+
+    fn apply(&self, e: &Field, conj: bool) -> Field {
+        let (n, q) = (self.grid.n, self.q);
+        let ld = q + COL_PAD;
+        let zero = C64::new(0.0, 0.0);
+        let mut ws = self.workspace();
+        let Workspace { cols, rows, fft } = &mut ws;
+        // Columns: the N input columns zero-padded to Q, transformed along y.
+        let input = e.data.as_slice();
+        for c in 0..n {
+            let col = &mut cols[c * ld..c * ld + q];
+            col[..n].copy_from_slice(&input[c * n..(c + 1) * n]);
+            col[n..].fill(zero);
+            self.fwd.process_with_scratch(col, fft);
+        }
+        // Rows, a block at a time (the block stays in cache): N values
+        // zero-padded to Q, transformed along x, times K̂, transformed back,
+        // the first N written back where they came from.
+        for r0 in (0..q).step_by(ROW_BLOCK) {
+            let b = ROW_BLOCK.min(q - r0);
+            let block = &mut rows[..b * q];
+            for row in block.chunks_exact_mut(q) {
+                row[n..].fill(zero);
+            }
+            for c in 0..n {
+                let src = &cols[c * ld + r0..c * ld + r0 + b];
+                for (i, v) in src.iter().enumerate() {
+                    block[i * q + c] = *v;
+                }
+            }
+            self.fwd.process_with_scratch(block, fft);
+            let t = &self.transfer[r0 * q..(r0 + b) * q];
+            if conj {
+                block.iter_mut().zip(t).for_each(|(v, t)| *v *= t.conj());
+            } else {
+                block.iter_mut().zip(t).for_each(|(v, t)| *v *= t);
+            }
+            self.inv.process_with_scratch(block, fft);
+            for c in 0..n {
+                let dst = &mut cols[c * ld + r0..c * ld + r0 + b];
+                for (i, v) in dst.iter_mut().enumerate() {
+                    *v = block[i * q + c];
+                }
+            }
+        }
+        // The N output columns, transformed back along y and cropped.
+        for c in 0..n {
+            self.inv
+                .process_with_scratch(&mut cols[c * ld..c * ld + q], fft);
+        }
+        let data = DMatrix::from_fn(n, n, |r, c| cols[c * ld + r]);
+        self.pool
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .push(ws);
+        Field {
+            grid: self.grid,
+            data,
+        }
+    }
+}
+
+masked_operator!(Vortex);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::operator::dot_test;
+    use crate::rng::SeededRng;
+
+    fn random_field(grid: Grid, seed: u64) -> Field {
+        let mut rng = SeededRng::new(seed);
+        grid.field(|_, _| C64::new(rng.normal(), rng.normal()))
+    }
+
+    fn rel_diff(a: &Field, b: &Field) -> f64 {
+        (&a.data - &b.data).norm() / b.data.norm()
+    }
+
+    /// The convolution equals the level-by-level operator, forward and
+    /// adjoint, to 1e-12 (relative 2-norm) on random fields, for several
+    /// samplings (including an odd charge, whose kernel has no symmetry).
+    #[test]
+    fn convolution_equals_levels() {
+        let cases = [
+            (32, VortexParams::with_charge(4)),
+            (
+                48,
+                VortexParams {
+                    charge: 3,
+                    fft_pad: 2,
+                    levels: 2,
+                    window_samples: 40,
+                    level_scaling: 3.0,
+                },
+            ),
+        ];
+        for (n, params) in cases {
+            let grid = Grid::pupil(n);
+            let levels = VortexLevels::new(&params, grid);
+            let conv = Vortex::from_levels(&levels);
+            let e = random_field(grid, 7);
+            let fwd = rel_diff(&conv.forward(&e), &levels.forward(&e));
+            let adj = rel_diff(&conv.adjoint(&e), &levels.adjoint(&e));
+            assert!(fwd < 1e-12, "n={n}: forward differs by {fwd:e}");
+            assert!(adj < 1e-12, "n={n}: adjoint differs by {adj:e}");
+        }
+    }
+
+    /// ⟨V x, y⟩ = ⟨x, Vᴴ y⟩ to 1e-12 for both forms of the operator.
+    #[test]
+    fn dot_product_tests() {
+        let grid = Grid::pupil(40);
+        let levels = VortexLevels::new(&VortexParams::with_charge(4), grid);
+        let conv = Vortex::from_levels(&levels);
+        let (x, y) = (random_field(grid, 1), random_field(grid, 2));
+        let rel = dot_test(&levels, &x, &y);
+        assert!(rel < 1e-12, "levels: {rel:e}");
+        let rel = dot_test(&conv, &x, &y);
+        assert!(rel < 1e-12, "convolution: {rel:e}");
+    }
+
+    /// A workspace is reused: repeated and cloned applications give the
+    /// same result bit for bit.
+    #[test]
+    fn workspace_reuse_is_exact() {
+        let grid = Grid::pupil(24);
+        let v = Vortex::new(&VortexParams::with_charge(4), grid);
+        let e = random_field(grid, 3);
+        let a = v.forward(&e);
+        let _ = v.adjoint(&random_field(grid, 4));
+        assert_eq!(a.data, v.forward(&e).data);
+        assert_eq!(a.data, v.clone().forward(&e).data);
     }
 }
