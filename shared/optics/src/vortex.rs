@@ -478,11 +478,13 @@ mod tests {
 
     /// The convolution equals the level-by-level operator, forward and
     /// adjoint, to 1e-12 (relative 2-norm) on random fields, for several
-    /// samplings (including an odd charge, whose kernel has no symmetry).
+    /// samplings and sizes (the shipped one at N = 128, and an odd charge,
+    /// whose kernel has no symmetry).
     #[test]
     fn convolution_equals_levels() {
         let cases = [
             (32, VortexParams::with_charge(4)),
+            (128, VortexParams::with_charge(4)),
             (
                 48,
                 VortexParams {
@@ -501,6 +503,7 @@ mod tests {
             let e = random_field(grid, 7);
             let fwd = rel_diff(&conv.forward(&e), &levels.forward(&e));
             let adj = rel_diff(&conv.adjoint(&e), &levels.adjoint(&e));
+            eprintln!("n={n}: forward {fwd:.1e}, adjoint {adj:.1e}");
             assert!(fwd < 1e-12, "n={n}: forward differs by {fwd:e}");
             assert!(adj < 1e-12, "n={n}: adjoint differs by {adj:e}");
         }
