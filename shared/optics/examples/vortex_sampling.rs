@@ -116,7 +116,7 @@ fn main() {
         let base: BenchParams = common::hcst(n);
         let band = Band::mono(base.lambda0_nm);
         let grid = efc_optics::Grid::pupil(n);
-        let ab = Aberrations::generate(&base);
+        let ab = Aberrations::generate(&base).expect("the configured aberrations");
         let e = Field {
             grid,
             data: DMatrix::from_fn(n, n, |i, j| {
