@@ -43,6 +43,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     };
     efc_runs::rundir::prepare(Some(&out), force, Path::new("runs"), 0)?;
     let exe = std::env::current_exe().context("locating efcctl")?;
+    let t0 = std::time::Instant::now();
     let mut bus_args = vec!["--config".to_string(), a.config.display().to_string()];
     if let Some(i) = &a.instance {
         bus_args.extend(["--instance".into(), i.clone()]);
@@ -61,6 +62,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             .status();
         bail!("efcctl up failed ({status})");
     }
+    let t_up = t0.elapsed().as_secs_f64();
     let result = run(&RunArgs {
         opts: BusOpts {
             config: Some(a.config.clone()),
@@ -74,10 +76,12 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         force,
         stall_s: 120.0,
     });
+    let t_run = t0.elapsed().as_secs_f64();
     let down = std::process::Command::new(&exe)
         .arg("down")
         .args(&bus_args)
         .status()?;
+    let t_all = t0.elapsed().as_secs_f64();
     let rows = result?;
     if !down.success() {
         bail!("efcctl down failed ({down})");
@@ -106,5 +110,10 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         Ok(Err(e)) => eprintln!("demo: no time budget: {e}"),
         Err(e) => eprintln!("demo: no time budget: {e}"),
     }
+    println!(
+        "demo: {t_all:.2} s in all: up {t_up:.2} s, run {:.2} s, down {:.2} s",
+        t_run - t_up,
+        t_all - t_run
+    );
     Ok(())
 }

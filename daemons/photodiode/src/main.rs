@@ -70,7 +70,9 @@ impl Sampler {
         // thread: `read_block` returns what the ADC's buffer holds without
         // waiting, so a device thread would only add its two wake-ups to
         // every reading.
-        let device = open_photodiode(&p, 0, model, s.args.seed.wrapping_add(1), &node.bus)?;
+        let settle = std::time::Duration::from_secs_f64(setup.config.dm.settle_ms * 1e-3);
+        let seed = s.args.seed.wrapping_add(1);
+        let device = open_photodiode(&p, 0, model, seed, settle, &node.bus)?;
         let integ = Integrator::new(
             0,
             p.samples_per_reading as u32,

@@ -73,17 +73,21 @@ pub fn open_camera(
 
 /// The photodiode of `[photodiode] backend` behind fiber `fiber`, clocked
 /// as `[photodiode] sampling`; the simulated one makes its samples with
-/// `model`, its noise seeded by `seed`.
+/// `model`, its noise seeded by `seed`, and sees a DM state's light once
+/// the DM has settled (`dm_settle` after the plant's light changed).
 pub fn open_photodiode(
     p: &PhotodiodeParams,
     fiber: usize,
     model: PhotodiodeModel,
     seed: u64,
+    dm_settle: Duration,
     bench: &Bus,
 ) -> Result<Box<dyn Photodiode>, HwError> {
     match p.backend.as_str() {
         SIM_BACKEND => Ok(Box::new(
-            SimPhotodiode::new(bench, fiber, p.rate_hz, model, seed)?.with_sampling(p.sampling),
+            SimPhotodiode::new(bench, fiber, p.rate_hz, model, seed)?
+                .with_sampling(p.sampling)
+                .with_settle(dm_settle),
         )),
         other => Err(unknown("photodiode", other, PHOTODIODE_BACKENDS)),
     }

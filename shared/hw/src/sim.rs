@@ -357,6 +357,9 @@ struct SampleClock {
     /// Sample period [ns].
     dt_ns: u64,
     sampling: Sampling,
+    /// How long after the plant's light a state takes effect at the
+    /// detector: the DM's settle time [ns].
+    settle_ns: u64,
 }
 
 impl SampleClock {
@@ -366,11 +369,14 @@ impl SampleClock {
             next_t_ns: start_ns,
             dt_ns: dt_ns.max(1),
             sampling,
+            settle_ns: 0,
         }
     }
 
-    /// The plant's light `power` for DM state `seq`, in effect from `t_ns`.
+    /// The plant's light `power` for DM state `seq`, published at `t_ns`:
+    /// in effect once the DM has settled, `settle_ns` later.
     fn push(&mut self, t_ns: u64, seq: u64, power: f64) {
+        let t_ns = t_ns.saturating_add(self.settle_ns);
         // A state's second message (with the camera image) changes
         // nothing at the fiber.
         if self
@@ -436,6 +442,9 @@ impl SampleClock {
 }
 
 /// The simulated photodiode behind fiber `fiber`, sampled in real time.
+/// A DM state's light reaches it once the DM has settled, `settle` after
+/// the plant published it: as on a bench, the samples taken while the DM
+/// settles belong to the state before.
 pub struct SimPhotodiode {
     state: SliceSubscriber<SimState>,
     clock: SampleClock,
@@ -464,6 +473,13 @@ impl SimPhotodiode {
             rate_hz,
             fiber,
         })
+    }
+
+    /// The same photodiode behind a DM that settles in `settle` after each
+    /// write (`[dm] settle_ms`; none by default).
+    pub fn with_settle(mut self, settle: Duration) -> Self {
+        self.clock.settle_ns = u64::try_from(settle.as_nanos()).unwrap_or(u64::MAX);
+        self
     }
 
     /// The same photodiode with its ADC clocked by `sampling`.
@@ -553,5 +569,28 @@ mod tests {
             starts(&c.take(400, 100, |p| p)),
             vec![(0, 1), (100, 1), (200, 2), (300, 2)]
         );
+    }
+
+    /// Behind a DM that settles in 150 ns, state 2 (light at 250) takes
+    /// effect at 400: the samples from 300 are still state 1's.
+    #[test]
+    fn a_state_takes_effect_once_the_dm_has_settled() {
+        let mut c = SampleClock::new(0, 100, Sampling::FreeRunning);
+        c.settle_ns = 150;
+        c.push(0, 1, 10.0);
+        c.push(250, 2, 20.0);
+        let b = c.take(600, 100, |p| p);
+        assert_eq!(
+            starts(&b),
+            vec![
+                (0, NO_SEQ),
+                (100, NO_SEQ),
+                (200, 1),
+                (300, 1),
+                (400, 2),
+                (500, 2)
+            ]
+        );
+        assert_eq!(b.last().unwrap().samples_adu, vec![20.0; 2]);
     }
 }
