@@ -40,6 +40,7 @@ pub mod grid;
 pub mod measured;
 pub mod mft;
 pub mod operator;
+pub mod par;
 pub mod params;
 pub mod phasor;
 pub mod pixel;

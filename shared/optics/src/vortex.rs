@@ -333,10 +333,14 @@ impl Vortex {
         // offset ±N is never used and stays 0). An impulse at (r0, c0) gives
         // k(r − r0, c − c0) at every output sample (r, c).
         let mut k = vec![C64::new(0.0, 0.0); q * q];
-        for (r0, c0) in [(0, 0), (0, n - 1), (n - 1, 0), (n - 1, n - 1)] {
+        let corners = [(0, 0), (0, n - 1), (n - 1, 0), (n - 1, n - 1)];
+        // The four responses are independent: one per core.
+        let responses = crate::par::map(&corners, |&(r0, c0)| {
             let mut delta = Field::zeros(grid);
             delta.data[(r0, c0)] = C64::new(1.0, 0.0);
-            let out = levels.forward(&delta);
+            levels.forward(&delta)
+        });
+        for (&(r0, c0), out) in corners.iter().zip(&responses) {
             for c in 0..n {
                 for r in 0..n {
                     let dr = (r + q - r0) % q;

@@ -75,14 +75,20 @@ impl Elements {
     fn pixels_with(bench: &Bench, c: usize, pixels: &[(usize, usize)], adjoints: bool) -> Self {
         let mut lyot_modes = Vec::with_capacity(pixels.len());
         let mut pupil_modes = Vec::with_capacity(pixels.len());
-        for &(r, col) in pixels {
-            let readout = bench.pixel_readout(c, r, col);
-            if adjoints {
-                let (b, m) = bench.train(readout).adjoint_stages(&ONE);
+        if adjoints {
+            // One adjoint propagation per pixel, independent: on the cores.
+            let modes = efc_optics::par::map(pixels, |&(r, col)| {
+                bench
+                    .train(bench.pixel_readout(c, r, col))
+                    .adjoint_stages(&ONE)
+            });
+            for (b, m) in modes {
                 lyot_modes.push(b);
                 pupil_modes.push(m);
-            } else {
-                lyot_modes.push(lyot_mode(&readout));
+            }
+        } else {
+            for &(r, col) in pixels {
+                lyot_modes.push(lyot_mode(&bench.pixel_readout(c, r, col)));
             }
         }
         Elements {
