@@ -21,7 +21,7 @@
 use crate::bench::Bench;
 use crate::grid::{C64, Field};
 use crate::operator::LinearOperator;
-use crate::phasor::sin_cos_into;
+use crate::phasor::{MulAdd, Separate, sin_cos_into_with};
 use nalgebra::{DMatrix, DVector};
 
 /// Samples per block of the evaluation (its phases live on the stack).
@@ -80,35 +80,80 @@ impl Projection {
     }
 
     /// x_m = Σ_j w_mj (cos θ_j + i sin θ_j) for the block of samples
-    /// starting at `j0`, added to `acc`.
+    /// starting at `j0`, added to `acc`, with the multiply-adds of `M`.
     #[inline(always)]
-    fn accumulate(&self, j0: usize, cos: &[f64], sin: &[f64], acc: &mut [C64]) {
+    fn accumulate<M: MulAdd>(&self, j0: usize, cos: &[f64], sin: &[f64], acc: &mut [C64]) {
         for (m, a) in acc.iter_mut().enumerate() {
             let start = m * self.n_support + j0;
             let re = &self.re[start..start + cos.len()];
             let im = &self.im[start..start + cos.len()];
-            let (mut sr, mut si) = ([0.0f64; 4], [0.0f64; 4]);
-            let mut chunks = re
-                .chunks_exact(4)
-                .zip(im.chunks_exact(4))
-                .zip(cos.chunks_exact(4).zip(sin.chunks_exact(4)));
-            for ((wr, wi), (c, s)) in &mut chunks {
-                for l in 0..4 {
-                    sr[l] += wr[l] * c[l] - wi[l] * s[l];
-                    si[l] += wr[l] * s[l] + wi[l] * c[l];
-                }
-            }
-            let tail = cos.len() - cos.len() % 4;
-            for j in tail..cos.len() {
-                sr[0] += re[j] * cos[j] - im[j] * sin[j];
-                si[0] += re[j] * sin[j] + im[j] * cos[j];
-            }
-            *a += C64::new(
-                (sr[0] + sr[1]) + (sr[2] + sr[3]),
-                (si[0] + si[1]) + (si[2] + si[3]),
-            );
+            *a += if M::FUSED {
+                fused_sum(re, im, cos, sin)
+            } else {
+                separate_sum(re, im, cos, sin)
+            };
         }
     }
+}
+
+/// Σ_j (re_j + i im_j)(cos_j + i sin_j), four lanes, two roundings per
+/// multiply-add.
+#[inline(always)]
+fn separate_sum(re: &[f64], im: &[f64], cos: &[f64], sin: &[f64]) -> C64 {
+    let (mut sr, mut si) = ([0.0f64; 4], [0.0f64; 4]);
+    let mut chunks = re
+        .chunks_exact(4)
+        .zip(im.chunks_exact(4))
+        .zip(cos.chunks_exact(4).zip(sin.chunks_exact(4)));
+    for ((wr, wi), (c, s)) in &mut chunks {
+        for l in 0..4 {
+            sr[l] += wr[l] * c[l] - wi[l] * s[l];
+            si[l] += wr[l] * s[l] + wi[l] * c[l];
+        }
+    }
+    let tail = cos.len() - cos.len() % 4;
+    for j in tail..cos.len() {
+        sr[0] += re[j] * cos[j] - im[j] * sin[j];
+        si[0] += re[j] * sin[j] + im[j] * cos[j];
+    }
+    C64::new(
+        (sr[0] + sr[1]) + (sr[2] + sr[3]),
+        (si[0] + si[1]) + (si[2] + si[3]),
+    )
+}
+
+/// [`separate_sum`] with fused multiply-adds: four lanes and one
+/// accumulator per product (re·cos, im·sin, re·sin, im·cos), so that no
+/// chain of dependent multiply-adds limits the loop.
+#[inline(always)]
+fn fused_sum(re: &[f64], im: &[f64], cos: &[f64], sin: &[f64]) -> C64 {
+    use crate::phasor::Fused;
+    const L: usize = 4;
+    let (mut rc, mut rs, mut is, mut ic) = ([0.0f64; L], [0.0f64; L], [0.0f64; L], [0.0f64; L]);
+    let mut chunks = re
+        .chunks_exact(L)
+        .zip(im.chunks_exact(L))
+        .zip(cos.chunks_exact(L).zip(sin.chunks_exact(L)));
+    for ((wr, wi), (c, s)) in &mut chunks {
+        for l in 0..L {
+            rc[l] = Fused::mul_add(wr[l], c[l], rc[l]);
+            rs[l] = Fused::mul_add(wi[l], s[l], rs[l]);
+            is[l] = Fused::mul_add(wr[l], s[l], is[l]);
+            ic[l] = Fused::mul_add(wi[l], c[l], ic[l]);
+        }
+    }
+    let tail = cos.len() - cos.len() % L;
+    for j in tail..cos.len() {
+        rc[0] = Fused::mul_add(re[j], cos[j], rc[0]);
+        rs[0] = Fused::mul_add(im[j], sin[j], rs[0]);
+        is[0] = Fused::mul_add(re[j], sin[j], is[0]);
+        ic[0] = Fused::mul_add(im[j], cos[j], ic[0]);
+    }
+    let lanes = |a: [f64; L], b: [f64; L], sign: f64| {
+        let v: [f64; L] = std::array::from_fn(|l| a[l] + sign * b[l]);
+        (v[0] + v[1]) + (v[2] + v[3])
+    };
+    C64::new(lanes(rc, rs, -1.0), lanes(is, ic, 1.0))
 }
 
 impl LinearOperator for Projection {
@@ -147,6 +192,8 @@ pub struct FiberFloor {
     lambda0_m: f64,
     /// Column-major indices (DMatrix storage) of the support samples.
     support: Vec<usize>,
+    /// The support as runs of consecutive indices: (first index, length).
+    runs: Vec<(usize, usize)>,
     /// x [D] of each support sample.
     x: Vec<f64>,
     /// y [D] of each support sample.
@@ -199,6 +246,13 @@ impl FiberFloor {
                     .any(|c| c.pupil_field.data.as_slice()[k] != C64::new(0.0, 0.0))
             })
             .collect();
+        let mut runs: Vec<(usize, usize)> = Vec::new();
+        for &k in &support {
+            match runs.last_mut() {
+                Some((start, len)) if *start + *len == k => *len += 1,
+                _ => runs.push((k, 1)),
+            }
+        }
         // Column-major: k = col·n + row.
         let x = support.iter().map(|&k| grid.x(k / n)).collect();
         let y = support.iter().map(|&k| grid.y(k % n)).collect();
@@ -233,6 +287,7 @@ impl FiberFloor {
             n,
             lambda0_m,
             support,
+            runs,
             x,
             y,
             channels,
@@ -259,33 +314,66 @@ impl FiberFloor {
         tip_tilt: [f64; 2],
     ) -> Option<Vec<C64>> {
         let p = self.channels.get(c)?;
-        if surface.shape() != (self.n, self.n) {
-            return None;
-        }
-        let mut acc = vec![C64::new(0.0, 0.0); p.n_modes];
-        let block = Block {
-            floor: self,
-            p,
-            s: surface.as_slice(),
-            tip_tilt,
-        };
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            unsafe { block.run_avx2(&mut acc) };
-            return Some(acc);
-        }
-        block.run(&mut acc);
-        Some(acc)
+        let s = self.on_support(surface)?;
+        Some(self.evaluate(p, &s, tip_tilt))
     }
 
     /// The mode values of every channel (outer: channel, inner: mode) for
     /// DM surface `surface` [m] and tip-tilt `tip_tilt` [λ0/D]; empty if the
     /// surface is not n×n.
     pub fn values(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<Vec<C64>> {
-        (0..self.channels.len())
-            .map_while(|c| self.channel_values(c, surface, tip_tilt))
+        let Some(s) = self.on_support(surface) else {
+            return Vec::new();
+        };
+        self.channels
+            .iter()
+            .map(|p| self.evaluate(p, &s, tip_tilt))
             .collect()
+    }
+
+    /// The surface [m] on the support (support order); `None` if it is not
+    /// n×n.
+    fn on_support(&self, surface: &DMatrix<f64>) -> Option<Vec<f64>> {
+        if surface.shape() != (self.n, self.n) {
+            return None;
+        }
+        let s = surface.as_slice();
+        let mut out = Vec::with_capacity(self.support.len());
+        for &(k, len) in &self.runs {
+            out.extend_from_slice(&s[k..k + len]);
+        }
+        Some(out)
+    }
+
+    /// The mode values of projection `p` for the surface `s` [m] on the
+    /// support. The kernel is chosen once per CPU (the same CPU always
+    /// takes the same path, so equal inputs give equal bits): AVX2 with FMA
+    /// (fused multiply-adds), else AVX2, else the generic build (these two
+    /// give the same bits).
+    fn evaluate(&self, p: &Projection, s: &[f64], tip_tilt: [f64; 2]) -> Vec<C64> {
+        let mut acc = vec![C64::new(0.0, 0.0); p.n_modes];
+        let block = Block {
+            floor: self,
+            p,
+            s,
+            tip_tilt,
+        };
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::is_x86_feature_detected;
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU has AVX2 and FMA (checked just above).
+                unsafe { block.run_fma(&mut acc) };
+                return acc;
+            }
+            if is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2 (checked just above).
+                unsafe { block.run_avx2(&mut acc) };
+                return acc;
+            }
+        }
+        block.run::<Separate>(&mut acc);
+        acc
     }
 
     /// The phasor e^{iθ} of channel `c` on the support (as
@@ -313,7 +401,7 @@ impl FiberFloor {
 struct Block<'a> {
     floor: &'a FiberFloor,
     p: &'a Projection,
-    /// The surface [m], column-major n×n.
+    /// The surface [m] on the support (support order).
     s: &'a [f64],
     tip_tilt: [f64; 2],
 }
@@ -321,7 +409,7 @@ struct Block<'a> {
 impl Block<'_> {
     /// Adds the mode values to `acc` (one entry per mode).
     #[inline(always)]
-    fn run(&self, acc: &mut [C64]) {
+    fn run<M: MulAdd>(&self, acc: &mut [C64]) {
         let (floor, p) = (self.floor, self.p);
         let k = 4.0 * std::f64::consts::PI / p.wavelength_m;
         let kt = 2.0 * std::f64::consts::PI * p.scale;
@@ -330,9 +418,8 @@ impl Block<'_> {
         let (mut theta, mut sin, mut cos) = ([0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK]);
         for j0 in (0..floor.support.len()).step_by(BLOCK) {
             let len = BLOCK.min(floor.support.len() - j0);
-            let idx = &floor.support[j0..j0 + len];
-            for (t, &i) in theta.iter_mut().zip(idx) {
-                *t = k * self.s[i];
+            for (t, s) in theta.iter_mut().zip(&self.s[j0..j0 + len]) {
+                *t = k * s;
             }
             if tilted {
                 let (xs, ys) = (&floor.x[j0..j0 + len], &floor.y[j0..j0 + len]);
@@ -340,8 +427,8 @@ impl Block<'_> {
                     *t += kt * (tip * x + tilt * y);
                 }
             }
-            sin_cos_into(&theta[..len], &mut sin[..len], &mut cos[..len]);
-            p.accumulate(j0, &cos[..len], &sin[..len], acc);
+            sin_cos_into_with::<M>(&theta[..len], &mut sin[..len], &mut cos[..len]);
+            p.accumulate::<M>(j0, &cos[..len], &sin[..len], acc);
         }
     }
 
@@ -353,7 +440,18 @@ impl Block<'_> {
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     unsafe fn run_avx2(&self, acc: &mut [C64]) {
-        self.run(acc)
+        self.run::<Separate>(acc)
+    }
+
+    /// [`Block::run`] compiled for AVX2 and FMA, with fused multiply-adds
+    /// (within rounding of the other builds, not the same bits).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2 and FMA.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn run_fma(&self, acc: &mut [C64]) {
+        self.run::<crate::phasor::Fused>(acc)
     }
 }
 
@@ -385,16 +483,22 @@ mod tests {
         assert!(dot_test(&p, &x, &y) < 1e-12);
     }
 
-    /// The blocked sum (four lanes and a tail) equals the projection.
+    /// The blocked sum (four lanes and a tail), with separate and with
+    /// fused multiply-adds, equals the projection.
     #[test]
     fn blocked_sum_is_the_projection() {
+        blocked_sum::<Separate>();
+        blocked_sum::<crate::phasor::Fused>();
+    }
+
+    fn blocked_sum<M: MulAdd>() {
         let p = random(2, 1031);
         let t: Vec<f64> = (0..1031).map(|j| 0.01 * j as f64).collect();
         let (cos, sin): (Vec<f64>, Vec<f64>) = t.iter().map(|t| (t.cos(), t.sin())).unzip();
         let mut acc = vec![C64::new(0.0, 0.0); 2];
         for j0 in (0..1031).step_by(BLOCK) {
             let end = (j0 + BLOCK).min(1031);
-            p.accumulate(j0, &cos[j0..end], &sin[j0..end], &mut acc);
+            p.accumulate::<M>(j0, &cos[j0..end], &sin[j0..end], &mut acc);
         }
         let phasor = DVector::from_fn(1031, |j, _| C64::new(cos[j], sin[j]));
         let want = p.forward(&phasor);
