@@ -8,6 +8,13 @@
 //! ([`sin_cos_into`]) vectorises. Error ≤ 2 ulp of 1 for |θ| ≤ 2²⁰ π/2
 //! [rad] (a DM phase is tens of radians at most); beyond that the reduction
 //! loses bits and the result degrades gracefully (it stays in [−1, 1]).
+//!
+//! The kernels are generic over how a multiply-add rounds ([`MulAdd`]):
+//! [`Separate`] is [`sin_cos`] itself, [`Fused`] (for a caller compiled
+//! with FMA, [`crate::floor`]) stays within the same 2 ulp. Phases within
+//! ±π/4 need no reduction ([`sin_cos_small`]; the same bits, as there the
+//! reduction is exact), which [`sin_cos_into_with`] uses when a whole slice
+//! fits: DM phases are small.
 
 // The constants are written with the digits fdlibm publishes (more than a
 // double holds; each literal rounds to the double fdlibm uses).
