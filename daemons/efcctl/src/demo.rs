@@ -86,6 +86,25 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     if !down.success() {
         bail!("efcctl down failed ({down})");
     }
+    print_gain(&rows);
+    // The loop's wall time against the physics it waited for.
+    let settle_s = efc_config::Config::load(&a.config).map(|c| c.dm.settle_ms * 1e-3);
+    match settle_s.map(|s| efc_runs::budget::of_run(&out, s)) {
+        Ok(Ok(b)) => println!("demo: {}", b.line()),
+        Ok(Err(e)) => eprintln!("demo: no time budget: {e}"),
+        Err(e) => eprintln!("demo: no time budget: {e}"),
+    }
+    println!(
+        "demo: {t_all:.2} s in all: up {t_up:.2} s, run {:.2} s, down {:.2} s",
+        t_run - t_up,
+        t_all - t_run
+    );
+    Ok(())
+}
+
+/// The run's NI gain, SMF and (when measured) camera, from its first and
+/// last rows.
+fn print_gain(rows: &[efc_runs::bus_run::Row]) {
     if let (Some(f), Some(l)) = (rows.first(), rows.last()) {
         println!(
             "demo: SMF NI {:.2e} → {:.2e} ({:.0}× in {} iterations)",
@@ -103,17 +122,4 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
             );
         }
     }
-    // The loop's wall time against the physics it waited for.
-    let settle_s = efc_config::Config::load(&a.config).map(|c| c.dm.settle_ms * 1e-3);
-    match settle_s.map(|s| efc_runs::budget::of_run(&out, s)) {
-        Ok(Ok(b)) => println!("demo: {}", b.line()),
-        Ok(Err(e)) => eprintln!("demo: no time budget: {e}"),
-        Err(e) => eprintln!("demo: no time budget: {e}"),
-    }
-    println!(
-        "demo: {t_all:.2} s in all: up {t_up:.2} s, run {:.2} s, down {:.2} s",
-        t_run - t_up,
-        t_all - t_run
-    );
-    Ok(())
 }
