@@ -65,6 +65,31 @@ fn wait_state<R>(
 /// How often a simulated device re-sends a command the plant has not answered.
 const RESEND: Duration = Duration::from_millis(250);
 
+/// Sends to the plant with `send` and waits for a state that `take`
+/// accepts, sending again every [`RESEND`] (a plant that starts late or
+/// restarts still answers); a timeout after `timeout` in all.
+fn ask_plant<R, S, E>(
+    sub: &SliceSubscriber<SimState>,
+    timeout: Duration,
+    device: &'static str,
+    mut send: impl FnMut() -> Result<S, E>,
+    mut take: impl FnMut(&SimStateHeader, &[f64]) -> Option<R>,
+) -> Result<R, HwError>
+where
+    HwError: From<E>,
+{
+    let end = Instant::now() + timeout;
+    loop {
+        send()?;
+        let wait = end.saturating_duration_since(Instant::now()).min(RESEND);
+        match wait_state(sub, wait, device, &mut take) {
+            Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
+            Err(HwError::Timeout { .. }) => return Err(HwError::Timeout { device, timeout }),
+            r => return r,
+        }
+    }
+}
+
 /// The simulated DM.
 pub struct SimDeformableMirror {
     publisher: SlicePublisher<SimDm>,
@@ -134,25 +159,16 @@ impl DeformableMirror for SimDeformableMirror {
             reserved: 0,
         };
         // Re-sent until the plant answers: a plant that starts after the DM
-        // writer (or restarts) still gets the surface.
-        let end = Instant::now() + self.ack_timeout;
-        loop {
-            self.publisher.send(&h, heights_m)?;
-            // The acknowledgement is the header: the light is not copied.
-            match wait_state(&self.state, RESEND, "dm (plant)", |s, _| {
-                (s.dm_applied_seq == applied_seq).then_some(())
-            }) {
-                Ok(_) => return Ok(()),
-                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
-                Err(HwError::Timeout { .. }) => {
-                    return Err(HwError::Timeout {
-                        device: "dm (plant)",
-                        timeout: self.ack_timeout,
-                    });
-                }
-                Err(e) => return Err(e),
-            }
-        }
+        // writer (or restarts) still gets the surface. The acknowledgement
+        // is the header: the light is not copied.
+        let publisher = &self.publisher;
+        ask_plant(
+            &self.state,
+            self.ack_timeout,
+            "dm (plant)",
+            || publisher.send(&h, heights_m),
+            |s, _| (s.dm_applied_seq == applied_seq).then_some(()),
+        )
     }
 
     fn close(&mut self) -> Result<(), HwError> {
@@ -196,22 +212,22 @@ impl TipTiltMirror for SimTipTilt {
                 reason: format!("({tip}, {tilt}) outside ±{} λ0/D", self.range),
             });
         }
-        let end = Instant::now() + self.ack_timeout;
-        loop {
-            self.publisher.send(&SimTtm {
+        let publisher = &self.publisher;
+        let send = || {
+            publisher.send(&SimTtm {
                 applied_seq,
                 t_write_ns: now_ns(),
                 tip,
                 tilt,
-            })?;
-            match wait_state(&self.state, RESEND, "ttm (plant)", |s, _| {
-                (s.ttm_applied_seq == applied_seq).then_some(())
-            }) {
-                Ok(_) => return Ok(()),
-                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
-                Err(e) => return Err(e),
-            }
-        }
+            })
+        };
+        ask_plant(
+            &self.state,
+            self.ack_timeout,
+            "ttm (plant)",
+            send,
+            |s, _| (s.ttm_applied_seq == applied_seq).then_some(()),
+        )
     }
 }
 
@@ -256,29 +272,26 @@ impl SimCamera {
     /// that starts late or restarts still answers).
     fn current_image(&mut self, timeout: Duration) -> Result<(), HwError> {
         self.refresh()?;
-        let end = Instant::now() + timeout;
-        while !image_of(self.newest, &self.latest) {
-            self.ask.send(&SimExpose {
-                dm_applied_seq: self.newest,
-                t_write_ns: now_ns(),
-            })?;
-            let (mut newest, mut latest) = (self.newest, self.latest.take());
-            let wait = end.saturating_duration_since(Instant::now()).min(RESEND);
-            let got = wait_state(&self.state, wait, "camera (plant)", |h, p| {
-                absorb(&mut newest, &mut latest, h, p);
-                image_of(newest, &latest).then_some(())
-            });
-            (self.newest, self.latest) = (newest, latest);
-            match got {
-                Ok(()) => return Ok(()),
-                Err(HwError::Timeout { .. }) if Instant::now() < end => continue,
-                Err(HwError::Timeout { device, .. }) => {
-                    return Err(HwError::Timeout { device, timeout });
-                }
-                Err(e) => return Err(e),
-            }
+        if image_of(self.newest, &self.latest) {
+            return Ok(());
         }
-        Ok(())
+        let newest = std::cell::Cell::new(self.newest);
+        let mut latest = self.latest.take();
+        let ask = &self.ask;
+        let send = || {
+            ask.send(&SimExpose {
+                dm_applied_seq: newest.get(),
+                t_write_ns: now_ns(),
+            })
+        };
+        let got = ask_plant(&self.state, timeout, "camera (plant)", send, |h, p| {
+            let mut n = newest.get();
+            absorb(&mut n, &mut latest, h, p);
+            newest.set(n);
+            image_of(n, &latest).then_some(())
+        });
+        (self.newest, self.latest) = (newest.get(), latest);
+        got
     }
 }
 
