@@ -217,7 +217,15 @@ impl<M: Model> Core<M> {
                     // loop's command: a restarted DM writer that lost it
                     // ends the run.
                     let h = self.settle_without_probe().await?;
-                    unprobed = Target::State(self.restored(h, &baseline).await?.applied_seq);
+                    let (h, late) = self.restored(h, &baseline, it, &mut command).await?;
+                    if late {
+                        tracing::warn!(
+                            it,
+                            "iteration {it} was corrected late (a resumed estimator's answer): going on"
+                        );
+                        it += 1;
+                    }
+                    unprobed = Target::State(h.applied_seq);
                 }
                 Err(e) => return Err(e),
             }
@@ -232,6 +240,13 @@ impl<M: Model> Core<M> {
     fn answered_before_fault(&mut self, it: u64, command: &mut Vec<f64>) -> bool {
         self.early_readings.clear();
         self.early_frames.clear();
+        self.take_answers(it, command)
+    }
+
+    /// Takes the controller's valid answers to iteration `it` that came in
+    /// (the newest becomes the loop's command, `command` [m]); whether
+    /// there was one.
+    fn take_answers(&mut self, it: u64, command: &mut Vec<f64>) -> bool {
         let mut answered = false;
         while let Some((h, u)) = self.controls.pop_front() {
             if h.iteration == it && h.seq != NO_SEQ && self.valid_control(&h, &u) {
@@ -243,44 +258,67 @@ impl<M: Model> Core<M> {
         answered
     }
 
-    /// After a retry: `h` (the DM state with the probe cleared), or a later
-    /// state, must hold the loop's control command and the run's flat and
-    /// user channels (`baseline`, the channel sequence numbers the run
-    /// started with). A restarted DM writer takes the control command from
-    /// the channel's history within a few of the controller's heartbeats;
-    /// the flat and user channels of short-lived publishers (`efcctl flat`,
-    /// `poke`) died with the old writer. If the DM does not hold them within
-    /// [`RESTORE_GRACE`] the run ends, saying so, instead of measuring and
-    /// correcting a DM state the loop did not command.
+    /// After a retry of iteration `it`: `h` (the DM state with the probe
+    /// cleared), or a later state, must hold the loop's control command and
+    /// the run's flat and user channels (`baseline`, the channel sequence
+    /// numbers the run started with). A restarted DM writer takes the
+    /// control command from the channel's history within a few of the
+    /// controller's heartbeats; the flat and user channels of short-lived
+    /// publishers (`efcctl flat`, `poke`) died with the old writer. If the DM
+    /// does not hold them within [`RESTORE_GRACE`] the run ends, saying so,
+    /// instead of measuring and correcting a DM state the loop did not
+    /// command.
+    ///
+    /// An estimator or controller that was only held up (SIGSTOP, a long
+    /// stall) can answer the abandoned attempt of `it` meanwhile: the DM
+    /// applies that answer, and the supervisor may see the DM's state before
+    /// the answer itself. Such an answer, once it comes in, is the loop's
+    /// command (`command`, [m]) and iteration `it` is done (the returned
+    /// flag), as for an answer that came before the fault.
     async fn restored(
         &mut self,
         h: DmAppliedHeader,
         baseline: &[u64; 4],
-    ) -> Result<DmAppliedHeader, Abort> {
-        let want = self.last_control.as_ref().map_or(NO_SEQ, |(c, _)| c.seq);
-        let holds = move |h: &DmAppliedHeader| {
+        it: u64,
+        command: &mut Vec<f64>,
+    ) -> Result<(DmAppliedHeader, bool), Abort> {
+        let holds = |h: &DmAppliedHeader, want: u64| {
             let c = &h.channel_seq;
             c[ChannelRole::Control as usize] == want
                 && c[ChannelRole::Flat as usize] == baseline[ChannelRole::Flat as usize]
                 && c[ChannelRole::User as usize] == baseline[ChannelRole::User as usize]
         };
-        if holds(&h) {
-            return Ok(h);
-        }
         let probe = h.channel_seq[ChannelRole::Probe as usize];
-        tracing::warn!(
-            have = ?h.channel_seq,
-            control = want,
-            "the DM does not hold the loop's channels (a restarted DM writer?): waiting for them"
-        );
         let grace = self.now() + RESTORE_GRACE;
-        let accept =
-            |a: &DmAppliedHeader| a.channel_seq[ChannelRole::Probe as usize] == probe && holds(a);
-        match self.wait_applied(accept, Some(grace)).await? {
-            Some(h) => Ok(h),
-            None => {
+        let (mut late, mut warned) = (false, false);
+        loop {
+            late |= self.take_answers(it, command);
+            let want = self.last_control.as_ref().map_or(NO_SEQ, |(c, _)| c.seq);
+            if holds(&h, want) {
+                return Ok((h, late));
+            }
+            if !warned {
+                warned = true;
+                tracing::warn!(
+                    have = ?h.channel_seq,
+                    control = want,
+                    "the DM does not hold the loop's channels (a restarted DM writer, \
+                     or a late answer?): waiting for them"
+                );
+            }
+            // A later settled state with the same probe (the newest
+            // first), a poll period at a time: an answer that comes
+            // meanwhile changes what the DM must hold.
+            let until = grace.min(self.now() + POLL);
+            let accept = |a: &DmAppliedHeader| {
+                a.channel_seq[ChannelRole::Probe as usize] == probe && holds(a, want)
+            };
+            if let Some(a) = self.wait_applied(accept, Some(until)).await? {
+                return Ok((a, late));
+            }
+            if self.now() > grace {
                 let have = self.last_applied.map_or(h.channel_seq, |a| a.channel_seq);
-                Err(Abort::Failed(lost_channels(&have, want, baseline)))
+                return Err(Abort::Failed(lost_channels(&have, want, baseline)));
             }
         }
     }

@@ -653,6 +653,43 @@ fn a_restarted_stateful_daemon_ends_the_run() {
     assert_eq!(last_probe, Some((None, vec![0.0; N])));
 }
 
+/// An estimator held up mid-iteration (SIGSTOP) answers the abandoned
+/// attempt once it resumes: the DM applies that answer, and the supervisor
+/// sees the DM's state before the answer itself. The answer is the loop's
+/// command and its iteration is done; before, the run ended saying that
+/// the DM "lost the control channel" (a flake of tests/faults.rs
+/// `stop_estimator`).
+#[test]
+fn a_late_answer_of_a_held_up_estimator_is_the_loops_command() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(LONG, Mode::Fiber);
+    // Until the first iteration's answer is due: hold it back.
+    let mut held = None;
+    for _ in 0..2000 {
+        b.run_for(MS);
+        if let Some(i) = b.due.iter().position(|e| matches!(e.1, Event::Control(..))) {
+            held = Some(b.due.remove(i).1);
+            break;
+        }
+    }
+    let Some(Event::Control(h, u)) = held else {
+        panic!("no control answer in 2 s")
+    };
+    assert_eq!(h.iteration, 0);
+    b.set("efc-estimator", Liveness::Silent);
+    b.run_for(Duration::from_millis(200));
+    assert_eq!(b.seq.state(), RunState::Faulted);
+    // It resumes: the DM applies the late answer at once, the supervisor
+    // gets the answer 60 ms later (after it has cleared the probe).
+    b.set("efc-estimator", Liveness::Alive);
+    b.apply(ChannelRole::Control, h.seq);
+    b.at(60 * MS, Event::Control(h, u));
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    // Iteration 0 is not probed (nor corrected) twice.
+    assert_eq!(b.probe_reads, vec![2 * PAIRS; LONG as usize]);
+}
+
 #[test]
 fn too_many_faults_end_the_run() {
     let mut b = Bench::new(Scripted::default());
