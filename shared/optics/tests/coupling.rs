@@ -6,7 +6,7 @@
 //! here by maximising the same quadrature over the mode size) and equals
 //! the continuous value to 1e-3 at every wavelength of the broad band.
 
-mod common;
+use crate::common;
 
 use efc_optics::{Band, Bench, report};
 use nalgebra::DMatrix;

@@ -2,7 +2,7 @@
 //! a DM state from the pupil-plane modes ([`FiberFloor`]) equal those of
 //! `Bench::propagate` on the shipped bench (aberrated, the broad band).
 
-mod common;
+use crate::common;
 
 use efc_optics::rng::SeededRng;
 use efc_optics::{Bench, FiberFloor};
