@@ -849,7 +849,8 @@ fn each_daemon_runs_on_the_cpus_of_its_cpus_entry() {
     // The shipped [cpus] entries replaced by this test's.
     let cfg_path = config(&tb, "");
     let text = std::fs::read_to_string(&cfg_path).unwrap().replace(
-        "dm = [1]\nplant = [1]\n",
+        "dm = [1]\nplant = [1]\nphotodiode = [0]\ncamera = [0]\nestimator = [0]\n\
+         controller = [0]\nsupervisor = [0]\nrecorder = [0]\nefcctl = [0]\n",
         &format!("photodiode = [{last}]\ncamera = [1023]\n"),
     );
     assert!(text.contains("camera = [1023]"), "the shipped [cpus] moved");

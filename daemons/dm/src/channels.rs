@@ -3,7 +3,7 @@
 
 use efc_bus::SliceSubscriber;
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{ChannelRole, NO_SEQ};
+use efc_bus::schema::{CLEAR_WITH_CONTROL, ChannelRole, NO_SEQ};
 use efc_bus::topics::{DmProbe, SliceTopic};
 use efc_hw::dm_guard::DmGuard;
 use efc_hw::hold::{HeldProbe, Hold};
@@ -67,9 +67,10 @@ pub fn drain<T: SliceTopic<Header = efc_bus::schema::DmChannelHeader, Elem = f64
 }
 
 /// Drains the probe channel: a probe naming a measurement request
-/// (`cause_seq`) is checked and held until that request's reading (see
-/// efc-hw's `hold`); one for now is taken at once and supersedes the older
-/// held probes. True if the probe channel changed.
+/// (`cause_seq`), or a clear with control, is checked and held until that
+/// request's reading (and the control update; see efc-hw's `hold`); one
+/// for now is taken at once and supersedes the older held probes. True if
+/// the probe channel changed.
 pub fn drain_probe(
     sub: &SliceSubscriber<DmProbe>,
     guard: &mut DmGuard,
@@ -78,7 +79,8 @@ pub fn drain_probe(
 ) -> anyhow::Result<bool> {
     let role = ChannelRole::Probe;
     drain_with(sub, role, |h, u| {
-        if h.cause_seq == NO_SEQ {
+        let with_control = h.probe_index < 0 && h.probe_sign == CLEAR_WITH_CONTROL;
+        if h.cause_seq == NO_SEQ && !with_control {
             for old in hold.supersede(h.seq) {
                 tracing::debug!(seq = old.seq, by = h.seq, "held probe superseded");
             }
@@ -94,6 +96,7 @@ pub fn drain_probe(
             iteration: h.iteration,
             heights_m: u.to_vec(),
             since_ns: now_ns(),
+            with_control,
         };
         let (now, dropped) = hold.offer(probe);
         if let Some(old) = dropped {

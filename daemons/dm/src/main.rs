@@ -23,7 +23,7 @@ use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs};
 use efc_hw::dm_guard::SafeState;
 use efc_hw::hold::Hold;
-use efc_hw::threaded::{BenchLink, DmThread, TtmThread};
+use efc_hw::threaded::{BenchLink, DmDevice, TtmThread};
 use efc_hw::watch::Watch;
 use efc_runtime::{Daemon, Node, Startup, serve};
 use std::time::{Duration, Instant};
@@ -64,6 +64,8 @@ struct DmWriter {
     /// per pass through the select (the heartbeat keeps its turn).
     ramping: bool,
     ramp_now: bool,
+    /// A held clear was released outside a pass (timed out): write it.
+    released: bool,
 }
 
 /// What woke the DM writer.
@@ -89,7 +91,7 @@ impl DmWriter {
             sizing: setup.sizing,
             daemon: NAME.into(),
         };
-        let device = DmThread::open(p, n, link.clone())?;
+        let device = DmDevice::open(p, n, link.clone())?;
         // `[dm]` may only narrow the device's physical limits (checked before
         // anything is written to it).
         device.physical_limits().admit(p).map_err(|e| {
@@ -149,6 +151,7 @@ impl DmWriter {
             last_health: Instant::now() - Duration::from_secs(1),
             ramping: false,
             ramp_now: false,
+            released: false,
         };
         Ok((d, node))
     }
@@ -206,12 +209,22 @@ impl Daemon for DmWriter {
     async fn on_tick(&mut self, _: &mut HeartbeatSender) -> anyhow::Result<()> {
         self.w.applied.update_connections()?;
         self.last_health = Instant::now();
-        for p in self.hold.expire(now_ns()) {
+        let (dropped, alone) = self.hold.expire(now_ns());
+        for p in dropped {
             tracing::warn!(
                 seq = p.seq,
                 req = p.after_req,
                 "held probe dropped: no reading of its request"
             );
+        }
+        for p in alone {
+            tracing::warn!(
+                seq = p.seq,
+                "no control update for the held clear: applied alone"
+            );
+            let mut iteration = self.w.iteration;
+            self.released |= channels::release(p, &mut self.w.guard, &mut iteration);
+            self.w.iteration = iteration;
         }
         if let Some(why) = self.watch.update(&self.monitor.poll()?, now_ns()) {
             self.lost(&why).await?;

@@ -26,9 +26,19 @@ impl DmWriter {
         }
         let subs = &self.subs;
         got |= drain(&subs.0, ChannelRole::Flat, guard, &mut iteration)?;
-        got |= drain(&subs.1, ChannelRole::Control, guard, &mut iteration)?;
+        // Probes before the control: a clear held with control that came
+        // in the same pass as its control command is written with it.
         got |= drain_probe(&subs.2, guard, &mut self.hold, &mut iteration)?;
+        let mut control_it = 0;
+        if drain(&subs.1, ChannelRole::Control, guard, &mut control_it)? {
+            got = true;
+            iteration = iteration.max(control_it);
+            for p in self.hold.control(control_it, now_ns()) {
+                got |= release(p, guard, &mut iteration);
+            }
+        }
         got |= drain(&subs.3, ChannelRole::User, guard, &mut iteration)?;
+        got |= std::mem::take(&mut self.released);
         self.w.iteration = iteration;
         while let Some(req) = self.requests.receive()? {
             got |= self.w.operator(&req, &self.responses)?;

@@ -15,14 +15,14 @@ use efc_daemon::timer::PreciseTimer;
 use efc_daemon::{ConfigInvalid, DaemonArgs, Setup};
 use efc_hw::devices::DmWriterParams;
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
-use efc_hw::threaded::{DmThread, TtmThread};
+use efc_hw::threaded::{DmDevice, TtmThread};
 use std::time::Duration;
 
 /// The device (`[dm] backend`, on its own thread), the guard and the
 /// applied state.
 pub struct Writer {
     /// The DM device.
-    pub device: DmThread,
+    pub device: DmDevice,
     /// The rules every command passes before it reaches the device.
     pub guard: DmGuard,
     /// `dm/applied`.

@@ -6,7 +6,9 @@
 use std::time::{Duration, Instant};
 
 use efc_bus::clock::now_ns;
-use efc_bus::schema::{ChannelRole, ControlResponse, DmChannelHeader, LoopStatus, MeasureRequest};
+use efc_bus::schema::{
+    CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopStatus, MeasureRequest,
+};
 use efc_bus::topics::{
     ControlIn, ControlOut, DmApplied, DmControl, DmProbe, Frame, Measure, PdReading, Status,
 };
@@ -194,10 +196,14 @@ impl BusIo {
                 seq,
                 iteration,
                 after_req,
+                with_control,
                 probe,
                 heights,
             } => {
-                let (probe_index, probe_sign) = ProbeId::wire(probe);
+                let (probe_index, mut probe_sign) = ProbeId::wire(probe);
+                if with_control && probe.is_none() {
+                    probe_sign = CLEAR_WITH_CONTROL;
+                }
                 let h = DmChannelHeader {
                     seq,
                     iteration,

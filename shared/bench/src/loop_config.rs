@@ -20,10 +20,10 @@ pub struct LoopBench {
     /// Pupil samples (overrides the config; smaller = faster plant).
     #[arg(long, allow_negative_numbers = true, value_parser = clap::value_parser!(u16).range(16..=2048))]
     pub pupil_samples: Option<u16>,
-    /// Place the processes on the CPUs as the two-CPU `[cpus]` example of
-    /// `config/hcst-t.toml` does: the DM writer and the plant (the
-    /// simulated DM's device side) on CPU 1, every other daemon and this
-    /// `efcctl run` on CPU 0.
+    /// Place the processes on the CPUs as the two-CPU `[cpus]` layout that
+    /// `config/hcst-t.toml` ships (for a base configuration without it): the
+    /// DM writer and the plant (the simulated DM's device side) on CPU 1,
+    /// every other daemon and this `efcctl run` on CPU 0.
     #[arg(long)]
     pub pin: bool,
     /// Run the loop's daemons as SCHED_FIFO (`chrt`): the DM writer at this

@@ -8,7 +8,7 @@ use crate::loop_config::{LoopBench, chain_rt, loop_config};
 use efc_bus::recording::RecordingReader;
 use efc_bus::roster::Daemon;
 use efc_launch::procs::{cpu_seconds, daemons_with_arg};
-use efc_runs::analysis::{breakdown, quantiles};
+use efc_runs::analysis::{STATES_PER_ITERATION, breakdown, quantiles};
 use std::fmt::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -138,9 +138,13 @@ impl LoopSetup {
 }
 
 /// The median probe-step rate of iterations with `overhead_ms` of software
-/// time each, 6 DM states per iteration [Hz] (NaN for none).
+/// time each, [`STATES_PER_ITERATION`] DM states per iteration [Hz] (NaN
+/// for none).
 fn step_rate(overhead_ms: &[f64]) -> f64 {
-    let mut s: Vec<f64> = overhead_ms.iter().map(|o| 6.0 / (o * 1e-3)).collect();
+    let mut s: Vec<f64> = overhead_ms
+        .iter()
+        .map(|o| STATES_PER_ITERATION as f64 / (o * 1e-3))
+        .collect();
     s.sort_by(|a, b| a.total_cmp(b));
     s.get(s.len() / 2).copied().unwrap_or(f64::NAN)
 }
@@ -185,7 +189,7 @@ pub fn report<R: std::io::Read>(
     }
     let _ = writeln!(
         s,
-        "probe-step rate without optics/integration [Hz] (6 DM states per iteration): median {:.0}",
+        "probe-step rate without optics/integration [Hz] ({STATES_PER_ITERATION} DM states per iteration): median {:.0}",
         step_rate(&b.overhead_ms)
     );
     s += "\nhops of one DM state and of an iteration's end [µs]:      n      p10      p50      p90      max\n";
@@ -205,7 +209,8 @@ mod tests {
 
     #[test]
     fn the_step_rate_is_the_median_and_none_is_nan() {
-        assert_eq!(step_rate(&[2.0, 1.0, 4.0]), 3000.0);
+        // 5 DM states in the median overhead of 2 ms.
+        assert_eq!(step_rate(&[2.0, 1.0, 4.0]), 2500.0);
         assert!(step_rate(&[]).is_nan());
     }
 

@@ -77,11 +77,20 @@ pub struct DmChannelHeader {
     pub role: u32,
     /// Probe index k, or −1.
     pub probe_index: i32,
-    /// Probe sign: +1, −1, or 0 for none.
+    /// Probe sign: +1, −1, or 0 for none; a probe's clear (`probe_index`
+    /// −1) sent with [`CLEAR_WITH_CONTROL`] is held until a control command
+    /// of its iteration (or later) too, and written with it as one state.
     pub probe_sign: i32,
     /// Number of heights in the payload (= actuators of the DM).
     pub n: u32,
 }
+
+/// [`DmChannelHeader::probe_sign`] of a probe's clear that the DM writer
+/// holds until a control command of the clear's iteration (or a later one)
+/// is taken, as well as until the reading `cause_seq` names, and writes
+/// together with it: one DM state for the clear and the control update
+/// (efc-hw's `hold`).
+pub const CLEAR_WITH_CONTROL: i32 = 2;
 
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]

@@ -338,16 +338,19 @@ fn the_supervisors_wakeup_latency_bound_is_checked() {
 
 #[test]
 fn a_cpu_placement_is_checked_under_its_key() {
-    // The shipped bench places the DM writer and the plant on CPU 1; each
-    // case rewrites those lines.
+    // The shipped bench places the DM writer and the plant on CPU 1, every
+    // other process on CPU 0; each case rewrites those lines.
     let t = shipped();
-    let lines = "dm = [1]\nplant = [1]\n";
+    let lines = "dm = [1]\nplant = [1]\nphotodiode = [0]\ncamera = [0]\nestimator = [0]\n\
+                 controller = [0]\nsupervisor = [0]\nrecorder = [0]\nefcctl = [0]\n";
     let with = |l: &str| replace(&t, lines, l);
     let cfg = Config::from_toml(&t, "x.toml").unwrap();
     assert_eq!(cfg.cpus.of("efc-dm"), Some(&[1][..]));
     assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1][..]));
+    assert_eq!(cfg.cpus.of("efc-photodiode"), Some(&[0][..]));
+    assert_eq!(cfg.cpus.of("efcctl"), Some(&[0][..]));
+    let cfg = Config::from_toml(&with("dm = [1]\n"), "x.toml").unwrap();
     assert_eq!(cfg.cpus.of("efc-photodiode"), None, "not placed");
-    assert_eq!(cfg.cpus.of("efcctl"), None);
     let cfg = Config::from_toml(&with("dm = [2]\nplant = [1, 2]\n"), "x.toml").unwrap();
     assert_eq!(cfg.cpus.of("efc-dm"), Some(&[2][..]));
     assert_eq!(cfg.cpus.of("efc-plant"), Some(&[1, 2][..]));

@@ -34,13 +34,20 @@ pub fn open_dm(
     bench: &Bus,
 ) -> Result<Box<dyn DeformableMirror>, HwError> {
     match p.backend.as_str() {
-        SIM_BACKEND => {
-            let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
-            let dm = SimDeformableMirror::new(bench, actuators, settle, SIM_ACK_TIMEOUT)?;
-            Ok(Box::new(dm))
-        }
+        SIM_BACKEND => Ok(Box::new(open_sim_dm(p, actuators, bench)?)),
         other => Err(unknown("dm", other, DM_BACKENDS)),
     }
+}
+
+/// The simulated DM of `[dm]` (settle `[dm] settle_ms`), with `actuators`
+/// (n²) actuators, talking to efc-plant on `bench`.
+pub fn open_sim_dm(
+    p: &DmWriterParams,
+    actuators: usize,
+    bench: &Bus,
+) -> Result<SimDeformableMirror, HwError> {
+    let settle = Duration::from_secs_f64(p.settle_ms * 1e-3);
+    SimDeformableMirror::new(bench, actuators, settle, SIM_ACK_TIMEOUT)
 }
 
 /// The tip-tilt mirror of `[dm] ttm_backend`, of range `[dm]

@@ -118,19 +118,10 @@ impl SimDeformableMirror {
     }
 }
 
-impl DeformableMirror for SimDeformableMirror {
-    fn capabilities(&self) -> DmCapabilities {
-        DmCapabilities {
-            actuators: self.actuators,
-            settle: self.settle,
-        }
-    }
-
-    fn physical_limits(&self) -> DmPhysicalLimits {
-        DmPhysicalLimits::BMC_MULTI_3_5
-    }
-
-    fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
+impl SimDeformableMirror {
+    /// The `sim/dm` header of `heights_m` [m] as state `applied_seq`, once
+    /// they pass the checks a vendor driver makes.
+    fn header(&self, heights_m: &[f64], applied_seq: u64) -> Result<SimDmHeader, HwError> {
         if heights_m.len() != self.actuators {
             return Err(HwError::Invalid {
                 device: "dm",
@@ -158,6 +149,61 @@ impl DeformableMirror for SimDeformableMirror {
             n: heights_m.len() as u32,
             reserved: 0,
         };
+        Ok(h)
+    }
+
+    /// [`DeformableMirror::write`] awaited on the caller's (tokio) event
+    /// loop: the same checks, the same re-sends every [`RESEND`], the same
+    /// timeout, the plant's answer awaited without blocking the thread.
+    pub async fn write_async(
+        &mut self,
+        heights_m: &[f64],
+        applied_seq: u64,
+    ) -> Result<(), HwError> {
+        let h = self.header(heights_m, applied_seq)?;
+        let end = Instant::now() + self.ack_timeout;
+        loop {
+            self.publisher.send(&h, heights_m)?;
+            let resend = (Instant::now() + RESEND).min(end);
+            loop {
+                while let Some(s) = self.state.receive()? {
+                    if s.header().dm_applied_seq == applied_seq {
+                        return Ok(());
+                    }
+                }
+                let left = resend.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                tokio::select! {
+                    r = self.state.ready() => r?,
+                    _ = tokio::time::sleep(left) => {}
+                }
+            }
+            if Instant::now() >= end {
+                return Err(HwError::Timeout {
+                    device: "dm (plant)",
+                    timeout: self.ack_timeout,
+                });
+            }
+        }
+    }
+}
+
+impl DeformableMirror for SimDeformableMirror {
+    fn capabilities(&self) -> DmCapabilities {
+        DmCapabilities {
+            actuators: self.actuators,
+            settle: self.settle,
+        }
+    }
+
+    fn physical_limits(&self) -> DmPhysicalLimits {
+        DmPhysicalLimits::BMC_MULTI_3_5
+    }
+
+    fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
+        let h = self.header(heights_m, applied_seq)?;
         // Re-sent until the plant answers: a plant that starts after the DM
         // writer (or restarts) still gets the surface. The acknowledgement
         // is the header: the light is not copied.

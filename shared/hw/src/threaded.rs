@@ -7,14 +7,17 @@
 //! A device thread opens its own node on the instance's bus, named
 //! `<daemon>-<device>` (`efc-dm-dm`): the simulated backends talk to
 //! efc-plant through it, and iceoryx2's ports belong to the thread that
-//! made them. (The photodiode needs no thread: [`Photodiode::read_block`]
-//! returns what the ADC's buffer holds, without waiting.)
+//! made them. Two devices need no thread: the simulated DM ([`DmDevice`]
+//! awaits efc-plant's answer on the event loop, on its node of the same
+//! name) and the photodiode ([`Photodiode::read_block`] returns what the
+//! ADC's buffer holds, without waiting).
 
 use crate::backend;
 use crate::detectors::CameraModel;
 use crate::device_thread::DeviceThread;
 use crate::devices::*;
 use crate::exposure::expose_for;
+use crate::sim::SimDeformableMirror;
 use efc_bus::{Bus, BusParams, Sizing};
 
 /// Commands that may wait for a device thread (each daemon awaits every
@@ -64,16 +67,46 @@ enum DmCommand {
     Close,
 }
 
-/// The DM of `[dm] backend` on its thread.
-pub struct DmThread {
-    thread: DeviceThread<DmCommand, Result<(), HwError>>,
+/// The DM of `[dm] backend`: a vendor driver on a thread of its own; the
+/// simulated DM inline, on the caller's event loop.
+///
+/// The simulated DM's write is a bus message to efc-plant and a wait for
+/// its answer, which the event loop can await like any other message (it
+/// never blocks the thread). On its own thread each DM state cost two
+/// thread hand-offs more (the command to the device thread, its answer
+/// back) on the loop's critical path (BENCHMARKS.md, "The closed loop over
+/// the bus").
+pub struct DmDevice {
+    imp: DmImpl,
     capabilities: DmCapabilities,
     limits: DmPhysicalLimits,
 }
 
-impl DmThread {
-    /// Opens the DM of `p` (`actuators` = n²) on its thread.
+enum DmImpl {
+    Thread(DeviceThread<DmCommand, Result<(), HwError>>),
+    /// The simulated DM and the node it was opened on (dropped after it).
+    Inline {
+        dm: Box<SimDeformableMirror>,
+        _bus: Bus,
+    },
+}
+
+impl DmDevice {
+    /// Opens the DM of `p` (`actuators` = n²): the simulated one on node
+    /// `<daemon>-dm` of this thread, any other on a thread of its own.
     pub fn open(p: &DmWriterParams, actuators: usize, link: BenchLink) -> Result<Self, HwError> {
+        if p.backend == SIM_BACKEND {
+            let bus = Bus::open(&link.params, &format!("{}-dm", link.daemon), link.sizing)?;
+            let dm = backend::open_sim_dm(p, actuators, &bus)?;
+            return Ok(DmDevice {
+                capabilities: dm.capabilities(),
+                limits: dm.physical_limits(),
+                imp: DmImpl::Inline {
+                    dm: Box::new(dm),
+                    _bus: bus,
+                },
+            });
+        }
         let p = p.clone();
         let (thread, (capabilities, limits)) = DeviceThread::spawn(
             "dm",
@@ -88,8 +121,8 @@ impl DmThread {
                 DmCommand::Close => dm.device.close(),
             },
         )?;
-        Ok(DmThread {
-            thread,
+        Ok(DmDevice {
+            imp: DmImpl::Thread(thread),
             capabilities,
             limits,
         })
@@ -107,23 +140,34 @@ impl DmThread {
 
     /// [`DeformableMirror::write`]: heights [m] as state `applied_seq`;
     /// returns once the device has taken them.
-    pub async fn write(&self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
-        let cmd = DmCommand::Write {
-            heights_m: heights_m.to_vec(),
-            seq: applied_seq,
-        };
-        self.thread.call(cmd).await?
+    pub async fn write(&mut self, heights_m: &[f64], applied_seq: u64) -> Result<(), HwError> {
+        match &mut self.imp {
+            DmImpl::Thread(t) => {
+                let cmd = DmCommand::Write {
+                    heights_m: heights_m.to_vec(),
+                    seq: applied_seq,
+                };
+                t.call(cmd).await?
+            }
+            DmImpl::Inline { dm, .. } => dm.write_async(heights_m, applied_seq).await,
+        }
     }
 
     /// [`DeformableMirror::close`] (after the safe state was written).
-    pub async fn close(&self) -> Result<(), HwError> {
-        self.thread.call(DmCommand::Close).await?
+    pub async fn close(&mut self) -> Result<(), HwError> {
+        match &mut self.imp {
+            DmImpl::Thread(t) => t.call(DmCommand::Close).await?,
+            DmImpl::Inline { dm, .. } => dm.close(),
+        }
     }
 
-    /// Ends the thread and joins it ([`HwError::ThreadGone`] if it had
-    /// panicked).
+    /// Ends the device's thread and joins it ([`HwError::ThreadGone`] if it
+    /// had panicked); the inline simulated DM just closes its node.
     pub fn shutdown(self) -> Result<(), HwError> {
-        self.thread.shutdown()
+        match self.imp {
+            DmImpl::Thread(t) => t.shutdown(),
+            DmImpl::Inline { .. } => Ok(()),
+        }
     }
 }
 

@@ -11,6 +11,11 @@ use efc_bus::schema::{MeasureRole, PhotodiodeReading, SimStateHeader};
 use efc_bus::topics::{PdReading, SimState, Topic};
 use std::io::Read;
 
+/// DM states of one fiber-EFC iteration of the shipped bench (2 probe
+/// pairs): the 4 probes, then the probe's clear written together with the
+/// control update (the state the next unprobed reading is of).
+pub const STATES_PER_ITERATION: usize = 5;
+
 pub use crate::trace::Trace;
 
 /// The p10, p50, p90 and max of `v`, formatted `{:8.3}` each.
@@ -125,7 +130,7 @@ pub fn breakdown<R: Read>(reader: RecordingReader<R>) -> Result<(Breakdown, Trac
         phase.push(f * 1e3);
         over.push((dt - p - i - f) * 1e3);
         with_phase.push((dt - p - i) * 1e3);
-        if states.len() != 6 || reads.len() != 5 || dt < p + i + f {
+        if states.len() != STATES_PER_ITERATION || reads.len() != 5 || dt < p + i + f {
             irregular.push(format!(
                 "iteration {k}: {} DM states, {} readings, wall {:.3} ms, optics {:.3} ms",
                 states.len(),

@@ -496,11 +496,30 @@ impl<M: Model> Core<M> {
         probe: Option<ProbeId>,
         after_req: u64,
     ) -> u64 {
+        self.send_probe(heights, probe, after_req, false)
+    }
+
+    /// Sends the probe's clear, held by the DM writer until the reading of
+    /// `after_req` (or at once: [`NO_SEQ`]) *and* the controller's update
+    /// of this iteration, and written with that update as one DM state.
+    /// Returns the command's sequence number.
+    pub(crate) fn clear_with_control(&mut self, after_req: u64) -> u64 {
+        self.send_probe(self.zeros(), None, after_req, true)
+    }
+
+    fn send_probe(
+        &mut self,
+        heights: Vec<f64>,
+        probe: Option<ProbeId>,
+        after_req: u64,
+        with_control: bool,
+    ) -> u64 {
         let seq = self.probe_seq;
         self.port.act(Action::Probe {
             seq,
             iteration: self.iteration,
             after_req,
+            with_control,
             probe,
             heights,
         });

@@ -109,6 +109,9 @@ pub enum Action {
         iteration: u64,
         /// The request whose reading the DM writer waits for, or `NO_SEQ`.
         after_req: u64,
+        /// A clear the DM writer holds until the iteration's control
+        /// command too, and writes with it (`CLEAR_WITH_CONTROL`).
+        with_control: bool,
         /// The probe (None: the probe cleared).
         probe: Option<ProbeId>,
         /// DM heights [m], one per actuator.

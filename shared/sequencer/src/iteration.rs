@@ -113,7 +113,8 @@ impl<M: Model> Core<M> {
     /// Fiber mode's probes: each next DM state (the next probe, then the
     /// clear) is sent ahead, held by the DM writer until the photodiode's
     /// reading of the current one, and its measurement armed on it: the
-    /// supervisor is off the path from one integration to the next.
+    /// supervisor is off the path from one integration to the next. The
+    /// clear is held for the control update too, and written with it.
     /// Returns the clear's sequence number.
     async fn fiber_probes(&mut self, plan: &Plan, report: &mut Report) -> Result<u64, Abort> {
         let mut after = NO_SEQ;
@@ -137,8 +138,10 @@ impl<M: Model> Core<M> {
             after = req;
         }
         self.report(report).await;
+        // The clear goes on the DM with the control update, as one state
+        // (nothing is measured between them).
         let hold = self.unless_read(after);
-        let clear_seq = self.set_probe(self.zeros(), None, hold);
+        let clear_seq = self.clear_with_control(hold);
         if let Some((r, a)) = in_flight {
             self.answer(r, &a).await?;
         }
@@ -162,7 +165,7 @@ impl<M: Model> Core<M> {
             };
             self.measure_dark_hole(ask).await?;
         }
-        Ok(self.set_probe(self.zeros(), None, NO_SEQ))
+        Ok(self.clear_with_control(NO_SEQ))
     }
 
     /// Waits for the controller's answer to iteration `it`'s estimate on

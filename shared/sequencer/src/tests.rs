@@ -145,6 +145,10 @@ struct Bench {
     applied: DmAppliedHeader,
     /// Probes held for a reading: (after_req, probe seq).
     held: Vec<(u64, u64)>,
+    /// Clears held for the control update: (after_req, probe seq, read).
+    held_for_control: Vec<(u64, u64, bool)>,
+    /// The iterations whose control update the DM applied.
+    controls_applied: Vec<u64>,
     /// Armed requests waiting for their DM state.
     armed: Vec<(u64, Ask)>,
     read: Vec<u64>,
@@ -181,6 +185,8 @@ impl Bench {
                 ..Default::default()
             },
             held: Vec::new(),
+            held_for_control: Vec::new(),
+            controls_applied: Vec::new(),
             armed: Vec::new(),
             read: Vec::new(),
             probe_reads: Vec::new(),
@@ -232,7 +238,31 @@ impl Bench {
     /// The scripted devices' answer to an action.
     fn act(&mut self, a: &Action) {
         match a {
+            Action::Probe {
+                seq,
+                iteration,
+                after_req,
+                with_control: true,
+                ..
+            } => {
+                // The DM writer writes it with the control update; if that
+                // came first, with its reading.
+                if self.controls_applied.contains(iteration) {
+                    if *after_req == NO_SEQ || self.read.contains(after_req) {
+                        self.apply(ChannelRole::Probe, *seq);
+                    } else {
+                        self.held.push((*after_req, *seq));
+                    }
+                } else {
+                    let read = *after_req == NO_SEQ || self.read.contains(after_req);
+                    self.held_for_control.push((*after_req, *seq, read));
+                }
+            }
             Action::Probe { seq, after_req, .. } => {
+                if *after_req == NO_SEQ {
+                    // It supersedes the older clears held (a retry's).
+                    self.held_for_control.retain(|c| c.1 > *seq);
+                }
                 if *after_req == NO_SEQ || self.read.contains(after_req) {
                     self.apply(ChannelRole::Probe, *seq);
                 } else {
@@ -354,6 +384,9 @@ impl Bench {
                     let (go, stay): (Vec<_>, Vec<_>) =
                         self.held.drain(..).partition(|(a, _)| *a == req);
                     self.held = stay;
+                    for h in &mut self.held_for_control {
+                        h.2 |= h.0 == req;
+                    }
                     self.feed(ev);
                     for (_, p) in go {
                         self.apply(ChannelRole::Probe, p);
@@ -361,6 +394,14 @@ impl Bench {
                     continue;
                 }
                 if let Event::Control(h, _) = &ev {
+                    // A clear held for it goes with it, as one state.
+                    let (go, stay) = self.held_for_control.drain(..).partition(|c| c.2);
+                    self.held_for_control = stay;
+                    let go: Vec<(u64, u64, bool)> = go;
+                    if let Some(&(_, p, _)) = go.last() {
+                        self.applied.channel_seq[ChannelRole::Probe as usize] = p;
+                    }
+                    self.controls_applied.push(h.iteration);
                     self.apply(ChannelRole::Control, h.seq);
                 }
                 self.feed(ev);
@@ -496,6 +537,24 @@ fn a_fiber_run_sends_each_probe_ahead() {
         it0.last().unwrap().2.is_none(),
         "the clear ends the iteration"
     );
+    // Every iteration's clear goes on the DM with its control update (one
+    // DM state), the run's first and last clears at once.
+    let clears: Vec<bool> = b
+        .actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Probe {
+                probe: None,
+                with_control,
+                ..
+            } => Some(*with_control),
+            _ => None,
+        })
+        .collect();
+    let mut want = vec![false];
+    want.extend(vec![true; ITS as usize]);
+    want.push(false);
+    assert_eq!(clears, want);
     // Iteration results, then the final idle status.
     let ni: Vec<f64> = b
         .actions
