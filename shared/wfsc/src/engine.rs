@@ -208,16 +208,7 @@ impl LoopModel {
     /// scheduled from the mean measured intensity.
     pub fn probe_plan(&self, g: &DMatrix<C64>, i0: &[f64]) -> ProbePlan {
         let p = &self.control.probes;
-        let unit: Vec<Vec<C64>> = self
-            .shapes
-            .iter()
-            .map(|s| {
-                let sc = DVector::from_fn(self.controlled.len(), |j, _| {
-                    C64::new(s[self.controlled[j]], 0.0)
-                });
-                (g * sc).iter().copied().collect()
-            })
-            .collect();
+        let unit = self.unit_responses(g);
         let n = g.nrows();
         let mean_i0 = i0.iter().sum::<f64>() / n as f64;
         let unit_int =
@@ -231,6 +222,26 @@ impl LoopModel {
                 .map(|r| r.iter().map(|v| v * a).collect())
                 .collect(),
         }
+    }
+
+    /// The modelled responses G s_k of the elements to each unit-peak probe
+    /// shape s_k (1 m peak) through the Jacobian block `g` [√power/m]:
+    /// `[k][j]`, pair k, element j.
+    pub fn unit_responses(&self, g: &DMatrix<C64>) -> Vec<Vec<C64>> {
+        self.shapes
+            .iter()
+            .map(|s| {
+                let sc = DVector::from_fn(self.controlled.len(), |j, _| {
+                    C64::new(s[self.controlled[j]], 0.0)
+                });
+                (g * sc).iter().copied().collect()
+            })
+            .collect()
+    }
+
+    /// The unit-peak probe shapes over all actuators.
+    pub fn shapes(&self) -> &[DVector<f64>] {
+        &self.shapes
     }
 
     fn scatter(&self, du: &DVector<f64>, n: usize) -> DVector<f64> {

@@ -69,6 +69,13 @@ pub struct Estimate {
     pub quality: Vec<Quality>,
     /// The unprobed intensities measured with the estimate, if any.
     pub unprobed: Option<Vec<f64>>,
+    /// Per element, the covariance of [Re x, Im x, b] (b the incoherent
+    /// intensity) [power, power^1.5, power²], from estimators that keep one
+    /// (the EKF, [`crate::ekf`]); None otherwise.
+    pub covariance: Option<Vec<nalgebra::Matrix3<f64>>>,
+    /// Per element, the estimated incoherent intensity [power], from
+    /// estimators that model one (the EKF); None otherwise.
+    pub incoherent: Option<Vec<f64>>,
 }
 
 /// Errors of estimators.
@@ -252,6 +259,8 @@ impl Estimator for PairwiseEstimator {
             field,
             quality,
             unprobed: self.unprobed.clone(),
+            covariance: None,
+            incoherent: None,
         })
     }
 }
@@ -297,6 +306,8 @@ impl Estimator for PerfectEstimator {
             unprobed: Some(x.iter().map(|v| v.norm_sqr()).collect()),
             field: x,
             quality,
+            covariance: None,
+            incoherent: None,
         })
     }
 }

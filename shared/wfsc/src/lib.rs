@@ -22,6 +22,7 @@
 #![deny(missing_docs)]
 
 pub mod efc;
+pub mod ekf;
 pub mod engine;
 pub mod estimator;
 pub mod jacobian;

@@ -69,6 +69,25 @@ impl PhotodiodeNoise {
         e = (e / lsb).round() * lsb;
         (e - self.dark_e) / self.electrons_at_p0
     }
+
+    /// The variance [NI²] of a reading of normalized intensity `ni` as
+    /// [`Self::read`] makes it: photon and dark shot noise, read noise and
+    /// the ADC's quantisation (a step² / 12), over electrons_at_p0². What a
+    /// photodiode publishes with a reading, computed from the reading itself
+    /// (a negative reading counts as 0 photons).
+    pub fn variance(&self, ni: f64) -> f64 {
+        let lsb = self.full_scale_e / 2f64.powi(self.adc_bits as i32);
+        let e2 = self.electrons_at_p0 * ni.max(0.0)
+            + self.dark_e
+            + self.read_noise_e.powi(2)
+            + lsb * lsb / 12.0;
+        e2 / self.electrons_at_p0.powi(2)
+    }
+
+    /// Whether a reading [NI] sits at the ADC's full scale (saturated).
+    pub fn saturated(&self, ni: f64) -> bool {
+        ni >= (self.full_scale_e - self.dark_e) / self.electrons_at_p0 * (1.0 - 1e-12)
+    }
 }
 
 impl CameraNoise {
@@ -82,6 +101,20 @@ impl CameraNoise {
             *saturated = true;
         }
         (e - self.bias_e - self.dark_e) / self.electrons_at_peak
+    }
+
+    /// The variance [NI²] of a pixel value of normalized intensity `ni` as
+    /// [`Self::read`] makes it: photon and dark shot noise and read noise,
+    /// over electrons_at_peak² (a negative value counts as 0 photons).
+    pub fn variance(&self, ni: f64) -> f64 {
+        (self.electrons_at_peak * ni.max(0.0) + self.dark_e + self.read_noise_e.powi(2))
+            / self.electrons_at_peak.powi(2)
+    }
+
+    /// Whether a pixel value [NI] sits at the full well (saturated).
+    pub fn saturated(&self, ni: f64) -> bool {
+        ni >= (self.full_well_e - self.bias_e - self.dark_e) / self.electrons_at_peak
+            * (1.0 - 1e-12)
     }
 }
 
@@ -134,5 +167,58 @@ mod tests {
         // Above full scale the reading clips at the full scale.
         let sat = pd.read(&mut rng, 1e-2);
         assert!((sat - (1e6 - 10.0) / 1e9).abs() < 1e-12);
+        assert!(pd.saturated(sat) && !pd.saturated(ni));
+    }
+
+    /// The published variance of a reading against the sample variance of
+    /// 40 000 readings, from read-noise- and quantisation-dominated to
+    /// photon-dominated signals: within 5 % (photodiode: measured 2.9 %,
+    /// 0.6 %, 0.4 %: the sample variance's relative σ is √(2/n) = 0.7 %,
+    /// and a quantisation step of 30 e⁻ against a 15 e⁻ σ is not quite the
+    /// uniform step²/12 of the model; camera: 0.1 %, 1.2 %, 1.2 %).
+    #[test]
+    fn detector_variances_match_the_readings() {
+        let pd = PhotodiodeNoise {
+            electrons_at_p0: 1e9,
+            read_noise_e: 10.0,
+            dark_e: 100.0,
+            adc_bits: 16,
+            full_scale_e: 2e6,
+        };
+        let mut rng = SeededRng::new(5);
+        let n = 40_000;
+        for ni in [1e-8, 1e-6, 1e-4] {
+            let xs: Vec<f64> = (0..n).map(|_| pd.read(&mut rng, ni)).collect();
+            let mean = xs.iter().sum::<f64>() / n as f64;
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let model = pd.variance(ni);
+            eprintln!("NI {ni:e}: sample variance {var:.4e}, model {model:.4e}");
+            assert!(
+                (var / model - 1.0).abs() < 0.05,
+                "NI {ni:e}: {var:e} vs {model:e}"
+            );
+        }
+        // The camera's (no quantisation): within 5 % too.
+        let cam = CameraNoise {
+            electrons_at_peak: 1e9,
+            read_noise_e: 3.0,
+            dark_e: 1.0,
+            full_well_e: 1e5,
+            bias_e: 100.0,
+        };
+        for ni in [1e-8, 1e-6, 5e-5] {
+            let mut sat = false;
+            let xs: Vec<f64> = (0..n).map(|_| cam.read(&mut rng, ni, &mut sat)).collect();
+            let mean = xs.iter().sum::<f64>() / n as f64;
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            let model = cam.variance(ni);
+            eprintln!("camera NI {ni:e}: sample variance {var:.4e}, model {model:.4e}");
+            assert!(
+                !sat && (var / model - 1.0).abs() < 0.05,
+                "NI {ni:e}: {var:e} vs {model:e}"
+            );
+        }
+        let mut sat = false;
+        assert!(cam.saturated(cam.read(&mut rng, 1e-3, &mut sat)) && sat);
     }
 }

@@ -10,6 +10,9 @@
 //! compute the EFC update; clip to the stroke limits; apply.
 
 use crate::efc::EfcError;
+use crate::ekf::{
+    EkfError, EkfEstimator, EkfParams, Prior, ReadingFlags, UpdateSummary, probe_amplitude,
+};
 use crate::engine::{Linearization, LoopModel};
 use crate::estimator::{
     Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
@@ -48,6 +51,10 @@ pub enum EstimatorKind {
     Perfect,
     /// Pairwise DM probing measured on the truth.
     Pairwise,
+    /// The extended Kalman filter ([`crate::ekf`]): predicted with each
+    /// control step, updated with every measured DM state (the unprobed one
+    /// and one probe pair per iteration, the pairs taken in turn).
+    Ekf,
 }
 
 impl Mode {
@@ -71,6 +78,7 @@ impl std::fmt::Display for EstimatorKind {
         f.write_str(match self {
             EstimatorKind::Perfect => "perfect",
             EstimatorKind::Pairwise => "pairwise",
+            EstimatorKind::Ekf => "ekf",
         })
     }
 }
@@ -212,6 +220,9 @@ pub enum SimError {
     /// The estimator failed.
     #[error(transparent)]
     Estimator(#[from] EstimatorError),
+    /// The EKF refused an input.
+    #[error(transparent)]
+    Ekf(#[from] EkfError),
 }
 
 /// Everything a run needs besides the benches.
@@ -252,7 +263,8 @@ pub struct IterationRecord {
     pub clipped: usize,
     /// Probe amplitude used [m] (0 for the perfect estimator).
     pub probe_amplitude_m: f64,
-    /// Worst condition number of H over the elements (1 for perfect).
+    /// Worst condition number of H over the elements (1 for perfect; for
+    /// the EKF, of the posterior field covariance).
     pub worst_condition: f64,
 }
 
@@ -273,6 +285,19 @@ pub struct Simulation {
     eval_floor: FiberFloor,
     /// Current DM command [m] (all actuators).
     pub command: DVector<f64>,
+    /// The EKF's settings ([`EstimatorKind::Ekf`]).
+    ekf_params: EkfParams,
+    /// One EKF per control channel, made at the first estimate.
+    ekf: Vec<EkfEstimator>,
+    /// EKF elements reset on divergence, and readings refused (flagged).
+    ekf_resets: usize,
+    ekf_refused: usize,
+    /// Per channel, whether the next EKF estimate takes every probe pair
+    /// (a fresh or reset filter).
+    ekf_fresh: Vec<bool>,
+    /// DM states measured so far, and at each record of the run.
+    states: usize,
+    states_at: Vec<usize>,
 }
 
 impl Simulation {
@@ -329,7 +354,35 @@ impl Simulation {
             truth_elements,
             truth_floor,
             eval_floor,
+            ekf_params: EkfParams::default(),
+            ekf: Vec::new(),
+            ekf_resets: 0,
+            ekf_refused: 0,
+            ekf_fresh: Vec::new(),
+            states: 0,
+            states_at: Vec::new(),
         })
+    }
+
+    /// Set the EKF's settings (before [`Self::run`]; default
+    /// [`EkfParams::default`]).
+    pub fn set_ekf_params(&mut self, params: EkfParams) -> Result<(), SimError> {
+        params.validate().map_err(|e| e.prefixed("ekf"))?;
+        self.ekf_params = params;
+        Ok(())
+    }
+
+    /// EKF elements reset on divergence so far, and readings it refused
+    /// (flagged saturated).
+    pub fn ekf_events(&self) -> (usize, usize) {
+        (self.ekf_resets, self.ekf_refused)
+    }
+
+    /// DM states measured (readings of a control channel: each call of
+    /// [`Self::measure`]) before each record of the last [`Self::run`]:
+    /// `[i]` for iteration i.
+    pub fn dm_states(&self) -> &[usize] {
+        &self.states_at
     }
 
     /// The model bench (control wavelengths).
@@ -380,6 +433,7 @@ impl Simulation {
     /// A (noisy) measurement of the element intensities at control channel
     /// `c` for command `u`, in model power units.
     pub fn measure(&mut self, c: usize, u: &DVector<f64>) -> Vec<f64> {
+        self.states += 1;
         let truth_norm = self.norm(&self.truth_ctrl, c);
         let model_norm = self.engine.norm(c);
         let values = self.truth_values(c, u);
@@ -443,6 +497,168 @@ impl Simulation {
         Ok((e.field, plan.amplitude_m, worst))
     }
 
+    /// The variance [model power²] of each reading `values` [model power
+    /// units] at channel `c`, and whether one is saturated: the detector's
+    /// noise model ([`PhotodiodeNoise::variance`] in fiber mode,
+    /// [`CameraNoise::variance`] in pixel mode); without one (a noiseless
+    /// plant), a nominal 1e-6 relative error and 1e-15 of the
+    /// normalisation.
+    ///
+    /// [`PhotodiodeNoise::variance`]: crate::noise::PhotodiodeNoise::variance
+    /// [`CameraNoise::variance`]: crate::noise::CameraNoise::variance
+    fn reading_variance(&self, c: usize, values: &[f64]) -> (Vec<f64>, bool) {
+        let norm = self.engine.norm(c);
+        let plant = &self.settings.plant;
+        // (variance [NI²], saturated) of a reading of `ni` [NI].
+        let detector = |ni: f64| match (self.settings.mode, &plant.photodiode, &plant.camera) {
+            (Mode::Fiber, Some(pd), _) => Some((pd.variance(ni), pd.saturated(ni))),
+            (Mode::Pixel, _, Some(cam)) => Some((cam.variance(ni), cam.saturated(ni))),
+            _ => None,
+        };
+        let mut any_saturated = false;
+        let var = values
+            .iter()
+            .map(|v| match detector(v / norm) {
+                Some((var, sat)) => {
+                    any_saturated |= sat;
+                    var * norm * norm
+                }
+                None => (1e-6 * v.abs() + 1e-15 * norm).powi(2),
+            })
+            .collect();
+        (var, any_saturated)
+    }
+
+    /// Feed one reading `values` at channel `c`, probed with `probe`, to
+    /// the EKF; a saturated reading is refused by the filter and counted.
+    fn ekf_feed(
+        &mut self,
+        c: usize,
+        probe: Option<&[C64]>,
+        values: &[f64],
+    ) -> Result<(), SimError> {
+        let (var, saturated) = self.reading_variance(c, values);
+        let flags = ReadingFlags {
+            saturated,
+            incomplete: false,
+        };
+        let res = self.ekf[c].update_reading(probe, values, &var, flags);
+        self.ekf_outcome(c, res)
+    }
+
+    /// Feed the readings `plus`, `minus` of probe ±r at channel `c` to the
+    /// EKF as one pair difference.
+    fn ekf_feed_pair(
+        &mut self,
+        c: usize,
+        r: &[C64],
+        plus: &[f64],
+        minus: &[f64],
+    ) -> Result<(), SimError> {
+        let (vp, sp) = self.reading_variance(c, plus);
+        let (vm, sm) = self.reading_variance(c, minus);
+        let flags = ReadingFlags {
+            saturated: sp || sm,
+            incomplete: false,
+        };
+        let res = self.ekf[c].update_pair_difference(r, (plus, &vp), (minus, &vm), flags);
+        self.ekf_outcome(c, res)
+    }
+
+    fn ekf_outcome(
+        &mut self,
+        c: usize,
+        res: Result<UpdateSummary, EkfError>,
+    ) -> Result<(), SimError> {
+        match res {
+            Ok(sum) => {
+                self.ekf_resets += sum.reset.len();
+                if !sum.reset.is_empty() {
+                    self.ekf_fresh[c] = true;
+                }
+            }
+            Err(EkfError::Flagged(_)) => self.ekf_refused += 1,
+            Err(e) => return Err(e.into()),
+        }
+        Ok(())
+    }
+
+    /// EKF estimate at channel `c` (Jacobian block `g`) in iteration `it`:
+    /// the unprobed reading, then the pair `it mod pairs` at the amplitude
+    /// of [`probe_amplitude`] (ratio `probes.intensity_ratio`, clamped to
+    /// the probe bounds); each element's prior (what a reset returns to) is
+    /// refreshed from its unprobed reading. Returns (field, amplitude [m],
+    /// worst condition of the field covariance).
+    fn ekf_estimate(
+        &mut self,
+        c: usize,
+        g: &DMatrix<C64>,
+        it: usize,
+    ) -> Result<(Vec<C64>, f64, f64), SimError> {
+        let norm = self.engine.norm(c);
+        // A field at least 1e-14 of P0 (below any floor of the bench) and b
+        // within 10 % of the unprobed intensity.
+        let b_fraction = if self.ekf_params.incoherent { 0.1 } else { 0.0 };
+        let u0 = self.command.clone();
+        let i0 = self.measure(c, &u0);
+        let priors: Vec<Prior> = i0
+            .iter()
+            .map(|&i| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
+            .collect();
+        if self.ekf.len() <= c {
+            self.ekf
+                .push(EkfEstimator::new(self.ekf_params.clone(), priors)?);
+            self.ekf_fresh.push(true);
+        } else {
+            self.ekf[c].set_priors(priors)?;
+        }
+        self.ekf_feed(c, None, &i0)?;
+        let unit = self.engine.unit_responses(g);
+        // A fresh (or reset) filter knows no direction of the field: it
+        // takes every pair once, each as its linear pair difference (the
+        // pairwise measurement, exact where the linearisation of a broad
+        // prior is not); then one pair an iteration, in turn, every reading
+        // an update.
+        let fresh = self.ekf_fresh[c];
+        let pairs: Vec<usize> = if fresh {
+            (0..unit.len()).collect()
+        } else {
+            vec![it % unit.len()]
+        };
+        self.ekf_fresh[c] = false;
+        let (noise_sd, _) = self.reading_variance(c, &i0);
+        let noise_sd: Vec<f64> = noise_sd.iter().map(|v| v.sqrt()).collect();
+        let mut amplitude = 0.0f64;
+        for k in pairs {
+            let p = &self.settings.control.probes;
+            let a = probe_amplitude(
+                self.ekf[c].covariances(),
+                &unit[k],
+                &noise_sd,
+                p.intensity_ratio,
+            );
+            let (lo, hi) = (p.min_amplitude_nm * 1e-9, p.max_amplitude_nm * 1e-9);
+            let a = if a.is_finite() { a.clamp(lo, hi) } else { hi };
+            amplitude = amplitude.max(a);
+            let shape = self.engine.shapes()[k].clone();
+            let r: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
+            if fresh {
+                let plus = self.measure(c, &(&u0 + &shape * a));
+                let minus = self.measure(c, &(&u0 - &shape * a));
+                self.ekf_feed_pair(c, &r, &plus, &minus)?;
+            } else {
+                for sign in [1.0, -1.0] {
+                    let rs: Vec<C64> = r.iter().map(|v| v * sign).collect();
+                    let values = self.measure(c, &(&u0 + &shape * (a * sign)));
+                    self.ekf_feed(c, Some(&rs), &values)?;
+                }
+            }
+        }
+        let e = self.ekf[c].current();
+        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
+        Ok((e.field, amplitude, worst))
+    }
+
     /// Run the loop; `on_iteration` sees each record as it is made. The last
     /// record is the state after the final correction.
     pub fn run(
@@ -452,7 +668,10 @@ impl Simulation {
         let mut records = Vec::new();
         let mut lin: Option<Linearization> = None;
         let pupil = self.truth_eval.pupil().clone();
+        self.states = 0;
+        self.states_at.clear();
         for it in 0..=self.settings.iterations {
+            self.states_at.push(self.states);
             let (per_wavelength, band) = self.figures();
             let dm = dm_stats(&self.true_surface(&self.command), &pupil);
             let mut rec = IterationRecord {
@@ -498,6 +717,12 @@ impl Simulation {
                         worst = worst.max(w);
                         x
                     }
+                    EstimatorKind::Ekf => {
+                        let (x, a, w) = self.ekf_estimate(c, g, it)?;
+                        rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
+                        worst = worst.max(w);
+                        x
+                    }
                 };
                 xhat.extend(x);
                 truth.extend(t);
@@ -509,6 +734,18 @@ impl Simulation {
             rec.log10reg = up.log10reg;
             rec.beta = up.beta;
             rec.clipped = up.clipped;
+            if self.settings.estimator == EstimatorKind::Ekf {
+                // The filter follows the applied change (after the clip).
+                let du: Vec<f64> = self
+                    .engine
+                    .controlled()
+                    .iter()
+                    .map(|&k| up.command[k] - self.command[k])
+                    .collect();
+                for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
+                    f.predict(g, &du)?;
+                }
+            }
             self.command = up.command;
             lin = Some(l);
             on_iteration(&rec);
