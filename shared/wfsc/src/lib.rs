@@ -2,7 +2,8 @@
 //!
 //! The algorithm of Llop-Sayson et al. (JATIS 2019): estimate the star field
 //! that couples into the fiber (the *fibxel*, x = ∫ conj(Ψ) E da) by pairwise
-//! DM probing, and null it by electric field conjugation (EFC) with the
+//! DM probing (or recursively, reading by reading, with the extended Kalman
+//! filter of [`ekf`]), and null it by electric field conjugation (EFC) with the
 //! model Jacobian of the overlap integral; conventional camera-pixel EFC is
 //! the comparison case. Pure math on top of [`efc_optics`]: no processes,
 //! files or bus. The daemons run exactly this code; [`sim`] runs it in one
