@@ -288,6 +288,7 @@ pub struct EkfEstimator {
     pair: usize,
     trait_variance: Option<Vec<f64>>,
     unprobed: Option<Vec<f64>>,
+    trait_reset: Vec<usize>,
 }
 
 /// Whether `m`, or its field block when b is fixed, is finite and positive definite.
@@ -348,6 +349,7 @@ impl EkfEstimator {
             pair: 0,
             trait_variance: None,
             unprobed: None,
+            trait_reset: Vec::new(),
         };
         f.prior = f.checked_priors(priors, None)?;
         f.mean = f.prior.iter().map(|p| p.mean).collect();
@@ -660,6 +662,13 @@ impl EkfEstimator {
         }
     }
 
+    /// The elements reset on divergence by the [`Estimator`] adaptor's
+    /// updates since its last [`Estimator::begin`] (in order, repeated if
+    /// reset twice); the direct API reports them in each [`UpdateSummary`].
+    pub fn resets_since_begin(&self) -> &[usize] {
+        &self.trait_reset
+    }
+
     /// The variance [power²] of each element's reading used by the
     /// [`Estimator`] adaptor, whose measurements carry none.
     pub fn set_reading_variance(&mut self, variances: Vec<f64>) -> Result<(), EkfError> {
@@ -689,8 +698,10 @@ fn to_estimator_error(e: EkfError) -> EstimatorError {
 /// [`EkfEstimator::predict`]), [`Estimator::schedule`] asks for the
 /// unprobed state and one pair ±p_k, k cycling over the pairs from one
 /// iteration to the next, and every intensity is a raw-intensity update
-/// with the variance of [`EkfEstimator::set_reading_variance`]. The
-/// estimate is always available.
+/// with the variance of [`EkfEstimator::set_reading_variance`]; elements
+/// reset on divergence are listed by [`EkfEstimator::resets_since_begin`]
+/// (and counted by [`EkfEstimator::resets`]). The estimate is always
+/// available.
 impl Estimator for EkfEstimator {
     fn begin(&mut self, responses: Vec<Vec<C64>>) {
         if !self.responses.is_empty() {
@@ -699,6 +710,7 @@ impl Estimator for EkfEstimator {
         self.pair %= responses.len().max(1);
         self.responses = responses;
         self.unprobed = None;
+        self.trait_reset.clear();
     }
 
     fn schedule(&self) -> Vec<Step> {
@@ -732,8 +744,10 @@ impl Estimator for EkfEstimator {
                 Some(r.iter().map(|v| v * f).collect())
             }
         };
-        self.update_reading(probe.as_deref(), values, &var, ReadingFlags::default())
+        let sum = self
+            .update_reading(probe.as_deref(), values, &var, ReadingFlags::default())
             .map_err(to_estimator_error)?;
+        self.trait_reset.extend(sum.reset);
         if *step == Step::Unprobed {
             self.unprobed = Some(values.clone());
         }

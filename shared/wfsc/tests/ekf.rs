@@ -545,7 +545,8 @@ fn diverging_elements_are_reset_and_reported() {
 
 /// The `Estimator` adaptor runs the same arithmetic as the direct API (bit
 /// for bit), asks for the unprobed state and one pair in turn, carries the
-/// covariance in its estimate, and refuses readings without a variance.
+/// covariance in its estimate, refuses readings without a variance, and
+/// lists the elements it reset since `begin`.
 #[test]
 fn estimator_trait_matches_the_direct_api() {
     let resp = vec![vec![c(2e-3, 1e-3); 3], vec![c(-1e-3, 2e-3); 3]];
@@ -595,6 +596,7 @@ fn estimator_trait_matches_the_direct_api() {
                 .unwrap();
         }
     }
+    assert!(via.resets_since_begin().is_empty());
     let e = via.estimate().unwrap();
     assert_eq!(e.field, direct.field());
     assert_eq!(e.covariance.as_deref(), Some(direct.covariances()));
@@ -604,6 +606,16 @@ fn estimator_trait_matches_the_direct_api() {
         "{:?}",
         e.field[0]
     );
+    // A reading far off (1.0 against ~1e-6) resets every element, listed since `begin`.
+    via.begin(resp.clone());
+    let mut wild = via.clone();
+    wild.update(&Measurement::Intensity {
+        step: Step::Unprobed,
+        values: vec![1.0; 3],
+    })
+    .unwrap();
+    assert_eq!(wild.resets_since_begin(), &[0, 1, 2]);
+    assert_eq!(wild.resets(), 3);
 }
 
 /// The in-process loop with the EKF on a noiseless plant (truth = model):
