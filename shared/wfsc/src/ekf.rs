@@ -36,10 +36,17 @@
 //! the quadratic measurement are kept ([`EkfParams::second_order`]): the
 //! predicted reading adds tr P_x (E|x + r|² = |x̂ + r|² + tr P_x) and R adds
 //! 2 tr(P_x²), so that a broad prior (x̂ = 0 with E|x|² = the measured
-//! intensity) is not overconfident in its first readings. A pair of readings ±p can also be
-//! taken as one linear measurement of their difference
-//! ([`EkfEstimator::update_pair_difference`]): z = (I₊ − I₋)/4 = Re(x conj r)
-//! with H = [Re r, Im r, 0], the measurement pairwise probing solves.
+//! intensity) is not overconfident in its first readings. A pair of
+//! readings ±p can also be taken as one linear measurement of their
+//! difference ([`EkfEstimator::update_pair_difference`]): z = (I₊ − I₋)/4 =
+//! Re(x conj r) with H = [Re r, Im r, 0], the measurement pairwise probing
+//! solves.
+//!
+//! **For a daemon.** Everything is one reading at a time: [`EkfEstimator::predict`]
+//! with the Jacobian and the applied command change, [`EkfEstimator::update_reading`]
+//! with the probe's modelled response, the values and their variances (and the
+//! reading's flags), [`EkfEstimator::current`] for the estimate with each
+//! element's covariance; [`probe_amplitude`] for the next probe.
 //!
 //! **Safety.** A reading with a non-finite value or variance, a
 //! non-positive variance, the wrong length, or flagged unusable
