@@ -103,8 +103,9 @@ pub struct EkfParams {
 
 impl Default for EkfParams {
     /// 1 pm actuator noise, 5 % gain uncertainty (the `[plant]`'s
-    /// actuator_gain_rms), no drift, a 5 % probe-intensity error, b
-    /// estimated, the second-order terms, the 1e-6 NIS tail.
+    /// actuator_gain_rms), no drift, a 5 % probe-intensity error (the
+    /// shipped `[plant]`'s is 1.9 % rms, RESULTS.md), b estimated, the
+    /// second-order terms, the 1e-6 NIS tail.
     fn default() -> Self {
         EkfParams {
             actuator_sigma_m: 1e-12,
