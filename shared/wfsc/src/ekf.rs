@@ -617,12 +617,16 @@ impl EkfEstimator {
         }
     }
 
-    /// Update after a pair of readings `plus` = I(+p) and `minus` = I(−p)
-    /// [power] with variances `var_plus`, `var_minus` [power²], taken as one
+    /// Update after a pair of readings of probe ±`probe` (r [√power]),
+    /// `plus` = (I₊ [power], its variances R₊ [power²]) and `minus` = (I₋,
+    /// R₋), taken as one
     /// linear measurement z = (I₊ − I₋)/4 = Re(x conj r) of variance
     /// (R₊ + R₋)/16 + (γ z / 2)² (a relative error γ of |r|² is one of γ/2
     /// on r and on z), H = [Re r, Im r, 0] (b and |r|² cancel). The checks and
-    /// the divergence rule are those of [`Self::update_reading`].
+    /// the divergence rule are those of [`Self::update_reading`]. With a
+    /// diffuse prior, b fixed at 0, γ = 0 and one variance for every pair,
+    /// the filter is recursive least squares and its estimate pairwise
+    /// probing's (to 2e-14 with 2 pairs and P₀ = 1e12 |x|²; tests/ekf.rs).
     pub fn update_pair_difference(
         &mut self,
         probe: &[C64],

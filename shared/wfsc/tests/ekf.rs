@@ -679,3 +679,40 @@ fn pixel_mode_ekf_estimates_and_digs() {
     assert!(recs[0].estimate_error < 5e-2, "{}", recs[0].estimate_error);
     assert!(gain > 100.0, "gain {gain}");
 }
+
+/// Several control wavelengths: one filter per channel, each predicted with
+/// its own Jacobian block. Fiber mode over a 10 % band (5 channels),
+/// noiseless plant, 6 iterations, N = 64: the band's SMF NI falls from
+/// 4.85e-4 by more than 1e4 (measured 1.2e5×, to 4.0e-9) and ends within 3×
+/// of the perfect estimator's (2.1e-9). Two fibxel filters (of the 5) are
+/// reset on the way (a linear prediction that misses after the large first steps,
+/// against the noiseless plant's tiny variance), reported, at most 5
+/// allowed.
+#[test]
+fn broadband_fiber_ekf_keeps_a_filter_per_channel() {
+    let eval = band(603.25, 666.75, 5);
+    let run = |kind| {
+        let s = settings(Mode::Fiber, kind, 6, PlantParams::default());
+        let mut sim = Simulation::new(&optics(64), &eval, &eval, s).unwrap();
+        sim.set_ekf_params(EkfParams {
+            probe_intensity_error: 0.0,
+            ..EkfParams::default()
+        })
+        .unwrap();
+        let recs = sim.run(|_| {}).unwrap();
+        let ni: Vec<f64> = recs.iter().map(|r| r.band.smf_ni[0]).collect();
+        eprintln!(
+            "{kind}: band SMF NI {ni:?}, EKF events {:?}",
+            sim.ekf_events()
+        );
+        (ni[0] / ni[ni.len() - 1], sim.ekf_events())
+    };
+    let (gain, events) = run(EstimatorKind::Ekf);
+    let (perfect, _) = run(EstimatorKind::Perfect);
+    assert!(events.0 <= 5 && events.1 == 0, "EKF events {events:?}");
+    assert!(gain > 1e4, "EKF gain {gain:e}");
+    assert!(
+        gain > perfect / 3.0,
+        "EKF gain {gain:e}, perfect {perfect:e}"
+    );
+}
