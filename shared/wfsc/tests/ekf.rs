@@ -2,7 +2,7 @@
 //! convergence, statistical consistency, the pairwise limit, its process
 //! noise, the probe amplitude rule, and its refusals and resets.
 
-mod common;
+use crate::common;
 use common::*;
 use efc_optics::rng::SeededRng;
 use efc_optics::{Band, C64};

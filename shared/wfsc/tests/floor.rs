@@ -3,7 +3,7 @@
 //! (`Simulation::truth_values`) in fiber mode equal the propagated fibxels
 //! on the shipped bench and `[plant]`, broad band, N = 64.
 
-mod common;
+use crate::common;
 use common::*;
 use efc_optics::LinearOperator;
 use efc_optics::rng::SeededRng;

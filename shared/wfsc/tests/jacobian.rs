@@ -1,7 +1,7 @@
 //! Adjoint-method Jacobians against central finite differences of the full
 //! nonlinear model: fibxels and camera pixels, at λ0 and across a band.
 
-mod common;
+use crate::common;
 use common::*;
 use efc_optics::{Band, Bench};
 use efc_wfsc::jacobian::{Elements, pixels_in_disc};

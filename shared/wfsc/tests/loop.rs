@@ -1,6 +1,6 @@
 //! Closed-loop checks of the paper's algorithm on the HCST-T model.
 
-mod common;
+use crate::common;
 use common::*;
 use efc_optics::Band;
 use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, Simulation};

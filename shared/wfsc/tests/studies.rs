@@ -1,7 +1,7 @@
 //! The paper's studies as tests: estimation with noise, fiber versus pixel
 //! EFC in a 10 % band, and the tip-tilt sensitivity of the fiber null.
 
-mod common;
+use crate::common;
 use common::*;
 use efc_optics::Band;
 use efc_wfsc::noise::PhotodiodeNoise;

@@ -1,0 +1,16 @@
+//! efc-wfsc's integration tests, as one test binary (one compile and link
+//! instead of one per file): each module is one file of `tests/`, named as
+//! before, so `cargo test --release -p efc-wfsc --test wfsc <file>::` runs
+//! one file's tests.
+
+mod common;
+#[path = "ekf.rs"]
+mod ekf;
+#[path = "floor.rs"]
+mod floor;
+#[path = "loop.rs"]
+mod in_process_loop;
+#[path = "jacobian.rs"]
+mod jacobian;
+#[path = "studies.rs"]
+mod studies;
