@@ -116,8 +116,8 @@ impl Trace {
                     us(t, a.t_acq_ns),
                 ),
                 Some((t, 2)) => push("1 probe command -> DM writer received", us(t, a.t_acq_ns)),
-                // Sent while the DM writer applies the clear (the plant's
-                // optics): its wait adds nothing to the wall time.
+                // The control update, with the probe's clear held for it
+                // (one DM state): on the iteration's critical path.
                 Some((t, _)) => push(
                     "1c control command -> DM writer received",
                     us(t, a.t_acq_ns),
