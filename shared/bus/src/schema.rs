@@ -366,9 +366,11 @@ crate::wire_enum! {
 }
 
 /// Header of `estimate/field`; payload `[f64]`: `n` complex values
-/// interleaved (re, im) in √(normalized intensity) units, ordered
-/// wavelength-major, then, if `has_covariance`, `n` triples (var re, var im,
-/// cov re-im).
+/// interleaved (re, im) in the model's √power units, ordered
+/// wavelength-major, then, if `has_covariance` (the EKF's estimates), `n`
+/// triples (var Re x, var Im x, cov(Re x, Im x)) [model power units]: the
+/// field block of each element's covariance, in the order of the values
+/// (payload length 5 `n`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
 #[type_name("efc_v3_EstimateHeader")]
@@ -398,6 +400,40 @@ pub struct EstimateHeader {
     /// 1 if covariances follow the values.
     pub has_covariance: u32,
 }
+
+/// Header of `estimate/plan`: the probe plan the EKF estimator chose for
+/// an iteration after its unprobed reading (`[estimator] kind = "ekf"`);
+/// the supervisor runs it. Payload `[f64]`: `n` steps, each a triple
+/// (probe pair k, sign ±1, amplitude [m]) in the order they are to be
+/// measured; the step's DM probe is the model's unit probe shape k ×
+/// sign × amplitude. `n` = 0: no probe, the estimate follows the unprobed
+/// reading. The plan of a fresh filter comes in parts, a pair each, each
+/// amplitude from the covariance after the pair before ([`PLAN_MORE`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v3_EstimatePlanHeader")]
+pub struct EstimatePlanHeader {
+    /// Plan sequence number.
+    pub seq: u64,
+    /// Control iteration planned.
+    pub iteration: u64,
+    /// The measurement request whose reading the plan follows: the
+    /// iteration's unprobed one, or the last step of the part before.
+    pub req_seq: u64,
+    /// DM applied state of that unprobed reading.
+    pub dm_applied_seq: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Number of steps (triples in the payload).
+    pub n: u32,
+    /// Bit set: [`PLAN_MORE`].
+    pub flags: u32,
+}
+
+/// [`EstimatePlanHeader::flags`]: another plan follows once these steps
+/// are read (it follows the reading of the last of them); without it, the
+/// probe is cleared with the control update after the last step.
+pub const PLAN_MORE: u32 = 1;
 
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]

@@ -180,6 +180,7 @@ macro_rules! for_each_topic {
             $msg!(DmRequest),
             $msg!(DmResponse),
             $msg!(SimExposeTopic),
+            $slice!(EstimatePlan),
         ]
     };
 }

@@ -51,7 +51,15 @@ pub fn max_len(id: u16, sizing: &Sizing) -> usize {
         )*};
     }
     pick!(
-        DmFlat, DmControl, DmProbe, DmUser, DmApplied, PdSamples, Frame, Estimate
+        DmFlat,
+        DmControl,
+        DmProbe,
+        DmUser,
+        DmApplied,
+        PdSamples,
+        Frame,
+        Estimate,
+        EstimatePlan
     );
     0
 }

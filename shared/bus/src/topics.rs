@@ -198,6 +198,10 @@ topic!(
     /// `sim/expose`: a simulated camera asks the plant for an image.
     SimExposeTopic, "sim/expose", 22, qos(4, 6, 16, 0));
 
+topic!(
+    /// `estimate/plan`: the EKF estimator's probe plan of an iteration.
+    EstimatePlan, "estimate/plan", 23, qos(2, 6, 16, 0));
+
 impl MsgTopic for SimExposeTopic {
     type Msg = SimExpose;
 }
@@ -285,6 +289,19 @@ impl SliceTopic for Estimate {
         5 * s.estimate_values
     }
 }
+impl SliceTopic for EstimatePlan {
+    type Header = EstimatePlanHeader;
+    type Elem = f64;
+    /// A triple (pair, sign, amplitude [m]) per step: at most both signs
+    /// of every pair of up to 3 pairs, with room to spare.
+    fn max_len(_: &Sizing) -> usize {
+        3 * MAX_PLAN_STEPS
+    }
+}
+
+/// The most steps an `estimate/plan` carries.
+pub const MAX_PLAN_STEPS: usize = 16;
+
 impl MsgTopic for Status {
     type Msg = LoopStatus;
 }
@@ -364,5 +381,6 @@ pub fn all_topics() -> Vec<TopicDesc> {
         msg_desc::<DmRequest>(),
         msg_desc::<DmResponse>(),
         msg_desc::<SimExposeTopic>(),
+        slice_desc::<EstimatePlan>(),
     ]
 }

@@ -38,6 +38,8 @@ fn message_layouts_are_fixed() {
     layout!(EstimateHeader, 80, 8; seq = 0, iteration = 8, t_write_ns = 16, first_req_seq = 24,
         last_req_seq = 32, dm_applied_seq = 40, condition = 48, residual = 56, kind = 64, n = 68,
         n_wavelengths = 72, has_covariance = 76);
+    layout!(EstimatePlanHeader, 48, 8; seq = 0, iteration = 8, req_seq = 16,
+        dm_applied_seq = 24, t_write_ns = 32, n = 40, flags = 44);
     layout!(LoopStatus, 96, 8; seq = 0, iteration = 8, t_write_ns = 16, ni_smf = 24,
         ni_camera = 32, dm_rms_m = 40, dm_pv_m = 48, t_iteration_s = 56, t_estimate_s = 64,
         t_control_s = 72, state = 80, mode = 84, faults = 88, reserved = 92);
@@ -56,7 +58,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 22);
+    assert_eq!(t.len(), 23);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -65,7 +67,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 22, "unique names");
+    assert_eq!(names.len(), 23, "unique names");
 }
 
 #[test]
