@@ -292,6 +292,9 @@ fn cases(base: &str) -> Vec<Case> {
         ("too big", "dm.settle_ms", 1e300.into(), "must be in [0, 1000] ms"),
         ("too big", "dm.deadline_ms", 1e300.into(), "must be in (0, 60000] ms"),
         ("heartbeat too fast", "dm.heartbeat_ms", 0.5.into(), "must be at least 5 ms"),
+        // Issue 17: the daemons' estimator.
+        ("unknown estimator", "estimator.kind", "kalman".into(), "unknown variant `kalman`"),
+        ("simulation-only estimator", "estimator.kind", "perfect".into(), "reads the truth's field"),
     ];
     let mut v: Vec<Case> = one
         .into_iter()
@@ -371,6 +374,7 @@ fn cases(base: &str) -> Vec<Case> {
         "bands.broad",
         "control",
         "control.probes",
+        "estimator",
         "plant",
         "plant.photodiode",
         "plant.camera",

@@ -31,7 +31,7 @@ use efc_bus::{BusParams, Sizing};
 use efc_hw::devices::{CameraParams, DmWriterParams, PhotodiodeParams};
 use efc_optics::{Band, BandParams, BenchParams, ParamError};
 use efc_wfsc::plant::PlantParams;
-use efc_wfsc::sim::ControlParams;
+use efc_wfsc::sim::{ControlParams, EstimatorParams};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -96,6 +96,10 @@ pub struct Config {
     pub bands: Bands,
     /// `[control]`: estimation and control settings.
     pub control: ControlParams,
+    /// `[estimator]`: how the daemons estimate the field (`kind = "pairwise"`
+    /// or `"ekf"`; absent: pairwise).
+    #[serde(default)]
+    pub estimator: EstimatorParams,
     /// `[plant]`: the simulated truth bench (absent: truth = model, noiseless).
     #[serde(default)]
     pub plant: PlantParams,
@@ -335,6 +339,9 @@ impl Config {
         self.control
             .validate(self.optics.dm.n_act.pow(2))
             .map_err(|e| e.prefixed("control"))?;
+        self.estimator
+            .validate()
+            .map_err(|e| e.prefixed("estimator"))?;
         self.plant.validate().map_err(|e| e.prefixed("plant"))?;
         self.validate_truth()?;
         self.dm.validate().map_err(|e| e.prefixed("dm"))?;

@@ -401,3 +401,37 @@ fn every_device_backend_defaults_to_the_simulation_and_is_checked() {
         "invalid type",
     );
 }
+
+#[test]
+fn the_estimator_kind_is_pairwise_or_ekf() {
+    use efc_wfsc::sim::EstimatorKind;
+    let t = shipped();
+    let cfg = Config::from_toml(&t, "x.toml").unwrap();
+    assert_eq!(cfg.estimator.kind, EstimatorKind::Pairwise);
+    // Absent: pairwise.
+    let without = replace(
+        &replace(&t, "[estimator]\n", ""),
+        "kind = \"pairwise\"\n",
+        "",
+    );
+    let cfg = Config::from_toml(&without, "x.toml").unwrap();
+    assert_eq!(cfg.estimator.kind, EstimatorKind::Pairwise);
+    let ekf = replace(&t, "kind = \"pairwise\"", "kind = \"ekf\"");
+    let cfg = Config::from_toml(&ekf, "x.toml").unwrap();
+    assert_eq!(cfg.estimator.kind, EstimatorKind::Ekf);
+    rejects(
+        &replace(&t, "kind = \"pairwise\"", "kind = \"kalman\""),
+        "estimator.kind",
+        "unknown variant `kalman`, expected one of `perfect`, `pairwise`, `ekf`",
+    );
+    rejects(
+        &replace(&t, "kind = \"pairwise\"", "kind = \"perfect\""),
+        "estimator.kind",
+        "`perfect` reads the truth's field, which the daemons do not have",
+    );
+    rejects(
+        &replace(&t, "kind = \"pairwise\"", "kind = \"ekf\"\ntypo = 1"),
+        "estimator.typo",
+        "unknown field `typo`, expected `kind`",
+    );
+}

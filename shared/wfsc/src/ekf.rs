@@ -282,6 +282,26 @@ pub fn probe_amplitude(cov: &[Matrix3<f64>], unit: &[C64], noise_sd: &[f64], rat
     }
 }
 
+/// The variance [power²] of a reading `value` [power] that no detector
+/// model describes (a noiseless plant): a nominal 1e-6 relative error plus
+/// 1e-15 of the normalisation `norm` [power] (P0 of a fibxel, the PSF peak
+/// of a pixel). The in-process loop and the estimator daemon use the same,
+/// so that they agree to the bit.
+pub fn nominal_variance(value: f64, norm: f64) -> f64 {
+    (1e-6 * value.abs() + 1e-15 * norm).powi(2)
+}
+
+/// The priors of a loop's filter from its unprobed readings `i0` [power]:
+/// [`Prior::from_intensity`] with a field of at least 1e-14 of `norm`
+/// [power] (below any floor of the bench) and, when `params` estimate it,
+/// b within 10 % of the intensity.
+pub fn loop_priors(params: &EkfParams, i0: &[f64], norm: f64) -> Vec<Prior> {
+    let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
+    i0.iter()
+        .map(|&i| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
+        .collect()
+}
+
 /// The EKF over n elements (see the module doc).
 #[derive(Clone, Debug)]
 pub struct EkfEstimator {

@@ -29,6 +29,15 @@ pub struct ProbeParams {
     pub pixel_region_lam0_d: f64,
 }
 
+impl ProbeParams {
+    /// A probe amplitude `a` [m] clamped to [`Self::min_amplitude_nm`,
+    /// `Self::max_amplitude_nm`]; a non-finite one gives the largest.
+    pub fn clamp_amplitude_m(&self, a: f64) -> f64 {
+        let (lo, hi) = (self.min_amplitude_nm * 1e-9, self.max_amplitude_nm * 1e-9);
+        if a.is_finite() { a.clamp(lo, hi) } else { hi }
+    }
+}
+
 /// Actuator centres (x, y) [D] of an n×n DM with `act_across` across D.
 pub fn actuator_positions(n_act: usize, act_across: f64) -> Vec<(f64, f64)> {
     let pitch = 1.0 / act_across;

@@ -11,7 +11,8 @@
 
 use crate::efc::EfcError;
 use crate::ekf::{
-    EkfError, EkfEstimator, EkfParams, Prior, ReadingFlags, UpdateSummary, probe_amplitude,
+    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, nominal_variance,
+    probe_amplitude,
 };
 use crate::engine::{Linearization, LoopModel};
 use crate::estimator::{
@@ -43,13 +44,14 @@ pub enum Mode {
 }
 
 /// How the field is estimated.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum EstimatorKind {
     /// The truth's field is read directly (simulation only).
     Perfect,
     /// Pairwise DM probing measured on the truth.
+    #[default]
     Pairwise,
     /// The extended Kalman filter ([`crate::ekf`]): predicted with each
     /// control step, updated with every measured DM state (the unprobed one
@@ -80,6 +82,32 @@ impl std::fmt::Display for EstimatorKind {
             EstimatorKind::Pairwise => "pairwise",
             EstimatorKind::Ekf => "ekf",
         })
+    }
+}
+
+/// The daemons' estimator (the `[estimator]` table).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorParams {
+    /// `"pairwise"` (default: pairwise probing afresh each iteration, the
+    /// supervisor's probe plan) or `"ekf"` (the extended Kalman filter kept
+    /// across iterations, its probe plan chosen by the estimator).
+    #[serde(default)]
+    pub kind: EstimatorKind,
+}
+
+impl EstimatorParams {
+    /// Check the values: the daemons estimate with `pairwise` or `ekf`
+    /// (`perfect` reads the truth's field, which only the in-process loop has).
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if self.kind == EstimatorKind::Perfect {
+            return Err(ParamError::new(
+                "kind",
+                "`perfect` reads the truth's field, which the daemons do not have \
+                 (`efcctl simulate --estimator perfect` does); expected `pairwise` or `ekf`",
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -523,7 +551,7 @@ impl Simulation {
                     any_saturated |= sat;
                     var * norm * norm
                 }
-                None => (1e-6 * v.abs() + 1e-15 * norm).powi(2),
+                None => nominal_variance(*v, norm),
             })
             .collect();
         (var, any_saturated)
@@ -596,15 +624,9 @@ impl Simulation {
         it: usize,
     ) -> Result<(Vec<C64>, f64, f64), SimError> {
         let norm = self.engine.norm(c);
-        // A field at least 1e-14 of P0 (below any floor of the bench) and b
-        // within 10 % of the unprobed intensity.
-        let b_fraction = if self.ekf_params.incoherent { 0.1 } else { 0.0 };
         let u0 = self.command.clone();
         let i0 = self.measure(c, &u0);
-        let priors: Vec<Prior> = i0
-            .iter()
-            .map(|&i| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
-            .collect();
+        let priors = loop_priors(&self.ekf_params, &i0, norm);
         if self.ekf.len() <= c {
             self.ekf
                 .push(EkfEstimator::new(self.ekf_params.clone(), priors)?);
@@ -637,8 +659,7 @@ impl Simulation {
                 &noise_sd,
                 p.intensity_ratio,
             );
-            let (lo, hi) = (p.min_amplitude_nm * 1e-9, p.max_amplitude_nm * 1e-9);
-            let a = if a.is_finite() { a.clamp(lo, hi) } else { hi };
+            let a = p.clamp_amplitude_m(a);
             amplitude = amplitude.max(a);
             let shape = self.engine.shapes()[k].clone();
             let r: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
