@@ -10,7 +10,8 @@ use std::time::Duration;
 use efc_bus::DaemonHealth;
 use efc_bus::schema::{
     APPLIED_RAMPING, APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlCommand,
-    ControlRequest, DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, NO_SEQ, PhotodiodeReading,
+    ControlRequest, DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, EstimatePlanHeader, NO_SEQ,
+    PhotodiodeReading,
 };
 use efc_hw::dm_guard::check_command;
 use efc_wfsc::sim::Mode;
@@ -98,6 +99,8 @@ pub(crate) struct Core<M: Model> {
     pub(crate) last_control: Option<(DmChannelHeader, Vec<f64>)>,
     /// Control commands received and not yet looked at, oldest first.
     pub(crate) controls: VecDeque<(DmChannelHeader, Vec<f64>)>,
+    /// The estimator's plans received and not yet looked at, oldest first.
+    pub(crate) plans: VecDeque<(EstimatePlanHeader, Vec<f64>)>,
     /// Control requests received and not yet handled.
     pub(crate) requests: VecDeque<ControlRequest>,
     /// The newest health report not yet read.
@@ -145,6 +148,7 @@ impl<M: Model> Core<M> {
             last_applied: None,
             last_control: None,
             controls: VecDeque::new(),
+            plans: VecDeque::new(),
             requests: VecDeque::new(),
             health: None,
             observer: None,
@@ -188,6 +192,12 @@ impl<M: Model> Core<M> {
                 self.controls.push_back((h, u));
                 if self.controls.len() > MAX_CONTROLS {
                     self.controls.pop_front();
+                }
+            }
+            Event::Plan(h, p) => {
+                self.plans.push_back((h, p));
+                if self.plans.len() > MAX_EARLY {
+                    self.plans.pop_front();
                 }
             }
             Event::Health(r) => self.health = Some(r),

@@ -4,8 +4,8 @@
 
 use efc_bus::DaemonHealth;
 use efc_bus::schema::{
-    ChannelRole, ControlRequest, DmAppliedHeader, DmChannelHeader, FrameHeader, MeasureRole,
-    NO_SEQ, PhotodiodeReading,
+    ChannelRole, ControlRequest, DmAppliedHeader, DmChannelHeader, EstimatePlanHeader, FrameHeader,
+    MeasureRole, NO_SEQ, PhotodiodeReading,
 };
 use efc_wfsc::sim::Mode;
 
@@ -26,6 +26,10 @@ pub enum Event {
     Frame(FrameHeader, Vec<f32>),
     /// A command on the DM's control channel: header and heights [m].
     Control(DmChannelHeader, Vec<f64>),
+    /// An `estimate/plan`: the estimator's probe plan (header and its
+    /// (pair, sign, amplitude [m]) triples), run when the model says the
+    /// estimator chooses the plans ([`crate::Model::estimator_plans`]).
+    Plan(EstimatePlanHeader, Vec<f64>),
     /// The health monitor's report of every daemon it watches.
     Health(Vec<DaemonHealth>),
     /// The daemon is shutting down: the run in progress ends and the

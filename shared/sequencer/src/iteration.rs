@@ -3,12 +3,43 @@
 //! frame retaken while it saturates), the probe cleared, the controller's
 //! update.
 
-use efc_bus::schema::{ChannelRole, DEVICE_PHOTODIODE, MeasureRole, NO_SEQ, PhotodiodeReading};
+use efc_bus::schema::{
+    ChannelRole, DEVICE_PHOTODIODE, EstimatePlanHeader, MeasureRole, NO_SEQ, PLAN_MORE,
+    PhotodiodeReading,
+};
 use efc_wfsc::sim::Mode;
 
 use crate::core::{Abort, Core, Shot};
-use crate::io::{Ask, Target};
-use crate::model::{DarkHoleStats, Model, Plan};
+use crate::io::{Ask, ProbeId, Target};
+use crate::model::{Chosen, DarkHoleStats, Model, Plan};
+
+/// The steps of an `estimate/plan` payload `p` (triples: pair k, sign ±1,
+/// amplitude [m]), or why it is malformed.
+pub(crate) fn chosen_steps(h: &EstimatePlanHeader, p: &[f64]) -> Result<Vec<Chosen>, String> {
+    let n = h.n as usize;
+    if p.len() != 3 * n {
+        return Err(format!("{} values for {n} steps (3 each)", p.len()));
+    }
+    p.chunks_exact(3)
+        .enumerate()
+        .map(|(i, t)| {
+            let (k, sign, a) = (t[0], t[1], t[2]);
+            let pair = k >= 0.0 && k.fract() == 0.0 && k < 1e6;
+            if !pair || (sign != 1.0 && sign != -1.0) || !(a.is_finite() && a > 0.0) {
+                return Err(format!(
+                    "step {i} is ({k}, {sign}, {a}): not (pair, ±1, amplitude > 0)"
+                ));
+            }
+            Ok(Chosen {
+                probe: ProbeId {
+                    k: k as usize,
+                    sign: sign as i32,
+                },
+                amplitude_m: a,
+            })
+        })
+        .collect()
+}
 
 /// An iteration's result: SMF NI, camera NI, the PSF exposure [s], the
 /// applied state measured; published once the next DM state is on its
@@ -30,6 +61,13 @@ impl<M: Model> Core<M> {
         exposure_s: &mut f64,
     ) -> Result<Option<Target>, Abort> {
         self.checkpoint().await?;
+        if self.mode == Mode::Pixel && self.model.estimator_plans() {
+            return Err(Abort::Failed(
+                "the EKF estimator runs fiber mode only ([estimator] kind = \"ekf\"); \
+                 pixel mode needs kind = \"pairwise\""
+                    .into(),
+            ));
+        }
         let ask = self.unprobed_ask(unprobed, it, iterations, *exposure_s);
         let Shot { reading, frame } = match self.mode {
             Mode::Fiber => self.measure(ask).await?,
@@ -46,19 +84,24 @@ impl<M: Model> Core<M> {
             self.report(&mut report).await;
             return Ok(None);
         }
-        let plan = self
-            .model
-            .plan(it, command, &reading, frame.as_ref())
-            .map_err(Abort::Failed)?;
-        if let Some(t) = plan.next_exposure_s {
-            *exposure_s = t;
-        }
         // The probe cleared while the estimator and the controller work;
         // the next unprobed measurement is of the state with both the clear
         // and the control update.
-        let clear_seq = match self.mode {
-            Mode::Fiber => self.fiber_probes(&plan, &mut report).await?,
-            Mode::Pixel => self.pixel_probes(&plan, &mut report).await?,
+        let clear_seq = if self.model.estimator_plans() {
+            self.chosen_probes(it, command, reading.req_seq, &mut report)
+                .await?
+        } else {
+            let plan = self
+                .model
+                .plan(it, command, &reading, frame.as_ref())
+                .map_err(Abort::Failed)?;
+            if let Some(t) = plan.next_exposure_s {
+                *exposure_s = t;
+            }
+            match self.mode {
+                Mode::Fiber => self.fiber_probes(&plan, &mut report, true).await?.0,
+                Mode::Pixel => self.pixel_probes(&plan, &mut report).await?,
+            }
         };
         let ctrl_seq = self.control_update(it, command).await?;
         // The next iteration's linearisation, at the command now being
@@ -113,10 +156,17 @@ impl<M: Model> Core<M> {
     /// Fiber mode's probes: each next DM state (the next probe, then the
     /// clear) is sent ahead, held by the DM writer until the photodiode's
     /// reading of the current one, and its measurement armed on it: the
-    /// supervisor is off the path from one integration to the next. The
-    /// clear is held for the control update too, and written with it.
-    /// Returns the clear's sequence number.
-    async fn fiber_probes(&mut self, plan: &Plan, report: &mut Report) -> Result<u64, Abort> {
+    /// supervisor is off the path from one integration to the next. With
+    /// `close`, the clear is held for the control update too, and written
+    /// with it; without, the probe stays until the next part of the plan.
+    /// Returns the clear's sequence number ([`NO_SEQ`] without `close`)
+    /// and the last step's request ([`NO_SEQ`] without a step).
+    async fn fiber_probes(
+        &mut self,
+        plan: &Plan,
+        report: &mut Report,
+        close: bool,
+    ) -> Result<(u64, u64), Abort> {
         let mut after = NO_SEQ;
         let mut in_flight: Option<(u64, Ask)> = None;
         for step in &plan.steps {
@@ -140,12 +190,76 @@ impl<M: Model> Core<M> {
         self.report(report).await;
         // The clear goes on the DM with the control update, as one state
         // (nothing is measured between them).
-        let hold = self.unless_read(after);
-        let clear_seq = self.clear_with_control(hold);
+        let clear_seq = if close {
+            let hold = self.unless_read(after);
+            self.clear_with_control(hold)
+        } else {
+            NO_SEQ
+        };
         if let Some((r, a)) = in_flight {
             self.answer(r, &a).await?;
         }
-        Ok(clear_seq)
+        Ok((clear_seq, after))
+    }
+
+    /// The probes the estimator chooses (fiber mode): its plan after the
+    /// unprobed reading of request `unprobed_req`, run as
+    /// [`Self::fiber_probes`] does; a plan flagged [`PLAN_MORE`] is followed,
+    /// once its last step is read, by the next part, which follows that
+    /// step's reading. Returns the clear's sequence number.
+    async fn chosen_probes(
+        &mut self,
+        it: u64,
+        command: &[f64],
+        unprobed_req: u64,
+        report: &mut Report,
+    ) -> Result<u64, Abort> {
+        let mut follows = unprobed_req;
+        loop {
+            let (more, chosen) = self.estimator_plan(it, follows).await?;
+            let plan = self
+                .model
+                .plan_of(it, command, &chosen)
+                .map_err(Abort::Failed)?;
+            if !more {
+                return Ok(self.fiber_probes(&plan, report, true).await?.0);
+            }
+            if plan.steps.is_empty() {
+                return Err(Abort::Failed(format!(
+                    "the estimator's plan for iteration {it} asks for more after no probe"
+                )));
+            }
+            follows = self.fiber_probes(&plan, report, false).await?.1;
+        }
+    }
+
+    /// Waits for the estimator's plan of iteration `it` that follows the
+    /// reading of request `follows` (plans of other attempts are dropped):
+    /// whether more follows, and its steps.
+    async fn estimator_plan(
+        &mut self,
+        it: u64,
+        follows: u64,
+    ) -> Result<(bool, Vec<Chosen>), Abort> {
+        let end = self.now() + self.params.timeout;
+        loop {
+            while let Some((h, p)) = self.plans.pop_front() {
+                if h.iteration == it && h.req_seq == follows {
+                    let steps = chosen_steps(&h, &p).map_err(|why| {
+                        Abort::Failed(format!("the estimator's plan for iteration {it}: {why}"))
+                    })?;
+                    return Ok((h.flags & PLAN_MORE != 0, steps));
+                }
+                tracing::debug!(it, req = h.req_seq, "a plan of another attempt dropped");
+            }
+            self.checkpoint().await?;
+            if self.now() > end {
+                return Err(Abort::Failed(format!(
+                    "no probe plan from the estimator for iteration {it} (after request {follows})"
+                )));
+            }
+            self.step(end).await;
+        }
     }
 
     /// Pixel mode's probes: each probe, and its measurement armed on it

@@ -74,7 +74,7 @@ use efc_wfsc::sim::Mode;
 
 pub use crate::core::Abort;
 pub use io::{Action, Ask, Event, ProbeId, StatusReport, Target};
-pub use model::{Model, Plan, Step};
+pub use model::{Chosen, Model, Plan, Step};
 pub use run::{MAX_RETRIES, RESTORE_GRACE};
 pub use run_state::{RunEvent, RunState};
 

@@ -8,6 +8,15 @@ use efc_wfsc::sim::Mode;
 
 use crate::io::ProbeId;
 
+/// One step of a plan the estimator chose: which probe, at what amplitude [m].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Chosen {
+    /// Pair and sign.
+    pub probe: ProbeId,
+    /// Amplitude a [m]: the probe is the unit shape of pair k × sign × a.
+    pub amplitude_m: f64,
+}
+
 /// A camera frame reduced to the dark hole, as the sequencer reads it.
 pub trait DarkHoleStats {
     /// Dark-hole pixels at the full well.
@@ -88,6 +97,22 @@ pub trait Model {
         reading: &PhotodiodeReading,
         frame: Option<&Self::Frame>,
     ) -> Result<Plan, String>;
+
+    /// Whether the estimator chooses each iteration's probe plan
+    /// (`estimate/plan`, [`crate::Event::Plan`]; the EKF) instead of
+    /// [`Model::plan`]. Fiber mode only.
+    fn estimator_plans(&self) -> bool {
+        false
+    }
+
+    /// The DM steps of the plan the estimator chose for iteration `it`
+    /// (whose command is `command` [m]): each probe's heights [m] from its
+    /// pair's unit shape, sign and amplitude; Err: a step the model has no
+    /// probe for.
+    fn plan_of(&mut self, it: u64, command: &[f64], steps: &[Chosen]) -> Result<Plan, String> {
+        let _ = (it, command, steps);
+        Err("this model does not run the estimator's plans".into())
+    }
 
     /// Iteration `next` will start from `command` [m] (the controller's
     /// update, now being applied): prepare what it needs (its

@@ -9,14 +9,14 @@ use std::time::Duration;
 
 use efc_bus::schema::{
     APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlCommand, ControlRequest,
-    DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, FrameHeader, Heartbeat, MeasureRole, NO_SEQ,
-    PhotodiodeReading,
+    DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, EstimatePlanHeader, FrameHeader, Heartbeat,
+    MeasureRole, NO_SEQ, PLAN_MORE, PhotodiodeReading,
 };
 use efc_bus::{DaemonHealth, Liveness};
 use efc_wfsc::sim::Mode;
 
 use crate::health::Needs;
-use crate::model::{DarkHoleStats, Model, Plan, Step};
+use crate::model::{Chosen, DarkHoleStats, Model, Plan, Step};
 use crate::{Action, Ask, Event, Params, ProbeId, RunState, Sequencer, Target, observer};
 
 const N: usize = 4;
@@ -47,13 +47,18 @@ impl DarkHoleStats for Frame {
     }
 }
 
-/// A model whose plan has `PAIRS` pairs (or `steps` steps), and which
-/// records what it was asked.
+/// A model whose plan has `PAIRS` pairs (or `steps` steps), or with
+/// `chosen` runs the estimator's plans, and which records what it was asked.
 #[derive(Default)]
 struct Scripted {
     log: Rc<RefCell<Log>>,
     steps: Option<usize>,
+    chosen: bool,
 }
+
+/// An estimator's plan, in parts: each part's (pair, sign, amplitude [m])
+/// steps and whether more follows.
+type Script = Vec<(Vec<(usize, i32, f64)>, bool)>;
 
 /// What the model was asked: the iterations planned and looked ahead for.
 #[derive(Default)]
@@ -113,6 +118,24 @@ impl Model for Scripted {
             next_exposure_s: None,
         })
     }
+    fn estimator_plans(&self) -> bool {
+        self.chosen
+    }
+    fn plan_of(&mut self, it: u64, _: &[f64], chosen: &[Chosen]) -> Result<Plan, String> {
+        self.log.borrow_mut().planned.push(it);
+        let steps = chosen
+            .iter()
+            .map(|c| Step {
+                probe: c.probe,
+                heights: vec![c.amplitude_m * f64::from(c.probe.sign); N],
+                exposure_s: 0.0,
+            })
+            .collect();
+        Ok(Plan {
+            steps,
+            next_exposure_s: None,
+        })
+    }
     fn look_ahead(&mut self, next: u64, _: &[f64]) -> Result<(), String> {
         self.log.borrow_mut().looked_ahead.push(next);
         Ok(())
@@ -165,6 +188,11 @@ struct Bench {
     /// The photodiode answers (false: it drops every request).
     photodiode_on: bool,
     steps: usize,
+    /// The estimator's plan of every iteration (with `Scripted::chosen`),
+    /// whether it sends it, the part in flight and its readings so far.
+    script: Option<Script>,
+    plans_on: bool,
+    part: (usize, usize),
 }
 
 impl Bench {
@@ -200,6 +228,9 @@ impl Bench {
             saturate_above_s: f64::INFINITY,
             photodiode_on: true,
             steps,
+            script: None,
+            plans_on: true,
+            part: (0, 0),
         };
         b.feed(Event::Applied(b.applied, vec![0.0; N]));
         b
@@ -331,6 +362,7 @@ impl Bench {
             };
             self.at(6 * MS, Event::Frame(h, px));
         }
+        self.estimator_answers(req, ask, it as u64);
         if ask.role == MeasureRole::Probe {
             if self.probe_reads.len() <= it {
                 self.probe_reads.resize(it + 1, 0);
@@ -349,6 +381,58 @@ impl Bench {
                 self.at(20 * MS, Event::Control(h, vec![1e-10; N]));
             }
         }
+    }
+
+    /// With a script, the estimator's plan after the reading of request
+    /// `req` of iteration `it`: its first part after the unprobed reading
+    /// (and, for a plan of no probe, the controller's answer), the next one
+    /// after the last reading of a part that asks for more.
+    fn estimator_answers(&mut self, req: u64, ask: &Ask, it: u64) {
+        let Some(script) = self.script.clone() else {
+            return;
+        };
+        let part = match ask.role {
+            MeasureRole::Unprobed => {
+                self.part = (0, 0);
+                if script.iter().all(|p| p.0.is_empty()) {
+                    let h = DmChannelHeader {
+                        seq: self.ctrl_seq,
+                        iteration: it,
+                        role: ChannelRole::Control as u32,
+                        n: N as u32,
+                        ..Default::default()
+                    };
+                    self.ctrl_seq += 1;
+                    self.at(20 * MS, Event::Control(h, vec![1e-10; N]));
+                }
+                0
+            }
+            _ => {
+                self.part.1 += 1;
+                let (steps, more) = &script[self.part.0];
+                if self.part.1 < steps.len() || !more {
+                    return;
+                }
+                self.part = (self.part.0 + 1, 0);
+                self.part.0
+            }
+        };
+        if !self.plans_on {
+            return;
+        }
+        let (steps, more) = &script[part];
+        let h = EstimatePlanHeader {
+            iteration: it,
+            req_seq: req,
+            n: steps.len() as u32,
+            flags: if *more { PLAN_MORE } else { 0 },
+            ..Default::default()
+        };
+        let p = steps
+            .iter()
+            .flat_map(|&(k, sign, a)| [k as f64, f64::from(sign), a])
+            .collect();
+        self.at(8 * MS, Event::Plan(h, p));
     }
 
     /// Delivers events (and ticks, and health every 50 ms) until `until`.
@@ -881,4 +965,115 @@ fn requests_between_runs() {
     );
     b.feed(Event::Shutdown);
     assert!(b.seq.finished());
+}
+
+/// A bench whose estimator chooses the plans (`script`).
+fn chosen(script: Script) -> Bench {
+    let total = script.iter().map(|p| p.0.len()).sum();
+    let mut b = Bench::new(Scripted {
+        chosen: true,
+        ..Default::default()
+    });
+    b.steps = if total == 0 { usize::MAX } else { total };
+    b.script = Some(script);
+    b
+}
+
+/// The heights [m] of the probes sent (clears aside), in order.
+fn probes_sent(b: &Bench) -> Vec<f64> {
+    b.actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Probe {
+                probe: Some(_),
+                heights,
+                ..
+            } => Some(heights[0]),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn the_estimators_plan_is_run_in_its_parts() {
+    // A fresh filter's plan: pair 0, then (after its readings) pair 1 at
+    // another amplitude.
+    let mut b = chosen(vec![
+        (vec![(0, 1, 2e-9), (0, -1, 2e-9)], true),
+        (vec![(1, 1, 3e-9), (1, -1, 3e-9)], false),
+    ]);
+    b.start(2, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    let once = [2e-9, -2e-9, 3e-9, -3e-9];
+    assert_eq!(probes_sent(&b), [once, once].concat());
+    let probes: Vec<ProbeId> = b.measures().iter().filter_map(|(_, a)| a.probe).collect();
+    assert_eq!(probes.len(), 8);
+    assert_eq!(probes[2], ProbeId { k: 1, sign: 1 });
+    // The model was asked for the DM steps of each part.
+    assert_eq!(b.log.borrow().planned, [0, 0, 1, 1]);
+    // The second part's first probe goes out after the first part's last
+    // reading, so the DM writer holds it for nothing.
+    let second: Vec<u64> = b
+        .actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Probe {
+                probe: Some(p),
+                after_req,
+                ..
+            } if p.k == 1 && p.sign == 1 => Some(*after_req),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(second, [NO_SEQ, NO_SEQ]);
+}
+
+#[test]
+fn an_estimators_plan_of_no_probe_goes_straight_to_the_control_update() {
+    let mut b = chosen(vec![(Vec::new(), false)]);
+    b.start(3, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    assert!(probes_sent(&b).is_empty());
+    assert!(b.measures().iter().all(|(_, a)| a.probe.is_none()));
+    assert_eq!(&b.controls_applied[..3], [0, 1, 2]);
+}
+
+#[test]
+fn a_plan_that_never_comes_times_the_run_out() {
+    let mut b = chosen(vec![(vec![(0, 1, 1e-9), (0, -1, 1e-9)], false)]);
+    b.plans_on = false;
+    b.start(2, Mode::Fiber);
+    b.run_for(Duration::from_secs(59));
+    assert_eq!(b.seq.state(), RunState::Running);
+    b.run_for(Duration::from_secs(2));
+    assert_eq!(
+        b.outcome(),
+        "idle; last run ended: no probe plan from the estimator for iteration 0 (after request 1)"
+    );
+    assert!(probes_sent(&b).is_empty());
+}
+
+#[test]
+fn a_malformed_plan_ends_the_run_saying_why() {
+    let mut b = chosen(vec![(vec![(0, 2, 1e-9)], false)]);
+    b.start(1, Mode::Fiber);
+    b.run_for(Duration::from_secs(2));
+    let o = b.outcome();
+    assert!(
+        o.contains("the estimator's plan for iteration 0: step 0 is (0, 2, 0.000000001)"),
+        "{o}"
+    );
+}
+
+#[test]
+fn estimator_plans_are_fiber_mode_only() {
+    let mut b = chosen(vec![(Vec::new(), false)]);
+    b.start(1, Mode::Pixel);
+    b.run_for(Duration::from_secs(2));
+    assert!(
+        b.outcome()
+            .contains("the EKF estimator runs fiber mode only")
+    );
 }
