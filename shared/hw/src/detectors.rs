@@ -53,6 +53,11 @@ impl PhotodiodeModel {
         }
     }
 
+    /// Whether this is the noiseless detector (no `[plant.photodiode]`).
+    pub fn is_noiseless(&self) -> bool {
+        self.noiseless
+    }
+
     /// Electrons per ADU.
     pub fn electrons_per_adu(&self) -> f64 {
         if self.noiseless {

@@ -4,6 +4,7 @@
 
 use crate::KitError;
 use crate::darkhole::{DarkHole, DarkHoleFrame};
+use efc_bus::schema::PhotodiodeReading;
 use efc_hw::devices::{CameraParams, PhotodiodeParams};
 use efc_optics::{Band, BenchParams};
 use efc_wfsc::noise::{CameraNoise, PhotodiodeNoise};
@@ -129,6 +130,23 @@ impl LoopKit {
     /// what the fiber-mode pairwise estimator takes.
     pub fn model_power(&self, mean_adu: f64) -> f64 {
         self.ni(mean_adu) * self.engine.norm(0)
+    }
+
+    /// The variance [model power²] of photodiode reading `r` whose mean is
+    /// `value` [model power units]: with a detector model, the reading's
+    /// own, the sample variance over its `n` samples (at least the ADC's
+    /// quantisation, 1/12 ADU²) scaled by (model power per ADU)²; without
+    /// one (a noiseless plant, whose readings vary by nothing), the nominal
+    /// variance the in-process loop uses (`ekf::nominal_variance`), so the
+    /// two agree to the bit.
+    pub fn reading_variance(&self, r: &PhotodiodeReading, value: f64) -> f64 {
+        let norm = self.engine.norm(0);
+        let pd = &self.photodiode;
+        if pd.is_noiseless() || r.n == 0 || !r.variance.is_finite() {
+            return efc_wfsc::ekf::nominal_variance(value, norm);
+        }
+        let per_adu = pd.electrons_per_adu() / pd.electrons_at_p0 * norm;
+        r.variance.max(1.0 / 12.0) / f64::from(r.n) * per_adu * per_adu
     }
 
     /// A reduced frame's dark-hole intensities in the pixel model's units

@@ -2,13 +2,15 @@
 //! controller share: the loop kits ([`LoopKit`], [`Kits`]: efc-wfsc's
 //! `LoopModel` with the detectors' calibrations), the camera's dark hole
 //! ([`DarkHole`]: which pixels, and the reduction of a frame to normalized
-//! intensities) and the look-ahead linearisation ([`ahead::Ahead`]).
+//! intensities), the look-ahead linearisation ([`ahead::Ahead`]) and the
+//! estimator's EKF across iterations ([`ekf::EkfLoop`]).
 //!
 //! Built from parameter structs ([`KitParams`]), not from the whole
 //! configuration; efc-config's `Config` gives them (`efc_daemon::kit_params`).
 
 pub mod ahead;
 pub mod darkhole;
+pub mod ekf;
 mod kit;
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};

@@ -1,0 +1,534 @@
+//! The EKF estimator of the bus loop, fed one reading at a time as the
+//! estimator daemon receives them (`[estimator] kind = "ekf"`, fiber mode):
+//! the same sequence as efc-wfsc's in-process loop (`Simulation` with
+//! `EstimatorKind::Ekf`), so that, noiseless, the two agree to the bit.
+//!
+//! Per iteration:
+//!
+//! 1. **Unprobed reading.** The priors (what a reset returns to) are
+//!    refreshed from it ([`loop_priors`]; the first one makes the filter),
+//!    and it is an update. The iteration's plan follows: a *fresh* filter
+//!    (the first, or one with an element reset since the last plan, by
+//!    this unprobed reading too) takes every pair once, each as its pair difference, a pair per part of
+//!    the plan ([`Plan::more`]), each pair's amplitude from the covariance
+//!    after the pair before; then one pair an iteration, `it mod pairs`,
+//!    every reading an update. Each amplitude is [`probe_amplitude`] (ratio
+//!    `probes.intensity_ratio`, the unprobed reading's standard deviation as
+//!    the noise), clamped to the probe bounds.
+//! 2. **Probe readings**, in the plan's order; after a part's last one, the
+//!    next part; after the plan's last one, the estimate ([`Next::Estimate`]).
+//! 3. **The control command** of the iteration: a prediction with Δu = new −
+//!    old command on the controlled actuators, through the iteration's
+//!    Jacobian ([`EkfLoop::control`]).
+//!
+//! **Bad input.** A reading flagged saturated, incomplete or timed out is
+//! refused by the filter (nothing changes) and the iteration's estimate is
+//! abandoned ([`Next::Refused`]; the supervisor retries or ends the run). A
+//! retried iteration starts again from the filter as it was before the
+//! attempt's unprobed reading. Elements found diverging are reset to their
+//! prior and logged; an iteration that reset every element publishes no
+//! estimate ([`Next::Refused`]: no DM command comes of it, and the
+//! supervisor ends the run for want of a control update), and the next
+//! starts fresh.
+
+use efc_optics::C64;
+use efc_wfsc::ekf::{
+    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, probe_amplitude,
+};
+use efc_wfsc::estimator::Estimate;
+use efc_wfsc::probes::ProbeParams;
+use nalgebra::DMatrix;
+use std::collections::BTreeSet;
+
+/// One step of a plan: probe pair `k`, sign ±1, amplitude [m].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlanStep {
+    /// Probe pair.
+    pub k: usize,
+    /// +1 or −1.
+    pub sign: i32,
+    /// Amplitude [m] (the probe is the unit shape k × sign × amplitude).
+    pub amplitude_m: f64,
+}
+
+/// (A part of) an iteration's plan.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    /// The steps, in order.
+    pub steps: Vec<PlanStep>,
+    /// Another part follows once these steps are read.
+    pub more: bool,
+}
+
+/// What a reading leads to.
+#[derive(Clone, Debug)]
+pub enum Next {
+    /// Publish this plan (the unprobed reading's, or the next part's).
+    Plan(Plan),
+    /// Publish this estimate (the iteration's readings are in).
+    Estimate(Box<Estimate>),
+    /// Wait for the next reading of the plan.
+    Wait,
+    /// The reading is not this iteration's (another attempt's, a step not
+    /// in the plan): ignored.
+    Ignored(String),
+    /// No estimate of this iteration: why (logged by the caller).
+    Refused(String),
+}
+
+/// The iteration being estimated.
+#[derive(Clone, Debug)]
+struct Iteration {
+    it: u64,
+    /// The pairs of the iteration, in order; whether as pair differences.
+    pairs: Vec<usize>,
+    pair_difference: bool,
+    /// The part in flight (an index into `pairs`), its steps and how many
+    /// of them were read.
+    part: usize,
+    steps: Vec<PlanStep>,
+    read: usize,
+    /// The + reading of a pair difference: values and variances.
+    plus: Option<(Vec<f64>, Vec<f64>)>,
+    /// Unit responses of each pair [√power per m], the unprobed reading's
+    /// standard deviations [power], elements reset in this iteration.
+    unit: Vec<Vec<C64>>,
+    noise_sd: Vec<f64>,
+    reset: BTreeSet<usize>,
+}
+
+/// The estimator's EKF across iterations (see the module doc).
+pub struct EkfLoop {
+    params: EkfParams,
+    probes: ProbeParams,
+    filter: Option<EkfEstimator>,
+    fresh: bool,
+    current: Option<Iteration>,
+    /// The Jacobian block [√power/m] of the iteration last estimated: the
+    /// control command's prediction goes through it.
+    jacobian: Option<DMatrix<C64>>,
+    /// (iteration, filter, fresh) before that iteration's first unprobed
+    /// reading: a retried attempt starts from it again.
+    before: Option<(u64, Option<EkfEstimator>, bool)>,
+    resets: usize,
+}
+
+impl EkfLoop {
+    /// A loop filter with `params`, probing within `probes`' bounds.
+    pub fn new(params: EkfParams, probes: ProbeParams) -> Self {
+        EkfLoop {
+            params,
+            probes,
+            filter: None,
+            fresh: true,
+            current: None,
+            jacobian: None,
+            before: None,
+            resets: 0,
+        }
+    }
+
+    /// Elements reset on divergence so far.
+    pub fn resets(&self) -> usize {
+        self.resets
+    }
+
+    /// The unprobed reading `values` [power] (variances `var` [power²],
+    /// `flags`) of iteration `it`, whose Jacobian block is `g` and unit
+    /// probe responses `unit` (per pair, [√power per m]); `norm` is the
+    /// model's normalisation [power] (P0). Returns the iteration's plan.
+    #[allow(clippy::too_many_arguments)]
+    pub fn unprobed(
+        &mut self,
+        it: u64,
+        g: &DMatrix<C64>,
+        unit: Vec<Vec<C64>>,
+        norm: f64,
+        values: &[f64],
+        var: &[f64],
+        flags: ReadingFlags,
+    ) -> Result<Next, EkfError> {
+        match &self.before {
+            // A retried attempt: the filter as it was before the first.
+            Some((b, f, fresh)) if *b == it => {
+                self.filter = f.clone();
+                self.fresh = *fresh;
+            }
+            _ => self.before = Some((it, self.filter.clone(), self.fresh)),
+        }
+        self.current = None;
+        if let Some(why) = refusal(flags) {
+            return Ok(Next::Refused(format!("unprobed reading {why}")));
+        }
+        let priors = loop_priors(&self.params, values, norm);
+        match self.filter.as_mut() {
+            Some(f) => f.set_priors(priors)?,
+            None => {
+                self.filter = Some(EkfEstimator::new(self.params.clone(), priors)?);
+                self.fresh = true;
+            }
+        }
+        let f = self.filter.as_mut().expect("made above");
+        let sum = f.update_reading(None, values, var, flags)?;
+        let mut cur = Iteration {
+            it,
+            pairs: Vec::new(),
+            pair_difference: false,
+            part: 0,
+            steps: Vec::new(),
+            read: 0,
+            plus: None,
+            unit,
+            noise_sd: var.iter().map(|v| v.sqrt()).collect(),
+            reset: BTreeSet::new(),
+        };
+        // An element reset by the unprobed reading makes this iteration
+        // fresh (as in process), not the next.
+        let fresh = self.note(&mut cur, &sum) || self.fresh;
+        cur.pairs = if fresh {
+            (0..cur.unit.len()).collect()
+        } else {
+            vec![it as usize % cur.unit.len().max(1)]
+        };
+        cur.pair_difference = fresh;
+        self.fresh = false;
+        self.jacobian = Some(g.clone());
+        self.current = Some(cur);
+        Ok(self.next_part())
+    }
+
+    /// A probe reading of iteration `it`, probe pair `k` with sign `sign`,
+    /// `values` [power] with variances `var` [power²].
+    pub fn probe(
+        &mut self,
+        it: u64,
+        k: usize,
+        sign: i32,
+        values: &[f64],
+        var: &[f64],
+        flags: ReadingFlags,
+    ) -> Result<Next, EkfError> {
+        let Some(mut cur) = self.current.take() else {
+            return Ok(Next::Ignored("no iteration being estimated".into()));
+        };
+        let expected = cur.steps.get(cur.read).copied();
+        if cur.it != it || expected.is_none_or(|s| s.k != k || s.sign != sign) {
+            let why = format!("probe {k} {sign:+} of iteration {it} is not the plan's next step");
+            self.current = Some(cur);
+            return Ok(Next::Ignored(why));
+        }
+        if let Some(why) = refusal(flags) {
+            return Ok(Next::Refused(format!("probe reading {why}")));
+        }
+        let step = expected.expect("checked above");
+        let r: Vec<C64> = cur.unit[k].iter().map(|v| v * step.amplitude_m).collect();
+        let f = self.filter.as_mut().expect("an iteration has a filter");
+        cur.read += 1;
+        let sum = if cur.pair_difference {
+            if sign > 0 {
+                cur.plus = Some((values.to_vec(), var.to_vec()));
+                self.current = Some(cur);
+                return Ok(Next::Wait);
+            }
+            let Some((pv, pvar)) = cur.plus.take() else {
+                return Ok(Next::Refused(format!("probe {k} − without its +")));
+            };
+            f.update_pair_difference(&r, (&pv, &pvar), (values, var), flags)?
+        } else {
+            let rs: Vec<C64> = r.iter().map(|v| v * f64::from(sign)).collect();
+            f.update_reading(Some(&rs), values, var, flags)?
+        };
+        if self.note(&mut cur, &sum) {
+            self.fresh = true;
+        }
+        if cur.read < cur.steps.len() {
+            self.current = Some(cur);
+            return Ok(Next::Wait);
+        }
+        cur.part += 1;
+        let done = cur.part >= cur.pairs.len() || !cur.pair_difference;
+        self.current = Some(cur);
+        if done {
+            Ok(self.finish())
+        } else {
+            Ok(self.next_part())
+        }
+    }
+
+    /// The control command of the iteration last estimated changed the DM
+    /// by `du` [m] on the controlled actuators: the prediction through
+    /// that iteration's Jacobian. Nothing to predict before a first
+    /// estimate.
+    pub fn control(&mut self, du: &[f64]) -> Result<(), EkfError> {
+        match (self.filter.as_mut(), self.jacobian.as_ref()) {
+            (Some(f), Some(g)) => f.predict(g, du),
+            _ => Ok(()),
+        }
+    }
+
+    /// The DM no longer holds what the filter followed (a command the DM
+    /// writer did not apply): every element back to its prior, and the
+    /// next iteration fresh.
+    pub fn lost_track(&mut self) {
+        if let Some(f) = self.filter.as_mut() {
+            f.reset_all();
+            self.resets += f.len();
+        }
+        self.fresh = true;
+        self.current = None;
+    }
+
+    /// Records and logs an update's resets; whether there were any (the
+    /// filter is then fresh: it takes every pair again).
+    fn note(&mut self, cur: &mut Iteration, sum: &UpdateSummary) -> bool {
+        if sum.reset.is_empty() {
+            return false;
+        }
+        self.resets += sum.reset.len();
+        cur.reset.extend(sum.reset.iter().copied());
+        tracing::warn!(
+            it = cur.it,
+            elements = ?sum.reset,
+            resets = self.resets,
+            "EKF elements diverged: reset to their prior, the filter starts fresh"
+        );
+        true
+    }
+
+    /// The plan of the current iteration's next part: one pair (a fresh
+    /// filter's part) or the iteration's pair, at the amplitude of the
+    /// covariance now; no pair left: the estimate.
+    fn next_part(&mut self) -> Next {
+        let Some(cur) = self.current.as_mut() else {
+            return Next::Wait;
+        };
+        let Some(&k) = cur.pairs.get(cur.part) else {
+            return self.finish();
+        };
+        let f = self.filter.as_ref().expect("an iteration has a filter");
+        let a = probe_amplitude(
+            f.covariances(),
+            &cur.unit[k],
+            &cur.noise_sd,
+            self.probes.intensity_ratio,
+        );
+        let a = self.probes.clamp_amplitude_m(a);
+        cur.steps = [1, -1]
+            .map(|sign| PlanStep {
+                k,
+                sign,
+                amplitude_m: a,
+            })
+            .to_vec();
+        cur.read = 0;
+        let more = cur.pair_difference && cur.part + 1 < cur.pairs.len();
+        Next::Plan(Plan {
+            steps: cur.steps.clone(),
+            more,
+        })
+    }
+
+    /// The iteration's estimate, unless every element was reset in it.
+    fn finish(&mut self) -> Next {
+        let Some(cur) = self.current.take() else {
+            return Next::Wait;
+        };
+        let f = self.filter.as_ref().expect("an iteration has a filter");
+        if !f.is_empty() && cur.reset.len() == f.len() {
+            return Next::Refused(format!(
+                "every element ({}) was reset in iteration {}: no estimate worth a control step",
+                f.len(),
+                cur.it
+            ));
+        }
+        Next::Estimate(Box::new(f.current()))
+    }
+}
+
+/// Why a reading flagged so is not used, if it is not.
+fn refusal(flags: ReadingFlags) -> Option<&'static str> {
+    if flags.saturated {
+        Some("flagged saturated")
+    } else if flags.incomplete {
+        Some("flagged incomplete")
+    } else {
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use efc_wfsc::ekf::nominal_variance;
+
+    const X: C64 = C64::new(3e-5, -2e-5);
+
+    fn probes() -> ProbeParams {
+        ProbeParams {
+            pairs: 2,
+            intensity_ratio: 1.0,
+            min_amplitude_nm: 0.1,
+            max_amplitude_nm: 10.0,
+            pixel_region_lam0_d: 4.0,
+        }
+    }
+
+    /// Two pairs: one along Re x, one along Im x [√power per m].
+    fn unit() -> Vec<Vec<C64>> {
+        vec![vec![C64::new(1e4, 0.0)], vec![C64::new(0.0, 1e4)]]
+    }
+
+    /// The noiseless reading of field `x` probed with `r`, and its variance.
+    fn read(x: C64, r: C64) -> (Vec<f64>, Vec<f64>) {
+        let y = (x + r).norm_sqr();
+        (vec![y], vec![nominal_variance(y, 1.0)])
+    }
+
+    fn g() -> DMatrix<C64> {
+        DMatrix::from_element(1, 3, C64::new(1e3, 5e2))
+    }
+
+    fn ok() -> ReadingFlags {
+        ReadingFlags::default()
+    }
+
+    /// Feeds every step of `plan` (field `x`); returns what the last gave.
+    fn run_plan(f: &mut EkfLoop, it: u64, x: C64, plan: &Plan) -> Next {
+        let mut last = Next::Wait;
+        for s in &plan.steps {
+            let r = unit()[s.k][0] * (s.amplitude_m * f64::from(s.sign));
+            let (v, var) = read(x, r);
+            last = f.probe(it, s.k, s.sign, &v, &var, ok()).unwrap();
+        }
+        last
+    }
+
+    fn plan(n: Next) -> Plan {
+        match n {
+            Next::Plan(p) => p,
+            other => panic!("expected a plan, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_fresh_filter_takes_each_pair_in_a_part_then_one_pair_an_iteration() {
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let p0 = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        assert!(p0.more);
+        assert_eq!(p0.steps.len(), 2);
+        assert_eq!(
+            (p0.steps[0].k, p0.steps[0].sign, p0.steps[1].sign),
+            (0, 1, -1)
+        );
+        let a = p0.steps[0].amplitude_m;
+        assert!((1e-10..=1e-8).contains(&a), "{a}");
+        let p1 = plan(run_plan(&mut f, 0, X, &p0));
+        assert!(!p1.more);
+        assert_eq!(p1.steps[0].k, 1);
+        let Next::Estimate(e) = run_plan(&mut f, 0, X, &p1) else {
+            panic!("no estimate after the plan")
+        };
+        assert!((e.field[0] - X).norm() < 1e-3 * X.norm(), "{:?}", e.field);
+        assert!(e.covariance.is_some());
+        // The control step moves the field by G Δu; the next iteration
+        // takes pair 1 mod 2 = 1, alone.
+        let du = [1e-10, 0.0, -1e-10];
+        f.control(&du).unwrap();
+        let x1 = X + (g() * nalgebra::DVector::from_column_slice(&du).map(|d| C64::new(d, 0.0)))[0];
+        let (v, var) = read(x1, C64::new(0.0, 0.0));
+        let p = plan(f.unprobed(1, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        assert!(!p.more);
+        assert_eq!(
+            p.steps.iter().map(|s| (s.k, s.sign)).collect::<Vec<_>>(),
+            [(1, 1), (1, -1)]
+        );
+        let Next::Estimate(e) = run_plan(&mut f, 1, x1, &p) else {
+            panic!("no estimate")
+        };
+        assert!((e.field[0] - x1).norm() < 1e-3 * x1.norm());
+        assert_eq!(f.resets(), 0);
+    }
+
+    #[test]
+    fn a_retried_attempt_starts_from_the_filter_before_it() {
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let first = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        // The attempt's + reading, then the retry's unprobed reading.
+        let s = first.steps[0];
+        let (pv, pvar) = read(X, unit()[0][0] * s.amplitude_m);
+        assert!(matches!(
+            f.probe(0, 0, 1, &pv, &pvar, ok()).unwrap(),
+            Next::Wait
+        ));
+        let again = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        assert_eq!(again, first);
+    }
+
+    #[test]
+    fn flagged_and_stray_readings_are_not_used() {
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let saturated = ReadingFlags {
+            saturated: true,
+            incomplete: false,
+        };
+        let n = f
+            .unprobed(0, &g(), unit(), 1.0, &v, &var, saturated)
+            .unwrap();
+        assert!(
+            matches!(n, Next::Refused(ref w) if w.contains("saturated")),
+            "{n:?}"
+        );
+        let p = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        // A probe not next in the plan, or of another iteration: ignored.
+        assert!(matches!(
+            f.probe(0, 1, 1, &v, &var, ok()).unwrap(),
+            Next::Ignored(_)
+        ));
+        assert!(matches!(
+            f.probe(3, 0, 1, &v, &var, ok()).unwrap(),
+            Next::Ignored(_)
+        ));
+        let incomplete = ReadingFlags {
+            saturated: false,
+            incomplete: true,
+        };
+        let s = p.steps[0];
+        let n = f.probe(0, s.k, s.sign, &v, &var, incomplete).unwrap();
+        assert!(
+            matches!(n, Next::Refused(ref w) if w.contains("incomplete")),
+            "{n:?}"
+        );
+        // The iteration is abandoned: its next step is no step of it.
+        assert!(matches!(
+            f.probe(0, 0, -1, &v, &var, ok()).unwrap(),
+            Next::Ignored(_)
+        ));
+    }
+
+    #[test]
+    fn an_iteration_that_resets_every_element_gives_no_estimate() {
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let p = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        // + readings 1e6 times the light: every pair difference diverges.
+        let wild = [1e6 * v[0]];
+        f.probe(0, 0, 1, &wild, &var, ok()).unwrap();
+        let n = f.probe(0, 0, -1, &v, &var, ok()).unwrap();
+        let n = match n {
+            Next::Plan(p1) => {
+                let s = p1.steps[0];
+                f.probe(0, s.k, 1, &wild, &var, ok()).unwrap();
+                f.probe(0, s.k, -1, &v, &var, ok()).unwrap()
+            }
+            other => other,
+        };
+        assert!(
+            matches!(n, Next::Refused(ref w) if w.contains("reset")),
+            "{n:?} after {p:?}"
+        );
+        assert!(f.resets() >= 1);
+    }
+}
