@@ -54,11 +54,17 @@ impl Drop for Down {
 /// this test's bus: the parsed config, efcctl's `--config … --instance …`
 /// arguments, and the guard that stops them.
 fn up_noiseless(tb: &TestBus) -> (efc_config::Config, Vec<String>, Down) {
+    up_noiseless_with(tb, EstimatorKind::Pairwise)
+}
+
+/// [`up_noiseless`] with `[estimator] kind` = `kind`.
+fn up_noiseless_with(tb: &TestBus, kind: EstimatorKind) -> (efc_config::Config, Vec<String>, Down) {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
         .unwrap();
     let mut table: toml::Table = toml::from_str(&text).unwrap();
     table.remove("plant");
     table["optics"]["pupil_samples"] = toml::Value::Integer(64);
+    table["estimator"]["kind"] = toml::Value::String(kind.to_string());
     let cfg_path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
     std::fs::write(&cfg_path, toml::to_string(&table).unwrap()).unwrap();
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
@@ -76,8 +82,27 @@ fn up_noiseless(tb: &TestBus) -> (efc_config::Config, Vec<String>, Down) {
 
 #[test]
 fn five_iterations_over_the_bus_equal_the_in_process_loop() {
-    let tb = TestBus::new("loop");
-    let (cfg, bus, _down) = up_noiseless(&tb);
+    bus_equals_in_process("loop", EstimatorKind::Pairwise, 1e4);
+}
+
+/// The same with `[estimator] kind = "ekf"`: the estimator daemon's filter,
+/// kept across iterations and fed one reading at a time, chooses the
+/// probes (both pairs as pair differences in the first iteration, a pair
+/// per part of its plan; then one pair an iteration), and the supervisor
+/// runs its plan: every row and every control command bit for bit equal to
+/// the in-process loop's with `EstimatorKind::Ekf` (the nominal variance of
+/// a noiseless reading on both sides, `efc_wfsc::ekf::nominal_variance`).
+#[test]
+fn five_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("ekfloop", EstimatorKind::Ekf, 1e2);
+}
+
+/// 5 noiseless iterations of `kind` over the bus (test bus `tag`) against
+/// the in-process loop, bit for bit; the in-process SMF NI must fall by
+/// `gain` in 2 iterations.
+fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
+    let tb = TestBus::new(tag);
+    let (cfg, bus, _down) = up_noiseless_with(&tb, kind);
     let out = std::env::temp_dir().join(format!("{}-run", tb.params.prefix));
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
     let run = Command::new(efcctl)
@@ -113,7 +138,7 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     for k in 0..=5 {
         let settings = SimSettings {
             mode: Mode::Fiber,
-            estimator: EstimatorKind::Pairwise,
+            estimator: kind,
             iterations: k,
             control: cfg.control.clone(),
             plant: PlantParams::default(),
@@ -129,7 +154,7 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     let sim_ni: Vec<f64> = sim_recs.iter().map(|r| r.band.smf_ni[0]).collect();
     eprintln!("bus {bus_ni:?}\nsim {sim_ni:?}");
     assert_eq!(bus_ni.len(), 6);
-    assert!(sim_ni[0] / sim_ni[2] > 1e4, "the loop converges");
+    assert!(sim_ni[0] / sim_ni[2] > gain, "the loop converges");
     // Every row, bit for bit (efcctl writes shortest round-trip decimals):
     // the SMF NI, and the DM RMS and P-V [nm] as efcctl computes them from
     // the supervisor's [m].
@@ -193,7 +218,65 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
             u.len()
         );
     }
+    check_plans_and_covariances(&out.join("bus.efcrec"), kind);
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The recording of a 5-iteration noiseless run with estimator `kind`:
+/// with the EKF, its plans (iteration 0 in two parts, a pair each, the
+/// first flagged `PLAN_MORE`; then one pair an iteration, `it mod 2`) and
+/// estimates with covariances (5 values per element); pairwise, neither.
+fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind) {
+    use efc_bus::schema::{EstimateHeader, EstimatePlanHeader, PLAN_MORE};
+    use efc_bus::topics::{Estimate, EstimatePlan};
+    let records: Vec<_> = recording::open_file(rec)
+        .unwrap()
+        .map(|r| r.expect("a valid recording"))
+        .collect();
+    // (iteration, more, pairs of the steps)
+    let plans: Vec<(u64, bool, Vec<u64>)> = records
+        .iter()
+        .filter(|r| r.topic == EstimatePlan::ID)
+        .map(|r| {
+            let h: EstimatePlanHeader = bytemuck::pod_read_unaligned(&r.header);
+            let p: Vec<f64> = r
+                .payload
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect();
+            let pairs = p.chunks_exact(3).map(|t| t[0] as u64).collect();
+            (h.iteration, h.flags & PLAN_MORE != 0, pairs)
+        })
+        .filter(|p| p.0 < 5)
+        .collect();
+    let estimates: Vec<(EstimateHeader, usize)> = records
+        .iter()
+        .filter(|r| r.topic == Estimate::ID)
+        .map(|r| (bytemuck::pod_read_unaligned(&r.header), r.payload.len() / 8))
+        .collect();
+    assert_eq!(estimates.len(), 5, "an estimate per iteration");
+    if kind == EstimatorKind::Ekf {
+        let want: Vec<(u64, bool, Vec<u64>)> = vec![
+            (0, true, vec![0, 0]),
+            (0, false, vec![1, 1]),
+            (1, false, vec![1, 1]),
+            (2, false, vec![0, 0]),
+            (3, false, vec![1, 1]),
+            (4, false, vec![0, 0]),
+        ];
+        assert_eq!(plans, want, "the EKF's plans");
+        for (h, len) in &estimates {
+            assert_eq!(h.has_covariance, 1);
+            assert_eq!(*len, 5 * h.n as usize, "values and covariances");
+        }
+    } else {
+        assert!(plans.is_empty(), "pairwise publishes no plan");
+        assert!(
+            estimates
+                .iter()
+                .all(|(h, len)| h.has_covariance == 0 && *len == 2 * h.n as usize)
+        );
+    }
 }
 
 /// `efcctl demo` with the shipped HCST-T config (its noisy, mismatched

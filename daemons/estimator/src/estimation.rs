@@ -8,6 +8,7 @@ use efc_bus::topics::{DmApplied, DmControl};
 use efc_daemon::Mode;
 use efc_hw::dm_guard::check_command;
 use efc_kit::Kits;
+use efc_kit::ekf::EkfLoop;
 use nalgebra::DVector;
 use std::collections::VecDeque;
 
@@ -19,6 +20,11 @@ pub struct Estimation {
     pub command: DVector<f64>,
     pub fiber: Feed,
     pub pixel: Feed,
+    /// With `[estimator] kind = "ekf"`: the fiber mode's filter across
+    /// iterations, and the iteration it estimates (iteration, unprobed
+    /// request, its `dm/applied` state).
+    pub ekf: Option<EkfLoop>,
+    pub ekf_at: (u64, u64, u64),
     /// The mode of the last estimate: the controller's next command is its answer.
     pub last_mode: Option<Mode>,
     /// Control commands refused (the DM writer's validity rule) since start.
@@ -54,6 +60,17 @@ impl Estimation {
                     "control command ignored, as the DM writer refuses it: {e}"
                 );
                 continue;
+            }
+            if let Some(ekf) = self.ekf.as_mut() {
+                // The filter follows the command change (in process: the
+                // applied step after the clip, on the controlled actuators).
+                let u = c.payload();
+                let du: Vec<f64> = (kits.fiber().engine.controlled().iter())
+                    .map(|&k| u[k] - self.command[k])
+                    .collect();
+                if let Err(e) = ekf.control(&du) {
+                    tracing::error!(seq = h.seq, "EKF prediction refused: {e}");
+                }
             }
             self.command.copy_from_slice(c.payload());
             self.taken.push_back((h.seq, c.payload().to_vec()));
@@ -127,6 +144,10 @@ impl Estimation {
             self.command = target;
             self.fiber.lin.forget();
             self.pixel.lin.forget();
+            if let Some(ekf) = self.ekf.as_mut() {
+                tracing::warn!("the EKF lost track of the DM: every element reset, next fresh");
+                ekf.lost_track();
+            }
         }
         Ok(())
     }
@@ -134,12 +155,15 @@ impl Estimation {
 
 impl Estimation {
     /// The state of an estimator of `n` actuators at start: zero command,
-    /// nothing estimated, nothing remembered.
-    pub fn new(n: usize) -> Estimation {
+    /// nothing estimated, nothing remembered; `ekf`, the EKF's loop filter
+    /// (`[estimator] kind = "ekf"`), or None (pairwise).
+    pub fn new(n: usize, ekf: Option<EkfLoop>) -> Estimation {
         Estimation {
             command: DVector::zeros(n),
             fiber: Feed::default(),
             pixel: Feed::default(),
+            ekf,
+            ekf_at: (0, 0, 0),
             last_mode: None,
             rejected: 0,
             taken: VecDeque::new(),

@@ -1,5 +1,7 @@
 //! efc-estimator: pairwise-probe estimation of the fibxel (fiber mode) or
-//! of the dark-hole pixels (pixel mode). It follows the supervisor's
+//! of the dark-hole pixels (pixel mode), or with `[estimator] kind = "ekf"`
+//! the fibxel's extended Kalman filter across iterations, which chooses each
+//! iteration's probes and publishes them on `estimate/plan` ([`ekf`]). It follows the supervisor's
 //! measurement requests and, by their `req_seq`, the photodiode's readings
 //! (fiber mode) or the camera's frames (pixel mode, as the request's `mode`
 //! says), feeds efc-wfsc's estimator one measurement at a time (so a
@@ -9,11 +11,12 @@
 //! Each iteration linearises at the control command that the measured
 //! DM state holds (`dm/applied`), not merely the newest one sent.
 
+mod ekf;
 mod estimation;
 mod feed;
 
 use efc_bus::schema::{FrameHeader, MeasureRequest, MeasureRole, PhotodiodeReading};
-use efc_bus::topics::{DmApplied, DmControl, Estimate, Frame, Measure, PdReading};
+use efc_bus::topics::{DmApplied, DmControl, Estimate, EstimatePlan, Frame, Measure, PdReading};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_daemon::{DaemonArgs, Mode, mode_from_wire};
 use efc_kit::Kits;
@@ -41,6 +44,9 @@ struct Estimator {
     control: SliceSubscriber<DmControl>,
     applied: SliceSubscriber<DmApplied>,
     out: SlicePublisher<Estimate>,
+    /// The EKF's probe plans (`[estimator] kind = "ekf"`).
+    plans: SlicePublisher<EstimatePlan>,
+    plan_seq: u64,
     /// The requests not answered yet, by `req_seq`.
     asked: BTreeMap<u64, MeasureRequest>,
     /// Pixel-mode frames (by request) waiting for the pixel model to be built.
@@ -52,11 +58,16 @@ struct Estimator {
 
 impl Estimator {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Estimator, Node)> {
-        let kits = Kits::new(&efc_daemon::kit_params(&s.setup.config)?)?;
+        let config = &s.setup.config;
+        let kits = Kits::new(&efc_daemon::kit_params(config)?)?;
         let node = s.node(efc_bus::health::periods::ESTIMATOR)?;
         let bus = &node.bus;
+        let ekf = (config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf).then(|| {
+            let params = efc_wfsc::ekf::EkfParams::default();
+            efc_kit::ekf::EkfLoop::new(params, config.control.probes.clone())
+        });
         let e = Estimator {
-            est: Estimation::new(kits.fiber().n_actuators()),
+            est: Estimation::new(kits.fiber().n_actuators(), ekf),
             kits,
             requests: bus.msg_subscriber::<Measure>()?,
             readings: bus.msg_subscriber::<PdReading>()?,
@@ -64,6 +75,8 @@ impl Estimator {
             control: bus.subscriber::<DmControl>()?,
             applied: bus.subscriber::<DmApplied>()?,
             out: bus.publisher::<Estimate>()?,
+            plans: bus.publisher::<EstimatePlan>()?,
+            plan_seq: 0,
             asked: BTreeMap::new(),
             pending: BTreeMap::new(),
             seq: 0,
@@ -128,6 +141,9 @@ impl Estimator {
             return Ok(()); // a pixel-mode request is answered by its frame
         }
         self.asked.remove(&reading.req_seq);
+        if self.est.ekf.is_some() {
+            return self.ekf_reading(&req, reading);
+        }
         // Saturated samples measure the ADC's range, not the light: the
         // iteration's estimate is abandoned (the supervisor, which applies
         // the same rule to the same reading, ends the run saying so).

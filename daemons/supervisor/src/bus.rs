@@ -10,7 +10,8 @@ use efc_bus::schema::{
     CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopStatus, MeasureRequest,
 };
 use efc_bus::topics::{
-    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, Frame, Measure, PdReading, Status,
+    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, EstimatePlan, Frame, Measure, PdReading,
+    Status,
 };
 use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
@@ -73,6 +74,7 @@ impl Daemon for Supervisor {
             r = io.readings.ready() => r?,
             r = io.frames.ready() => r?,
             r = io.control.ready() => r?,
+            r = io.plans.ready() => r?,
             _ = tokio::time::sleep(wake) => return Ok(Wake::Timer),
         }
         Ok(Wake::Input)
@@ -110,6 +112,8 @@ pub struct BusIo {
     readings: MsgSubscriber<PdReading>,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
+    /// The EKF estimator's probe plans.
+    plans: SliceSubscriber<EstimatePlan>,
     /// Photodiode samples per reading.
     samples: u32,
     /// `supervisor.cpu_wakeup_latency_us` [µs], and the bound while a run holds it.
@@ -138,6 +142,7 @@ impl BusIo {
             readings: bus.msg_subscriber::<PdReading>()?,
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
+            plans: bus.subscriber::<EstimatePlan>()?,
             samples,
             wakeup_latency,
             latency: None,
@@ -164,6 +169,9 @@ impl BusIo {
         }
         while let Some(c) = self.control.receive()? {
             self.feed(seq, Event::Control(*c.header(), c.payload().to_vec()))?;
+        }
+        while let Some(p) = self.plans.receive()? {
+            self.feed(seq, Event::Plan(*p.header(), p.payload().to_vec()))?;
         }
         Ok(())
     }

@@ -73,7 +73,8 @@ fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(bus::Supervisor, Node)>
     // PSF exposures short enough that the speckle field (1e-4 of the peak)
     // stays far below the full well.
     let params = Params::new(needs, samples, cam.exposure_s * 1e-2);
-    let seq = Sequencer::new(model::KitModel::new(kits), params);
+    let ekf = config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf;
+    let seq = Sequencer::new(model::KitModel::new(kits, ekf), params);
     let latency = config.supervisor.cpu_wakeup_latency_us;
     let io = bus::BusIo::open(&node.bus, monitor, samples, latency)?;
     Ok((bus::Supervisor::new(io, seq), node))

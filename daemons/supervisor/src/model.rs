@@ -1,7 +1,9 @@
 //! The sequencer's model over the supervisor's model kits: pairwise
 //! probing's plan (the probes of the Jacobian at the iteration's command,
 //! scaled to the unprobed intensity; in pixel mode, each pair's exposure
-//! from its predicted brightest pixel), linearised ahead of the iteration.
+//! from its predicted brightest pixel), linearised ahead of the iteration;
+//! or, with `[estimator] kind = "ekf"`, the DM steps of the plan the
+//! estimator chose (the model's unit probe shapes × sign × amplitude).
 
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
 use efc_daemon::Mode;
@@ -9,25 +11,30 @@ use efc_kit::ahead::Ahead;
 use efc_kit::darkhole::probed_peak_ni;
 use efc_kit::{DarkHoleFrame, Kits};
 use efc_sequencer::ProbeId;
-use efc_sequencer::model::{Model, Plan, Step};
+use efc_sequencer::model::{Chosen, Model, Plan, Step};
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
 
-/// The kits, the run's mode and its look-ahead linearisation.
+/// The kits, the run's mode, its look-ahead linearisation, and whether
+/// the estimator chooses the plans.
 pub struct KitModel {
     kits: Kits,
     mode: Mode,
     lin: Ahead<Linearization>,
+    estimator_plans: bool,
 }
 
 impl KitModel {
-    /// Over `kits` (the fiber kit built; the pixel one on first use).
-    pub fn new(kits: Kits) -> Self {
+    /// Over `kits` (the fiber kit built; the pixel one on first use);
+    /// `estimator_plans`: the estimator chooses each iteration's probes
+    /// (the EKF).
+    pub fn new(kits: Kits, estimator_plans: bool) -> Self {
         KitModel {
             kits,
             mode: Mode::Fiber,
             lin: Ahead::new(),
+            estimator_plans,
         }
     }
 }
@@ -122,7 +129,38 @@ impl Model for KitModel {
         })
     }
 
+    fn estimator_plans(&self) -> bool {
+        self.estimator_plans
+    }
+
+    fn plan_of(&mut self, _: u64, _: &[f64], chosen: &[Chosen]) -> Result<Plan, String> {
+        let kit = self.kits.require(self.mode).map_err(|e| e.to_string())?;
+        let shapes = kit.engine.shapes();
+        let steps = chosen
+            .iter()
+            .map(|c| {
+                let shape = shapes
+                    .get(c.probe.k)
+                    .ok_or_else(|| format!("probe pair {} of {}", c.probe.k, shapes.len()))?;
+                // As in process: the unit shape × (amplitude × sign).
+                let heights = shape * (c.amplitude_m * f64::from(c.probe.sign));
+                Ok(Step {
+                    probe: c.probe,
+                    heights: heights.as_slice().to_vec(),
+                    exposure_s: 0.0,
+                })
+            })
+            .collect::<Result<_, String>>()?;
+        Ok(Plan {
+            steps,
+            next_exposure_s: None,
+        })
+    }
+
     fn look_ahead(&mut self, next: u64, command: &[f64]) -> Result<(), String> {
+        if self.estimator_plans {
+            return Ok(()); // the estimator plans: no Jacobian needed here
+        }
         let kit = self.kits.require(self.mode).map_err(|e| e.to_string())?;
         let command = DVector::from_column_slice(command);
         self.lin
