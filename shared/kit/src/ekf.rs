@@ -29,7 +29,8 @@
 //! prior and logged; an iteration that reset every element publishes no
 //! estimate ([`Next::Refused`]: no DM command comes of it, and the
 //! supervisor ends the run for want of a control update), and the next
-//! starts fresh.
+//! starts fresh. A run's first iteration after a later one (a new run)
+//! starts a new filter, as a new in-process run does.
 
 use efc_optics::C64;
 use efc_wfsc::ekf::{
@@ -110,6 +111,9 @@ pub struct EkfLoop {
     /// (iteration, filter, fresh) before that iteration's first unprobed
     /// reading: a retried attempt starts from it again.
     before: Option<(u64, Option<EkfEstimator>, bool)>,
+    /// The iteration of the last unprobed reading: an earlier one is a new
+    /// run's, which starts a new filter (as a new in-process run does).
+    last_it: Option<u64>,
     resets: usize,
 }
 
@@ -124,6 +128,7 @@ impl EkfLoop {
             current: None,
             jacobian: None,
             before: None,
+            last_it: None,
             resets: 0,
         }
     }
@@ -148,6 +153,11 @@ impl EkfLoop {
         var: &[f64],
         flags: ReadingFlags,
     ) -> Result<Next, EkfError> {
+        if self.last_it.is_some_and(|l| it < l) {
+            tracing::info!(it, "a new run: a new filter");
+            (self.filter, self.fresh, self.before) = (None, true, None);
+        }
+        self.last_it = Some(it);
         match &self.before {
             // A retried attempt: the filter as it was before the first.
             Some((b, f, fresh)) if *b == it => {
@@ -448,6 +458,21 @@ mod tests {
         };
         assert!((e.field[0] - x1).norm() < 1e-3 * x1.norm());
         assert_eq!(f.resets(), 0);
+    }
+
+    #[test]
+    fn a_new_run_starts_a_new_filter() {
+        let mut a = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let first = plan(a.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let second = plan(run_plan(&mut a, 0, X, &first));
+        run_plan(&mut a, 0, X, &second);
+        assert!(!plan(a.unprobed(1, &g(), unit(), 1.0, &v, &var, ok()).unwrap()).more);
+        // Iteration 0 again: every pair, as from a new filter.
+        assert_eq!(
+            plan(a.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap()),
+            first
+        );
     }
 
     #[test]
