@@ -7,8 +7,8 @@
 use crate::Estimator;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    EstimateHeader, EstimatePlanHeader, MeasureRequest, MeasureRole, PLAN_MORE, PhotodiodeReading,
-    READING_INCOMPLETE, READING_TIMEOUT,
+    EstimateHeader, EstimatePlanHeader, MeasureRequest, MeasureRole, PLAN_MORE, PLAN_RETRY,
+    PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT,
 };
 use efc_daemon::{Mode, estimate_kind};
 use efc_kit::ekf::{Next, Plan};
@@ -88,6 +88,18 @@ impl Estimator {
                 tracing::info!(req = req.req_seq, "reading not used by the EKF: {why}");
                 Ok(())
             }
+            Ok(Next::Diverged(why)) => {
+                tracing::error!(
+                    req = req.req_seq,
+                    iteration = req.iteration,
+                    "no EKF estimate for this iteration: {why}; asking for it again"
+                );
+                let retry = Plan {
+                    steps: Vec::new(),
+                    more: false,
+                };
+                self.send_plan_flagged(req, reading, &retry, PLAN_RETRY)
+            }
             Ok(Next::Refused(why)) => {
                 self.refused += 1;
                 tracing::error!(
@@ -116,6 +128,17 @@ impl Estimator {
         reading: &PhotodiodeReading,
         plan: &Plan,
     ) -> anyhow::Result<()> {
+        self.send_plan_flagged(req, reading, plan, 0)
+    }
+
+    /// [`Self::send_plan`] with `flags` besides [`PLAN_MORE`].
+    fn send_plan_flagged(
+        &mut self,
+        req: &MeasureRequest,
+        reading: &PhotodiodeReading,
+        plan: &Plan,
+        flags: u32,
+    ) -> anyhow::Result<()> {
         let h = EstimatePlanHeader {
             seq: self.plan_seq,
             iteration: req.iteration,
@@ -123,7 +146,7 @@ impl Estimator {
             dm_applied_seq: reading.dm_applied_seq,
             t_write_ns: now_ns(),
             n: plan.steps.len() as u32,
-            flags: if plan.more { PLAN_MORE } else { 0 },
+            flags: flags | if plan.more { PLAN_MORE } else { 0 },
         };
         let data: Vec<f64> = (plan.steps.iter())
             .flat_map(|s| [s.k as f64, f64::from(s.sign), s.amplitude_m])

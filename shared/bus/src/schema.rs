@@ -426,7 +426,7 @@ pub struct EstimatePlanHeader {
     pub t_write_ns: u64,
     /// Number of steps (triples in the payload).
     pub n: u32,
-    /// Bit set: [`PLAN_MORE`].
+    /// Bit set: [`PLAN_MORE`], [`PLAN_RETRY`].
     pub flags: u32,
 }
 
@@ -434,6 +434,10 @@ pub struct EstimatePlanHeader {
 /// are read (it follows the reading of the last of them); without it, the
 /// probe is cleared with the control update after the last step.
 pub const PLAN_MORE: u32 = 1;
+/// [`EstimatePlanHeader::flags`]: no estimate of this iteration will come
+/// (the filter diverged and was reset): the supervisor starts the iteration
+/// again (`n` = 0).
+pub const PLAN_RETRY: u32 = 2;
 
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]

@@ -27,9 +27,9 @@
 //! retried iteration starts again from the filter as it was before the
 //! attempt's unprobed reading. Elements found diverging are reset to their
 //! prior and logged; an iteration that reset every element publishes no
-//! estimate ([`Next::Refused`]: no DM command comes of it, and the
-//! supervisor ends the run for want of a control update), and the next
-//! starts fresh. A run's first iteration after a later one (a new run)
+//! estimate ([`Next::Diverged`]: no DM command comes of it; the estimator
+//! asks the supervisor to start the iteration again, `PLAN_RETRY`, and the
+//! retry starts fresh from the reset filter). A run's first iteration after a later one (a new run)
 //! starts a new filter, as a new in-process run does.
 
 use efc_optics::C64;
@@ -75,6 +75,10 @@ pub enum Next {
     Ignored(String),
     /// No estimate of this iteration: why (logged by the caller).
     Refused(String),
+    /// No estimate of this iteration: every element diverged and was reset
+    /// (why; the caller asks for the iteration again, which starts fresh
+    /// from the reset filter).
+    Diverged(String),
 }
 
 /// The iteration being estimated.
@@ -345,7 +349,9 @@ impl EkfLoop {
         };
         let f = self.filter.as_ref().expect("an iteration has a filter");
         if !f.is_empty() && cur.reset.len() == f.len() {
-            return Next::Refused(format!(
+            // A retry goes on from the reset filter, fresh.
+            self.before = None;
+            return Next::Diverged(format!(
                 "every element ({}) was reset in iteration {}: no estimate worth a control step",
                 f.len(),
                 cur.it
@@ -551,9 +557,12 @@ mod tests {
             other => other,
         };
         assert!(
-            matches!(n, Next::Refused(ref w) if w.contains("reset")),
+            matches!(n, Next::Diverged(ref w) if w.contains("reset")),
             "{n:?} after {p:?}"
         );
         assert!(f.resets() >= 1);
+        // The retry starts fresh (every pair again) from the reset filter.
+        let again = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        assert!(again.more);
     }
 }

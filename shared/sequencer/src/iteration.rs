@@ -4,7 +4,7 @@
 //! update.
 
 use efc_bus::schema::{
-    ChannelRole, DEVICE_PHOTODIODE, EstimatePlanHeader, MeasureRole, NO_SEQ, PLAN_MORE,
+    ChannelRole, DEVICE_PHOTODIODE, EstimatePlanHeader, MeasureRole, NO_SEQ, PLAN_MORE, PLAN_RETRY,
     PhotodiodeReading,
 };
 use efc_wfsc::sim::Mode;
@@ -244,6 +244,11 @@ impl<M: Model> Core<M> {
         let end = self.now() + self.params.timeout;
         loop {
             while let Some((h, p)) = self.plans.pop_front() {
+                if h.iteration == it && h.flags & PLAN_RETRY != 0 {
+                    return Err(Abort::Retry(format!(
+                        "the estimator's filter diverged in iteration {it}: the iteration starts again"
+                    )));
+                }
                 if h.iteration == it && h.req_seq == follows {
                     let steps = chosen_steps(&h, &p).map_err(|why| {
                         Abort::Failed(format!("the estimator's plan for iteration {it}: {why}"))
@@ -299,6 +304,17 @@ impl<M: Model> Core<M> {
             }
             if let Some(seq) = got {
                 return Ok(seq);
+            }
+            // The estimator says no estimate of this iteration will come.
+            if self
+                .plans
+                .iter()
+                .any(|(h, _)| h.iteration == it && h.flags & PLAN_RETRY != 0)
+            {
+                self.plans.clear();
+                return Err(Abort::Retry(format!(
+                    "the estimator's filter diverged in iteration {it}: the iteration starts again"
+                )));
             }
             self.checkpoint().await?;
             if self.now() > end {

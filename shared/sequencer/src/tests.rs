@@ -10,7 +10,7 @@ use std::time::Duration;
 use efc_bus::schema::{
     APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlCommand, ControlRequest,
     DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, EstimatePlanHeader, FrameHeader, Heartbeat,
-    MeasureRole, NO_SEQ, PLAN_MORE, PhotodiodeReading,
+    MeasureRole, NO_SEQ, PLAN_MORE, PLAN_RETRY, PhotodiodeReading,
 };
 use efc_bus::{DaemonHealth, Liveness};
 use efc_wfsc::sim::Mode;
@@ -193,6 +193,9 @@ struct Bench {
     script: Option<Script>,
     plans_on: bool,
     part: (usize, usize),
+    /// The estimator finds its filter diverged after the first attempt's
+    /// last probe reading (it asks for the iteration again).
+    diverge_once: bool,
 }
 
 impl Bench {
@@ -231,6 +234,7 @@ impl Bench {
             script: None,
             plans_on: true,
             part: (0, 0),
+            diverge_once: false,
         };
         b.feed(Event::Applied(b.applied, vec![0.0; N]));
         b
@@ -368,7 +372,17 @@ impl Bench {
                 self.probe_reads.resize(it + 1, 0);
             }
             self.probe_reads[it] += 1;
-            if self.probe_reads[it] == self.steps {
+            if self.probe_reads[it] == self.steps && self.diverge_once {
+                self.diverge_once = false;
+                self.probe_reads[it] = 0;
+                let h = EstimatePlanHeader {
+                    iteration: it as u64,
+                    req_seq: req,
+                    flags: PLAN_RETRY,
+                    ..Default::default()
+                };
+                self.at(20 * MS, Event::Plan(h, Vec::new()));
+            } else if self.probe_reads[it] == self.steps {
                 // The estimator and the controller answer the iteration.
                 let h = DmChannelHeader {
                     seq: self.ctrl_seq,
@@ -1076,4 +1090,24 @@ fn estimator_plans_are_fiber_mode_only() {
         b.outcome()
             .contains("the EKF estimator runs fiber mode only")
     );
+}
+
+#[test]
+fn a_diverged_filter_starts_the_iteration_again() {
+    let mut b = chosen(vec![(vec![(0, 1, 1e-9), (0, -1, 1e-9)], false)]);
+    b.diverge_once = true;
+    b.start(2, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    let unprobed: Vec<u64> = b
+        .actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Measure { iteration, ask, .. } if ask.probe.is_none() => Some(*iteration),
+            _ => None,
+        })
+        .collect();
+    // Iteration 0 twice (the retry), then 1, then the final state.
+    assert_eq!(unprobed, [0, 0, 1, 2]);
+    assert_eq!(&b.controls_applied[..2], [0, 1]);
 }
