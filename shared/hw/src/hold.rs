@@ -93,8 +93,10 @@ pub struct Hold {
     held: VecDeque<Waiting>,
     /// Recent readings: (req_seq, when seen [ns]).
     seen: VecDeque<(u64, u64)>,
-    /// Recent control commands: (iteration, when taken [ns]).
-    controls: VecDeque<(u64, u64)>,
+    /// The control iteration of the newest control command taken (kept
+    /// however long ago: a supervisor paused between its last reading and
+    /// its clear may come back minutes later).
+    last_control: Option<u64>,
 }
 
 impl Hold {
@@ -124,7 +126,7 @@ impl Hold {
             probe.after_req == NO_SEQ || self.seen.iter().any(|&(r, _)| r == probe.after_req);
         // Its control update may have come first (a supervisor held up
         // between the last reading and the clear).
-        let controlled = self.controls.iter().any(|&(i, _)| i == probe.iteration);
+        let controlled = self.last_control == Some(probe.iteration);
         let w = Waiting {
             probe,
             read,
@@ -166,15 +168,12 @@ impl Hold {
     /// A control command of control iteration `iteration` was taken at
     /// `now_ns`: the clears held with control for that iteration or an
     /// earlier one are controlled, and those whose reading is in are
-    /// released (oldest first). It is remembered for
-    /// [`READING_MEMORY_NS`]: a clear of the same iteration that arrives
-    /// after it is controlled on arrival.
+    /// released (oldest first). The newest control's iteration is
+    /// remembered: a clear of that iteration that arrives after it is
+    /// controlled on arrival, however late.
     pub fn control(&mut self, iteration: u64, now_ns: u64) -> Vec<HeldProbe> {
         self.forget(now_ns);
-        self.controls.push_back((iteration, now_ns));
-        while self.controls.len() > MEMORY {
-            self.controls.pop_front();
-        }
+        self.last_control = Some(iteration);
         for w in &mut self.held {
             if w.probe.with_control && w.probe.iteration <= iteration {
                 w.controlled = true;
@@ -197,7 +196,7 @@ impl Hold {
     /// lost: what it asked for no longer stands).
     pub fn clear(&mut self) -> Vec<HeldProbe> {
         self.seen.clear();
-        self.controls.clear();
+        self.last_control = None;
         self.held.drain(..).map(|w| w.probe).collect()
     }
 
@@ -221,8 +220,6 @@ impl Hold {
 
     fn forget(&mut self, now_ns: u64) {
         self.seen
-            .retain(|&(_, t)| now_ns.saturating_sub(t) <= READING_MEMORY_NS);
-        self.controls
             .retain(|&(_, t)| now_ns.saturating_sub(t) <= READING_MEMORY_NS);
     }
 }
@@ -359,15 +356,21 @@ mod tests {
         // Its reading in too: released on arrival.
         h.reading(8, 40, 40);
         assert_eq!(h.offer(clear(8, 5, 50)).0, Some(clear(8, 5, 50)));
-        // A control of another iteration, or one past the memory, does not
-        // count (a new run numbers its iterations from 0 again).
+        // However long the supervisor was paused in between (tests/claims.rs
+        // pauses 1.5 s; with a memory of 1 s the clear waited for a control
+        // that had come, and the run stalled).
+        let mut h = Hold::new();
+        h.control(3, 0);
+        let late = 100 * READING_MEMORY_NS;
+        assert_eq!(
+            h.offer(clear(NO_SEQ, 6, late)).0,
+            Some(clear(NO_SEQ, 6, late))
+        );
+        // A control of another iteration does not count (a new run numbers
+        // its iterations from 0 again).
         let mut h = Hold::new();
         h.control(2, 0);
         assert_eq!(h.offer(clear(NO_SEQ, 6, 10)), (None, None));
-        let mut h = Hold::new();
-        h.control(3, 0);
-        let late = READING_MEMORY_NS + 1;
-        assert_eq!(h.offer(clear(NO_SEQ, 6, late)), (None, None));
     }
 
     #[test]
