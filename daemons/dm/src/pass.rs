@@ -33,7 +33,7 @@ impl DmWriter {
         if drain(&subs.1, ChannelRole::Control, guard, &mut control_it)? {
             got = true;
             iteration = iteration.max(control_it);
-            for p in self.hold.control(control_it, now_ns()) {
+            for p in self.hold.control(control_it) {
                 got |= release(p, guard, &mut iteration);
             }
         }

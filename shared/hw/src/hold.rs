@@ -165,14 +165,13 @@ impl Hold {
         }
     }
 
-    /// A control command of control iteration `iteration` was taken at
-    /// `now_ns`: the clears held with control for that iteration or an
-    /// earlier one are controlled, and those whose reading is in are
-    /// released (oldest first). The newest control's iteration is
+    /// A control command of control iteration `iteration` was taken: the
+    /// clears held with control for that iteration or an earlier one are
+    /// controlled, and those whose reading is in are released (oldest
+    /// first). The newest control's iteration is
     /// remembered: a clear of that iteration that arrives after it is
     /// controlled on arrival, however late.
-    pub fn control(&mut self, iteration: u64, now_ns: u64) -> Vec<HeldProbe> {
-        self.forget(now_ns);
+    pub fn control(&mut self, iteration: u64) -> Vec<HeldProbe> {
         self.last_control = Some(iteration);
         for w in &mut self.held {
             if w.probe.with_control && w.probe.iteration <= iteration {
@@ -329,19 +328,19 @@ mod tests {
         let mut h = Hold::new();
         assert_eq!(h.offer(clear(7, 4, 0)), (None, None));
         // A control of an earlier iteration (a late answer) does not count.
-        assert_eq!(h.control(2, 5), vec![]);
+        assert_eq!(h.control(2), vec![]);
         assert_eq!(h.reading(7, 10, 10), None, "the reading alone");
         assert!(h.is_holding());
-        assert_eq!(h.control(3, 15), vec![clear(7, 4, 0)]);
+        assert_eq!(h.control(3), vec![clear(7, 4, 0)]);
         assert!(!h.is_holding());
         // The control first, then the reading (no order is assumed).
         h.offer(clear(8, 5, 20));
-        assert_eq!(h.control(4, 25), vec![]);
+        assert_eq!(h.control(4), vec![]);
         assert_eq!(h.reading(8, 30, 30), Some(clear(8, 5, 20)));
         // One that waits for no reading: the control alone releases it.
         let mut h = Hold::new();
         assert_eq!(h.offer(clear(NO_SEQ, 6, 40)), (None, None));
-        assert_eq!(h.control(3, 45), vec![clear(NO_SEQ, 6, 40)]);
+        assert_eq!(h.control(3), vec![clear(NO_SEQ, 6, 40)]);
     }
 
     #[test]
@@ -350,7 +349,7 @@ mod tests {
         // the control update came first (the DM applied it with the probe
         // on); the clear is not held for another one.
         let mut h = Hold::new();
-        assert_eq!(h.control(3, 10), vec![]);
+        assert_eq!(h.control(3), vec![]);
         assert_eq!(h.offer(clear(7, 4, 20)), (None, None));
         assert_eq!(h.reading(7, 30, 30), Some(clear(7, 4, 20)));
         // Its reading in too: released on arrival.
@@ -360,7 +359,7 @@ mod tests {
         // pauses 1.5 s; with a memory of 1 s the clear waited for a control
         // that had come, and the run stalled).
         let mut h = Hold::new();
-        h.control(3, 0);
+        h.control(3);
         let late = 100 * READING_MEMORY_NS;
         assert_eq!(
             h.offer(clear(NO_SEQ, 6, late)).0,
@@ -369,7 +368,7 @@ mod tests {
         // A control of another iteration does not count (a new run numbers
         // its iterations from 0 again).
         let mut h = Hold::new();
-        h.control(2, 0);
+        h.control(2);
         assert_eq!(h.offer(clear(NO_SEQ, 6, 10)), (None, None));
     }
 
