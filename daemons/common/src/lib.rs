@@ -5,6 +5,26 @@
 //! (efc-runtime), the run state (efc-sequencer) and the instance files
 //! (efc-launch) under the paths the daemons use.
 
+// The daemons, one module each (in daemons/<name>/src/daemon.rs): each
+// binary's `main` calls its module's `main`, so the code they share
+// (the bus's and the runtime's generic code) is compiled once, here.
+#[path = "../../camera/src/daemon.rs"]
+pub mod camera;
+#[path = "../../controller/src/daemon.rs"]
+pub mod controller;
+#[path = "../../dm/src/daemon.rs"]
+pub mod dm;
+#[path = "../../estimator/src/daemon.rs"]
+pub mod estimator;
+#[path = "../../photodiode/src/daemon.rs"]
+pub mod photodiode;
+#[path = "../../plant/src/daemon.rs"]
+pub mod plant;
+#[path = "../../recorder/src/daemon.rs"]
+pub mod recorder;
+#[path = "../../supervisor/src/daemon.rs"]
+pub mod supervisor;
+
 pub use efc_launch::instance;
 pub use efc_runtime::{cpu_latency, timer};
 

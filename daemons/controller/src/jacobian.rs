@@ -2,7 +2,7 @@
 //! iteration: `efcctl calibrate` writes fibxel Jacobians; a pixel one (its
 //! rows the dark-hole pixels) is kept for the pixel model.
 
-use efc_daemon::{ConfigInvalid, DaemonArgs};
+use crate::{ConfigInvalid, DaemonArgs};
 use efc_kit::LoopKit;
 use efc_wfsc::engine::Linearization;
 use efc_wfsc::jacobian_file::JacobianFile;

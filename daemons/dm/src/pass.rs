@@ -1,8 +1,8 @@
 //! One pass of the DM writer: take in what arrived, check the watched
 //! daemons' health, then write the guard's command (or hold it).
 
-use crate::DmWriter;
-use crate::channels::{drain, drain_probe, drop_hold, release};
+use super::DmWriter;
+use super::channels::{drain, drain_probe, drop_hold, release};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, TtmCommand};
 use std::time::{Duration, Instant};

@@ -2,6 +2,8 @@
 //! command through efc-hw's `DmGuard`, written, settled and published on
 //! `dm/applied`; the safe state; the operator's requests.
 
+use crate::timer::PreciseTimer;
+use crate::{ConfigInvalid, DaemonArgs, Setup};
 use efc_bus::MsgPublisher;
 use efc_bus::SlicePublisher;
 use efc_bus::clock::now_ns;
@@ -11,8 +13,6 @@ use efc_bus::schema::{
     ControlResponse, DmAppliedHeader, DmCommand, TtmApplied, TtmCommand,
 };
 use efc_bus::topics::{DmApplied, DmResponse, TtmAppliedTopic};
-use efc_daemon::timer::PreciseTimer;
-use efc_daemon::{ConfigInvalid, DaemonArgs, Setup};
 use efc_hw::devices::DmWriterParams;
 use efc_hw::dm_guard::{DmGuard, DmLimits, SafeState};
 use efc_hw::threaded::{DmDevice, TtmThread};

@@ -4,13 +4,13 @@
 //! probe plan (or its next part) on `estimate/plan`, the estimate with its
 //! covariances on `estimate/field`.
 
-use crate::Estimator;
+use super::Estimator;
+use crate::{Mode, estimate_kind};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
     EstimateHeader, EstimatePlanHeader, MeasureRequest, MeasureRole, PLAN_MORE, PLAN_RETRY,
     PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT,
 };
-use efc_daemon::{Mode, estimate_kind};
 use efc_kit::ekf::{Next, Plan};
 use efc_wfsc::ekf::{EkfError, ReadingFlags};
 use efc_wfsc::estimator::Estimate;

@@ -2,10 +2,10 @@
 //! command the iteration starts from, and how it follows the controller and
 //! the DM writer.
 
-use crate::feed::Feed;
+use super::feed::Feed;
+use crate::Mode;
 use efc_bus::schema::{ChannelRole, NO_SEQ};
 use efc_bus::topics::{DmApplied, DmControl};
-use efc_daemon::Mode;
 use efc_hw::dm_guard::check_command;
 use efc_kit::Kits;
 use efc_kit::ekf::EkfLoop;

@@ -1,9 +1,9 @@
 //! One mode's estimation: the pairwise estimator fed one measurement at a
 //! time, and the linearisation it estimates at.
 
+use crate::estimate_kind;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{EstimateHeader, MeasureRequest, MeasureRole};
-use efc_daemon::estimate_kind;
 use efc_kit::LoopKit;
 use efc_kit::ahead::Ahead;
 use efc_wfsc::engine::Linearization;

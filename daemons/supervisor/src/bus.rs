@@ -5,6 +5,8 @@
 
 use std::time::{Duration, Instant};
 
+use crate::cpu_latency::{self, CpuLatencyRequest};
+use crate::{mode_to_wire, observer};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
     CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopStatus, MeasureRequest,
@@ -16,8 +18,6 @@ use efc_bus::topics::{
 use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
 };
-use efc_daemon::cpu_latency::{self, CpuLatencyRequest};
-use efc_daemon::{mode_to_wire, observer};
 use efc_runtime::Daemon;
 use efc_sequencer::{Action, Ask, Event, ProbeId, Sequencer, StatusReport};
 

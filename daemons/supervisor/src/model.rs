@@ -5,8 +5,8 @@
 //! or, with `[estimator] kind = "ekf"`, the DM steps of the plan the
 //! estimator chose (the model's unit probe shapes × sign × amplitude).
 
+use crate::Mode;
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
-use efc_daemon::Mode;
 use efc_kit::ahead::Ahead;
 use efc_kit::darkhole::probed_peak_ni;
 use efc_kit::{DarkHoleFrame, Kits};

@@ -1,0 +1,248 @@
+//! efc-photodiode: samples the photodiode behind the fiber continuously,
+//! publishes the sample blocks tagged with the DM state they were taken
+//! under, and answers `measure/request`s with readings integrated only over
+//! samples of the requested (applied and settled) DM state. An armed
+//! request waits for its state on `dm/applied` here, not in the supervisor.
+
+use crate::DaemonArgs;
+use crate::timer::PreciseTimer;
+use efc_bus::clock::now_ns;
+use efc_bus::schema::{
+    DEVICE_PHOTODIODE, NO_SEQ, PhotodiodeBlockHeader, PhotodiodeReading, READING_TIMEOUT,
+};
+use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples};
+use efc_bus::{HeartbeatSender, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber};
+use efc_hw::backend::open_photodiode;
+use efc_hw::detectors::PhotodiodeModel;
+use efc_hw::devices::{Photodiode, PhotodiodeParams, SampleBlock};
+use efc_hw::integrator::Integrator;
+use efc_hw::trigger::Trigger;
+use efc_runtime::{Daemon, Node, Startup, serve};
+use std::time::Duration;
+
+const NAME: &str = "efc-photodiode";
+
+/// The daemon's entry point: its binary's `main` (the process's exit code).
+pub fn main() -> std::process::ExitCode {
+    serve(NAME, Sampler::build)
+}
+
+/// The photodiode daemon: the device, the integrator of readings, and when
+/// the loop wakes next.
+struct Sampler {
+    p: PhotodiodeParams,
+    /// The ADC's full scale [ADU].
+    full_scale_adu: f64,
+    device: Box<dyn Photodiode>,
+    requests: MsgSubscriber<Measure>,
+    applied: SliceSubscriber<DmApplied>,
+    samples_pub: SlicePublisher<PdSamples>,
+    readings: MsgPublisher<PdReading>,
+    integ: Integrator,
+    /// Armed requests, waiting for their DM state on `dm/applied`.
+    trigger: Trigger,
+    /// For a device that does not know the DM state: the latest settled one.
+    settled_state: u64,
+    next_sample_seq: u64,
+    block_period: Duration,
+    timer: PreciseTimer,
+    /// The sample period [ns].
+    dt_ns: u64,
+    /// Start of the next sample not read yet [ns], once one was read.
+    sample_end: Option<u64>,
+    /// When the loop wakes next (`CLOCK_MONOTONIC` [ns]).
+    next: u64,
+    /// Woken this long ahead of a pending reading's due time [ns].
+    ahead: u64,
+    wake_ahead_ns: u64,
+}
+
+impl Sampler {
+    fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Sampler, Node)> {
+        let setup = s.setup;
+        let p = setup.config.photodiode.clone();
+        let node = s.node(efc_bus::health::periods::PHOTODIODE)?;
+        let model = PhotodiodeModel::new(
+            setup.config.plant.photodiode.as_ref(),
+            p.samples_per_reading,
+        );
+        let full_scale_adu = model.full_scale_e / model.electrons_per_adu();
+        // The photodiode of `[photodiode] backend`, read on this loop's
+        // thread: `read_block` returns what the ADC's buffer holds without
+        // waiting, so a device thread would only add its two wake-ups to
+        // every reading.
+        let settle = std::time::Duration::from_secs_f64(setup.config.dm.settle_ms * 1e-3);
+        let seed = s.args.seed.wrapping_add(1);
+        let device = open_photodiode(&p, 0, model, seed, settle, &node.bus)?;
+        let integ = Integrator::new(
+            0,
+            p.samples_per_reading as u32,
+            (p.request_timeout_ms * 1e6) as u64,
+        )
+        .keeping(4 * (p.samples_per_reading + p.block));
+        let block_period =
+            Duration::from_secs_f64(p.block as f64 / p.rate_hz).max(Duration::from_millis(1));
+        let d = Sampler {
+            full_scale_adu,
+            device,
+            requests: node.bus.msg_subscriber::<Measure>()?,
+            applied: node.bus.subscriber::<DmApplied>()?,
+            samples_pub: node.bus.publisher::<PdSamples>()?,
+            readings: node.bus.msg_publisher::<PdReading>()?,
+            integ,
+            trigger: Trigger::new(),
+            settled_state: NO_SEQ,
+            next_sample_seq: 0,
+            block_period,
+            timer: PreciseTimer::new()?,
+            dt_ns: (1e9 / p.rate_hz).round().max(1.0) as u64,
+            sample_end: None,
+            next: now_ns() + block_period.as_nanos() as u64,
+            ahead: 0,
+            wake_ahead_ns: (p.wake_ahead_us * 1e3) as u64,
+            p,
+        };
+        Ok((d, node))
+    }
+
+    /// Takes in the new requests and DM states at `now` [ns]: the readings
+    /// they complete (or refuse) go to `done`.
+    fn take_requests(&mut self, now: u64, done: &mut Vec<PhotodiodeReading>) -> anyhow::Result<()> {
+        while let Some(req) = self.requests.receive()? {
+            if req.devices & DEVICE_PHOTODIODE == 0 {
+                continue;
+            }
+            let fired = self.trigger.request(req, now);
+            for r in fired.bound {
+                done.extend(self.integ.request(r, now));
+            }
+            for r in fired.dropped {
+                tracing::warn!(req = r.req_seq, "too many armed requests: dropped");
+                done.push(self.integ.unanswered(r, READING_TIMEOUT, now));
+            }
+        }
+        while let Some(s) = self.applied.receive()? {
+            let h = *s.header();
+            if h.flags & efc_bus::schema::APPLIED_SETTLED != 0 {
+                self.settled_state = h.applied_seq;
+            }
+            for r in self.trigger.applied(&h) {
+                done.extend(self.integ.request(r, now));
+            }
+        }
+        Ok(())
+    }
+
+    /// Publishes the sample blocks `blocks`, `[photodiode] block` samples
+    /// a message.
+    fn publish_blocks(&mut self, blocks: &[SampleBlock]) -> anyhow::Result<()> {
+        let n = self.p.block;
+        for block in blocks {
+            let state = block.dm_state.unwrap_or(self.settled_state);
+            for (i, chunk) in block.samples_adu.chunks(n).enumerate() {
+                let h = PhotodiodeBlockHeader {
+                    first_seq: self.next_sample_seq,
+                    t0_ns: block.t0_ns + (i * n) as u64 * block.dt_ns,
+                    dt_ns: block.dt_ns,
+                    dm_applied_seq: state,
+                    t_write_ns: now_ns(),
+                    n: chunk.len() as u32,
+                    fiber: 0,
+                };
+                self.samples_pub.send(&h, chunk)?;
+                self.next_sample_seq += chunk.len() as u64;
+            }
+        }
+        Ok(())
+    }
+
+    /// Sets the next wake-up: at the next block, or as soon as the pending
+    /// reading can be complete: when its last missing sample is over, on
+    /// the sampling grid (not a whole block, nor a sample period, later).
+    fn schedule(&mut self) {
+        let missing = self.integ.head_missing() as u64;
+        let now = now_ns();
+        let block_end = now + self.block_period.as_nanos() as u64;
+        self.next = if missing == 0 {
+            block_end
+        } else {
+            match self.sample_end {
+                Some(t) => t + missing * self.dt_ns + 1_000,
+                None => now + missing * self.dt_ns + 5_000,
+            }
+            .clamp(now, block_end)
+        };
+        // Waking ahead pays only for a reading's end, not for a block's.
+        self.ahead = if self.next < block_end {
+            self.wake_ahead_ns
+        } else {
+            0
+        };
+    }
+
+    /// Answers the requests that timed out.
+    fn expire(&mut self) -> anyhow::Result<()> {
+        for mut r in self.integ.expire(now_ns()) {
+            r.t_write_ns = now_ns();
+            tracing::warn!(
+                req = r.req_seq,
+                n = r.n,
+                "request timed out waiting for DM state {}",
+                r.dm_applied_seq
+            );
+            self.readings.send(&r)?;
+        }
+        for r in self.trigger.expire(now_ns()) {
+            tracing::warn!(
+                req = r.req_seq,
+                "armed request timed out: no DM state with its commands"
+            );
+            let mut r = self.integ.unanswered(r, READING_TIMEOUT, now_ns());
+            r.t_write_ns = now_ns();
+            self.readings.send(&r)?;
+        }
+        Ok(())
+    }
+}
+
+impl Daemon for Sampler {
+    type Wake = ();
+
+    async fn ready(&mut self) -> anyhow::Result<()> {
+        // Woken by `dm/applied` only while a request waits for its state.
+        let waiting = self.trigger.is_waiting();
+        tokio::select! {
+            r = self.timer.sleep_until_ahead(self.next, self.ahead) => r?,
+            r = self.requests.ready() => r?,
+            r = self.applied.ready(), if waiting => r?,
+        }
+        Ok(())
+    }
+
+    async fn on_ready(&mut self, (): (), _: &mut HeartbeatSender) -> anyhow::Result<()> {
+        let mut done = Vec::new();
+        self.take_requests(now_ns(), &mut done)?;
+        let blocks = self.device.read_block(self.p.block * 4)?;
+        for block in &blocks {
+            let state = block.dm_state.unwrap_or(self.settled_state);
+            done.extend(self.integ.samples(
+                state,
+                block.t0_ns,
+                block.dt_ns,
+                &block.samples_adu,
+                self.full_scale_adu,
+            ));
+            self.sample_end = Some(block.t0_ns + block.samples_adu.len() as u64 * block.dt_ns);
+        }
+        // Readings first: the loop waits for them, not for the blocks.
+        for mut r in done {
+            // The integrator stamps its last sample's time; the header's
+            // t_write_ns is when the reading is published.
+            r.t_write_ns = now_ns();
+            self.readings.send(&r)?;
+        }
+        self.publish_blocks(&blocks)?;
+        self.schedule();
+        self.expire()
+    }
+}
