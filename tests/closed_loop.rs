@@ -1,7 +1,7 @@
 //! The closed loop over the bus against the in-process simulation: every
 //! daemon as its own process (`efcctl up`), 5 noiseless fiber-EFC iterations
 //! with truth = model (`efcctl run`): every row of `iterations.csv` (SMF NI,
-//! DM RMS and P-V) bit for bit equal to efc-wfsc's `Simulation` with the same
+//! DM RMS and P-V bit for bit, the DM states measured as counted in-process) equal to efc-wfsc's `Simulation` with the same
 //! config and seed, and every control command of the run's recording equal
 //! bit for bit to the simulation's DM command after the same iteration: the
 //! bus adds no error. Pixel mode likewise, to the f32 quantisation of the
@@ -120,6 +120,8 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     for f in [
         "config.toml",
         "ni.png",
+        "ni_states.png",
+        "ni_time.png",
         "dm.fits",
         "dm.png",
         "psf_before.fits",
@@ -134,6 +136,7 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     // ends in the same state as the first k of a longer one): its records
     // and the DM command it leaves.
     let mut sim_recs = Vec::new();
+    let mut sim_states = Vec::new();
     let mut sim_cmds = Vec::new();
     for k in 0..=5 {
         let settings = SimSettings {
@@ -148,6 +151,7 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
         let recs = sim.run(|_| {}).unwrap();
         if k == 5 {
             sim_recs = recs;
+            sim_states = sim.dm_states().to_vec();
         }
         sim_cmds.push(sim.command.as_slice().to_vec());
     }
@@ -159,6 +163,18 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     // the SMF NI, and the DM RMS and P-V [nm] as efcctl computes them from
     // the supervisor's [m].
     let csv = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let states: Vec<usize> = csv_columns(&csv, &["dm_states"])
+        .iter()
+        .map(|r| r[0].parse().unwrap())
+        .collect();
+    // The DM states each iteration cost are the same; the bus also counts
+    // the measurement of the state each row reports (in-process, the
+    // record's NI is the truth's, not a measurement).
+    let want: Vec<usize> = sim_states.iter().map(|s| s + 1).collect();
+    assert_eq!(
+        states, want,
+        "DM states: bus {states:?}, in-process {sim_states:?}"
+    );
     let rows = csv_columns(&csv, &["iteration", "smf_ni", "dm_rms_nm", "dm_pv_nm"]);
     assert_eq!(rows.len(), sim_recs.len(), "{csv}");
     let mut differ = Vec::new();
@@ -396,6 +412,8 @@ fn pixel_mode_over_the_bus_equals_the_in_process_loop_to_f32_rounding() {
     for f in [
         "config.toml",
         "ni.png",
+        "ni_states.png",
+        "ni_time.png",
         "dm.fits",
         "dm.png",
         "psf_before.fits",

@@ -145,14 +145,14 @@ fn csv_rows(dir: &Path) -> Vec<(u64, f64, f64)> {
     let mut lines = text.lines();
     assert_eq!(
         lines.next(),
-        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s"),
+        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s,dm_states"),
         "{}",
         path.display()
     );
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
-            assert_eq!(f.len(), 6, "{}: row `{l}`", path.display());
+            assert_eq!(f.len(), 7, "{}: row `{l}`", path.display());
             (
                 f[0].parse().unwrap(),
                 f[3].parse().unwrap(),

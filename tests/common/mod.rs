@@ -123,7 +123,7 @@ pub fn ni_columns(out: &std::path::Path) -> (Vec<f64>, Vec<f64>) {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s")
+        Some("iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s,dm_states")
     );
     lines
         .map(|l| {

@@ -295,7 +295,7 @@ impl BusIo {
             state: s.state,
             mode: mode_to_wire(s.mode),
             faults: 0,
-            reserved: 0,
+            dm_states: u32::try_from(s.dm_states).unwrap_or(u32::MAX),
         })?;
         self.status_seq += 1;
         Ok(())

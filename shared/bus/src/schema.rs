@@ -472,8 +472,10 @@ pub struct LoopStatus {
     pub mode: u32,
     /// Bit set of faults seen.
     pub faults: u32,
-    /// Reserved (0).
-    pub reserved: u32,
+    /// DM states measured in this run so far, the one of this report's NI
+    /// included (the supervisor's measurement requests answered, a retried
+    /// iteration's too; saturates at `u32::MAX`).
+    pub dm_states: u32,
 }
 
 /// Longest daemon name in a [`Heartbeat`] [bytes].

@@ -42,7 +42,7 @@ fn message_layouts_are_fixed() {
         dm_applied_seq = 24, t_write_ns = 32, n = 40, flags = 44);
     layout!(LoopStatus, 96, 8; seq = 0, iteration = 8, t_write_ns = 16, ni_smf = 24,
         ni_camera = 32, dm_rms_m = 40, dm_pv_m = 48, t_iteration_s = 56, t_estimate_s = 64,
-        t_control_s = 72, state = 80, mode = 84, faults = 88, reserved = 92);
+        t_control_s = 72, state = 80, mode = 84, faults = 88, dm_states = 92);
     layout!(Heartbeat, 96, 8; seq = 0, t_write_ns = 8, period_ns = 16, name = 24, state = 56,
         pid = 60, config_sha256 = 64);
     layout!(SimDmHeader, 24, 8; applied_seq = 0, t_write_ns = 8, n = 16, reserved = 20);

@@ -29,6 +29,8 @@ pub struct Row {
     pub dm_pv_m: f64,
     /// Time since the start of the run [s].
     pub t_s: f64,
+    /// DM states measured in the run up to this iteration's report.
+    pub dm_states: u64,
 }
 
 impl Row {
@@ -43,19 +45,21 @@ impl Row {
             dm_rms_m: s.dm_rms_m,
             dm_pv_m: s.dm_pv_m,
             t_s,
+            dm_states: u64::from(s.dm_states),
         }
     }
 
     /// Its line of `iterations.csv` (heights in nm), with its newline.
     pub fn csv_line(&self) -> String {
         format!(
-            "{},{:e},{:e},{},{},{}\n",
+            "{},{:e},{:e},{},{},{},{}\n",
             self.iteration,
             self.ni_smf,
             self.ni_camera,
             self.dm_rms_m * 1e9,
             self.dm_pv_m * 1e9,
-            self.t_s
+            self.t_s,
+            self.dm_states
         )
     }
 }
@@ -82,7 +86,7 @@ pub fn progress_line(s: &LoopStatus, t_s: f64) -> String {
 }
 
 /// The first line of `iterations.csv`.
-pub const CSV_HEADER: &str = "iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s\n";
+pub const CSV_HEADER: &str = "iteration,smf_ni,camera_ni,dm_rms_nm,dm_pv_nm,t_s,dm_states\n";
 
 /// `iterations.csv`, a row appended as each iteration is reported; a row
 /// that cannot be written whole is cut off again.
@@ -232,6 +236,33 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
         }
         let title = format!("{}: {mode} EFC over the bus", cfg.bench.name);
         attempt(products::NI_PLOT, products::ni_plot(dir, &title, &series));
+        // The same NI against what it cost: DM states measured, and time.
+        let smf = |x: Vec<f64>| Series {
+            x,
+            ..series[0].clone()
+        };
+        let by_states = [smf(rows.iter().map(|r| r.dm_states as f64).collect())];
+        attempt(
+            products::NI_STATES_PLOT,
+            products::ni_against(
+                dir,
+                products::NI_STATES_PLOT,
+                &title,
+                "DM states measured",
+                &by_states,
+            ),
+        );
+        let by_time = [smf(rows.iter().map(|r| r.t_s).collect())];
+        attempt(
+            products::NI_TIME_PLOT,
+            products::ni_against(
+                dir,
+                products::NI_TIME_PLOT,
+                &title,
+                "time since the run's start [s]",
+                &by_time,
+            ),
+        );
     }
     let Some(bench) = bench else {
         return problems;
@@ -297,18 +328,19 @@ mod tests {
             ni_camera: 2e-8,
             dm_rms_m: 1.5e-9,
             dm_pv_m: 4e-9,
+            dm_states: 17,
             ..Default::default()
         };
         let r = Row::of(&s, 0.5);
         assert!(r.ni_smf.is_nan());
-        assert_eq!(r.csv_line(), "3,NaN,2e-8,1.5,4,0.5\n");
+        assert_eq!(r.csv_line(), "3,NaN,2e-8,1.5,4,0.5,17\n");
         assert!(progress_line(&s, 0.5).contains("SMF NI invalid"));
         let dir = std::env::temp_dir().join(format!("efc-csv-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let mut csv = Csv::create(dir.join("iterations.csv")).unwrap();
         csv.append(&r).unwrap();
         let text = std::fs::read_to_string(dir.join("iterations.csv")).unwrap();
-        assert_eq!(text, format!("{CSV_HEADER}3,NaN,2e-8,1.5,4,0.5\n"));
+        assert_eq!(text, format!("{CSV_HEADER}3,NaN,2e-8,1.5,4,0.5,17\n"));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -21,18 +21,35 @@ pub const DM_FITS: &str = "dm.fits";
 /// The DM surface's rendering.
 pub const DM_PNG: &str = "dm.png";
 
+/// The bus run's plot of the SMF NI against the DM states measured.
+pub const NI_STATES_PLOT: &str = "ni_states.png";
+/// The bus run's plot of the SMF NI against the time since the run's start.
+pub const NI_TIME_PLOT: &str = "ni_time.png";
+
 /// Writes `dir/ni.png`: `series` of normalized intensity against the
 /// iteration, on a log scale, titled `title`.
 pub fn ni_plot(dir: &Path, title: &str, series: &[Series]) -> Result<(), RunsError> {
+    ni_against(dir, NI_PLOT, title, "iteration", series)
+}
+
+/// Writes `dir/file`: `series` of normalized intensity (log scale) against
+/// the quantity named `x_label` (the series' x), titled `title`.
+pub fn ni_against(
+    dir: &Path,
+    file: &str,
+    title: &str,
+    x_label: &str,
+    series: &[Series],
+) -> Result<(), RunsError> {
     let opts = PlotOptions {
         width: 800,
         height: 560,
         title: title.into(),
-        x_label: "iteration".into(),
+        x_label: x_label.into(),
         y_label: "normalized intensity".into(),
         log_y: true,
     };
-    Ok(write_line_plot(&dir.join(NI_PLOT), series, &opts)?)
+    Ok(write_line_plot(&dir.join(file), series, &opts)?)
 }
 
 /// Writes `dir/dm.fits`: the DM surface `nm` [nm] (`BUNIT = 'nm'`).

@@ -94,6 +94,9 @@ pub(crate) struct Core<M: Model> {
     pub(crate) state: RunState,
     pub(crate) iteration: u64,
     req_seq: u64,
+    /// DM states measured in the current run: requests answered (their
+    /// reading, and their frame where one was asked for).
+    measured: u64,
     probe_seq: u64,
     pub(crate) last_applied: Option<DmAppliedHeader>,
     pub(crate) last_control: Option<(DmChannelHeader, Vec<f64>)>,
@@ -144,6 +147,7 @@ impl<M: Model> Core<M> {
             state: RunState::Idle,
             iteration: 0,
             req_seq: 0,
+            measured: 0,
             probe_seq: 0,
             last_applied: None,
             last_control: None,
@@ -259,6 +263,7 @@ impl<M: Model> Core<M> {
             ni_camera,
             dm_rms_m,
             dm_pv_m,
+            dm_states: self.measured,
         }));
     }
 
@@ -548,6 +553,12 @@ impl<M: Model> Core<M> {
         Ok(h.expect("no grace"))
     }
 
+    /// The run's DM states ([`StatusReport::dm_states`]) are counted from
+    /// here on.
+    pub(crate) fn count_states_from_here(&mut self) {
+        self.measured = 0;
+    }
+
     /// Sends the request of measurement `ask`; returns its sequence number.
     pub(crate) fn request(&mut self, ask: &Ask) -> u64 {
         self.req_seq += 1;
@@ -608,6 +619,7 @@ impl<M: Model> Core<M> {
             }
             if let Some(r) = reading {
                 if !camera || frame.is_some() {
+                    self.measured += 1;
                     return Ok(Shot { reading: r, frame });
                 }
                 if ask.mode == Mode::Fiber {
@@ -617,6 +629,7 @@ impl<M: Model> Core<M> {
                     });
                     if now > g {
                         tracing::warn!(req_seq, "no PSF frame: the camera NI is not reported");
+                        self.measured += 1;
                         return Ok(Shot {
                             reading: r,
                             frame: None,

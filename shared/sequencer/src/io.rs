@@ -170,4 +170,9 @@ pub struct StatusReport {
     pub dm_rms_m: f64,
     /// Peak-to-valley of that surface [m].
     pub dm_pv_m: f64,
+    /// DM states measured in this run so far: the measurement requests
+    /// answered since the run began (the reading, and the frame where one
+    /// was asked for), a retried iteration's included; the state this
+    /// report's NI was measured in is counted.
+    pub dm_states: u64,
 }

@@ -666,6 +666,37 @@ fn a_fiber_run_sends_each_probe_ahead() {
     assert!((ni[0] - 1e-6).abs() < 1e-18);
 }
 
+/// The DM states measured, as the statuses of iteration results report them.
+fn reported_states(b: &Bench) -> Vec<u64> {
+    b.actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Status(s) if s.ni_smf.is_finite() => Some(s.dm_states),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn each_iterations_status_counts_the_dm_states_measured_in_its_run() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    // Iteration i reports after its unprobed reading: 1 + i (2·PAIRS + 1);
+    // the last one counts every measurement of the run.
+    let per = 2 * PAIRS as u64 + 1;
+    let want: Vec<u64> = (0..=ITS).map(|i| 1 + i * per).collect();
+    assert_eq!(reported_states(&b), want);
+    assert_eq!(*want.last().unwrap(), b.measures().len() as u64);
+    // The next run counts from zero again: its iteration 0 reports its own
+    // first measurement (this bench scripts one run's replies only, so the
+    // second run is followed no further).
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_secs(1));
+    assert_eq!(reported_states(&b).get(want.len()), Some(&1));
+}
+
 #[test]
 fn plans_of_any_length() {
     for steps in [0, 1, 3] {
