@@ -234,7 +234,10 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
                 marker: true,
             });
         }
-        let title = format!("{}: {mode} EFC over the bus", cfg.bench.name);
+        let title = format!(
+            "{}: {mode} EFC over the bus, {} estimator",
+            cfg.bench.name, cfg.estimator.kind
+        );
         attempt(products::NI_PLOT, products::ni_plot(dir, &title, &series));
         // The same NI against what it cost: DM states measured, and time.
         let smf = |x: Vec<f64>| Series {
