@@ -48,6 +48,7 @@ pub mod report;
 pub mod rng;
 pub mod stops;
 pub mod vortex;
+pub mod zernike;
 
 pub use bench::{Aberrations, Bench, BenchError, Channel, ChannelOutput, NormalizedIntensities};
 pub use chain::{CameraReadout, FiberReadout, PixelReadout, Train};

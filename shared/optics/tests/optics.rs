@@ -12,3 +12,5 @@ mod coupling;
 mod floor;
 #[path = "physics.rs"]
 mod physics;
+#[path = "zernike.rs"]
+mod zernike;
