@@ -22,6 +22,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod drift;
 pub mod efc;
 pub mod ekf;
 pub mod engine;

@@ -4,8 +4,11 @@
 //! other circular polarization). One parameter type and its rules, used by
 //! the in-process loop ([`crate::sim::Simulation`]), by efc-hw's plant
 //! (the truth efc-plant computes) and by the simulated detectors, so the
-//! same `[plant]` and seed give the same truth everywhere.
+//! same `[plant]` and seed give the same truth everywhere. Its drift
+//! (`[plant.drift]`, [`crate::drift`]) is a seeded random walk stepped by
+//! the loop's maintenance phase.
 
+use crate::drift::DriftParams;
 use crate::noise::{CameraNoise, PhotodiodeNoise};
 use efc_optics::params::AberrationParams;
 use efc_optics::rng::SeededRng;
@@ -51,6 +54,11 @@ pub struct PlantParams {
     /// unpolarized. efc-plant only.
     #[serde(default)]
     pub opposite_polarization: f64,
+    /// A drifting bench (`[plant.drift]`: a seeded random walk of Zernike
+    /// modes and of the fiber's position, one step per maintenance
+    /// iteration; none or zero steps: static). The in-process loop only.
+    #[serde(default)]
+    pub drift: Option<DriftParams>,
 }
 
 impl PlantParams {
@@ -88,6 +96,9 @@ impl PlantParams {
                     "must be within ±1 λ0/D",
                 ));
             }
+        }
+        if let Some(d) = &self.drift {
+            d.validate().map_err(|e| e.prefixed("drift"))?;
         }
         // Each value under its own key (`photodiode.adc_bits`, ...).
         let field = |section: &str, key: &str, ok: bool, why: &str| {

@@ -9,6 +9,9 @@
 //! wavelength, as a spectrograph behind the fiber or a filtered camera gives);
 //! compute the EFC update; clip to the stroke limits; apply.
 
+pub mod maintain;
+
+use crate::drift::Drift;
 use crate::efc::EfcError;
 use crate::ekf::{
     EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, nominal_variance,
@@ -27,7 +30,8 @@ use efc_optics::chain::lyot_mode;
 use efc_optics::report::{Figures, report_at_floor};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
-    Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, LinearOperator, ParamError,
+    Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, FloorError, LinearOperator,
+    ParamError,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -251,6 +255,9 @@ pub enum SimError {
     /// The EKF refused an input.
     #[error(transparent)]
     Ekf(#[from] EkfError),
+    /// The drifted fiber's modes do not fit the truth (a bug, not an input).
+    #[error(transparent)]
+    Floor(#[from] FloorError),
 }
 
 /// Everything a run needs besides the benches.
@@ -326,6 +333,9 @@ pub struct Simulation {
     /// DM states measured so far, and at each record of the run.
     states: usize,
     states_at: Vec<usize>,
+    /// The truth's drift (`[plant.drift]`), stepped after each maintenance
+    /// correction ([`maintain`]; the dig is on the static bench).
+    drift: Option<Drift>,
 }
 
 impl Simulation {
@@ -371,6 +381,10 @@ impl Simulation {
             .collect();
         let truth_floor = (settings.mode == Mode::Fiber).then(|| FiberFloor::new(&truth_ctrl));
         let eval_floor = FiberFloor::new(&truth_eval);
+        let drift = match settings.plant.drift.as_ref().filter(|d| d.is_active()) {
+            Some(d) => Some(Drift::new(d, &truth_eval).map_err(|e| e.prefixed("plant.drift"))?),
+            None => None,
+        };
         Ok(Simulation {
             command: DVector::zeros(n_act),
             engine,
@@ -389,6 +403,7 @@ impl Simulation {
             ekf_fresh: Vec::new(),
             states: 0,
             states_at: Vec::new(),
+            drift,
         })
     }
 
@@ -429,8 +444,19 @@ impl Simulation {
     }
 
     /// The surface the truth's DM takes for command `u` [m] (with its gain errors).
-    pub fn true_surface(&self, u: &DVector<f64>) -> DMatrix<f64> {
+    pub fn dm_surface(&self, u: &DVector<f64>) -> DMatrix<f64> {
         self.truth_eval.dm().surface(&u.component_mul(&self.gains))
+    }
+
+    /// The truth's pupil-plane surface for command `u` [m]: the DM's
+    /// ([`Self::dm_surface`]) plus the drift's OPD as a surface
+    /// ([`Drift::surface_m`]).
+    pub fn true_surface(&self, u: &DVector<f64>) -> DMatrix<f64> {
+        let s = self.dm_surface(u);
+        match &self.drift {
+            Some(d) => s + d.surface_m(),
+            None => s,
+        }
     }
 
     /// Noiseless truth element values at control channel `c` for command `u`
@@ -694,7 +720,7 @@ impl Simulation {
         for it in 0..=self.settings.iterations {
             self.states_at.push(self.states);
             let (per_wavelength, band) = self.figures();
-            let dm = dm_stats(&self.true_surface(&self.command), &pupil);
+            let dm = dm_stats(&self.dm_surface(&self.command), &pupil);
             let mut rec = IterationRecord {
                 iteration: it,
                 per_wavelength,

@@ -4,6 +4,8 @@
 //! one file's tests.
 
 mod common;
+#[path = "drift.rs"]
+mod drift;
 #[path = "ekf.rs"]
 mod ekf;
 #[path = "floor.rs"]

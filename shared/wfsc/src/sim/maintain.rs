@@ -1,0 +1,282 @@
+//! Holding the null on a drifting bench (dark-hole maintenance, after
+//! Pogorelyuk & Kasdin 2019 and Redmond et al. 2021): after the dig
+//! ([`Simulation::run`], on the static bench), [`Simulation::maintain`]
+//! goes on correcting while the truth drifts ([`crate::drift`], one step
+//! after each maintenance correction), with fewer DM states per iteration
+//! than pairwise probing takes.
+//!
+//! **Holds** ([`HoldKind`]): `open` corrects nothing and measures nothing
+//! (what the drift does to an uncorrected null); `pairwise` probes afresh
+//! every iteration (the unprobed state and 2 × pairs probes: the
+//! reference); `ekf` keeps the EKF ([`crate::ekf`]) and takes, besides the
+//! unprobed state, one probe an iteration ([`MaintainSettings::probes`] =
+//! 1: the probe shapes and both signs in turn, pair k = i mod pairs, sign
+//! + in the first round of the pairs, − in the next) or one pair (2: the
+//! [`EstimatorKind::Ekf`] plan of the dig). A fresh filter (after a
+//! pairwise dig, or a reset) first takes every pair once.
+//!
+//! **What the filter assumes about the drift**: a random walk of each
+//! element's field with E|δx|² per step ([`MaintainSettings::drift_var`];
+//! by default the model's: [`Simulation::model_drift_var`], the rms steps
+//! of `[plant.drift]` through the model's sensitivities, a lab's rough
+//! knowledge of its drift rate), added to the filter's process noise at
+//! each prediction.
+//!
+//! [`EstimatorKind::Ekf`]: super::EstimatorKind::Ekf
+
+use super::{IterationRecord, Mode, SimError, Simulation};
+use crate::drift::{Drift, displaced_floor, drift_field_variance};
+use crate::ekf::{loop_priors, probe_amplitude};
+use crate::engine::Linearization;
+use crate::metrics::{dm_stats, estimate_error};
+use efc_optics::{C64, FiberFloor, ParamError};
+use nalgebra::{DMatrix, Matrix2};
+use serde::{Deserialize, Serialize};
+
+/// How the loop holds the null (see the module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum HoldKind {
+    /// No control and no readings: the drift acting on the dug null.
+    Open,
+    /// Pairwise probing afresh every iteration (1 + 2 × pairs DM states).
+    Pairwise,
+    /// The EKF with one probe (or one pair) an iteration.
+    #[default]
+    Ekf,
+}
+
+impl std::fmt::Display for HoldKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            HoldKind::Open => "open",
+            HoldKind::Pairwise => "pairwise",
+            HoldKind::Ekf => "ekf",
+        })
+    }
+}
+
+/// The maintenance phase's settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MaintainSettings {
+    /// Maintenance iterations (corrections) after the dig.
+    pub iterations: usize,
+    /// How the null is held.
+    pub hold: HoldKind,
+    /// Probed DM states per EKF iteration besides the unprobed one: 1 (one
+    /// probe, shapes and signs in turn) or 2 (a ± pair).
+    pub probes: usize,
+    /// The drift the EKF assumes, E|δx|² per step [model power units];
+    /// `None`: [`Simulation::model_drift_var`].
+    pub drift_var: Option<f64>,
+}
+
+impl MaintainSettings {
+    /// Check the values (each error names its key).
+    pub fn validate(&self) -> Result<(), ParamError> {
+        if !(1..=2).contains(&self.probes) {
+            return Err(ParamError::new(
+                "probes",
+                format!("must be 1 or 2, got {}", self.probes),
+            ));
+        }
+        if let Some(v) = self.drift_var
+            && !(v.is_finite() && v >= 0.0)
+        {
+            return Err(ParamError::new(
+                "drift_var",
+                format!("must be finite and ≥ 0, got {v}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl Simulation {
+    /// The truth's drift (`None`: a static bench).
+    pub fn drift(&self) -> Option<&Drift> {
+        self.drift.as_ref()
+    }
+
+    /// One step of the truth's drift ([`Self::maintain`] takes one after
+    /// each correction); a moved fiber gets its new modes.
+    pub fn step_drift(&mut self) -> Result<(), SimError> {
+        let Some(d) = self.drift.as_mut() else {
+            return Ok(());
+        };
+        if d.step() {
+            let offset = d.fiber_offset_lam0_d();
+            if self.truth_floor.is_some() {
+                self.truth_floor = Some(displaced_floor(&self.truth_ctrl, offset)?);
+            }
+            self.eval_floor = displaced_floor(&self.truth_eval, offset)?;
+        }
+        Ok(())
+    }
+
+    /// The field drift per step E|δx|² [model power units] that the model
+    /// expects of `[plant.drift]` at the current command: the largest over
+    /// the control channels' fibxels of [`drift_field_variance`] on the
+    /// model bench (0 on a static bench).
+    pub fn model_drift_var(&self) -> Result<f64, SimError> {
+        let Some(d) = &self.drift else {
+            return Ok(0.0);
+        };
+        let model = self.engine.bench();
+        let floor = FiberFloor::new(model);
+        let surface = model.dm().surface(&self.command);
+        let v = drift_field_variance(d.params(), model, &floor, &surface)?;
+        Ok(v.into_iter().fold(0.0, f64::max))
+    }
+
+    /// Hold the null for `m.iterations` corrections after [`Self::run`]
+    /// (see the module doc); `on_iteration` sees each record as it is made,
+    /// with the DM states measured in its iteration (0 for the last).
+    /// Records are numbered on from the dig's last (which is recorded
+    /// again, now with its estimate); the last is the state after the final
+    /// correction. [`Self::dm_states`] goes on counting.
+    pub fn maintain(
+        &mut self,
+        m: &MaintainSettings,
+        mut on_iteration: impl FnMut(&IterationRecord, usize),
+    ) -> Result<Vec<IterationRecord>, SimError> {
+        m.validate().map_err(|e| e.prefixed("maintain"))?;
+        let drift_var = match (m.hold, m.drift_var) {
+            (HoldKind::Ekf, Some(v)) => v,
+            (HoldKind::Ekf, None) if self.settings.mode == Mode::Pixel && self.drift.is_some() => {
+                return Err(ParamError::new(
+                    "maintain.drift_var",
+                    "the model's drift variance is of fibxels: give it in pixel mode",
+                )
+                .into());
+            }
+            (HoldKind::Ekf, None) => self.model_drift_var()?,
+            _ => 0.0,
+        };
+        let pupil = self.truth_eval.pupil().clone();
+        let first = self.settings.iterations;
+        let mut lin: Option<Linearization> = None;
+        let mut records = Vec::new();
+        for i in 0..=m.iterations {
+            let it = first + i;
+            self.states_at.push(self.states);
+            let (per_wavelength, band) = self.figures();
+            let mut rec = IterationRecord {
+                iteration: it,
+                per_wavelength,
+                band,
+                dm: dm_stats(&self.dm_surface(&self.command), &pupil),
+                estimate_error: f64::NAN,
+                log10reg: f64::NAN,
+                beta: f64::NAN,
+                clipped: 0,
+                probe_amplitude_m: 0.0,
+                worst_condition: f64::NAN,
+            };
+            if i == m.iterations {
+                on_iteration(&rec, 0);
+                records.push(rec);
+                break;
+            }
+            if m.hold == HoldKind::Open {
+                self.step_drift()?;
+                on_iteration(&rec, 0);
+                records.push(rec);
+                continue;
+            }
+            if lin.is_none() || i % self.settings.control.relinearize_every == 0 {
+                lin = Some(self.engine.linearize(&self.command)?);
+            }
+            let Some(mut l) = lin.take() else {
+                unreachable!("linearised just above")
+            };
+            let mut xhat = Vec::new();
+            let mut truth = Vec::new();
+            let mut worst = 1.0f64;
+            for (c, g) in l.blocks.iter().enumerate() {
+                let t = self.truth_values(c, &self.command.clone());
+                let (x, a, w) = match (m.hold, m.probes) {
+                    (HoldKind::Pairwise, _) => self.pairwise(c, g)?,
+                    (_, 2) => self.ekf_estimate(c, g, it)?,
+                    _ => self.ekf_single_probe(c, g, i)?,
+                };
+                rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
+                worst = worst.max(w);
+                xhat.extend(x);
+                truth.extend(t);
+            }
+            rec.worst_condition = worst;
+            rec.estimate_error = estimate_error(&xhat, &truth);
+            let up = self.engine.control_step(&mut l, &self.command, &xhat, it)?;
+            rec.log10reg = up.log10reg;
+            rec.beta = up.beta;
+            rec.clipped = up.clipped;
+            if m.hold == HoldKind::Ekf {
+                let du: Vec<f64> = self
+                    .engine
+                    .controlled()
+                    .iter()
+                    .map(|&k| up.command[k] - self.command[k])
+                    .collect();
+                for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
+                    f.predict(g, &du)?;
+                    // The drift beyond what the filter's settings add.
+                    let extra = (drift_var - f.params().drift_var).max(0.0) / 2.0;
+                    let n = f.len();
+                    let q = vec![Matrix2::identity() * extra; n];
+                    f.predict_delta(&vec![C64::new(0.0, 0.0); n], &q)?;
+                }
+            }
+            self.command = up.command;
+            self.step_drift()?;
+            lin = Some(l);
+            let used = self.states - self.states_at.last().copied().unwrap_or(self.states);
+            on_iteration(&rec, used);
+            records.push(rec);
+        }
+        Ok(records)
+    }
+
+    /// The EKF estimate at channel `c` (Jacobian block `g`) in maintenance
+    /// iteration `i` with one probe: the unprobed reading, then probe
+    /// k = i mod pairs with sign + in even rounds of the pairs and − in odd
+    /// ones, at [`probe_amplitude`]'s amplitude (clamped to the probe
+    /// bounds); a fresh or reset filter takes [`Self::ekf_estimate`]'s
+    /// every pair instead. Returns (field, amplitude [m], worst condition).
+    fn ekf_single_probe(
+        &mut self,
+        c: usize,
+        g: &DMatrix<C64>,
+        i: usize,
+    ) -> Result<(Vec<C64>, f64, f64), SimError> {
+        if self.ekf.len() <= c || self.ekf_fresh[c] {
+            return self.ekf_estimate(c, g, i);
+        }
+        let norm = self.engine.norm(c);
+        let u0 = self.command.clone();
+        let i0 = self.measure(c, &u0);
+        self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
+        self.ekf_feed(c, None, &i0)?;
+        let unit = self.engine.unit_responses(g);
+        let pairs = unit.len();
+        let k = i % pairs;
+        let sign = if (i / pairs) % 2 == 0 { 1.0 } else { -1.0 };
+        let (var, _) = self.reading_variance(c, &i0);
+        let noise_sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
+        let p = &self.settings.control.probes;
+        let a = p.clamp_amplitude_m(probe_amplitude(
+            self.ekf[c].covariances(),
+            &unit[k],
+            &noise_sd,
+            p.intensity_ratio,
+        ));
+        let r: Vec<C64> = unit[k].iter().map(|v| v * (a * sign)).collect();
+        let shape = self.engine.shapes()[k].clone();
+        let values = self.measure(c, &(&u0 + &shape * (a * sign)));
+        self.ekf_feed(c, Some(&r), &values)?;
+        let e = self.ekf[c].current();
+        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
+        Ok((e.field, a, worst))
+    }
+}
