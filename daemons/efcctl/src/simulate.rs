@@ -52,7 +52,18 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<LoopRun> {
     let line = |sim: &_| a.setup_line(&cfg, &p, sim);
     let setup = |sim: &_| println!("{} (setup {:.2} s)", line(sim), secs());
     let each = |r: &_| println!("{}", efc_runs::sim_run::iteration_line(r));
-    let run = sim_loop::closed_loop(&cfg, a, &p, setup, each)?;
+    let mut run = sim_loop::closed_loop(&cfg, a, &p, setup, each)?;
+    if a.maintain > 0 {
+        println!(
+            "maintenance: {} iterations, hold {}, {} probe(s) per EKF iteration",
+            a.maintain, a.hold, a.hold_probes
+        );
+        let each = |r: &_, states: usize| {
+            let line = efc_runs::sim_run::iteration_line(r);
+            println!("maintain {line}  DM states {states}");
+        };
+        sim_loop::maintain(&mut run, a, each)?;
+    }
     println!("wrote {} ({:.2} s)", a.out.display(), secs());
     Ok(run)
 }

@@ -1,13 +1,15 @@
 //! `efcctl simulate`'s runs: the closed loop of efc-wfsc in one process on
 //! a bench configuration ([`closed_loop`]: its settings, its directory with
 //! `config.toml` and `run.txt`, the run and its products through
-//! [`crate::sim_run`]), and the tip-tilt study after its null ([`tiptilt`]).
+//! [`crate::sim_run`]), the maintenance of its null on a drifting bench
+//! ([`maintain`]), and the tip-tilt study after its null ([`tiptilt`]).
 
 use crate::RunsError;
 use crate::sim_run;
 use efc_config::{BandKind, Config};
 use efc_optics::Band;
 use efc_wfsc::model_report::camera_ni;
+use efc_wfsc::sim::maintain::{HoldKind, MaintainSettings};
 use efc_wfsc::sim::{EstimatorKind, IterationRecord, Mode, PlantParams, SimSettings, Simulation};
 use nalgebra::DVector;
 use std::path::PathBuf;
@@ -44,12 +46,26 @@ pub struct LoopRequest {
     /// Output directory (created).
     #[cfg_attr(feature = "clap", arg(long))]
     pub out: PathBuf,
+    /// Maintenance iterations after the dig (the null held while
+    /// `[plant.drift]` drifts the truth; 0: none).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 0))]
+    pub maintain: usize,
+    /// How the null is held during maintenance.
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = HoldKind::Ekf))]
+    pub hold: HoldKind,
+    /// Probed DM states per EKF maintenance iteration besides the unprobed one (1 or 2).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
+    pub hold_probes: usize,
+    /// Field drift per step the maintenance EKF assumes [model power units] (default: the model's, from [plant.drift]).
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub drift_var: Option<f64>,
 }
 
 impl LoopRequest {
-    /// The text of `run.txt`: one `key value` line per setting.
+    /// The text of `run.txt`: one `key value` line per setting (the
+    /// maintenance's only with `maintain` > 0).
     pub fn run_txt(&self) -> String {
-        format!(
+        let mut s = format!(
             "mode {}\nestimator {}\niterations {}\nband {}\ncontrol_band {}\nseed {}\nideal_plant {}\n",
             self.mode,
             self.estimator,
@@ -58,7 +74,27 @@ impl LoopRequest {
             self.control_band,
             self.seed,
             self.ideal_plant
-        )
+        );
+        if self.maintain > 0 {
+            let var = self
+                .drift_var
+                .map_or("model".to_string(), |v| format!("{v:e}"));
+            s += &format!(
+                "maintain {}\nhold {}\nhold_probes {}\ndrift_var {var}\n",
+                self.maintain, self.hold, self.hold_probes
+            );
+        }
+        s
+    }
+
+    /// The maintenance phase's settings.
+    pub fn maintain_settings(&self) -> MaintainSettings {
+        MaintainSettings {
+            iterations: self.maintain,
+            hold: self.hold,
+            probes: self.hold_probes,
+            drift_var: self.drift_var,
+        }
     }
 
     /// A note if `cfg`'s `[plant]` asks for what the in-process loop does
@@ -175,6 +211,39 @@ pub fn closed_loop(
     Ok(LoopRun { sim, records })
 }
 
+/// Holds the null of `run` (after [`closed_loop`] of `req`) for
+/// `req.maintain` iterations on the drifting truth, calling `each` with
+/// each record and the DM states it measured in that iteration (0 for the
+/// last, the state after the final correction), and writes
+/// `maintain.csv` into `req.out`: per record its iteration, the band's
+/// SMF NI of each fiber, the DM states of the iteration and since the
+/// dig's start.
+pub fn maintain(
+    run: &mut LoopRun,
+    req: &LoopRequest,
+    mut each: impl FnMut(&IterationRecord, usize),
+) -> Result<Vec<IterationRecord>, RunsError> {
+    let before = run.sim.dm_states().len();
+    let records = run
+        .sim
+        .maintain(&req.maintain_settings(), |r, used| each(r, used))
+        .map_err(|e| match e {
+            efc_wfsc::sim::SimError::Param(p) => RunsError::Input(format!("{p}")),
+            e => RunsError::Failed(format!("maintenance failed: {e}")),
+        })?;
+    let states = &run.sim.dm_states()[before..];
+    let mut csv = String::from("iteration,smf_ni,dm_states,dm_states_total\n");
+    for (k, r) in records.iter().enumerate() {
+        let used = states.get(k + 1).map_or(0, |n| n - states[k]);
+        let ni: Vec<String> = r.band.smf_ni.iter().map(|v| format!("{v:e}")).collect();
+        csv += &format!("{},{},{used},{}\n", r.iteration, ni.join(","), states[k]);
+    }
+    let path = req.out.join("maintain.csv");
+    std::fs::write(&path, csv)
+        .map_err(RunsError::io(format!("cannot write {}", path.display())))?;
+    Ok(records)
+}
+
 /// λ0 [m] and the edges of `broad` [m], each weighed 1/3: the tip-tilt
 /// study's band (a band without wavelengths is λ0 alone, thrice).
 pub fn tiptilt_band(lambda0_nm: f64, broad: &Band) -> Band {
@@ -243,6 +312,10 @@ mod tests {
             control_band: BandKind::Mono,
             seed: 7,
             ideal_plant: true,
+            maintain: 0,
+            hold: HoldKind::Ekf,
+            hold_probes: 1,
+            drift_var: None,
         };
         assert_eq!(
             req.run_txt(),
