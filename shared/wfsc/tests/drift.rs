@@ -188,3 +188,47 @@ fn bad_drift_values_name_their_key() {
     plant.drift = Some(drift(0, 0.1, 0.001));
     plant.validate().unwrap();
 }
+
+/// Maintenance on a drifting bench (N = 64, the shipped `[plant]`, a
+/// pairwise dig of 10 iterations, then 40 iterations under a drift of
+/// 0.02 nm per mode and 4e-4 λ0/D per step): each hold measures the DM
+/// states it should (open 0, EKF 1 + probes, pairwise 1 + 2 × pairs, a
+/// fresh EKF every pair once first), and the EKF's held SMF NI
+/// (geometric mean over the last 30 iterations) is at least 3× below the
+/// uncorrected null's under the same drift (measured: open 4.95e-9, EKF
+/// 5.26e-10, 9.4×; deterministic for the seeds, the margin for rounding
+/// that differs between CPUs).
+#[test]
+fn maintenance_holds_the_null_with_fewer_states() {
+    use efc_wfsc::sim::maintain::{HoldKind, MaintainSettings};
+    let mono = Band::mono(635.0);
+    let mut plant = plant();
+    plant.drift = Some(drift(2, 0.02, 4e-4));
+    let hold = |hold: HoldKind, probes: usize| {
+        let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 10, plant.clone());
+        let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
+        sim.run(|_| {}).unwrap();
+        let m = MaintainSettings {
+            iterations: 40,
+            hold,
+            probes,
+            drift_var: None,
+        };
+        let mut used = Vec::new();
+        let recs = sim.maintain(&m, |_, n| used.push(n)).unwrap();
+        let ni: Vec<f64> = recs[11..].iter().map(|r| r.band.smf_ni[0]).collect();
+        let gm = (ni.iter().map(|v| v.ln()).sum::<f64>() / ni.len() as f64).exp();
+        (gm, used)
+    };
+    let (open, used) = hold(HoldKind::Open, 1);
+    assert!(used.iter().all(|&n| n == 0));
+    let (ekf, used) = hold(HoldKind::Ekf, 1);
+    assert_eq!(used[0], 5, "a fresh filter takes every pair");
+    assert!(used[1..40].iter().all(|&n| n == 2), "{used:?}");
+    let (_, used) = hold(HoldKind::Ekf, 2);
+    assert!(used[1..40].iter().all(|&n| n == 3), "{used:?}");
+    let (_, used) = hold(HoldKind::Pairwise, 1);
+    assert!(used[..40].iter().all(|&n| n == 5), "{used:?}");
+    eprintln!("open {open:e}, EKF hold {ekf:e}");
+    assert!(ekf * 3.0 < open, "EKF hold {ekf:e} vs open {open:e}");
+}
