@@ -26,11 +26,18 @@
 //! image ([`Plant::camera`]) propagates; [`Plant::light`] gives both, and
 //! [`Plant::fiber_power_propagated`] the fiber powers by propagation (the
 //! reference the fast path is tested against).
+//!
+//! Drift (`[plant.drift]`, efc-wfsc's [`Drift`]): the same seeded walk as
+//! the in-process loop's, stepped by [`Plant::step_drift`]; its OPD is
+//! added to the DM surface ([`Plant::surface`]) and a moved fiber's modes
+//! are rebuilt as above from its moved Lyot mode. (The daemon does not step
+//! it yet: over the bus the plant stays at step 0, the static bench.)
 
 use efc_optics::rng::SeededRng;
 use efc_optics::{
     Band, Bench, BenchParams, C64, FiberFloor, Field, FloorError, LinearOperator, Vortex,
 };
+use efc_wfsc::drift::{Drift, displaced_lyot_modes};
 use efc_wfsc::plant::PlantParams;
 use nalgebra::{DMatrix, DVector};
 
@@ -74,12 +81,20 @@ pub struct Plant {
     /// Per wavelength: the pupil-plane mode of every fiber in the first
     /// polarization, then (with η > 0) in the other one.
     floor: FiberFloor,
+    /// The truth's drift (`[plant.drift]` with a non-zero step).
+    drift: Option<Drift>,
 }
 
 /// The pupil-plane modes of the plant's fibxels at every wavelength (see
 /// the module doc): √(1−ε) V_lᴴ b_f + √ε b_f for each fiber f, then the same
-/// with V_−l when `opposite` is given.
-fn fiber_modes(truth: &Bench, opposite: Option<&Vortex>, leakage: f64) -> Vec<Vec<Field>> {
+/// with V_−l when `opposite` is given; `moved`: the Lyot modes b of the
+/// fibers moved by the drift, per channel (none: the bench's own).
+fn fiber_modes(
+    truth: &Bench,
+    opposite: Option<&Vortex>,
+    leakage: f64,
+    moved: Option<&[Vec<Field>]>,
+) -> Vec<Vec<Field>> {
     let (a, b) = ((1.0 - leakage).sqrt(), leakage.sqrt());
     let leaky = |mut m: Field, lyot: &Field| {
         if leakage > 0.0 {
@@ -90,15 +105,19 @@ fn fiber_modes(truth: &Bench, opposite: Option<&Vortex>, leakage: f64) -> Vec<Ve
     truth
         .channels()
         .iter()
-        .map(|ch| {
-            let plus = ch
-                .pupil_modes
-                .iter()
-                .zip(&ch.lyot_modes)
-                .map(|(m, l)| leaky(m.clone(), l));
+        .enumerate()
+        .map(|(c, ch)| {
+            let (pupil, lyot): (Vec<Field>, &[Field]) = match moved {
+                Some(b) => (
+                    b[c].iter().map(|l| truth.vortex().adjoint(l)).collect(),
+                    &b[c],
+                ),
+                None => (ch.pupil_modes.clone(), &ch.lyot_modes),
+            };
+            let plus = pupil.into_iter().zip(lyot).map(|(m, l)| leaky(m, l));
             let minus = opposite
                 .into_iter()
-                .flat_map(|v| ch.lyot_modes.iter().map(move |l| leaky(v.adjoint(l), l)));
+                .flat_map(|v| lyot.iter().map(move |l| leaky(v.adjoint(l), l)));
             plus.chain(minus).collect()
         })
         .collect()
@@ -129,9 +148,17 @@ impl Plant {
             &truth,
             opposite.as_ref().map(|o| &o.0),
             plant.vortex_leakage,
+            None,
         );
         let floor = FiberFloor::from_modes(&truth, &modes)?;
         let gains = plant.actuator_gains(truth.dm().n_actuators(), &mut SeededRng::new(seed));
+        let drift = match plant.drift.as_ref().filter(|d| d.is_active()) {
+            Some(d) => Some(Drift::new(d, &truth).map_err(|e| PlantError::Param {
+                key: format!("drift.{}", e.key),
+                reason: e.reason,
+            })?),
+            None => None,
+        };
         Ok(Plant {
             lambda0_m: model.lambda0_nm * 1e-9,
             truth,
@@ -139,7 +166,23 @@ impl Plant {
             leakage: plant.vortex_leakage,
             gains,
             floor,
+            drift,
         })
+    }
+
+    /// One step of the drift (none: nothing); a moved fiber's modes are
+    /// rebuilt (both polarizations, with the leakage).
+    pub fn step_drift(&mut self) -> Result<(), PlantError> {
+        let Some(d) = self.drift.as_mut() else {
+            return Ok(());
+        };
+        if d.step() {
+            let moved = displaced_lyot_modes(&self.truth, d.fiber_offset_lam0_d());
+            let opposite = self.opposite.as_ref().map(|o| &o.0);
+            let modes = fiber_modes(&self.truth, opposite, self.leakage, Some(&moved));
+            self.floor = FiberFloor::from_modes(&self.truth, &modes)?;
+        }
+        Ok(())
     }
 
     /// The truth bench (its optics, without leakage and polarization).
@@ -153,10 +196,14 @@ impl Plant {
     }
 
     /// The truth's DM surface [m] for commanded heights `heights_m` [m]
-    /// (with the actuator gain errors).
+    /// (with the actuator gain errors), plus the drift's OPD as a surface.
     pub fn surface(&self, heights_m: &[f64]) -> DMatrix<f64> {
         let u = DVector::from_column_slice(heights_m).component_mul(&self.gains);
-        self.truth.dm().surface(&u)
+        let s = self.truth.dm().surface(&u);
+        match &self.drift {
+            Some(d) => s + d.surface_m(),
+            None => s,
+        }
     }
 
     /// The light for DM heights `heights_m` [m] (all actuators) and TTM

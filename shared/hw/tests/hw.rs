@@ -5,6 +5,8 @@
 
 #[path = "dm_guard.rs"]
 mod dm_guard;
+#[path = "plant_drift.rs"]
+mod plant_drift;
 #[path = "plant_floor.rs"]
 mod plant_floor;
 #[path = "sim_models.rs"]

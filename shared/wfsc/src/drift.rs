@@ -184,10 +184,10 @@ impl Drift {
     }
 }
 
-/// The pupil-plane modes of `bench`'s fibers moved by `offset` [λ0/D],
-/// per channel: Vᴴ b with b the Lyot mode of the moved fiber's read-out
-/// (the chain [`Bench::with_aberrations`] builds its modes with).
-pub fn displaced_modes(bench: &Bench, offset: [f64; 2]) -> Vec<Vec<Field>> {
+/// The Lyot modes b = Rᴴ 1 of `bench`'s fibers moved by `offset` [λ0/D]
+/// (each fiber's read-out with its mode at the moved position), per
+/// channel.
+pub fn displaced_lyot_modes(bench: &Bench, offset: [f64; 2]) -> Vec<Vec<Field>> {
     (0..bench.channels().len())
         .map(|c| {
             bench
@@ -197,12 +197,20 @@ pub fn displaced_modes(bench: &Bench, offset: [f64; 2]) -> Vec<Vec<Field>> {
                 .map(|f| {
                     let [x, y] = f.position_lam0_d;
                     let mode = FiberMode::standard(&f.at(x + offset[0], y + offset[1]));
-                    bench
-                        .vortex()
-                        .adjoint(&lyot_mode(&bench.fiber_readout(c, &mode)))
+                    lyot_mode(&bench.fiber_readout(c, &mode))
                 })
                 .collect()
         })
+        .collect()
+}
+
+/// The pupil-plane modes of `bench`'s fibers moved by `offset` [λ0/D],
+/// per channel: Vᴴ b of [`displaced_lyot_modes`] (the chain
+/// [`Bench::with_aberrations`] builds its modes with).
+pub fn displaced_modes(bench: &Bench, offset: [f64; 2]) -> Vec<Vec<Field>> {
+    displaced_lyot_modes(bench, offset)
+        .into_iter()
+        .map(|list| list.iter().map(|b| bench.vortex().adjoint(b)).collect())
         .collect()
 }
 
