@@ -45,7 +45,7 @@ pub fn noll_to_nm(j: usize) -> Option<(usize, usize)> {
 
 /// The radial polynomial R_n^m(ρ) (n − m even and ≥ 0; else 0).
 pub fn radial(n: usize, m: usize, rho: f64) -> f64 {
-    if m > n || (n - m) % 2 != 0 {
+    if m > n || !(n - m).is_multiple_of(2) {
         return 0.0;
     }
     let fact = |k: usize| (1..=k).map(|v| v as f64).product::<f64>();
@@ -69,7 +69,7 @@ pub fn zernike(j: usize, rho: f64, theta: f64) -> f64 {
         ((n + 1) as f64).sqrt() * r
     } else {
         let norm = (2.0 * (n + 1) as f64).sqrt();
-        let ang = if j % 2 == 0 {
+        let ang = if j.is_multiple_of(2) {
             (m as f64 * theta).cos()
         } else {
             (m as f64 * theta).sin()

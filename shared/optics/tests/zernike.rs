@@ -57,10 +57,13 @@ fn modes_are_orthonormal_over_the_unit_disc() {
     assert!(worst < 1e-12, "worst deviation from δ_ij: {worst:e}");
 }
 
+/// A closed form of a mode: Z(ρ, θ).
+type Form = fn(f64, f64) -> f64;
+
 /// The first eleven modes equal Noll's closed forms to 1e-13.
 #[test]
 fn first_modes_are_nolls_closed_forms() {
-    let forms: [(usize, fn(f64, f64) -> f64); 11] = [
+    let forms: [(usize, Form); 11] = [
         (1, |_, _| 1.0),
         (2, |r, t| 2.0 * r * t.cos()),
         (3, |r, t| 2.0 * r * t.sin()),

@@ -10,10 +10,11 @@
 //! every iteration (the unprobed state and 2 × pairs probes: the
 //! reference); `ekf` keeps the EKF ([`crate::ekf`]) and takes, besides the
 //! unprobed state, one probe an iteration ([`MaintainSettings::probes`] =
-//! 1: the probe shapes and both signs in turn, pair k = i mod pairs, sign
-//! + in the first round of the pairs, − in the next) or one pair (2: the
-//! [`EstimatorKind::Ekf`] plan of the dig). A fresh filter (after a
-//! pairwise dig, or a reset) first takes every pair once.
+//! 1: the probe shapes and both signs in turn, pair k = i mod pairs, the
+//! plus sign in the first round of the pairs and the minus sign in the
+//! next) or one pair (2: the [`EstimatorKind::Ekf`] plan of the dig). A
+//! fresh filter (after a pairwise dig, or a reset) first takes every pair
+//! once.
 //!
 //! **What the filter assumes about the drift**: a random walk of each
 //! element's field with E|δx|² per step ([`MaintainSettings::drift_var`];
@@ -261,7 +262,11 @@ impl Simulation {
         let unit = self.engine.unit_responses(g);
         let pairs = unit.len();
         let k = i % pairs;
-        let sign = if (i / pairs) % 2 == 0 { 1.0 } else { -1.0 };
+        let sign = if (i / pairs).is_multiple_of(2) {
+            1.0
+        } else {
+            -1.0
+        };
         let (var, _) = self.reading_variance(c, &i0);
         let noise_sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
         let p = &self.settings.control.probes;
