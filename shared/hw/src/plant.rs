@@ -30,6 +30,7 @@
 use efc_optics::rng::SeededRng;
 use efc_optics::{
     Band, Bench, BenchParams, C64, FiberFloor, Field, FloorError, LinearOperator, Vortex,
+    opposite_vortex, polarized_modes,
 };
 use efc_wfsc::plant::PlantParams;
 use nalgebra::{DMatrix, DVector};
@@ -76,34 +77,6 @@ pub struct Plant {
     floor: FiberFloor,
 }
 
-/// The pupil-plane modes of the plant's fibxels at every wavelength (see
-/// the module doc): √(1−ε) V_lᴴ b_f + √ε b_f for each fiber f, then the same
-/// with V_−l when `opposite` is given.
-fn fiber_modes(truth: &Bench, opposite: Option<&Vortex>, leakage: f64) -> Vec<Vec<Field>> {
-    let (a, b) = ((1.0 - leakage).sqrt(), leakage.sqrt());
-    let leaky = |mut m: Field, lyot: &Field| {
-        if leakage > 0.0 {
-            m.data.zip_apply(&lyot.data, |v, l| *v = *v * a + l * b);
-        }
-        m
-    };
-    truth
-        .channels()
-        .iter()
-        .map(|ch| {
-            let plus = ch
-                .pupil_modes
-                .iter()
-                .zip(&ch.lyot_modes)
-                .map(|(m, l)| leaky(m.clone(), l));
-            let minus = opposite
-                .into_iter()
-                .flat_map(|v| ch.lyot_modes.iter().map(move |l| leaky(v.adjoint(l), l)));
-            plus.chain(minus).collect()
-        })
-        .collect()
-}
-
 impl Plant {
     /// The truth for the `model` optics, evaluated over `band`, with the
     /// `[plant]` errors; `seed` draws the actuator gain errors exactly as
@@ -120,12 +93,10 @@ impl Plant {
         })?;
         let truth = plant.truth_bench(model, band)?;
         let eta = plant.opposite_polarization;
-        let opposite = (eta > 0.0).then(|| {
-            let mut vp = truth.params().coronagraph.vortex.clone();
-            vp.charge = -vp.charge;
-            (Vortex::new(&vp, *truth.grid()), eta)
-        });
-        let modes = fiber_modes(
+        let opposite = (eta > 0.0).then(|| (opposite_vortex(&truth), eta));
+        // The pupil-plane modes of the module doc (shared with the
+        // in-process loop's truth, efc-wfsc's `Simulation`).
+        let modes = polarized_modes(
             &truth,
             opposite.as_ref().map(|o| &o.0),
             plant.vortex_leakage,

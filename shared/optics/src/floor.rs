@@ -22,6 +22,7 @@ use crate::bench::Bench;
 use crate::grid::{C64, Field};
 use crate::operator::LinearOperator;
 use crate::phasor::{MulAdd, Separate, sin_cos_into_with};
+use crate::vortex::Vortex;
 use nalgebra::{DMatrix, DVector};
 
 /// Samples per block of the evaluation (its phases live on the stack).
@@ -395,6 +396,48 @@ impl FiberFloor {
     pub fn lambda0_m(&self) -> f64 {
         self.lambda0_m
     }
+}
+
+/// The vortex of the other circular polarization: `bench`'s vortex with
+/// the opposite charge −l (same sampling, same grid).
+pub fn opposite_vortex(bench: &Bench) -> Vortex {
+    let mut vp = bench.params().coronagraph.vortex.clone();
+    vp.charge = -vp.charge;
+    Vortex::new(&vp, *bench.grid())
+}
+
+/// The pupil-plane modes of a bench's fibxels with the lab's two limits,
+/// per wavelength channel: with vortex leakage ε (the intensity fraction
+/// that a retardance error passes unmodulated, so the Lyot field is
+/// √(1−ε) V E + √ε E), fibxel f is ⟨b_f, √(1−ε) V E + √ε E⟩ = ⟨√(1−ε) Vᴴ
+/// b_f + √ε b_f, E⟩ with b_f its Lyot mode. Per channel: the modes of every
+/// fiber through `bench`'s vortex V_l, then, when `opposite` is given (the
+/// other circular polarization's V_−l, [`opposite_vortex`]), every fiber's
+/// through it. With ε = 0 the first modes are the bench's own
+/// [`crate::Channel::pupil_modes`], unchanged.
+pub fn polarized_modes(bench: &Bench, opposite: Option<&Vortex>, leakage: f64) -> Vec<Vec<Field>> {
+    let (a, b) = ((1.0 - leakage).sqrt(), leakage.sqrt());
+    let leaky = |mut m: Field, lyot: &Field| {
+        if leakage > 0.0 {
+            m.data.zip_apply(&lyot.data, |v, l| *v = *v * a + l * b);
+        }
+        m
+    };
+    bench
+        .channels()
+        .iter()
+        .map(|ch| {
+            let plus = ch
+                .pupil_modes
+                .iter()
+                .zip(&ch.lyot_modes)
+                .map(|(m, l)| leaky(m.clone(), l));
+            let minus = opposite
+                .into_iter()
+                .flat_map(|v| ch.lyot_modes.iter().map(move |l| leaky(v.adjoint(l), l)));
+            plus.chain(minus).collect()
+        })
+        .collect()
 }
 
 /// One channel's evaluation: phases, phasor and sums, block by block.

@@ -53,7 +53,7 @@ pub use bench::{Aberrations, Bench, BenchError, Channel, ChannelOutput, Normaliz
 pub use chain::{CameraReadout, FiberReadout, PixelReadout, Train};
 pub use dm::{Dm, DmParams, LinearizedDm, RealMap};
 pub use fiber::{FiberMode, FiberParams};
-pub use floor::{FiberFloor, FloorError, Projection};
+pub use floor::{FiberFloor, FloorError, Projection, opposite_vortex, polarized_modes};
 pub use grid::{C64, Field, Grid};
 pub use mft::Mft;
 pub use operator::{InnerProduct, LinearOperator, Then, dot_test};
