@@ -39,9 +39,6 @@ pub fn run(args: &SimulateArgs) -> anyhow::Result<()> {
 fn prepare(a: &LoopArgs) -> anyhow::Result<(Config, Prepared)> {
     let cfg = Config::load(&a.config).map_err(|e| InputError(e.to_string()))?;
     let p = sim_loop::prepare(&cfg, a)?;
-    if let Some(note) = a.plant_note(&cfg) {
-        eprintln!("{note}");
-    }
     Ok((cfg, p))
 }
 

@@ -83,3 +83,60 @@ fn light_is_camera_and_fiber_power() {
     assert_eq!((light.camera, light.camera_size), (camera, size));
     assert_eq!(light.fiber_power, plant.fiber_power(&u, [0.1, 0.2]));
 }
+
+/// The in-process loop's truth (efc-wfsc's `Simulation`) and efc-plant
+/// compute the same light: for the shipped `[plant]` (leakage, 0.5 % in
+/// the other polarization) and for unpolarized light, the detected fibxel
+/// powers of several DM commands and the records' band SMF NI (broad band)
+/// equal `Plant::fiber_power` to 1e-12 relative (the same seed draws the
+/// same actuator gains).
+#[test]
+fn in_process_truth_equals_the_plant() {
+    use efc_wfsc::sim::{EstimatorKind, Mode, SimSettings, Simulation};
+    use nalgebra::DVector;
+    let t = table();
+    let mut optics: BenchParams = t["optics"].clone().try_into().unwrap();
+    optics.pupil_samples = 64;
+    let mono = efc_optics::Band::mono(635.0);
+    let broad = BandParams::resolve(&t["bands"]["broad"].clone().try_into().unwrap()).unwrap();
+    for eta in [t["plant"]["opposite_polarization"].as_float().unwrap(), 0.5] {
+        let mut plant_params: PlantParams = t["plant"].clone().try_into().unwrap();
+        plant_params.opposite_polarization = eta;
+        let settings = SimSettings {
+            mode: Mode::Fiber,
+            estimator: EstimatorKind::Perfect,
+            iterations: 0,
+            control: t["control"].clone().try_into().unwrap(),
+            plant: plant_params.clone(),
+            seed: 3,
+        };
+        let sim = Simulation::new(&optics, &mono, &mono, settings.clone()).unwrap();
+        let plant = Plant::new(&optics, &mono, &plant_params, 3).unwrap();
+        let p0 = plant.bench().channels()[0].p0;
+        let n = plant.n_actuators();
+        let mut rng = SeededRng::new(5);
+        let mut worst = 0.0f64;
+        for u in [
+            vec![0.0; n],
+            (0..n).map(|_| 3e-9 * rng.normal()).collect::<Vec<f64>>(),
+            (0..n).map(|k| 20e-9 * (0.3 * k as f64).sin()).collect(),
+        ] {
+            let want = plant.fiber_power(&u, [0.0, 0.0]);
+            let got = sim.truth_powers(0, &DVector::from_vec(u));
+            assert_eq!(got.len(), want.len());
+            for (g, w) in got.iter().zip(&want) {
+                worst = worst.max((g / p0 - w).abs() / w);
+            }
+        }
+        // The records' SMF NI over the broad band, at the flat DM.
+        let mut sim = Simulation::new(&optics, &broad, &mono, settings).unwrap();
+        let rec = sim.run(|_| {}).unwrap();
+        let plant = Plant::new(&optics, &broad, &plant_params, 3).unwrap();
+        let want = plant.fiber_power(&vec![0.0; n], [0.0, 0.0]);
+        for (g, w) in rec[0].band.smf_ni.iter().zip(&want) {
+            worst = worst.max((g - w).abs() / w);
+        }
+        eprintln!("η = {eta}: in-process truth vs plant, worst relative difference {worst:.2e}");
+        assert!(worst <= 1e-12, "η = {eta}: {worst:e}");
+    }
+}

@@ -61,16 +61,6 @@ impl LoopRequest {
         )
     }
 
-    /// A note if `cfg`'s `[plant]` asks for what the in-process loop does
-    /// not model (vortex leakage, the other polarization; efc-plant does).
-    pub fn plant_note(&self, cfg: &Config) -> Option<&'static str> {
-        let ignored = cfg.plant.vortex_leakage > 0.0 || cfg.plant.opposite_polarization > 0.0;
-        (!self.ideal_plant && ignored).then_some(
-            "note: efcctl simulate does not model [plant] vortex_leakage and opposite_polarization \
-             (the daemons' efc-plant does); they are ignored here",
-        )
-    }
-
     /// The line that introduces the run of `sim` (prepared as `p` on `cfg`),
     /// without the setup time.
     pub fn setup_line(&self, cfg: &Config, p: &Prepared, sim: &Simulation) -> String {

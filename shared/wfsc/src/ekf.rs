@@ -61,7 +61,7 @@
 
 use crate::estimator::{Estimate, Estimator, EstimatorError, Measurement, Quality, Sign, Step};
 use efc_optics::{C64, ParamError};
-use nalgebra::{DMatrix, Matrix2, Matrix3, RowVector3, Vector3};
+use nalgebra::{DMatrix, Matrix2, Matrix3, RowVector3, SMatrix, SVector, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// The χ²₁ quantile with an upper tail of 1e-6 (z = 4.8916, z² = 23.928):
@@ -333,7 +333,61 @@ fn positive_definite(m: &Matrix3<f64>, incoherent: bool) -> bool {
     }
 }
 
-fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), EkfError> {
+/// One scalar update in the Joseph form of a state `mean` with covariance
+/// `p`: measurement row `h`, innovation `nu` [power], variance `r`
+/// [power²]. `None` (the caller resets the element) when S = h P hᵀ + r is
+/// not a positive finite number, the NIS ν²/S exceeds `nis_limit`, or the
+/// updated mean is not finite or its covariance fails `valid`; else the
+/// updated (mean, covariance, NIS). Shared by the one- and the
+/// two-polarization filters ([`crate::ekf_pol`]).
+pub(crate) fn joseph_update<const N: usize>(
+    mean: &SVector<f64, N>,
+    p: &SMatrix<f64, N, N>,
+    h: &SMatrix<f64, 1, N>,
+    nu: f64,
+    r: f64,
+    nis_limit: f64,
+    valid: impl Fn(&SMatrix<f64, N, N>) -> bool,
+) -> Option<(SVector<f64, N>, SMatrix<f64, N, N>, f64)> {
+    let ph = p * h.transpose();
+    let s = (h * ph)[0] + r;
+    let nis = nu * nu / s;
+    if !(s.is_finite() && s > 0.0 && nis.is_finite() && nis <= nis_limit) {
+        return None;
+    }
+    let k = ph / s;
+    let ikh = SMatrix::<f64, N, N>::identity() - k * h;
+    let joseph = ikh * p * ikh.transpose() + k * k.transpose() * r;
+    let joseph = (joseph + joseph.transpose()) * 0.5;
+    let updated = mean + k * nu;
+    if !(updated.iter().all(|v| v.is_finite()) && valid(&joseph)) {
+        return None;
+    }
+    Some((updated, joseph, nis))
+}
+
+/// Check a prior (mean, covariance): with b (the last state) not estimated
+/// (`incoherent` false) its mean, row and column are set to 0; then the mean
+/// must be finite and the covariance symmetric (to 1e-12 of its largest
+/// entry) and `valid` (positive definite).
+pub(crate) fn check_prior<const N: usize>(
+    mean: &mut SVector<f64, N>,
+    cov: &mut SMatrix<f64, N, N>,
+    incoherent: bool,
+    valid: impl Fn(&SMatrix<f64, N, N>) -> bool,
+) -> bool {
+    if !incoherent {
+        mean[N - 1] = 0.0;
+        for i in 0..N {
+            cov[(N - 1, i)] = 0.0;
+            cov[(i, N - 1)] = 0.0;
+        }
+    }
+    let sym = (*cov - cov.transpose()).amax() <= 1e-12 * cov.amax();
+    mean.iter().all(|v| v.is_finite()) && sym && valid(cov)
+}
+
+pub(crate) fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), EkfError> {
     if got == expected {
         Ok(())
     } else {
@@ -345,7 +399,10 @@ fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), EkfE
     }
 }
 
-fn check_finite(what: &'static str, v: impl Iterator<Item = f64>) -> Result<(), EkfError> {
+pub(crate) fn check_finite(
+    what: &'static str,
+    v: impl Iterator<Item = f64>,
+) -> Result<(), EkfError> {
     let mut v = v;
     match v.position(|x| !x.is_finite()) {
         Some(index) => Err(EkfError::NonFinite { what, index }),
@@ -353,7 +410,7 @@ fn check_finite(what: &'static str, v: impl Iterator<Item = f64>) -> Result<(), 
     }
 }
 
-fn check_flags(flags: ReadingFlags) -> Result<(), EkfError> {
+pub(crate) fn check_flags(flags: ReadingFlags) -> Result<(), EkfError> {
     if flags.saturated {
         return Err(EkfError::Flagged("saturated"));
     }
@@ -393,18 +450,8 @@ impl EkfEstimator {
             .into_iter()
             .enumerate()
             .map(|(j, mut p)| {
-                if !self.params.incoherent {
-                    p.mean[2] = 0.0;
-                    for i in 0..3 {
-                        p.cov[(2, i)] = 0.0;
-                        p.cov[(i, 2)] = 0.0;
-                    }
-                }
-                let sym = (p.cov - p.cov.transpose()).amax() <= 1e-12 * p.cov.amax();
-                if p.mean.iter().all(|v| v.is_finite())
-                    && sym
-                    && positive_definite(&p.cov, self.params.incoherent)
-                {
+                let inc = self.params.incoherent;
+                if check_prior(&mut p.mean, &mut p.cov, inc, |m| positive_definite(m, inc)) {
                     Ok(p)
                 } else {
                     Err(EkfError::Prior(j))
@@ -570,28 +617,21 @@ impl EkfEstimator {
     /// `nu`, variance `r`. Returns the NIS, or None when the element was
     /// found diverging and reset.
     fn scalar_update(&mut self, j: usize, h: RowVector3<f64>, nu: f64, r: f64) -> Option<f64> {
-        let p = self.cov[j];
-        let ph = p * h.transpose();
-        let s = (h * ph)[0] + r;
-        let nis = nu * nu / s;
-        if !(s.is_finite() && s > 0.0 && nis.is_finite() && nis <= self.params.nis_limit) {
-            self.reset(j);
-            return None;
+        let inc = self.params.incoherent;
+        let limit = self.params.nis_limit;
+        match joseph_update(&self.mean[j], &self.cov[j], &h, nu, r, limit, |m| {
+            positive_definite(m, inc)
+        }) {
+            Some((mean, cov, nis)) => {
+                self.mean[j] = mean;
+                self.cov[j] = cov;
+                Some(nis)
+            }
+            None => {
+                self.reset(j);
+                None
+            }
         }
-        let k = ph / s;
-        let ikh = Matrix3::identity() - k * h;
-        let joseph = ikh * p * ikh.transpose() + k * k.transpose() * r;
-        let joseph = (joseph + joseph.transpose()) * 0.5;
-        let mean = self.mean[j] + k * nu;
-        if !(mean.iter().all(|v| v.is_finite())
-            && positive_definite(&joseph, self.params.incoherent))
-        {
-            self.reset(j);
-            return None;
-        }
-        self.mean[j] = mean;
-        self.cov[j] = joseph;
-        Some(nis)
     }
 
     /// Update after one intensity reading `values` [power] of one DM state,

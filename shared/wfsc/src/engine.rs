@@ -3,12 +3,25 @@
 //! same arithmetic: the controlled actuators and sensed elements, the
 //! Jacobian at the current DM, the probe plan of an iteration (shapes and
 //! scheduled amplitude), and the EFC update.
+//!
+//! **Two polarizations.** With `[control] opposite_polarization` η > 0 the
+//! model has the other circular polarization too, which sees the vortex of
+//! charge −l: each fibxel has a second field x₋ with its Jacobian G₋ (the
+//! same fibers and wavelengths, [`Elements::fibxels_through`]), and the
+//! detected intensity is I = (1−η)|x₊|² + η|x₋|². EFC nulls the total I:
+//! the least-squares rows are √(1−η) G₊ and √η G₋ with the targets
+//! −√(1−η) x̂₊ and −√η x̂₋, so that |√(1−η)(x̂₊ + G₊u)|² + |√η(x̂₋ + G₋u)|²
+//! is the modelled I after the step.
 
 use crate::efc::{EfcSolver, clip_to_stroke};
 use crate::jacobian::{Elements, pixels_in_disc};
-use crate::probes::{actuator_positions, fiber_probes, pixel_probes, scheduled_amplitude};
+use crate::probes::{
+    actuator_positions, fiber_probes, pixel_probes, polarization_probes, scheduled_amplitude,
+};
 use crate::sim::{ControlParams, Mode, SimError};
-use efc_optics::{Band, Bench, BenchParams, C64, FiberFloor, LinearOperator};
+use efc_optics::{
+    Band, Bench, BenchParams, C64, FiberFloor, LinearOperator, ParamError, opposite_vortex,
+};
 use nalgebra::{DMatrix, DVector};
 
 /// The model bench with what the loop controls and senses.
@@ -21,6 +34,18 @@ pub struct LoopModel {
     shapes: Vec<DVector<f64>>,
     /// In fiber mode, the fibxels of a DM state without a propagation.
     floor: Option<FiberFloor>,
+    /// The other circular polarization, when the model has it.
+    opposite: Option<Opposite>,
+}
+
+/// The model's other circular polarization (see the module doc).
+struct Opposite {
+    /// Its fraction η of the light.
+    eta: f64,
+    /// The fibxels through the vortex of charge −l, per control channel.
+    elements: Vec<Elements>,
+    /// Their values of a DM state without a propagation.
+    floor: FiberFloor,
 }
 
 /// The Jacobian blocks (one per control wavelength) and the EFC solver of
@@ -28,6 +53,10 @@ pub struct LoopModel {
 pub struct Linearization {
     /// Jacobian of the sensed elements per control channel [√power / m].
     pub blocks: Vec<DMatrix<C64>>,
+    /// With two polarizations, the Jacobian G₋ of the other one per
+    /// control channel [√power / m] (empty with one); the solver's rows
+    /// are then √(1−η) G₊ of every channel, then √η G₋ of every channel.
+    pub minus: Vec<DMatrix<C64>>,
     /// The stacked-Jacobian solver (SVD cached per β).
     pub solver: EfcSolver,
 }
@@ -99,11 +128,36 @@ impl LoopModel {
         let p = &control.probes;
         let pos = actuator_positions(model_params.dm.n_act, model_params.dm.act_across_pupil);
         let fiber = model_params.fibers[0].position_lam0_d;
+        let eta = control.opposite_polarization;
+        if eta > 0.0 && mode == Mode::Pixel {
+            return Err(ParamError::new(
+                "control.opposite_polarization",
+                "the other polarization is modelled in fiber mode only (pixel mode would \
+                 need an adjoint propagation per pixel through the other vortex); set it to 0",
+            )
+            .into());
+        }
         let shapes = match mode {
+            Mode::Fiber if eta > 0.0 => polarization_probes(&pos, &controlled, fiber, p.pairs),
             Mode::Fiber => fiber_probes(&pos, &controlled, fiber, p.pairs),
             Mode::Pixel => pixel_probes(&pos, &controlled, fiber, p.pixel_region_lam0_d, p.pairs),
         };
         let floor = (mode == Mode::Fiber).then(|| FiberFloor::new(&model));
+        let opposite = if eta > 0.0 {
+            let v = opposite_vortex(&model);
+            let elements: Vec<Elements> = (0..model.channels().len())
+                .map(|c| Elements::fibxels_through(&model, c, &v))
+                .collect();
+            let modes: Vec<_> = elements.iter().map(|e| e.pupil_modes.clone()).collect();
+            let floor = FiberFloor::from_modes(&model, &modes)?;
+            Some(Opposite {
+                eta,
+                elements,
+                floor,
+            })
+        } else {
+            None
+        };
         Ok(LoopModel {
             model,
             control: control.clone(),
@@ -112,7 +166,28 @@ impl LoopModel {
             elements,
             shapes,
             floor,
+            opposite,
         })
+    }
+
+    /// The model's fraction η of the light in the other circular
+    /// polarization (0 with one polarization).
+    pub fn eta(&self) -> f64 {
+        self.opposite.as_ref().map_or(0.0, |o| o.eta)
+    }
+
+    /// Whether the model has the other polarization (η > 0).
+    pub fn polarizations(&self) -> usize {
+        if self.opposite.is_some() { 2 } else { 1 }
+    }
+
+    /// The other polarization's sensed elements per control channel (their
+    /// pupil-plane adjoints through the vortex of charge −l); empty with
+    /// one polarization.
+    pub fn opposite_elements(&self) -> &[Elements] {
+        self.opposite
+            .as_ref()
+            .map_or(&[], |o| o.elements.as_slice())
     }
 
     /// The model bench.
@@ -153,33 +228,39 @@ impl LoopModel {
     /// The Jacobian and solver at DM command `command` [m].
     pub fn linearize(&self, command: &DVector<f64>) -> Result<Linearization, SimError> {
         let surface = self.model.dm().surface(command);
-        let blocks: Vec<DMatrix<C64>> = self
-            .elements
-            .iter()
-            .map(|el| {
-                el.jacobian(
-                    &self.model,
-                    &self.model.pupil_field(el.channel, &surface),
-                    &self.controlled,
-                )
-            })
-            .collect();
-        let rows: usize = blocks.iter().map(|b| b.nrows()).sum();
-        let mut g = DMatrix::zeros(rows, self.controlled.len());
-        let mut r0 = 0;
-        for b in &blocks {
-            g.view_mut((r0, 0), b.shape()).copy_from(b);
-            r0 += b.nrows();
-        }
+        let jacobians = |elements: &[Elements]| -> Vec<DMatrix<C64>> {
+            elements
+                .iter()
+                .map(|el| {
+                    el.jacobian(
+                        &self.model,
+                        &self.model.pupil_field(el.channel, &surface),
+                        &self.controlled,
+                    )
+                })
+                .collect()
+        };
+        let blocks = jacobians(&self.elements);
+        let minus = jacobians(self.opposite_elements());
+        let g = weighted_stack(&blocks, &minus, self.eta(), self.controlled.len());
         Ok(Linearization {
             solver: EfcSolver::new(&g)?,
             blocks,
+            minus,
         })
     }
 
     /// A linearisation from a stacked Jacobian `g` given by a file (one
     /// block per control channel, in channel order).
     pub fn linearization_from(&self, g: &DMatrix<C64>) -> Result<Linearization, SimError> {
+        if self.opposite.is_some() {
+            return Err(ParamError::new(
+                "control.jacobian_file",
+                "a Jacobian file holds one polarization; control.opposite_polarization > 0 \
+                 needs both (remove the file to linearise the model)",
+            )
+            .into());
+        }
         let per = g.nrows() / self.model.channels().len().max(1);
         let blocks = (0..self.model.channels().len())
             .map(|c| g.rows(c * per, per).into_owned())
@@ -187,6 +268,7 @@ impl LoopModel {
         Ok(Linearization {
             solver: EfcSolver::new(g)?,
             blocks,
+            minus: Vec::new(),
         })
     }
 
@@ -267,24 +349,62 @@ impl LoopModel {
         self.elements[c].values(&self.model.vortex().forward(&e))
     }
 
+    /// The other polarization's fibxel values x₋ [√power] at channel `c`
+    /// of the model for DM surface `surface` [m] (no propagation); `None`
+    /// with one polarization.
+    pub fn opposite_values(&self, c: usize, surface: &DMatrix<f64>) -> Option<Vec<C64>> {
+        self.opposite
+            .as_ref()
+            .and_then(|o| o.floor.channel_values(c, surface, [0.0, 0.0]))
+    }
+
     /// Model-predicted mean normalized intensity of the sensed elements after
-    /// applying `u` (nonlinear model, control wavelengths).
+    /// applying `u` (nonlinear model, control wavelengths; with two
+    /// polarizations the total (1−η)|x₊|² + η|x₋|²).
     pub fn model_cost(&self, u: &DVector<f64>) -> f64 {
         let surface = self.model.dm().surface(u);
         let mut total = 0.0;
         let mut count = 0.0;
+        let eta = self.eta();
         for el in &self.elements {
             let norm = self.norm(el.channel);
-            for y in self.element_values(el.channel, &surface) {
-                total += y.norm_sqr() / norm;
-                count += 1.0;
+            let plus = self.element_values(el.channel, &surface);
+            match self.opposite_values(el.channel, &surface) {
+                Some(minus) => {
+                    for (p, m) in plus.iter().zip(&minus) {
+                        total += ((1.0 - eta) * p.norm_sqr() + eta * m.norm_sqr()) / norm;
+                        count += 1.0;
+                    }
+                }
+                None => {
+                    for y in plus {
+                        total += y.norm_sqr() / norm;
+                        count += 1.0;
+                    }
+                }
             }
         }
         total / count
     }
 
+    /// The solver's target for estimate `xhat`: `xhat` itself with one
+    /// polarization; with two, `xhat` = [x̂₊ of every channel, x̂₋ of every
+    /// channel] becomes [√(1−η) x̂₊, √η x̂₋] (the module doc).
+    fn weighted_estimate(&self, xhat: &[C64]) -> Vec<C64> {
+        let Some(o) = &self.opposite else {
+            return xhat.to_vec();
+        };
+        let half = xhat.len() / 2;
+        let (a, b) = ((1.0 - o.eta).sqrt(), o.eta.sqrt());
+        xhat.iter()
+            .enumerate()
+            .map(|(i, x)| if i < half { x * a } else { x * b })
+            .collect()
+    }
+
     /// The EFC update of iteration `it` from estimate `xhat` (all channels
-    /// stacked): the β schedule or a search on the model, the loop gain, the
+    /// stacked; with two polarizations every channel's x̂₊, then every
+    /// channel's x̂₋): the β schedule or a search on the model, the loop gain, the
     /// stroke clip.
     pub fn control_step(
         &self,
@@ -293,6 +413,8 @@ impl LoopModel {
         xhat: &[C64],
         it: usize,
     ) -> Result<ControlUpdate, SimError> {
+        let weighted = self.weighted_estimate(xhat);
+        let xhat = weighted.as_slice();
         let sched = &self.control.log10reg;
         let mut log10reg = sched[it.min(sched.len() - 1)];
         let gain = self.control.gain;
@@ -317,4 +439,34 @@ impl LoopModel {
             clipped: clipped.n_clipped,
         })
     }
+}
+
+/// The solver's matrix: the blocks `plus` stacked (one polarization, `minus`
+/// empty), or √(1−η) `plus` stacked over √η `minus` stacked (two), with
+/// `cols` columns [√power / m].
+pub fn weighted_stack(
+    plus: &[DMatrix<C64>],
+    minus: &[DMatrix<C64>],
+    eta: f64,
+    cols: usize,
+) -> DMatrix<C64> {
+    let rows: usize = plus.iter().chain(minus).map(|b| b.nrows()).sum();
+    let mut g = DMatrix::zeros(rows, cols);
+    let mut r0 = 0;
+    if minus.is_empty() {
+        for b in plus {
+            g.view_mut((r0, 0), b.shape()).copy_from(b);
+            r0 += b.nrows();
+        }
+        return g;
+    }
+    let (a, w) = ((1.0 - eta).sqrt(), eta.sqrt());
+    for (blocks, f) in [(plus, a), (minus, w)] {
+        for b in blocks {
+            g.view_mut((r0, 0), b.shape())
+                .copy_from(&(b * C64::new(f, 0.0)));
+            r0 += b.nrows();
+        }
+    }
+    g
 }

@@ -11,7 +11,7 @@
 //! differences of the full nonlinear model are provided for checking.
 
 use efc_optics::chain::{ONE, lyot_mode};
-use efc_optics::{Bench, C64, Field, LinearOperator};
+use efc_optics::{Bench, C64, Field, LinearOperator, Vortex};
 use nalgebra::{DMatrix, DVector};
 
 /// What a row of a Jacobian (or an entry of a field estimate) refers to.
@@ -49,14 +49,28 @@ impl Elements {
     /// All fibxels of channel `c`.
     pub fn fibxels(bench: &Bench, c: usize) -> Self {
         let ch = &bench.channels()[c];
+        Self::fibxels_with(c, &ch.lyot_modes, ch.pupil_modes.clone())
+    }
+
+    fn fibxels_with(c: usize, lyot_modes: &[Field], pupil_modes: Vec<Field>) -> Self {
         Elements {
             channel: c,
-            elements: (0..ch.lyot_modes.len())
+            elements: (0..lyot_modes.len())
                 .map(|fiber| Element::Fibxel { fiber })
                 .collect(),
-            lyot_modes: ch.lyot_modes.clone(),
-            pupil_modes: ch.pupil_modes.clone(),
+            lyot_modes: lyot_modes.to_vec(),
+            pupil_modes,
         }
+    }
+
+    /// All fibxels of channel `c` as seen through `vortex` instead of the
+    /// bench's own (the other circular polarization's charge −l,
+    /// [`efc_optics::opposite_vortex`]): the same Lyot modes b, pupil-plane
+    /// adjoints Vᴴ b of `vortex` (one adjoint propagation per fiber).
+    pub fn fibxels_through(bench: &Bench, c: usize, vortex: &Vortex) -> Self {
+        let ch = &bench.channels()[c];
+        let pupil_modes = ch.lyot_modes.iter().map(|b| vortex.adjoint(b)).collect();
+        Self::fibxels_with(c, &ch.lyot_modes, pupil_modes)
     }
 
     /// Camera pixels `pixels` (row, col) of channel `c`: one adjoint vortex
@@ -143,6 +157,19 @@ impl Elements {
         actuators: &[usize],
         eps: f64,
     ) -> DMatrix<C64> {
+        self.jacobian_fd_through(bench, bench.vortex(), u, actuators, eps)
+    }
+
+    /// [`Self::jacobian_fd`] with the Lyot-plane field propagated through
+    /// `vortex` (for elements made by [`Self::fibxels_through`]).
+    pub fn jacobian_fd_through(
+        &self,
+        bench: &Bench,
+        vortex: &Vortex,
+        u: &DVector<f64>,
+        actuators: &[usize],
+        eps: f64,
+    ) -> DMatrix<C64> {
         let mut jac = DMatrix::zeros(self.len(), actuators.len());
         for (j, &a) in actuators.iter().enumerate() {
             let mut up = u.clone();
@@ -150,14 +177,10 @@ impl Elements {
             let mut um = u.clone();
             um[a] -= eps;
             let yp = self.values(
-                &bench
-                    .vortex()
-                    .forward(&bench.pupil_field(self.channel, &bench.dm().surface(&up))),
+                &vortex.forward(&bench.pupil_field(self.channel, &bench.dm().surface(&up))),
             );
             let ym = self.values(
-                &bench
-                    .vortex()
-                    .forward(&bench.pupil_field(self.channel, &bench.dm().surface(&um))),
+                &vortex.forward(&bench.pupil_field(self.channel, &bench.dm().surface(&um))),
             );
             for r in 0..self.len() {
                 jac[(r, j)] = (yp[r] - ym[r]) / (2.0 * eps);

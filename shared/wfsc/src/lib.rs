@@ -24,6 +24,7 @@
 
 pub mod efc;
 pub mod ekf;
+pub mod ekf_pol;
 pub mod engine;
 pub mod estimator;
 pub mod jacobian;

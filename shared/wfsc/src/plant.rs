@@ -42,13 +42,14 @@ pub struct PlantParams {
     #[serde(default)]
     pub camera: Option<CameraNoise>,
     /// Vortex leakage: intensity fraction of the beam that passes the mask
-    /// unmodulated (retardance error). efc-plant only; `efcctl simulate`
-    /// does not model it.
+    /// unmodulated (retardance error) [fraction]; efc-plant and the
+    /// in-process truth ([`crate::sim::Simulation`]) model it alike.
     #[serde(default)]
     pub vortex_leakage: f64,
     /// Fraction of the light in the other circular polarization, which sees
     /// the opposite vortex charge: 0 = one polarization only (filtered), 0.5 =
-    /// unpolarized. efc-plant only.
+    /// unpolarized [fraction]; efc-plant and the in-process truth model it
+    /// alike (the model's own is `[control] opposite_polarization`).
     #[serde(default)]
     pub opposite_polarization: f64,
 }

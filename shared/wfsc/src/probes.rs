@@ -73,6 +73,44 @@ pub fn fiber_probes(
         .collect()
 }
 
+/// Offset [λ0/D, cycles/D] of the two probe frequencies of
+/// [`polarization_probes`] from the fiber, across the line from the axis
+/// to the fiber.
+pub const POLARIZATION_PROBE_OFFSET: f64 = 0.5;
+
+/// Unit-peak fiber probes that tell the two circular polarizations apart
+/// (`pairs` even, one per pair, over all actuators, nonzero on
+/// `controlled`): half of them sinusoids at the frequency `freq` + δ n̂,
+/// half at `freq` − δ n̂ (n̂ ⊥ `freq`, δ = [`POLARIZATION_PROBE_OFFSET`]),
+/// each half with the phases p·π/(P/2). A speckle at azimuth θ behind a
+/// charge-l vortex takes the phase e^{ilθ} and behind charge −l e^{−ilθ},
+/// so the two speckles' responses in the two polarizations differ in
+/// phase by ≈ 2l·δ/|f| (1 rad for l = 4 at 4 λ0/D): the probes' measurement
+/// rows span the four real unknowns of x₊ and x₋, which probes at the
+/// fiber's own frequency alone (θ = 0, both responses alike) do not.
+pub fn polarization_probes(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    freq: [f64; 2],
+    pairs: usize,
+) -> Vec<DVector<f64>> {
+    let r = freq[0].hypot(freq[1]);
+    let n = if r > 0.0 {
+        [-freq[1] / r, freq[0] / r]
+    } else {
+        [0.0, 1.0]
+    };
+    let d = POLARIZATION_PROBE_OFFSET;
+    let half = (pairs / 2).max(1);
+    [1.0, -1.0]
+        .iter()
+        .flat_map(|side| {
+            let f = [freq[0] + side * d * n[0], freq[1] + side * d * n[1]];
+            fiber_probes(positions, controlled, f, half)
+        })
+        .collect()
+}
+
 /// Unit-peak FALCO-style pixel probes (one per pair) lighting a `width` λ0/D
 /// square centred on `center` [λ0/D].
 pub fn pixel_probes(

@@ -8,12 +8,22 @@
 //! pairwise probing measured on the truth, one spectral channel per control
 //! wavelength, as a spectrograph behind the fiber or a filtered camera gives);
 //! compute the EFC update; clip to the stroke limits; apply.
+//!
+//! The truth has the lab's two limits that `[plant]` sets, exactly as
+//! efc-plant computes them (the same pupil-plane modes,
+//! [`efc_optics::polarized_modes`]): vortex leakage ε (a coherent √ε E in
+//! the Lyot plane) and the fraction η of the light in the other circular
+//! polarization, which sees the vortex of charge −l; the detectors read
+//! I = (1−η)|x₊|² + η|x₋|². (The camera figures of the records — pixel
+//! aperture and disc NI — are of the first polarization without leakage;
+//! the SMF NI and every reading the loop takes have both.)
 
 use crate::efc::EfcError;
 use crate::ekf::{
     EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, nominal_variance,
     probe_amplitude,
 };
+use crate::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
 use crate::engine::{Linearization, LoopModel};
 use crate::estimator::{
     Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
@@ -28,6 +38,7 @@ use efc_optics::report::{Figures, report_at_floor};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
     Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, LinearOperator, ParamError,
+    Vortex, opposite_vortex, polarized_modes,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -142,6 +153,18 @@ pub struct ControlParams {
     pub jacobian_file: Option<String>,
     /// Pairwise probing settings.
     pub probes: ProbeParams,
+    /// The model's fraction η of the light in the other circular
+    /// polarization [fraction, 0 ≤ η ≤ 0.5], which sees the vortex's
+    /// opposite charge −l (½ for unpolarized light, small behind circular
+    /// polarizers). 0 (the default): the model has one polarization. With
+    /// η > 0 the model has a second Jacobian G₋ (fiber mode only), the
+    /// estimate carries both fields (the EKF or the perfect estimator;
+    /// pairwise probing is single-polarization and refuses it), EFC nulls
+    /// the total I = (1−η)|x₊|² + η|x₋|², and `probes.pairs` must be 4 or
+    /// 6 (half the probes a little above the fiber, half below, so that the
+    /// two fields respond differently).
+    #[serde(default)]
+    pub opposite_polarization: f64,
 }
 
 impl ControlParams {
@@ -195,8 +218,26 @@ impl ControlParams {
                 format!("actuator {k} does not exist ({n_actuators} actuators)"),
             ));
         }
+        let eta = self.opposite_polarization;
+        if !(eta.is_finite() && (0.0..=0.5).contains(&eta)) {
+            return Err(ParamError::new(
+                "opposite_polarization",
+                format!("must be in [0, 0.5] (a fraction of the light), got {eta}"),
+            ));
+        }
         let p = &self.probes;
-        if !(2..=3).contains(&p.pairs) {
+        if eta > 0.0 {
+            if p.pairs != 4 && p.pairs != 6 {
+                return Err(ParamError::new(
+                    "probes.pairs",
+                    format!(
+                        "must be 4 or 6 with opposite_polarization > 0 (two fields need probes \
+                         of two spatial frequencies, half each), got {}",
+                        p.pairs
+                    ),
+                ));
+            }
+        } else if !(2..=3).contains(&p.pairs) {
             return Err(ParamError::new(
                 "probes.pairs",
                 format!("must be 2 or 3, got {}", p.pairs),
@@ -251,6 +292,9 @@ pub enum SimError {
     /// The EKF refused an input.
     #[error(transparent)]
     Ekf(#[from] EkfError),
+    /// Pupil-plane modes do not fit their bench (a bug, not an input).
+    #[error(transparent)]
+    Floor(#[from] efc_optics::FloorError),
 }
 
 /// Everything a run needs besides the benches.
@@ -281,7 +325,9 @@ pub struct IterationRecord {
     pub band: Figures,
     /// DM surface statistics within the pupil.
     pub dm: DmStats,
-    /// Relative error of the estimate used at this iteration (NaN when none).
+    /// Relative error of the estimate used at this iteration (NaN when
+    /// none); with two polarizations in the model, of the stacked
+    /// [√(1−η) x₊, √η x₋] (η the model's).
     pub estimate_error: f64,
     /// log10reg used for this iteration's step.
     pub log10reg: f64,
@@ -294,6 +340,37 @@ pub struct IterationRecord {
     /// Worst condition number of H over the elements (1 for perfect; for
     /// the EKF, of the posterior field covariance).
     pub worst_condition: f64,
+}
+
+/// The truth's lab limits (`[plant]`): see the module doc.
+struct TruthLimits {
+    /// Fraction η of the light in the other circular polarization.
+    eta: f64,
+    /// Vortex leakage ε (intensity fraction).
+    leakage: f64,
+    /// The vortex of charge −l (η > 0).
+    opposite: Option<Vortex>,
+}
+
+impl TruthLimits {
+    /// Whether the truth differs from a single-polarization, leak-free one.
+    fn any(&self) -> bool {
+        self.eta > 0.0 || self.leakage > 0.0
+    }
+}
+
+/// The detected powers (1−η)|x₊|² + η|x₋|² of fibxel or pixel values `x`
+/// [√power]: with η > 0, `x` holds every x₊ then every x₋; with η = 0 the
+/// |x|² of each.
+fn detected_powers(x: &[C64], eta: f64) -> Vec<f64> {
+    if eta > 0.0 {
+        let n = x.len() / 2;
+        (0..n)
+            .map(|i| (1.0 - eta) * x[i].norm_sqr() + eta * x[n + i].norm_sqr())
+            .collect()
+    } else {
+        x.iter().map(|v| v.norm_sqr()).collect()
+    }
 }
 
 /// A closed-loop simulation (see the module doc).
@@ -311,6 +388,13 @@ pub struct Simulation {
     truth_floor: Option<FiberFloor>,
     /// The truth's fibxels at the evaluation wavelengths (for the records).
     eval_floor: FiberFloor,
+    /// The truth's leakage and other polarization.
+    limits: TruthLimits,
+    /// With leakage or η > 0, the truth's fibxels at the evaluation
+    /// wavelengths with both (every fiber's x₊, then its x₋).
+    eval_limits_floor: Option<FiberFloor>,
+    /// The two-polarization EKF per control channel (the model's η > 0).
+    ekf_pol: Vec<PolEkf>,
     /// Current DM command [m] (all actuators).
     pub command: DVector<f64>,
     /// The EKF's settings ([`EstimatorKind::Ekf`]).
@@ -338,6 +422,17 @@ impl Simulation {
         settings: SimSettings,
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
+        if settings.control.opposite_polarization > 0.0
+            && settings.estimator == EstimatorKind::Pairwise
+        {
+            return Err(ParamError::new(
+                "control.opposite_polarization",
+                "pairwise probing estimates one polarization (its pairs solve the two real \
+                 unknowns of one field); estimate both with the EKF (`--estimator ekf`, \
+                 `[estimator] kind = \"ekf\"`) or set it to 0",
+            )
+            .into());
+        }
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -369,8 +464,30 @@ impl Simulation {
                 Mode::Pixel => Elements::pixel_readout(&truth_ctrl, c, &dark_hole),
             })
             .collect();
-        let truth_floor = (settings.mode == Mode::Fiber).then(|| FiberFloor::new(&truth_ctrl));
+        let eta = settings.plant.opposite_polarization;
+        let limits = TruthLimits {
+            eta,
+            leakage: settings.plant.vortex_leakage,
+            opposite: (eta > 0.0).then(|| opposite_vortex(&truth_eval)),
+        };
+        // The pupil-plane modes with the limits, as efc-plant builds them.
+        let limited_floor = |bench: &Bench| {
+            FiberFloor::from_modes(
+                bench,
+                &polarized_modes(bench, limits.opposite.as_ref(), limits.leakage),
+            )
+        };
+        let truth_floor = match settings.mode {
+            Mode::Fiber if limits.any() => Some(limited_floor(&truth_ctrl)?),
+            Mode::Fiber => Some(FiberFloor::new(&truth_ctrl)),
+            Mode::Pixel => None,
+        };
         let eval_floor = FiberFloor::new(&truth_eval);
+        let eval_limits_floor = if limits.any() {
+            Some(limited_floor(&truth_eval)?)
+        } else {
+            None
+        };
         Ok(Simulation {
             command: DVector::zeros(n_act),
             engine,
@@ -382,6 +499,9 @@ impl Simulation {
             truth_elements,
             truth_floor,
             eval_floor,
+            limits,
+            eval_limits_floor,
+            ekf_pol: Vec::new(),
             ekf_params: EkfParams::default(),
             ekf: Vec::new(),
             ekf_resets: 0,
@@ -433,19 +553,56 @@ impl Simulation {
         self.truth_eval.dm().surface(&u.component_mul(&self.gains))
     }
 
-    /// Noiseless truth element values at control channel `c` for command `u`
-    /// (fibxels from the pupil-plane modes, pixels by a propagation).
+    /// Noiseless truth element values x₊ at control channel `c` for
+    /// command `u` (fibxels from the pupil-plane modes, pixels by a
+    /// propagation; with the truth's leakage).
     pub fn truth_values(&self, c: usize, u: &DVector<f64>) -> Vec<C64> {
+        self.truth_fields(c, u).0
+    }
+
+    /// The truth's element values of both polarizations at control channel
+    /// `c` for command `u` [√power]: x₊ and, when `[plant]
+    /// opposite_polarization` > 0, x₋ (through the vortex of charge −l),
+    /// each with the leakage.
+    pub fn truth_fields(&self, c: usize, u: &DVector<f64>) -> (Vec<C64>, Option<Vec<C64>>) {
         let surface = self.true_surface(u);
-        if let Some(x) = self
+        if let Some(mut x) = self
             .truth_floor
             .as_ref()
             .and_then(|f| f.channel_values(c, &surface, [0.0, 0.0]))
         {
-            return x;
+            if self.limits.eta > 0.0 {
+                let minus = x.split_off(x.len() / 2);
+                return (x, Some(minus));
+            }
+            return (x, None);
         }
         let e = self.truth_ctrl.pupil_field(c, &surface);
-        self.truth_elements[c].values(&self.truth_ctrl.vortex().forward(&e))
+        let (a, b) = (
+            (1.0 - self.limits.leakage).sqrt(),
+            self.limits.leakage.sqrt(),
+        );
+        let through = |v: &Vortex| {
+            let mut lyot = v.forward(&e);
+            if self.limits.leakage > 0.0 {
+                lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
+            }
+            self.truth_elements[c].values(&lyot)
+        };
+        let plus = through(self.truth_ctrl.vortex());
+        (plus, self.limits.opposite.as_ref().map(through))
+    }
+
+    /// The truth's detected element powers (1−η)|x₊|² + η|x₋|² at control
+    /// channel `c` for command `u` [truth power units, noiseless].
+    pub fn truth_powers(&self, c: usize, u: &DVector<f64>) -> Vec<f64> {
+        match self.truth_fields(c, u) {
+            (plus, None) => plus.iter().map(|y| y.norm_sqr()).collect(),
+            (mut plus, Some(minus)) => {
+                plus.extend(minus);
+                detected_powers(&plus, self.limits.eta)
+            }
+        }
     }
 
     /// Normalisation of an element's intensity on `bench` at channel `c`
@@ -464,12 +621,12 @@ impl Simulation {
         self.states += 1;
         let truth_norm = self.norm(&self.truth_ctrl, c);
         let model_norm = self.engine.norm(c);
-        let values = self.truth_values(c, u);
+        let powers = self.truth_powers(c, u);
         let mut saturated = false;
-        values
+        powers
             .iter()
-            .map(|y| {
-                let ni = y.norm_sqr() / truth_norm;
+            .map(|p| {
+                let ni = p / truth_norm;
                 let noisy = match (
                     self.settings.mode,
                     &self.settings.plant.photodiode,
@@ -487,11 +644,34 @@ impl Simulation {
     fn figures(&self) -> (Vec<(f64, Figures)>, Figures) {
         // The SMF NI as the simulated bench computes it (efc-plant), so
         // that the loop in one process and over the bus agree to the bit.
-        let r = report_at_floor(
-            &self.truth_eval,
-            &self.eval_floor,
-            &self.true_surface(&self.command),
-        );
+        let surface = self.true_surface(&self.command);
+        let mut r = report_at_floor(&self.truth_eval, &self.eval_floor, &surface);
+        if let Some(f) = &self.eval_limits_floor {
+            // Both polarizations and the leakage, as efc-plant's fiber powers.
+            for (c, (ch, rep)) in self
+                .truth_eval
+                .channels()
+                .iter()
+                .zip(&mut r.channels)
+                .enumerate()
+            {
+                if let Some(x) = f.channel_values(c, &surface, [0.0, 0.0]) {
+                    rep.figures.smf_ni = detected_powers(&x, self.limits.eta)
+                        .iter()
+                        .map(|p| p / ch.p0)
+                        .collect();
+                }
+            }
+            let n = r.band.smf_ni.len();
+            r.band.smf_ni = (0..n)
+                .map(|i| {
+                    r.channels
+                        .iter()
+                        .map(|c| c.weight * c.figures.smf_ni[i])
+                        .sum()
+                })
+                .collect();
+        }
         let per = r
             .channels
             .into_iter()
@@ -680,6 +860,77 @@ impl Simulation {
         Ok((e.field, amplitude, worst))
     }
 
+    /// The two-polarization EKF estimate at channel `c` (Jacobian blocks
+    /// `g` = G₊ and `gm` = G₋), as [`Self::ekf_estimate`]
+    /// with [`PolEkf`]: the unprobed reading, then every probe pair, each
+    /// as one pair difference (whose probe intensity |r|² and its modelled
+    /// error cancel), in every iteration.
+    /// Returns (x̂₊, x̂₋, amplitude [m], worst condition of the 4 × 4 field
+    /// covariance).
+    fn ekf_pol_estimate(
+        &mut self,
+        c: usize,
+        g: &DMatrix<C64>,
+        gm: &DMatrix<C64>,
+    ) -> Result<(Vec<C64>, Vec<C64>, f64, f64), SimError> {
+        let norm = self.engine.norm(c);
+        let eta = self.engine.eta();
+        let u0 = self.command.clone();
+        let i0 = self.measure(c, &u0);
+        let priors = pol_loop_priors(&self.ekf_params, &i0, norm);
+        if self.ekf_pol.len() <= c {
+            self.ekf_pol
+                .push(PolEkf::new(self.ekf_params.clone(), eta, priors)?);
+            self.ekf_fresh.push(true);
+        } else {
+            self.ekf_pol[c].set_priors(priors)?;
+        }
+        let (var0, sat0) = self.reading_variance(c, &i0);
+        let flags = |saturated| ReadingFlags {
+            saturated,
+            incomplete: false,
+        };
+        let res = self.ekf_pol[c].update_reading(None, &i0, &var0, flags(sat0));
+        self.ekf_outcome(c, res)?;
+        let unit = self.engine.unit_responses(g);
+        let unit_m = self.engine.unit_responses(gm);
+        // Every pair, every iteration: the other field's signal in a pair
+        // difference is η|x₋||r| against the reading's shot noise √|r|²,
+        // a signal-to-noise ratio of ≈ √(electrons at P0) η|x₋| per pair
+        // (≈ 2 behind the shipped polarizers), so x₋ needs many pairs.
+        let pairs: Vec<usize> = (0..unit.len()).collect();
+        let noise_sd: Vec<f64> = var0.iter().map(|v| v.sqrt()).collect();
+        let mut amplitude = 0.0f64;
+        for k in pairs {
+            let p = &self.settings.control.probes;
+            let a = pol_probe_amplitude(
+                self.ekf_pol[c].covariances(),
+                (&unit[k], &unit_m[k]),
+                &noise_sd,
+                p.intensity_ratio,
+                eta,
+            );
+            let a = p.clamp_amplitude_m(a);
+            amplitude = amplitude.max(a);
+            let shape = self.engine.shapes()[k].clone();
+            let rp: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
+            let rm: Vec<C64> = unit_m[k].iter().map(|v| v * a).collect();
+            let plus = self.measure(c, &(&u0 + &shape * a));
+            let minus = self.measure(c, &(&u0 - &shape * a));
+            let (vp, sp) = self.reading_variance(c, &plus);
+            let (vm, sm) = self.reading_variance(c, &minus);
+            let res = self.ekf_pol[c].update_pair_difference(
+                (&rp, &rm),
+                (&plus, &vp),
+                (&minus, &vm),
+                flags(sp || sm),
+            );
+            self.ekf_outcome(c, res)?;
+        }
+        let (xp, xm) = self.ekf_pol[c].fields();
+        Ok((xp, xm, amplitude, self.ekf_pol[c].worst_condition()))
+    }
+
     /// Run the loop; `on_iteration` sees each record as it is made. The last
     /// record is the state after the final correction.
     pub fn run(
@@ -721,10 +972,34 @@ impl Simulation {
             // Estimate, channel by channel.
             let mut xhat = Vec::new();
             let mut truth = Vec::new();
+            // With two polarizations in the model: the x₋ of every channel,
+            // stacked after every channel's x₊.
+            let (mut xhat_m, mut truth_m) = (Vec::new(), Vec::new());
+            let two = self.engine.polarizations() == 2;
             let mut worst = 1.0f64;
             for (c, g) in l.blocks.iter().enumerate() {
                 let u = self.command.clone();
-                let t = self.truth_values(c, &u);
+                let (t, tm) = self.truth_fields(c, &u);
+                if two {
+                    // A truth without the other polarization's light still
+                    // has its field; it is not read (no light): 0.
+                    let tm = tm.unwrap_or_else(|| vec![C64::new(0.0, 0.0); t.len()]);
+                    let (xp, xm) = match self.settings.estimator {
+                        EstimatorKind::Ekf => {
+                            let (xp, xm, a, w) = self.ekf_pol_estimate(c, g, &l.minus[c])?;
+                            rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
+                            worst = worst.max(w);
+                            (xp, xm)
+                        }
+                        // Pairwise is refused with two polarizations (new()).
+                        _ => (t.clone(), tm.clone()),
+                    };
+                    xhat.extend(xp);
+                    xhat_m.extend(xm);
+                    truth.extend(t);
+                    truth_m.extend(tm);
+                    continue;
+                }
                 let x = match self.settings.estimator {
                     EstimatorKind::Perfect => {
                         let mut est = PerfectEstimator::default();
@@ -749,7 +1024,21 @@ impl Simulation {
                 truth.extend(t);
             }
             rec.worst_condition = worst;
-            rec.estimate_error = estimate_error(&xhat, &truth);
+            if two {
+                let eta = self.engine.eta();
+                let (a, b) = ((1.0 - eta).sqrt(), eta.sqrt());
+                let weigh = |p: &[C64], m: &[C64]| -> Vec<C64> {
+                    p.iter()
+                        .map(|v| v * a)
+                        .chain(m.iter().map(|v| v * b))
+                        .collect()
+                };
+                rec.estimate_error =
+                    estimate_error(&weigh(&xhat, &xhat_m), &weigh(&truth, &truth_m));
+                xhat.extend(xhat_m);
+            } else {
+                rec.estimate_error = estimate_error(&xhat, &truth);
+            }
             // Regularisation (schedule or model search), gain, stroke clip.
             let up = self.engine.control_step(&mut l, &self.command, &xhat, it)?;
             rec.log10reg = up.log10reg;
@@ -765,6 +1054,9 @@ impl Simulation {
                     .collect();
                 for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
                     f.predict(g, &du)?;
+                }
+                for ((f, g), gm) in self.ekf_pol.iter_mut().zip(&l.blocks).zip(&l.minus) {
+                    f.predict(g, gm, &du)?;
                 }
             }
             self.command = up.command;

@@ -114,12 +114,6 @@ fn converges_to_the_truth_on_a_noiseless_plant() {
     assert_eq!(f.resets(), 0);
 }
 
-/// χ² quantile by Wilson–Hilferty (accurate to < 1e-3 relative for k ≥ 100).
-fn chi2_quantile(k: f64, z: f64) -> f64 {
-    let a = 2.0 / (9.0 * k);
-    k * (1.0 - a + z * a.sqrt()).powi(3)
-}
-
 /// NEES over 300 seeded runs: the truth drawn from the prior, each reading's
 /// noise from its stated variance R, a prediction with actuator errors drawn
 /// from σ_u and the gain fraction between rounds of readings. The sum of the

@@ -1,7 +1,8 @@
 //! The loop's fibxel evaluations without a propagation: the model's
 //! (`LoopModel::element_values`, used by `model_cost`) and the truth's
-//! (`Simulation::truth_values`) in fiber mode equal the propagated fibxels
-//! on the shipped bench and `[plant]`, broad band, N = 64.
+//! (`Simulation::truth_values`, with the plant's vortex leakage ε: the
+//! Lyot field √(1−ε) V E + √ε E) in fiber mode equal the propagated
+//! fibxels on the shipped bench and `[plant]`, broad band, N = 64.
 
 use crate::common;
 use common::*;
@@ -36,8 +37,13 @@ fn fiber_mode_values_equal_propagation() {
         for c in 0..band.wavelengths_m.len() {
             let slow = Elements::fibxels(bench, c)
                 .values(&bench.vortex().forward(&bench.pupil_field(c, &surface)));
-            let truth_slow = Elements::fibxels(truth, c)
-                .values(&truth.vortex().forward(&truth.pupil_field(c, &true_surface)));
+            let e = truth.pupil_field(c, &true_surface);
+            let mut lyot = truth.vortex().forward(&e);
+            let eps = plant().vortex_leakage;
+            assert!(eps > 0.0);
+            let (a, b) = ((1.0 - eps).sqrt(), eps.sqrt());
+            lyot.data.zip_apply(&e.data, |l, p| *l = *l * a + p * b);
+            let truth_slow = Elements::fibxels(truth, c).values(&lyot);
             let pairs = [
                 (model.element_values(c, &surface), slow),
                 (sim.truth_values(c, &u), truth_slow),

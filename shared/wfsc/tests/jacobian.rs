@@ -7,20 +7,6 @@ use efc_optics::{Band, Bench};
 use efc_wfsc::jacobian::{Elements, pixels_in_disc};
 use nalgebra::{DMatrix, DVector};
 
-fn max_rel_error(an: &DMatrix<efc_optics::C64>, fd: &DMatrix<efc_optics::C64>) -> f64 {
-    // Relative to the largest entry of each row (an entry of a row can be ~0).
-    (0..an.nrows())
-        .map(|r| {
-            let scale = an.row(r).iter().map(|v| v.norm()).fold(0.0, f64::max);
-            an.row(r)
-                .iter()
-                .zip(fd.row(r).iter())
-                .map(|(a, f)| (a - f).norm() / scale)
-                .fold(0.0, f64::max)
-        })
-        .fold(0.0, f64::max)
-}
-
 fn check(bench: &Bench, pixels: bool) {
     let mut rng = efc_optics::rng::SeededRng::new(4);
     let u = DVector::from_fn(144, |_, _| 1e-9 * rng.normal());

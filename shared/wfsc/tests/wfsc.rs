@@ -12,5 +12,7 @@ mod floor;
 mod in_process_loop;
 #[path = "jacobian.rs"]
 mod jacobian;
+#[path = "polarization.rs"]
+mod polarization;
 #[path = "studies.rs"]
 mod studies;

@@ -51,3 +51,29 @@ pub fn settings(
         seed: 1,
     }
 }
+
+/// χ² quantile by Wilson–Hilferty (accurate to < 1e-3 relative for k ≥ 100).
+#[allow(dead_code)]
+pub fn chi2_quantile(k: f64, z: f64) -> f64 {
+    let a = 2.0 / (9.0 * k);
+    k * (1.0 - a + z * a.sqrt()).powi(3)
+}
+
+/// The largest difference of two Jacobians relative to the largest entry
+/// of each row of `an` (an entry of a row can be ~0).
+#[allow(dead_code)]
+pub fn max_rel_error(
+    an: &nalgebra::DMatrix<efc_optics::C64>,
+    fd: &nalgebra::DMatrix<efc_optics::C64>,
+) -> f64 {
+    (0..an.nrows())
+        .map(|r| {
+            let scale = an.row(r).iter().map(|v| v.norm()).fold(0.0, f64::max);
+            an.row(r)
+                .iter()
+                .zip(fd.row(r).iter())
+                .map(|(a, f)| (a - f).norm() / scale)
+                .fold(0.0, f64::max)
+        })
+        .fold(0.0, f64::max)
+}
