@@ -3,8 +3,10 @@
 //! unprobed state and every pair in its first iteration, then the unprobed
 //! state and one pair, 3 states an iteration), in the in-process
 //! loop with the configuration's `[plant]` (its photodiode noise, gain
-//! errors, Lyot shift and fiber offset), monochromatic fiber EFC at λ0, the
-//! same seeds for both.
+//! errors, Lyot shift and fiber offset; its vortex leakage and other
+//! polarization set to 0, so that the estimators are compared below the
+//! ≈ 7e-7 floor those set for a one-polarization model), monochromatic
+//! fiber EFC at λ0, the same seeds for both.
 //!
 //! Each row is a number of DM states S; a column is the SMF NI of the truth
 //! at the last iteration whose estimates measured at most S states, as the
@@ -75,9 +77,11 @@ fn run() -> Result<(), String> {
     let control: ControlParams = get("control")?
         .try_into()
         .map_err(|e| format!("[control]: {e}"))?;
-    let plant: PlantParams = get("plant")?
+    let mut plant: PlantParams = get("plant")?
         .try_into()
         .map_err(|e| format!("[plant]: {e}"))?;
+    plant.vortex_leakage = 0.0;
+    plant.opposite_polarization = 0.0;
     let per_pw = 1 + 2 * control.probes.pairs;
     let mut pw = Vec::new();
     let mut ekf = Vec::new();
