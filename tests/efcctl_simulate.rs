@@ -37,19 +37,40 @@ fn column(csv: &str, name: &str) -> Vec<f64> {
         .collect()
 }
 
-/// The default (noisy, mismatched) plant: fiber EFC with pairwise probing
-/// lowers the SMF NI by more than 1e5× in 4 iterations (measured 4.0e5×:
-/// 1.37e-4 → 3.4e-10, where the shipped photodiode noise stalls it), the run
-/// directory has every product, and the pixel-aperture NI, which fiber EFC
-/// does not dig, stays more than 1e5× above the SMF NI (measured 5.2e5×).
+/// The shipped config without the lab's limits (`[plant]` vortex_leakage
+/// and opposite_polarization 0, which floor a one-polarization model at
+/// ≈ 7e-7), written into `dir`.
+fn cfg_without_limits(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(cfg()).unwrap();
+    let (leak, pol) = (
+        "vortex_leakage = 0.0015\n",
+        "opposite_polarization = 0.005\n",
+    );
+    assert!(text.contains(leak) && text.contains(pol));
+    let text = text
+        .replace(leak, "vortex_leakage = 0.0\n")
+        .replace(pol, "opposite_polarization = 0.0\n");
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("hcst-t-without-limits.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The default (noisy, mismatched) plant without the lab's limits: fiber
+/// EFC with pairwise probing lowers the SMF NI by more than 1e5× in 4
+/// iterations (measured 4.0e5×: 1.37e-4 → 3.4e-10, where the shipped
+/// photodiode noise stalls it), the run directory has every product, and
+/// the pixel-aperture NI, which fiber EFC does not dig, stays more than
+/// 1e5× above the SMF NI (measured 5.2e5×).
 #[test]
 fn closed_loop_writes_products_and_converges() {
     let out = scratch("loop");
+    let config = cfg_without_limits(&scratch("loop-config"));
     let st = efcctl()
         .args([
             "simulate",
             "--config",
-            cfg().to_str().unwrap(),
+            config.to_str().unwrap(),
             "--iterations",
             "4",
             "--out",
@@ -88,6 +109,7 @@ fn closed_loop_writes_products_and_converges() {
     let (dm, _) = efc_io::fits::read(&out.join("dm.fits")).unwrap();
     assert!(dm.data.iter().all(|v| v.is_finite()) && dm.data.iter().any(|v| v.abs() > 1e-3));
     std::fs::remove_dir_all(&out).unwrap();
+    std::fs::remove_dir_all(config.parent().unwrap()).unwrap();
 }
 
 #[test]

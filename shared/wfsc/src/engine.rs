@@ -176,7 +176,8 @@ impl LoopModel {
         self.opposite.as_ref().map_or(0.0, |o| o.eta)
     }
 
-    /// Whether the model has the other polarization (η > 0).
+    /// The number of circular polarizations the model has: 2 with η > 0,
+    /// else 1.
     pub fn polarizations(&self) -> usize {
         if self.opposite.is_some() { 2 } else { 1 }
     }
