@@ -4,7 +4,8 @@
 
 For each seed s (the loop's noise and gain errors, and the drift's walk):
 an EKF dig of DIG iterations on the static bench of the configuration
-(default config/hcst-t.toml, its [plant] unchanged), then
+(default config/hcst-t.toml, its [plant] without vortex leakage and the
+other polarization, which a one-polarization model cannot null), then
 
 * the static floor F: the SMF NI the EKF hold (one probe an iteration) keeps
   with [plant.drift] off, geometric mean over M maintenance iterations;
@@ -42,10 +43,13 @@ def main():
     tmp = tempfile.mkdtemp(prefix='drift_hold.')
 
     def cfg(z, f, seed):
-        s = base
+        # Without the lab's two limits (vortex leakage, the other
+        # polarization): the maintenance loop's model knows one polarization,
+        # with which the shipped limits floor the loop at ~7e-7.
+        s = re.sub(r'^(vortex_leakage|opposite_polarization) = .*$', r'\1 = 0.0', base, flags=re.M)
         if z > 0 or f > 0:
             s = block.sub(f'[plant.drift]\nseed = {seed}\nzernike_modes = [2, 3, 4, 5, 6, 7, 8, 9, 10, 11]\n'
-                          f'zernike_step_nm = {z}\nfiber_step_lam0_d = {f}\n', base)
+                          f'zernike_step_nm = {z}\nfiber_step_lam0_d = {f}\n', s)
         p = os.path.join(tmp, f'c_{z}_{f}_{seed}.toml')
         open(p, 'w').write(s)
         return p

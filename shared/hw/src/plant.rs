@@ -36,6 +36,7 @@
 use efc_optics::rng::SeededRng;
 use efc_optics::{
     Band, Bench, BenchParams, C64, FiberFloor, Field, FloorError, LinearOperator, Vortex,
+    opposite_vortex, polarized_modes, polarized_modes_of,
 };
 use efc_wfsc::drift::{Drift, displaced_lyot_modes};
 use efc_wfsc::plant::PlantParams;
@@ -85,44 +86,6 @@ pub struct Plant {
     drift: Option<Drift>,
 }
 
-/// The pupil-plane modes of the plant's fibxels at every wavelength (see
-/// the module doc): √(1−ε) V_lᴴ b_f + √ε b_f for each fiber f, then the same
-/// with V_−l when `opposite` is given; `moved`: the Lyot modes b of the
-/// fibers moved by the drift, per channel (none: the bench's own).
-fn fiber_modes(
-    truth: &Bench,
-    opposite: Option<&Vortex>,
-    leakage: f64,
-    moved: Option<&[Vec<Field>]>,
-) -> Vec<Vec<Field>> {
-    let (a, b) = ((1.0 - leakage).sqrt(), leakage.sqrt());
-    let leaky = |mut m: Field, lyot: &Field| {
-        if leakage > 0.0 {
-            m.data.zip_apply(&lyot.data, |v, l| *v = *v * a + l * b);
-        }
-        m
-    };
-    truth
-        .channels()
-        .iter()
-        .enumerate()
-        .map(|(c, ch)| {
-            let (pupil, lyot): (Vec<Field>, &[Field]) = match moved {
-                Some(b) => (
-                    b[c].iter().map(|l| truth.vortex().adjoint(l)).collect(),
-                    &b[c],
-                ),
-                None => (ch.pupil_modes.clone(), &ch.lyot_modes),
-            };
-            let plus = pupil.into_iter().zip(lyot).map(|(m, l)| leaky(m, l));
-            let minus = opposite
-                .into_iter()
-                .flat_map(|v| lyot.iter().map(move |l| leaky(v.adjoint(l), l)));
-            plus.chain(minus).collect()
-        })
-        .collect()
-}
-
 impl Plant {
     /// The truth for the `model` optics, evaluated over `band`, with the
     /// `[plant]` errors; `seed` draws the actuator gain errors exactly as
@@ -139,16 +102,13 @@ impl Plant {
         })?;
         let truth = plant.truth_bench(model, band)?;
         let eta = plant.opposite_polarization;
-        let opposite = (eta > 0.0).then(|| {
-            let mut vp = truth.params().coronagraph.vortex.clone();
-            vp.charge = -vp.charge;
-            (Vortex::new(&vp, *truth.grid()), eta)
-        });
-        let modes = fiber_modes(
+        let opposite = (eta > 0.0).then(|| (opposite_vortex(&truth), eta));
+        // The pupil-plane modes of the module doc (shared with the
+        // in-process loop's truth, efc-wfsc's `Simulation`).
+        let modes = polarized_modes(
             &truth,
             opposite.as_ref().map(|o| &o.0),
             plant.vortex_leakage,
-            None,
         );
         let floor = FiberFloor::from_modes(&truth, &modes)?;
         let gains = plant.actuator_gains(truth.dm().n_actuators(), &mut SeededRng::new(seed));
@@ -179,7 +139,7 @@ impl Plant {
         if d.step() {
             let moved = displaced_lyot_modes(&self.truth, d.fiber_offset_lam0_d());
             let opposite = self.opposite.as_ref().map(|o| &o.0);
-            let modes = fiber_modes(&self.truth, opposite, self.leakage, Some(&moved));
+            let modes = polarized_modes_of(&self.truth, opposite, self.leakage, Some(&moved));
             self.floor = FiberFloor::from_modes(&self.truth, &modes)?;
         }
         Ok(())

@@ -14,18 +14,27 @@ fn table() -> toml::Table {
 }
 
 /// After 0 to 3 steps of a walk of Noll 2–11 (1 nm rms) and of the fiber
-/// (0.02 λ0/D rms per axis), the plant's fiber power (the shipped `[plant]`
-/// without the two limits the in-process loop does not model, N = 64, λ0)
-/// equals the in-process truth's |x|²/P0 for the same seed to 1e-10
-/// relative, at a random DM state.
+/// (0.02 λ0/D rms per axis), the plant's fiber power (the shipped `[plant]`,
+/// with and without its two limits, vortex leakage and the other
+/// polarization; N = 64, λ0) equals the in-process truth's for the same seed
+/// to 1e-10 relative, at a random DM state.
 #[test]
 fn drifted_fiber_power_equals_the_in_process_truth() {
+    for limits in [false, true] {
+        drifted_equal(limits);
+    }
+}
+
+fn drifted_equal(limits: bool) {
     let t = table();
     let mut optics: BenchParams = t["optics"].clone().try_into().unwrap();
     optics.pupil_samples = 64;
     let mut plant: PlantParams = t["plant"].clone().try_into().unwrap();
-    plant.vortex_leakage = 0.0;
-    plant.opposite_polarization = 0.0;
+    if !limits {
+        plant.vortex_leakage = 0.0;
+        plant.opposite_polarization = 0.0;
+    }
+    assert_eq!(limits, plant.opposite_polarization > 0.0);
     plant.drift = Some(DriftParams {
         seed: 11,
         zernike_modes: (2..=11).collect(),
@@ -51,11 +60,11 @@ fn drifted_fiber_power_equals_the_in_process_truth() {
     let p0 = sim.truth().channels()[0].p0;
     for step in 0..=3 {
         let got = bench.fiber_power(&u, [0.0, 0.0])[0];
-        let want = sim.truth_values(0, &DVector::from_vec(u.clone()))[0].norm_sqr() / p0;
+        let want = sim.truth_powers(0, &DVector::from_vec(u.clone()))[0] / p0;
         let rel = (got - want).abs() / want;
         assert!(
             rel < 1e-10,
-            "step {step}: plant {got:e}, in process {want:e} ({rel:e})"
+            "limits {limits}, step {step}: plant {got:e}, in process {want:e} ({rel:e})"
         );
         bench.step_drift().unwrap();
         sim.step_drift().unwrap();

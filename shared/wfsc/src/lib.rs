@@ -25,6 +25,7 @@
 pub mod drift;
 pub mod efc;
 pub mod ekf;
+pub mod ekf_pol;
 pub mod engine;
 pub mod estimator;
 pub mod jacobian;

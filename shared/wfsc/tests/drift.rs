@@ -21,6 +21,17 @@ fn drift(seed: u64, zernike_step_nm: f64, fiber_step_lam0_d: f64) -> DriftParams
     }
 }
 
+/// The shipped `[plant]` without vortex leakage and the other polarization:
+/// the drift is checked against a one-polarization propagation, and the
+/// maintenance loop's model knows one polarization (with both limits the
+/// plant's drift is checked in efc-hw's `plant_drift`).
+fn without_limits() -> efc_wfsc::plant::PlantParams {
+    let mut p = plant();
+    p.vortex_leakage = 0.0;
+    p.opposite_polarization = 0.0;
+    p
+}
+
 /// After 3 steps of a walk of Noll 2–11 (1 nm rms each) and of the fiber
 /// (0.02 λ0/D rms per axis), the in-process truth's fibxel (the drift
 /// surface added to the DM's, the moved fiber's recomputed modes, no
@@ -31,7 +42,7 @@ fn drift(seed: u64, zernike_step_nm: f64, fiber_step_lam0_d: f64) -> DriftParams
 fn drifted_truth_fibxel_equals_a_propagation_of_the_drifted_bench() {
     let mono = Band::mono(635.0);
     let optics = optics(64);
-    let mut plant = plant();
+    let mut plant = without_limits();
     plant.drift = Some(drift(5, 1.0, 0.02));
     let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 1, plant.clone());
     let mut sim = Simulation::new(&optics, &mono, &mono, s).unwrap();
@@ -202,7 +213,7 @@ fn bad_drift_values_name_their_key() {
 fn maintenance_holds_the_null_with_fewer_states() {
     use efc_wfsc::sim::maintain::{HoldKind, MaintainSettings};
     let mono = Band::mono(635.0);
-    let mut plant = plant();
+    let mut plant = without_limits();
     plant.drift = Some(drift(2, 0.02, 4e-4));
     let hold = |hold: HoldKind, probes: usize| {
         let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 10, plant.clone());

@@ -25,12 +25,12 @@
 //!
 //! [`EstimatorKind::Ekf`]: super::EstimatorKind::Ekf
 
-use super::{IterationRecord, Mode, SimError, Simulation};
-use crate::drift::{Drift, displaced_floor, drift_field_variance};
+use super::{IterationRecord, Mode, SimError, Simulation, TruthLimits};
+use crate::drift::{Drift, displaced_floor, displaced_lyot_modes, drift_field_variance};
 use crate::ekf::{loop_priors, probe_amplitude};
 use crate::engine::Linearization;
 use crate::metrics::{dm_stats, estimate_error};
-use efc_optics::{C64, FiberFloor, ParamError};
+use efc_optics::{Bench, C64, FiberFloor, ParamError, polarized_modes_of};
 use nalgebra::{DMatrix, Matrix2};
 use serde::{Deserialize, Serialize};
 
@@ -108,10 +108,24 @@ impl Simulation {
         };
         if d.step() {
             let offset = d.fiber_offset_lam0_d();
-            if self.truth_floor.is_some() {
-                self.truth_floor = Some(displaced_floor(&self.truth_ctrl, offset)?);
-            }
             self.eval_floor = displaced_floor(&self.truth_eval, offset)?;
+            // With the lab's limits the truth's fibxels are those of both
+            // polarizations with the leakage (as efc-plant's).
+            let limited = |bench: &Bench, l: &TruthLimits| {
+                let moved = displaced_lyot_modes(bench, offset);
+                let modes = polarized_modes_of(bench, l.opposite.as_ref(), l.leakage, Some(&moved));
+                FiberFloor::from_modes(bench, &modes)
+            };
+            if self.limits.any() {
+                self.eval_limits_floor = Some(limited(&self.truth_eval, &self.limits)?);
+            }
+            if self.truth_floor.is_some() {
+                self.truth_floor = Some(if self.limits.any() {
+                    limited(&self.truth_ctrl, &self.limits)?
+                } else {
+                    displaced_floor(&self.truth_ctrl, offset)?
+                });
+            }
         }
         Ok(())
     }
