@@ -1098,3 +1098,58 @@ fn a_record_longer_than_its_topic_is_an_input_error_with_its_offset() {
         panic!("{why}");
     }
 }
+
+/// A configuration that gives the model the other circular polarization
+/// (valid in process, `efcctl simulate --estimator ekf`) is refused by the
+/// daemons that build the model, exit code 2 naming the key: they estimate
+/// and control one polarization.
+#[test]
+fn the_daemons_refuse_a_two_polarization_model_naming_the_key() {
+    let bus = unique_bus("pol");
+    let scratch = Scratch::new("pol");
+    let mut doc = shipped();
+    for e in [
+        set("bus.instance", bus.instance.as_str()),
+        set("bus.prefix", bus.prefix.as_str()),
+        set("control.opposite_polarization", 0.005),
+        set("control.probes.pairs", 4),
+        set("estimator.kind", "ekf"),
+    ] {
+        apply(&mut doc, &e);
+    }
+    let path = scratch.0.join("config.toml");
+    std::fs::write(&path, toml::to_string(&doc).unwrap()).unwrap();
+    efc_config::Config::load(&path).expect("the two-polarization configuration is valid");
+    for (name, exe) in [
+        ("efc-supervisor", env!("CARGO_BIN_EXE_efc-supervisor")),
+        ("efc-estimator", env!("CARGO_BIN_EXE_efc-estimator")),
+        ("efc-controller", env!("CARGO_BIN_EXE_efc-controller")),
+    ] {
+        let mut child = Command::new(exe)
+            .args(["--config", path.to_str().unwrap()])
+            .args(["--instance", &bus.instance, "--prefix", &bus.prefix])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let end = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        let status = loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                break st;
+            }
+            if std::time::Instant::now() > end {
+                let _ = child.kill();
+                let _ = child.wait();
+                panic!("{name} did not exit on a two-polarization model");
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut err).unwrap();
+        assert_eq!(status.code(), Some(2), "{name}: {status:?}\n{err}");
+        assert!(
+            err.contains("control.opposite_polarization"),
+            "{name} does not name the key:\n{err}"
+        );
+    }
+}

@@ -71,3 +71,14 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
         &config.camera,
     ))
 }
+
+/// The model kits of a configuration (efc-kit's `Kits` of [`kit_params`]).
+/// A configuration the kits refuse ([`efc_kit::KitError::Config`], naming
+/// its key) is a [`ConfigInvalid`]: the daemon exits with code 2 and is not
+/// restarted, as for any other bad configuration value.
+pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
+    efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
+        efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),
+        e => e.into(),
+    })
+}

@@ -66,7 +66,7 @@ struct Controller {
 impl Controller {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Controller, efc_runtime::Node)> {
         let (args, config) = (s.args, &s.setup.config);
-        let kits = Kits::new(&crate::kit_params(config)?)?;
+        let kits = crate::kits(config)?;
         let optics = serde_json::to_string(&config.optics)?;
         let mut lins: [Ahead<Linearization>; 2] = [Ahead::new(), Ahead::new()];
         let mut pixel_file = None;

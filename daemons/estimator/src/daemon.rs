@@ -60,7 +60,7 @@ struct Estimator {
 impl Estimator {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Estimator, Node)> {
         let config = &s.setup.config;
-        let kits = Kits::new(&crate::kit_params(config)?)?;
+        let kits = crate::kits(config)?;
         let node = s.node(efc_bus::health::periods::ESTIMATOR)?;
         let bus = &node.bus;
         let ekf = (config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf).then(|| {

@@ -29,7 +29,6 @@ use crate::DaemonArgs;
 use efc_bus::Monitor;
 use efc_bus::health::periods::{SUPERVISOR, SUPERVISOR_DEADLINE};
 use efc_bus::roster::Daemon;
-use efc_kit::Kits;
 use efc_runtime::{Node, Startup, serve};
 use efc_sequencer::health::Needs;
 use efc_sequencer::{Params, Sequencer};
@@ -50,7 +49,7 @@ pub fn main() -> std::process::ExitCode {
 
 fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(bus::Supervisor, Node)> {
     let config = &s.setup.config;
-    let kits = Kits::new(&crate::kit_params(config)?)?;
+    let kits = crate::kits(config)?;
     let node = s.node(SUPERVISOR)?;
     // What a run needs, from the roster: the daemons of the loop (the
     // camera in pixel mode only), and which of them hold its state.
