@@ -289,7 +289,7 @@ impl BusIo {
             ni_camera: s.ni_camera,
             dm_rms_m: s.dm_rms_m,
             dm_pv_m: s.dm_pv_m,
-            t_iteration_s: 0.0,
+            t_iteration_s: s.t_iteration_s,
             t_estimate_s: 0.0,
             t_control_s: 0.0,
             state: s.state,

@@ -460,11 +460,12 @@ pub struct LoopStatus {
     pub dm_rms_m: f64,
     /// DM surface peak-to-valley within the pupil [m].
     pub dm_pv_m: f64,
-    /// Wall time of the iteration [s].
+    /// Wall time since the run's previous report, the run's start for the
+    /// first (one iteration's cycle) [s].
     pub t_iteration_s: f64,
-    /// Time spent estimating [s].
+    /// Reserved: the estimator's time is not known to the supervisor; 0 [s].
     pub t_estimate_s: f64,
-    /// Time spent computing control [s].
+    /// Reserved: the controller's time is not known to the supervisor; 0 [s].
     pub t_control_s: f64,
     /// Run state (efc-supervisor's state machine, as `u32`).
     pub state: u32,

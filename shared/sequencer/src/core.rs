@@ -97,6 +97,8 @@ pub(crate) struct Core<M: Model> {
     /// DM states measured in the current run: requests answered (their
     /// reading, and their frame where one was asked for).
     measured: u64,
+    /// When the run's last report was made (or the run began).
+    last_report: Duration,
     probe_seq: u64,
     pub(crate) last_applied: Option<DmAppliedHeader>,
     pub(crate) last_control: Option<(DmChannelHeader, Vec<f64>)>,
@@ -148,6 +150,7 @@ impl<M: Model> Core<M> {
             iteration: 0,
             req_seq: 0,
             measured: 0,
+            last_report: Duration::ZERO,
             probe_seq: 0,
             last_applied: None,
             last_control: None,
@@ -255,6 +258,7 @@ impl<M: Model> Core<M> {
     /// `dm_state` (None: the newest seen).
     pub(crate) fn publish_status_of(&mut self, ni_smf: f64, ni_camera: f64, dm_state: Option<u64>) {
         let (dm_rms_m, dm_pv_m) = self.applied_stats(dm_state);
+        let now = self.now();
         self.port.act(Action::Status(StatusReport {
             iteration: self.iteration,
             state: self.state as u32,
@@ -264,7 +268,9 @@ impl<M: Model> Core<M> {
             dm_rms_m,
             dm_pv_m,
             dm_states: self.measured,
+            t_iteration_s: (now - self.last_report).as_secs_f64(),
         }));
+        self.last_report = now;
     }
 
     /// RMS and PV [m] of the DM surface of applied state `seq` (default:
@@ -553,10 +559,11 @@ impl<M: Model> Core<M> {
         Ok(h.expect("no grace"))
     }
 
-    /// The run's DM states ([`StatusReport::dm_states`]) are counted from
-    /// here on.
+    /// The run's DM states ([`StatusReport::dm_states`]) are counted, and
+    /// its reports timed ([`StatusReport::t_iteration_s`]), from here on.
     pub(crate) fn count_states_from_here(&mut self) {
         self.measured = 0;
+        self.last_report = self.now();
     }
 
     /// Sends the request of measurement `ask`; returns its sequence number.

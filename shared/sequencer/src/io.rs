@@ -175,4 +175,7 @@ pub struct StatusReport {
     /// was asked for), a retried iteration's included; the state this
     /// report's NI was measured in is counted.
     pub dm_states: u64,
+    /// Time since the run's previous report (for the first, since the run
+    /// began) [s].
+    pub t_iteration_s: f64,
 }

@@ -689,6 +689,21 @@ fn each_iterations_status_counts_the_dm_states_measured_in_its_run() {
     let want: Vec<u64> = (0..=ITS).map(|i| 1 + i * per).collect();
     assert_eq!(reported_states(&b), want);
     assert_eq!(*want.last().unwrap(), b.measures().len() as u64);
+    // Each report is timed from the one before (the first from the run's
+    // start): the times between the reports as the bench saw them.
+    let reports: Vec<(Duration, f64)> = b
+        .actions
+        .iter()
+        .filter_map(|(t, a)| match a {
+            Action::Status(s) if s.ni_smf.is_finite() => Some((*t, s.t_iteration_s)),
+            _ => None,
+        })
+        .collect();
+    assert!(reports[0].1 > 0.0 && reports[0].1 <= reports[0].0.as_secs_f64());
+    for w in reports.windows(2) {
+        let dt = (w[1].0 - w[0].0).as_secs_f64();
+        assert!((w[1].1 - dt).abs() < 1e-9, "{w:?}");
+    }
     // The next run counts from zero again: its iteration 0 reports its own
     // first measurement (this bench scripts one run's replies only, so the
     // second run is followed no further).
