@@ -664,6 +664,27 @@ impl Simulation {
             .collect()
     }
 
+    /// The record of iteration `it` as it starts (the DM states measured so
+    /// far noted for [`Self::dm_states`]): the truth's figures and the DM's
+    /// statistics now; the step's fields are filled in as the iteration runs.
+    fn start_record(&mut self, it: usize) -> IterationRecord {
+        self.states_at.push(self.states);
+        let (per_wavelength, band) = self.figures();
+        let dm = dm_stats(&self.dm_surface(&self.command), self.truth_eval.pupil());
+        IterationRecord {
+            iteration: it,
+            per_wavelength,
+            band,
+            dm,
+            estimate_error: f64::NAN,
+            log10reg: f64::NAN,
+            beta: f64::NAN,
+            clipped: 0,
+            probe_amplitude_m: 0.0,
+            worst_condition: f64::NAN,
+        }
+    }
+
     fn figures(&self) -> (Vec<(f64, Figures)>, Figures) {
         // The SMF NI as the simulated bench computes it (efc-plant), so
         // that the loop in one process and over the bus agree to the bit.
@@ -962,25 +983,10 @@ impl Simulation {
     ) -> Result<Vec<IterationRecord>, SimError> {
         let mut records = Vec::new();
         let mut lin: Option<Linearization> = None;
-        let pupil = self.truth_eval.pupil().clone();
         self.states = 0;
         self.states_at.clear();
         for it in 0..=self.settings.iterations {
-            self.states_at.push(self.states);
-            let (per_wavelength, band) = self.figures();
-            let dm = dm_stats(&self.dm_surface(&self.command), &pupil);
-            let mut rec = IterationRecord {
-                iteration: it,
-                per_wavelength,
-                band,
-                dm,
-                estimate_error: f64::NAN,
-                log10reg: f64::NAN,
-                beta: f64::NAN,
-                clipped: 0,
-                probe_amplitude_m: 0.0,
-                worst_condition: f64::NAN,
-            };
+            let mut rec = self.start_record(it);
             if it == self.settings.iterations {
                 on_iteration(&rec);
                 records.push(rec);

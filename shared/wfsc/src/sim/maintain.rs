@@ -29,7 +29,7 @@ use super::{IterationRecord, Mode, SimError, Simulation, TruthLimits};
 use crate::drift::{Drift, displaced_floor, displaced_lyot_modes, drift_field_variance};
 use crate::ekf::{loop_priors, probe_amplitude};
 use crate::engine::Linearization;
-use crate::metrics::{dm_stats, estimate_error};
+use crate::metrics::estimate_error;
 use efc_optics::{Bench, C64, FiberFloor, ParamError, polarized_modes_of};
 use nalgebra::{DMatrix, Matrix2};
 use serde::{Deserialize, Serialize};
@@ -169,26 +169,12 @@ impl Simulation {
             (HoldKind::Ekf, None) => self.model_drift_var()?,
             _ => 0.0,
         };
-        let pupil = self.truth_eval.pupil().clone();
         let first = self.settings.iterations;
         let mut lin: Option<Linearization> = None;
         let mut records = Vec::new();
         for i in 0..=m.iterations {
             let it = first + i;
-            self.states_at.push(self.states);
-            let (per_wavelength, band) = self.figures();
-            let mut rec = IterationRecord {
-                iteration: it,
-                per_wavelength,
-                band,
-                dm: dm_stats(&self.dm_surface(&self.command), &pupil),
-                estimate_error: f64::NAN,
-                log10reg: f64::NAN,
-                beta: f64::NAN,
-                clipped: 0,
-                probe_amplitude_m: 0.0,
-                worst_condition: f64::NAN,
-            };
+            let mut rec = self.start_record(it);
             if i == m.iterations {
                 on_iteration(&rec, 0);
                 records.push(rec);
