@@ -561,7 +561,7 @@ impl<M: Model> Core<M> {
 
     /// The run's DM states ([`StatusReport::dm_states`]) are counted, and
     /// its reports timed ([`StatusReport::t_iteration_s`]), from here on.
-    pub(crate) fn count_states_from_here(&mut self) {
+    pub(crate) fn begin_run_reports(&mut self) {
         self.measured = 0;
         self.last_report = self.now();
     }

@@ -170,7 +170,7 @@ impl<M: Model> Core<M> {
                 self.restarts.insert(d.name.clone(), d.restarts);
             }
         }
-        self.count_states_from_here();
+        self.begin_run_reports();
         self.prepare().await?;
         let mut command = self.starting_command();
         self.model.begin_run(self.mode);
