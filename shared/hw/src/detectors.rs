@@ -8,10 +8,13 @@ use efc_wfsc::noise::{CameraNoise, PhotodiodeNoise, poisson};
 
 /// One photodiode sample from relative power (1 = P0).
 ///
-/// `[plant.photodiode]` gives its numbers per *reading* of
+/// `[plant.photodiode]` gives its numbers per *reading* of n =
 /// `samples_per_reading` samples (as `efcctl simulate` uses them); a sample
-/// gets 1/`samples_per_reading` of the signal, dark and ADC full scale, and
-/// the full read noise (a conversion's noise, which averaging reduces).
+/// gets 1/n of the signal, the dark, the ADC full scale and the read-noise
+/// variance (read noise σ/√n), so that a reading, the sum of its n samples,
+/// has the configured photon, dark and read noise: the in-process loop's
+/// reading (`PhotodiodeNoise::variance`; only the quantisation differs, n
+/// steps of full scale/(n 2^bits) against one of full scale/2^bits).
 /// 1 ADU = one LSB of the per-sample full scale.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PhotodiodeModel {
@@ -37,7 +40,7 @@ impl PhotodiodeModel {
             Some(p) => PhotodiodeModel {
                 electrons_at_p0: p.electrons_at_p0 / n,
                 dark_e: p.dark_e / n,
-                read_noise_e: p.read_noise_e,
+                read_noise_e: p.read_noise_e / n.sqrt(),
                 full_scale_e: p.full_scale_e / n,
                 adc_bits: p.adc_bits,
                 noiseless: false,

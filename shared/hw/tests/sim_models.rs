@@ -196,15 +196,20 @@ fn tip_tilt_moves_the_psf_by_the_commanded_amount() {
     );
 }
 
-#[test]
-fn photodiode_samples_follow_the_noise_model() {
-    let noise = PhotodiodeNoise {
+/// The shipped `[plant.photodiode]` (per reading).
+fn shipped_photodiode() -> PhotodiodeNoise {
+    PhotodiodeNoise {
         electrons_at_p0: 1e9,
         read_noise_e: 10.0,
         dark_e: 100.0,
         adc_bits: 16,
         full_scale_e: 2e6,
-    };
+    }
+}
+
+#[test]
+fn photodiode_samples_follow_the_noise_model() {
+    let noise = shipped_photodiode();
     let m = PhotodiodeModel::new(Some(&noise), 100);
     let mut rng = SeededRng::new(9);
     // Signals well above the read noise (the model clips at 0 e⁻, which biases
@@ -229,6 +234,42 @@ fn photodiode_samples_follow_the_noise_model() {
             (m.relative_power(mu) - p).abs()
                 < 5.0 * (var / n as f64).sqrt() * m.electrons_per_adu() / m.electrons_at_p0 + 1e-12
         );
+        assert!(!sat);
+    }
+}
+
+/// A reading — the sum of its `samples_per_reading` samples — has the
+/// in-process loop's noise for the same `[plant.photodiode]`: photon, dark
+/// and read noise once per reading (`PhotodiodeNoise::variance`), with the
+/// quantisation of n small ADC steps instead of one large one. Analytic:
+/// var = S + D + σ² + n g²/12 [e⁻²] for S signal and D dark electrons per
+/// reading, g the per-sample step [e⁻]; checked over 20 000 readings of
+/// 100 samples to 4 % (the estimate's relative σ is √(2/20 000) = 1 %),
+/// and within 1 % of the in-process variance at 1e-5 of P0.
+#[test]
+fn a_reading_of_many_samples_has_the_in_process_readings_noise() {
+    let noise = shipped_photodiode();
+    let n = 100;
+    let m = PhotodiodeModel::new(Some(&noise), n);
+    let g = m.electrons_per_adu();
+    let mut rng = SeededRng::new(11);
+    for p in [1e-6, 1e-5] {
+        let readings = 20_000;
+        let mut sat = false;
+        let sums: Vec<f64> = (0..readings)
+            .map(|_| (0..n).map(|_| m.sample(&mut rng, p, &mut sat)).sum::<f64>() * g)
+            .collect();
+        let mu = sums.iter().sum::<f64>() / readings as f64;
+        let v = sums.iter().map(|x| (x - mu).powi(2)).sum::<f64>() / (readings - 1) as f64;
+        let want = 1e9 * p + 100.0 + 100.0 + n as f64 * g * g / 12.0;
+        assert!((v / want - 1.0).abs() < 0.04, "p {p:e}: {v} e² vs {want}");
+        let in_process = noise.variance(p) * 1e18;
+        if p >= 1e-5 {
+            assert!(
+                (want / in_process - 1.0).abs() < 0.01,
+                "{want} vs {in_process}"
+            );
+        }
         assert!(!sat);
     }
 }
