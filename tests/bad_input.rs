@@ -1100,11 +1100,11 @@ fn a_record_longer_than_its_topic_is_an_input_error_with_its_offset() {
 }
 
 /// A configuration that gives the model the other circular polarization
-/// (valid in process, `efcctl simulate --estimator ekf`) is refused by the
-/// daemons that build the model, exit code 2 naming the key: they estimate
-/// and control one polarization.
+/// and estimates with pairwise probing (which estimates one field: a
+/// valid file, refused by `efcctl simulate` too) is refused by the daemons
+/// that build the model, exit code 2 naming the key.
 #[test]
-fn the_daemons_refuse_a_two_polarization_model_naming_the_key() {
+fn the_daemons_refuse_pairwise_probing_of_a_two_polarization_model() {
     let bus = unique_bus("pol");
     let scratch = Scratch::new("pol");
     let mut doc = shipped();
@@ -1113,7 +1113,7 @@ fn the_daemons_refuse_a_two_polarization_model_naming_the_key() {
         set("bus.prefix", bus.prefix.as_str()),
         set("control.opposite_polarization", 0.005),
         set("control.probes.pairs", 4),
-        set("estimator.kind", "ekf"),
+        set("estimator.kind", "pairwise"),
     ] {
         apply(&mut doc, &e);
     }
@@ -1140,7 +1140,7 @@ fn the_daemons_refuse_a_two_polarization_model_naming_the_key() {
             if std::time::Instant::now() > end {
                 let _ = child.kill();
                 let _ = child.wait();
-                panic!("{name} did not exit on a two-polarization model");
+                panic!("{name} did not exit on pairwise probing of two polarizations");
             }
             std::thread::sleep(std::time::Duration::from_millis(20));
         };

@@ -59,12 +59,22 @@ fn up_noiseless(tb: &TestBus) -> (efc_config::Config, Vec<String>, Down) {
 
 /// [`up_noiseless`] with `[estimator] kind` = `kind`.
 fn up_noiseless_with(tb: &TestBus, kind: EstimatorKind) -> (efc_config::Config, Vec<String>, Down) {
+    up_noiseless_edited(tb, kind, |_| {})
+}
+
+/// [`up_noiseless_with`], the configuration edited by `edit` too.
+fn up_noiseless_edited(
+    tb: &TestBus,
+    kind: EstimatorKind,
+    edit: impl Fn(&mut toml::Table),
+) -> (efc_config::Config, Vec<String>, Down) {
     let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/hcst-t.toml"))
         .unwrap();
     let mut table: toml::Table = toml::from_str(&text).unwrap();
     table.remove("plant");
     table["optics"]["pupil_samples"] = toml::Value::Integer(64);
     table["estimator"]["kind"] = toml::Value::String(kind.to_string());
+    edit(&mut table);
     let cfg_path = std::env::temp_dir().join(format!("{}.toml", tb.params.prefix));
     std::fs::write(&cfg_path, toml::to_string(&table).unwrap()).unwrap();
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
@@ -97,12 +107,30 @@ fn five_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
     bus_equals_in_process("ekfloop", EstimatorKind::Ekf, 1e2);
 }
 
+/// The same with a model of both circular polarizations (`[control]
+/// opposite_polarization` = 0.5 %, 4 probe pairs): the estimator daemon's
+/// 5-state filter takes every pair as a pair difference in every iteration
+/// (a part of the plan each), publishes x₊ and x₋
+/// (`EstimateKind::FibxelTwoPolarizations`), and the controller's EFC
+/// nulls the total: bit for bit the in-process loop's.
+#[test]
+fn five_two_polarization_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("polloop", EstimatorKind::Ekf, 1e2);
+}
+
 /// 5 noiseless iterations of `kind` over the bus (test bus `tag`) against
 /// the in-process loop, bit for bit; the in-process SMF NI must fall by
-/// `gain` in 2 iterations.
+/// `gain` in 2 iterations. Test bus `polloop`: a model of both
+/// polarizations.
 fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let tb = TestBus::new(tag);
-    let (cfg, bus, _down) = up_noiseless_with(&tb, kind);
+    let two = tag == "polloop";
+    let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
+        if two {
+            t["control"]["opposite_polarization"] = toml::Value::Float(0.005);
+            t["control"]["probes"]["pairs"] = toml::Value::Integer(4);
+        }
+    });
     let out = std::env::temp_dir().join(format!("{}-run", tb.params.prefix));
     let efcctl = env!("CARGO_BIN_EXE_efcctl");
     let run = Command::new(efcctl)
@@ -234,16 +262,17 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
             u.len()
         );
     }
-    check_plans_and_covariances(&out.join("bus.efcrec"), kind);
+    check_plans_and_covariances(&out.join("bus.efcrec"), kind, two);
     let _ = std::fs::remove_dir_all(&out);
 }
 
 /// The recording of a 5-iteration noiseless run with estimator `kind`:
 /// with the EKF, its plans (iteration 0 in two parts, a pair each, the
-/// first flagged `PLAN_MORE`; then one pair an iteration, `it mod 2`) and
+/// first flagged `PLAN_MORE`; then one pair an iteration, `it mod 2`; with
+/// `two` polarizations, every iteration in 4 parts, a pair each) and
 /// estimates with covariances (5 values per element); pairwise, neither.
-fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind) {
-    use efc_bus::schema::{EstimateHeader, EstimatePlanHeader, PLAN_MORE};
+fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind, two: bool) {
+    use efc_bus::schema::{EstimateHeader, EstimateKind, EstimatePlanHeader, PLAN_MORE};
     use efc_bus::topics::{Estimate, EstimatePlan};
     let records: Vec<_> = recording::open_file(rec)
         .unwrap()
@@ -271,7 +300,18 @@ fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind) {
         .map(|r| (bytemuck::pod_read_unaligned(&r.header), r.payload.len() / 8))
         .collect();
     assert_eq!(estimates.len(), 5, "an estimate per iteration");
-    if kind == EstimatorKind::Ekf {
+    if two {
+        let want: Vec<(u64, bool, Vec<u64>)> = (0..5)
+            .flat_map(|it| (0..4).map(move |k| (it, k < 3, vec![k, k])))
+            .collect();
+        assert_eq!(plans, want, "the two-polarization EKF's plans");
+        for (h, len) in &estimates {
+            assert_eq!(h.kind, EstimateKind::FibxelTwoPolarizations as u32);
+            assert_eq!(h.n, 2, "x₊ and x₋ of the one fiber");
+            assert_eq!(h.has_covariance, 1);
+            assert_eq!(*len, 5 * h.n as usize, "values and covariances");
+        }
+    } else if kind == EstimatorKind::Ekf {
         let want: Vec<(u64, bool, Vec<u64>)> = vec![
             (0, true, vec![0, 0]),
             (0, false, vec![1, 1]),

@@ -39,20 +39,25 @@ pub use efc_wfsc::sim::Mode;
 
 use efc_config::Config;
 
-/// What an estimate of `mode` estimates (`EstimateHeader.kind`).
-pub fn estimate_kind(mode: Mode) -> efc_bus::schema::EstimateKind {
-    match mode {
-        Mode::Fiber => efc_bus::schema::EstimateKind::Fibxel,
-        Mode::Pixel => efc_bus::schema::EstimateKind::Pixel,
+/// What an estimate of `mode` with `polarizations` circular polarizations
+/// (1, or 2 in fiber mode) estimates (`EstimateHeader.kind`).
+pub fn estimate_kind(mode: Mode, polarizations: usize) -> efc_bus::schema::EstimateKind {
+    use efc_bus::schema::EstimateKind;
+    match (mode, polarizations) {
+        (Mode::Fiber, 2) => EstimateKind::FibxelTwoPolarizations,
+        (Mode::Fiber, _) => EstimateKind::Fibxel,
+        (Mode::Pixel, _) => EstimateKind::Pixel,
     }
 }
 
-/// The mode whose Jacobian an estimate of kind `kind` (wire value) needs.
-pub fn mode_of_kind(kind: u32) -> Option<Mode> {
-    match kind {
-        k if k == efc_bus::schema::EstimateKind::Fibxel as u32 => Some(Mode::Fiber),
-        k if k == efc_bus::schema::EstimateKind::Pixel as u32 => Some(Mode::Pixel),
-        _ => None,
+/// The mode whose Jacobian an estimate of kind `kind` (wire value) needs,
+/// and the number of circular polarizations it estimates.
+pub fn mode_of_kind(kind: u32) -> Option<(Mode, usize)> {
+    use efc_bus::schema::EstimateKind;
+    match EstimateKind::from_u32(kind)? {
+        EstimateKind::Fibxel => Some((Mode::Fiber, 1)),
+        EstimateKind::FibxelTwoPolarizations => Some((Mode::Fiber, 2)),
+        EstimateKind::Pixel => Some((Mode::Pixel, 1)),
     }
 }
 
@@ -76,7 +81,13 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 /// A configuration the kits refuse ([`efc_kit::KitError::Config`], naming
 /// its key) is a [`ConfigInvalid`]: the daemon exits with code 2 and is not
 /// restarted, as for any other bad configuration value.
+///
+/// Pairwise probing with a two-polarization model (`[control]
+/// opposite_polarization` > 0 and `[estimator] kind = "pairwise"`) is
+/// refused so too ([`efc_wfsc::sim::check_estimator`]).
 pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
+    efc_wfsc::sim::check_estimator(&config.control, config.estimator.kind)
+        .map_err(|e| ConfigInvalid(e.to_string()))?;
     efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
         efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),
         e => e.into(),

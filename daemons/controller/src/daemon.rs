@@ -110,11 +110,12 @@ impl Controller {
     }
 
     /// Answers estimate `h` (values `xhat`) of the model of `mode` with a
-    /// control command.
+    /// control command; the estimate has `polarizations` fields per
+    /// element, which must be as many as the model has.
     async fn answer(
         &mut self,
         h: &EstimateHeader,
-        mode: Mode,
+        (mode, polarizations): (Mode, usize),
         xhat: &[C64],
         hb: &mut HeartbeatSender,
     ) -> anyhow::Result<()> {
@@ -134,7 +135,17 @@ impl Controller {
             }
         }
         let i = slot(mode);
-        let rows: usize = kit.engine.elements().iter().map(|e| e.elements.len()).sum();
+        let model = kit.engine.polarizations();
+        if polarizations != model {
+            tracing::error!(
+                seq = h.seq,
+                "estimate of {polarizations} polarization(s) for a model of {model} \
+                 (control.opposite_polarization): ignored"
+            );
+            return Ok(());
+        }
+        let elements: usize = kit.engine.elements().iter().map(|e| e.elements.len()).sum();
+        let rows = elements * model;
         if rows != xhat.len() {
             tracing::error!(
                 seq = h.seq,
@@ -204,7 +215,7 @@ impl Daemon for Controller {
                 );
                 continue;
             }
-            let Some(mode) = mode_of_kind(h.kind) else {
+            let Some((mode, polarizations)) = mode_of_kind(h.kind) else {
                 tracing::error!(
                     seq = h.seq,
                     kind = h.kind,
@@ -216,7 +227,7 @@ impl Daemon for Controller {
                 .map(|i| C64::new(p[2 * i], p[2 * i + 1]))
                 .collect();
             drop(s);
-            self.answer(&h, mode, &xhat, hb).await?;
+            self.answer(&h, (mode, polarizations), &xhat, hb).await?;
         }
         Ok(())
     }

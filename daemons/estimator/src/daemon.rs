@@ -65,7 +65,11 @@ impl Estimator {
         let bus = &node.bus;
         let ekf = (config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf).then(|| {
             let params = efc_wfsc::ekf::EkfParams::default();
-            efc_kit::ekf::EkfLoop::new(params, config.control.probes.clone())
+            efc_kit::ekf::EkfLoop::with_polarizations(
+                params,
+                config.control.probes.clone(),
+                config.control.opposite_polarization,
+            )
         });
         let e = Estimator {
             est: Estimation::new(kits.fiber().n_actuators(), ekf),

@@ -11,7 +11,7 @@ use efc_bus::schema::{
     EstimateHeader, EstimatePlanHeader, MeasureRequest, MeasureRole, PLAN_MORE, PLAN_RETRY,
     PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT,
 };
-use efc_kit::ekf::{Next, Plan};
+use efc_kit::ekf::{Next, Plan, Responses};
 use efc_wfsc::ekf::{EkfError, ReadingFlags};
 use efc_wfsc::estimator::Estimate;
 
@@ -46,10 +46,15 @@ impl Estimator {
                     || kit.engine.linearize(&est.command),
                 )?;
                 let g = &l.blocks[0];
-                let unit = kit.engine.unit_responses(g);
+                let resp = Responses {
+                    g: g.clone(),
+                    unit: kit.engine.unit_responses(g),
+                    // With two polarizations, G₋ and its probe responses.
+                    minus: (l.minus.first()).map(|gm| (gm.clone(), kit.engine.unit_responses(gm))),
+                };
                 est.ekf_at = (req.iteration, req.req_seq, req.dm_applied_seq);
                 let norm = kit.engine.norm(0);
-                ekf.unprobed(req.iteration, g, unit, norm, &[value], &[var], flags)
+                ekf.unprobed(req.iteration, resp, norm, &[value], &[var], flags)
             }
             Some(MeasureRole::Probe) if req.probe_index >= 0 => {
                 let k = req.probe_index as usize;
@@ -157,8 +162,9 @@ impl Estimator {
     }
 
     /// Publishes the EKF's estimate `e` of the iteration, whose last
-    /// reading answered `req`: the fields, then each element's (var Re x,
-    /// var Im x, cov(Re x, Im x)).
+    /// reading answered `req`: the fields (with two polarizations, every
+    /// x₊ then every x₋: `EstimateKind::FibxelTwoPolarizations`), then
+    /// each value's (var Re x, var Im x, cov(Re x, Im x)).
     fn send_estimate(&mut self, req: &MeasureRequest, e: &Estimate) -> anyhow::Result<()> {
         let (iteration, first, unprobed) = self.est.ekf_at;
         let condition = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
@@ -171,7 +177,7 @@ impl Estimator {
             dm_applied_seq: unprobed,
             condition,
             residual: 0.0,
-            kind: estimate_kind(Mode::Fiber) as u32,
+            kind: estimate_kind(Mode::Fiber, self.kits.fiber().engine.polarizations()) as u32,
             n: e.field.len() as u32,
             n_wavelengths: 1,
             has_covariance: 1,

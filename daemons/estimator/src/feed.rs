@@ -112,7 +112,7 @@ fn probe(
         dm_applied_seq: *unprobed,
         condition: q.map_or(f64::NAN, |q| q.condition),
         residual: q.map_or(f64::NAN, |q| q.residual),
-        kind: estimate_kind(kit.mode()) as u32,
+        kind: estimate_kind(kit.mode(), 1) as u32,
         n: e.field.len() as u32,
         n_wavelengths: 1,
         has_covariance: 0,

@@ -362,12 +362,18 @@ crate::wire_enum! {
         Fibxel = 0,
         /// Camera pixels of the dark hole, per wavelength.
         Pixel = 1,
+        /// Fibxels of both circular polarizations (a model with `[control]
+        /// opposite_polarization` > 0): `n` = 2 × the fibxels, every
+        /// fibxel's x₊ (the vortex's charge +l) and then every fibxel's x₋
+        /// (charge −l), each block ordered as [`EstimateKind::Fibxel`].
+        FibxelTwoPolarizations = 2,
     }
 }
 
 /// Header of `estimate/field`; payload `[f64]`: `n` complex values
 /// interleaved (re, im) in the model's √power units, ordered
-/// wavelength-major, then, if `has_covariance` (the EKF's estimates), `n`
+/// wavelength-major (of both polarizations, [`EstimateKind::FibxelTwoPolarizations`]:
+/// every x₊, then every x₋), then, if `has_covariance` (the EKF's estimates), `n`
 /// triples (var Re x, var Im x, cov(Re x, Im x)) [model power units]: the
 /// field block of each element's covariance, in the order of the values
 /// (payload length 5 `n`).

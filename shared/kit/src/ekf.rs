@@ -21,6 +21,15 @@
 //!    old command on the controlled actuators, through the iteration's
 //!    Jacobian ([`EkfLoop::control`]).
 //!
+//! **Both polarizations** (`[control] opposite_polarization` η > 0,
+//! [`EkfLoop::with_polarizations`]): the filter is efc-wfsc's 5-state
+//! `PolEkf` ([x₊, x₋, b] per element), every iteration takes every pair as
+//! a pair difference (a part of the plan each: the other field's signal in
+//! one pair is ≈ √(electrons at P0) · η|x₋|, too weak for one pair an
+//! iteration), the prediction goes through G₊ and G₋, and the estimate is
+//! every x̂₊ then every x̂₋ — the in-process loop's sequence for the same
+//! model.
+//!
 //! **Bad input.** A reading flagged saturated, incomplete or timed out is
 //! refused by the filter (nothing changes) and the iteration's estimate is
 //! abandoned ([`Next::Refused`]; the supervisor retries or ends the run). A
@@ -32,13 +41,11 @@
 //! retry starts fresh from the reset filter). A run's first iteration after a later one (a new run)
 //! starts a new filter, as a new in-process run does.
 
-use efc_optics::C64;
-use efc_wfsc::ekf::{
-    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, probe_amplitude,
-};
+use crate::filter::Filter;
+pub use crate::filter::Responses;
+use efc_wfsc::ekf::{EkfError, EkfParams, ReadingFlags, UpdateSummary};
 use efc_wfsc::estimator::Estimate;
 use efc_wfsc::probes::ProbeParams;
-use nalgebra::DMatrix;
 use std::collections::BTreeSet;
 
 /// One step of a plan: probe pair `k`, sign ±1, amplitude [m].
@@ -95,9 +102,10 @@ struct Iteration {
     read: usize,
     /// The + reading of a pair difference: values and variances.
     plus: Option<(Vec<f64>, Vec<f64>)>,
-    /// Unit responses of each pair [√power per m], the unprobed reading's
-    /// standard deviations [power], elements reset in this iteration.
-    unit: Vec<Vec<C64>>,
+    /// The model's responses at the iteration's command (Jacobians, unit
+    /// probe responses), the unprobed reading's standard deviations
+    /// [power], elements reset in this iteration.
+    resp: Responses,
     noise_sd: Vec<f64>,
     reset: BTreeSet<usize>,
 }
@@ -106,15 +114,17 @@ struct Iteration {
 pub struct EkfLoop {
     params: EkfParams,
     probes: ProbeParams,
-    filter: Option<EkfEstimator>,
+    /// The fraction η of the other polarization in the model (0: one).
+    eta: f64,
+    filter: Option<Filter>,
     fresh: bool,
     current: Option<Iteration>,
-    /// The Jacobian block [√power/m] of the iteration last estimated: the
-    /// control command's prediction goes through it.
-    jacobian: Option<DMatrix<C64>>,
+    /// The responses of the iteration last estimated: the control
+    /// command's prediction goes through its Jacobians.
+    jacobian: Option<Responses>,
     /// (iteration, filter, fresh) before that iteration's first unprobed
     /// reading: a retried attempt starts from it again.
-    before: Option<(u64, Option<EkfEstimator>, bool)>,
+    before: Option<(u64, Option<Filter>, bool)>,
     /// The iteration of the last unprobed reading: an earlier one is a new
     /// run's, which starts a new filter (as a new in-process run does).
     last_it: Option<u64>,
@@ -122,11 +132,23 @@ pub struct EkfLoop {
 }
 
 impl EkfLoop {
-    /// A loop filter with `params`, probing within `probes`' bounds.
+    /// A loop filter of one polarization with `params`, probing within
+    /// `probes`' bounds.
     pub fn new(params: EkfParams, probes: ProbeParams) -> Self {
+        EkfLoop::with_polarizations(params, probes, 0.0)
+    }
+
+    /// A loop filter of a model with the fraction `eta` of the other
+    /// circular polarization (`[control] opposite_polarization`; 0: one
+    /// polarization, the filter of [`EkfLoop::new`]). With both, every
+    /// iteration takes every probe pair as a pair difference (the
+    /// in-process loop's rule), and the responses given to
+    /// [`EkfLoop::unprobed`] must have G₋.
+    pub fn with_polarizations(params: EkfParams, probes: ProbeParams, eta: f64) -> Self {
         EkfLoop {
             params,
             probes,
+            eta,
             filter: None,
             fresh: true,
             current: None,
@@ -143,15 +165,13 @@ impl EkfLoop {
     }
 
     /// The unprobed reading `values` [power] (variances `var` [power²],
-    /// `flags`) of iteration `it`, whose Jacobian block is `g` and unit
-    /// probe responses `unit` (per pair, [√power per m]); `norm` is the
-    /// model's normalisation [power] (P0). Returns the iteration's plan.
-    #[allow(clippy::too_many_arguments)]
+    /// `flags`) of iteration `it`, whose model responses (Jacobian blocks,
+    /// unit probe responses per pair) are `resp`; `norm` is the model's
+    /// normalisation [power] (P0). Returns the iteration's plan.
     pub fn unprobed(
         &mut self,
         it: u64,
-        g: &DMatrix<C64>,
-        unit: Vec<Vec<C64>>,
+        resp: Responses,
         norm: f64,
         values: &[f64],
         var: &[f64],
@@ -174,16 +194,22 @@ impl EkfLoop {
         if let Some(why) = refusal(flags) {
             return Ok(Next::Refused(format!("unprobed reading {why}")));
         }
-        let priors = loop_priors(&self.params, values, norm);
+        if self.eta > 0.0 && resp.minus.is_none() {
+            return Err(EkfError::Param(efc_optics::ParamError::new(
+                "control.opposite_polarization",
+                "a two-polarization filter was given the responses of one polarization",
+            )));
+        }
         match self.filter.as_mut() {
-            Some(f) => f.set_priors(priors)?,
+            Some(f) => f.set_priors(&self.params, values, norm)?,
             None => {
-                self.filter = Some(EkfEstimator::new(self.params.clone(), priors)?);
+                self.filter = Some(Filter::new(&self.params, self.eta, values, norm)?);
                 self.fresh = true;
             }
         }
         let f = self.filter.as_mut().expect("made above");
-        let sum = f.update_reading(None, values, var, flags)?;
+        let sum = f.update_reading(&resp, None, values, var, flags)?;
+        let every_pair = f.every_pair();
         let mut cur = Iteration {
             it,
             pairs: Vec::new(),
@@ -192,21 +218,22 @@ impl EkfLoop {
             steps: Vec::new(),
             read: 0,
             plus: None,
-            unit,
+            resp,
             noise_sd: var.iter().map(|v| v.sqrt()).collect(),
             reset: BTreeSet::new(),
         };
         // An element reset by the unprobed reading makes this iteration
         // fresh (as in process), not the next.
-        let fresh = self.note(&mut cur, &sum) || self.fresh;
+        let fresh = self.note(&mut cur, &sum) || self.fresh || every_pair;
+        let pairs = cur.resp.unit.len();
         cur.pairs = if fresh {
-            (0..cur.unit.len()).collect()
+            (0..pairs).collect()
         } else {
-            vec![it as usize % cur.unit.len().max(1)]
+            vec![it as usize % pairs.max(1)]
         };
         cur.pair_difference = fresh;
         self.fresh = false;
-        self.jacobian = Some(g.clone());
+        self.jacobian = Some(cur.resp.clone());
         self.current = Some(cur);
         Ok(self.next_part())
     }
@@ -235,7 +262,6 @@ impl EkfLoop {
             return Ok(Next::Refused(format!("probe reading {why}")));
         }
         let step = expected.expect("checked above");
-        let r: Vec<C64> = cur.unit[k].iter().map(|v| v * step.amplitude_m).collect();
         let f = self.filter.as_mut().expect("an iteration has a filter");
         cur.read += 1;
         let sum = if cur.pair_difference {
@@ -247,10 +273,11 @@ impl EkfLoop {
             let Some((pv, pvar)) = cur.plus.take() else {
                 return Ok(Next::Refused(format!("probe {k} − without its +")));
             };
-            f.update_pair_difference(&r, (&pv, &pvar), (values, var), flags)?
+            let a = (k, step.amplitude_m);
+            f.update_pair_difference(&cur.resp, a, (&pv, &pvar), (values, var), flags)?
         } else {
-            let rs: Vec<C64> = r.iter().map(|v| v * f64::from(sign)).collect();
-            f.update_reading(Some(&rs), values, var, flags)?
+            let a = (k, step.amplitude_m * f64::from(sign));
+            f.update_reading(&cur.resp, Some(a), values, var, flags)?
         };
         if self.note(&mut cur, &sum) {
             self.fresh = true;
@@ -275,7 +302,7 @@ impl EkfLoop {
     /// estimate.
     pub fn control(&mut self, du: &[f64]) -> Result<(), EkfError> {
         match (self.filter.as_mut(), self.jacobian.as_ref()) {
-            (Some(f), Some(g)) => f.predict(g, du),
+            (Some(f), Some(resp)) => f.predict(resp, du),
             _ => Ok(()),
         }
     }
@@ -320,12 +347,7 @@ impl EkfLoop {
             return self.finish();
         };
         let f = self.filter.as_ref().expect("an iteration has a filter");
-        let a = probe_amplitude(
-            f.covariances(),
-            &cur.unit[k],
-            &cur.noise_sd,
-            self.probes.intensity_ratio,
-        );
+        let a = f.amplitude(&cur.resp, k, &cur.noise_sd, self.probes.intensity_ratio);
         let a = self.probes.clamp_amplitude_m(a);
         cur.steps = [1, -1]
             .map(|sign| PlanStep {
@@ -348,7 +370,7 @@ impl EkfLoop {
             return Next::Wait;
         };
         let f = self.filter.as_ref().expect("an iteration has a filter");
-        if !f.is_empty() && cur.reset.len() == f.len() {
+        if f.len() > 0 && cur.reset.len() == f.len() {
             // A retry goes on from the reset filter, fresh.
             self.before = None;
             return Next::Diverged(format!(
@@ -375,7 +397,9 @@ fn refusal(flags: ReadingFlags) -> Option<&'static str> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use efc_optics::C64;
     use efc_wfsc::ekf::nominal_variance;
+    use nalgebra::DMatrix;
 
     const X: C64 = C64::new(3e-5, -2e-5);
 
@@ -404,6 +428,15 @@ mod tests {
         DMatrix::from_element(1, 3, C64::new(1e3, 5e2))
     }
 
+    /// One polarization's responses: `g()` and `unit()`.
+    fn resp() -> Responses {
+        Responses {
+            g: g(),
+            unit: unit(),
+            minus: None,
+        }
+    }
+
     fn ok() -> ReadingFlags {
         ReadingFlags::default()
     }
@@ -430,7 +463,7 @@ mod tests {
     fn a_fresh_filter_takes_each_pair_in_a_part_then_one_pair_an_iteration() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let p0 = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let p0 = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         assert!(p0.more);
         assert_eq!(p0.steps.len(), 2);
         assert_eq!(
@@ -453,7 +486,7 @@ mod tests {
         f.control(&du).unwrap();
         let x1 = X + (g() * nalgebra::DVector::from_column_slice(&du).map(|d| C64::new(d, 0.0)))[0];
         let (v, var) = read(x1, C64::new(0.0, 0.0));
-        let p = plan(f.unprobed(1, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(f.unprobed(1, resp(), 1.0, &v, &var, ok()).unwrap());
         assert!(!p.more);
         assert_eq!(
             p.steps.iter().map(|s| (s.k, s.sign)).collect::<Vec<_>>(),
@@ -466,17 +499,100 @@ mod tests {
         assert_eq!(f.resets(), 0);
     }
 
+    /// Both polarizations of one element: four pairs whose G₋ responses
+    /// differ from their G₊ ones (as the polarization probes' do).
+    fn pol_resp() -> Responses {
+        let c = |re, im| C64::new(re, im);
+        let unit = vec![
+            vec![c(1e4, 0.0)],
+            vec![c(0.0, 1e4)],
+            vec![c(1e4, 0.0)],
+            vec![c(0.0, 1e4)],
+        ];
+        let minus = vec![
+            vec![c(1e4, 0.0)],
+            vec![c(0.0, 1e4)],
+            vec![c(-1e4, 0.0)],
+            vec![c(0.0, -1e4)],
+        ];
+        Responses {
+            g: g(),
+            unit,
+            minus: Some((DMatrix::from_element(1, 3, C64::new(-4e2, 9e2)), minus)),
+        }
+    }
+
+    /// A noiseless two-polarization reading of (x₊, x₋) probed with (r₊, r₋).
+    fn pol_read(x: (C64, C64), r: (C64, C64), eta: f64) -> (Vec<f64>, Vec<f64>) {
+        let y = (1.0 - eta) * (x.0 + r.0).norm_sqr() + eta * (x.1 + r.1).norm_sqr();
+        (vec![y], vec![nominal_variance(y, 1.0)])
+    }
+
+    /// With both polarizations every iteration takes every pair, a part
+    /// each (`more` on all but the last), and the estimate — x̂₊ then x̂₋ —
+    /// converges to the truth of a noiseless element: after 6 iterations
+    /// both within 2 % of |x| (x₋ is seen through the weight η = 0.2 only).
+    #[test]
+    fn a_two_polarization_filter_takes_every_pair_and_finds_both_fields() {
+        let eta = 0.2;
+        let x = (C64::new(3e-5, -2e-5), C64::new(-1e-5, 4e-5));
+        let mut f = EkfLoop::with_polarizations(EkfParams::default(), probes(), eta);
+        let r = pol_resp();
+        let mut last = None;
+        for it in 0..6 {
+            let (v, var) = pol_read(x, (C64::default(), C64::default()), eta);
+            let mut next = f.unprobed(it, r.clone(), 1.0, &v, &var, ok()).unwrap();
+            let mut parts = Vec::new();
+            while let Next::Plan(p) = next {
+                parts.push((p.steps[0].k, p.more));
+                next = Next::Wait;
+                for s in &p.steps {
+                    let a = s.amplitude_m * f64::from(s.sign);
+                    let (_, um) = r.minus.as_ref().unwrap();
+                    let (v, var) = pol_read(x, (r.unit[s.k][0] * a, um[s.k][0] * a), eta);
+                    next = f.probe(it, s.k, s.sign, &v, &var, ok()).unwrap();
+                }
+            }
+            assert_eq!(
+                parts,
+                [(0, true), (1, true), (2, true), (3, false)],
+                "iteration {it}"
+            );
+            let Next::Estimate(e) = next else {
+                panic!("iteration {it}: no estimate, {next:?}")
+            };
+            last = Some(e);
+        }
+        let e = last.unwrap();
+        assert_eq!(e.field.len(), 2, "x₊ then x₋");
+        assert_eq!(e.covariance.as_ref().map(Vec::len), Some(2));
+        assert!(
+            (e.field[0] - x.0).norm() < 0.02 * x.0.norm(),
+            "{:?}",
+            e.field
+        );
+        assert!(
+            (e.field[1] - x.1).norm() < 0.02 * x.1.norm(),
+            "{:?}",
+            e.field
+        );
+        // Without G₋ the two-polarization filter refuses the reading.
+        let one = resp();
+        let (v, var) = pol_read(x, (C64::default(), C64::default()), eta);
+        assert!(f.unprobed(6, one, 1.0, &v, &var, ok()).is_err());
+    }
+
     #[test]
     fn a_new_run_starts_a_new_filter() {
         let mut a = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let first = plan(a.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let first = plan(a.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         let second = plan(run_plan(&mut a, 0, X, &first));
         run_plan(&mut a, 0, X, &second);
-        assert!(!plan(a.unprobed(1, &g(), unit(), 1.0, &v, &var, ok()).unwrap()).more);
+        assert!(!plan(a.unprobed(1, resp(), 1.0, &v, &var, ok()).unwrap()).more);
         // Iteration 0 again: every pair, as from a new filter.
         assert_eq!(
-            plan(a.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap()),
+            plan(a.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap()),
             first
         );
     }
@@ -485,7 +601,7 @@ mod tests {
     fn a_retried_attempt_starts_from_the_filter_before_it() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let first = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let first = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         // The attempt's + reading, then the retry's unprobed reading.
         let s = first.steps[0];
         let (pv, pvar) = read(X, unit()[0][0] * s.amplitude_m);
@@ -493,7 +609,7 @@ mod tests {
             f.probe(0, 0, 1, &pv, &pvar, ok()).unwrap(),
             Next::Wait
         ));
-        let again = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let again = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         assert_eq!(again, first);
     }
 
@@ -505,14 +621,12 @@ mod tests {
             saturated: true,
             incomplete: false,
         };
-        let n = f
-            .unprobed(0, &g(), unit(), 1.0, &v, &var, saturated)
-            .unwrap();
+        let n = f.unprobed(0, resp(), 1.0, &v, &var, saturated).unwrap();
         assert!(
             matches!(n, Next::Refused(ref w) if w.contains("saturated")),
             "{n:?}"
         );
-        let p = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         // A probe not next in the plan, or of another iteration: ignored.
         assert!(matches!(
             f.probe(0, 1, 1, &v, &var, ok()).unwrap(),
@@ -543,7 +657,7 @@ mod tests {
     fn an_iteration_that_resets_every_element_gives_no_estimate() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let p = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         // + readings 1e6 times the light: every pair difference diverges.
         let wild = [1e6 * v[0]];
         f.probe(0, 0, 1, &wild, &var, ok()).unwrap();
@@ -562,7 +676,7 @@ mod tests {
         );
         assert!(f.resets() >= 1);
         // The retry starts fresh (every pair again) from the reset filter.
-        let again = plan(f.unprobed(0, &g(), unit(), 1.0, &v, &var, ok()).unwrap());
+        let again = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
         assert!(again.more);
     }
 }

@@ -78,13 +78,6 @@ impl LoopKit {
     /// Builds the model of `mode` over the mono band (one spectral channel:
     /// the photodiode sees one band-integrated power, the camera one image).
     pub fn new(p: &KitParams, mode: Mode) -> Result<LoopKit, KitError> {
-        if p.control.opposite_polarization > 0.0 {
-            return Err(KitError::Config(format!(
-                "control.opposite_polarization: the daemons estimate and control one \
-                 polarization (`efcctl simulate` models both); got {}, expected 0",
-                p.control.opposite_polarization
-            )));
-        }
         let engine = efc_wfsc::engine::LoopModel::new(&p.optics, &p.band, &p.control, mode)
             .map_err(|e| KitError::Model(e.to_string()))?;
         let dark_hole = DarkHole::of(engine.bench(), p);

@@ -11,6 +11,7 @@
 pub mod ahead;
 pub mod darkhole;
 pub mod ekf;
+mod filter;
 mod kit;
 
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};

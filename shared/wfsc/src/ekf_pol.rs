@@ -31,8 +31,9 @@ use crate::ekf::{
     EkfError, EkfParams, ReadingFlags, UpdateSummary, check_finite, check_flags, check_len,
     check_prior, joseph_update,
 };
+use crate::estimator::{Estimate, Quality};
 use efc_optics::C64;
-use nalgebra::{DMatrix, Matrix4, Matrix5, RowVector5, Vector5};
+use nalgebra::{DMatrix, Matrix3, Matrix4, Matrix5, RowVector5, Vector5};
 
 /// An element's prior in the two-polarization filter.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -228,13 +229,40 @@ impl PolEkf {
         Ok(())
     }
 
+    /// Replace the priors with those of a later unprobed reading
+    /// (`priors`, [`pol_loop_priors`]), keeping for each element's x₋ the
+    /// larger of its old and new prior variance: the dug intensity bounds
+    /// x₊ but not x₋, which the control nulls only through the small
+    /// weight η, so an element reset after the null is dug must not
+    /// believe x₋ as small as the intensity (its probes could then never
+    /// teach it the other field again). The state is kept.
+    pub fn refresh_priors(&mut self, priors: Vec<PolPrior>) -> Result<(), EkfError> {
+        check_len("priors", priors.len(), self.len())?;
+        let kept = (priors.into_iter().zip(&self.prior))
+            .map(|(mut new, old)| {
+                for i in [2, 3] {
+                    new.cov[(i, i)] = new.cov[(i, i)].max(old.cov[(i, i)]);
+                }
+                new
+            })
+            .collect();
+        self.set_priors(kept)
+    }
+
     fn reset(&mut self, j: usize) {
         self.mean[j] = self.prior[j].mean;
         self.cov[j] = self.prior[j].cov;
         self.resets += 1;
     }
 
-    /// Resets since the filter was made.
+    /// Reset every element to its prior.
+    pub fn reset_all(&mut self) {
+        for j in 0..self.len() {
+            self.reset(j);
+        }
+    }
+
+    /// Resets since the filter was made (divergences and [`Self::reset_all`]).
     pub fn resets(&self) -> usize {
         self.resets
     }
@@ -265,8 +293,12 @@ impl PolEkf {
     /// The worst condition number over the elements of the 4 × 4 field
     /// block of P [dimensionless].
     pub fn worst_condition(&self) -> f64 {
-        self.cov
-            .iter()
+        self.conditions().into_iter().fold(1.0, f64::max)
+    }
+
+    /// Each element's condition number of the 4 × 4 field block of P.
+    fn conditions(&self) -> Vec<f64> {
+        (self.cov.iter())
             .map(|p| {
                 let e = p
                     .fixed_view::<4, 4>(0, 0)
@@ -275,7 +307,39 @@ impl PolEkf {
                 let (lo, hi) = (e.min(), e.max());
                 if lo > 0.0 { hi / lo } else { f64::INFINITY }
             })
-            .fold(1.0, f64::max)
+            .collect()
+    }
+
+    /// The estimate of both fields: `field` = every element's x̂₊, then
+    /// every element's x̂₋ [√power] (the order the controller's stacked
+    /// model takes); `covariance` per value, the block of [Re x, Im x, b]
+    /// of its field [power, power^1.5, power²] (the cross-covariance of x₊
+    /// and x₋ is not in it); `quality.condition` per value, the worst
+    /// condition number of the element's 4 × 4 field block.
+    pub fn current(&self) -> Estimate {
+        let (plus, minus) = self.fields();
+        let block = |p: &Matrix5<f64>, o: usize| {
+            let ix = [o, o + 1, 4];
+            Matrix3::from_fn(|a, b| p[(ix[a], ix[b])])
+        };
+        let condition = self.conditions();
+        let quality = (condition.iter().chain(&condition))
+            .map(|&condition| Quality {
+                condition,
+                residual: 0.0,
+            })
+            .collect();
+        let covariance = (self.cov.iter().map(|p| block(p, 0)))
+            .chain(self.cov.iter().map(|p| block(p, 2)))
+            .collect();
+        let b = self.incoherent();
+        Estimate {
+            field: plus.into_iter().chain(minus).collect(),
+            quality,
+            unprobed: None,
+            covariance: Some(covariance),
+            incoherent: Some(b.iter().chain(&b).copied().collect()),
+        }
     }
 
     /// Prediction after the command change `du` [m] through the Jacobians

@@ -419,6 +419,21 @@ pub struct Simulation {
     drift: Option<Drift>,
 }
 
+/// Whether estimator `kind` can estimate the model of `control`: pairwise
+/// probing estimates one polarization, so it is refused with `[control]
+/// opposite_polarization` > 0 (the in-process loop's and the daemons' rule).
+pub fn check_estimator(control: &ControlParams, kind: EstimatorKind) -> Result<(), ParamError> {
+    if control.opposite_polarization > 0.0 && kind == EstimatorKind::Pairwise {
+        return Err(ParamError::new(
+            "control.opposite_polarization",
+            "pairwise probing estimates one polarization (its pairs solve the two real \
+             unknowns of one field); estimate both with the EKF (`--estimator ekf`, \
+             `[estimator] kind = \"ekf\"`) or set it to 0",
+        ));
+    }
+    Ok(())
+}
+
 impl Simulation {
     /// Build the model bench for `control_band`, the truth for `eval_band` and
     /// for the control wavelengths.
@@ -429,17 +444,7 @@ impl Simulation {
         settings: SimSettings,
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
-        if settings.control.opposite_polarization > 0.0
-            && settings.estimator == EstimatorKind::Pairwise
-        {
-            return Err(ParamError::new(
-                "control.opposite_polarization",
-                "pairwise probing estimates one polarization (its pairs solve the two real \
-                 unknowns of one field); estimate both with the EKF (`--estimator ekf`, \
-                 `[estimator] kind = \"ekf\"`) or set it to 0",
-            )
-            .into());
-        }
+        check_estimator(&settings.control, settings.estimator)?;
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -927,7 +932,7 @@ impl Simulation {
                 .push(PolEkf::new(self.ekf_params.clone(), eta, priors)?);
             self.ekf_fresh.push(true);
         } else {
-            self.ekf_pol[c].set_priors(priors)?;
+            self.ekf_pol[c].refresh_priors(priors)?;
         }
         let (var0, sat0) = self.reading_variance(c, &i0);
         let flags = |saturated| ReadingFlags {

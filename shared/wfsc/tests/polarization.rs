@@ -402,3 +402,35 @@ fn unpolarized_loop_nulls_both_fields() {
     assert!(two < i0 / 100.0, "{i0:e} → {two:e}");
     assert!(one > i0 / 10.0, "{i0:e} → {one:e}");
 }
+
+/// A later unprobed reading refreshes the priors a reset returns to, but
+/// x₋'s prior variance never shrinks with the dug intensity: an element
+/// reset after the null is dug returns to x₋'s earlier (larger) prior and
+/// x₊'s new one. The estimate lists every x̂₊, then every x̂₋, each with
+/// the [Re, Im, b] block of its own field.
+#[test]
+fn refreshed_priors_keep_the_other_fields_and_the_estimate_lists_both() {
+    let params = EkfParams::default();
+    let early = vec![PolPrior::new(1e-4, 1e-4, 1e-12); 2];
+    let mut f = PolEkf::new(params, 0.005, early).unwrap();
+    f.refresh_priors(vec![PolPrior::new(1e-8, 1e-8, 1e-12); 2])
+        .unwrap();
+    f.reset_all();
+    let p = &f.covariances()[0];
+    assert_eq!(
+        (p[(0, 0)], p[(1, 1)]),
+        (0.5e-8, 0.5e-8),
+        "x₊: the new prior"
+    );
+    assert_eq!(
+        (p[(2, 2)], p[(3, 3)]),
+        (0.5e-4, 0.5e-4),
+        "x₋: the earlier one"
+    );
+    assert_eq!(f.resets(), 2);
+    let e = f.current();
+    assert_eq!(e.field.len(), 4);
+    let cov = e.covariance.unwrap();
+    assert_eq!(cov.len(), 4);
+    assert_eq!((cov[1][(0, 0)], cov[3][(0, 0)]), (0.5e-8, 0.5e-4));
+}
