@@ -148,18 +148,21 @@ fn shape(
 
 /// Probe amplitude [m] such that the modelled probe intensity (|G p̂|² per
 /// unit amplitude², `unit_intensity`) equals `ratio` × `measured`, within
-/// [min, max] [m]. Non-finite or non-positive inputs give `max`.
+/// [min, max] [m]. A measured intensity ≤ 0 (a reading below the
+/// detector's noise, after its dark is subtracted) gives `min`: the light
+/// is at most the noise, and the largest probe could saturate the
+/// detector. A non-finite `measured` or a non-positive or non-finite
+/// `unit_intensity` gives `max`.
 pub fn scheduled_amplitude(measured: f64, unit_intensity: f64, params: &ProbeParams) -> f64 {
     let (lo, hi) = (
         params.min_amplitude_nm * 1e-9,
         params.max_amplitude_nm * 1e-9,
     );
-    if !(measured.is_finite()
-        && measured > 0.0
-        && unit_intensity.is_finite()
-        && unit_intensity > 0.0)
-    {
+    if !(measured.is_finite() && unit_intensity.is_finite() && unit_intensity > 0.0) {
         return hi;
+    }
+    if measured <= 0.0 {
+        return lo;
     }
     (params.intensity_ratio * measured / unit_intensity)
         .sqrt()
@@ -208,5 +211,8 @@ mod tests {
         assert!(close(scheduled_amplitude(1e-30, 1e16, &params), 0.1e-9));
         assert!(close(scheduled_amplitude(1.0, 1e10, &params), 10e-9));
         assert!(close(scheduled_amplitude(f64::NAN, 1e10, &params), 10e-9));
+        // A reading below the noise (negative after the dark): the smallest.
+        assert!(close(scheduled_amplitude(-3e-9, 1e16, &params), 0.1e-9));
+        assert!(close(scheduled_amplitude(0.0, 1e16, &params), 0.1e-9));
     }
 }
