@@ -27,7 +27,7 @@ fn publish_state(p: &efc_bus::SlicePublisher<SimState>, dm_seq: u64, n: usize, l
         n_fibers: 1,
         width: n as u32,
         height: n as u32,
-        reserved: 0,
+        drift_steps: 0,
     };
     let image = vec![level; n * n];
     let t = now_ns();

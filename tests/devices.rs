@@ -873,3 +873,78 @@ fn each_daemon_runs_on_the_cpus_of_its_cpus_entry() {
     );
     let _ = std::fs::remove_file(&cfg_path);
 }
+
+/// With `[plant.drift]` efc-plant steps the walk on its own clock (every
+/// `step_period_s`) and publishes the light of the unchanged DM state again
+/// after each step, counting the steps in `sim/state`'s `drift_steps`: the
+/// light of each count equals efc-hw's `Plant` stepped as often in this
+/// process (the same seeded walk) to 1e-12, and the count grows with the
+/// bench's time.
+#[test]
+fn the_plant_drifts_on_its_own_clock_as_the_in_process_walk() {
+    use efc_bus::topics::SimState;
+    let tb = TestBus::new("drift");
+    let period_s = 0.02;
+    let cfg_path = config(
+        &tb,
+        &format!(
+            "[plant.drift]\nseed = 3\nzernike_step_nm = 0.5\nfiber_step_lam0_d = 0.002\n\
+             step_period_s = {period_s}\n"
+        ),
+    );
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let bus = Bus::open(&tb.params, "test-drift", cfg.bus_sizing()).unwrap();
+    let states = bus.subscriber::<SimState>().unwrap();
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-plant"]);
+    // (drift steps, fiber power) of each state published, for 1.5 s.
+    let mut seen: Vec<(u32, f64, u64)> = Vec::new();
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_millis(1500) {
+        while let Some(s) = states.receive().unwrap() {
+            let h = *s.header();
+            seen.push((h.drift_steps, s.payload()[0], h.dm_applied_seq));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    let last = seen.last().expect("the plant published its states").0;
+    // The walk's clock runs from the plant's start, before the first
+    // state was heard; steps are never faster than their period.
+    assert!(
+        f64::from(last) <= (elapsed + 5.0) / period_s,
+        "{last} steps in {elapsed} s"
+    );
+    assert!(last >= 20, "only {last} drift steps in {elapsed:.2} s");
+    assert!(
+        seen.iter().all(|s| s.2 == NO_SEQ),
+        "no DM state was applied"
+    );
+    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let mut plant = Plant::new(&cfg.optics, &band, &cfg.plant, 1).unwrap();
+    let mut k = 0;
+    let mut compared = 0;
+    for &(steps, power, _) in &seen {
+        while k < steps {
+            plant.step_drift().unwrap();
+            k += 1;
+        }
+        if k == steps {
+            let surface = plant.surface(&vec![0.0; plant.n_actuators()]);
+            let want = plant.fiber_power_of(&surface, [0.0, 0.0])[0];
+            assert!(
+                (power - want).abs() <= 1e-12 * want,
+                "after {steps} steps: bus {power:e}, in process {want:e}"
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared >= 20, "{compared} states compared");
+    // The drift moved the light (a walk that never stepped would pass the above).
+    let (lo, hi) = seen
+        .iter()
+        .fold((f64::MAX, 0.0f64), |(lo, hi), s| (lo.min(s.1), hi.max(s.1)));
+    assert!(hi > 1.05 * lo, "the light did not drift: {lo:e}..{hi:e}");
+    let _ = std::fs::remove_file(&cfg_path);
+}

@@ -4,7 +4,10 @@
 //! the pupil-plane modes, without a propagation) and publishes them on
 //! `sim/state` for the simulated detectors; it propagates a camera image
 //! only when a camera asks for one on `sim/expose`, and publishes the
-//! current state again with it.
+//! current state again with it. With `[plant.drift]` the bench drifts on
+//! its own clock: a step of the walk every `step_period_s`, after which
+//! the light of the current DM and TTM state is published again (the same
+//! state numbers: the detectors see the light change under a DM at rest).
 
 use crate::{ConfigInvalid, DaemonArgs};
 use efc_bus::clock::now_ns;
@@ -13,7 +16,7 @@ use efc_bus::topics::{SimDm, SimExposeTopic, SimState, SimTtmTopic};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_hw::plant::Plant;
 use efc_runtime::{Daemon, Node, Startup, serve};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 const NAME: &str = "efc-plant";
 
@@ -35,7 +38,23 @@ struct Bench {
     tip_tilt: [f64; 2],
     dm_seq: u64,
     ttm_seq: u64,
+    /// With drift: the step period and when the next step is due.
+    drift: Option<(Duration, tokio::time::Instant)>,
+    /// Drift steps taken since start.
+    drift_steps: u64,
 }
+
+/// What woke the plant.
+pub enum Woken {
+    /// A message on the bus.
+    Bus,
+    /// The drift's next step is due.
+    Drift,
+}
+
+/// At most this many drift steps are caught up at once; further behind,
+/// the walk's clock starts again from now (and says so).
+const MAX_CATCH_UP: u32 = 10;
 
 impl Bench {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Bench, Node)> {
@@ -53,6 +72,14 @@ impl Bench {
         );
         let node = s.node(efc_bus::health::periods::PLANT)?;
         let n_act = plant.n_actuators();
+        let drift = plant.drift_period_s().map(|p| {
+            let period = Duration::from_secs_f64(p);
+            tracing::info!(
+                period_s = p,
+                "the bench drifts: a step of the walk every period"
+            );
+            (period, tokio::time::Instant::now() + period)
+        });
         let b = Bench {
             plant,
             dm_sub: node.bus.subscriber::<SimDm>()?,
@@ -63,6 +90,8 @@ impl Bench {
             tip_tilt: [0.0; 2],
             dm_seq: NO_SEQ,
             ttm_seq: NO_SEQ,
+            drift,
+            drift_steps: 0,
         };
         Ok((b, node))
     }
@@ -87,7 +116,7 @@ impl Bench {
             n_fibers: fiber_power.len() as u32,
             width: size as u32,
             height: size as u32,
-            reserved: 0,
+            drift_steps: self.drift_steps as u32,
         };
         let stamp = |h: &mut SimStateHeader| h.t_write_ns = now_ns();
         self.state_pub
@@ -155,8 +184,43 @@ impl Bench {
     }
 }
 
+impl Bench {
+    /// Takes the drift's due steps (at most [`MAX_CATCH_UP`]) and
+    /// publishes the light of the current state after them.
+    fn drift(&mut self) -> anyhow::Result<()> {
+        let Some((period, mut next)) = self.drift else {
+            return Ok(());
+        };
+        let now = tokio::time::Instant::now();
+        let t = Instant::now();
+        let mut steps = 0;
+        while next <= now && steps < MAX_CATCH_UP {
+            self.plant.step_drift()?;
+            next += period;
+            steps += 1;
+        }
+        if next <= now {
+            tracing::warn!(
+                behind_s = (now - next).as_secs_f64(),
+                "the drift fell behind its clock (a step takes longer than its period?): \
+                 its clock starts again from now"
+            );
+            next = now + period;
+        }
+        self.drift = Some((period, next));
+        self.drift_steps += u64::from(steps);
+        tracing::debug!(
+            steps,
+            total = self.drift_steps,
+            step_s = t.elapsed().as_secs_f64(),
+            "drift stepped"
+        );
+        self.publish(false)
+    }
+}
+
 impl Daemon for Bench {
-    type Wake = ();
+    type Wake = Woken;
 
     async fn start(&mut self, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
         self.publish(false)?;
@@ -164,16 +228,27 @@ impl Daemon for Bench {
         self.follow(hb)
     }
 
-    async fn ready(&mut self) -> anyhow::Result<()> {
+    async fn ready(&mut self) -> anyhow::Result<Woken> {
+        let due = self.drift.map(|(_, next)| next);
+        let drift = async move {
+            match due {
+                Some(t) => tokio::time::sleep_until(t).await,
+                None => std::future::pending().await,
+            }
+        };
         tokio::select! {
             r = self.dm_sub.ready() => r?,
             r = self.ttm_sub.ready() => r?,
             r = self.expose_sub.ready() => r?,
+            () = drift => return Ok(Woken::Drift),
         }
-        Ok(())
+        Ok(Woken::Bus)
     }
 
-    async fn on_ready(&mut self, (): (), hb: &mut HeartbeatSender) -> anyhow::Result<()> {
+    async fn on_ready(&mut self, woken: Woken, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
+        if let Woken::Drift = woken {
+            self.drift()?;
+        }
         self.follow(hb)
     }
 

@@ -683,6 +683,8 @@ pub struct SimStateHeader {
     pub width: u32,
     /// Camera height [px] (0 with `width`).
     pub height: u32,
-    /// Reserved (0).
-    pub reserved: u32,
+    /// The drift steps the plant had taken when it computed this light
+    /// (`[plant.drift]`, modulo 2³²; 0 without drift): a drifted state is
+    /// published again with the same state numbers and a new count.
+    pub drift_steps: u32,
 }

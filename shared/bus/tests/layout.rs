@@ -49,7 +49,7 @@ fn message_layouts_are_fixed() {
     layout!(SimTtm, 32, 8; applied_seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
     layout!(SimExpose, 16, 8; dm_applied_seq = 0, t_write_ns = 8);
     layout!(SimStateHeader, 48, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
-        compute_s = 24, n_fibers = 32, width = 36, height = 40, reserved = 44);
+        compute_s = 24, n_fibers = 32, width = 36, height = 40, drift_steps = 44);
     layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
     layout!(ControlResponse, 136, 8; request_seq = 0, iteration = 8, state = 16, code = 20,
         message = 24);

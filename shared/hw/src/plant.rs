@@ -145,6 +145,12 @@ impl Plant {
         Ok(())
     }
 
+    /// The bench time between two steps of the drift on the bus [s]
+    /// (`[plant.drift] step_period_s`); None without drift.
+    pub fn drift_period_s(&self) -> Option<f64> {
+        self.drift.as_ref().map(|d| d.params().step_period_s)
+    }
+
     /// The truth bench (its optics, without leakage and polarization).
     pub fn bench(&self) -> &Bench {
         &self.truth

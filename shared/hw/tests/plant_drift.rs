@@ -40,6 +40,7 @@ fn drifted_equal(limits: bool) {
         zernike_modes: (2..=11).collect(),
         zernike_step_nm: 1.0,
         fiber_step_lam0_d: 0.02,
+        step_period_s: 0.1,
     });
     let mono = Band::mono(635.0);
     let seed = 4;

@@ -59,6 +59,17 @@ pub struct DriftParams {
     /// RMS step of the fiber's position per axis per maintenance iteration [λ0/D].
     #[serde(default)]
     pub fiber_step_lam0_d: f64,
+    /// Bench time between two steps of the walk on the bus [s]: efc-plant
+    /// steps it on its own clock while the daemons run (in process a step
+    /// is one maintenance iteration, whatever this says). Default 0.1 s,
+    /// about one iteration of the bus loop with 9 DM states of 10 ms.
+    #[serde(default = "default_step_period_s")]
+    pub step_period_s: f64,
+}
+
+/// The default bench time between two steps of the walk on the bus [s].
+fn default_step_period_s() -> f64 {
+    0.1
 }
 
 impl DriftParams {
@@ -68,6 +79,12 @@ impl DriftParams {
             return Err(ParamError::new(
                 "zernike_step_nm",
                 format!("must be in [0, 10] nm, got {}", self.zernike_step_nm),
+            ));
+        }
+        if !(self.step_period_s.is_finite() && (1e-3..=3600.0).contains(&self.step_period_s)) {
+            return Err(ParamError::new(
+                "step_period_s",
+                format!("must be in [0.001, 3600] s, got {}", self.step_period_s),
             ));
         }
         if !(self.fiber_step_lam0_d.is_finite() && (0.0..=0.1).contains(&self.fiber_step_lam0_d)) {

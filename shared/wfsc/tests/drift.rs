@@ -18,6 +18,7 @@ fn drift(seed: u64, zernike_step_nm: f64, fiber_step_lam0_d: f64) -> DriftParams
         zernike_modes: (2..=11).collect(),
         zernike_step_nm,
         fiber_step_lam0_d,
+        step_period_s: 0.1,
     }
 }
 
@@ -176,6 +177,13 @@ fn bad_drift_values_name_their_key() {
         (drift(0, -1.0, 0.0), "drift.zernike_step_nm"),
         (drift(0, f64::NAN, 0.0), "drift.zernike_step_nm"),
         (drift(0, 0.1, 0.5), "drift.fiber_step_lam0_d"),
+        (
+            DriftParams {
+                step_period_s: 0.0,
+                ..drift(0, 0.1, 0.0)
+            },
+            "drift.step_period_s",
+        ),
         (
             DriftParams {
                 zernike_modes: vec![4, 1],
