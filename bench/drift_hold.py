@@ -11,9 +11,15 @@ other polarization, which a one-polarization model cannot null), then
   with [plant.drift] off, geometric mean over M maintenance iterations;
 * open: the drift with no control for 20 iterations (NI after 20 over the
   dig's last, and over F);
-* each hold (EKF with 1 probe, EKF with a pair, pairwise) for M iterations
-  under the drift: the geometric mean of its SMF NI over F, the fraction of
-  iterations at most 3 F, and the DM states per iteration.
+* each hold (EKF with 1 probe, EKF with a pair, EKF with pair differences
+  as `[control.hold]` below, pairwise) for M iterations under the drift: the
+  geometric mean of its SMF NI over F, the fraction of iterations at most
+  3 F, the DM states per iteration, and the hold's own static floor (the
+  same hold with the drift off) and the held NI over it.
+
+The pair-difference hold: `[control.hold]` pair_differences = true,
+unprobed = false, min_amplitude_nm = 1.0, actuator_sigma_m = 0.0, with
+`--hold-probes 2` (one pair an iteration) and 4 (both pairs).
 
 Usage: python3 bench/drift_hold.py [--efcctl PATH] [--config FILE]
        [--seeds 8] [--dig 60] [--maintain 200] ZSTEP:FSTEP ...
@@ -42,7 +48,10 @@ def main():
         sys.exit('no commented [plant.drift] block in ' + a.config)
     tmp = tempfile.mkdtemp(prefix='drift_hold.')
 
-    def cfg(z, f, seed):
+    pd_table = ('\n[control.hold]\npair_differences = true\nunprobed = false\n'
+                'min_amplitude_nm = 1.0\nactuator_sigma_m = 0.0\n')
+
+    def cfg(z, f, seed, table=''):
         # Without the lab's two limits (vortex leakage, the other
         # polarization): the maintenance loop's model knows one polarization,
         # with which the shipped limits floor the loop at ~7e-7.
@@ -50,13 +59,14 @@ def main():
         if z > 0 or f > 0:
             s = block.sub(f'[plant.drift]\nseed = {seed}\nzernike_modes = [2, 3, 4, 5, 6, 7, 8, 9, 10, 11]\n'
                           f'zernike_step_nm = {z}\nfiber_step_lam0_d = {f}\n', s)
-        p = os.path.join(tmp, f'c_{z}_{f}_{seed}.toml')
+        s += table
+        p = os.path.join(tmp, f'c_{z}_{f}_{seed}_{len(table)}.toml')
         open(p, 'w').write(s)
         return p
 
-    def run(z, f, seed, m, hold, probes=1):
-        out = os.path.join(tmp, f'r_{z}_{f}_{seed}_{m}_{hold}_{probes}')
-        r = subprocess.run([a.efcctl, 'simulate', '--config', cfg(z, f, seed), '--estimator', 'ekf',
+    def run(z, f, seed, m, hold, probes=1, table=''):
+        out = os.path.join(tmp, f'r_{z}_{f}_{seed}_{m}_{hold}_{probes}_{len(table)}')
+        r = subprocess.run([a.efcctl, 'simulate', '--config', cfg(z, f, seed, table), '--estimator', 'ekf',
                             '--iterations', str(a.dig), '--seed', str(seed), '--maintain', str(m),
                             '--hold', hold, '--hold-probes', str(probes), '--out', out],
                            capture_output=True, text=True)
@@ -65,7 +75,9 @@ def main():
         rows = [l.split(',') for l in open(os.path.join(out, 'maintain.csv')).read().split('\n')[1:] if l]
         return [(float(x[1]), int(x[2])) for x in rows]
 
-    holds = [('EKF, 1 probe', 'ekf', 1), ('EKF, 1 pair', 'ekf', 2), ('pairwise', 'pairwise', 1)]
+    holds = [('EKF, 1 probe', 'ekf', 1, ''), ('EKF, 1 pair', 'ekf', 2, ''),
+             ('EKF, 1 pair difference', 'ekf', 2, pd_table),
+             ('EKF, 2 pair differences', 'ekf', 4, pd_table), ('pairwise', 'pairwise', 1, '')]
     floors = {s: gm([r[0] for r in run(0, 0, s, a.maintain, 'ekf', 1)[1:]]) for s in range(1, a.seeds + 1)}
     print(f'static floor F (EKF hold, no drift), geometric mean over seeds: {gm(list(floors.values())):.2e}')
     for d in a.drifts:
@@ -78,16 +90,19 @@ def main():
         med = sorted(o_dig)[len(o_dig) // 2]
         print(f'drift {z} nm/mode, {f} lam0/D per step: open 20 iterations NI/NI_dig gm {gm(o_dig):.1f} '
               f'(median {med:.1f}), NI/F gm {gm(o_f):.1f}')
-        for name, hold, probes in holds:
-            ratio, within, states = [], [], []
+        for name, hold, probes, table in holds:
+            ratio, within, states, own, over_own = [], [], [], [], []
             for s in range(1, a.seeds + 1):
-                rows = run(z, f, s, a.maintain, hold, probes)
+                rows = run(z, f, s, a.maintain, hold, probes, table)
                 ni = [r[0] for r in rows[1:]]
                 ratio.append(gm(ni) / floors[s])
                 within.append(sum(v <= 3 * floors[s] for v in ni) / len(ni))
                 states.append(sum(r[1] for r in rows) / a.maintain)
+                own.append(gm([r[0] for r in run(0, 0, s, a.maintain, hold, probes, table)[1:]]))
+                over_own.append(gm(ni) / own[-1])
             print(f'  {name}: NI/F gm {gm(ratio):.2f} (worst seed {max(ratio):.2f}), '
                   f'iterations within 3 F {sum(within) / len(within):.2f}, DM states/iteration '
-                  f'{sum(states) / len(states):.2f}', flush=True)
+                  f'{sum(states) / len(states):.2f}; own static floor {gm(own):.2e}, '
+                  f'NI over it {gm(over_own):.1f}', flush=True)
 
 main()

@@ -173,6 +173,77 @@ fn control_and_plant_values_name_the_key() {
     );
 }
 
+/// `[control.hold]` (the EKF hold's readings): the shipped commented
+/// table is valid, and each bad value names its key.
+#[test]
+fn hold_values_name_the_key() {
+    let t = shipped();
+    let table = "[control.hold]\npair_differences = true\nunprobed = false\n\
+                 min_amplitude_nm = 1.0\nactuator_sigma_m = 0.0\n";
+    let shipped_table = "# [control.hold]\n# pair_differences = true\n# unprobed = false\n\
+                         # min_amplitude_nm = 1.0\n# actuator_sigma_m = 0.0\n";
+    let on = replace(&t, shipped_table, table);
+    let cfg = Config::from_toml(&on, "test.toml").unwrap();
+    assert!(cfg.control.hold.pair_differences && !cfg.control.hold.unprobed);
+    assert_eq!(cfg.control.hold.min_amplitude_nm, Some(1.0));
+    rejects(
+        &replace(
+            &on,
+            "min_amplitude_nm = 1.0\nactuator",
+            "min_amplitude_nm = 0.0\nactuator",
+        ),
+        "control.hold.min_amplitude_nm",
+        "must be in (0, probes.max_amplitude_nm = 10] nm, got 0",
+    );
+    rejects(
+        &replace(
+            &on,
+            "min_amplitude_nm = 1.0\nactuator",
+            "min_amplitude_nm = 11.0\nactuator",
+        ),
+        "control.hold.min_amplitude_nm",
+        "got 11",
+    );
+    rejects(
+        &replace(
+            &on,
+            "\nactuator_sigma_m = 0.0",
+            "\nactuator_sigma_m = -1e-12",
+        ),
+        "control.hold.actuator_sigma_m",
+        "must be in [0, 1e-9] m",
+    );
+    rejects(
+        &replace(&on, "\nactuator_sigma_m = 0.0", "\nactuator_sigma_m = nan"),
+        "control.hold.actuator_sigma_m",
+        "NaN",
+    );
+    rejects(
+        &replace(
+            &on,
+            "\npair_differences = true",
+            "\npair_differences = false",
+        ),
+        "control.hold.unprobed",
+        "set pair_differences = true",
+    );
+    let no_unprobed = replace(&on, "\nunprobed = false", "\nunprobed = true");
+    rejects(
+        &replace(
+            &no_unprobed,
+            "\npair_differences = true",
+            "\npair_differences = false",
+        ),
+        "control.hold.min_amplitude_nm",
+        "set pair_differences = true",
+    );
+    rejects(
+        &replace(&on, "\nunprobed = false", "\nunprobed = false\npairs = 2"),
+        "control.hold.pairs",
+        "unknown",
+    );
+}
+
 #[test]
 fn non_finite_numbers_name_their_exact_key() {
     let t = shipped();

@@ -475,6 +475,23 @@ impl EkfEstimator {
         &self.params
     }
 
+    /// Replace the settings (the state, covariances and priors are kept):
+    /// e.g. a maintenance phase's process noise. Refused (nothing changes)
+    /// if `params` fail [`EkfParams::validate`] or change
+    /// [`EkfParams::incoherent`] (the covariances' shape).
+    pub fn set_params(&mut self, params: EkfParams) -> Result<(), EkfError> {
+        params.validate()?;
+        if params.incoherent != self.params.incoherent {
+            return Err(ParamError::new(
+                "incoherent",
+                "cannot change while the filter runs (its covariances' shape)",
+            )
+            .into());
+        }
+        self.params = params;
+        Ok(())
+    }
+
     /// Replace the priors that a reset returns to (the state is kept).
     pub fn set_priors(&mut self, priors: Vec<Prior>) -> Result<(), EkfError> {
         self.prior = self.checked_priors(priors, Some(self.len()))?;

@@ -168,6 +168,10 @@ pub struct ControlParams {
     /// two fields respond differently).
     #[serde(default)]
     pub opposite_polarization: f64,
+    /// The EKF hold's readings in maintenance (`[control.hold]`, `efcctl
+    /// simulate --maintain` only; [`maintain::HoldParams`]).
+    #[serde(default)]
+    pub hold: maintain::HoldParams,
 }
 
 impl ControlParams {
@@ -273,6 +277,9 @@ impl ControlParams {
                 "must be a positive number",
             ));
         }
+        self.hold
+            .validate(p.max_amplitude_nm)
+            .map_err(|e| e.prefixed("hold"))?;
         Ok(())
     }
 }

@@ -200,6 +200,30 @@ fn bad_drift_values_name_their_key() {
     plant.validate().unwrap();
 }
 
+/// A dig of 10 iterations with `s` (N = 64, λ0) on its bench, then 40
+/// maintenance iterations held by `hold` with `probes`: the geometric-mean
+/// SMF NI of the last 30, the DM states of each iteration, the records.
+fn held(
+    s: efc_wfsc::sim::SimSettings,
+    hold: efc_wfsc::sim::maintain::HoldKind,
+    probes: usize,
+) -> Result<(f64, Vec<usize>, Vec<efc_wfsc::sim::IterationRecord>), efc_wfsc::sim::SimError> {
+    let mono = Band::mono(635.0);
+    let mut sim = Simulation::new(&optics(64), &mono, &mono, s)?;
+    sim.run(|_| {})?;
+    let m = efc_wfsc::sim::maintain::MaintainSettings {
+        iterations: 40,
+        hold,
+        probes,
+        drift_var: None,
+    };
+    let mut used = Vec::new();
+    let recs = sim.maintain(&m, |_, n| used.push(n))?;
+    let ni: Vec<f64> = recs[11..].iter().map(|r| r.band.smf_ni[0]).collect();
+    let gm = (ni.iter().map(|v| v.ln()).sum::<f64>() / ni.len() as f64).exp();
+    Ok((gm, used, recs))
+}
+
 /// Maintenance on a drifting bench (N = 64, the shipped `[plant]`, a
 /// pairwise dig of 10 iterations, then 40 iterations under a drift of
 /// 0.02 nm per mode and 4e-4 λ0/D per step): each hold measures the DM
@@ -211,24 +235,12 @@ fn bad_drift_values_name_their_key() {
 /// that differs between CPUs).
 #[test]
 fn maintenance_holds_the_null_with_fewer_states() {
-    use efc_wfsc::sim::maintain::{HoldKind, MaintainSettings};
-    let mono = Band::mono(635.0);
+    use efc_wfsc::sim::maintain::HoldKind;
     let mut plant = without_limits();
     plant.drift = Some(drift(2, 0.02, 4e-4));
     let hold = |hold: HoldKind, probes: usize| {
         let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 10, plant.clone());
-        let mut sim = Simulation::new(&optics(64), &mono, &mono, s).unwrap();
-        sim.run(|_| {}).unwrap();
-        let m = MaintainSettings {
-            iterations: 40,
-            hold,
-            probes,
-            drift_var: None,
-        };
-        let mut used = Vec::new();
-        let recs = sim.maintain(&m, |_, n| used.push(n)).unwrap();
-        let ni: Vec<f64> = recs[11..].iter().map(|r| r.band.smf_ni[0]).collect();
-        let gm = (ni.iter().map(|v| v.ln()).sum::<f64>() / ni.len() as f64).exp();
+        let (gm, used, _) = held(s, hold, probes).unwrap();
         (gm, used)
     };
     let (open, used) = hold(HoldKind::Open, 1);
@@ -242,4 +254,52 @@ fn maintenance_holds_the_null_with_fewer_states() {
     assert!(used[..40].iter().all(|&n| n == 5), "{used:?}");
     eprintln!("open {open:e}, EKF hold {ekf:e}");
     assert!(ekf * 3.0 < open, "EKF hold {ekf:e} vs open {open:e}");
+}
+
+/// The pair-difference hold (`[control.hold]`) on the drifting bench of
+/// [`maintenance_holds_the_null_with_fewer_states`] after an EKF dig of 10
+/// iterations (the filter carries over, so no iteration starts afresh):
+/// without the unprobed state it measures exactly 2 × pairs DM states an
+/// iteration (with it, one more), every probe at least the hold's
+/// `min_amplitude_nm`, the filter of σ_u = 0; its held SMF NI (geometric
+/// mean of the last 30 iterations) is at least 3× below the open null's
+/// under the same drift (measured: open 1.35e-9; 2 pairs 2.31e-10, 1 pair
+/// 2.98e-10, 1 pair and the unprobed state 3.38e-10); a `--hold-probes`
+/// that is not 2 × pairs (at most both pairs) is refused naming its key.
+#[test]
+fn pair_difference_hold_takes_its_pairs_only() {
+    use efc_wfsc::sim::maintain::{HoldKind, HoldParams};
+    let mut plant = without_limits();
+    plant.drift = Some(drift(2, 0.02, 4e-4));
+    let hold = |hold: HoldKind, probes: usize, unprobed: bool| {
+        let mut s = settings(Mode::Fiber, EstimatorKind::Ekf, 10, plant.clone());
+        s.control.hold = HoldParams {
+            pair_differences: true,
+            unprobed,
+            min_amplitude_nm: Some(1.0),
+            actuator_sigma_m: Some(0.0),
+        };
+        let (gm, used, recs) = held(s, hold, probes)?;
+        let lowest = recs[..40]
+            .iter()
+            .map(|r| r.probe_amplitude_m)
+            .fold(f64::INFINITY, f64::min);
+        Ok::<_, efc_wfsc::sim::SimError>((gm, used, lowest))
+    };
+    let (open, _, _) = hold(HoldKind::Open, 2, false).unwrap();
+    for (probes, unprobed) in [(4, false), (2, false), (2, true)] {
+        let (gm, used, lowest) = hold(HoldKind::Ekf, probes, unprobed).unwrap();
+        let per = probes + usize::from(unprobed);
+        assert!(used[..40].iter().all(|&n| n == per), "{used:?}");
+        assert!(lowest >= 1e-9, "probe amplitude {lowest:e} m");
+        eprintln!("{probes} probes, unprobed {unprobed}: held {gm:e}, open {open:e}");
+        assert!(gm * 3.0 < open, "held {gm:e} vs open {open:e}");
+    }
+    for probes in [1, 3, 6] {
+        match hold(HoldKind::Ekf, probes, false) {
+            Err(efc_wfsc::sim::SimError::Param(e)) => assert_eq!(e.key, "maintain.probes"),
+            Err(e) => panic!("{e}"),
+            Ok(_) => panic!("--hold-probes {probes} accepted"),
+        }
+    }
 }

@@ -375,6 +375,59 @@ fn prediction_moves_by_g_du_with_the_covariance_of_the_actuator_errors() {
     }
 }
 
+/// `set_params` keeps the state and covariances and changes the process
+/// noise of the next prediction: after σ_u 2e-11 → 0 and drift_var 0 →
+/// 3e-12, tr Q of a step equals Σ (f Δu_k)² |g_k|² + drift_var computed
+/// by hand, to 1e-12 relative. Invalid settings, or a change of
+/// `incoherent` (the covariances' shape), are refused and change nothing.
+#[test]
+fn set_params_changes_the_next_prediction_only() {
+    let first = EkfParams {
+        actuator_sigma_m: 2e-11,
+        actuator_gain_fraction: 0.1,
+        ..quiet(true)
+    };
+    let prior = Prior::new(c(1e-3, 2e-4), 1e-8, 1e-7, 1e-16);
+    let mut f = EkfEstimator::new(first.clone(), vec![prior]).unwrap();
+    let g = DMatrix::from_fn(1, 3, |_, k| c(1e5 * (1.0 + k as f64), -3e4 * k as f64));
+    let du = [1e-9, -2e-9, 0.5e-9];
+    f.predict(&g, &du).unwrap();
+    let (mean, cov) = (f.state(0), f.covariances()[0]);
+    let second = EkfParams {
+        actuator_sigma_m: 0.0,
+        drift_var: 3e-12,
+        ..first.clone()
+    };
+    let bad = EkfParams {
+        drift_var: -1.0,
+        ..second.clone()
+    };
+    match f.set_params(bad) {
+        Err(EkfError::Param(e)) => assert_eq!(e.key, "drift_var"),
+        other => panic!("{other:?}"),
+    }
+    let other_shape = EkfParams {
+        incoherent: false,
+        ..second.clone()
+    };
+    match f.set_params(other_shape) {
+        Err(EkfError::Param(e)) => assert_eq!(e.key, "incoherent"),
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(f.params(), &first, "a refused set_params changes nothing");
+    f.set_params(second.clone()).unwrap();
+    assert_eq!((f.state(0), f.covariances()[0]), (mean, cov));
+    f.predict(&g, &du).unwrap();
+    let tr: f64 = du
+        .iter()
+        .enumerate()
+        .map(|(k, d)| (second.actuator_gain_fraction * d).powi(2) * g[(0, k)].norm_sqr())
+        .sum();
+    let q = f.covariances()[0] - cov;
+    let want = tr + second.drift_var;
+    assert!(((q[(0, 0)] + q[(1, 1)]) - want).abs() <= 1e-12 * want);
+}
+
 /// The amplitude rule: a² Σ_j |ρ_j|² = Σ_j max(ratio · tr P_x,j, σ_j),
 /// checked against its two regimes computed by hand, to 1e-12.
 #[test]

@@ -14,7 +14,24 @@
 //! plus sign in the first round of the pairs and the minus sign in the
 //! next) or one pair (2: the [`EstimatorKind::Ekf`] plan of the dig). A
 //! fresh filter (after a pairwise dig, or a reset) first takes every pair
-//! once.
+//! once. With `[control.hold] pair_differences` ([`HoldParams`]) the EKF
+//! hold takes probes/2 pairs an iteration instead (k = the pairs in turn),
+//! each as one pair difference, and the unprobed state only if
+//! `unprobed`.
+//!
+//! **What the held NI is made of** (RESULTS.md, "Holding the null on a
+//! drifting bench"): the control step cancels the filter's posterior
+//! estimate, so the NI read after the next drift step is
+//! |x − x̂|² + |δx|², of mean tr P + Q (P the posterior covariance, Q the
+//! drift's E|δx|²). At NI ~ 1e-11 the unprobed reading carries almost no
+//! information about x (its Jacobian 2x is tiny), and a probed reading of
+//! |r|² ≫ the read noise is shot-noise limited: a pair difference gives
+//! one quadrature of x with variance ≈ 1/(8 N₀) [NI] for N₀ electrons at
+//! P0, whatever the amplitude, while a raw reading also carries the
+//! modelled probe intensity's error γ|r|², which grows with the amplitude.
+//! So the hold's information per DM state is highest with pair differences
+//! of probes well above the read noise and without the unprobed state, and
+//! P settles where the drift Q balances it (the Kalman steady state).
 //!
 //! **What the filter assumes about the drift**: a random walk of each
 //! element's field with E|δx|² per step ([`MaintainSettings::drift_var`];
@@ -33,6 +50,84 @@ use crate::metrics::estimate_error;
 use efc_optics::{Bench, C64, FiberFloor, ParamError, polarized_modes_of};
 use nalgebra::{DMatrix, Matrix2};
 use serde::{Deserialize, Serialize};
+
+/// The EKF hold's readings (the `[control.hold]` table; every key
+/// optional, the defaults the dig's plan: see the module doc).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HoldParams {
+    /// Take the hold's probes as pairs, each as one pair difference
+    /// (`--hold-probes` = 2, 4 or 6 DM states: 1–3 pairs an iteration, at
+    /// most `probes.pairs`) instead of raw readings (default false).
+    #[serde(default)]
+    pub pair_differences: bool,
+    /// With `pair_differences`: also take the unprobed state each
+    /// iteration (default true; with false the priors a reset returns to
+    /// are those of the last unprobed reading, and a reset filter starts
+    /// afresh with the unprobed state and every pair).
+    #[serde(default = "yes")]
+    pub unprobed: bool,
+    /// With `pair_differences`: the smallest probe amplitude in the hold
+    /// [nm] (peak actuator height; at most `probes.max_amplitude_nm`);
+    /// default `probes.min_amplitude_nm`.
+    #[serde(default)]
+    pub min_amplitude_nm: Option<f64>,
+    /// The EKF hold's random actuator error σ_u per step [m] (its
+    /// [`crate::ekf::EkfParams::actuator_sigma_m`], set when the hold
+    /// starts; the in-process truth has none); default the dig's (1e-12).
+    #[serde(default)]
+    pub actuator_sigma_m: Option<f64>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for HoldParams {
+    /// The dig's plan: raw readings, the unprobed state, the probes'
+    /// bounds, the dig's σ_u.
+    fn default() -> Self {
+        HoldParams {
+            pair_differences: false,
+            unprobed: true,
+            min_amplitude_nm: None,
+            actuator_sigma_m: None,
+        }
+    }
+}
+
+impl HoldParams {
+    /// Check the values against the probes' `max_amplitude_nm` [nm] (each
+    /// error names its key under `[control.hold]`).
+    pub fn validate(&self, max_amplitude_nm: f64) -> Result<(), ParamError> {
+        let needs = "applies to pair differences only: set pair_differences = true";
+        if !self.pair_differences {
+            if !self.unprobed {
+                return Err(ParamError::new("unprobed", needs));
+            }
+            if self.min_amplitude_nm.is_some() {
+                return Err(ParamError::new("min_amplitude_nm", needs));
+            }
+        }
+        if let Some(a) = self.min_amplitude_nm
+            && !(a.is_finite() && a > 0.0 && a <= max_amplitude_nm)
+        {
+            return Err(ParamError::new(
+                "min_amplitude_nm",
+                format!("must be in (0, probes.max_amplitude_nm = {max_amplitude_nm}] nm, got {a}"),
+            ));
+        }
+        if let Some(v) = self.actuator_sigma_m
+            && !(v.is_finite() && (0.0..=1e-9).contains(&v))
+        {
+            return Err(ParamError::new(
+                "actuator_sigma_m",
+                format!("must be in [0, 1e-9] m, got {v}"),
+            ));
+        }
+        Ok(())
+    }
+}
 
 /// How the loop holds the null (see the module doc).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,7 +161,8 @@ pub struct MaintainSettings {
     /// How the null is held.
     pub hold: HoldKind,
     /// Probed DM states per EKF iteration besides the unprobed one: 1 (one
-    /// probe, shapes and signs in turn) or 2 (a ± pair).
+    /// probe, shapes and signs in turn) or 2 (a ± pair); with `[control.hold]
+    /// pair_differences` 2, 4 or 6 (1–3 pairs, at most `probes.pairs`).
     pub probes: usize,
     /// The drift the EKF assumes, E|δx|² per step [model power units];
     /// `None`: [`Simulation::model_drift_var`].
@@ -76,10 +172,10 @@ pub struct MaintainSettings {
 impl MaintainSettings {
     /// Check the values (each error names its key).
     pub fn validate(&self) -> Result<(), ParamError> {
-        if !(1..=2).contains(&self.probes) {
+        if !(1..=6).contains(&self.probes) {
             return Err(ParamError::new(
                 "probes",
-                format!("must be 1 or 2, got {}", self.probes),
+                format!("must be 1 to 6, got {}", self.probes),
             ));
         }
         if let Some(v) = self.drift_var
@@ -157,6 +253,35 @@ impl Simulation {
         mut on_iteration: impl FnMut(&IterationRecord, usize),
     ) -> Result<Vec<IterationRecord>, SimError> {
         m.validate().map_err(|e| e.prefixed("maintain"))?;
+        let hold = self.settings.control.hold.clone();
+        let pairs = self.settings.control.probes.pairs;
+        let fits = if hold.pair_differences {
+            m.probes.is_multiple_of(2) && m.probes / 2 <= pairs
+        } else {
+            m.probes <= 2
+        };
+        if m.hold == HoldKind::Ekf && !fits {
+            let why = if hold.pair_differences {
+                format!("with [control.hold] pair_differences: 2 × pairs, at most 2 × {pairs}")
+            } else {
+                "1 or 2 (raw readings)".to_string()
+            };
+            return Err(ParamError::new(
+                "maintain.probes",
+                format!("must be {why}, got {}", m.probes),
+            )
+            .into());
+        }
+        if let (HoldKind::Ekf, Some(sigma)) = (m.hold, hold.actuator_sigma_m) {
+            // The hold's filter (and one made in the hold, after a pairwise
+            // dig) with the hold's actuator noise.
+            self.ekf_params.actuator_sigma_m = sigma;
+            for f in &mut self.ekf {
+                let mut p = f.params().clone();
+                p.actuator_sigma_m = sigma;
+                f.set_params(p)?;
+            }
+        }
         let drift_var = match (m.hold, m.drift_var) {
             (HoldKind::Ekf, Some(v)) => v,
             (HoldKind::Ekf, None) if self.settings.mode == Mode::Pixel && self.drift.is_some() => {
@@ -199,6 +324,7 @@ impl Simulation {
                 let t = self.truth_values(c, &self.command.clone());
                 let (x, a, w) = match (m.hold, m.probes) {
                     (HoldKind::Pairwise, _) => self.pairwise(c, g)?,
+                    (_, n) if hold.pair_differences => self.ekf_hold_pairs(c, g, i, n / 2)?,
                     (_, 2) => self.ekf_estimate(c, g, it)?,
                     _ => self.ekf_single_probe(c, g, i)?,
                 };
@@ -237,6 +363,65 @@ impl Simulation {
             records.push(rec);
         }
         Ok(records)
+    }
+
+    /// The EKF estimate at channel `c` (Jacobian block `g`) in maintenance
+    /// iteration `i` with `n` pair differences (`[control.hold]
+    /// pair_differences`): the unprobed reading if `unprobed`, then the
+    /// pairs k = i·n + j mod pairs (j < n), each at [`probe_amplitude`]'s
+    /// amplitude (clamped to the probe bounds, at least the hold's
+    /// `min_amplitude_nm`; the reading noise it stands above is the
+    /// unprobed reading's, or a dark reading's without one) as one pair
+    /// difference; a fresh or reset filter takes [`Self::ekf_estimate`]'s
+    /// every pair instead. Returns (field, largest amplitude [m], worst
+    /// condition).
+    fn ekf_hold_pairs(
+        &mut self,
+        c: usize,
+        g: &DMatrix<C64>,
+        i: usize,
+        n: usize,
+    ) -> Result<(Vec<C64>, f64, f64), SimError> {
+        if self.ekf.len() <= c || self.ekf_fresh[c] {
+            return self.ekf_estimate(c, g, i);
+        }
+        let hold = self.settings.control.hold.clone();
+        let norm = self.engine.norm(c);
+        let u0 = self.command.clone();
+        let reference = if hold.unprobed {
+            let i0 = self.measure(c, &u0);
+            self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
+            self.ekf_feed(c, None, &i0)?;
+            i0
+        } else {
+            vec![0.0; g.nrows()]
+        };
+        let unit = self.engine.unit_responses(g);
+        let (var, _) = self.reading_variance(c, &reference);
+        let noise_sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
+        let p = self.settings.control.probes.clone();
+        let lowest = hold.min_amplitude_nm.map_or(0.0, |a| a * 1e-9);
+        let mut amplitude = 0.0f64;
+        for j in 0..n {
+            let k = (i * n + j) % unit.len();
+            let a = p
+                .clamp_amplitude_m(probe_amplitude(
+                    self.ekf[c].covariances(),
+                    &unit[k],
+                    &noise_sd,
+                    p.intensity_ratio,
+                ))
+                .max(lowest);
+            amplitude = amplitude.max(a);
+            let shape = self.engine.shapes()[k].clone();
+            let r: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
+            let plus = self.measure(c, &(&u0 + &shape * a));
+            let minus = self.measure(c, &(&u0 - &shape * a));
+            self.ekf_feed_pair(c, &r, &plus, &minus)?;
+        }
+        let e = self.ekf[c].current();
+        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
+        Ok((e.field, amplitude, worst))
     }
 
     /// The EKF estimate at channel `c` (Jacobian block `g`) in maintenance
