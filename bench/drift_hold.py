@@ -82,27 +82,33 @@ def main():
     print(f'static floor F (EKF hold, no drift), geometric mean over seeds: {gm(list(floors.values())):.2e}')
     for d in a.drifts:
         z, f = map(float, d.split(':'))
-        o_dig, o_f = [], []
+        o_dig, o_f, growth = [], [], []
         for s in range(1, a.seeds + 1):
             o = run(z, f, s, 20, 'open')
             o_dig.append(o[20][0] / o[0][0])
             o_f.append(o[20][0] / floors[s])
+            growth.append((o[20][0] - o[0][0]) / 20)
         med = sorted(o_dig)[len(o_dig) // 2]
+        # A random walk of the field: E NI_k = NI_0 + k Q, so the mean
+        # growth per step is the drift's Q = E|dx|^2 per step [NI].
         print(f'drift {z} nm/mode, {f} lam0/D per step: open 20 iterations NI/NI_dig gm {gm(o_dig):.1f} '
-              f'(median {med:.1f}), NI/F gm {gm(o_f):.1f}')
+              f'(median {med:.1f}), NI/F gm {gm(o_f):.1f}, mean growth per step '
+              f'(NI_20 - NI_dig)/20 {sum(growth) / len(growth):.2e}')
         for name, hold, probes, table in holds:
-            ratio, within, states, own, over_own = [], [], [], [], []
+            ratio, within, states, own, over_own, mean = [], [], [], [], [], []
             for s in range(1, a.seeds + 1):
                 rows = run(z, f, s, a.maintain, hold, probes, table)
                 ni = [r[0] for r in rows[1:]]
                 ratio.append(gm(ni) / floors[s])
+                mean.append(sum(ni) / len(ni))
                 within.append(sum(v <= 3 * floors[s] for v in ni) / len(ni))
                 states.append(sum(r[1] for r in rows) / a.maintain)
                 own.append(gm([r[0] for r in run(0, 0, s, a.maintain, hold, probes, table)[1:]]))
                 over_own.append(gm(ni) / own[-1])
             print(f'  {name}: NI/F gm {gm(ratio):.2f} (worst seed {max(ratio):.2f}), '
                   f'iterations within 3 F {sum(within) / len(within):.2f}, DM states/iteration '
-                  f'{sum(states) / len(states):.2f}; own static floor {gm(own):.2e}, '
+                  f'{sum(states) / len(states):.2f}, mean NI {sum(mean) / len(mean):.2e}; '
+                  f'own static floor {gm(own):.2e}, '
                   f'NI over it {gm(over_own):.1f}', flush=True)
 
 main()

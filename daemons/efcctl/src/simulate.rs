@@ -55,6 +55,17 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<LoopRun> {
             "maintenance: {} iterations, hold {}, {} probe(s) per EKF iteration",
             a.maintain, a.hold, a.hold_probes
         );
+        if run.sim.drift().is_some() && a.mode == Mode::Fiber {
+            // The model's E|δx|² per step in NI (its fibxel's P0).
+            let p0 = run
+                .sim
+                .model()
+                .channels()
+                .first()
+                .map_or(f64::NAN, |c| c.p0);
+            let q = run.sim.model_drift_var()? / p0;
+            println!("the model's drift per step E|δx|² {q:.3e} NI");
+        }
         let each = |r: &_, states: usize| {
             let line = efc_runs::sim_run::iteration_line(r);
             println!("maintain {line}  DM states {states}");
