@@ -13,8 +13,8 @@ DM state beside the measured one.
 Usage: python3 bench/bus_truth.py [--efcctl PATH] [--runs 3]
        [--iterations 20] [--from 10] CONFIG ...
 Prints, per configuration and run, the true NI at a few iterations, the
-median true and measured NI of iterations FROM..ITERATIONS, and the DM
-states of the run.
+median (and geometric mean) true and the median measured NI of iterations
+FROM..ITERATIONS, and the DM states of the run.
 """
 import argparse, os, statistics, struct, subprocess, sys, tempfile
 
@@ -105,10 +105,13 @@ def main():
             if not its:
                 sys.exit(f'{cfg}: no iteration from {a.first} on in the recording:\n{run.stderr}')
             true_med = statistics.median(t[i][0] for i in its)
+            true_gm = statistics.geometric_mean(t[i][0] for i in its)
             meas_med = statistics.median(m[i] for i in its if i in m)
-            marks = ' '.join(f'{i}:{t[i][0]:.2e}' for i in (0, 5, 10, 15, 20) if i in t)
+            step = max(1, a.iterations // 4)
+            marks = ' '.join(f'{i}:{t[i][0]:.2e}' for i in (0, 5, *range(step, a.iterations + 1, step)) if i in t)
             print(f'{os.path.basename(cfg)} run {r + 1}: true {marks}; '
                   f'median {a.first}-{a.iterations}: true {true_med:.2e} '
+                  f'(geometric mean {true_gm:.2e}) '
                   f'(min {min(t[i][0] for i in its):.2e}, max {max(t[i][0] for i in its):.2e}), '
                   f'measured {meas_med:.2e}; {states} DM states', flush=True)
 
