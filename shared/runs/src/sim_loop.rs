@@ -53,7 +53,7 @@ pub struct LoopRequest {
     /// How the null is held during maintenance.
     #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = HoldKind::Ekf))]
     pub hold: HoldKind,
-    /// Probed DM states per EKF maintenance iteration besides the unprobed one (1 or 2; 2, 4 or 6 with [control.hold] pair_differences).
+    /// Probed DM states per EKF maintenance iteration besides the unprobed one (0: none, a dither on the control command; 1 or 2; 2, 4 or 6 with [control.hold] pair_differences).
     #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
     pub hold_probes: usize,
     /// Field drift per step the maintenance EKF assumes [model power units] (default: the model's, from [plant.drift]).

@@ -264,6 +264,37 @@ fn maintenance_holds_the_null_with_fewer_states() {
     assert!(ekf * 3.0 < open, "EKF hold {ekf:e} vs open {open:e}");
 }
 
+/// The dithering hold (0 probes) on the drifting bench of
+/// [`maintenance_holds_the_null_with_fewer_states`]: after a fresh
+/// filter's every pair, one DM state an iteration (the unprobed one, whose
+/// command carries a dither of the probe shapes in turn). A dither is
+/// informative only above the reading's noise (the amplitude rule's
+/// target is max(ratio · tr P, σ)), and its light is science light: with
+/// the shipped photodiode (σ = 1.7e-8 of P0 in the dark) the held SMF NI
+/// is the dither's, at least 0.3 σ (geometric mean of the last 30
+/// iterations), and worse than no correction at all (measured: open
+/// 3.4e-9, dithering 1.55e-8; deterministic for the seeds).
+#[test]
+fn a_dithering_hold_takes_one_state_an_iteration_and_its_light_is_the_noise() {
+    use efc_wfsc::sim::maintain::HoldKind;
+    let mut plant = without_limits();
+    plant.drift = Some(drift(2, 0.02, 4e-4));
+    let sigma = plant.photodiode.as_ref().unwrap().variance(0.0).sqrt();
+    let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 10, plant.clone());
+    let (open, _, _) = held(s.clone(), HoldKind::Open, 1).unwrap();
+    let (dither, used, recs) = held(s, HoldKind::Ekf, 0).unwrap();
+    assert_eq!(used[0], 5, "a fresh filter takes every pair");
+    assert!(used[1..40].iter().all(|&n| n == 1), "{used:?}");
+    // No probe was measured: the record's probe amplitude is 0.
+    assert!(recs[1..40].iter().all(|r| r.probe_amplitude_m == 0.0));
+    eprintln!("open {open:e}, dithering hold {dither:e}, reading noise {sigma:e}");
+    assert!(
+        dither > 0.3 * sigma,
+        "dithering hold {dither:e}, σ {sigma:e}"
+    );
+    assert!(dither > open, "dithering hold {dither:e} vs open {open:e}");
+}
+
 /// The pair-difference hold (`[control.hold]`) on the drifting bench of
 /// [`maintenance_holds_the_null_with_fewer_states`] after an EKF dig of 10
 /// iterations (the filter carries over, so no iteration starts afresh):

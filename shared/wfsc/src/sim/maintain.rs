@@ -14,7 +14,14 @@
 //! plus sign in the first round of the pairs and the minus sign in the
 //! next) or one pair (2: the [`EstimatorKind::Ekf`] plan of the dig). A
 //! fresh filter (after a pairwise dig, or a reset) first takes every pair
-//! once. With `[control.hold] pair_differences` ([`HoldParams`]) the EKF
+//! once. With 0 probes the EKF hold *dithers*: no probe at all, the
+//! unprobed state only (1 DM state an iteration), and the control command
+//! itself carries a probe, a dither d = ±a s_k (the probe shapes and signs
+//! in turn, a from the covariance as a probe's) added to the EFC step, so
+//! that the next unprobed reading, of the field x + G d the filter
+//! predicted, measures x along G d (the control update made informative;
+//! Pogorelyuk & Kasdin 2019). The dither's light is in the science NI: the
+//! record's NI is of the command with its dither. With `[control.hold] pair_differences` ([`HoldParams`]) the EKF
 //! hold takes probes/2 pairs an iteration instead (k = the pairs in turn),
 //! each as one pair difference, and the unprobed state only if
 //! `unprobed`.
@@ -48,7 +55,7 @@ use crate::ekf::{loop_priors, probe_amplitude};
 use crate::engine::Linearization;
 use crate::metrics::estimate_error;
 use efc_optics::{Bench, C64, FiberFloor, ParamError, polarized_modes_of};
-use nalgebra::{DMatrix, Matrix2};
+use nalgebra::{DMatrix, DVector, Matrix2};
 use serde::{Deserialize, Serialize};
 
 /// The EKF hold's readings (the `[control.hold]` table; every key
@@ -160,8 +167,9 @@ pub struct MaintainSettings {
     pub iterations: usize,
     /// How the null is held.
     pub hold: HoldKind,
-    /// Probed DM states per EKF iteration besides the unprobed one: 1 (one
-    /// probe, shapes and signs in turn) or 2 (a ± pair); with `[control.hold]
+    /// Probed DM states per EKF iteration besides the unprobed one: 0 (none:
+    /// a dither on the control command instead), 1 (one probe, shapes and
+    /// signs in turn) or 2 (a ± pair); with `[control.hold]
     /// pair_differences` 2, 4 or 6 (1–3 pairs, at most `probes.pairs`).
     pub probes: usize,
     /// The drift the EKF assumes, E|δx|² per step [model power units];
@@ -172,10 +180,10 @@ pub struct MaintainSettings {
 impl MaintainSettings {
     /// Check the values (each error names its key).
     pub fn validate(&self) -> Result<(), ParamError> {
-        if !(1..=6).contains(&self.probes) {
+        if self.probes > 6 {
             return Err(ParamError::new(
                 "probes",
-                format!("must be 1 to 6, got {}", self.probes),
+                format!("must be 0 to 6, got {}", self.probes),
             ));
         }
         if let Some(v) = self.drift_var
@@ -256,7 +264,7 @@ impl Simulation {
         let hold = self.settings.control.hold.clone();
         let pairs = self.settings.control.probes.pairs;
         let fits = if hold.pair_differences {
-            m.probes.is_multiple_of(2) && m.probes / 2 <= pairs
+            m.probes >= 2 && m.probes.is_multiple_of(2) && m.probes / 2 <= pairs
         } else {
             m.probes <= 2
         };
@@ -264,7 +272,7 @@ impl Simulation {
             let why = if hold.pair_differences {
                 format!("with [control.hold] pair_differences: 2 × pairs, at most 2 × {pairs}")
             } else {
-                "1 or 2 (raw readings)".to_string()
+                "0 (a dither), 1 or 2 (raw readings)".to_string()
             };
             return Err(ParamError::new(
                 "maintain.probes",
@@ -326,7 +334,7 @@ impl Simulation {
                     (HoldKind::Pairwise, _) => self.pairwise(c, g)?,
                     (_, n) if hold.pair_differences => self.ekf_hold_pairs(c, g, i, n / 2)?,
                     (_, 2) => self.ekf_estimate(c, g, it)?,
-                    _ => self.ekf_single_probe(c, g, i)?,
+                    (_, n) => self.ekf_single_probe(c, g, i, n == 1)?,
                 };
                 rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
                 worst = worst.max(w);
@@ -339,12 +347,16 @@ impl Simulation {
             rec.log10reg = up.log10reg;
             rec.beta = up.beta;
             rec.clipped = up.clipped;
+            let mut command = up.command;
+            if m.hold == HoldKind::Ekf && m.probes == 0 {
+                command += self.dither(&l.blocks[0], i);
+            }
             if m.hold == HoldKind::Ekf {
                 let du: Vec<f64> = self
                     .engine
                     .controlled()
                     .iter()
-                    .map(|&k| up.command[k] - self.command[k])
+                    .map(|&k| command[k] - self.command[k])
                     .collect();
                 for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
                     f.predict(g, &du)?;
@@ -355,7 +367,7 @@ impl Simulation {
                     f.predict_delta(&vec![C64::new(0.0, 0.0); n], &q)?;
                 }
             }
-            self.command = up.command;
+            self.command = command;
             self.step_drift()?;
             lin = Some(l);
             let used = self.states - self.states_at.last().copied().unwrap_or(self.states);
@@ -424,17 +436,48 @@ impl Simulation {
         Ok((e.field, amplitude, worst))
     }
 
+    /// The dither [m, all actuators] that maintenance iteration `i` of a
+    /// dithering hold adds to its control command: probe shape k = i mod
+    /// pairs, the plus sign in even rounds of the pairs and the minus sign
+    /// in odd ones, at [`probe_amplitude`]'s amplitude of channel 0's
+    /// covariance now (Jacobian block `g`; the reading noise a dark
+    /// reading's), at most the largest probe but not raised to the
+    /// smallest (its light is the science's); zero without a filter.
+    fn dither(&self, g: &DMatrix<C64>, i: usize) -> DVector<f64> {
+        let n = self.command.len();
+        let Some(f) = self.ekf.first() else {
+            return DVector::zeros(n);
+        };
+        let unit = self.engine.unit_responses(g);
+        let (k, sign) = probe_in_turn(i, unit.len());
+        let (var, _) = self.reading_variance(0, &vec![0.0; g.nrows()]);
+        let noise_sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
+        let p = &self.settings.control.probes;
+        let a = probe_amplitude(f.covariances(), &unit[k], &noise_sd, p.intensity_ratio);
+        // Not the probes' lower bound: the dither's light is science light.
+        let a = if a.is_finite() {
+            a.min(p.max_amplitude_nm * 1e-9)
+        } else {
+            0.0
+        };
+        &self.engine.shapes()[k] * (a * sign)
+    }
+
     /// The EKF estimate at channel `c` (Jacobian block `g`) in maintenance
     /// iteration `i` with one probe: the unprobed reading, then probe
     /// k = i mod pairs with sign + in even rounds of the pairs and − in odd
     /// ones, at [`probe_amplitude`]'s amplitude (clamped to the probe
-    /// bounds); a fresh or reset filter takes [`Self::ekf_estimate`]'s
-    /// every pair instead. Returns (field, amplitude [m], worst condition).
+    /// bounds); without `probe` (a dithering hold) the unprobed reading
+    /// alone, an update through the filter's prediction, which includes
+    /// the command's dither ([`Self::dither`]). A fresh or reset filter
+    /// takes [`Self::ekf_estimate`]'s every pair instead. Returns (field,
+    /// amplitude [m] (0 without a probe), worst condition).
     fn ekf_single_probe(
         &mut self,
         c: usize,
         g: &DMatrix<C64>,
         i: usize,
+        probe: bool,
     ) -> Result<(Vec<C64>, f64, f64), SimError> {
         if self.ekf.len() <= c || self.ekf_fresh[c] {
             return self.ekf_estimate(c, g, i);
@@ -444,14 +487,13 @@ impl Simulation {
         let i0 = self.measure(c, &u0);
         self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
         self.ekf_feed(c, None, &i0)?;
+        if !probe {
+            let e = self.ekf[c].current();
+            let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
+            return Ok((e.field, 0.0, worst));
+        }
         let unit = self.engine.unit_responses(g);
-        let pairs = unit.len();
-        let k = i % pairs;
-        let sign = if (i / pairs).is_multiple_of(2) {
-            1.0
-        } else {
-            -1.0
-        };
+        let (k, sign) = probe_in_turn(i, unit.len());
         let (var, _) = self.reading_variance(c, &i0);
         let noise_sd: Vec<f64> = var.iter().map(|v| v.sqrt()).collect();
         let p = &self.settings.control.probes;
@@ -469,4 +511,16 @@ impl Simulation {
         let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
         Ok((e.field, a, worst))
     }
+}
+
+/// The probe of maintenance iteration `i` among `pairs` pairs taken one
+/// probe at a time: pair k = i mod pairs, sign +1 in even rounds of the
+/// pairs and −1 in odd ones.
+fn probe_in_turn(i: usize, pairs: usize) -> (usize, f64) {
+    let sign = if (i / pairs).is_multiple_of(2) {
+        1.0
+    } else {
+        -1.0
+    };
+    (i % pairs, sign)
 }
