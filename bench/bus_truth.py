@@ -8,7 +8,8 @@ make sigma ~ 1.7e-8). The plant publishes the truth of every DM state on
 `sim/state` (its fiber powers relative to P0), and `efcctl run` records it.
 This script runs `efcctl demo` with each configuration RUNS times and reads,
 from each run's bus.efcrec, the true SMF NI of every iteration's unprobed
-DM state beside the measured one.
+DM state beside the measured one (the recording is read by the efc Python
+package of this tree, python/, which needs numpy).
 
 Usage: python3 bench/bus_truth.py [--efcctl PATH] [--runs 3]
        [--iterations 20] [--from 10] CONFIG ...
@@ -16,56 +17,19 @@ Prints, per configuration and run, the true NI at a few iterations, the
 median true and measured NI of iterations FROM..ITERATIONS, and the DM
 states of the run.
 """
-import argparse, os, statistics, struct, subprocess, sys, tempfile
+import argparse, os, statistics, subprocess, sys, tempfile
 
-def read_recording(path):
-    """The records of an .efcrec (format of efc_bus::recording): a list of
-    (topic name, header bytes, payload bytes). CRCs are not checked here."""
-    b = open(path, 'rb').read()
-    if b[:8] != b'EFCREC01':
-        sys.exit(f'{path}: not an efc recording')
-    o = 8 + 16
-    n, = struct.unpack_from('<H', b, o); o += 2 + n
-    nt, = struct.unpack_from('<H', b, o); o += 2
-    topics = {}
-    for _ in range(nt):
-        tid, = struct.unpack_from('<H', b, o); o += 2
-        l, = struct.unpack_from('<H', b, o); o += 2
-        name = b[o:o + l].decode(); o += l
-        l, = struct.unpack_from('<H', b, o); o += 2 + l
-        o += 8
-        topics[tid] = name
-    o += 4
-    recs = []
-    while o < len(b):
-        _, tid, _, _, _, hl, pl = struct.unpack_from('<IHHQQII', b, o); o += 32
-        recs.append((topics[tid], b[o:o + hl], b[o + hl:o + hl + pl]))
-        o += hl + pl + 4
-    return recs
+# The efc Python package of this tree (python/; its dependency: numpy).
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                'python', 'src'))
+import efc.recording, efc.truth
 
-def truth_by_iteration(recs):
-    """{iteration: (true SMF NI, measured SMF NI)} of the unprobed readings
-    (the last attempt of a retried iteration)."""
-    req, reading, state = {}, {}, {}
-    for name, h, p in recs:
-        if name.endswith('measure/request'):
-            rs, _, it = struct.unpack_from('<QQQ', h, 0)
-            role, = struct.unpack_from('<I', h, 40)
-            req[rs] = (it, role)
-        elif name.endswith('photodiode/reading'):
-            _, rs, das = struct.unpack_from('<QQQ', h, 0)
-            mean, = struct.unpack_from('<d', h, 48)
-            reading[rs] = (das, mean)
-        elif name.endswith('sim/state'):
-            das, = struct.unpack_from('<Q', h, 0)
-            width, = struct.unpack_from('<I', h, 36)
-            if width == 0 and len(p) >= 8:
-                state[das] = struct.unpack_from('<d', p, 0)[0]
-    out = {}
-    for rs, (it, role) in sorted(req.items()):
-        if role == 0 and rs in reading and reading[rs][0] in state:
-            out[it] = (state[reading[rs][0]], rs)
-    return out
+def truth_by_iteration(path):
+    """{iteration: (true SMF NI, request seq)} of the unprobed readings of the
+    recording at `path` (the last attempt of a retried iteration), read by
+    the efc package (`efc.truth`; `efc-rec truth FILE` prints the same)."""
+    t = efc.truth.truth_by_iteration(efc.recording.read_recording(path))
+    return {i: (x.true_ni, x.req_seq) for i, x in t.items()}
 
 def measured(csv_path):
     rows = open(csv_path).read().splitlines()
@@ -99,7 +63,7 @@ def main():
                                      capture_output=True, text=True)
                 if not os.path.exists(os.path.join(out, 'iterations.csv')):
                     sys.exit(f'{cfg}: efcctl demo wrote no run directory:\n{run.stderr}')
-                t = truth_by_iteration(read_recording(os.path.join(out, 'bus.efcrec')))
+                t = truth_by_iteration(os.path.join(out, 'bus.efcrec'))
                 m, states = measured(os.path.join(out, 'iterations.csv'))
             its = [i for i in range(a.first, a.iterations + 1) if i in t]
             if not its:

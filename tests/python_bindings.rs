@@ -170,7 +170,7 @@ fn parse(line: &str) -> Frame {
 
 /// Reads `r` line by line in a thread: each line is sent on `tx` (if any)
 /// and all of them are returned when the stream ends.
-fn lines(
+pub(crate) fn lines(
     r: impl Read + Send + 'static,
     tx: Option<mpsc::Sender<String>>,
 ) -> JoinHandle<Vec<String>> {
@@ -185,6 +185,40 @@ fn lines(
         }
         all
     })
+}
+
+/// Waits up to [`STEP_TIMEOUT`] for a script's stderr line "subscribed to
+/// …" (sent on `rx` by [`lines`]): true once it came, false if stderr
+/// closed before (panics after the timeout).
+pub(crate) fn await_subscribed(rx: &mpsc::Receiver<String>) -> bool {
+    let end = Instant::now() + STEP_TIMEOUT;
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(l) if l.starts_with("subscribed to ") => return true,
+            Ok(_) | Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => return false,
+        }
+        assert!(
+            Instant::now() < end,
+            "the script did not subscribe within {STEP_TIMEOUT:?}"
+        );
+    }
+}
+
+/// Waits up to [`STEP_TIMEOUT`] for `child` to exit (panics after it,
+/// saying "the script did not exit within … `after`").
+pub(crate) fn wait_exit(child: &mut Child, after: &str) -> std::process::ExitStatus {
+    let end = Instant::now() + STEP_TIMEOUT;
+    loop {
+        if let Some(s) = child.try_wait().expect("wait for the script") {
+            return s;
+        }
+        assert!(
+            Instant::now() < end,
+            "the script did not exit within {STEP_TIMEOUT:?} {after}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 #[test]
@@ -228,22 +262,11 @@ fn python_subscriber_receives_efc_camera_frames() {
 
     // The script says when its subscriber exists: every frame sent from
     // then on reaches it (history 0, so none sent before would).
-    let end = Instant::now() + STEP_TIMEOUT;
-    loop {
-        match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(l) if l.starts_with("subscribed to ") => break,
-            Ok(_) | Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => {
-                let status = guard.child.as_mut().unwrap().wait().unwrap();
-                panic!(
-                    "the script ended ({status}) before subscribing; stderr:\n{}",
-                    err.join().unwrap().join("\n")
-                );
-            }
-        }
-        assert!(
-            Instant::now() < end,
-            "the script did not subscribe within {STEP_TIMEOUT:?}"
+    if !await_subscribed(&rx) {
+        let status = guard.child.as_mut().unwrap().wait().unwrap();
+        panic!(
+            "the script ended ({status}) before subscribing; stderr:\n{}",
+            err.join().unwrap().join("\n")
         );
     }
 
@@ -272,17 +295,7 @@ fn python_subscriber_receives_efc_camera_frames() {
     );
 
     // The script exits by itself once it has its frames.
-    let end = Instant::now() + STEP_TIMEOUT;
-    let status = loop {
-        if let Some(s) = guard.child.as_mut().unwrap().try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            Instant::now() < end,
-            "the script did not exit within {STEP_TIMEOUT:?} of the last frame"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let status = wait_exit(guard.child.as_mut().unwrap(), "of the last frame");
     guard.child = None;
     let stdout = out.join().unwrap();
     let stderr = err.join().unwrap().join("\n");

@@ -42,6 +42,8 @@ mod instances;
 mod launcher;
 #[path = "python_bindings.rs"]
 mod python_bindings;
+#[path = "python_package.rs"]
+mod python_package;
 #[path = "replay.rs"]
 mod replay;
 #[path = "run_products.rs"]

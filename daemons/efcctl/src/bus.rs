@@ -1,9 +1,9 @@
 //! `efcctl bus ...`: tools on an instance's bus ([`efc_bus::tools`]: topics,
-//! test traffic, heartbeats, health); the options that name a bus ([`BusOpts`]).
+//! test traffic, heartbeats, health; [`efc_bus::describe`]: the schema); the options that name a bus ([`BusOpts`]).
 
 use crate::InputError;
 use crate::flags::{MAX_WAIT_MS, count_in, ms_in};
-use efc_bus::tools;
+use efc_bus::{describe, tools};
 pub use efc_runs::bus_opts::BusOpts;
 use std::time::Duration;
 
@@ -20,6 +20,14 @@ pub struct BusArgs {
 enum BusCommand {
     /// List the topics: service name, message type, sizes and sizing.
     Topics,
+    /// The schema: every message type's size, alignment and fields (name,
+    /// offset, type), every topic's service, header type, payload element
+    /// and maximum length (from the config's sizing), the schema version.
+    Schema {
+        /// As JSON (what the Python package `python/` reads).
+        #[arg(long)]
+        json: bool,
+    },
     /// Publish deterministic test messages (efc_bus::testdata) on every
     /// topic, or one: message k of each topic, k = 0..count.
     Send {
@@ -63,6 +71,14 @@ pub fn run(a: &BusArgs) -> anyhow::Result<()> {
         BusCommand::Topics => {
             let (params, sizing) = a.opts.resolve()?;
             print!("{}", tools::topics_table(&params, &sizing));
+        }
+        BusCommand::Schema { json } => {
+            let (params, sizing) = a.opts.resolve()?;
+            if *json {
+                print!("{}", describe::describe_json(&params, &sizing));
+            } else {
+                print!("{}", describe::describe_text(&params, &sizing));
+            }
         }
         BusCommand::Send {
             count,

@@ -6,9 +6,11 @@
 //! and a health monitor ([`health`]), and recording and replay of an
 //! instance's traffic ([`recording`] is the file format, [`tap`] the bridge
 //! between the bus and the file), and the roster of the daemons that talk on
-//! it ([`roster`]).
+//! it ([`roster`]); [`describe`] gives the schema as data (JSON) for other
+//! languages.
 
 pub mod clock;
+pub mod describe;
 pub mod endpoint;
 pub mod health;
 pub mod notify;

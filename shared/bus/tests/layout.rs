@@ -1,7 +1,9 @@
 //! The wire layout of every message type: size, alignment and the offset of
 //! every field are fixed (other languages and recordings depend on them),
-//! and each type name carries the schema version.
+//! and each type name carries the schema version; [`describe`]'s layouts
+//! (the JSON other languages read) are these.
 
+use efc_bus::describe;
 use efc_bus::schema::*;
 use efc_bus::topics::{all_topics, type_name};
 use std::mem::{align_of, offset_of, size_of};
@@ -12,6 +14,15 @@ macro_rules! layout {
         assert_eq!(align_of::<$t>(), $align, "alignment of {}", stringify!($t));
         $( assert_eq!(offset_of!($t, $f), $o, "offset of {}::{}", stringify!($t), stringify!($f)); )*
         assert_eq!(type_name::<$t>(), format!("efc_v{}_{}", SCHEMA_VERSION, stringify!($t)));
+        // The description other languages build their layouts from
+        // (efc_bus::describe, `efcctl bus schema --json`) says the same.
+        let d = describe::types()
+            .into_iter()
+            .find(|d| d.name == type_name::<$t>())
+            .unwrap_or_else(|| panic!("{} is described", stringify!($t)));
+        assert_eq!((d.size, d.align), ($size, $align), "described size of {}", stringify!($t));
+        let fields: Vec<(&str, usize)> = d.fields.iter().map(|f| (f.name, f.offset)).collect();
+        assert_eq!(fields, vec![$((stringify!($f), $o)),*], "described fields of {}", stringify!($t));
     }};
 }
 

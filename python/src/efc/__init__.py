@@ -1,0 +1,43 @@
+"""efc from Python: the live bus and the recordings of an efc bench as numpy.
+
+* :class:`Bus` joins an instance's bus (``Bus("hcst", "efc_")``);
+  ``bus.subscribe("camera/frame")`` and ``bus.latest("loop/status")`` give
+  each message as a header with the schema's named fields and the payload
+  as a numpy array (zero copy from iceoryx2's shared memory);
+* :func:`read_recording` reads a ``.efcrec`` (``efcctl record``, a run's
+  ``bus.efcrec``) into numpy per topic, every record's CRC checked;
+* :class:`Schema` is the message schema, built from the JSON that
+  ``efcctl bus schema --json`` prints (shipped as ``schema.json``).
+
+The command line ``efc-rec summary FILE`` and ``efc-rec truth FILE`` are
+in :mod:`efc.cli`. The bus needs the ``iceoryx2`` bindings (0.10), which are
+imported only when a :class:`Bus` is made: reading recordings needs numpy
+alone.
+"""
+
+from .recording import Recording, RecordingError, TopicRecords, read_recording
+from .schema import Schema, SchemaError, default_schema
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Bus",
+    "Message",
+    "Recording",
+    "RecordingError",
+    "Schema",
+    "SchemaError",
+    "Subscription",
+    "TopicRecords",
+    "default_schema",
+    "read_recording",
+]
+
+
+def __getattr__(name):
+    # The bus (and so the iceoryx2 bindings) only when asked for.
+    if name in ("Bus", "Message", "Subscription"):
+        from . import bus
+
+        return getattr(bus, name)
+    raise AttributeError(f"module 'efc' has no attribute {name!r}")

@@ -1,0 +1,526 @@
+//! The Python package (`python/`, `import efc`) against the Rust side:
+//! - its shipped schema is exactly what `efcctl bus schema --json` prints
+//!   (no Python needed: a schema change that forgets the package fails here);
+//! - `efc.Bus` receives `efcctl bus send`'s test messages on every topic,
+//!   each header field by name equal to the pattern's bytes at the field's
+//!   Rust offset, and the payloads by length and CRC-32;
+//! - `efc.read_recording` reads tests/data/replay/run.efcrec record for
+//!   record as efc_bus::recording does, and stops at the same byte offset,
+//!   with the same good records, on a corrupted and a truncated copy;
+//! - `efc-rec truth` pairs each iteration's true and measured SMF NI of a
+//!   recording made here with known values;
+//! - the README's "From Python" recording example runs.
+//!
+//! The package is run from the tree (`PYTHONPATH=python/src`). Tests that
+//! need Python skip, saying so, where `import numpy, iceoryx2` fails,
+//! unless `EFC_REQUIRE_PYTHON=1` (CI: `.ci/run` installs the package).
+
+use crate::common::TestBus;
+use crate::python_bindings::{await_subscribed, lines, wait_exit};
+use efc_bus::describe::{self, TypeLayout};
+use efc_bus::recording::{self, RecordingHeader, TopicInfo};
+use efc_bus::schema::*;
+use efc_bus::testdata::{max_len, pattern};
+use efc_bus::topics::{TopicDesc, all_topics};
+use efc_bus::{BusParams, Sizing};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+const EFCCTL: &str = env!("CARGO_BIN_EXE_efcctl");
+/// Messages `efcctl bus send` sends per topic.
+const SENT: u64 = 8;
+/// Messages the script waits for per topic.
+const WANTED: usize = 3;
+
+fn src() -> PathBuf {
+    Path::new(ROOT).join("python/src")
+}
+
+/// `python3` with the tree's package first on the path.
+fn python() -> Command {
+    let mut c = Command::new("python3");
+    c.env("PYTHONPATH", src()).stdin(Stdio::null());
+    c
+}
+
+/// Why Python tests cannot run here (None: they can); panics instead when
+/// `EFC_REQUIRE_PYTHON=1`.
+fn skip() -> Option<String> {
+    let why = match python()
+        .args(["-c", "import numpy, iceoryx2, efc"])
+        .output()
+    {
+        Ok(o) if o.status.success() => return None,
+        Ok(o) => format!(
+            "`import numpy, iceoryx2, efc` failed: {}",
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Err(e) => format!("cannot run python3: {e}"),
+    };
+    if std::env::var("EFC_REQUIRE_PYTHON").as_deref() == Ok("1") {
+        panic!("EFC_REQUIRE_PYTHON=1 but {why}");
+    }
+    eprintln!("skipped: {why}");
+    Some(why)
+}
+
+/// Runs python with `args`; its stdout (it must succeed).
+fn run_python(args: &[&str], cwd: Option<&Path>) -> String {
+    let mut c = python();
+    c.args(args);
+    if let Some(d) = cwd {
+        c.current_dir(d);
+    }
+    let o = c.output().expect("run python3");
+    assert!(
+        o.status.success(),
+        "python3 {args:?} failed ({}):\n{}",
+        o.status,
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8(o.stdout).expect("UTF-8 output")
+}
+
+/// A new directory of this test, removed however the test ends.
+fn temp_dir(tag: &str) -> (PathBuf, crate::common::Cleanup) {
+    let dir = std::env::temp_dir().join(format!("efc-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("make a temporary directory");
+    let clean = crate::common::Cleanup {
+        args: vec![],
+        files: vec![dir.clone()],
+        stopped: vec![],
+    };
+    (dir, clean)
+}
+
+#[test]
+fn the_package_schema_is_what_efcctl_prints() {
+    let o = Command::new(EFCCTL)
+        .args(["bus", "schema", "--json"])
+        .output()
+        .expect("run efcctl");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let shipped = std::fs::read(src().join("efc/schema.json")).expect("python/src/efc/schema.json");
+    assert!(
+        o.stdout == shipped,
+        "python/src/efc/schema.json differs from `efcctl bus schema --json`: regenerate it with \
+         `efcctl bus schema --json > python/src/efc/schema.json`"
+    );
+    // And it is the description of the default bus and sizing.
+    assert_eq!(
+        String::from_utf8_lossy(&shipped),
+        describe::describe_json(&BusParams::default(), &Sizing::default())
+    );
+}
+
+/// The value of every element of field `f` in `bytes`, as the script
+/// prints it (floats as their bits).
+fn field_values(bytes: &[u8], f: &describe::FieldLayout) -> Vec<i128> {
+    let elem = f.size / f.count;
+    (0..f.count)
+        .map(|i| {
+            let b = &bytes[f.offset + i * elem..f.offset + (i + 1) * elem];
+            match f.element {
+                "i32" => i128::from(i32::from_le_bytes(b.try_into().unwrap())),
+                _ => {
+                    let mut a = [0u8; 16];
+                    a[..elem].copy_from_slice(b);
+                    i128::from_le_bytes(a)
+                }
+            }
+        })
+        .collect()
+}
+
+/// One message of the script, or the pattern: fields by name, length, CRC.
+type Seen = (Vec<(String, Vec<i128>)>, u64, u32);
+
+fn expected(t: &TopicDesc, layout: &TypeLayout, k: u64) -> Seen {
+    let (h, p) = pattern(t, k, max_len(t.id, &Sizing::default()));
+    let fields = layout
+        .fields
+        .iter()
+        .map(|f| (f.name.to_string(), field_values(&h, f)))
+        .collect();
+    let n = p.len().checked_div(t.element_size).unwrap_or(0);
+    (fields, n as u64, crc32fast::hash(&p))
+}
+
+fn seen(v: &serde_json::Value, layout: &TypeLayout) -> Seen {
+    let fields = layout
+        .fields
+        .iter()
+        .map(|f| {
+            let vals = v["fields"][f.name]
+                .as_array()
+                .unwrap_or_else(|| panic!("no field {} in {v}", f.name))
+                .iter()
+                .map(|x| {
+                    x.as_u64()
+                        .map(i128::from)
+                        .or(x.as_i64().map(i128::from))
+                        .unwrap_or_else(|| panic!("{x} is no integer"))
+                })
+                .collect();
+            (f.name.to_string(), vals)
+        })
+        .collect();
+    let n = v["n"].as_u64().expect("n");
+    let crc = v["crc"].as_u64().expect("crc") as u32;
+    (fields, n, crc)
+}
+
+#[test]
+fn the_package_receives_every_topic_live() {
+    if skip().is_some() {
+        return;
+    }
+    let tb = TestBus::new("pylive");
+    let p = &tb.params;
+    let mut child = common_proc(
+        python()
+            .arg(Path::new(ROOT).join("python/tests/live_topics.py"))
+            .args(["--instance", &p.instance, "--prefix", &p.prefix])
+            .args(["--count", &WANTED.to_string(), "--timeout", "60"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    );
+    let out = lines(child.0.stdout.take().expect("stdout"), None);
+    let (tx, rx) = mpsc::channel();
+    let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
+    if !await_subscribed(&rx) {
+        let _ = child.0.wait();
+        panic!(
+            "the script ended before subscribing:\n{}",
+            err.join().unwrap().join("\n")
+        );
+    }
+    let sent = Command::new(EFCCTL)
+        .arg("bus")
+        .args(tb.args())
+        .args(["send", "--count", &SENT.to_string(), "--interval-ms", "20"])
+        .output()
+        .expect("run efcctl bus send");
+    assert!(
+        sent.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sent.stderr)
+    );
+    let status = wait_exit(&mut child.0, "of the last message");
+    let lines = out.join().unwrap();
+    assert!(
+        status.success(),
+        "the script failed ({status}):\n{}",
+        err.join().unwrap().join("\n")
+    );
+
+    let layouts = describe::types();
+    let mut got = std::collections::BTreeMap::<String, Vec<u64>>::new();
+    for l in &lines {
+        let v: serde_json::Value = serde_json::from_str(l).expect("a JSON line");
+        let name = v["topic"].as_str().expect("topic");
+        let t = all_topics()
+            .into_iter()
+            .find(|t| t.name == name)
+            .unwrap_or_else(|| panic!("unknown topic {name}"));
+        let layout = layouts.iter().find(|x| x.name == t.type_name).unwrap();
+        let s = seen(&v, layout);
+        let k = (0..SENT)
+            .find(|&k| expected(&t, layout, k) == s)
+            .unwrap_or_else(|| panic!("{name}: no test message is {l}"));
+        got.entry(name.to_string()).or_default().push(k);
+    }
+    for t in all_topics() {
+        let ks = got.get(t.name).cloned().unwrap_or_default();
+        assert!(ks.len() >= WANTED, "{}: {} messages", t.name, ks.len());
+        assert!(
+            ks.windows(2).all(|w| w[1] == w[0] + 1),
+            "{}: consecutive messages {ks:?}",
+            t.name
+        );
+    }
+}
+
+fn common_proc(c: &mut Command) -> crate::common::Proc {
+    crate::common::Proc(c.spawn().expect("start python3"))
+}
+
+/// What the script prints for `path`, computed by efc_bus::recording.
+fn rust_dump(path: &Path) -> String {
+    let r = recording::open_file(path).expect("the header reads");
+    let names: std::collections::HashMap<u16, String> = r
+        .header()
+        .topics
+        .iter()
+        .map(|t| (t.id, t.name.clone()))
+        .collect();
+    let sizes: std::collections::HashMap<u16, u32> = r
+        .header()
+        .topics
+        .iter()
+        .map(|t| (t.id, t.element_size))
+        .collect();
+    let (records, error) = r.read_all();
+    let mut s = String::new();
+    for x in &records {
+        let el = sizes[&x.topic] as usize;
+        s += &format!(
+            "{} {} {} {} {} {} {}\n",
+            names[&x.topic],
+            x.seq,
+            x.t_ns,
+            x.offset,
+            crc32fast::hash(&x.header),
+            crc32fast::hash(&x.payload),
+            x.payload.len().checked_div(el).unwrap_or(0)
+        );
+    }
+    match error {
+        None => s += &format!("end {}\n", records.len()),
+        Some(e) => s += &format!("error {} {}\n", records.len(), e.offset()),
+    }
+    s
+}
+
+#[test]
+fn the_package_reads_recordings_as_the_rust_reader() {
+    if skip().is_some() {
+        return;
+    }
+    let data = Path::new(ROOT).join("tests/data/replay/run.efcrec");
+    let dump = Path::new(ROOT).join("python/tests/dump_recording.py");
+    let py = |p: &Path| run_python(&[dump.to_str().unwrap(), p.to_str().unwrap()], None);
+    let whole = rust_dump(&data);
+    assert!(whole.ends_with("end 82\n"), "{whole}");
+    assert_eq!(py(&data), whole);
+
+    // A flipped byte in record 40, and the file cut inside record 60.
+    let bytes = std::fs::read(&data).unwrap();
+    let offsets: Vec<u64> = recording::open_file(&data)
+        .unwrap()
+        .read_all()
+        .0
+        .iter()
+        .map(|r| r.offset)
+        .collect();
+    let (dir, _clean) = temp_dir("pyrec");
+    let mut flipped = bytes.clone();
+    flipped[offsets[40] as usize + 40] ^= 0x10;
+    let cut = &bytes[..offsets[60] as usize + 50];
+    for (name, b, at) in [
+        ("flipped.efcrec", &flipped[..], 40),
+        ("cut.efcrec", cut, 60),
+    ] {
+        let p = dir.join(name);
+        std::fs::write(&p, b).unwrap();
+        let rust = rust_dump(&p);
+        assert!(
+            rust.ends_with(&format!("error {at} {}\n", offsets[at])),
+            "{name}: {}",
+            rust.lines().last().unwrap_or("")
+        );
+        assert_eq!(py(&p), rust, "{name}");
+        // The command line names the offset.
+        let o = python()
+            .args(["-m", "efc.cli", "truth", p.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(1), "{name}");
+        let msg = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            msg.contains(&format!("at byte {}", offsets[at])),
+            "{name}: {msg}"
+        );
+    }
+
+    // `efc-rec summary`: every topic of the table with the Rust counts.
+    let summary = run_python(&["-m", "efc.cli", "summary", data.to_str().unwrap()], None);
+    let (records, _) = recording::open_file(&data).unwrap().read_all();
+    let header = recording::open_file(&data).unwrap().header().clone();
+    for t in &header.topics {
+        let n = records.iter().filter(|r| r.topic == t.id).count();
+        let line = summary
+            .lines()
+            .find(|l| l.split_whitespace().next() == Some(&t.name))
+            .unwrap_or_else(|| panic!("no line of {} in\n{summary}", t.name));
+        let cols: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(cols[2], n.to_string(), "{line}");
+    }
+    assert!(summary.contains("82 records in 22 topics"), "{summary}");
+}
+
+fn desc(name: &str) -> TopicDesc {
+    all_topics().into_iter().find(|t| t.name == name).unwrap()
+}
+
+fn info(t: &TopicDesc) -> TopicInfo {
+    TopicInfo {
+        id: t.id,
+        name: t.name.into(),
+        type_name: t.type_name.into(),
+        header_size: t.header_size as u32,
+        element_size: t.element_size as u32,
+    }
+}
+
+#[test]
+fn efc_rec_truth_pairs_the_true_and_measured_ni() {
+    if skip().is_some() {
+        return;
+    }
+    let (req, rd, st, ls) = (
+        desc("measure/request"),
+        desc("photodiode/reading"),
+        desc("sim/state"),
+        desc("loop/status"),
+    );
+    let header = RecordingHeader {
+        schema_version: SCHEMA_VERSION,
+        start_unix_ns: 1_700_000_000_000_000_000,
+        instance: "truth".into(),
+        topics: vec![info(&req), info(&rd), info(&st), info(&ls)],
+    };
+    let (dir, _clean) = temp_dir("pytruth");
+    let path = dir.join("truth.efcrec");
+    let mut w = recording::create_file(&path, &header).unwrap();
+    let f64s = |v: &[f64]| bytemuck::cast_slice::<f64, u8>(v).to_vec();
+    // Iteration k: an unprobed request 10k (and a probe 10k+1) of DM state
+    // 100 + k, true NI 1e-6 / 2^k, measured 1.5 × that. Iteration 2 is
+    // retried: its second unprobed request (10k+2, state 300) counts.
+    let truth = |k: u64| 1e-6 / f64::powi(2.0, k as i32);
+    let mut t = 0;
+    let state = |w: &mut recording::RecordingWriter<_>, das: u64, ni: f64, t: &mut u64| {
+        let h = SimStateHeader {
+            dm_applied_seq: das,
+            n_fibers: 1,
+            ..Default::default()
+        };
+        *t += 1000;
+        w.write(st.id, *t, bytemuck::bytes_of(&h), &f64s(&[ni]))
+            .unwrap();
+        // The image of the state (width > 0) is not the fiber's truth.
+        let img = SimStateHeader {
+            width: 2,
+            height: 1,
+            ..h
+        };
+        *t += 1000;
+        w.write(
+            st.id,
+            *t,
+            bytemuck::bytes_of(&img),
+            &f64s(&[0.5, 0.25, 0.125]),
+        )
+        .unwrap();
+    };
+    for k in 0..3u64 {
+        state(&mut w, 100 + k, truth(k), &mut t);
+        let attempts: &[(u64, u64)] = if k == 2 {
+            &[(10 * k, 100 + k), (10 * k + 2, 300)]
+        } else {
+            &[(10 * k, 100 + k)]
+        };
+        for &(rs, das) in attempts {
+            if das == 300 {
+                state(&mut w, 300, 7e-9, &mut t);
+            }
+            for (rs, role) in [(rs, 0), (rs + 1, 1)] {
+                let r = MeasureRequest {
+                    req_seq: rs,
+                    iteration: k,
+                    role,
+                    ..Default::default()
+                };
+                t += 1000;
+                w.write(req.id, t, bytemuck::bytes_of(&r), &[]).unwrap();
+                let reading = PhotodiodeReading {
+                    req_seq: rs,
+                    dm_applied_seq: if role == 0 { das } else { 999 },
+                    mean: 123.0,
+                    ..Default::default()
+                };
+                t += 1000;
+                w.write(rd.id, t, bytemuck::bytes_of(&reading), &[])
+                    .unwrap();
+            }
+        }
+        let s = LoopStatus {
+            iteration: k,
+            ni_smf: 1.5 * if k == 2 { 7e-9 } else { truth(k) },
+            ..Default::default()
+        };
+        t += 1000;
+        w.write(ls.id, t, bytemuck::bytes_of(&s), &[]).unwrap();
+    }
+    w.flush().unwrap();
+    drop(w);
+
+    let out = run_python(&["-m", "efc.cli", "truth", path.to_str().unwrap()], None);
+    let rows: Vec<Vec<&str>> = out
+        .lines()
+        .skip(1)
+        .map(|l| l.split_whitespace().collect())
+        .collect();
+    assert_eq!(rows.len(), 3, "{out}");
+    for (k, r) in rows.iter().enumerate() {
+        let want = if k == 2 { 7e-9 } else { truth(k as u64) };
+        let num = |i: usize| r[i].parse::<f64>().unwrap_or_else(|e| panic!("{out}: {e}"));
+        assert_eq!(r[0], k.to_string(), "{out}");
+        // Printed to 5 significant digits.
+        assert!((num(1) / want - 1.0).abs() < 1e-4, "true NI of {k}: {out}");
+        assert!(
+            (num(2) / (1.5 * want) - 1.0).abs() < 1e-4,
+            "measured NI of {k}: {out}"
+        );
+        assert!((num(3) - 1.5).abs() < 1e-3, "ratio of {k}: {out}");
+    }
+    assert_eq!(
+        rows[2][4], "22",
+        "the retried iteration's last request: {out}"
+    );
+}
+
+/// The README's first ```python block after "From Python".
+fn readme_example() -> String {
+    let readme = std::fs::read_to_string(Path::new(ROOT).join("README.md")).unwrap();
+    let section = readme
+        .split("\n## From Python")
+        .nth(1)
+        .expect("README has a \"## From Python\" section");
+    let block = section
+        .split("```python\n")
+        .nth(1)
+        .expect("a python block in the section");
+    block.split("```").next().unwrap().to_string()
+}
+
+#[test]
+fn the_readme_recording_example_runs() {
+    if skip().is_some() {
+        return;
+    }
+    let code = readme_example();
+    assert!(
+        code.contains("read_recording(\"run/bus.efcrec\")"),
+        "{code}"
+    );
+    let (dir, _clean) = temp_dir("pyreadme");
+    std::fs::create_dir_all(dir.join("run")).unwrap();
+    std::fs::copy(
+        Path::new(ROOT).join("tests/data/replay/run.efcrec"),
+        dir.join("run/bus.efcrec"),
+    )
+    .unwrap();
+    let out = run_python(&["-c", &code], Some(&dir));
+    // The recorded run's loop/status: 5 reports of iterations 0..=3.
+    assert!(
+        out.contains("(21, 144)"),
+        "the DM states × actuators: {out}"
+    );
+    assert!(!out.trim().is_empty());
+}
