@@ -9,6 +9,9 @@
 //!   with the same good records, on a corrupted and a truncated copy;
 //! - `efc-rec truth` pairs each iteration's true and measured SMF NI of a
 //!   recording made here with known values;
+//! - a short real run (`efcctl demo`) reads back: `efc-rec truth`'s
+//!   measured NI is `iterations.csv`'s, and near the true one;
+//! - `latest` gives the newest message (`efcctl bus heartbeat`'s status);
 //! - the README's "From Python" recording example runs.
 //!
 //! The package is run from the tree (`PYTHONPATH=python/src`). Tests that
@@ -523,4 +526,114 @@ fn the_readme_recording_example_runs() {
         "the DM states × actuators: {out}"
     );
     assert!(!out.trim().is_empty());
+}
+
+/// A short real run (`efcctl demo`, N = 64, 3 iterations) read back by
+/// `efc-rec truth`: the measured column is the run's `iterations.csv`, and
+/// at iteration 0 (NI ~5e-4, the photodiode's noise ~2e-8) the measured
+/// NI is the plant's true one within 5 %, later within a factor 1.25.
+#[test]
+fn a_short_run_reads_back_through_the_package() {
+    if skip().is_some() {
+        return;
+    }
+    let tb = TestBus::new("pyrun");
+    let cfg = crate::common::n64_config(&tb, |_| {});
+    let out = std::env::temp_dir().join(format!("{}-pyrun", tb.params.prefix));
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let _clean = crate::common::Cleanup {
+        args: args.clone(),
+        files: vec![out.clone(), cfg.clone()],
+        stopped: vec![],
+    };
+    let run = Command::new(EFCCTL)
+        .arg("demo")
+        .args(&args)
+        .args(["--iterations", "3", "--out", out.to_str().unwrap()])
+        .output()
+        .expect("run efcctl demo");
+    assert!(
+        out.join("iterations.csv").exists(),
+        "demo wrote no run: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let (measured, _) = crate::common::ni_columns(&out);
+    let rec = out.join("bus.efcrec");
+    let table = run_python(&["-m", "efc.cli", "truth", rec.to_str().unwrap()], None);
+    let rows: Vec<Vec<f64>> = table
+        .lines()
+        .skip(1)
+        .map(|l| {
+            l.split_whitespace()
+                .take(4)
+                .map(|x| x.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    assert_eq!(rows.len(), measured.len(), "{table}");
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r[0], i as f64, "{table}");
+        assert!(
+            (r[2] / measured[i] - 1.0).abs() < 1e-4,
+            "iteration {i}: measured {} in iterations.csv\n{table}",
+            measured[i]
+        );
+        let tol = if i == 0 { 0.05 } else { 0.25 };
+        assert!(
+            (r[2] / r[1] - 1.0).abs() < tol,
+            "iteration {i}: measured/true beyond {tol}\n{table}"
+        );
+    }
+}
+
+/// `Subscription.latest` drops what is buffered but the newest message, and
+/// `receive` goes on from it: against `efcctl bus heartbeat`'s
+/// `loop/status` (seq 0, 1, 2, … every 5 ms), the message after the latest
+/// is the latest's seq + 1, and `Bus.latest` on a new subscriber gives the
+/// current status (history 1).
+#[test]
+fn latest_is_the_newest_message_and_receive_goes_on_from_it() {
+    if skip().is_some() {
+        return;
+    }
+    let tb = TestBus::new("pylatest");
+    let _beat = crate::common::Proc(
+        Command::new(EFCCTL)
+            .arg("bus")
+            .args(tb.args())
+            .args(["heartbeat", "--name", "beat", "--period-ms", "5"])
+            .args(["--count", "20000"])
+            .stdout(Stdio::null())
+            .spawn()
+            .expect("start efcctl bus heartbeat"),
+    );
+    let code = format!(
+        r#"
+import time, efc
+bus = efc.Bus({:?}, {:?})
+s = bus.subscribe("loop/status")
+first = s.receive(timeout=30)
+time.sleep(0.1)
+newest = s.latest(timeout=30)
+after = s.receive(timeout=30)
+current = bus.latest("loop/status", timeout=30)
+print(first.header.seq, newest.header.seq, after.header.seq, current.header.seq, current.data)
+"#,
+        tb.params.instance, tb.params.prefix
+    );
+    let out = run_python(&["-c", &code], None);
+    let v: Vec<&str> = out.split_whitespace().collect();
+    let seq = |i: usize| v[i].parse::<u64>().unwrap_or_else(|e| panic!("{out}: {e}"));
+    assert!(seq(1) > seq(0), "{out}");
+    assert_eq!(
+        seq(2),
+        seq(1) + 1,
+        "receive goes on after the latest: {out}"
+    );
+    assert!(
+        seq(3) >= seq(2),
+        "a new subscriber's latest is current: {out}"
+    );
+    assert_eq!(v[4], "None", "loop/status has no payload: {out}");
 }
