@@ -591,7 +591,8 @@ fn a_short_run_reads_back_through_the_package() {
 /// `receive` goes on from it: against `efcctl bus heartbeat`'s
 /// `loop/status` (seq 0, 1, 2, … every 5 ms), the message after the latest
 /// is the latest's seq + 1, and `Bus.latest` on a new subscriber gives the
-/// current status (history 1).
+/// current status (history 1); a schema of another version is refused
+/// with `efc.SchemaMismatch`.
 #[test]
 fn latest_is_the_newest_message_and_receive_goes_on_from_it() {
     if skip().is_some() {
@@ -619,8 +620,15 @@ newest = s.latest(timeout=30)
 after = s.receive(timeout=30)
 current = bus.latest("loop/status", timeout=30)
 print(first.header.seq, newest.header.seq, after.header.seq, current.header.seq, current.data)
+# A build of another schema version cannot join the service.
+j = dict(bus.schema.json, schema_version=99)
+try:
+    efc.Bus({:?}, {:?}, schema=efc.Schema(j), name="py-v99").subscribe("loop/status")
+    print("opened")
+except efc.SchemaMismatch as e:
+    print("refused:", e)
 "#,
-        tb.params.instance, tb.params.prefix
+        tb.params.instance, tb.params.prefix, tb.params.instance, tb.params.prefix
     );
     let out = run_python(&["-c", &code], None);
     let v: Vec<&str> = out.split_whitespace().collect();
@@ -636,4 +644,12 @@ print(first.header.seq, newest.header.seq, after.header.seq, current.header.seq,
         "a new subscriber's latest is current: {out}"
     );
     assert_eq!(v[4], "None", "loop/status has no payload: {out}");
+    let refused = out.lines().nth(1).unwrap_or("");
+    assert!(
+        refused.starts_with(&format!(
+            "refused: schema mismatch on efc/{}/loop/status: this package speaks efc bus schema v99",
+            tb.params.instance
+        )) && refused.contains("IncompatibleAttributes"),
+        "{out}"
+    );
 }

@@ -27,6 +27,7 @@ __all__ = [
     "RecordingError",
     "Schema",
     "SchemaError",
+    "SchemaMismatch",
     "Subscription",
     "TopicRecords",
     "default_schema",
@@ -36,7 +37,7 @@ __all__ = [
 
 def __getattr__(name):
     # The bus (and so the iceoryx2 bindings) only when asked for.
-    if name in ("Bus", "Message", "Subscription"):
+    if name in ("Bus", "Message", "SchemaMismatch", "Subscription"):
         from . import bus
 
         return getattr(bus, name)

@@ -6,8 +6,7 @@ root directory) set, no config file read, iceoryx2's signal handling off.
 Every topic ``T`` is the publish-subscribe service ``efc/<instance>/T``
 (the schema's ``service_pattern``) with the topic's sizing and the schema
 version as a required attribute, so a service of another efc build fails
-to open (``iceoryx2.PublishSubscribeOpenOrCreateError``, IncompatibleTypes
-or IncompatibleAttributes); its companion event service of the same name
+to open with :class:`SchemaMismatch`; its companion event service of the same name
 wakes the subscriber after each send.
 
 A :class:`Message` has the ``header`` (a numpy record with the schema's
@@ -31,6 +30,12 @@ from .schema import Schema, TopicSpec, default_schema
 
 # Longest single wait, so a timeout and Ctrl-C are honoured promptly [s].
 _MAX_WAIT_S = 0.5
+
+
+class SchemaMismatch(RuntimeError):
+    """A topic's service exists with another schema version or message type
+    (it was made by another efc build): iceoryx2's IncompatibleAttributes or
+    IncompatibleTypes."""
 
 
 class Message:
@@ -66,6 +71,27 @@ class Subscription:
         schema = iox2.AttributeVerifier.new().require(
             iox2.AttributeKey.new(bus.schema.attribute), iox2.AttributeValue.new(str(bus.schema.version))
         )
+        try:
+            self._open(bus, name, schema)
+        except (iox2.PublishSubscribeOpenOrCreateError, iox2.EventOpenOrCreateError) as e:
+            if "IncompatibleTypes" in str(e) or "IncompatibleAttributes" in str(e):
+                raise SchemaMismatch(
+                    f"schema mismatch on {self.service}: this package speaks efc bus schema "
+                    f"v{bus.schema.version} with message type {spec.header.name}, but the service was "
+                    f"created by a build with another schema or type ({e}); stop the other build's "
+                    f"daemons (or use another instance) and retry"
+                ) from e
+            raise
+        # The listener first: a message sent once the subscriber exists
+        # always leaves a notification behind.
+        self._listener = self._ev.listener_builder().create()
+        self._sub = self._ps.subscriber_builder().create()
+        self._iox2 = iox2
+
+    def _open(self, bus: "Bus", name, schema) -> None:
+        """Opens (or creates) the topic's publish-subscribe and event services."""
+        iox2 = bus._iox2
+        spec = self.spec
         q = spec.qos
         if spec.kind == "slice":
             builder = (
@@ -90,11 +116,6 @@ class Subscription:
             .max_listeners(q["subscribers"])
             .open_or_create_with_attributes(schema)
         )
-        # The listener first: a message sent once the subscriber exists
-        # always leaves a notification behind.
-        self._listener = self._ev.listener_builder().create()
-        self._sub = self._ps.subscriber_builder().create()
-        self._iox2 = iox2
 
     def _message(self, sample, copy: bool) -> Message:
         spec = self.spec
