@@ -6,7 +6,8 @@
 //!   Rust offset, and the payloads by length and CRC-32;
 //! - `efc.read_recording` reads tests/data/replay/run.efcrec record for
 //!   record as efc_bus::recording does, and stops at the same byte offset,
-//!   with the same good records, on a corrupted and a truncated copy;
+//!   with the same good records, on a corrupted and a truncated copy, on
+//!   every cut of the first ~700 bytes and on 300 flipped bits;
 //! - `efc-rec truth` pairs each iteration's true and measured SMF NI of a
 //!   recording made here with known values;
 //! - a short real run (`efcctl demo`) reads back: `efc-rec truth`'s
@@ -651,5 +652,72 @@ except efc.SchemaMismatch as e:
             tb.params.instance
         )) && refused.contains("IncompatibleAttributes"),
         "{out}"
+    );
+}
+
+/// What efc_bus::recording makes of `bytes`, as `read_outcomes.py` prints it.
+fn rust_outcome(bytes: &[u8]) -> String {
+    match recording::RecordingReader::new(bytes) {
+        Err(e) => format!("header-error {}", e.offset()),
+        Ok(r) => match r.read_all() {
+            (records, None) => format!("end {}", records.len()),
+            (records, Some(e)) => format!("error {} {}", records.len(), e.offset()),
+        },
+    }
+}
+
+/// Every cut of the file header and the first records, and a flipped bit
+/// at 300 places spread over the file: the package stops where the Rust
+/// reader stops, with as many good records (or refuses the same header
+/// byte).
+#[test]
+fn corrupt_recordings_fail_at_the_rust_readers_offset() {
+    if skip().is_some() {
+        return;
+    }
+    let bytes = std::fs::read(Path::new(ROOT).join("tests/data/replay/run.efcrec")).unwrap();
+    let (records, _) = recording::RecordingReader::new(&bytes[..])
+        .unwrap()
+        .read_all();
+    let first = records[0].offset as usize;
+    let mut cases: Vec<Vec<u8>> = (0..first + 600).map(|n| bytes[..n].to_vec()).collect();
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    for i in 0..300 {
+        // A position in the header for the first 100, anywhere after.
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        let span = if i < 100 { first } else { bytes.len() };
+        let at = (x % span as u64) as usize;
+        let mut b = bytes.clone();
+        b[at] ^= 1 << (x % 8);
+        cases.push(b);
+    }
+    let (dir, _clean) = temp_dir("pycorrupt");
+    let paths: Vec<String> = cases
+        .iter()
+        .enumerate()
+        .map(|(i, b)| {
+            let p = dir.join(format!("{i}.efcrec"));
+            std::fs::write(&p, b).unwrap();
+            p.display().to_string()
+        })
+        .collect();
+    let script = Path::new(ROOT).join("python/tests/read_outcomes.py");
+    let mut args = vec![script.to_str().unwrap()];
+    args.extend(paths.iter().map(String::as_str));
+    let out = run_python(&args, None);
+    let got: Vec<&str> = out.lines().collect();
+    assert_eq!(got.len(), cases.len());
+    let mut kinds = std::collections::BTreeSet::new();
+    for (i, (b, g)) in cases.iter().zip(&got).enumerate() {
+        let want = rust_outcome(b);
+        assert_eq!(*g, want, "case {i} ({} bytes)", b.len());
+        kinds.insert(want.split(' ').next().unwrap_or("").to_string());
+    }
+    assert_eq!(
+        kinds.len(),
+        3,
+        "header errors, record errors, clean ends: {kinds:?}"
     );
 }
