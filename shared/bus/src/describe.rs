@@ -217,7 +217,7 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(SimDmHeader; applied_seq, t_write_ns, n, reserved),
         layout!(SimTtm; applied_seq, t_write_ns, tip, tilt),
         layout!(SimStateHeader; dm_applied_seq, ttm_applied_seq, t_write_ns, compute_s,
-            n_fibers, width, height, reserved),
+            n_fibers, width, height, drift_steps),
         layout!(ControlRequest; seq, iterations, command, mode),
         layout!(ControlResponse; request_seq, iteration, state, code, message),
         layout!(SimExpose; dm_applied_seq, t_write_ns),
