@@ -263,7 +263,66 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
         );
     }
     check_plans_and_covariances(&out.join("bus.efcrec"), kind, two);
+    if tag == "loop" {
+        reapply_the_solution(&cfg, &tb, &bus, &out, &controls[controls.len() - 1].1);
+    }
     let _ = std::fs::remove_dir_all(&out);
+}
+
+/// The run's `dm_command.fits` is the DM's final command `last` [m] (the
+/// flat channel is zero here, so the DM held the control command alone),
+/// bit for bit, and `efcctl flat --file` reapplies it: the DM then holds
+/// the control command plus the same heights on its flat channel, 2 × last
+/// exactly.
+fn reapply_the_solution(
+    cfg: &efc_config::Config,
+    tb: &TestBus,
+    bus: &[String],
+    out: &std::path::Path,
+    last: &[f64],
+) {
+    use efc_bus::topics::DmApplied;
+    let file = out.join("dm_command.fits");
+    let n = cfg.optics.dm.n_act;
+    let heights =
+        efc_hw::dm_patterns::read_flat(&file, n).expect("dm_command.fits reads as a flat");
+    assert_eq!(heights.len(), last.len());
+    let differ = heights
+        .iter()
+        .zip(last)
+        .filter(|(a, b)| a.to_bits() != b.to_bits())
+        .count();
+    assert_eq!(
+        differ, 0,
+        "dm_command.fits differs from the last control command"
+    );
+    let b = efc_bus::Bus::open(&tb.params, "test-reapply", cfg.bus_sizing()).unwrap();
+    let applied = b.subscriber::<DmApplied>().unwrap();
+    let flat = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("flat")
+        .args(bus)
+        .args(["--file", file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        flat.status.success(),
+        "efcctl flat: {}",
+        String::from_utf8_lossy(&flat.stderr)
+    );
+    let want: Vec<f64> = last.iter().map(|u| 2.0 * u).collect();
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        while let Some(a) = applied.receive().unwrap() {
+            if a.payload() == want.as_slice() {
+                return;
+            }
+        }
+        assert!(
+            std::time::Instant::now() < end,
+            "the DM never held control + the reapplied flat"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
 }
 
 /// The recording of a 5-iteration noiseless run with estimator `kind`:

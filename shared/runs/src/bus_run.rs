@@ -274,6 +274,10 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
         let surface = bench.dm().surface(&DVector::from_column_slice(&u));
         let nm = surface.map(|v| v * 1e9);
         attempt(products::DM_FITS, products::dm_fits(dir, &nm));
+        attempt(
+            products::DM_COMMAND_FITS,
+            products::dm_command_fits(dir, &u, bench.dm().params().n_act),
+        );
         attempt(products::DM_PNG, products::dm_png(dir, &nm));
     }
     let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);

@@ -52,6 +52,30 @@ pub fn ni_against(
     Ok(write_line_plot(&dir.join(file), series, &opts)?)
 }
 
+/// The DM solution as actuator heights: `dm_command.fits`.
+pub const DM_COMMAND_FITS: &str = "dm_command.fits";
+
+/// Writes `dir/dm_command.fits`: the `heights_m` [m] of an n×n DM,
+/// actuator k = row × n + column at image pixel (column, row) — the
+/// convention `efcctl flat --file` and `[dm] flat_file` read, so the file
+/// reapplies the solution (`BUNIT = 'm'`). Refused if there are not n² heights.
+pub fn dm_command_fits(dir: &Path, heights_m: &[f64], n: usize) -> Result<(), RunsError> {
+    if heights_m.len() != n * n {
+        return Err(RunsError::Input(format!(
+            "{} DM heights for a {n}×{n} DM",
+            heights_m.len()
+        )));
+    }
+    let m = DMatrix::from_fn(n, n, |r, c| heights_m[r * n + c]);
+    let unit = card("BUNIT", CardValue::Str("m".into()), "actuator heights");
+    let what = card(
+        "CONTENT",
+        CardValue::Str("DM command".into()),
+        "efcctl flat --file reapplies it",
+    );
+    Ok(write_fits(&dir.join(DM_COMMAND_FITS), &m, &[unit, what])?)
+}
+
 /// Writes `dir/dm.fits`: the DM surface `nm` [nm] (`BUNIT = 'nm'`).
 pub fn dm_fits(dir: &Path, nm: &DMatrix<f64>) -> Result<(), RunsError> {
     let unit = card("BUNIT", CardValue::Str("nm".into()), "DM surface");

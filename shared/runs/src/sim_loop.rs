@@ -194,6 +194,7 @@ pub fn closed_loop(
         &title,
         &records,
         sim.truth(),
+        sim.command.as_slice(),
         &surface,
         &before,
         &after,

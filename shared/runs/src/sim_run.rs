@@ -105,13 +105,16 @@ pub fn csv(recs: &[IterationRecord]) -> String {
 }
 
 /// Writes the products of a simulated run into `dir`: `iterations.csv` of
-/// `recs`, `ni.png` titled `title`, the DM surface `surface_m` [m] and the
+/// `recs`, `ni.png` titled `title`, the DM command `command_m` [m per
+/// actuator] (`dm_command.fits`), the DM surface `surface_m` [m] and the
 /// PSFs `before` and `after` [NI] on the `truth` bench.
+#[allow(clippy::too_many_arguments)]
 pub fn write_products(
     dir: &Path,
     title: &str,
     recs: &[IterationRecord],
     truth: &Bench,
+    command_m: &[f64],
     surface_m: &DMatrix<f64>,
     before: &DMatrix<f64>,
     after: &DMatrix<f64>,
@@ -139,6 +142,7 @@ pub fn write_products(
     products::ni_plot(dir, title, &series)?;
     let nm = surface_m.map(|v| v * 1e9);
     products::dm_fits(dir, &nm)?;
+    products::dm_command_fits(dir, command_m, truth.dm().params().n_act)?;
     products::dm_png(dir, &nm)?;
     products::psf(dir, "psf_before", truth, before)?;
     products::psf(dir, "psf_after", truth, after)
