@@ -13,27 +13,6 @@ pub const MARKER_CYAN: [u8; 3] = [0, 255, 255];
 /// Largest PNG rendered, in pixels (after upscaling).
 pub const MAX_PIXELS: usize = 1 << 26;
 
-/// Anchors of an approximation of matplotlib's "inferno" (dark → bright).
-const INFERNO: [[u8; 3]; 9] = [
-    [0, 0, 4],
-    [31, 12, 72],
-    [85, 15, 109],
-    [136, 34, 106],
-    [186, 54, 85],
-    [227, 89, 51],
-    [249, 140, 10],
-    [249, 201, 50],
-    [252, 255, 164],
-];
-/// Anchors of a blue → white → red map.
-const DIVERGING: [[u8; 3]; 5] = [
-    [33, 102, 172],
-    [146, 197, 222],
-    [247, 247, 247],
-    [244, 165, 130],
-    [178, 24, 43],
-];
-
 /// Errors of PNG rendering.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -92,29 +71,24 @@ impl Scale {
     }
 }
 
-/// Colour map.
+/// Colour map (the `colorous` crate's, after matplotlib and ColorBrewer).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Colormap {
-    /// Perceptual dark → bright map (approximation of matplotlib's inferno).
+    /// Perceptually uniform dark → bright: matplotlib's inferno.
     Inferno,
-    /// Blue → white → red.
+    /// Blue → white → red: ColorBrewer's RdBu, reversed (low values blue).
     Diverging,
 }
 
 impl Colormap {
-    /// Colour at `t` in [0, 1], interpolated linearly between anchors.
-    fn rgb(self, t: f64) -> [u8; 3] {
-        let table: &[[u8; 3]] = match self {
-            Colormap::Inferno => &INFERNO,
-            Colormap::Diverging => &DIVERGING,
+    /// Colour at `t` in [0, 1] (clamped).
+    pub fn rgb(self, t: f64) -> [u8; 3] {
+        let t = t.clamp(0.0, 1.0);
+        let c = match self {
+            Colormap::Inferno => colorous::INFERNO.eval_continuous(t),
+            Colormap::Diverging => colorous::RED_BLUE.eval_continuous(1.0 - t),
         };
-        let last = table.len() - 1;
-        let pos = t.clamp(0.0, 1.0) * last as f64;
-        let i = (pos as usize).min(last - 1);
-        let (a, b, f) = (table[i], table[i + 1], pos - i as f64);
-        std::array::from_fn(|k| {
-            (f64::from(a[k]) + f * (f64::from(b[k]) - f64::from(a[k]))).round() as u8
-        })
+        [c.r, c.g, c.b]
     }
 }
 
@@ -276,6 +250,34 @@ mod tests {
         Png::decode(&render_png(image, scale, cmap, m, up).unwrap())
     }
 
+    /// The colour maps against matplotlib's tables (`inferno` at 0, 0.5, 1:
+    /// its `_inferno_data` rows 0, 128, 255 × 255) and ColorBrewer's RdBu
+    /// ends (blue 5, 48, 97; red 103, 0, 31), to ±3 levels (the crate
+    /// interpolates its own control points); RdBu's centre is near white
+    /// (every channel ≥ 235: d3's smooth interpolation of it gives 241, 239,
+    /// 237, not ColorBrewer's 247, 247, 247).
+    #[test]
+    fn colour_maps_are_matplotlibs_and_colorbrewers() {
+        let close = |a: [u8; 3], b: [u8; 3]| a.iter().zip(b).all(|(x, y)| x.abs_diff(y) <= 3);
+        for (t, want) in [
+            (0.0, [0, 0, 4]),
+            (0.5, [188, 55, 84]),
+            (1.0, [252, 255, 164]),
+        ] {
+            let got = Colormap::Inferno.rgb(t);
+            assert!(
+                close(got, want),
+                "inferno({t}) {got:?}, matplotlib {want:?}"
+            );
+        }
+        for (t, want) in [(0.0, [5, 48, 97]), (1.0, [103, 0, 31])] {
+            let got = Colormap::Diverging.rgb(t);
+            assert!(close(got, want), "diverging({t}) {got:?}, RdBu {want:?}");
+        }
+        let mid = Colormap::Diverging.rgb(0.5);
+        assert!(mid.iter().all(|&c| c >= 235), "diverging(0.5) {mid:?}");
+    }
+
     #[test]
     fn size_orientation_and_extreme_colours() {
         // 4x3 image: pixel (0, 0) is the max, everything else the min.
@@ -290,10 +292,14 @@ mod tests {
         );
         assert_eq!((png.0, png.1), (8, 6));
         for (col, row) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-            assert_eq!(png.at(col, row), INFERNO[8], "bottom-left block");
+            assert_eq!(
+                png.at(col, row),
+                Colormap::Inferno.rgb(1.0),
+                "bottom-left block"
+            );
         }
         for (col, row) in [(0, 5), (2, 0), (7, 2), (7, 5)] {
-            assert_eq!(png.at(col, row), INFERNO[0]);
+            assert_eq!(png.at(col, row), Colormap::Inferno.rgb(0.0));
         }
     }
 
@@ -308,13 +314,19 @@ mod tests {
         let got: Vec<_> = (0..5).map(|c| png.at(c, 0)).collect();
         assert_eq!(
             got,
-            [INFERNO[0], INFERNO[0], INFERNO[8], NAN_GREY, NAN_GREY]
+            [
+                Colormap::Inferno.rgb(0.0),
+                Colormap::Inferno.rgb(0.0),
+                Colormap::Inferno.rgb(1.0),
+                NAN_GREY,
+                NAN_GREY
+            ]
         );
         let signed = Image::new(3, 1, vec![-5.0, 0.0, 2.0]).unwrap();
         let sym = Scale::SymmetricLinear { max_abs: 2.0 };
         let png = render(&signed, sym, Colormap::Diverging, &[], 1);
         let got: Vec<_> = (0..3).map(|c| png.at(c, 0)).collect();
-        assert_eq!(got, [DIVERGING[0], DIVERGING[2], DIVERGING[4]]);
+        assert_eq!(got, [0.0, 0.5, 1.0].map(|t| Colormap::Diverging.rgb(t)));
     }
 
     #[test]
@@ -330,8 +342,8 @@ mod tests {
         // Centre of image pixel (5, 3) is upscaled pixel (16, 10); radius 6.
         assert_eq!(png.at(22, 10), MARKER_CYAN);
         assert_eq!(png.at(16, 16), MARKER_CYAN);
-        assert_eq!(png.at(16, 10), INFERNO[0]);
-        assert_eq!(png.at(16, 5), INFERNO[0]); // inside the ring
+        assert_eq!(png.at(16, 10), Colormap::Inferno.rgb(0.0));
+        assert_eq!(png.at(16, 5), Colormap::Inferno.rgb(0.0)); // inside the ring
         let cyan = png.2.chunks(3).filter(|c| *c == MARKER_CYAN).count();
         assert!((20..60).contains(&cyan), "{cyan} marker pixels");
     }
