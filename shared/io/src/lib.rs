@@ -17,6 +17,7 @@
 #![deny(missing_docs)]
 #![forbid(unsafe_code)]
 
+pub mod figure;
 pub mod fits;
 mod font;
 pub mod plot;

@@ -192,14 +192,15 @@ pub fn write_line_plot(
 /// Range of one axis (in decades on a log axis) and its ticks, each with a
 /// label or none.
 #[derive(Debug)]
-struct Axis {
-    lo: f64,
-    hi: f64,
-    ticks: Vec<(f64, Option<String>)>,
+/// An axis: its range and ticks (value, label).
+pub(crate) struct Axis {
+    pub(crate) lo: f64,
+    pub(crate) hi: f64,
+    pub(crate) ticks: Vec<(f64, Option<String>)>,
 }
 
 impl Axis {
-    fn linear(lo: f64, hi: f64, target: usize) -> Axis {
+    pub(crate) fn linear(lo: f64, hi: f64, target: usize) -> Axis {
         let ticks = nice_ticks(lo, hi, target);
         let step = match ticks.as_slice() {
             [a, b, ..] => b - a,
@@ -227,7 +228,7 @@ impl Axis {
         Axis { lo, hi, ticks }
     }
 
-    fn log(lo: f64, hi: f64, max_labels: usize) -> Axis {
+    pub(crate) fn log(lo: f64, hi: f64, max_labels: usize) -> Axis {
         let ticks = log_ticks(lo, hi, max_labels)
             .into_iter()
             .map(|(k, labelled)| (k as f64, labelled.then(|| format!("1e{k}"))))

@@ -117,6 +117,34 @@ pub fn render_png(
     markers: &[Marker],
     upscale: usize,
 ) -> Result<Vec<u8>, RenderError> {
+    let (rgb, w, h) = render_rgb(image, scale, cmap, markers, upscale)?;
+    encode_rgb(&rgb, w, h)
+}
+
+/// 8-bit RGB `rgb` of `w` × `h` pixels (top row first) as a PNG.
+pub(crate) fn encode_rgb(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>, RenderError> {
+    let (Ok(w32), Ok(h32)) = (u32::try_from(w), u32::try_from(h)) else {
+        return Err(RenderError::Invalid("image too large".into()));
+    };
+    let mut out = Vec::new();
+    let mut encoder = png::Encoder::new(&mut out, w32, h32);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(out)
+}
+
+/// [`render_png`]'s pixels before encoding: (RGB top row first, width,
+/// height) [pixels].
+pub(crate) fn render_rgb(
+    image: &Image,
+    scale: Scale,
+    cmap: Colormap,
+    markers: &[Marker],
+    upscale: usize,
+) -> Result<(Vec<u8>, usize, usize), RenderError> {
     let invalid = |s: &str| Err(RenderError::Invalid(s.into()));
     if let Err(e) = image.check() {
         return invalid(&e.to_string());
@@ -138,9 +166,9 @@ pub fn render_png(
         image.height.saturating_mul(upscale),
     );
     let n = w.saturating_mul(h);
-    let (Ok(w32), Ok(h32), true) = (u32::try_from(w), u32::try_from(h), n <= MAX_PIXELS) else {
+    if n > MAX_PIXELS || u32::try_from(w).is_err() || u32::try_from(h).is_err() {
         return invalid("upscaled image larger than MAX_PIXELS");
-    };
+    }
     let mut rgb = vec![0u8; n * 3];
     // (x, y) in upscaled pixels, y up; the PNG stores the top row first.
     let mut put = |x: usize, y: usize, c: [u8; 3]| {
@@ -179,14 +207,7 @@ pub fn render_png(
             }
         }
     }
-    let mut out = Vec::new();
-    let mut encoder = png::Encoder::new(&mut out, w32, h32);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header()?;
-    writer.write_image_data(&rgb)?;
-    writer.finish()?;
-    Ok(out)
+    Ok((rgb, w, h))
 }
 
 /// Renders (see [`render_png`]) and writes a PNG file atomically (via

@@ -278,7 +278,10 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
             products::DM_COMMAND_FITS,
             products::dm_command_fits(dir, &u, bench.dm().params().n_act),
         );
-        attempt(products::DM_PNG, products::dm_png(dir, &nm));
+        attempt(
+            products::DM_PNG,
+            products::dm_png(dir, &nm, bench.dm().grid()),
+        );
     }
     let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);
     for (name, frame) in [("psf_before", f.first_frame), ("psf_after", f.last_frame)] {

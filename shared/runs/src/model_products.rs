@@ -6,10 +6,9 @@
 //! --aberrations` reads back.
 
 use crate::RunsError;
-use crate::maps::{card, to_image, write_fits};
-use crate::products::{fiber_markers, psf_cards};
+use crate::maps::{card, write_fits};
+use crate::products::psf_cards;
 use efc_io::fits::CardValue;
-use efc_io::render::{Colormap, Scale, write_png};
 use efc_optics::{Aberrations, Bench};
 use efc_wfsc::model_report::{camera_ni, noncoronagraphic_ni};
 use nalgebra::DMatrix;
@@ -27,7 +26,6 @@ pub fn save_psfs(
         .map_err(RunsError::io(format!("cannot create {}", dir.display())))?;
     let coro = camera_ni(bench, surface);
     let noncoro = noncoronagraphic_ni(bench, surface);
-    let markers = fiber_markers(bench);
     let cards = psf_cards(bench);
     for (name, img) in [
         ("psf_coronagraphic", &coro),
@@ -35,17 +33,7 @@ pub fn save_psfs(
     ] {
         write_fits(&dir.join(format!("{name}_{tag}.fits")), img, &cards)?;
         let png = dir.join(format!("{name}_{tag}.png"));
-        let scale = Scale::Log10 {
-            min: -8.0,
-            max: 0.0,
-        };
-        write_png(&png, &to_image(img), scale, Colormap::Inferno, &markers, 4).map_err(|e| {
-            RunsError::Failed(format!(
-                "cannot write {}: {}",
-                png.display(),
-                crate::chain(&e)
-            ))
-        })?;
+        crate::products::psf_png(&png, bench, img, [-8.0, 0.0])?;
     }
     Ok(())
 }

@@ -7,10 +7,11 @@
 
 use crate::RunsError;
 use crate::maps::{card, to_image, write_fits};
+use efc_io::figure::{FigureSpec, ImageAxes, write_figure};
 use efc_io::fits::{Card, CardValue};
 use efc_io::plot::{PlotOptions, Series, write_line_plot};
-use efc_io::render::{Colormap, Marker, Scale, write_png};
-use efc_optics::Bench;
+use efc_io::render::{Colormap, Marker, Scale};
+use efc_optics::{Bench, Grid};
 use nalgebra::DMatrix;
 use std::path::Path;
 
@@ -82,18 +83,36 @@ pub fn dm_fits(dir: &Path, nm: &DMatrix<f64>) -> Result<(), RunsError> {
     Ok(write_fits(&dir.join(DM_FITS), nm, &[unit])?)
 }
 
-/// Writes `dir/dm.png`: the DM surface `nm` [nm] on a diverging colour
-/// map symmetric about 0.
-pub fn dm_png(dir: &Path, nm: &DMatrix<f64>) -> Result<(), RunsError> {
+/// Writes `dir/dm.png`: the DM surface `nm` [nm] on the pupil grid
+/// `pupil` (axes in D), a diverging colour map symmetric about 0, with
+/// its colorbar in nm.
+pub fn dm_png(dir: &Path, nm: &DMatrix<f64>, pupil: &Grid) -> Result<(), RunsError> {
     let max_abs = nm.amax().max(1e-3);
-    Ok(write_png(
-        &dir.join(DM_PNG),
-        &to_image(nm),
-        Scale::SymmetricLinear { max_abs },
-        Colormap::Diverging,
-        &[],
-        4,
-    )?)
+    let spec = FigureSpec {
+        scale: Scale::SymmetricLinear { max_abs },
+        cmap: Colormap::Diverging,
+        markers: &[],
+        upscale: 4,
+        axes: Some(ImageAxes {
+            origin: [pupil.x0, pupil.y0],
+            step: pupil.dx,
+            unit: "D".into(),
+        }),
+        bar_label: "nm",
+    };
+    Ok(write_figure(&dir.join(DM_PNG), &to_image(nm), &spec)?)
+}
+
+/// The axes of `bench`'s camera image in λ0/D: the optical axis at pixel
+/// (n/2, n/2), `1/pixels_per_lam0_d` a pixel.
+pub fn camera_axes(bench: &Bench) -> ImageAxes {
+    let ppl = bench.params().camera.pixels_per_lam0_d;
+    let c = -((bench.params().camera.n_pixels / 2) as f64) / ppl;
+    ImageAxes {
+        origin: [c, c],
+        step: 1.0 / ppl,
+        unit: "lam0/D".into(),
+    }
 }
 
 /// The FITS header of a camera image of `bench` in normalized intensity:
@@ -140,19 +159,31 @@ pub fn fiber_markers(bench: &Bench) -> Vec<Marker> {
 /// apertures marked on the PNG.
 pub fn psf(dir: &Path, name: &str, bench: &Bench, img: &DMatrix<f64>) -> Result<(), RunsError> {
     write_fits(&dir.join(format!("{name}.fits")), img, &psf_cards(bench))?;
+    psf_png(&dir.join(format!("{name}.png")), bench, img, [-10.0, -2.0])
+}
+
+/// Writes the PNG figure of camera image `img` [NI] of `bench`: log scale
+/// over the decades `decades` (log10 of NI), axes in λ0/D, the fibers'
+/// apertures marked, a colorbar in NI.
+pub fn psf_png(
+    path: &Path,
+    bench: &Bench,
+    img: &DMatrix<f64>,
+    decades: [f64; 2],
+) -> Result<(), RunsError> {
     let markers = fiber_markers(bench);
-    write_png(
-        &dir.join(format!("{name}.png")),
-        &to_image(img),
-        Scale::Log10 {
-            min: -10.0,
-            max: -2.0,
+    let spec = FigureSpec {
+        scale: Scale::Log10 {
+            min: decades[0],
+            max: decades[1],
         },
-        Colormap::Inferno,
-        &markers,
-        4,
-    )?;
-    Ok(())
+        cmap: Colormap::Inferno,
+        markers: &markers,
+        upscale: 4,
+        axes: Some(camera_axes(bench)),
+        bar_label: "NI",
+    };
+    Ok(write_figure(path, &to_image(img), &spec)?)
 }
 
 #[cfg(test)]
@@ -166,7 +197,8 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let nm = DMatrix::from_fn(4, 4, |r, c| r as f64 - c as f64);
         dm_fits(&dir, &nm).unwrap();
-        dm_png(&dir, &nm).unwrap();
+        let pupil = Grid::pupil(4);
+        dm_png(&dir, &nm, &pupil).unwrap();
         let (img, cards) = efc_io::fits::read(&dir.join(DM_FITS)).unwrap();
         assert_eq!(crate::maps::from_image(&img), nm);
         assert!(cards.iter().any(|c| c.key == "BUNIT"));
@@ -180,7 +212,7 @@ mod tests {
         ni_plot(&dir, "t", &[s]).unwrap();
         assert!(std::fs::metadata(dir.join(NI_PLOT)).unwrap().len() > 0);
         // A missing directory is named in the error.
-        let e = dm_png(&dir.join("none"), &nm).unwrap_err();
+        let e = dm_png(&dir.join("none"), &nm, &pupil).unwrap_err();
         assert!(e.to_string().contains("none"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }

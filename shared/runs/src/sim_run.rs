@@ -143,7 +143,7 @@ pub fn write_products(
     let nm = surface_m.map(|v| v * 1e9);
     products::dm_fits(dir, &nm)?;
     products::dm_command_fits(dir, command_m, truth.dm().params().n_act)?;
-    products::dm_png(dir, &nm)?;
+    products::dm_png(dir, &nm, truth.dm().grid())?;
     products::psf(dir, "psf_before", truth, before)?;
     products::psf(dir, "psf_after", truth, after)
 }
