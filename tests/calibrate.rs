@@ -257,6 +257,7 @@ fn the_jacobian_file_is_the_models_and_the_controller_uses_it() {
         n_diff, 0,
         "{n_diff} Jacobian entries differ from the model's"
     );
+    numpy_reads_the_same(&j);
     // Finite differences of the noiseless model fibxel (truth = model).
     let settings = SimSettings {
         mode: Mode::Fiber,
@@ -347,4 +348,44 @@ fn the_jacobian_file_is_the_models_and_the_controller_uses_it() {
         off <= 1e-9 * max,
         "with the doubled file the command is not half the recorded one ({off:e} m off)"
     );
+}
+
+/// `numpy.load` of the `.npy` that `efcctl calibrate` writes beside `json`
+/// gives the JSON's Jacobian: complex128 of shape (rows, controlled), every
+/// entry bit for bit. Skipped (saying so) where numpy is missing, unless
+/// `EFC_REQUIRE_PYTHON=1` (CI).
+fn numpy_reads_the_same(json: &Path) {
+    let script = r#"
+import json, sys, numpy as np
+j = json.load(open(sys.argv[1]))
+a = np.load(sys.argv[2])
+want = (np.array(j["re"]) + 1j * np.array(j["im"])).reshape(j["rows"], len(j["controlled"]))
+assert a.dtype == np.complex128, a.dtype
+assert a.shape == want.shape, (a.shape, want.shape)
+assert (a.view(np.uint64) == want.view(np.uint64)).all(), "values differ"
+print("ok", a.shape)
+"#;
+    let npy = json.with_extension("npy");
+    let out = std::process::Command::new("python3")
+        .args(["-c", script, json.to_str().unwrap(), npy.to_str().unwrap()])
+        .output();
+    let required = std::env::var("EFC_REQUIRE_PYTHON").is_ok_and(|v| v == "1");
+    match out {
+        Ok(o) if o.status.success() => {
+            assert!(String::from_utf8_lossy(&o.stdout).starts_with("ok"));
+        }
+        Ok(o)
+            if !required
+                && String::from_utf8_lossy(&o.stderr).contains("No module named 'numpy'") =>
+        {
+            eprintln!("skipped: numpy is missing (EFC_REQUIRE_PYTHON=1 makes it required)");
+        }
+        Ok(o) => panic!(
+            "numpy.load of {}: {}",
+            npy.display(),
+            String::from_utf8_lossy(&o.stderr)
+        ),
+        Err(e) if !required => eprintln!("skipped: no python3 ({e})"),
+        Err(e) => panic!("python3: {e}"),
+    }
 }

@@ -33,10 +33,75 @@ pub fn write(path: &Path, file: &JacobianFile) -> Result<(), RunsError> {
     std::fs::write(path, text).map_err(RunsError::io(format!("writing {}", path.display())))
 }
 
+/// The Jacobian of `file` as NumPy's `.npy` bytes: complex128, shape
+/// (rows, controlled actuators), C order [√power / m] — what
+/// `numpy.load` gives a Python user (the JSON keeps the provenance).
+pub fn npy(file: &JacobianFile) -> Result<Vec<u8>, RunsError> {
+    use npyz::WriterBuilder;
+    let cols = file.controlled.len();
+    let n = file.rows * cols;
+    if file.re.len() != n || file.im.len() != n {
+        return Err(RunsError::Input(format!(
+            "a {}×{cols} Jacobian with {} real and {} imaginary parts",
+            file.rows,
+            file.re.len(),
+            file.im.len()
+        )));
+    }
+    let fail = |e: std::io::Error| RunsError::Failed(format!("encoding the .npy: {e}"));
+    let mut buf = Vec::new();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&[file.rows as u64, cols as u64])
+        .writer(&mut buf)
+        .begin_nd()
+        .map_err(fail)?;
+    for (re, im) in file.re.iter().zip(&file.im) {
+        w.push(&nalgebra::Complex::new(*re, *im)).map_err(fail)?;
+    }
+    w.finish().map_err(fail)?;
+    Ok(buf)
+}
+
+/// Writes [`npy`] of `file` at `path`.
+pub fn write_npy(path: &Path, file: &JacobianFile) -> Result<(), RunsError> {
+    std::fs::write(path, npy(file)?).map_err(RunsError::io(format!("writing {}", path.display())))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use efc_wfsc::jacobian_file::JACOBIAN_FILE_VERSION;
+
+    /// The `.npy` reads back (npyz's reader, which parses NumPy's header)
+    /// as complex128 of the file's shape with its values bit for bit; a
+    /// file of the wrong size is refused.
+    #[test]
+    fn the_npy_is_the_jacobian() {
+        let mut file = JacobianFile {
+            version: JACOBIAN_FILE_VERSION,
+            bench: "b".into(),
+            optics_digest: "0".into(),
+            n_act: 2,
+            controlled: vec![0, 1, 3],
+            wavelengths_m: vec![650e-9],
+            rows: 2,
+            re: vec![1.0, -2.5, 3.0, 1e-300, 0.0, 7.0],
+            im: vec![0.5, 0.0, -1.0, 2.0, -0.0, f64::MIN_POSITIVE],
+        };
+        let bytes = npy(&file).unwrap();
+        let r = npyz::NpyFile::new(&bytes[..]).unwrap();
+        assert_eq!(r.shape(), &[2, 3]);
+        assert_eq!(r.order(), npyz::Order::C);
+        assert_eq!(r.dtype().descr(), "'<c16'");
+        let v: Vec<nalgebra::Complex<f64>> = r.into_vec().unwrap();
+        for (k, z) in v.iter().enumerate() {
+            assert_eq!(z.re.to_bits(), file.re[k].to_bits());
+            assert_eq!(z.im.to_bits(), file.im[k].to_bits());
+        }
+        file.im.pop();
+        assert!(npy(&file).is_err());
+    }
 
     #[test]
     fn the_file_is_read_back_as_written() {
