@@ -8,7 +8,7 @@ This example shows how a Python process joins an efc instance's bus:
 * opening the publish-subscribe service ``efc/<instance>/camera/frame`` with
   efc's message type (a ``[f32]`` slice of pixels behind the user header
   ``efc_v3_FrameHeader``, mirrored here as a ctypes ``Structure``), its
-  sizing, and the required service attribute ``efc.schema`` = ``"2"``;
+  sizing, and the required service attribute ``efc.schema`` = ``"3"`` (``SCHEMA_VERSION`` below);
 * waiting on the companion event service of the same name, which efc's
   publishers notify after every send (so the script sleeps until a frame
   arrives instead of polling);
