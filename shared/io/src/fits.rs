@@ -3,8 +3,11 @@
 //! Written from the FITS 4.0 standard; only what efc needs is supported.
 //! [`encode`] writes `BITPIX` -32 or -64; [`decode`] reads `BITPIX` 8, 16, 32,
 //! 64, -32 and -64, applying `BSCALE`/`BZERO` (and `BLANK` → NaN for integer
-//! data). Extensions after the primary HDU are ignored.
+//! data). Extensions after the primary HDU are ignored. Every HDU written
+//! carries `DATASUM` and `CHECKSUM` (see [`crate::fits_checksum`]); they
+//! are managed by the codec, like the structural keywords.
 
+use crate::fits_checksum;
 use std::path::{Path, PathBuf};
 
 const BLOCK: usize = 2880;
@@ -147,7 +150,7 @@ fn is_structural(key: &str) -> bool {
     let naxis = key.strip_prefix("NAXIS"); // NAXIS, NAXIS1, NAXIS2, ...
     matches!(
         key,
-        "SIMPLE" | "BITPIX" | "BSCALE" | "BZERO" | "BLANK" | "END"
+        "SIMPLE" | "BITPIX" | "BSCALE" | "BZERO" | "BLANK" | "END" | "CHECKSUM" | "DATASUM"
     ) || naxis.is_some_and(|n| n.bytes().all(|b| b.is_ascii_digit()))
 }
 
@@ -212,7 +215,9 @@ fn format_card(card: &Card) -> Result<String, FitsError> {
         },
         CardValue::Str(s) => {
             check_text("string", &card.key, s)?;
-            format!("'{:<8}'", s.replace('\'', "''"))
+            // Fixed format, as astropy writes it: the closing quote at
+            // column 20 at least, the comment after column 30.
+            format!("{:<20}", format!("'{:<8}'", s.replace('\'', "''")))
         }
     };
     let mut line = format!("{:<8}= {value}", card.key);
@@ -229,7 +234,8 @@ fn format_card(card: &Card) -> Result<String, FitsError> {
 }
 
 /// Encodes `image` as a FITS primary HDU with the user `cards` after the
-/// mandatory keywords. Fails on an inconsistent image, a bad or reserved
+/// mandatory keywords, then `DATASUM` and `CHECKSUM` (the FITS checksum
+/// convention: the whole HDU's ones' complement sum is −0). Fails on an inconsistent image, a bad or reserved
 /// keyword, a non-finite real or a string that does not fit in one card.
 pub fn encode(image: &Image, bitpix: Bitpix, cards: &[Card]) -> Result<Vec<u8>, FitsError> {
     image.check()?;
@@ -254,16 +260,31 @@ pub fn encode(image: &Image, bitpix: Bitpix, cards: &[Card]) -> Result<Vec<u8>, 
         }
         header.push_str(&format_card(c)?);
     }
+    let mut data = Vec::with_capacity(image.data.len() * 8);
+    for &v in &image.data {
+        match bitpix {
+            Bitpix::F32 => data.extend_from_slice(&(v as f32).to_be_bytes()),
+            Bitpix::F64 => data.extend_from_slice(&v.to_be_bytes()),
+        }
+    }
+    data.resize(data.len().div_ceil(BLOCK) * BLOCK, 0);
+    let datasum = fits_checksum::ones_complement_sum(&data, 0);
+    let sum = Card::new(
+        "DATASUM",
+        CardValue::Str(datasum.to_string()),
+        "data unit checksum",
+    );
+    header.push_str(&format_card(&sum)?);
+    let at = header.len() + 11; // the CHECKSUM card's value, after `= '`
+    let check = CardValue::Str(fits_checksum::PLACEHOLDER.into());
+    header.push_str(&format_card(&Card::new("CHECKSUM", check, "HDU checksum"))?);
     header.push_str(&format!("{:<80}", "END"));
     let mut out = header.into_bytes();
     out.resize(out.len().div_ceil(BLOCK) * BLOCK, b' ');
-    for &v in &image.data {
-        match bitpix {
-            Bitpix::F32 => out.extend_from_slice(&(v as f32).to_be_bytes()),
-            Bitpix::F64 => out.extend_from_slice(&v.to_be_bytes()),
-        }
-    }
-    out.resize(out.len().div_ceil(BLOCK) * BLOCK, 0);
+    let hdu = fits_checksum::ones_complement_sum(&out, datasum);
+    let code = fits_checksum::encode_checksum(!hdu);
+    out[at..at + 16].copy_from_slice(code.as_bytes()); // 16 ASCII bytes in the header
+    out.extend_from_slice(&data);
     Ok(out)
 }
 
@@ -548,6 +569,31 @@ mod tests {
         assert!(enc(card("X", CardValue::Str("é".into()), "")).is_err());
         assert!(Image::new(2, 2, vec![0.0; 3]).is_err());
         assert!(Image::new(usize::MAX, 2, vec![]).is_err());
+    }
+
+    #[test]
+    fn every_hdu_sums_to_minus_zero() {
+        // The checksum convention: the ones' complement sum of the whole HDU,
+        // CHECKSUM included, is all ones; DATASUM is the data unit's sum.
+        let image = Image::new(5, 3, (0..15).map(|i| f64::from(i) * 0.37 - 2.0).collect());
+        let image = image.unwrap();
+        for bitpix in [Bitpix::F32, Bitpix::F64] {
+            let cards = [card("OBJECT", CardValue::Str("psf".into()), "c")];
+            let bytes = encode(&image, bitpix, &cards).unwrap();
+            assert_eq!(fits_checksum::ones_complement_sum(&bytes, 0), u32::MAX);
+            let text = String::from_utf8_lossy(&bytes[..BLOCK]).to_string();
+            let data = fits_checksum::ones_complement_sum(&bytes[BLOCK..], 0);
+            assert!(text.contains(&format!("DATASUM = '{data}")), "{text}");
+            assert!(!text.contains(fits_checksum::PLACEHOLDER));
+            let (back, read) = decode(&bytes).unwrap();
+            assert_eq!((back.width, read), (5, cards.to_vec())); // codec-managed
+            // Any changed byte breaks the sum.
+            let mut bad = bytes.clone();
+            bad[BLOCK + 3] ^= 0x10;
+            assert_ne!(fits_checksum::ones_complement_sum(&bad, 0), u32::MAX);
+        }
+        let reserved = card("CHECKSUM", CardValue::Str("x".into()), "");
+        assert!(encode(&image, Bitpix::F64, &[reserved]).is_err());
     }
 
     #[test]

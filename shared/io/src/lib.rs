@@ -19,6 +19,7 @@
 
 pub mod figure;
 pub mod fits;
+pub mod fits_checksum;
 mod font;
 pub mod plot;
 pub mod render;

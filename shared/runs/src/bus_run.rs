@@ -5,6 +5,7 @@
 //! written from them at the end ([`write_products`]).
 
 use crate::RunsError;
+use crate::fits_meta::FitsMeta;
 use crate::products;
 use efc_bus::schema::{FrameHeader, LoopStatus, MeasureRole};
 use efc_bus::topics::{DmApplied, Frame, Measure};
@@ -273,7 +274,12 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
     if let Some(u) = f.last_dm {
         let surface = bench.dm().surface(&DVector::from_column_slice(&u));
         let nm = surface.map(|v| v * 1e9);
-        attempt(products::DM_FITS, products::dm_fits(dir, &nm));
+        let last = rows.last().map(|r| r.iteration);
+        let meta = FitsMeta {
+            iteration: last,
+            ..products::meta(dir, &bench)
+        };
+        attempt(products::DM_FITS, products::dm_fits(dir, &nm, &meta));
         attempt(
             products::DM_COMMAND_FITS,
             products::dm_command_fits(dir, &u, bench.dm().params().n_act),
@@ -290,12 +296,26 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
         let e_peak = cam.electrons_at_peak(h.exposure_s);
         let off = cam.offset_adu();
         let img = DMatrix::from_fn(n, n, |i, j| (px[i * n + j] as f64 - off) / e_peak);
+        let meta = FitsMeta {
+            date_obs: Some(wall_time(h.t_acq_ns)),
+            iteration: f.roles.get(&h.req_seq).map(|r| r.0),
+            exptime_s: Some(h.exposure_s),
+            ..products::meta(dir, &bench)
+        };
         attempt(
             &format!("{name}.fits"),
-            products::psf(dir, name, &bench, &img),
+            products::psf(dir, name, &bench, &img, &meta),
         );
     }
     problems
+}
+
+/// The wall-clock time of `t_ns`, a time of the bus's monotonic clock [ns]
+/// in the past of this boot.
+fn wall_time(t_ns: u64) -> std::time::SystemTime {
+    let ago = std::time::Duration::from_nanos(efc_bus::clock::now_ns().saturating_sub(t_ns));
+    let now = std::time::SystemTime::now();
+    now.checked_sub(ago).unwrap_or(now)
 }
 
 #[cfg(test)]

@@ -32,6 +32,7 @@ pub mod bus_opts;
 pub mod bus_run;
 pub mod calibration;
 pub mod control;
+pub mod fits_meta;
 pub mod maps;
 pub mod model_products;
 pub mod model_run;

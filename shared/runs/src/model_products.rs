@@ -6,6 +6,7 @@
 //! --aberrations` reads back.
 
 use crate::RunsError;
+use crate::fits_meta::{FitsMeta, pupil_wcs};
 use crate::maps::{card, write_fits};
 use crate::products::psf_cards;
 use efc_io::fits::CardValue;
@@ -26,7 +27,8 @@ pub fn save_psfs(
         .map_err(RunsError::io(format!("cannot create {}", dir.display())))?;
     let coro = camera_ni(bench, surface);
     let noncoro = noncoronagraphic_ni(bench, surface);
-    let cards = psf_cards(bench);
+    let mut cards = psf_cards(bench);
+    cards.extend(crate::products::meta(dir, bench).cards());
     for (name, img) in [
         ("psf_coronagraphic", &coro),
         ("psf_noncoronagraphic", &noncoro),
@@ -46,21 +48,25 @@ pub fn save_aberrations(dir: &Path, ab: &Aberrations, lambda0_nm: f64) -> Result
         CardValue::Float(lambda0_nm),
         "reference wavelength [nm]",
     );
+    let mut common = pupil_wcs(ab.phase_rad.nrows());
+    let meta = FitsMeta::for_run(dir, lambda0_nm, Vec::new());
+    common.extend(meta.cards().into_iter().filter(|c| c.key != "LAMBDA0"));
     let unit = card("BUNIT", CardValue::Str("rad".into()), "phase at LAMBDA0");
-    write_fits(
-        &dir.join("aberration_phase.fits"),
-        &ab.phase_rad,
-        &[lam0.clone(), unit],
-    )?;
+    let cards: Vec<_> = [lam0.clone(), unit]
+        .into_iter()
+        .chain(common.clone())
+        .collect();
+    write_fits(&dir.join("aberration_phase.fits"), &ab.phase_rad, &cards)?;
     let unit = card(
         "BUNIT",
-        CardValue::Str("fraction".into()),
-        "field = A (1 + a)",
+        CardValue::Str(String::new()),
+        "fraction: field = A (1 + a)",
     );
+    let cards: Vec<_> = [lam0, unit].into_iter().chain(common).collect();
     write_fits(
         &dir.join("aberration_amplitude.fits"),
         &ab.amplitude,
-        &[lam0, unit],
+        &cards,
     )?;
     Ok(())
 }

@@ -6,6 +6,7 @@
 //! images come from.
 
 use crate::RunsError;
+use crate::fits_meta::{FitsMeta, camera_wcs, pupil_wcs};
 use crate::maps::{card, to_image, write_fits};
 use efc_io::figure::{FigureSpec, ImageAxes, write_figure};
 use efc_io::fits::{Card, CardValue};
@@ -77,10 +78,20 @@ pub fn dm_command_fits(dir: &Path, heights_m: &[f64], n: usize) -> Result<(), Ru
     Ok(write_fits(&dir.join(DM_COMMAND_FITS), &m, &[unit, what])?)
 }
 
-/// Writes `dir/dm.fits`: the DM surface `nm` [nm] (`BUNIT = 'nm'`).
-pub fn dm_fits(dir: &Path, nm: &DMatrix<f64>) -> Result<(), RunsError> {
-    let unit = card("BUNIT", CardValue::Str("nm".into()), "DM surface");
-    Ok(write_fits(&dir.join(DM_FITS), nm, &[unit])?)
+/// Writes `dir/dm.fits`: the DM surface `nm` [nm] (`BUNIT = 'nm'`) on the
+/// pupil grid (a WCS in D), with the provenance `meta`.
+pub fn dm_fits(dir: &Path, nm: &DMatrix<f64>, meta: &FitsMeta) -> Result<(), RunsError> {
+    let mut cards = vec![card("BUNIT", CardValue::Str("nm".into()), "DM surface")];
+    cards.extend(pupil_wcs(nm.nrows()));
+    cards.extend(meta.cards());
+    Ok(write_fits(&dir.join(DM_FITS), nm, &cards)?)
+}
+
+/// The provenance of the products of `bench` in the run directory `dir`:
+/// its λ0 and wavelengths [nm] and the run's configuration digest.
+pub fn meta(dir: &Path, bench: &Bench) -> FitsMeta {
+    let wavelengths = bench.channels().iter().map(|c| c.wavelength_m * 1e9);
+    FitsMeta::for_run(dir, bench.params().lambda0_nm, wavelengths.collect())
 }
 
 /// Writes `dir/dm.png`: the DM surface `nm` [nm] on the pupil grid
@@ -115,25 +126,22 @@ pub fn camera_axes(bench: &Bench) -> ImageAxes {
     }
 }
 
-/// The FITS header of a camera image of `bench` in normalized intensity:
-/// `BUNIT`, the pixel pitch [λ0/D] and the optical axis (1-based).
-pub fn psf_cards(bench: &Bench) -> [Card; 4] {
+/// The FITS header of a camera image of `bench` in normalized intensity
+/// (NI, dimensionless: `BUNIT = ''`, named in its comment and `BTYPE`) and
+/// its linear WCS in λ0/D (the optical axis at 1-based pixel n/2 + 1).
+pub fn psf_cards(bench: &Bench) -> Vec<Card> {
     let ppl = bench.params().camera.pixels_per_lam0_d;
-    let axis = (bench.params().camera.n_pixels / 2 + 1) as i64;
-    [
+    let n = bench.params().camera.n_pixels;
+    let mut cards = vec![
         card(
             "BUNIT",
-            CardValue::Str("NI".into()),
-            "intensity / non-coronagraphic peak",
+            CardValue::Str(String::new()),
+            "normalized intensity (NI): I / non-coronagraphic peak",
         ),
-        card(
-            "PIXSCALE",
-            CardValue::Float(1.0 / ppl),
-            "pixel pitch [lambda0/D]",
-        ),
-        card("CRPIX1", CardValue::Int(axis), "optical axis (1-based)"),
-        card("CRPIX2", CardValue::Int(axis), "optical axis (1-based)"),
-    ]
+        card("BTYPE", CardValue::Str("NI".into()), "normalized intensity"),
+    ];
+    cards.extend(camera_wcs(n, ppl));
+    cards
 }
 
 /// The fibers of `bench` as markers on its camera image [pixels]: each
@@ -156,9 +164,17 @@ pub fn fiber_markers(bench: &Bench) -> Vec<Marker> {
 /// Writes `dir/<name>.fits` and `dir/<name>.png`: the camera image `img` in
 /// normalized intensity (intensity / the non-coronagraphic peak) on
 /// `bench`'s camera grid, the optical axis at pixel (n/2, n/2), the fibers'
-/// apertures marked on the PNG.
-pub fn psf(dir: &Path, name: &str, bench: &Bench, img: &DMatrix<f64>) -> Result<(), RunsError> {
-    write_fits(&dir.join(format!("{name}.fits")), img, &psf_cards(bench))?;
+/// apertures marked on the PNG; the FITS header has the provenance `meta`.
+pub fn psf(
+    dir: &Path,
+    name: &str,
+    bench: &Bench,
+    img: &DMatrix<f64>,
+    meta: &FitsMeta,
+) -> Result<(), RunsError> {
+    let mut cards = psf_cards(bench);
+    cards.extend(meta.cards());
+    write_fits(&dir.join(format!("{name}.fits")), img, &cards)?;
     psf_png(&dir.join(format!("{name}.png")), bench, img, [-10.0, -2.0])
 }
 
@@ -196,7 +212,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("efc-products-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let nm = DMatrix::from_fn(4, 4, |r, c| r as f64 - c as f64);
-        dm_fits(&dir, &nm).unwrap();
+        dm_fits(&dir, &nm, &FitsMeta::default()).unwrap();
         let pupil = Grid::pupil(4);
         dm_png(&dir, &nm, &pupil).unwrap();
         let (img, cards) = efc_io::fits::read(&dir.join(DM_FITS)).unwrap();

@@ -112,28 +112,13 @@ fn new_dated(base: &Path, unix_s: u64) -> Result<PathBuf, RunsError> {
 pub fn dated_name(unix_s: u64) -> String {
     let days = unix_s / 86_400;
     let secs = unix_s % 86_400;
-    let (y, m, d) = civil_from_days(days);
+    let (y, m, d) = efc_io::fits_checksum::civil_from_days(days);
     format!(
         "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
         secs / 3600,
         secs / 60 % 60,
         secs % 60
     )
-}
-
-/// (year, month, day) of the proleptic Gregorian calendar, `days` after
-/// 1970-01-01 (H. Hinnant's `civil_from_days`).
-fn civil_from_days(days: u64) -> (u64, u64, u64) {
-    let z = days + 719_468;
-    let era = z / 146_097;
-    let doe = z % 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + u64::from(m <= 2);
-    (y, m, d)
 }
 
 #[cfg(test)]

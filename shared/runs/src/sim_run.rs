@@ -141,11 +141,13 @@ pub fn write_products(
     ];
     products::ni_plot(dir, title, &series)?;
     let nm = surface_m.map(|v| v * 1e9);
-    products::dm_fits(dir, &nm)?;
+    let meta = products::meta(dir, truth);
+    let last = recs.last().map_or(0, |r| r.iteration as u64);
+    products::dm_fits(dir, &nm, &meta.at(last))?;
     products::dm_command_fits(dir, command_m, truth.dm().params().n_act)?;
     products::dm_png(dir, &nm, truth.dm().grid())?;
-    products::psf(dir, "psf_before", truth, before)?;
-    products::psf(dir, "psf_after", truth, after)
+    products::psf(dir, "psf_before", truth, before, &meta.at(0))?;
+    products::psf(dir, "psf_after", truth, after, &meta.at(last))
 }
 
 /// The tip-tilt study (paper §5.1, Fig. 5) on `study` (its command the
