@@ -34,6 +34,8 @@ mod efcctl_simulate;
 mod estimator;
 #[path = "faults.rs"]
 mod faults;
+#[path = "fits_astropy.rs"]
+mod fits_astropy;
 #[path = "fuzz_targets.rs"]
 mod fuzz_targets;
 #[path = "instances.rs"]
