@@ -19,26 +19,9 @@ const EFCCTL: &str = env!("CARGO_BIN_EXE_efcctl");
 /// Why astropy cannot be used here (None: it can); panics instead when
 /// `EFC_REQUIRE_PYTHON=1`.
 fn skip() -> Option<String> {
-    let out = Command::new("python3")
-        .args(["-c", "import astropy"])
-        .stdin(Stdio::null())
-        .output();
-    let why = match out {
-        Ok(o) if o.status.success() => return None,
-        Ok(o) => format!(
-            "`import astropy` failed: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Err(e) => format!("cannot run python3: {e}"),
-    };
-    if std::env::var("EFC_REQUIRE_PYTHON").as_deref() == Ok("1") {
-        panic!("EFC_REQUIRE_PYTHON=1 but {why}");
-    }
-    eprintln!("skipped: {why}");
-    Some(why)
+    let mut python = Command::new("python3");
+    python.stdin(Stdio::null());
+    crate::common::python_missing(python, "astropy")
 }
 
 /// Runs the checker on every `.fits` of `dir` (there must be `expected`),
@@ -73,29 +56,36 @@ fn check_dir(dir: &Path, config: &Path, expected: usize) {
     );
 }
 
-#[test]
-fn the_products_of_efcctl_simulate_open_in_astropy() {
-    if skip().is_some() {
-        return;
-    }
-    let out = std::env::temp_dir().join(format!("efc-fits-sim-{}", std::process::id()));
+/// Runs `efcctl <args> <out_flag> DIR` (it must succeed) into a new temp
+/// directory named after `name`; the directory.
+fn efcctl_into(name: &str, args: &[&str], out_flag: &str) -> PathBuf {
+    let out = std::env::temp_dir().join(format!("efc-fits-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&out);
-    let cfg = Path::new(ROOT).join("config/hcst-t.toml");
     let st = Command::new(EFCCTL)
-        .args([
-            "simulate",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--iterations",
-            "2",
-        ])
-        .args(["--out", out.to_str().unwrap()])
+        .args(args)
+        .arg(out_flag)
+        .arg(&out)
         .output()
         .unwrap();
     assert!(
         st.status.success(),
         "{}",
         String::from_utf8_lossy(&st.stderr)
+    );
+    out
+}
+
+#[test]
+fn the_products_of_efcctl_simulate_open_in_astropy() {
+    if skip().is_some() {
+        return;
+    }
+    let cfg = Path::new(ROOT).join("config/hcst-t.toml");
+    let cfg_s = cfg.to_str().unwrap();
+    let out = efcctl_into(
+        "sim",
+        &["simulate", "--config", cfg_s, "--iterations", "2"],
+        "--out",
     );
     check_dir(&out, &out.join("config.toml"), 3); // dm, psf_before, psf_after
     let _ = std::fs::remove_dir_all(&out);
@@ -107,26 +97,7 @@ fn the_products_of_efcctl_demo_open_in_astropy() {
         return;
     }
     let tb = TestBus::new("fitsrun");
-    let cfg = crate::common::n64_config(&tb, |_| {});
-    let out: PathBuf = std::env::temp_dir().join(format!("{}-fitsrun", tb.params.prefix));
-    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
-    args.extend(tb.args());
-    let _clean = crate::common::Cleanup {
-        args: args.clone(),
-        files: vec![out.clone(), cfg.clone()],
-        stopped: vec![],
-    };
-    let run = Command::new(EFCCTL)
-        .arg("demo")
-        .args(&args)
-        .args(["--iterations", "2", "--out", out.to_str().unwrap()])
-        .output()
-        .expect("run efcctl demo");
-    assert!(
-        out.join("iterations.csv").exists(),
-        "demo wrote no run: {}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let (out, _clean) = crate::common::short_demo(&tb, "fitsrun", 2);
     check_dir(&out, &out.join("config.toml"), 3);
     // A camera frame is an exposure: its header says how long, and the
     // digest is the run's config.sha256.
@@ -143,18 +114,11 @@ fn the_products_of_efcctl_model_open_in_astropy() {
     if skip().is_some() {
         return;
     }
-    let out = std::env::temp_dir().join(format!("efc-fits-model-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
     let cfg = Path::new(ROOT).join("config/hcst-t.toml");
-    let st = Command::new(EFCCTL)
-        .args(["model", "--config", cfg.to_str().unwrap()])
-        .args(["--save-dir", out.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
+    let out = efcctl_into(
+        "model",
+        &["model", "--config", cfg.to_str().unwrap()],
+        "--save-dir",
     );
     check_dir(&out, &cfg, 6); // two aberration maps, 2 × 2 PSFs
     let _ = std::fs::remove_dir_all(&out);

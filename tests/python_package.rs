@@ -52,25 +52,7 @@ fn python() -> Command {
 /// Why Python tests cannot run here (None: they can); panics instead when
 /// `EFC_REQUIRE_PYTHON=1`.
 fn skip() -> Option<String> {
-    let why = match python()
-        .args(["-c", "import numpy, iceoryx2, efc"])
-        .output()
-    {
-        Ok(o) if o.status.success() => return None,
-        Ok(o) => format!(
-            "`import numpy, iceoryx2, efc` failed: {}",
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        ),
-        Err(e) => format!("cannot run python3: {e}"),
-    };
-    if std::env::var("EFC_REQUIRE_PYTHON").as_deref() == Ok("1") {
-        panic!("EFC_REQUIRE_PYTHON=1 but {why}");
-    }
-    eprintln!("skipped: {why}");
-    Some(why)
+    crate::common::python_missing(python(), "numpy, iceoryx2, efc")
 }
 
 /// Runs python with `args`; its stdout (it must succeed).
@@ -539,26 +521,7 @@ fn a_short_run_reads_back_through_the_package() {
         return;
     }
     let tb = TestBus::new("pyrun");
-    let cfg = crate::common::n64_config(&tb, |_| {});
-    let out = std::env::temp_dir().join(format!("{}-pyrun", tb.params.prefix));
-    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
-    args.extend(tb.args());
-    let _clean = crate::common::Cleanup {
-        args: args.clone(),
-        files: vec![out.clone(), cfg.clone()],
-        stopped: vec![],
-    };
-    let run = Command::new(EFCCTL)
-        .arg("demo")
-        .args(&args)
-        .args(["--iterations", "3", "--out", out.to_str().unwrap()])
-        .output()
-        .expect("run efcctl demo");
-    assert!(
-        out.join("iterations.csv").exists(),
-        "demo wrote no run: {}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let (out, _clean) = crate::common::short_demo(&tb, "pyrun", 3);
     let (measured, _) = crate::common::ni_columns(&out);
     let rec = out.join("bus.efcrec");
     let table = run_python(&["-m", "efc.cli", "truth", rec.to_str().unwrap()], None);

@@ -166,6 +166,57 @@ pub fn n64_config(tb: &TestBus, edit: impl FnOnce(&mut toml::Table)) -> std::pat
     path
 }
 
+/// A short real run: `efcctl demo` of `tb`'s instance on HCST-T at N = 64
+/// for `iterations`, into a temp directory named after the prefix and
+/// `name`; the directory and what undoes the instance (and removes it).
+/// Panics with the demo's stderr if it wrote no `iterations.csv`.
+pub fn short_demo(tb: &TestBus, name: &str, iterations: u32) -> (std::path::PathBuf, Cleanup) {
+    let cfg = n64_config(tb, |_| {});
+    let out = std::env::temp_dir().join(format!("{}-{name}", tb.params.prefix));
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let clean = Cleanup {
+        args: args.clone(),
+        files: vec![out.clone(), cfg.clone()],
+        stopped: vec![],
+    };
+    let run = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("demo")
+        .args(&args)
+        .args(["--iterations", &iterations.to_string(), "--out"])
+        .arg(&out)
+        .output()
+        .expect("run efcctl demo");
+    assert!(
+        out.join("iterations.csv").exists(),
+        "demo wrote no run: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    (out, clean)
+}
+
+/// Why Python tests cannot run here (None: they can): `python -c "import
+/// <imports>"` fails; panics instead when `EFC_REQUIRE_PYTHON=1`.
+pub fn python_missing(mut python: Command, imports: &str) -> Option<String> {
+    let code = format!("import {imports}");
+    let why = match python.args(["-c", &code]).output() {
+        Ok(o) if o.status.success() => return None,
+        Ok(o) => format!(
+            "`{code}` failed: {}",
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
+        ),
+        Err(e) => format!("cannot run python3: {e}"),
+    };
+    if std::env::var("EFC_REQUIRE_PYTHON").as_deref() == Ok("1") {
+        panic!("EFC_REQUIRE_PYTHON=1 but {why}");
+    }
+    eprintln!("skipped: {why}");
+    Some(why)
+}
+
 /// Sends `sig` to process `pid` (an error, such as a process gone, is ignored).
 pub fn signal(pid: u32, sig: rustix::process::Signal) {
     if let Some(p) = rustix::process::Pid::from_raw(pid as i32) {
