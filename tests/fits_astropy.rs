@@ -87,7 +87,7 @@ fn the_products_of_efcctl_simulate_open_in_astropy() {
         &["simulate", "--config", cfg_s, "--iterations", "2"],
         "--out",
     );
-    check_dir(&out, &out.join("config.toml"), 3); // dm, psf_before, psf_after
+    check_dir(&out, &out.join("config.toml"), 4); // dm, dm_command, psf_before, psf_after
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -98,7 +98,7 @@ fn the_products_of_efcctl_demo_open_in_astropy() {
     }
     let tb = TestBus::new("fitsrun");
     let (out, _clean) = crate::common::short_demo(&tb, "fitsrun", 2);
-    check_dir(&out, &out.join("config.toml"), 3);
+    check_dir(&out, &out.join("config.toml"), 4);
     // A camera frame is an exposure: its header says how long, and the
     // digest is the run's config.sha256.
     let (_, cards) = efc_io::fits::read(&out.join("psf_after.fits")).unwrap();

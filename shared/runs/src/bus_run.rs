@@ -282,7 +282,7 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
         attempt(products::DM_FITS, products::dm_fits(dir, &nm, &meta));
         attempt(
             products::DM_COMMAND_FITS,
-            products::dm_command_fits(dir, &u, bench.dm().params().n_act),
+            products::dm_command_fits(dir, &u, bench.dm().params().n_act, &meta),
         );
         attempt(
             products::DM_PNG,

@@ -60,8 +60,14 @@ pub const DM_COMMAND_FITS: &str = "dm_command.fits";
 /// Writes `dir/dm_command.fits`: the `heights_m` [m] of an n×n DM,
 /// actuator k = row × n + column at image pixel (column, row) — the
 /// convention `efcctl flat --file` and `[dm] flat_file` read, so the file
-/// reapplies the solution (`BUNIT = 'm'`). Refused if there are not n² heights.
-pub fn dm_command_fits(dir: &Path, heights_m: &[f64], n: usize) -> Result<(), RunsError> {
+/// reapplies the solution (`BUNIT = 'm'`), with the provenance `meta`.
+/// Refused if there are not n² heights.
+pub fn dm_command_fits(
+    dir: &Path,
+    heights_m: &[f64],
+    n: usize,
+    meta: &FitsMeta,
+) -> Result<(), RunsError> {
     if heights_m.len() != n * n {
         return Err(RunsError::Input(format!(
             "{} DM heights for a {n}×{n} DM",
@@ -75,7 +81,8 @@ pub fn dm_command_fits(dir: &Path, heights_m: &[f64], n: usize) -> Result<(), Ru
         CardValue::Str("DM command".into()),
         "efcctl flat --file reapplies it",
     );
-    Ok(write_fits(&dir.join(DM_COMMAND_FITS), &m, &[unit, what])?)
+    let cards: Vec<Card> = [unit, what].into_iter().chain(meta.cards()).collect();
+    Ok(write_fits(&dir.join(DM_COMMAND_FITS), &m, &cards)?)
 }
 
 /// Writes `dir/dm.fits`: the DM surface `nm` [nm] (`BUNIT = 'nm'`) on the

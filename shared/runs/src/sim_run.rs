@@ -144,7 +144,7 @@ pub fn write_products(
     let meta = products::meta(dir, truth);
     let last = recs.last().map_or(0, |r| r.iteration as u64);
     products::dm_fits(dir, &nm, &meta.at(last))?;
-    products::dm_command_fits(dir, command_m, truth.dm().params().n_act)?;
+    products::dm_command_fits(dir, command_m, truth.dm().params().n_act, &meta.at(last))?;
     products::dm_png(dir, &nm, truth.dm().grid())?;
     products::psf(dir, "psf_before", truth, before, &meta.at(0))?;
     products::psf(dir, "psf_after", truth, after, &meta.at(last))
