@@ -911,9 +911,16 @@ impl Simulation {
                 }
             }
         }
+        let (field, worst) = self.ekf_current(c);
+        Ok((field, amplitude, worst))
+    }
+
+    /// Channel `c`'s EKF field estimate now [√power] and the worst
+    /// condition number of its elements' field covariances (at least 1).
+    fn ekf_current(&self, c: usize) -> (Vec<C64>, f64) {
         let e = self.ekf[c].current();
         let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-        Ok((e.field, amplitude, worst))
+        (e.field, worst)
     }
 
     /// The two-polarization EKF estimate at channel `c` (Jacobian blocks

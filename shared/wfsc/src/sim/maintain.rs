@@ -431,9 +431,8 @@ impl Simulation {
             let minus = self.measure(c, &(&u0 - &shape * a));
             self.ekf_feed_pair(c, &r, &plus, &minus)?;
         }
-        let e = self.ekf[c].current();
-        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-        Ok((e.field, amplitude, worst))
+        let (field, worst) = self.ekf_current(c);
+        Ok((field, amplitude, worst))
     }
 
     /// The dither [m, all actuators] that maintenance iteration `i` of a
@@ -488,9 +487,8 @@ impl Simulation {
         self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
         self.ekf_feed(c, None, &i0)?;
         if !probe {
-            let e = self.ekf[c].current();
-            let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-            return Ok((e.field, 0.0, worst));
+            let (field, worst) = self.ekf_current(c);
+            return Ok((field, 0.0, worst));
         }
         let unit = self.engine.unit_responses(g);
         let (k, sign) = probe_in_turn(i, unit.len());
@@ -507,9 +505,8 @@ impl Simulation {
         let shape = self.engine.shapes()[k].clone();
         let values = self.measure(c, &(&u0 + &shape * (a * sign)));
         self.ekf_feed(c, Some(&r), &values)?;
-        let e = self.ekf[c].current();
-        let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-        Ok((e.field, a, worst))
+        let (field, worst) = self.ekf_current(c);
+        Ok((field, a, worst))
     }
 }
 
