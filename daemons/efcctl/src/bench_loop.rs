@@ -44,6 +44,7 @@ pub fn bench(a: &BenchLoopArgs) -> anyhow::Result<()> {
         out: Some(setup.dir.join("run")),
         force: true,
         stall_s: 60.0,
+        json: false,
     });
     // Idle: the loop is done, the daemons wait for events.
     let idle = setup.idle_cpu(Duration::from_secs(3));

@@ -75,6 +75,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         out: Some(out.clone()),
         force,
         stall_s: 120.0,
+        json: false,
     });
     let t_run = t0.elapsed().as_secs_f64();
     let down = std::process::Command::new(&exe)

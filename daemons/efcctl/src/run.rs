@@ -43,6 +43,11 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 120.0,
           allow_negative_numbers = true, value_parser = crate::flags::f64_in(0.1..=crate::flags::MAX_WAIT_S, "s"))]
     pub stall_s: f64,
+    /// Print one JSON object per iteration on stdout (the columns of
+    /// `iterations.csv`; `null` for no value) and everything else on
+    /// stderr.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// An end of `efcctl run` with an exit code of its own: 128 + the signal's
@@ -68,7 +73,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
     let dir = efc_runs::rundir::prepare(a.out.as_deref(), a.force, Path::new("runs"), unix_s)?;
-    let mut say = Say::default();
+    let mut say = if a.json {
+        Say::json(Box::new(std::io::stdout()))
+    } else {
+        Say::default()
+    };
     say.line(&format!("run directory: {}", dir.display()));
     let signals = watch_signals();
     // Following and recording the run, on the CPUs the bench gives it.
@@ -76,12 +85,12 @@ pub fn run(a: &RunArgs) -> anyhow::Result<Vec<Row>> {
     // The configuration every daemon runs (checked), and a word if the
     // launcher that restarts them is gone during the run.
     let kept = efc_runs::run_config::record_config(&params, sizing, &config_path, &dir)?;
-    println!(
+    say.line(&format!(
         "configuration {} (sha256 {}): the one {} daemons heard run with",
         config_path.display(),
         kept.digest,
         kept.heard
-    );
+    ));
     let state_dir = crate::launch::state_dir(&params);
     let _launcher_watch =
         efc_launch::watch::LauncherWatch::start(&params.instance, state_dir, |msg| {

@@ -7,7 +7,7 @@ use crate::launch::state_dir;
 use crate::up_systemd::systemd_opts;
 use anyhow::Context;
 use efc_launch::status::{self, Launcher};
-use efc_launch::systemd;
+use efc_launch::{status_json, systemd};
 use std::time::Duration;
 
 /// Arguments of `efcctl status`.
@@ -24,6 +24,10 @@ pub struct StatusArgs {
     /// /etc/efc/efc.toml.
     #[arg(long)]
     systemd: bool,
+    /// Print one JSON object instead of the text (`launcher` or `systemd`,
+    /// `bus`; every key present, `null` where unknown).
+    #[arg(long)]
+    json: bool,
 }
 
 /// Run `efcctl status`: the launcher (with `--systemd`: each unit), then the
@@ -36,12 +40,25 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
         let (target, units) = states
             .split_first()
             .context("systemctl show printed nothing")?;
+        let any_up = units.iter().any(systemd::UnitState::is_up);
+        if a.json {
+            let bus = status::bus_view(&params, sizing, listen, None, any_up)?;
+            let j = serde_json::json!({
+                "instance": params.instance,
+                "systemd": {
+                    "target": status_json::units_json(std::slice::from_ref(target))[0],
+                    "units": status_json::units_json(units),
+                },
+                "bus": status_json::bus_json(&bus),
+            });
+            println!("{j}");
+            return Ok(());
+        }
         println!(
             "systemd: {} {} ({}), instance {}",
             target.id, target.active_state, target.sub_state, params.instance
         );
         print!("{}", systemd::table(units));
-        let any_up = units.iter().any(systemd::UnitState::is_up);
         print!(
             "{}",
             status::bus_view(&params, sizing, listen, None, any_up)?
@@ -50,9 +67,16 @@ pub fn status(a: &StatusArgs) -> anyhow::Result<()> {
     }
     let (params, sizing) = a.opts.resolve()?;
     let v = status::launcher_view(&params.instance, &state_dir(&params));
-    print!("{v}");
     let running = matches!(v.launcher, Launcher::Running(_));
     let records = running.then_some(v.dir.as_path());
+    if a.json {
+        let bus = status::bus_view(&params, sizing, listen, records, running)?;
+        let mut j = status_json::launcher_json(&v);
+        j["bus"] = status_json::bus_json(&bus);
+        println!("{j}");
+        return Ok(());
+    }
+    print!("{v}");
     print!(
         "{}",
         status::bus_view(&params, sizing, listen, records, running)?

@@ -37,6 +37,7 @@ pub mod procs;
 pub mod select;
 pub mod state;
 pub mod status;
+pub mod status_json;
 pub mod status_table;
 pub mod supervise;
 pub mod systemd;

@@ -65,6 +65,31 @@ impl Row {
     }
 }
 
+impl Row {
+    /// Its JSON object (`efcctl run --json`): the columns of
+    /// `iterations.csv` by name, heights in nm, a NaN (no value) as
+    /// `null`; no newline.
+    pub fn json_line(&self) -> String {
+        let num = |x: f64| {
+            if x.is_finite() {
+                serde_json::json!(x)
+            } else {
+                serde_json::Value::Null
+            }
+        };
+        serde_json::json!({
+            "iteration": self.iteration,
+            "smf_ni": num(self.ni_smf),
+            "camera_ni": num(self.ni_camera),
+            "dm_rms_nm": num(self.dm_rms_m * 1e9),
+            "dm_pv_nm": num(self.dm_pv_m * 1e9),
+            "t_s": num(self.t_s),
+            "dm_states": self.dm_states,
+        })
+        .to_string()
+    }
+}
+
 /// The progress line of iteration status `s`, `t_s` [s] after the start
 /// (a negative NI printed as invalid, saying why).
 pub fn progress_line(s: &LoopStatus, t_s: f64) -> String {

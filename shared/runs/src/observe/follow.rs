@@ -134,7 +134,11 @@ impl Observer<'_> {
                     lost = Some(Loss::Write(e));
                 }
                 let t_s = self.t0.elapsed().as_secs_f64();
-                if !self.say.line(&progress_line(&s, t_s)) {
+                let line = match (self.say.is_json(), self.f.rows.last()) {
+                    (true, Some(row)) => row.json_line(),
+                    _ => progress_line(&s, t_s),
+                };
+                if !self.say.data(&line) {
                     lost = lost.or(self.say.broken.take().map(Loss::Stdout));
                 }
                 stall.progress(Instant::now());

@@ -58,9 +58,12 @@ fn first(flag: &AtomicI32, n: i32) {
 }
 
 /// Lines to stdout (or another writer), remembering that its reader went
-/// away.
+/// away. In JSON mode ([`Say::json`]) the writer carries only the data
+/// (one JSON object per iteration, [`Say::data`]) and the narrative lines
+/// go to stderr, so that a script reads stdout as JSON lines.
 pub struct Say {
     out: Box<dyn Write>,
+    json: bool,
     /// The error of the write that failed, until taken.
     pub broken: Option<std::io::Error>,
 }
@@ -75,11 +78,40 @@ impl Default for Say {
 impl Say {
     /// Lines to `out`.
     pub fn to(out: Box<dyn Write>) -> Say {
-        Say { out, broken: None }
+        Say {
+            out,
+            json: false,
+            broken: None,
+        }
     }
 
-    /// Writes `text` and a newline, flushed; false once a write failed.
+    /// JSON lines to `out`, the narrative to stderr.
+    pub fn json(out: Box<dyn Write>) -> Say {
+        Say {
+            out,
+            json: true,
+            broken: None,
+        }
+    }
+
+    /// Whether the writer takes JSON lines (the narrative goes to stderr).
+    pub fn is_json(&self) -> bool {
+        self.json
+    }
+
+    /// Writes narrative `text` and a newline, flushed (to stderr in JSON
+    /// mode); false once a write to the writer failed.
     pub fn line(&mut self, text: &str) -> bool {
+        if self.json {
+            eprintln!("{text}");
+            return self.broken.is_none();
+        }
+        self.data(text)
+    }
+
+    /// Writes data `text` (a progress line, or a JSON object in JSON mode)
+    /// and a newline to the writer, flushed; false once a write failed.
+    pub fn data(&mut self, text: &str) -> bool {
         if self.broken.is_some() {
             return false;
         }
