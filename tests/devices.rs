@@ -948,3 +948,73 @@ fn the_plant_drifts_on_its_own_clock_as_the_in_process_walk() {
     assert!(hi > 1.05 * lo, "the light did not drift: {lo:e}..{hi:e}");
     let _ = std::fs::remove_file(&cfg_path);
 }
+
+/// The simulated camera on a drifting bench: with the DM at rest, a frame
+/// exposed after drift steps shows the drifted light, the plant's image of
+/// the state current at the exposure (noiseless camera: the pixels are
+/// the irradiance times the electrons at the peak), not the image of the
+/// first exposure kept because the DM state number did not change.
+#[test]
+fn the_simulated_camera_sees_the_bench_drift_under_a_dm_at_rest() {
+    use efc_bus::topics::SimState;
+    use efc_hw::detectors::CameraModel;
+    use efc_hw::devices::Camera;
+    use efc_hw::sim::SimCamera;
+    let tb = TestBus::new("camdrift");
+    let cfg_path = config(
+        &tb,
+        "[plant.drift]\nseed = 5\nzernike_step_nm = 0.5\nfiber_step_lam0_d = 0.002\n\
+         step_period_s = 0.02\n",
+    );
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let bus = Bus::open(&tb.params, "test-camdrift", cfg.bus_sizing()).unwrap();
+    let states = bus.subscriber::<SimState>().unwrap();
+    let _plant = daemon("efc-plant", &cfg_path, &tb);
+    let mut mon = Monitor::new(&bus).unwrap();
+    wait_alive(&mut mon, &["efc-plant"]);
+    let size = cfg.optics.camera.n_pixels;
+    let model = CameraModel::new(None, 0.01);
+    let mut camera = SimCamera::new(&bus, size, model.clone(), 1).unwrap();
+    // The newest image the plant published (its drift steps, its pixels).
+    let mut image: Option<(u32, Vec<f64>)> = None;
+    let take = |image: &mut Option<(u32, Vec<f64>)>| {
+        while let Some(s) = states.receive().unwrap() {
+            let h = *s.header();
+            if h.width > 0 {
+                let nf = h.n_fibers as usize;
+                *image = Some((h.drift_steps, s.payload()[nf..].to_vec()));
+            }
+        }
+    };
+    let mut frames = Vec::new();
+    for _ in 0..2 {
+        let f = camera.expose(0.01).unwrap();
+        take(&mut image);
+        let (steps, irradiance) = image.clone().expect("the plant published an image");
+        let (want, _) = model.expose(&mut efc_optics::rng::SeededRng::new(0), &irradiance, 0.01);
+        assert_eq!(
+            f.pixels_adu, want,
+            "the frame is the image of drift step {steps}"
+        );
+        assert_eq!(f.dm_state, Some(NO_SEQ), "the DM is at rest");
+        frames.push((steps, f.pixels_adu));
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let ((s0, f0), (s1, f1)) = (&frames[0], &frames[1]);
+    assert!(
+        s1 > s0,
+        "the bench drifted between the exposures ({s0} → {s1} steps)"
+    );
+    let (sum0, sum1): (f64, f64) = (
+        f0.iter().map(|&v| f64::from(v)).sum(),
+        f1.iter().map(|&v| f64::from(v)).sum(),
+    );
+    let changed = f0.iter().zip(f1).filter(|(a, b)| a != b).count();
+    assert!(
+        changed > f0.len() / 10,
+        "only {changed} of {} pixels changed after {} drift steps (sums {sum0:e}, {sum1:e})",
+        f0.len(),
+        s1 - s0
+    );
+    let _ = std::fs::remove_file(&cfg_path);
+}

@@ -284,9 +284,9 @@ pub struct SimCamera {
     ask: MsgPublisher<SimExposeTopic>,
     /// The light with the camera image of the newest state that had one.
     latest: Option<StateView>,
-    /// The newest DM state the plant published (its camera image may not
+    /// The newest state the plant published (its camera image may not
     /// have come yet).
-    newest: u64,
+    newest: LightKey,
     model: CameraModel,
     rng: SeededRng,
     size: usize,
@@ -299,7 +299,7 @@ impl SimCamera {
             state: bus.subscriber::<SimState>()?,
             ask: bus.msg_publisher::<SimExposeTopic>()?,
             latest: None,
-            newest: NO_SEQ,
+            newest: LightKey::NONE,
             model,
             rng: SeededRng::new(seed),
             size,
@@ -326,7 +326,7 @@ impl SimCamera {
         let ask = &self.ask;
         let send = || {
             ask.send(&SimExpose {
-                dm_applied_seq: newest.get(),
+                dm_applied_seq: newest.get().dm,
                 t_write_ns: now_ns(),
             })
         };
@@ -341,20 +341,48 @@ impl SimCamera {
     }
 }
 
+/// What sets the light the plant publishes: the DM state, the TTM state
+/// and the drift's steps (a drifting bench changes its light under a DM
+/// and TTM at rest).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct LightKey {
+    dm: u64,
+    ttm: u64,
+    drift_steps: u32,
+}
+
+impl LightKey {
+    /// No state heard yet.
+    const NONE: LightKey = LightKey {
+        dm: NO_SEQ,
+        ttm: NO_SEQ,
+        drift_steps: u32::MAX,
+    };
+
+    fn of(h: &SimStateHeader) -> LightKey {
+        LightKey {
+            dm: h.dm_applied_seq,
+            ttm: h.ttm_applied_seq,
+            drift_steps: h.drift_steps,
+        }
+    }
+}
+
 /// Takes one `sim/state` message into the camera's newest state and its
 /// latest image (a state's first message carries no image).
-fn absorb(newest: &mut u64, latest: &mut Option<StateView>, h: &SimStateHeader, p: &[f64]) {
-    *newest = h.dm_applied_seq;
+fn absorb(newest: &mut LightKey, latest: &mut Option<StateView>, h: &SimStateHeader, p: &[f64]) {
+    *newest = LightKey::of(h);
     if h.width > 0 {
         *latest = Some(view(h, p));
     }
 }
 
-/// Whether `latest` is the image of state `newest`.
-fn image_of(newest: u64, latest: &Option<StateView>) -> bool {
+/// Whether `latest` is the image of state `newest` (the same DM, TTM and
+/// drift: an image from before a TTM move or a drift step is not).
+fn image_of(newest: LightKey, latest: &Option<StateView>) -> bool {
     latest
         .as_ref()
-        .is_some_and(|v| v.header.dm_applied_seq == newest)
+        .is_some_and(|v| LightKey::of(&v.header) == newest)
 }
 
 impl Camera for SimCamera {
@@ -371,10 +399,12 @@ impl Camera for SimCamera {
         }
         self.current_image(Duration::from_secs(10))?;
         let t_start_ns = now_ns();
-        let before = self.newest;
+        // A DM change during the exposure spoils it; a drift step or a TTM
+        // move does not (the light changes under an exposure on a bench too).
+        let before = self.newest.dm;
         std::thread::sleep(Duration::from_secs_f64(exposure_s));
         self.refresh()?;
-        let after = self.newest;
+        let after = self.newest.dm;
         if after != before {
             return Err(HwError::StateChanged { before, after });
         }
