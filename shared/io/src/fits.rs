@@ -10,8 +10,8 @@
 use crate::fits_checksum;
 use std::path::{Path, PathBuf};
 
-const BLOCK: usize = 2880;
-const CARD: usize = 80;
+pub(crate) const BLOCK: usize = 2880;
+pub(crate) const CARD: usize = 80;
 
 /// Errors of FITS encoding and decoding. Decoding errors carry the byte
 /// offset in the input at which the problem was found.
@@ -154,12 +154,12 @@ fn is_structural(key: &str) -> bool {
     ) || naxis.is_some_and(|n| n.bytes().all(|b| b.is_ascii_digit()))
 }
 
-fn format_err(offset: usize, reason: impl Into<String>) -> FitsError {
+pub(crate) fn format_err(offset: usize, reason: impl Into<String>) -> FitsError {
     let reason = reason.into();
     FitsError::Format { offset, reason }
 }
 
-fn truncated(offset: usize, needed: usize, len: usize) -> FitsError {
+pub(crate) fn truncated(offset: usize, needed: usize, len: usize) -> FitsError {
     FitsError::Truncated {
         offset,
         needed,
@@ -167,7 +167,7 @@ fn truncated(offset: usize, needed: usize, len: usize) -> FitsError {
     }
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> FitsError {
+pub(crate) fn io_err(path: &Path, source: std::io::Error) -> FitsError {
     let path = path.into();
     FitsError::Io { path, source }
 }
@@ -244,21 +244,17 @@ pub fn encode(image: &Image, bitpix: Bitpix, cards: &[Card]) -> Result<Vec<u8>, 
         Bitpix::F32 => -32,
         Bitpix::F64 => -64,
     };
-    let mut header = String::new();
-    for c in [
+    let structural = [
         Card::new("SIMPLE", CardValue::Bool(true), ""),
         Card::new("BITPIX", CardValue::Int(bits), ""),
         Card::new("NAXIS", CardValue::Int(2), ""),
         Card::new("NAXIS1", CardValue::Int(dim(image.width)?), ""),
         Card::new("NAXIS2", CardValue::Int(dim(image.height)?), ""),
-    ] {
-        header.push_str(&format_card(&c)?);
-    }
+    ];
     for c in cards {
         if is_structural(&c.key) {
             invalid(format!("keyword {} is reserved", c.key))?;
         }
-        header.push_str(&format_card(c)?);
     }
     let mut data = Vec::with_capacity(image.data.len() * 8);
     for &v in &image.data {
@@ -267,7 +263,23 @@ pub fn encode(image: &Image, bitpix: Bitpix, cards: &[Card]) -> Result<Vec<u8>, 
             Bitpix::F64 => data.extend_from_slice(&v.to_be_bytes()),
         }
     }
-    data.resize(data.len().div_ceil(BLOCK) * BLOCK, 0);
+    hdu(&structural, cards, data, 0)
+}
+
+/// One HDU: the `structural` cards, then `cards`, `DATASUM`, `CHECKSUM` and
+/// `END`, the header padded with spaces to a block, then `data` padded
+/// with `pad` bytes to a block; the checksums of the FITS convention.
+pub(crate) fn hdu(
+    structural: &[Card],
+    cards: &[Card],
+    mut data: Vec<u8>,
+    pad: u8,
+) -> Result<Vec<u8>, FitsError> {
+    let mut header = String::new();
+    for c in structural.iter().chain(cards) {
+        header.push_str(&format_card(c)?);
+    }
+    data.resize(data.len().div_ceil(BLOCK) * BLOCK, pad);
     let datasum = fits_checksum::ones_complement_sum(&data, 0);
     let sum = Card::new(
         "DATASUM",
@@ -319,7 +331,7 @@ fn parse_number(s: &str) -> Option<CardValue> {
 
 /// Parses the 80-byte card at byte `at`. `Ok(None)` for commentary cards and
 /// values `CardValue` cannot hold (undefined, complex).
-fn parse_card(raw: &[u8], at: usize) -> Result<Option<Card>, FitsError> {
+pub(crate) fn parse_card(raw: &[u8], at: usize) -> Result<Option<Card>, FitsError> {
     let bad = |col: usize, reason: String| format_err(at + col, reason);
     if let Some(i) = raw.iter().position(|b| !(0x20..=0x7e).contains(b)) {
         return Err(bad(
@@ -363,7 +375,7 @@ fn parse_card(raw: &[u8], at: usize) -> Result<Option<Card>, FitsError> {
 }
 
 /// Copies a chunk of exactly `N` bytes (as produced by `chunks_exact(N)`).
-fn be<const N: usize>(data: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
+pub(crate) fn be<const N: usize>(data: &[u8]) -> impl Iterator<Item = [u8; N]> + '_ {
     data.chunks_exact(N).map(|c| {
         let mut a = [0; N];
         a.copy_from_slice(c); // lengths equal by chunks_exact: cannot panic

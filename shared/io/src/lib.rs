@@ -7,6 +7,8 @@
 //!   `BITPIX` -32/-64 on output). Other codes of the field (HCIPy, FALCO,
 //!   PROPER, astropy, ds9) read these files directly, so efc results can be
 //!   compared with, or fed to, them.
+//! * [`fits_hdus`]: multi-HDU FITS files (cubes, image extensions, binary
+//!   tables) for the per-iteration run products.
 //! * [`render`]: 8-bit RGB PNG renderings for a quick look by humans, in the
 //!   same orientation a FITS viewer uses (row 0 at the bottom).
 //! * [`plot`]: PNG line plots (e.g. normalized intensity versus iteration on a
@@ -20,6 +22,7 @@
 pub mod figure;
 pub mod fits;
 pub mod fits_checksum;
+pub mod fits_hdus;
 mod font;
 pub mod plot;
 pub mod render;
