@@ -684,3 +684,101 @@ fn corrupt_recordings_fail_at_the_rust_readers_offset() {
         "header errors, record errors, clean ends: {kinds:?}"
     );
 }
+
+/// The physical value of an unsigned 64-bit column astropy writes as `K`
+/// with `TZERO = 2^63` (the raw value + 2^63).
+fn unsigned(raw: i64) -> u64 {
+    (raw as u64).wrapping_add(1 << 63)
+}
+
+/// Runs `python/tests/to_fits_topics.py` on recording `rec` for `topics`
+/// into `dir`; the HDUs of each file, read by efc_io.
+fn to_fits(rec: &Path, dir: &Path, topics: &[&str]) -> Vec<Vec<efc_io::fits_hdus::ReadHdu>> {
+    let script = Path::new(ROOT).join("python/tests/to_fits_topics.py");
+    let mut args = vec![
+        script.to_str().unwrap(),
+        rec.to_str().unwrap(),
+        dir.to_str().unwrap(),
+    ];
+    args.extend(topics);
+    run_python(&args, None);
+    topics
+        .iter()
+        .map(|t| {
+            let file = dir.join(format!("{}.fits", t.replace('/', "_")));
+            efc_io::fits_hdus::read_hdus(&file).unwrap()
+        })
+        .collect()
+}
+
+/// `efc.to_fits` of `dm/applied` (tests/data/replay/run.efcrec, 21 states
+/// of 12 × 12 actuators) read back by efc_io's own FITS reader: the cube
+/// (21 × 12 × 12, `BUNIT = 'm'`) is the Rust recording reader's payloads
+/// bit for bit, the `HEADERS` table's `applied_seq` its headers'; without
+/// astropy the call raises ImportError naming the extra.
+#[test]
+fn to_fits_writes_a_topic_as_the_rust_reader_reads_it() {
+    if skip().is_some() || crate::common::python_missing(python(), "astropy").is_some() {
+        return;
+    }
+    let data = Path::new(ROOT).join("tests/data/replay/run.efcrec");
+    let (dir, _clean) = temp_dir("pytofits");
+    let files = to_fits(&data, &dir, &["dm/applied"]);
+    let hdus = &files[0];
+    let (records, _) = recording::open_file(&data).unwrap().read_all();
+    let states: Vec<&recording::Record> = records
+        .iter()
+        .filter(|r| r.topic == <efc_bus::topics::DmApplied as efc_bus::Topic>::ID)
+        .collect();
+    assert_eq!(states.len(), 21);
+    let efc_io::fits_hdus::HduData::Image(cube, _) = &hdus[0].data else {
+        panic!("no image: {:?}", hdus[0].cards)
+    };
+    assert_eq!(cube.axes, [12, 12, 21]);
+    let heights: Vec<f64> = states
+        .iter()
+        .flat_map(|r| r.payload.chunks_exact(8))
+        .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    assert_eq!(cube.data, heights);
+    let s = |v: &str| efc_io::fits::CardValue::Str(v.into());
+    assert_eq!(hdus[0].card("BUNIT"), Some(&s("m")));
+    assert_eq!(hdus[0].card("TOPIC"), Some(&s("dm/applied")));
+    let col = hdus[1]
+        .column("applied_seq")
+        .expect("an applied_seq column");
+    let efc_io::fits_hdus::ColumnData::I64(raw) = &col.data else {
+        panic!("{col:?}")
+    };
+    let seqs: Vec<u64> = states
+        .iter()
+        .map(|r| bytemuck::pod_read_unaligned::<DmAppliedHeader>(&r.header).applied_seq)
+        .collect();
+    assert_eq!(raw.iter().map(|&v| unsigned(v)).collect::<Vec<_>>(), seqs);
+    // Without astropy: an ImportError that says what to install.
+    let blocked = dir.join("noastropy");
+    std::fs::create_dir_all(blocked.join("astropy")).unwrap();
+    std::fs::write(
+        blocked.join("astropy/__init__.py"),
+        "raise ImportError('blocked')\n",
+    )
+    .unwrap();
+    let code = format!(
+        "import efc\nrec = efc.read_recording({:?})\ntry:\n    efc.to_fits(rec['dm/applied'], 'x.fits')\nexcept ImportError as e:\n    print(e)\n",
+        data.display().to_string()
+    );
+    let o = Command::new("python3")
+        .env(
+            "PYTHONPATH",
+            format!("{}:{}", blocked.display(), src().display()),
+        )
+        .args(["-c", &code])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    let msg = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        msg.contains("python[fits]") && msg.contains("astropy>=6"),
+        "{msg}"
+    );
+}

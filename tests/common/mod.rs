@@ -171,6 +171,16 @@ pub fn n64_config(tb: &TestBus, edit: impl FnOnce(&mut toml::Table)) -> std::pat
 /// `name`; the directory and what undoes the instance (and removes it).
 /// Panics with the demo's stderr if it wrote no `iterations.csv`.
 pub fn short_demo(tb: &TestBus, name: &str, iterations: u32) -> (std::path::PathBuf, Cleanup) {
+    short_demo_with(tb, name, iterations, &[])
+}
+
+/// [`short_demo`] with the further flags `extra` (e.g. `--mode pixel`).
+pub fn short_demo_with(
+    tb: &TestBus,
+    name: &str,
+    iterations: u32,
+    extra: &[&str],
+) -> (std::path::PathBuf, Cleanup) {
     let cfg = n64_config(tb, |_| {});
     let out = std::env::temp_dir().join(format!("{}-{name}", tb.params.prefix));
     let mut args = vec!["--config".to_string(), cfg.display().to_string()];
@@ -183,6 +193,7 @@ pub fn short_demo(tb: &TestBus, name: &str, iterations: u32) -> (std::path::Path
     let run = Command::new(env!("CARGO_BIN_EXE_efcctl"))
         .arg("demo")
         .args(&args)
+        .args(extra)
         .args(["--iterations", &iterations.to_string(), "--out"])
         .arg(&out)
         .output()

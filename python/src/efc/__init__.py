@@ -6,6 +6,8 @@
   as a numpy array (zero copy from iceoryx2's shared memory);
 * :func:`read_recording` reads a ``.efcrec`` (``efcctl record``, a run's
   ``bus.efcrec``) into numpy per topic, every record's CRC checked;
+* :func:`to_fits` writes a recording topic's arrays as a FITS cube with its
+  headers as a binary table (needs astropy, the ``fits`` extra);
 * :class:`Schema` is the message schema, built from the JSON that
   ``efcctl bus schema --json`` prints (shipped as ``schema.json``).
 
@@ -16,6 +18,7 @@ alone.
 """
 
 from .recording import Recording, RecordingError, TopicRecords, read_recording
+from .fits import to_fits
 from .schema import Schema, SchemaError, default_schema
 
 __version__ = "0.1.0"
@@ -32,6 +35,7 @@ __all__ = [
     "TopicRecords",
     "default_schema",
     "read_recording",
+    "to_fits",
 ]
 
 

@@ -323,7 +323,7 @@ pub struct ReadHdu {
     /// The header cards.
     pub cards: Vec<Card>,
     /// The data: [`HduData::Empty`], an image (its `BITPIX` as read) or a
-    /// table of `K`/`D` columns (`TUNITn` as their units).
+    /// table (`TUNITn` as the columns' units).
     pub data: HduData,
 }
 
@@ -343,7 +343,8 @@ impl ReadHdu {
 }
 
 /// Decodes every HDU of a file of images (`BITPIX` −32, −64, up to 3 axes)
-/// and binary tables of `K` and `D` columns, without heaps. Errors carry
+/// and binary tables of `B`, `L`, `I`, `J`, `K` (read as integers, raw:
+/// `TZEROn` is not applied) and `E`, `D` (reals) columns, without heaps. Errors carry
 /// the byte offset of the problem.
 pub fn decode_hdus(bytes: &[u8]) -> Result<Vec<ReadHdu>, FitsError> {
     let mut out = Vec::new();
@@ -455,18 +456,23 @@ fn read_table(
             digits.parse()
         }
         .map_err(|_| bad(format!("TFORM{k} = {form:?} unsupported")))?;
-        if kind != "K" && kind != "D" {
-            return Err(bad(format!("TFORM{k} = {form:?} unsupported")));
-        }
+        let size = match kind {
+            "B" | "L" => 1,
+            "I" => 2,
+            "J" | "E" => 4,
+            "K" | "D" => 8,
+            _ => return Err(bad(format!("TFORM{k} = {form:?} unsupported"))),
+        };
+        let name = text(format!("TTYPE{k}"));
         layout.push((
-            text(format!("TTYPE{k}")),
+            name,
             text(format!("TUNIT{k}")),
             repeat,
-            kind == "K",
+            kind.to_string(),
             offset,
         ));
         offset = repeat
-            .checked_mul(8)
+            .checked_mul(size)
             .and_then(|b| offset.checked_add(b))
             .ok_or_else(|| bad("row size overflows".into()))?;
     }
@@ -476,16 +482,25 @@ fn read_table(
         )));
     }
     let mut columns = Vec::new();
-    for (name, unit, repeat, is_int, off) in layout {
+    for (name, unit, repeat, kind, off) in layout {
+        let size = match kind.as_str() {
+            "B" | "L" => 1,
+            "I" => 2,
+            "J" | "E" => 4,
+            _ => 8,
+        };
         let cells = (0..rows).flat_map(|r| {
             let start = r * row_bytes + off; // within data: checked by its length
-            data.get(start..start + 8 * repeat).unwrap_or(&[])
+            data.get(start..start + size * repeat).unwrap_or(&[])
         });
         let raw: Vec<u8> = cells.copied().collect();
-        let data = if is_int {
-            ColumnData::I64(be(&raw).map(i64::from_be_bytes).collect())
-        } else {
-            ColumnData::F64(be(&raw).map(f64::from_be_bytes).collect())
+        let data = match kind.as_str() {
+            "B" | "L" => ColumnData::I64(raw.iter().map(|&b| i64::from(b)).collect()),
+            "I" => ColumnData::I64(be(&raw).map(|a| i64::from(i16::from_be_bytes(a))).collect()),
+            "J" => ColumnData::I64(be(&raw).map(|a| i64::from(i32::from_be_bytes(a))).collect()),
+            "K" => ColumnData::I64(be(&raw).map(i64::from_be_bytes).collect()),
+            "E" => ColumnData::F64(be(&raw).map(|a| f64::from(f32::from_be_bytes(a))).collect()),
+            _ => ColumnData::F64(be(&raw).map(f64::from_be_bytes).collect()),
         };
         columns.push(Column {
             name,

@@ -5,12 +5,14 @@
 //! written from them at the end ([`write_products`]).
 
 use crate::RunsError;
-use crate::fits_meta::FitsMeta;
+use crate::cubes;
+use crate::fits_meta::{FitsMeta, camera_wcs};
 use crate::products;
 use efc_bus::schema::{FrameHeader, LoopStatus, MeasureRole};
 use efc_bus::topics::{DmApplied, Frame, Measure};
 use efc_bus::{BusError, MsgSubscriber, SliceSubscriber};
 use efc_io::plot::{PALETTE, Series};
+use efc_wfsc::jacobian::pixels_in_disc;
 use nalgebra::{DMatrix, DVector};
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -289,6 +291,7 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
             products::dm_png(dir, &nm, bench.dm().grid()),
         );
     }
+    let cubes_failed = write_cubes(dir, cfg, mode, &bench);
     let cam = efc_hw::detectors::CameraModel::new(cfg.plant.camera.as_ref(), cfg.camera.exposure_s);
     for (name, frame) in [("psf_before", f.first_frame), ("psf_after", f.last_frame)] {
         let Some((h, px)) = frame else { continue };
@@ -307,7 +310,72 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
             products::psf(dir, name, &bench, &img, &meta),
         );
     }
+    problems.extend(cubes_failed);
     problems
+}
+
+/// The run's recording's file in its directory.
+pub const RECORDING: &str = "bus.efcrec";
+
+/// Writes the per-iteration products ([`crate::cubes`]) of the run in
+/// `dir` of `cfg` in loop mode `mode` (`fiber`, `pixel`) on its model
+/// `bench` from its recording (none without one); returns what failed.
+pub fn write_cubes(
+    dir: &Path,
+    cfg: &efc_config::Config,
+    mode: &str,
+    bench: &efc_optics::Bench,
+) -> Vec<String> {
+    let path = dir.join(RECORDING);
+    if !path.exists() {
+        return Vec::new();
+    }
+    let t = match crate::traffic::read(&path) {
+        Ok(t) => t,
+        Err(e) => return vec![crate::chain(&e)],
+    };
+    let meta = products::meta(dir, bench);
+    let (dm, ppl) = (bench.dm().params(), bench.params().camera.pixels_per_lam0_d);
+    let act = cubes::actuator_wcs(dm.n_act, dm.act_across_pupil);
+    let n_cam = bench.params().camera.n_pixels;
+    let dark_hole = (mode == "pixel").then(|| cubes::DarkHolePixels {
+        n: n_cam,
+        pixels: bench
+            .params()
+            .fibers
+            .iter()
+            .flat_map(|f| {
+                pixels_in_disc(
+                    bench,
+                    f.position_lam0_d,
+                    cfg.control.dark_hole_radius_lam0_d,
+                )
+            })
+            .collect(),
+        wcs: camera_wcs(n_cam, ppl),
+    });
+    let frame_n = t.frames.first().map_or(n_cam, |f| f.header.width as usize);
+    let results = [
+        (
+            cubes::DM_COMMANDS_FITS,
+            cubes::dm_commands_fits(dir, dm.n_act, &t.dm_planes, act, &meta),
+        ),
+        (
+            cubes::ESTIMATES_FITS,
+            cubes::estimates_fits(dir, &t.estimates, dark_hole.as_ref(), &meta),
+        ),
+        (
+            cubes::FRAMES_FITS,
+            cubes::frames_fits(dir, &t.frames, camera_wcs(frame_n, ppl), &meta),
+        ),
+    ];
+    results
+        .into_iter()
+        .filter_map(|(file, r)| {
+            r.err()
+                .map(|e| format!("{}: {}", dir.join(file).display(), crate::chain(&e)))
+        })
+        .collect()
 }
 
 /// The wall-clock time of `t_ns`, a time of the bus's monotonic clock [ns]

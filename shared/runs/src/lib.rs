@@ -32,6 +32,7 @@ pub mod bus_opts;
 pub mod bus_run;
 pub mod calibration;
 pub mod control;
+pub mod cubes;
 pub mod fits_meta;
 pub mod maps;
 pub mod model_products;
@@ -45,6 +46,7 @@ pub mod sim_loop;
 pub mod sim_run;
 pub mod tap_file;
 pub mod trace;
+pub mod traffic;
 
 /// An error of writing or reading a run's files.
 #[derive(Debug, thiserror::Error)]

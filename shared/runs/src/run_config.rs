@@ -85,8 +85,9 @@ pub fn expected(records: &[Record]) -> Vec<&'static str> {
         .collect()
 }
 
-/// Writes `bytes` to `out/config.toml` and `digest` to `out/config.sha256`.
-fn keep(out: &Path, bytes: &[u8], digest: ConfigDigest) -> Result<(), RunsError> {
+/// Writes `bytes` to `out/config.toml` and `digest` to `out/config.sha256`
+/// (what every run directory holds, the bus run's and `efcctl simulate`'s).
+pub fn keep(out: &Path, bytes: &[u8], digest: ConfigDigest) -> Result<(), RunsError> {
     let path = out.join("config.toml");
     fs::write(&path, bytes).map_err(RunsError::io(format!("writing {}", path.display())))?;
     let sum = out.join("config.sha256");

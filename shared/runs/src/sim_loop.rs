@@ -158,7 +158,8 @@ pub struct LoopRun {
 }
 
 /// Runs the closed loop of `p` on `cfg` (read from `req.config`) into
-/// `req.out` (created): writes `config.toml` and `run.txt` of `req`, builds the
+/// `req.out` (created): writes `config.toml` (and its `config.sha256`, the
+/// `CFGSHA` of every FITS product) and `run.txt` of `req`, builds the
 /// simulation (a bad configuration is a [`RunsError::Input`]), calls
 /// `setup` with it, runs it calling `each` per record, and writes the
 /// products.
@@ -174,14 +175,18 @@ pub fn closed_loop(
         .map_err(RunsError::io(format!("cannot read {}", config.display())))?;
     std::fs::create_dir_all(out)
         .map_err(RunsError::io(format!("cannot create {}", out.display())))?;
-    for (name, body) in [("config.toml", text), ("run.txt", req.run_txt())] {
-        let path = out.join(name);
-        std::fs::write(&path, body)
-            .map_err(RunsError::io(format!("cannot write {}", path.display())))?;
-    }
+    let digest = efc_launch::instance::ConfigDigest::of(text.as_bytes());
+    crate::run_config::keep(out, text.as_bytes(), digest)?;
+    let path = out.join("run.txt");
+    std::fs::write(&path, req.run_txt())
+        .map_err(RunsError::io(format!("cannot write {}", path.display())))?;
     let mut sim = Simulation::new(&cfg.optics, &p.eval, &p.control, p.settings.clone())
         .map_err(|e| RunsError::Input(format!("{}: {e}", config.display())))?;
     setup(&sim);
+    let start = (
+        sim.command.as_slice().to_vec(),
+        std::time::SystemTime::now(),
+    );
     let before = camera_ni(sim.truth(), &sim.true_surface(&sim.command));
     let records = sim
         .run(each)
@@ -194,7 +199,8 @@ pub fn closed_loop(
         &title,
         &records,
         sim.truth(),
-        sim.command.as_slice(),
+        [&start.0, sim.command.as_slice()],
+        start.1,
         &surface,
         &before,
         &after,

@@ -5,7 +5,9 @@
 //! ([`tiptilt`]).
 
 use crate::RunsError;
+use crate::cubes;
 use crate::products;
+use crate::traffic::DmPlane;
 use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
 use efc_optics::Bench;
 use efc_optics::report::Figures;
@@ -105,16 +107,20 @@ pub fn csv(recs: &[IterationRecord]) -> String {
 }
 
 /// Writes the products of a simulated run into `dir`: `iterations.csv` of
-/// `recs`, `ni.png` titled `title`, the DM command `command_m` [m per
-/// actuator] (`dm_command.fits`), the DM surface `surface_m` [m] and the
-/// PSFs `before` and `after` [NI] on the `truth` bench.
+/// `recs`, `ni.png` titled `title`, the DM commands `commands_m` [m per
+/// actuator] at the start (at `started`) and after the last iteration
+/// (`dm_command.fits` the last, `dm_commands.fits` both: the in-process
+/// loop does not hand out the commands in between), the DM surface
+/// `surface_m` [m] and the PSFs `before` and `after` [NI] on the `truth`
+/// bench.
 #[allow(clippy::too_many_arguments)]
 pub fn write_products(
     dir: &Path,
     title: &str,
     recs: &[IterationRecord],
     truth: &Bench,
-    command_m: &[f64],
+    commands_m: [&[f64]; 2],
+    started: std::time::SystemTime,
     surface_m: &DMatrix<f64>,
     before: &DMatrix<f64>,
     after: &DMatrix<f64>,
@@ -144,7 +150,33 @@ pub fn write_products(
     let meta = products::meta(dir, truth);
     let last = recs.last().map_or(0, |r| r.iteration as u64);
     products::dm_fits(dir, &nm, &meta.at(last))?;
-    products::dm_command_fits(dir, command_m, truth.dm().params().n_act, &meta.at(last))?;
+    let dm = truth.dm().params();
+    products::dm_command_fits(dir, commands_m[1], dm.n_act, &meta.at(last))?;
+    let unix_ns = |t: std::time::SystemTime| {
+        let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+    };
+    let smf = |r: Option<&IterationRecord>| {
+        r.and_then(|r| r.band.smf_ni.first().copied())
+            .unwrap_or(f64::NAN)
+    };
+    let ends = [
+        (0, recs.first(), started),
+        (last, recs.last(), std::time::SystemTime::now()),
+    ];
+    let planes: Vec<DmPlane> = ends
+        .into_iter()
+        .zip(commands_m)
+        .map(|((iteration, rec, t), u)| DmPlane {
+            iteration,
+            applied_seq: None,
+            heights_m: u.to_vec(),
+            ni_smf: smf(rec),
+            t_unix_ns: unix_ns(t),
+        })
+        .collect();
+    let wcs = cubes::actuator_wcs(dm.n_act, dm.act_across_pupil);
+    cubes::dm_commands_fits(dir, dm.n_act, &planes, wcs, &meta)?;
     products::dm_png(dir, &nm, truth.dm().grid())?;
     products::psf(dir, "psf_before", truth, before, &meta.at(0))?;
     products::psf(dir, "psf_after", truth, after, &meta.at(last))

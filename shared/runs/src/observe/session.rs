@@ -101,7 +101,7 @@ impl<'a> Observer<'a> {
         let mut hb = HeartbeatSender::new(&bus, observer::PERIOD)?;
         hb.beat(0)?;
         let csv = Csv::create(dir.join("iterations.csv"))?;
-        let rec_path = dir.join("bus.efcrec");
+        let rec_path = dir.join(crate::bus_run::RECORDING);
         let file = RecordFile::create(&rec_path)
             .map_err(RunsError::io(format!("creating {}", rec_path.display())))?;
         let recorder = Recorder::new(&bus, file)
