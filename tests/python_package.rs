@@ -13,7 +13,10 @@
 //! - a short real run (`efcctl demo`) reads back: `efc-rec truth`'s
 //!   measured NI is `iterations.csv`'s, and near the true one;
 //! - `latest` gives the newest message (`efcctl bus heartbeat`'s status);
-//! - the README's "From Python" recording example runs.
+//! - the README's "From Python" recording example runs, and its live-camera
+//!   example shows live frames headless (matplotlib's Agg);
+//! - `efc.to_fits` writes a topic as efc_io reads it, equal to the Rust
+//!   recording reader's payloads and headers.
 //!
 //! The package is run from the tree (`PYTHONPATH=python/src`). Tests that
 //! need Python skip, saying so, where `import numpy, iceoryx2` fails,
@@ -781,4 +784,122 @@ fn to_fits_writes_a_topic_as_the_rust_reader_reads_it() {
         msg.contains("python[fits]") && msg.contains("astropy>=6"),
         "{msg}"
     );
+}
+
+/// The README's `n`-th ```python block of the section "From Python".
+fn readme_block(n: usize) -> String {
+    let readme = std::fs::read_to_string(Path::new(ROOT).join("README.md")).unwrap();
+    let section = readme
+        .split("\n## From Python")
+        .nth(1)
+        .expect("the section");
+    let section = section.split("\n## ").next().unwrap_or(section);
+    let block = section
+        .split("```python\n")
+        .nth(n)
+        .unwrap_or_else(|| panic!("no python block {n} in the section"));
+    block.split("```").next().unwrap().to_string()
+}
+
+/// Frames of the live test: 16 × 16, frame k's pixel i = 1000 k + i [ADU].
+const LIVE_FRAMES: u64 = 30;
+
+/// The README's live-camera example (its second python block, unchanged)
+/// runs headless (matplotlib's Agg) on live `camera/frame` traffic: a
+/// recording of 30 frames 100 ms apart replayed into the test's bus
+/// (`efcctl replay`); `python/tests/readme_live.py` points `efc.Bus` at that
+/// bus and closes the figure after 4 different frames. Each frame shown is
+/// one sent (its image's sum that of its pixels), in the order sent.
+/// Skipped, saying so, without matplotlib (unless `EFC_REQUIRE_PYTHON=1`).
+#[test]
+fn the_readme_live_camera_example_shows_live_frames() {
+    if skip().is_some() || crate::common::python_missing(python(), "matplotlib").is_some() {
+        return;
+    }
+    let code = readme_block(2);
+    assert!(code.contains("subscribe(\"camera/frame\")"), "{code}");
+    let (dir, _clean) = temp_dir("pyreadmelive");
+    let example = dir.join("example.py");
+    std::fs::write(&example, &code).unwrap();
+    let fr = desc("camera/frame");
+    let header = RecordingHeader {
+        schema_version: SCHEMA_VERSION,
+        start_unix_ns: 1_700_000_000_000_000_000,
+        instance: "live".into(),
+        topics: vec![info(&fr)],
+    };
+    let rec = dir.join("frames.efcrec");
+    let mut w = recording::create_file(&rec, &header).unwrap();
+    let pixels = |k: u64| -> Vec<f32> { (0..256).map(|i| (1000 * k + i) as f32).collect() };
+    for k in 0..LIVE_FRAMES {
+        let h = FrameHeader {
+            frame_seq: k,
+            width: 16,
+            height: 16,
+            exposure_s: 0.01,
+            ..Default::default()
+        };
+        let px = pixels(k);
+        w.write(
+            fr.id,
+            k * 100_000_000,
+            bytemuck::bytes_of(&h),
+            bytemuck::cast_slice(&px),
+        )
+        .unwrap();
+    }
+    w.into_inner().unwrap();
+    let tb = TestBus::new("pyreadmelive");
+    let p = &tb.params;
+    let script = Path::new(ROOT).join("python/tests/readme_live.py");
+    let mut child = common_proc(
+        python()
+            .env("MPLBACKEND", "Agg")
+            .arg(&script)
+            .args([example.to_str().unwrap(), &p.instance, &p.prefix, "4"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    );
+    let out = lines(child.0.stdout.take().expect("stdout"), None);
+    let (tx, rx) = mpsc::channel();
+    let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
+    if !await_subscribed(&rx) {
+        let _ = child.0.wait();
+        panic!(
+            "the example did not subscribe:\n{}",
+            err.join().unwrap().join("\n")
+        );
+    }
+    let replay = Command::new(EFCCTL)
+        .arg("replay")
+        .arg(&rec)
+        .args(tb.args())
+        .output()
+        .expect("run efcctl replay");
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let status = wait_exit(&mut child.0, "after the replay");
+    let shown = out.join().unwrap();
+    assert!(
+        status.success(),
+        "the example failed ({status}):\n{}",
+        err.join().unwrap().join("\n")
+    );
+    let seqs: Vec<u64> = shown
+        .iter()
+        .filter_map(|l| {
+            let mut f = l.strip_prefix("shown ")?.split_whitespace();
+            let seq: u64 = f.next()?.parse().ok()?;
+            let sum: f64 = f.next()?.parse().ok()?;
+            let expected: f64 = pixels(seq).iter().map(|&v| f64::from(v)).sum();
+            assert_eq!(sum, expected, "frame {seq}: {l}");
+            Some(seq)
+        })
+        .collect();
+    assert_eq!(seqs.len(), 4, "{shown:?}");
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    assert!(seqs.iter().all(|&s| s < LIVE_FRAMES), "{seqs:?}");
 }

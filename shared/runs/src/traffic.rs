@@ -77,7 +77,9 @@ fn pod<T: bytemuck::Pod>(b: &[u8]) -> Option<T> {
 
 fn elems<T: bytemuck::Pod>(b: &[u8]) -> Option<Vec<T>> {
     let size = std::mem::size_of::<T>();
-    b.len().is_multiple_of(size).then(|| b.chunks_exact(size).filter_map(pod).collect())
+    b.len()
+        .is_multiple_of(size)
+        .then(|| b.chunks_exact(size).filter_map(pod).collect())
 }
 
 /// Reads the recording at `path` (to its end, or to its first bad record:
