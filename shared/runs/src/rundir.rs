@@ -8,13 +8,21 @@
 use crate::RunsError;
 use std::path::{Path, PathBuf};
 
-/// The files a run writes into its directory.
+/// The files a run writes into its directory (a run without camera
+/// frames or estimates writes no `frames.fits` or `estimates.fits`).
 pub const PRODUCTS: &[&str] = &[
     "config.toml",
+    "config.sha256",
     "iterations.csv",
     "ni.png",
+    "ni_states.png",
+    "ni_time.png",
     "dm.fits",
     "dm.png",
+    "dm_command.fits",
+    "dm_commands.fits",
+    "estimates.fits",
+    "frames.fits",
     "psf_before.fits",
     "psf_before.png",
     "psf_after.fits",
@@ -145,13 +153,15 @@ mod tests {
         assert_eq!(prepare(Some(&out), false, &base, 0).unwrap(), out);
         std::fs::write(out.join("iterations.csv"), "old").unwrap();
         std::fs::write(out.join("notes.txt"), "mine").unwrap();
+        // A cube the next run may not write (a run without frames) goes too.
+        std::fs::write(out.join("frames.fits"), "old").unwrap();
         let e = prepare(Some(&out), false, &base, 0).unwrap_err();
         assert!(e.is_input(), "{e}");
         let text = e.to_string();
-        assert!(text.contains("--out") && text.contains("--force") && text.contains("2 entries"));
+        assert!(text.contains("--out") && text.contains("--force") && text.contains("3 entries"));
         assert!(out.join("iterations.csv").exists());
         prepare(Some(&out), true, &base, 0).unwrap();
-        assert!(!out.join("iterations.csv").exists());
+        assert!(!out.join("iterations.csv").exists() && !out.join("frames.fits").exists());
         assert!(out.join("notes.txt").exists());
         // A file is not a directory.
         let e = prepare(Some(&out.join("notes.txt")), true, &base, 0).unwrap_err();
