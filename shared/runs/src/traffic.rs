@@ -159,3 +159,96 @@ pub fn read(path: &Path) -> Result<Traffic, RunsError> {
     }
     Ok(t)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use efc_bus::recording::{RecordingHeader, create_file};
+
+    #[test]
+    fn each_iteration_plane_is_its_last_unprobed_state() {
+        let dir = crate::scratch("traffic");
+        let path = dir.join("r.efcrec");
+        let header = RecordingHeader {
+            schema_version: efc_bus::SCHEMA_VERSION,
+            start_unix_ns: 1_000_000_000,
+            instance: "t".into(),
+            topics: efc_bus::tap::topic_table(),
+        };
+        let mut w = create_file(&path, &header).unwrap();
+        let mut t = 0;
+        let mut put = |w: &mut efc_bus::recording::RecordingWriter<_>, id, h: &[u8], p: &[u8]| {
+            t += 10;
+            w.write(id, t, h, p).unwrap();
+        };
+        // States 10..=13, state s's heights all s [m].
+        for s in 10..=13u64 {
+            let h = DmAppliedHeader {
+                applied_seq: s,
+                n: 4,
+                ..Default::default()
+            };
+            let u = [s as f64; 4];
+            put(
+                &mut w,
+                DmApplied::ID,
+                bytemuck::bytes_of(&h),
+                bytemuck::cast_slice(&u),
+            );
+        }
+        // Iteration 0: unprobed (request 1, state 10), a probe (2, 11);
+        // iteration 1 unprobed (3, 12), retried (4, 13). A frame of an
+        // unknown request (9).
+        for (req, it, role, state) in [(1, 0, 0, 10), (2, 0, 1, 11), (3, 1, 0, 12), (4, 1, 0, 13)] {
+            let m = MeasureRequest {
+                req_seq: req,
+                iteration: it,
+                role,
+                ..Default::default()
+            };
+            put(&mut w, Measure::ID, bytemuck::bytes_of(&m), &[]);
+            let r = PhotodiodeReading {
+                req_seq: req,
+                dm_applied_seq: state,
+                ..Default::default()
+            };
+            put(&mut w, PdReading::ID, bytemuck::bytes_of(&r), &[]);
+        }
+        for (req, frame_seq) in [(2, 0u64), (9, 1)] {
+            let f = FrameHeader {
+                frame_seq,
+                req_seq: req,
+                width: 1,
+                height: 1,
+                ..Default::default()
+            };
+            put(
+                &mut w,
+                Frame::ID,
+                bytemuck::bytes_of(&f),
+                bytemuck::cast_slice(&[5.0f32]),
+            );
+        }
+        let s = LoopStatus {
+            iteration: 1,
+            ni_smf: 3e-9,
+            ..Default::default()
+        };
+        put(&mut w, Status::ID, bytemuck::bytes_of(&s), &[]);
+        w.into_inner().unwrap();
+        let got = read(&path).unwrap();
+        let planes: Vec<(u64, Option<u64>, f64)> = got
+            .dm_planes
+            .iter()
+            .map(|p| (p.iteration, p.applied_seq, p.heights_m[0]))
+            .collect();
+        assert_eq!(planes, [(0, Some(10), 10.0), (1, Some(13), 13.0)]);
+        assert!(got.dm_planes[0].ni_smf.is_nan());
+        assert_eq!(got.dm_planes[1].ni_smf, 3e-9);
+        assert_eq!(got.dm_planes[0].t_unix_ns, 1_000_000_010); // state 10's record
+        let frames: Vec<_> = got.frames.iter().map(|f| (f.iteration, f.role)).collect();
+        assert_eq!(frames, [(Some(0), Some(MeasureRole::Probe)), (None, None)]);
+        assert_eq!(got.skipped, 0);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
