@@ -517,7 +517,8 @@ fn the_readme_recording_example_runs() {
 /// A short real run (`efcctl demo`, N = 64, 3 iterations) read back by
 /// `efc-rec truth`: the measured column is the run's `iterations.csv`, and
 /// at iteration 0 (NI ~5e-4, the photodiode's noise ~2e-8) the measured
-/// NI is the plant's true one within 5 %, later within a factor 1.25.
+/// NI is the plant's true one within 5 %, later within a factor 1.25;
+/// `efc-rec fits` of its `camera/frame` is its `frames.fits` exactly.
 #[test]
 fn a_short_run_reads_back_through_the_package() {
     if skip().is_some() {
@@ -539,6 +540,27 @@ fn a_short_run_reads_back_through_the_package() {
         })
         .collect();
     assert_eq!(rows.len(), measured.len(), "{table}");
+    // `efc-rec fits` (efc.to_fits) of the frames is the run's frames.fits
+    // (efc-runs' own writer), pixel for pixel, if astropy is here.
+    if crate::common::python_missing(python(), "astropy").is_none() {
+        let fits = out.join("py_frames.fits");
+        let args = [
+            "-m",
+            "efc.cli",
+            "fits",
+            rec.to_str().unwrap(),
+            "camera/frame",
+        ];
+        run_python(&[&args[..], &[fits.to_str().unwrap()]].concat(), None);
+        let py = efc_io::fits_hdus::read_hdus(&fits).unwrap();
+        let rust = efc_io::fits_hdus::read_hdus(&out.join("frames.fits")).unwrap();
+        let image = |h: &efc_io::fits_hdus::ReadHdu| match &h.data {
+            efc_io::fits_hdus::HduData::Image(c, _) => c.clone(),
+            d => panic!("{d:?}"),
+        };
+        assert_eq!(image(&py[0]), image(&rust[0]));
+        assert_eq!(image(&py[0]).axes[2], 2); // iteration 0's and the last's
+    }
     for (i, r) in rows.iter().enumerate() {
         assert_eq!(r[0], i as f64, "{table}");
         assert!(

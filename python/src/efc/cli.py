@@ -3,6 +3,7 @@ SMF NI of a recorded simulated run.
 
     efc-rec summary FILE   # instance, schema, per topic: type, records, time span
     efc-rec truth FILE     # per iteration: the plant's true SMF NI, the measured one
+    efc-rec fits FILE TOPIC OUT.fits  # a topic as FITS (efc.to_fits; needs astropy)
 
 Exit status 0; 1 when the file cannot be read (the message names the byte
 offset of a corrupt or truncated record); 2 for bad usage.
@@ -77,12 +78,29 @@ def main(argv: Optional[List[str]] = None) -> int:
     ):
         s = sub.add_parser(name, help=help_text)
         s.add_argument("file", help="the recording (.efcrec)")
+    s = sub.add_parser("fits", help="a topic's payloads as a FITS image, its headers as a table")
+    s.add_argument("file", help="the recording (.efcrec)")
+    s.add_argument("topic", help="the topic (e.g. camera/frame)")
+    s.add_argument("out", help="the FITS file to write (not overwritten)")
     a = p.parse_args(argv)
     try:
         rec = read_recording(a.file, strict=a.command == "truth")
     except (RecordingError, OSError) as e:
         print(f"efc-rec: {a.file}: {e}", file=sys.stderr)
         return 1
+    if a.command == "fits":
+        from .fits import to_fits
+
+        if a.topic not in rec.topics:
+            print(f"efc-rec: {a.file}: no topic {a.topic!r}", file=sys.stderr)
+            return 2
+        try:
+            to_fits(rec.topics[a.topic], a.out, recording=rec)
+        except (ImportError, ValueError, OSError) as e:
+            print(f"efc-rec: {a.out}: {e}", file=sys.stderr)
+            return 1
+        print(f"{a.out}: {len(rec.topics[a.topic])} records of {a.topic}")
+        return 0
     try:
         print(summary(rec) if a.command == "summary" else truth(rec))
     except BrokenPipeError:
