@@ -13,7 +13,10 @@
 //! - a short real run (`efcctl demo`) reads back: `efc-rec truth`'s
 //!   measured NI is `iterations.csv`'s, and near the true one;
 //! - `latest` gives the newest message (`efcctl bus heartbeat`'s status);
-//! - the README's "From Python" recording example runs.
+//! - the README's "From Python" recording example runs, and its live-camera
+//!   example shows live frames headless (matplotlib's Agg);
+//! - `efc.to_fits` writes a topic as efc_io reads it, equal to the Rust
+//!   recording reader's payloads and headers.
 //!
 //! The package is run from the tree (`PYTHONPATH=python/src`). Tests that
 //! need Python skip, saying so, where `import numpy, iceoryx2` fails,
@@ -514,7 +517,8 @@ fn the_readme_recording_example_runs() {
 /// A short real run (`efcctl demo`, N = 64, 3 iterations) read back by
 /// `efc-rec truth`: the measured column is the run's `iterations.csv`, and
 /// at iteration 0 (NI ~5e-4, the photodiode's noise ~2e-8) the measured
-/// NI is the plant's true one within 5 %, later within a factor 1.25.
+/// NI is the plant's true one within 5 %, later within a factor 1.25;
+/// `efc-rec fits` of its `camera/frame` is its `frames.fits` exactly.
 #[test]
 fn a_short_run_reads_back_through_the_package() {
     if skip().is_some() {
@@ -536,6 +540,27 @@ fn a_short_run_reads_back_through_the_package() {
         })
         .collect();
     assert_eq!(rows.len(), measured.len(), "{table}");
+    // `efc-rec fits` (efc.to_fits) of the frames is the run's frames.fits
+    // (efc-runs' own writer), pixel for pixel, if astropy is here.
+    if crate::common::python_missing(python(), "astropy").is_none() {
+        let fits = out.join("py_frames.fits");
+        let args = [
+            "-m",
+            "efc.cli",
+            "fits",
+            rec.to_str().unwrap(),
+            "camera/frame",
+        ];
+        run_python(&[&args[..], &[fits.to_str().unwrap()]].concat(), None);
+        let py = efc_io::fits_hdus::read_hdus(&fits).unwrap();
+        let rust = efc_io::fits_hdus::read_hdus(&out.join("frames.fits")).unwrap();
+        let image = |h: &efc_io::fits_hdus::ReadHdu| match &h.data {
+            efc_io::fits_hdus::HduData::Image(c, _) => c.clone(),
+            d => panic!("{d:?}"),
+        };
+        assert_eq!(image(&py[0]), image(&rust[0]));
+        assert_eq!(image(&py[0]).axes[2], 2); // iteration 0's and the last's
+    }
     for (i, r) in rows.iter().enumerate() {
         assert_eq!(r[0], i as f64, "{table}");
         assert!(
@@ -683,4 +708,220 @@ fn corrupt_recordings_fail_at_the_rust_readers_offset() {
         3,
         "header errors, record errors, clean ends: {kinds:?}"
     );
+}
+
+/// The physical value of an unsigned 64-bit column astropy writes as `K`
+/// with `TZERO = 2^63` (the raw value + 2^63).
+fn unsigned(raw: i64) -> u64 {
+    (raw as u64).wrapping_add(1 << 63)
+}
+
+/// Runs `python/tests/to_fits_topics.py` on recording `rec` for `topics`
+/// into `dir`; the HDUs of each file, read by efc_io.
+fn to_fits(rec: &Path, dir: &Path, topics: &[&str]) -> Vec<Vec<efc_io::fits_hdus::ReadHdu>> {
+    let script = Path::new(ROOT).join("python/tests/to_fits_topics.py");
+    let mut args = vec![
+        script.to_str().unwrap(),
+        rec.to_str().unwrap(),
+        dir.to_str().unwrap(),
+    ];
+    args.extend(topics);
+    run_python(&args, None);
+    topics
+        .iter()
+        .map(|t| {
+            let file = dir.join(format!("{}.fits", t.replace('/', "_")));
+            efc_io::fits_hdus::read_hdus(&file).unwrap()
+        })
+        .collect()
+}
+
+/// `efc.to_fits` of `dm/applied` (tests/data/replay/run.efcrec, 21 states
+/// of 12 × 12 actuators) read back by efc_io's own FITS reader: the cube
+/// (21 × 12 × 12, `BUNIT = 'm'`) is the Rust recording reader's payloads
+/// bit for bit, the `HEADERS` table's `applied_seq` its headers'; without
+/// astropy the call raises ImportError naming the extra.
+#[test]
+fn to_fits_writes_a_topic_as_the_rust_reader_reads_it() {
+    if skip().is_some() || crate::common::python_missing(python(), "astropy").is_some() {
+        return;
+    }
+    let data = Path::new(ROOT).join("tests/data/replay/run.efcrec");
+    let (dir, _clean) = temp_dir("pytofits");
+    let files = to_fits(&data, &dir, &["dm/applied"]);
+    let hdus = &files[0];
+    let (records, _) = recording::open_file(&data).unwrap().read_all();
+    let states: Vec<&recording::Record> = records
+        .iter()
+        .filter(|r| r.topic == <efc_bus::topics::DmApplied as efc_bus::Topic>::ID)
+        .collect();
+    assert_eq!(states.len(), 21);
+    let efc_io::fits_hdus::HduData::Image(cube, _) = &hdus[0].data else {
+        panic!("no image: {:?}", hdus[0].cards)
+    };
+    assert_eq!(cube.axes, [12, 12, 21]);
+    let heights: Vec<f64> = states
+        .iter()
+        .flat_map(|r| r.payload.chunks_exact(8))
+        .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    assert_eq!(cube.data, heights);
+    let s = |v: &str| efc_io::fits::CardValue::Str(v.into());
+    assert_eq!(hdus[0].card("BUNIT"), Some(&s("m")));
+    assert_eq!(hdus[0].card("TOPIC"), Some(&s("dm/applied")));
+    let col = hdus[1]
+        .column("applied_seq")
+        .expect("an applied_seq column");
+    let efc_io::fits_hdus::ColumnData::I64(raw) = &col.data else {
+        panic!("{col:?}")
+    };
+    let seqs: Vec<u64> = states
+        .iter()
+        .map(|r| bytemuck::pod_read_unaligned::<DmAppliedHeader>(&r.header).applied_seq)
+        .collect();
+    assert_eq!(raw.iter().map(|&v| unsigned(v)).collect::<Vec<_>>(), seqs);
+    // Without astropy: an ImportError that says what to install.
+    let blocked = dir.join("noastropy");
+    std::fs::create_dir_all(blocked.join("astropy")).unwrap();
+    std::fs::write(
+        blocked.join("astropy/__init__.py"),
+        "raise ImportError('blocked')\n",
+    )
+    .unwrap();
+    let code = format!(
+        "import efc\nrec = efc.read_recording({:?})\ntry:\n    efc.to_fits(rec['dm/applied'], 'x.fits')\nexcept ImportError as e:\n    print(e)\n",
+        data.display().to_string()
+    );
+    let o = Command::new("python3")
+        .env(
+            "PYTHONPATH",
+            format!("{}:{}", blocked.display(), src().display()),
+        )
+        .args(["-c", &code])
+        .current_dir(&dir)
+        .output()
+        .unwrap();
+    let msg = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        msg.contains("python[fits]") && msg.contains("astropy>=6"),
+        "{msg}"
+    );
+}
+
+/// The README's `n`-th ```python block of the section "From Python".
+fn readme_block(n: usize) -> String {
+    let readme = std::fs::read_to_string(Path::new(ROOT).join("README.md")).unwrap();
+    let section = readme
+        .split("\n## From Python")
+        .nth(1)
+        .expect("the section");
+    let section = section.split("\n## ").next().unwrap_or(section);
+    let block = section
+        .split("```python\n")
+        .nth(n)
+        .unwrap_or_else(|| panic!("no python block {n} in the section"));
+    block.split("```").next().unwrap().to_string()
+}
+
+/// Frames of the live test: 16 × 16, frame k's pixel i = 1000 k + i [ADU].
+const LIVE_FRAMES: u64 = 30;
+
+/// The README's live-camera example (its second python block, unchanged)
+/// runs headless (matplotlib's Agg) on live `camera/frame` traffic: a
+/// recording of 30 frames 100 ms apart replayed into the test's bus
+/// (`efcctl replay`); `python/tests/readme_live.py` points `efc.Bus` at that
+/// bus and closes the figure after 4 different frames. Each frame shown is
+/// one sent (its image's sum that of its pixels), in the order sent.
+/// Skipped, saying so, without matplotlib (unless `EFC_REQUIRE_PYTHON=1`).
+#[test]
+fn the_readme_live_camera_example_shows_live_frames() {
+    if skip().is_some() || crate::common::python_missing(python(), "matplotlib").is_some() {
+        return;
+    }
+    let code = readme_block(2);
+    assert!(code.contains("subscribe(\"camera/frame\")"), "{code}");
+    let (dir, _clean) = temp_dir("pyreadmelive");
+    let example = dir.join("example.py");
+    std::fs::write(&example, &code).unwrap();
+    let fr = desc("camera/frame");
+    let header = RecordingHeader {
+        schema_version: SCHEMA_VERSION,
+        start_unix_ns: 1_700_000_000_000_000_000,
+        instance: "live".into(),
+        topics: vec![info(&fr)],
+    };
+    let rec = dir.join("frames.efcrec");
+    let mut w = recording::create_file(&rec, &header).unwrap();
+    let pixels = |k: u64| -> Vec<f32> { (0..256).map(|i| (1000 * k + i) as f32).collect() };
+    for k in 0..LIVE_FRAMES {
+        let h = FrameHeader {
+            frame_seq: k,
+            width: 16,
+            height: 16,
+            exposure_s: 0.01,
+            ..Default::default()
+        };
+        let px = pixels(k);
+        w.write(
+            fr.id,
+            k * 100_000_000,
+            bytemuck::bytes_of(&h),
+            bytemuck::cast_slice(&px),
+        )
+        .unwrap();
+    }
+    w.into_inner().unwrap();
+    let tb = TestBus::new("pyreadmelive");
+    let p = &tb.params;
+    let script = Path::new(ROOT).join("python/tests/readme_live.py");
+    let mut child = common_proc(
+        python()
+            .env("MPLBACKEND", "Agg")
+            .arg(&script)
+            .args([example.to_str().unwrap(), &p.instance, &p.prefix, "4"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    );
+    let out = lines(child.0.stdout.take().expect("stdout"), None);
+    let (tx, rx) = mpsc::channel();
+    let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
+    if !await_subscribed(&rx) {
+        let _ = child.0.wait();
+        panic!(
+            "the example did not subscribe:\n{}",
+            err.join().unwrap().join("\n")
+        );
+    }
+    let replay = Command::new(EFCCTL)
+        .arg("replay")
+        .arg(&rec)
+        .args(tb.args())
+        .output()
+        .expect("run efcctl replay");
+    assert!(
+        replay.status.success(),
+        "{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    let status = wait_exit(&mut child.0, "after the replay");
+    let shown = out.join().unwrap();
+    assert!(
+        status.success(),
+        "the example failed ({status}):\n{}",
+        err.join().unwrap().join("\n")
+    );
+    let seqs: Vec<u64> = shown
+        .iter()
+        .filter_map(|l| {
+            let mut f = l.strip_prefix("shown ")?.split_whitespace();
+            let seq: u64 = f.next()?.parse().ok()?;
+            let sum: f64 = f.next()?.parse().ok()?;
+            let expected: f64 = pixels(seq).iter().map(|&v| f64::from(v)).sum();
+            assert_eq!(sum, expected, "frame {seq}: {l}");
+            Some(seq)
+        })
+        .collect();
+    assert_eq!(seqs.len(), 4, "{shown:?}");
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    assert!(seqs.iter().all(|&s| s < LIVE_FRAMES), "{seqs:?}");
 }
