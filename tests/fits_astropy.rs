@@ -88,12 +88,62 @@ fn the_products_of_efcctl_simulate_open_in_astropy() {
     let cfg_s = cfg.to_str().unwrap();
     let out = efcctl_into(
         "sim",
-        &["simulate", "--config", cfg_s, "--iterations", "2"],
+        &[
+            "simulate",
+            "--config",
+            cfg_s,
+            "--iterations",
+            "2",
+            "--estimator",
+            "pairwise",
+        ],
         "--out",
     );
-    // dm, dm_command, dm_commands, psf_before, psf_after; all with the
-    // CFGSHA of the config.sha256 simulate writes, the digest of config.toml.
-    check_dir(&out, &out.join("config.toml"), 5);
+    // dm, dm_command, dm_commands, estimates, psf_before, psf_after; all
+    // with the CFGSHA of the config.sha256 simulate writes, the digest of
+    // config.toml.
+    check_dir(&out, &out.join("config.toml"), 6);
+    // Every iteration's DM command (0, 1, 2), the last dm_command.fits
+    // exactly; every correction's estimate (iterations 0 and 1) with the
+    // truth, its ERROR column ‖x̂ − x‖/‖x‖ of the table's own columns.
+    use efc_io::fits_hdus::read_hdus;
+    let dm = read_hdus(&out.join("dm_commands.fits")).unwrap();
+    let planes = cube(&dm[0]);
+    assert_eq!(planes.axes, [12, 12, 3]);
+    assert_eq!(column(&dm[1], "ITERATION"), [0.0, 1.0, 2.0]);
+    let (last, _) = efc_io::fits::read(&out.join("dm_command.fits")).unwrap();
+    assert_eq!(planes.data[2 * 144..], last.data[..]);
+    assert!(
+        planes.data[..144].iter().all(|&h| h == 0.0),
+        "the start is flat"
+    );
+    assert!(
+        planes.data[144..288].iter().any(|&h| h != 0.0),
+        "iteration 1 moved the DM"
+    );
+    let est = read_hdus(&out.join("estimates.fits")).unwrap();
+    assert_eq!(column(&est[1], "ITERATION"), [0.0, 1.0]);
+    let (re, im) = (column(&est[1], "RE"), column(&est[1], "IM"));
+    let (tre, tim) = (column(&est[1], "TRUE_RE"), column(&est[1], "TRUE_IM"));
+    let n = re.len() / 2;
+    for (r, e) in column(&est[1], "ERROR").iter().enumerate() {
+        let k = r * n..(r + 1) * n;
+        let d2: f64 = k
+            .clone()
+            .map(|j| (re[j] - tre[j]).powi(2) + (im[j] - tim[j]).powi(2))
+            .sum();
+        let t2: f64 = k.map(|j| tre[j].powi(2) + tim[j].powi(2)).sum();
+        let want = (d2 / t2).sqrt();
+        assert!(
+            (e - want).abs() <= 1e-12 * want.max(1e-300),
+            "row {r}: {e:e} vs {want:e}"
+        );
+        assert!(t2 > 0.0, "the truth's field is in the table");
+        assert!(
+            want > 0.0,
+            "pairwise probing under the shipped noise is not exact"
+        );
+    }
     let sha = std::fs::read_to_string(out.join("config.sha256")).unwrap();
     let cfg_bytes = std::fs::read(out.join("config.toml")).unwrap();
     assert_eq!(cfg_bytes, std::fs::read(&cfg).unwrap());

@@ -5,7 +5,8 @@
 //!   convention of `dm_command.fits`, which `efcctl flat --file` reads),
 //!   plane 0 the start; the `ITERS` table gives each plane's iteration,
 //!   `dm/applied` sequence number (−1: not a bus run's), SMF NI and MJD.
-//! * `estimates.fits` ([`estimates_fits`]): an empty primary HDU with the
+//! * `estimates.fits` ([`estimates_fits`]; of `efcctl simulate`,
+//!   [`sim_estimates_fits`], with the truth's field too): an empty primary HDU with the
 //!   provenance, the `ESTIMATES` table (one row per estimate: iteration,
 //!   Re x̂ and Im x̂ of every element, wavelength-major, and the EKF's
 //!   variances where sent) and, for a pixel-mode run, the image cubes `RE`
@@ -296,6 +297,78 @@ pub fn estimates_fits(
             });
         }
     }
+    Ok(write_hdus(&dir.join(ESTIMATES_FITS), &hdus)?)
+}
+
+/// One in-process iteration's estimate (`efcctl simulate`): its
+/// iteration, the estimate and the truth's field at its elements [model
+/// √power], and the estimate's relative error.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimEstimate<'a> {
+    /// The iteration.
+    pub iteration: u64,
+    /// The estimate x̂, every element.
+    pub estimate: &'a [efc_optics::C64],
+    /// The truth's x, the same elements.
+    pub truth: &'a [efc_optics::C64],
+    /// ‖x̂ − x‖ / ‖x‖ [fraction].
+    pub error: f64,
+}
+
+/// Writes `dir/estimates.fits` of an in-process run's `rows` (nothing
+/// without rows; rows of another length than the first's are left out and
+/// counted in `NSKIPPED`): an empty primary HDU with the provenance `meta`
+/// and the `ESTIMATES` table of each row's iteration, `RE` and `IM` of
+/// the estimate, `TRUE_RE` and `TRUE_IM` of the truth (a simulation knows
+/// it) and `ERROR`, the estimate's relative error.
+pub fn sim_estimates_fits(
+    dir: &Path,
+    rows: &[SimEstimate<'_>],
+    meta: &FitsMeta,
+) -> Result<(), RunsError> {
+    let Some(first) = rows.first() else {
+        return Ok(());
+    };
+    let n = first.estimate.len();
+    let kept: Vec<&SimEstimate<'_>> = rows
+        .iter()
+        .filter(|r| r.estimate.len() == n && r.truth.len() == n)
+        .collect();
+    let skipped = rows.len() - kept.len();
+    let part = |f: &dyn Fn(&SimEstimate<'_>, usize) -> f64| -> Vec<f64> {
+        kept.iter()
+            .flat_map(|r| (0..n).map(move |e| f(r, e)))
+            .collect()
+    };
+    let columns = vec![
+        Column::int(
+            "ITERATION",
+            "",
+            kept.iter().map(|r| i(r.iteration)).collect(),
+        ),
+        Column::real("RE", "", n, part(&|r, e| r.estimate[e].re)),
+        Column::real("IM", "", n, part(&|r, e| r.estimate[e].im)),
+        Column::real("TRUE_RE", "", n, part(&|r, e| r.truth[e].re)),
+        Column::real("TRUE_IM", "", n, part(&|r, e| r.truth[e].im)),
+        Column::real("ERROR", "", 1, kept.iter().map(|r| r.error).collect()),
+    ];
+    let mut primary = vec![
+        card("CONTENT", s("field estimates"), "see the ESTIMATES table"),
+        card(
+            "NSKIPPED",
+            CardValue::Int(i(skipped as u64)),
+            "estimates of another length",
+        ),
+    ];
+    primary.extend(meta.cards());
+    let hdus = [
+        Hdu {
+            name: String::new(),
+            data: HduData::Empty,
+            cards: primary,
+        },
+        table("ESTIMATES", kept.len(), columns, meta),
+    ];
     Ok(write_hdus(&dir.join(ESTIMATES_FITS), &hdus)?)
 }
 

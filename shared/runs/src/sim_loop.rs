@@ -168,7 +168,7 @@ pub fn closed_loop(
     req: &LoopRequest,
     p: &Prepared,
     setup: impl FnOnce(&Simulation),
-    each: impl FnMut(&IterationRecord),
+    mut each: impl FnMut(&IterationRecord),
 ) -> Result<LoopRun, RunsError> {
     let (config, out) = (&req.config, &req.out);
     let text = std::fs::read_to_string(config)
@@ -183,13 +183,14 @@ pub fn closed_loop(
     let mut sim = Simulation::new(&cfg.optics, &p.eval, &p.control, p.settings.clone())
         .map_err(|e| RunsError::Input(format!("{}: {e}", config.display())))?;
     setup(&sim);
-    let start = (
-        sim.command.as_slice().to_vec(),
-        std::time::SystemTime::now(),
-    );
     let before = camera_ni(sim.truth(), &sim.true_surface(&sim.command));
+    // When each record was made (the products' MJD of each DM plane).
+    let mut times = Vec::new();
     let records = sim
-        .run(each)
+        .run(|r| {
+            times.push(std::time::SystemTime::now());
+            each(r)
+        })
         .map_err(|e| RunsError::Failed(format!("simulation failed: {e}")))?;
     let surface = sim.true_surface(&sim.command);
     let after = camera_ni(sim.truth(), &surface);
@@ -198,9 +199,8 @@ pub fn closed_loop(
         out,
         &title,
         &records,
+        &times,
         sim.truth(),
-        [&start.0, sim.command.as_slice()],
-        start.1,
         &surface,
         &before,
         &after,

@@ -6,6 +6,7 @@
 
 use crate::RunsError;
 use crate::cubes;
+use crate::fits_meta::FitsMeta;
 use crate::products;
 use crate::traffic::DmPlane;
 use efc_io::plot::{PALETTE, PlotOptions, Series, write_line_plot};
@@ -107,20 +108,19 @@ pub fn csv(recs: &[IterationRecord]) -> String {
 }
 
 /// Writes the products of a simulated run into `dir`: `iterations.csv` of
-/// `recs`, `ni.png` titled `title`, the DM commands `commands_m` [m per
-/// actuator] at the start (at `started`) and after the last iteration
-/// (`dm_command.fits` the last, `dm_commands.fits` both: the in-process
-/// loop does not hand out the commands in between), the DM surface
-/// `surface_m` [m] and the PSFs `before` and `after` [NI] on the `truth`
-/// bench.
+/// `recs` (recorded at the times `times`, one per record), `ni.png`
+/// titled `title`, each record's DM command (`dm_commands.fits`, and the
+/// last record's, after the final correction, as `dm_command.fits`), each
+/// iteration's estimate with the truth's field (`estimates.fits`), the DM
+/// surface `surface_m` [m] and the PSFs `before` and `after` [NI] on the
+/// `truth` bench.
 #[allow(clippy::too_many_arguments)]
 pub fn write_products(
     dir: &Path,
     title: &str,
     recs: &[IterationRecord],
+    times: &[std::time::SystemTime],
     truth: &Bench,
-    commands_m: [&[f64]; 2],
-    started: std::time::SystemTime,
     surface_m: &DMatrix<f64>,
     before: &DMatrix<f64>,
     after: &DMatrix<f64>,
@@ -151,30 +151,40 @@ pub fn write_products(
     let last = recs.last().map_or(0, |r| r.iteration as u64);
     products::dm_fits(dir, &nm, &meta.at(last))?;
     let dm = truth.dm().params();
-    products::dm_command_fits(dir, commands_m[1], dm.n_act, &meta.at(last))?;
-    let unix_ns = |t: std::time::SystemTime| {
+    if let Some(r) = recs.last() {
+        products::dm_command_fits(dir, &r.command_m, dm.n_act, &meta.at(last))?;
+    }
+    let unix_ns = |t: &std::time::SystemTime| {
         let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
         u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
     };
-    let smf = |r: Option<&IterationRecord>| {
-        r.and_then(|r| r.band.smf_ni.first().copied())
-            .unwrap_or(f64::NAN)
-    };
-    let ends = [
-        (0, recs.first(), started),
-        (last, recs.last(), std::time::SystemTime::now()),
-    ];
-    let planes: Vec<DmPlane> = ends
-        .into_iter()
-        .zip(commands_m)
-        .map(|((iteration, rec, t), u)| DmPlane {
-            iteration,
+    let now = std::time::SystemTime::now();
+    let planes: Vec<DmPlane> = recs
+        .iter()
+        .enumerate()
+        .map(|(k, r)| DmPlane {
+            iteration: r.iteration as u64,
             applied_seq: None,
-            heights_m: u.to_vec(),
-            ni_smf: smf(rec),
-            t_unix_ns: unix_ns(t),
+            heights_m: r.command_m.clone(),
+            ni_smf: r.band.smf_ni.first().copied().unwrap_or(f64::NAN),
+            t_unix_ns: unix_ns(times.get(k).unwrap_or(&now)),
         })
         .collect();
+    let estimates: Vec<cubes::SimEstimate<'_>> = recs
+        .iter()
+        .filter(|r| !r.estimate.is_empty())
+        .map(|r| cubes::SimEstimate {
+            iteration: r.iteration as u64,
+            estimate: &r.estimate,
+            truth: &r.true_field,
+            error: r.estimate_error,
+        })
+        .collect();
+    let est_meta = FitsMeta {
+        date_obs: times.first().copied(),
+        ..meta.clone()
+    };
+    cubes::sim_estimates_fits(dir, &estimates, &est_meta)?;
     let wcs = cubes::actuator_wcs(dm.n_act, dm.act_across_pupil);
     cubes::dm_commands_fits(dir, dm.n_act, &planes, wcs, &meta)?;
     products::dm_png(dir, &nm, truth.dm().grid())?;
@@ -263,6 +273,9 @@ pub(crate) mod tests {
             clipped: 0,
             probe_amplitude_m: 0.0,
             worst_condition: 4.0,
+            command_m: Vec::new(),
+            estimate: Vec::new(),
+            true_field: Vec::new(),
         };
         let text = csv(std::slice::from_ref(&r));
         let lines: Vec<&str> = text.lines().collect();

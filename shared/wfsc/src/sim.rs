@@ -351,6 +351,23 @@ pub struct IterationRecord {
     /// Worst condition number of H over the elements (1 for perfect; for
     /// the EKF, of the posterior field covariance).
     pub worst_condition: f64,
+    /// The DM command [m, one height per actuator] whose light the figures
+    /// are of: the state before this iteration's correction (the last
+    /// record's, after the final one). Not serialized (the products write
+    /// it as FITS).
+    #[serde(skip)]
+    pub command_m: Vec<f64>,
+    /// The field estimate this iteration's correction used [model
+    /// √power], every element of every control channel (with two
+    /// polarizations in the model, every x₊ then every x₋); empty
+    /// without a correction (the last record, the hold's open drift). Not
+    /// serialized.
+    #[serde(skip)]
+    pub estimate: Vec<C64>,
+    /// The truth's field at the same elements, in the same order. Not
+    /// serialized.
+    #[serde(skip)]
+    pub true_field: Vec<C64>,
 }
 
 /// The truth's lab limits (`[plant]`): see the module doc.
@@ -694,6 +711,9 @@ impl Simulation {
             clipped: 0,
             probe_amplitude_m: 0.0,
             worst_condition: f64::NAN,
+            command_m: self.command.as_slice().to_vec(),
+            estimate: Vec::new(),
+            true_field: Vec::new(),
         }
     }
 
@@ -1084,9 +1104,12 @@ impl Simulation {
                 rec.estimate_error =
                     estimate_error(&weigh(&xhat, &xhat_m), &weigh(&truth, &truth_m));
                 xhat.extend(xhat_m);
+                truth.extend(truth_m);
             } else {
                 rec.estimate_error = estimate_error(&xhat, &truth);
             }
+            rec.estimate.clone_from(&xhat);
+            rec.true_field = truth;
             // Regularisation (schedule or model search), gain, stroke clip.
             let up = self.engine.control_step(&mut l, &self.command, &xhat, it)?;
             rec.log10reg = up.log10reg;

@@ -343,6 +343,8 @@ impl Simulation {
             }
             rec.worst_condition = worst;
             rec.estimate_error = estimate_error(&xhat, &truth);
+            rec.estimate.clone_from(&xhat);
+            rec.true_field = truth;
             let up = self.engine.control_step(&mut l, &self.command, &xhat, it)?;
             rec.log10reg = up.log10reg;
             rec.beta = up.beta;
