@@ -107,13 +107,15 @@ enum BenchCommand {
 pub struct InputError(pub String);
 
 fn main() -> ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let max = filter.max_level_hint();
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
+    // iceoryx2's messages through the same filter.
+    efc_bus::logging::follow_tracing_level(max);
     let cli = Cli::parse();
     quiet_on_closed_stdout();
     let result = match std::panic::catch_unwind(|| dispatch(cli)) {

@@ -13,6 +13,7 @@ pub mod clock;
 pub mod describe;
 pub mod endpoint;
 pub mod health;
+pub mod logging;
 pub mod notify;
 pub mod recording;
 pub mod roster;

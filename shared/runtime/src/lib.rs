@@ -53,15 +53,17 @@ pub mod timer;
 pub use serve::{Daemon, Startup, drive, serve};
 pub use setup::{ConfigDigest, ConfigInvalid, DaemonArgs, Node, Setup};
 
-/// Starts logging to stderr (`RUST_LOG`, default info).
+/// Starts logging to stderr (`RUST_LOG`, default info), iceoryx2's own
+/// messages too ([`efc_bus::logging`]).
 pub fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let max = filter.max_level_hint();
     tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
+        .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .init();
+    efc_bus::logging::follow_tracing_level(max);
 }
 
 /// Resolves on SIGTERM or SIGINT.
