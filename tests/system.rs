@@ -40,6 +40,8 @@ mod fits_astropy;
 mod fuzz_targets;
 #[path = "instances.rs"]
 mod instances;
+#[path = "journal.rs"]
+mod journal;
 #[path = "json_output.rs"]
 mod json_output;
 #[path = "launcher.rs"]

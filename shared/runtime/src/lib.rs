@@ -53,17 +53,63 @@ pub mod timer;
 pub use serve::{Daemon, Startup, drive, serve};
 pub use setup::{ConfigDigest, ConfigInvalid, DaemonArgs, Node, Setup};
 
-/// Starts logging to stderr (`RUST_LOG`, default info), iceoryx2's own
-/// messages too ([`efc_bus::logging`]).
-pub fn init_logging() {
+/// Whether this process logs to the journal ([`init_logging`]).
+static JOURNAL: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+
+/// Whether this process logs to the journal (set by [`init_logging`]).
+pub fn logs_to_journal() -> bool {
+    JOURNAL.get().copied().unwrap_or(false)
+}
+
+/// Starts logging (`RUST_LOG`, default info; iceoryx2's own messages too,
+/// [`efc_bus::logging`]) for daemon `name`: under systemd (its stderr a
+/// journal stream, `JOURNAL_STREAM` set) to the journal in its native
+/// protocol, each line with its priority (error 3, warn 4, info 5, debug
+/// 6, trace 7), `SYSLOG_IDENTIFIER` = `name`, the event's fields by name
+/// (`IT`, `ITERATION`, …) and the daemon's span fields (`DAEMON`,
+/// `INSTANCE`, [`daemon_span`]), with no second timestamp; otherwise
+/// (or when the journal's socket cannot be opened, said on stderr) to
+/// stderr as text.
+pub fn init_logging(name: &str) {
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let max = filter.max_level_hint();
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    let journal = std::env::var_os("JOURNAL_STREAM").map(|_| tracing_journald::layer());
+    let on_journal = match journal {
+        Some(Ok(layer)) => {
+            let layer = layer
+                .with_syslog_identifier(name.to_string())
+                .with_field_prefix(None);
+            tracing_subscriber::registry()
+                .with(filter)
+                .with(layer)
+                .init();
+            true
+        }
+        other => {
+            tracing_subscriber::fmt()
+                .with_env_filter(filter)
+                .with_writer(std::io::stderr)
+                .init();
+            if let Some(Err(e)) = other {
+                tracing::warn!(
+                    "JOURNAL_STREAM is set but the journal's socket cannot be opened ({e}): logging to stderr"
+                );
+            }
+            false
+        }
+    };
+    let _ = JOURNAL.set(on_journal);
     efc_bus::logging::follow_tracing_level(max);
+}
+
+/// The span a daemon runs in (entered for its whole run on its main
+/// thread): its `daemon` name and bus `instance`, fields of every
+/// journal entry it logs.
+pub fn daemon_span(name: &str, instance: &str) -> tracing::Span {
+    tracing::info_span!("efc", daemon = name, instance = instance)
 }
 
 /// Resolves on SIGTERM or SIGINT.
@@ -97,7 +143,10 @@ pub fn exit(name: &str, result: anyhow::Result<()>) -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{name}: {e:#}");
-            eprintln!("{name}: error: {e:#}");
+            // On the journal the error is there already, at its priority.
+            if !logs_to_journal() {
+                eprintln!("{name}: error: {e:#}");
+            }
             if e.downcast_ref::<ConfigInvalid>().is_some() {
                 std::process::ExitCode::from(2)
             } else {

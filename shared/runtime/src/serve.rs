@@ -108,7 +108,7 @@ where
     D: Daemon,
     F: FnOnce(&Startup<'_, A>) -> anyhow::Result<(D, Node)>,
 {
-    crate::init_logging();
+    crate::init_logging(name);
     let args = A::parse();
     crate::exit(name, run(name, &args, build))
 }
@@ -120,6 +120,11 @@ where
     F: FnOnce(&Startup<'_, A>) -> anyhow::Result<(D, Node)>,
 {
     let setup = args.as_ref().setup()?;
+    // Every line from here carries the daemon and its instance (the
+    // journal's DAEMON, INSTANCE); on stderr the text stays as it was.
+    let span =
+        crate::logs_to_journal().then(|| crate::daemon_span(name, &setup.bus_params.instance));
+    let _in_span = span.as_ref().map(tracing::Span::enter);
     let rt = crate::runtime()?;
     let (daemon, mut node) = {
         let _enter = rt.enter();
