@@ -296,6 +296,20 @@ fn reapply_the_solution(
         differ, 0,
         "dm_command.fits differs from the last control command"
     );
+    // The last plane of the per-iteration cube is the same command.
+    let cube = out.join("dm_commands.fits");
+    let hdus = efc_io::fits_hdus::read_hdus(&cube).unwrap();
+    let Some(efc_io::fits_hdus::HduData::Image(c, _)) = hdus.first().map(|h| &h.data) else {
+        panic!("dm_commands.fits has no cube");
+    };
+    let plane = efc_hw::dm_patterns::read_flat_plane(&cube, n, c.axes[2] - 1).unwrap();
+    assert!(
+        plane
+            .iter()
+            .zip(last)
+            .all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the cube's last plane is the last command"
+    );
     let b = efc_bus::Bus::open(&tb.params, "test-reapply", cfg.bus_sizing()).unwrap();
     let applied = b.subscriber::<DmApplied>().unwrap();
     let flat = Command::new(env!("CARGO_BIN_EXE_efcctl"))

@@ -38,6 +38,10 @@ pub struct FlatArgs {
     /// FITS image of n×n heights [m] (none: zero).
     #[arg(long)]
     file: Option<PathBuf>,
+    /// With `--file` a cube (a run's `dm_commands.fits`, a plane per
+    /// iteration): the plane to apply, 0 the first.
+    #[arg(long, requires = "file")]
+    plane: Option<usize>,
 }
 
 /// `opts` with `--config` defaulting to `config/hcst-t.toml`.
@@ -84,7 +88,10 @@ pub fn poke(a: &PokeArgs) -> anyhow::Result<()> {
 /// Run `efcctl flat`.
 pub fn flat(a: &FlatArgs) -> anyhow::Result<()> {
     let n = dm_config(&a.opts)?.optics.dm.n_act;
-    let file = a.file.as_deref().map(|f| dm_patterns::read_flat(f, n));
+    let file = a.file.as_deref().map(|f| match a.plane {
+        Some(p) => dm_patterns::read_flat_plane(f, n, p),
+        None => dm_patterns::read_flat(f, n),
+    });
     let heights = file.unwrap_or(Ok(vec![0.0; n * n])).map_err(input)?;
     send_and_wait(&a.opts, ChannelRole::Flat, &heights)
 }

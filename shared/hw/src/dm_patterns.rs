@@ -109,6 +109,38 @@ pub fn read_flat(path: &Path, n: usize) -> Result<Vec<f64>, HwError> {
         .collect())
 }
 
+/// Plane `plane` (0 first) of a FITS cube of n×n heights [m] in its
+/// primary HDU (`dm_commands.fits`: a plane per iteration), as
+/// [`read_flat`] reads an image; a 2-D image is one plane. Refuses,
+/// naming the file, a cube of another n×n or a plane it does not have.
+pub fn read_flat_plane(path: &Path, n: usize, plane: usize) -> Result<Vec<f64>, HwError> {
+    let named = |why: String| HwError::Input(format!("{}: {why}", path.display()));
+    let hdus = efc_io::fits_hdus::read_hdus(path).map_err(|e| named(e.to_string()))?;
+    let Some(efc_io::fits_hdus::HduData::Image(cube, _)) = hdus.first().map(|h| &h.data) else {
+        return Err(named("no image in the primary HDU".into()));
+    };
+    let (w, h, planes) = match cube.axes[..] {
+        [w, h] => (w, h, 1),
+        [w, h, p] => (w, h, p),
+        _ => {
+            return Err(named(format!(
+                "{} axes, not an image or cube",
+                cube.axes.len()
+            )));
+        }
+    };
+    if w != n || h != n {
+        return Err(named(format!("{w}×{h} planes for a {n}×{n} DM")));
+    }
+    if plane >= planes {
+        return Err(named(format!(
+            "no plane {plane}: {planes} plane(s), 0 to {}",
+            planes - 1
+        )));
+    }
+    Ok(cube.data[plane * n * n..(plane + 1) * n * n].to_vec())
+}
+
 /// Refuses heights that are not all finite, naming the first.
 pub fn check_finite(heights: &[f64]) -> Result<(), HwError> {
     match heights.iter().enumerate().find(|(_, v)| !v.is_finite()) {
@@ -121,6 +153,33 @@ pub fn check_finite(heights: &[f64]) -> Result<(), HwError> {
 mod tests {
     use super::*;
     use efc_io::fits::{Bitpix, Image};
+
+    #[test]
+    fn a_plane_of_a_cube_reads_as_that_plane_and_a_missing_one_is_refused() {
+        use efc_io::fits_hdus::{Cube, Hdu, HduData, write_hdus};
+        let n = 3;
+        let data: Vec<f64> = (0..2 * n * n).map(|k| k as f64 * 1e-9).collect();
+        let dir = std::env::temp_dir().join(format!("efc-plane-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cube.fits");
+        let cube = Cube::new(n, n, 2, data.clone()).unwrap();
+        let hdu = Hdu {
+            name: String::new(),
+            data: HduData::Image(cube, Bitpix::F64),
+            cards: Vec::new(),
+        };
+        write_hdus(&path, &[hdu]).unwrap();
+        assert_eq!(read_flat_plane(&path, n, 1).unwrap(), data[n * n..]);
+        assert_eq!(read_flat_plane(&path, n, 0).unwrap(), data[..n * n]);
+        let e = read_flat_plane(&path, n, 2).unwrap_err().to_string();
+        assert!(
+            e.contains("no plane 2: 2 plane(s), 0 to 1") && e.contains("cube.fits"),
+            "{e}"
+        );
+        let e = read_flat_plane(&path, 4, 0).unwrap_err().to_string();
+        assert!(e.contains("3×3 planes for a 4×4 DM"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn a_poke_is_one_actuator_and_a_sine_is_centred() {
