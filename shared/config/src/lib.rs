@@ -328,14 +328,22 @@ impl Config {
             return Err(ParamError::new("bench.name", "must not be empty"));
         }
         self.optics.validate().map_err(|e| e.prefixed("optics"))?;
-        self.bands
+        let mono = self
+            .bands
             .mono
             .resolve()
             .map_err(|e| e.prefixed("bands.mono"))?;
-        self.bands
+        let broad = self
+            .bands
             .broad
             .resolve()
             .map_err(|e| e.prefixed("bands.broad"))?;
+        // Every fiber's mode is guided at every wavelength of both bands.
+        for band in [&mono, &broad] {
+            self.optics
+                .check_guided(band)
+                .map_err(|e| e.prefixed("optics"))?;
+        }
         self.control
             .validate(self.optics.dm.n_act.pow(2))
             .map_err(|e| e.prefixed("control"))?;

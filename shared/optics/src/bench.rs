@@ -162,6 +162,8 @@ pub struct Channel {
     pub scale: f64,
     /// Aberrated pupil field with a flat DM.
     pub pupil_field: Field,
+    /// Each fiber's mode Ψ_f sampled at this wavelength, per fiber.
+    pub fiber_modes: Vec<FiberMode>,
     /// Back-propagated, stopped mode b_f = L F_λᴴ Ψ_f in the Lyot plane, per fiber.
     pub lyot_modes: Vec<Field>,
     /// Pupil-plane adjoint Cᴴ Ψ_f = Vᴴ b_f, per fiber (for Jacobians).
@@ -268,17 +270,28 @@ impl Bench {
                 }),
             };
             // Per fiber, the train's adjoint of 1 in the Lyot and pupil planes.
-            let (lyot_modes, pupil_modes): (Vec<Field>, Vec<Field>) = params
-                .fibers
-                .iter()
-                .map(|fiber| {
-                    let mode = FiberMode::standard(fiber);
-                    (&vortex)
-                        .then(fiber_readout(&stop, &mode, scale))
-                        .adjoint_stages(&ONE)
-                })
-                .unzip();
-            let on_axis = FiberMode::standard(&params.fibers[0].at(0.0, 0.0));
+            // Each fiber's mode at this wavelength (a Gaussian is the same
+            // at every λ; a step-index mode is that of V(λ)).
+            let mut fiber_modes = Vec::with_capacity(params.fibers.len());
+            let mut lyot_modes = Vec::with_capacity(params.fibers.len());
+            let mut pupil_modes = Vec::with_capacity(params.fibers.len());
+            for (i, fiber) in params.fibers.iter().enumerate() {
+                let mode = FiberMode::at_wavelength(fiber, params.lambda0_nm, wl)
+                    .map_err(|e| e.prefixed(&format!("fibers[{i}]")))?;
+                let (b, p) = (&vortex)
+                    .then(fiber_readout(&stop, &mode, scale))
+                    .adjoint_stages(&ONE);
+                lyot_modes.push(b);
+                pupil_modes.push(p);
+                fiber_modes.push(mode);
+            }
+            // P0's mode: fiber 0's fundamental mode, on axis.
+            let on_axis = FiberMode::at_wavelength(
+                &params.fibers[0].reference_on_axis(),
+                params.lambda0_nm,
+                wl,
+            )
+            .map_err(|e| e.prefixed("fibers[0]"))?;
             let lyot_mode_on_axis = lyot_mode(&fiber_readout(&stop, &on_axis, scale));
             let noncoro = stop.forward(&pupil_field);
             let p0 = lyot_mode_on_axis.inner(&pupil_field).norm_sqr();
@@ -314,6 +327,7 @@ impl Bench {
                 weight,
                 scale,
                 pupil_field,
+                fiber_modes,
                 lyot_modes,
                 pupil_modes,
                 lyot_mode_on_axis,
@@ -441,6 +455,22 @@ impl Bench {
             pixel_aperture,
             mean_disc,
         }
+    }
+
+    /// The mode of fiber `f` at channel `c` with the fiber moved by
+    /// `offset` [λ0/D] (None for a channel or fiber that does not exist): a
+    /// Gaussian sampled anew at the moved position, a step-index mode's
+    /// samples on its window moved by `offset` (the same function, moved).
+    pub fn displaced_mode(&self, c: usize, f: usize, offset: [f64; 2]) -> Option<FiberMode> {
+        let fiber = self.params.fibers.get(f)?;
+        let stored = self.channels.get(c)?.fiber_modes.get(f)?;
+        let [x, y] = fiber.position_lam0_d;
+        if fiber.step_index().is_none()
+            && let Ok(m) = FiberMode::standard(&fiber.at(x + offset[0], y + offset[1]))
+        {
+            return Some(m);
+        }
+        Some(stored.shifted(offset))
     }
 
     /// Jacobian of the fibxels at channel `c` with respect to the actuator

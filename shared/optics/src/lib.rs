@@ -37,6 +37,7 @@ pub mod fft2;
 pub mod fiber;
 pub mod floor;
 pub mod grid;
+pub mod lp;
 pub mod measured;
 pub mod mft;
 pub mod operator;
@@ -58,6 +59,7 @@ pub use floor::{
     FiberFloor, FloorError, Projection, opposite_vortex, polarized_modes, polarized_modes_of,
 };
 pub use grid::{C64, Field, Grid};
+pub use lp::{LpMode, ModeParams, Parity, StepIndexParams};
 pub use mft::Mft;
 pub use operator::{InnerProduct, LinearOperator, Then, dot_test};
 pub use params::{Band, BandParams, BenchParams, ParamError};

@@ -349,6 +349,25 @@ pub struct BenchParams {
     pub metrics: MetricParams,
 }
 
+impl BenchParams {
+    /// Check that every fiber's mode is guided at every wavelength of
+    /// `band` (a step-index mode below its cutoff V at some λ is an error
+    /// naming the fiber's `mode` key, the wavelength and the cutoff).
+    pub fn check_guided(&self, band: &Band) -> Result<(), ParamError> {
+        for (i, f) in self.fibers.iter().enumerate() {
+            if let Some(s) = f.step_index() {
+                for &wl in &band.wavelengths_m {
+                    s.check_guided(wl).map_err(|e| ParamError {
+                        key: format!("fibers[{i}].{}", e.key),
+                        reason: e.reason,
+                    })?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 fn finite_in(key: &str, v: f64, lo: f64, hi: f64, what: &str) -> Result<(), ParamError> {
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
@@ -487,14 +506,35 @@ impl BenchParams {
                     "finite, |x| ≤ 1000 λ0/D",
                 )?;
             }
-            finite_in(
-                &format!("{key}.mode_fwhm_lam0_d"),
-                f.mode_fwhm_lam0_d,
-                0.05,
-                50.0,
-                "in [0.05, 50] λ0/D",
-            )?;
+            match (f.mode_fwhm_lam0_d, &f.mode) {
+                (Some(_), Some(_)) => {
+                    return Err(ParamError::new(
+                        format!("{key}.mode"),
+                        "give either mode_fwhm_lam0_d (a Gaussian mode) or a mode table, not both",
+                    ));
+                }
+                (None, None) => {
+                    return Err(ParamError::new(
+                        format!("{key}.mode_fwhm_lam0_d"),
+                        "missing field `mode_fwhm_lam0_d` (the Gaussian mode's FWHM [λ0/D]; or give a `mode` table)",
+                    ));
+                }
+                (Some(fwhm), None) => finite_in(
+                    &format!("{key}.mode_fwhm_lam0_d"),
+                    fwhm,
+                    0.05,
+                    50.0,
+                    "in [0.05, 50] λ0/D",
+                )?,
+                (None, Some(_)) => {
+                    if let Some(s) = f.step_index() {
+                        s.validate()
+                            .map_err(|e| e.prefixed(&format!("{key}.mode")))?;
+                    }
+                }
+            }
         }
+        self.check_guided(&Band::mono(self.lambda0_nm))?;
         let c = &self.camera;
         finite_in(
             "camera.pixels_per_lam0_d",

@@ -29,14 +29,8 @@ fn params(n: usize) -> BenchParams {
             },
         },
         fibers: vec![
-            FiberParams {
-                position_lam0_d: [4.0, 0.0],
-                mode_fwhm_lam0_d: 1.4,
-            },
-            FiberParams {
-                position_lam0_d: [-2.5, 3.0],
-                mode_fwhm_lam0_d: 1.4,
-            },
+            FiberParams::gaussian([4.0, 0.0], 1.4),
+            FiberParams::gaussian([-2.5, 3.0], 1.4),
         ],
         camera: CameraParams {
             pixels_per_lam0_d: 3.2,
@@ -138,7 +132,7 @@ fn whole_train_dot_product_test() {
         assert!(rel < TOLERANCE, "channel {c}, camera train: {rel:e}");
         let jac = bench.fibxel_jacobian(c, &e);
         for (f, fiber) in bench.params().fibers.iter().enumerate() {
-            let mode = FiberMode::standard(fiber);
+            let mode = FiberMode::standard(fiber).expect("Gaussian");
             let train = bench
                 .linearized_dm(c, &e)
                 .then(bench.train(bench.fiber_readout(c, &mode)));

@@ -51,7 +51,7 @@ fn check_clear_bench(n: usize, band: &Band, eta_max: f64) {
     p.aberrations.amplitude = None;
     let bench = Bench::new(&p, band).expect("bench");
     let r = p.coronagraph.lyot.diameter / 2.0;
-    let w = p.fibers[0].waist();
+    let w = p.fibers[0].waist().expect("Gaussian");
     let rep = report(&bench, &DMatrix::zeros(n, n));
     for (ch, cr) in bench.channels().iter().zip(&rep.channels) {
         let eta = cr.figures.coupling_efficiency;

@@ -10,6 +10,8 @@ mod common;
 mod coupling;
 #[path = "floor.rs"]
 mod floor;
+#[path = "lp_modes.rs"]
+mod lp_modes;
 #[path = "physics.rs"]
 mod physics;
 #[path = "zernike.rs"]

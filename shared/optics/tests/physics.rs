@@ -80,11 +80,8 @@ fn airy_coupling_into_gaussian_mode() {
     for i in 0..=24 {
         let w = 0.55 + 0.0125 * i as f64;
         let fwhm = w * 2.0 * std::f64::consts::LN_2.sqrt();
-        let fiber = FiberParams {
-            position_lam0_d: [0.0, 0.0],
-            mode_fwhm_lam0_d: fwhm,
-        };
-        let mode = FiberMode::standard(&fiber);
+        let fiber = FiberParams::gaussian([0.0, 0.0], fwhm);
+        let mode = FiberMode::standard(&fiber).expect("Gaussian");
         let x = Mft::new(pupil, *mode.grid(), 1.0)
             .forward(&e)
             .inner(&mode.mode);
@@ -218,13 +215,10 @@ fn overlap_focal_equals_lyot_plane() {
     let v = Vortex::new(&VortexParams::with_charge(4), pupil);
     let mut lyot = v.forward(&e);
     lyot.mul_real(&stop);
-    let fiber = FiberParams {
-        position_lam0_d: [4.0, -1.0],
-        mode_fwhm_lam0_d: 1.4,
-    };
-    let w = fiber.waist();
+    let fiber = FiberParams::gaussian([4.0, -1.0], 1.4);
+    let w = fiber.waist().expect("Gaussian");
     for s in [1.0, 635.0 / 600.0] {
-        let mode = FiberMode::new(&fiber, 128, 6.0);
+        let mode = FiberMode::new(&fiber, 128, 6.0).expect("Gaussian");
         let focal = Mft::new(pupil, *mode.grid(), s).forward(&lyot);
         let x_focal = mode.mode.inner(&focal);
         let b = pupil.field(|x, y| {

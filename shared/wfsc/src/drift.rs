@@ -29,9 +29,7 @@
 use efc_optics::chain::lyot_mode;
 use efc_optics::rng::SeededRng;
 use efc_optics::zernike::{noll_to_nm, zernike_map};
-use efc_optics::{
-    Bench, C64, FiberFloor, FiberMode, Field, FloorError, LinearOperator, ParamError,
-};
+use efc_optics::{Bench, C64, FiberFloor, Field, FloorError, LinearOperator, ParamError};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
 
@@ -207,15 +205,9 @@ impl Drift {
 pub fn displaced_lyot_modes(bench: &Bench, offset: [f64; 2]) -> Vec<Vec<Field>> {
     (0..bench.channels().len())
         .map(|c| {
-            bench
-                .params()
-                .fibers
-                .iter()
-                .map(|f| {
-                    let [x, y] = f.position_lam0_d;
-                    let mode = FiberMode::standard(&f.at(x + offset[0], y + offset[1]));
-                    lyot_mode(&bench.fiber_readout(c, &mode))
-                })
+            (0..bench.params().fibers.len())
+                .filter_map(|f| bench.displaced_mode(c, f, offset))
+                .map(|mode| lyot_mode(&bench.fiber_readout(c, &mode)))
                 .collect()
         })
         .collect()

@@ -40,8 +40,8 @@ use efc_optics::chain::lyot_mode;
 use efc_optics::report::{Figures, report_at_floor};
 use efc_optics::rng::SeededRng;
 use efc_optics::{
-    Band, Bench, BenchError, BenchParams, C64, FiberFloor, FiberParams, FloorError, LinearOperator,
-    ParamError, Vortex, opposite_vortex, polarized_modes,
+    Band, Bench, BenchError, BenchParams, C64, FiberFloor, FloorError, LinearOperator, ParamError,
+    Vortex, opposite_vortex, polarized_modes,
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
@@ -1114,20 +1114,12 @@ impl Simulation {
         let surface = self.true_surface(&self.command);
         let bench = &self.truth_eval;
         (0..bench.channels().len())
-            .map(|c| {
+            .filter_map(|c| {
                 let ch = &bench.channels()[c];
                 let vout = bench.vortex().forward(&bench.pupil_field(c, &surface));
-                let f0 = &bench.params().fibers[0];
-                let fiber = FiberParams {
-                    position_lam0_d: [
-                        f0.position_lam0_d[0] + offset[0],
-                        f0.position_lam0_d[1] + offset[1],
-                    ],
-                    ..f0.clone()
-                };
-                let mode = efc_optics::FiberMode::standard(&fiber);
+                let mode = bench.displaced_mode(c, 0, offset)?;
                 let b = lyot_mode(&bench.fiber_readout(c, &mode));
-                b.inner(&vout).norm_sqr() / ch.p0
+                Some(b.inner(&vout).norm_sqr() / ch.p0)
             })
             .collect()
     }
