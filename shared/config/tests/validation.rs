@@ -506,3 +506,36 @@ fn the_estimator_kind_is_pairwise_or_ekf() {
         "unknown field `typo`, expected `kind`",
     );
 }
+
+/// A step-index fiber's mode (issue 18): parsed from the `mode` table,
+/// refused when it is not guided at a wavelength of a band (the key, the
+/// wavelength and the cutoff), or when both mode kinds are given.
+#[test]
+fn fiber_mode_tables_are_checked_against_the_bands() {
+    let gaussian = "mode_fwhm_lam0_d = 1.4\n";
+    let lp01 =
+        "mode = { kind = \"step_index\", core_radius_um = 1.853, na = 0.12, f_number = 4.03 }\n";
+    let cfg = Config::from_toml(&replace(&shipped(), gaussian, lp01), "test.toml").unwrap();
+    let s = cfg.optics.fibers[0]
+        .step_index()
+        .expect("a step-index fiber");
+    assert_eq!((s.l, s.m), (0, 1));
+    // LP11 with V = 2.429 at 635 nm is cut off (V < 2.405) at 650 nm, the
+    // broad band's red end.
+    let lp11 = "mode = { kind = \"step_index\", core_radius_um = 2.0455, na = 0.12, f_number = 4.03, l = 1 }\n";
+    rejects(
+        &replace(&shipped(), gaussian, lp11),
+        "optics.fibers[0].mode",
+        "LP11 is not guided at 650.00 nm: V = 2.3727 is below its cutoff V = 2.4048",
+    );
+    rejects(
+        &replace(&shipped(), gaussian, &format!("{gaussian}{lp01}")),
+        "optics.fibers[0].mode",
+        "not both",
+    );
+    rejects(
+        &replace(&shipped(), gaussian, &lp01.replace("na = 0.12", "na = 0.9")),
+        "optics.fibers[0].mode.na",
+        "weakly guiding",
+    );
+}

@@ -383,14 +383,22 @@ fn bench_with_three_lp_ports_has_exact_jacobians_per_wavelength() {
             let row = train.adjoint(&C64::new(1.0, 0.0)).map(|v| v.conj());
             assert_eq!(jac.row(f).transpose(), row, "channel {c}, port {f}");
         }
-        // The mode is that of V(λ): its centre sample changes with λ.
+        // Each port's mode is that of V(λ) at this channel's wavelength.
+        for f in 0..3 {
+            let want =
+                FiberMode::at_wavelength(&p.fibers[f], 635.0, ch.wavelength_m).expect("guided");
+            assert_eq!(
+                ch.fiber_modes[f].mode.data, want.mode.data,
+                "channel {c}, port {f}"
+            );
+        }
         first_modes.push(ch.fiber_modes[0].mode.power());
         // P0 is LP01's on axis: the same as a lone LP01 fiber's.
         assert!(ch.p0 > 0.3, "P0 {}", ch.p0);
     }
-    let lp01 = |nm: f64| LpMode::of(&few_mode(0, Parity::Cos), 635.0, nm * 1e-9).expect("guided");
-    let (a, b) = (lp01(600.0), lp01(650.0));
-    assert!(a.v > b.v && a.norm > b.norm, "V and peak fall with λ");
+    // ... and so differs between the band's ends (V = 3.70 → 3.42).
+    let (first, last) = (&bench.channels()[0], &bench.channels()[4]);
+    assert!(first.fiber_modes[0].mode.data != last.fiber_modes[0].mode.data);
     assert!(first_modes.iter().all(|p| (p - 1.0).abs() < 1e-6));
 }
 
@@ -478,7 +486,10 @@ fn results_lp01_matches_the_shipped_gaussian_at_lambda0() {
     let lp = LpMode::of(&s, 635.0, 635e-9).expect("guided");
     let m = FiberMode::lp(&lp, pos);
     let w_gauss = FiberParams::gaussian(pos, 1.4).waist().expect("Gaussian");
-    let eta = m.mode.inner(&gaussian_field(*m.grid(), pos, w_gauss)).norm_sqr();
+    let eta = m
+        .mode
+        .inner(&gaussian_field(*m.grid(), pos, w_gauss))
+        .norm_sqr();
     let (w_best, _) = best_gaussian(&m, pos, 0.5 * w_gauss, 1.5 * w_gauss);
     eprintln!(
         "V = {:.4}, a = {:.4} λ0/D: coupling with the Gaussian {eta:.5}, best waist {w_best:.4} (Gaussian {w_gauss:.4})",
@@ -486,5 +497,36 @@ fn results_lp01_matches_the_shipped_gaussian_at_lambda0() {
     );
     assert!((lp.v - 2.2).abs() < 1e-3);
     assert!(eta >= 0.99, "coupling {eta}");
-    assert!((w_best / w_gauss - 1.0).abs() < 0.005, "best waist {w_best}");
+    assert!(
+        (w_best / w_gauss - 1.0).abs() < 0.005,
+        "best waist {w_best}"
+    );
+}
+
+#[test]
+fn a_displaced_lp_port_is_its_mode_sampled_at_the_moved_position() {
+    // The drift model and the tip-tilt study move a fiber: the bench's
+    // moved step-index mode must be the LP mode sampled about the new
+    // position (and the Gaussian's, the Gaussian sampled there).
+    let p = lantern(64);
+    let band = Band::mono(635.0);
+    let bench = Bench::new(&p, &band).expect("bench");
+    let offset = [0.013, -0.007];
+    for f in 0..3 {
+        let moved = bench.displaced_mode(0, f, offset).expect("a port");
+        let s = p.fibers[f].step_index().expect("step index");
+        let lp = LpMode::of(s, 635.0, 635e-9).expect("guided");
+        let pos = p.fibers[f].position_lam0_d;
+        let fresh = FiberMode::lp_on(&lp, [pos[0] + offset[0], pos[1] + offset[1]], *moved.grid());
+        let worst = moved
+            .mode
+            .data
+            .iter()
+            .zip(fresh.mode.data.iter())
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f64::max);
+        let peak = fresh.mode.data.iter().map(|v| v.norm()).fold(0.0, f64::max);
+        assert!(worst <= 1e-12 * peak, "port {f}: {worst:e} of {peak:e}");
+        assert!(bench.displaced_mode(0, 3, offset).is_none());
+    }
 }
