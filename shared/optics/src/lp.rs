@@ -9,7 +9,7 @@
 //! with u² + w² = V² and u the m-th root (in increasing u) of the
 //! characteristic equation u J_{l−1}(u)/J_l(u) = −w K_{l−1}(w)/K_l(w)
 //! (Gloge 1971; for LP01, u J_1(u)/J_0(u) = w K_1(w)/K_0(w)). N normalises
-//! ∫|Ψ|² da = 1 analytically (the Bessel integrals of Snyder & Love §14).
+//! ∫|Ψ|² da = 1 analytically (the Lommel integrals of J_l² and K_l²).
 //! The mode is guided for V above its cutoff V_c: for l = 0 the (m−1)-th
 //! zero of J_1 (V_c = 0 for LP01), for l ≥ 1 the m-th positive zero of
 //! J_{l−1} (2.405 for LP11). Bessel functions are `puruspe`'s.
@@ -201,14 +201,20 @@ fn bisect(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
     0.5 * (lo + hi)
 }
 
-/// The k-th positive zero (k ≥ 1) of J_n [dimensionless] (j_{0,1} = 2.405).
+/// The k-th positive zero (1 ≤ k ≤ [`MAX_ORDER`]) of J_n (n ≤
+/// [`MAX_ORDER`]) [dimensionless] (j_{0,1} = 2.405); NaN outside those orders.
 pub fn bessel_zero(n: u32, k: u32) -> f64 {
+    if n > MAX_ORDER || !(1..=MAX_ORDER).contains(&k) {
+        return f64::NAN;
+    }
+    // McMahon: j_{n,k} ≈ (k + n/2 − 1/4) π; scan to twice that.
+    let limit = 2.0 * (f64::from(k) + f64::from(n) / 2.0 + 1.0) * std::f64::consts::PI;
     let n = i64::from(n);
     let step = 0.01;
     let mut x = step;
     let mut found = 0;
     let mut prev = jn(n, x);
-    loop {
+    while x < limit {
         let next = x + step;
         let val = jn(n, next);
         if (val < 0.0) != (prev < 0.0) {
@@ -220,10 +226,12 @@ pub fn bessel_zero(n: u32, k: u32) -> f64 {
         x = next;
         prev = val;
     }
+    f64::NAN
 }
 
 /// The cutoff V of LP_lm [dimensionless]: 0 for LP01, the (m−1)-th zero of
-/// J_1 for LP_0m, the m-th positive zero of J_{l−1} for l ≥ 1 (`m` ≥ 1).
+/// J_1 for LP_0m, the m-th positive zero of J_{l−1} for l ≥ 1 (orders up
+/// to [`MAX_ORDER`]; NaN beyond).
 pub fn cutoff_v(l: u32, m: u32) -> f64 {
     match (l, m) {
         (0, 0 | 1) => 0.0,
@@ -343,7 +351,7 @@ impl LpMode {
         let li = i64::from(l);
         let ju = jn(li, u);
         let kw = kn(li, w);
-        // ∫_0^∞ F(ρ)² ρ dρ (Snyder & Love, Table 14-? / Gloge): inside
+        // ∫_0^∞ F(ρ)² ρ dρ by the Lommel integrals: inside
         // ½[J_l² − J_{l−1}J_{l+1}](u), outside (J_l/K_l)² ½[K_{l−1}K_{l+1} − K_l²](w).
         let inside = 0.5 * (ju * ju - jn(li - 1, u) * jn(li + 1, u));
         let outside = 0.5 * (ju / kw).powi(2) * (kn(li - 1, w) * kn(li + 1, w) - kw * kw);

@@ -60,6 +60,10 @@ fn bessel_functions_and_zeros_match_tables() {
         let z = bessel_zero(n, kk);
         assert!((z - want).abs() < 1e-12, "j_{n},{kk} = {z}, table {want}");
     }
+    // Orders outside 0..=20 (n) and 1..=20 (k) have no answer, not a hang.
+    assert!(
+        bessel_zero(0, 0).is_nan() && bessel_zero(21, 1).is_nan() && bessel_zero(0, 21).is_nan()
+    );
 }
 
 #[test]
