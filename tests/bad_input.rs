@@ -1153,3 +1153,53 @@ fn the_daemons_refuse_pairwise_probing_of_a_two_polarization_model() {
         );
     }
 }
+
+/// A configuration with several fibers: the daemons start (pixel mode
+/// runs on it), but a fiber-mode run is refused before anything moves,
+/// saying that the bus loop senses one fiber and where several ports run.
+#[test]
+fn a_fiber_run_with_several_fibers_is_refused_saying_why() {
+    use crate::common::{Cleanup, TestBus, n64_config};
+    let tb = TestBus::new("ports");
+    let cfg = n64_config(&tb, |t| {
+        let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
+        let mut second = fibers[0].clone();
+        second["position_lam0_d"] =
+            toml::Value::Array(vec![toml::Value::Float(-4.0), toml::Value::Float(0.0)]);
+        fibers.push(second);
+    });
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let _clean = Cleanup {
+        args: args.clone(),
+        files: vec![cfg.clone()],
+        stopped: vec![],
+    };
+    let up = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("up")
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(
+        up.status.success(),
+        "{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    let out = std::env::temp_dir().join(format!("{}-ports-run", tb.params.prefix));
+    let run = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("run")
+        .args(&args)
+        .args(["--iterations", "1", "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&out);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "a 2-fiber fiber run must be refused");
+    assert!(
+        err.contains("the supervisor refused the run")
+            && err.contains("senses one fiber over the bus")
+            && err.contains("[[optics.fibers]] has 2")
+            && err.contains("efcctl simulate"),
+        "{err}"
+    );
+}

@@ -74,6 +74,18 @@ impl Model for KitModel {
         self.kits.fiber().dark_hole.min_exposure_s()
     }
 
+    fn refuses(&self, mode: Mode) -> Option<String> {
+        let fibers = self.kits.fiber().engine.bench().params().fibers.len();
+        // The photodiode reads the first fiber, a reading is one power.
+        // (The answer fits the control response's 112 bytes.)
+        (mode == Mode::Fiber && fibers > 1).then(|| {
+            format!(
+                "fiber mode senses one fiber over the bus; [[optics.fibers]] has {fibers}: \
+                 several run in process (efcctl simulate)"
+            )
+        })
+    }
+
     fn begin_run(&mut self, mode: Mode) {
         self.mode = mode;
         self.lin = Ahead::new();

@@ -85,6 +85,14 @@ pub trait Model {
     /// the run.
     fn min_exposure_s(&self) -> f64;
 
+    /// Why this model cannot run the loop in `mode` (None: it can): a
+    /// start request in that mode is refused with the reason, before
+    /// anything moves.
+    fn refuses(&self, mode: Mode) -> Option<String> {
+        let _ = mode;
+        None
+    }
+
     /// A run in `mode` begins: forget linearisations of earlier runs.
     fn begin_run(&mut self, mode: Mode);
 

@@ -61,6 +61,10 @@ impl<M: Model> Core<M> {
             self.respond(req, 1, &why);
             return Ok(());
         };
+        if let Some(why) = self.model.refuses(mode) {
+            self.respond(req, 1, &why);
+            return Ok(());
+        }
         // No run while the loop is tripped open.
         if self.tripped().is_err() {
             self.respond(req, 1, TRIPPED);
