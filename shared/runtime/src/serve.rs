@@ -245,5 +245,14 @@ mod tests {
         rt.block_on(drive(script, &mut hb)).unwrap();
         // The first tick is at once: at least one heartbeat on the bus.
         assert!(beats.receive().unwrap().is_some(), "no heartbeat");
+        // The test leaves nothing on the bus (iceoryx2 keeps a global_mgmt
+        // file per prefix even after its nodes are gone).
+        drop((beats, hb, bus));
+        params.remove_files();
+        assert_eq!(
+            params.files(),
+            Vec::<std::path::PathBuf>::new(),
+            "files left"
+        );
     }
 }
