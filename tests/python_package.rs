@@ -171,24 +171,13 @@ fn the_package_receives_every_topic_live() {
     }
     let tb = TestBus::new("pylive");
     let p = &tb.params;
-    let mut child = common_proc(
+    let script = Subscribed::start(
         python()
             .arg(Path::new(ROOT).join("python/tests/live_topics.py"))
             .args(["--instance", &p.instance, "--prefix", &p.prefix])
-            .args(["--count", &WANTED.to_string(), "--timeout", "60"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped()),
+            .args(["--count", &WANTED.to_string(), "--timeout", "60"]),
+        "the script",
     );
-    let out = lines(child.0.stdout.take().expect("stdout"), None);
-    let (tx, rx) = mpsc::channel();
-    let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
-    if !await_subscribed(&rx) {
-        let _ = child.0.wait();
-        panic!(
-            "the script ended before subscribing:\n{}",
-            err.join().unwrap().join("\n")
-        );
-    }
     let sent = Command::new(EFCCTL)
         .arg("bus")
         .args(tb.args())
@@ -200,13 +189,7 @@ fn the_package_receives_every_topic_live() {
         "{}",
         String::from_utf8_lossy(&sent.stderr)
     );
-    let status = wait_exit(&mut child.0, "of the last message");
-    let lines = out.join().unwrap();
-    assert!(
-        status.success(),
-        "the script failed ({status}):\n{}",
-        err.join().unwrap().join("\n")
-    );
+    let lines = script.finish("of the last message");
 
     let layouts = describe::types();
     let mut got = std::collections::BTreeMap::<String, Vec<u64>>::new();
@@ -237,6 +220,55 @@ fn the_package_receives_every_topic_live() {
 
 fn common_proc(c: &mut Command) -> crate::common::Proc {
     crate::common::Proc(c.spawn().expect("start python3"))
+}
+
+/// A Python script (`what` in messages) started with its output piped,
+/// once it said on stderr that it subscribed ([`await_subscribed`]); the
+/// process is killed if the test fails before [`Subscribed::finish`].
+struct Subscribed {
+    what: &'static str,
+    child: crate::common::Proc,
+    out: std::thread::JoinHandle<Vec<String>>,
+    err: std::thread::JoinHandle<Vec<String>>,
+}
+
+impl Subscribed {
+    /// Starts `c` and waits for its subscription (panics, with its
+    /// stderr, if it ended before).
+    fn start(c: &mut Command, what: &'static str) -> Subscribed {
+        let mut child = common_proc(c.stdout(Stdio::piped()).stderr(Stdio::piped()));
+        let out = lines(child.0.stdout.take().expect("stdout"), None);
+        let (tx, rx) = mpsc::channel();
+        let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
+        if !await_subscribed(&rx) {
+            let _ = child.0.wait();
+            panic!(
+                "{what} ended before subscribing:\n{}",
+                err.join().unwrap().join("\n")
+            );
+        }
+        Subscribed {
+            what,
+            child,
+            out,
+            err,
+        }
+    }
+
+    /// Waits for it to exit by itself (`after` what, in the timeout's
+    /// message) and returns its stdout's lines; panics, with its stderr,
+    /// if it failed.
+    fn finish(mut self, after: &str) -> Vec<String> {
+        let status = wait_exit(&mut self.child.0, after);
+        let lines = self.out.join().unwrap();
+        assert!(
+            status.success(),
+            "{} failed ({status}):\n{}",
+            self.what,
+            self.err.join().unwrap().join("\n")
+        );
+        lines
+    }
 }
 
 /// What the script prints for `path`, computed by efc_bus::recording.
@@ -874,24 +906,15 @@ fn the_readme_live_camera_example_shows_live_frames() {
     let tb = TestBus::new("pyreadmelive");
     let p = &tb.params;
     let script = Path::new(ROOT).join("python/tests/readme_live.py");
-    let mut child = common_proc(
-        python()
-            .env("MPLBACKEND", "Agg")
-            .arg(&script)
-            .args([example.to_str().unwrap(), &p.instance, &p.prefix, "4"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped()),
+    let shown = Subscribed::start(
+        python().env("MPLBACKEND", "Agg").arg(&script).args([
+            example.to_str().unwrap(),
+            &p.instance,
+            &p.prefix,
+            "4",
+        ]),
+        "the example",
     );
-    let out = lines(child.0.stdout.take().expect("stdout"), None);
-    let (tx, rx) = mpsc::channel();
-    let err = lines(child.0.stderr.take().expect("stderr"), Some(tx));
-    if !await_subscribed(&rx) {
-        let _ = child.0.wait();
-        panic!(
-            "the example did not subscribe:\n{}",
-            err.join().unwrap().join("\n")
-        );
-    }
     let replay = Command::new(EFCCTL)
         .arg("replay")
         .arg(&rec)
@@ -903,13 +926,7 @@ fn the_readme_live_camera_example_shows_live_frames() {
         "{}",
         String::from_utf8_lossy(&replay.stderr)
     );
-    let status = wait_exit(&mut child.0, "after the replay");
-    let shown = out.join().unwrap();
-    assert!(
-        status.success(),
-        "the example failed ({status}):\n{}",
-        err.join().unwrap().join("\n")
-    );
+    let shown = shown.finish("after the replay");
     let seqs: Vec<u64> = shown
         .iter()
         .filter_map(|l| {

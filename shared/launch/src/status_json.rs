@@ -1,6 +1,7 @@
 //! `efcctl status --json`: the same views as the text ([`crate::status`]),
 //! as one JSON object a script reads. Every key is always present; what is
-//! unknown is `null`. Durations are in milliseconds, digests the full 64
+//! unknown is `null` (a NaN or ±∞ too: serde_json writes a non-finite
+//! number as `null`). Durations are in milliseconds, digests the full 64
 //! hexadecimal digits (`null` when a heartbeat states none).
 
 use crate::instance::ConfigDigest;
@@ -75,7 +76,7 @@ pub fn bus_json(v: &BusView) -> Value {
     });
     let lp = v.loop_status.map_or(
         Value::Null,
-        |(it, ni)| json!({"iteration": it, "smf_ni": finite(ni)}),
+        |(it, ni)| json!({"iteration": it, "smf_ni": ni}),
     );
     json!({
         "prefix": v.prefix,
@@ -105,11 +106,6 @@ pub fn units_json(units: &[UnitState]) -> Value {
             })
             .collect(),
     )
-}
-
-/// A number JSON can carry: NaN and ±∞ (not valid JSON) become `null`.
-pub fn finite(x: f64) -> Value {
-    if x.is_finite() { json!(x) } else { Value::Null }
 }
 
 #[cfg(test)]

@@ -65,27 +65,19 @@ impl Row {
             self.dm_states
         )
     }
-}
 
-impl Row {
     /// Its JSON object (`efcctl run --json`): the columns of
     /// `iterations.csv` by name, heights in nm, a NaN (no value) as
     /// `null`; no newline.
     pub fn json_line(&self) -> String {
-        let num = |x: f64| {
-            if x.is_finite() {
-                serde_json::json!(x)
-            } else {
-                serde_json::Value::Null
-            }
-        };
+        // serde_json writes a non-finite number as `null`.
         serde_json::json!({
             "iteration": self.iteration,
-            "smf_ni": num(self.ni_smf),
-            "camera_ni": num(self.ni_camera),
-            "dm_rms_nm": num(self.dm_rms_m * 1e9),
-            "dm_pv_nm": num(self.dm_pv_m * 1e9),
-            "t_s": num(self.t_s),
+            "smf_ni": self.ni_smf,
+            "camera_ni": self.ni_camera,
+            "dm_rms_nm": self.dm_rms_m * 1e9,
+            "dm_pv_nm": self.dm_pv_m * 1e9,
+            "t_s": self.t_s,
             "dm_states": self.dm_states,
         })
         .to_string()

@@ -245,23 +245,7 @@ pub fn estimates_fits(
         columns.push(Column::real("VAR_IM", "", n, var(1)));
         columns.push(Column::real("COV_REIM", "", n, var(2)));
     }
-    let mut primary = vec![
-        card("CONTENT", s("field estimates"), "see the ESTIMATES table"),
-        card(
-            "NSKIPPED",
-            CardValue::Int(i(skipped as u64)),
-            "estimates of another length",
-        ),
-    ];
-    primary.extend(meta.cards());
-    let mut hdus = vec![
-        Hdu {
-            name: String::new(),
-            data: HduData::Empty,
-            cards: primary,
-        },
-        table("ESTIMATES", kept.len(), columns, &meta),
-    ];
+    let mut hdus = estimates_hdus(kept.len(), skipped, columns, &meta);
     let waves = (first.header.n_wavelengths as usize).max(1);
     if let Some(dh) = dark_hole.filter(|d| !d.pixels.is_empty() && d.pixels.len() * waves == n) {
         for (name, k) in [("RE", 0), ("IM", 1)] {
@@ -352,6 +336,15 @@ pub fn sim_estimates_fits(
         Column::real("TRUE_IM", "", n, part(&|r, e| r.truth[e].im)),
         Column::real("ERROR", "", 1, kept.iter().map(|r| r.error).collect()),
     ];
+    let hdus = estimates_hdus(kept.len(), skipped, columns, meta);
+    Ok(write_hdus(&dir.join(ESTIMATES_FITS), &hdus)?)
+}
+
+/// The first two HDUs of `estimates.fits` (the bus runs' and
+/// `simulate`'s): an empty primary with `CONTENT`, `NSKIPPED` (`skipped`
+/// estimates of another length) and the provenance `meta`, and the
+/// `ESTIMATES` table of `rows` rows of `columns`.
+fn estimates_hdus(rows: usize, skipped: usize, columns: Vec<Column>, meta: &FitsMeta) -> Vec<Hdu> {
     let mut primary = vec![
         card("CONTENT", s("field estimates"), "see the ESTIMATES table"),
         card(
@@ -361,15 +354,14 @@ pub fn sim_estimates_fits(
         ),
     ];
     primary.extend(meta.cards());
-    let hdus = [
+    vec![
         Hdu {
             name: String::new(),
             data: HduData::Empty,
             cards: primary,
         },
-        table("ESTIMATES", kept.len(), columns, meta),
-    ];
-    Ok(write_hdus(&dir.join(ESTIMATES_FITS), &hdus)?)
+        table("ESTIMATES", rows, columns, meta),
+    ]
 }
 
 /// Writes `dir/frames.fits` of `frames` (nothing without frames; frames of
