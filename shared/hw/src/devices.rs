@@ -475,8 +475,19 @@ pub const DM_BACKENDS: &[&str] = &[SIM_BACKEND];
 pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND];
 /// The camera drivers `[camera] backend` may name.
 pub const CAMERA_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The simulated spectrometer behind the fiber (`[photodiode] backend`):
+/// one detector channel per wavelength of the run's band and per fiber,
+/// all read at once, each with its share of the photons
+/// (`[plant.photodiode]` scaled by the channel's band weight).
+pub const SIM_SPECTROMETER_BACKEND: &str = "sim-spectrometer";
 /// The photodiode drivers `[photodiode] backend` may name.
-pub const PHOTODIODE_BACKENDS: &[&str] = &[SIM_BACKEND];
+pub const PHOTODIODE_BACKENDS: &[&str] = &[SIM_BACKEND, SIM_SPECTROMETER_BACKEND];
+
+/// Whether `[photodiode] backend` names a spectrometer: a reading carries
+/// one power per spectral channel of the run's band (and per fiber).
+pub fn is_spectrometer(backend: &str) -> bool {
+    backend == SIM_SPECTROMETER_BACKEND
+}
 
 /// Checks that `name`, the value of `key`, is one of the `known` backends
 /// of a `device`; the error lists them.

@@ -273,7 +273,11 @@ impl LoopModel {
         })
     }
 
-    /// The stacked Jacobian of a linearisation.
+    /// The stacked Jacobian of a linearisation [√power / m]: every control
+    /// channel's block, channel 0's rows first — also the Jacobian of a
+    /// measurement that reads every channel of one DM state at once (a
+    /// spectrometer's), its elements ordered as the estimates'
+    /// (wavelength-major).
     pub fn stacked(lin: &Linearization) -> DMatrix<C64> {
         let rows: usize = lin.blocks.iter().map(|b| b.nrows()).sum();
         let cols = lin.blocks.first().map_or(0, |b| b.ncols());

@@ -60,6 +60,18 @@ pub fn poisson(rng: &mut SeededRng, lambda: f64) -> f64 {
 }
 
 impl PhotodiodeNoise {
+    /// The detector of one spectral channel of a spectrometer behind the
+    /// same fiber, which receives `fraction` (0 < fraction ≤ 1) of the
+    /// band's photons (the channel's band weight × its throughput): its
+    /// photoelectrons at P0 are `fraction` × this detector's; its read
+    /// noise, dark signal, ADC and full scale are its own, the same.
+    pub fn channel(&self, fraction: f64) -> PhotodiodeNoise {
+        PhotodiodeNoise {
+            electrons_at_p0: self.electrons_at_p0 * fraction,
+            ..self.clone()
+        }
+    }
+
     /// A noisy reading of normalized intensity `ni`, returned in NI units.
     pub fn read(&self, rng: &mut SeededRng, ni: f64) -> f64 {
         let signal = poisson(rng, self.electrons_at_p0 * ni.max(0.0) + self.dark_e);
