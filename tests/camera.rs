@@ -28,6 +28,8 @@ fn publish_state(p: &efc_bus::SlicePublisher<SimState>, dm_seq: u64, n: usize, l
         width: n as u32,
         height: n as u32,
         drift_steps: 0,
+        n_wavelengths: 0,
+        reserved: 0,
     };
     let image = vec![level; n * n];
     let t = now_ns();

@@ -981,8 +981,8 @@ fn the_simulated_camera_sees_the_bench_drift_under_a_dm_at_rest() {
         while let Some(s) = states.receive().unwrap() {
             let h = *s.header();
             if h.width > 0 {
-                let nf = h.n_fibers as usize;
-                *image = Some((h.drift_steps, s.payload()[nf..].to_vec()));
+                let at = h.camera_offset();
+                *image = Some((h.drift_steps, s.payload()[at..].to_vec()));
             }
         }
     };

@@ -56,5 +56,7 @@ mod replay;
 mod run_products;
 #[path = "saturation.rs"]
 mod saturation;
+#[path = "spectral.rs"]
+mod spectral;
 #[path = "systemd.rs"]
 mod systemd;

@@ -181,7 +181,18 @@ pub fn short_demo_with(
     iterations: u32,
     extra: &[&str],
 ) -> (std::path::PathBuf, Cleanup) {
-    let cfg = n64_config(tb, |_| {});
+    demo_of(tb, n64_config(tb, |_| {}), name, iterations, extra)
+}
+
+/// [`short_demo_with`] of the configuration file `cfg` (removed with the
+/// run).
+pub fn demo_of(
+    tb: &TestBus,
+    cfg: std::path::PathBuf,
+    name: &str,
+    iterations: u32,
+    extra: &[&str],
+) -> (std::path::PathBuf, Cleanup) {
     let out = std::env::temp_dir().join(format!("{}-{name}", tb.params.prefix));
     let mut args = vec!["--config".to_string(), cfg.display().to_string()];
     args.extend(tb.args());

@@ -61,15 +61,20 @@ pub fn mode_of_kind(kind: u32) -> Option<(Mode, usize)> {
     }
 }
 
-/// The kit parameters of a configuration: its optics, mono band, control
+/// The kit parameters of a configuration: its optics, mono and broad
+/// bands (a spectrometer's fiber model spans the broad one), control
 /// settings and detector calibrations.
 pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
     let band = config
         .band(efc_config::BandKind::Mono)
         .map_err(|e| ConfigInvalid(e.to_string()))?;
+    let broad = config
+        .band(efc_config::BandKind::Broad)
+        .map_err(|e| ConfigInvalid(e.to_string()))?;
     Ok(KitParams::new(
         &config.optics,
         band,
+        broad,
         &config.control,
         &config.plant,
         &config.photodiode,
@@ -82,12 +87,26 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 /// its key) is a [`ConfigInvalid`]: the daemon exits with code 2 and is not
 /// restarted, as for any other bad configuration value.
 ///
+/// The EKF behind a detector of several channels (a spectrometer, several
+/// fibers) is refused so (it reads one channel a reading).
+///
 /// Pairwise probing with a two-polarization model (`[control]
 /// opposite_polarization` > 0 and `[estimator] kind = "pairwise"`) is
 /// refused so too ([`efc_wfsc::sim::check_estimator`]).
 pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
     efc_wfsc::sim::check_estimator(&config.control, config.estimator.kind)
         .map_err(|e| ConfigInvalid(e.to_string()))?;
+    let several = efc_hw::devices::is_spectrometer(&config.photodiode.backend)
+        || config.optics.fibers.len() > 1;
+    if several && config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf {
+        return Err(ConfigInvalid(format!(
+            "estimator.kind: the EKF reads one channel; photodiode.backend `{}` with {} \
+             fiber(s) reads several: use kind = \"pairwise\"",
+            config.photodiode.backend,
+            config.optics.fibers.len()
+        ))
+        .into());
+    }
     efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
         efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),
         e => e.into(),

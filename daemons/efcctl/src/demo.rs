@@ -32,6 +32,45 @@ pub struct DemoArgs {
     /// camera's dark hole around the fiber).
     #[arg(long, value_enum, default_value_t = efc_wfsc::sim::Mode::Fiber)]
     pub mode: efc_wfsc::sim::Mode,
+    /// The light: `mono` (the configuration as it is) or `broad`: the
+    /// simulated bench shines `[bands.broad]` and a spectrometer behind
+    /// the fiber reads each of its wavelengths (the configuration with
+    /// `[bands] light = "broad"` and `[photodiode] backend =
+    /// "sim-spectrometer"`, written to the run directory as
+    /// `demo-config.toml`), so the loop controls every wavelength.
+    #[arg(long, value_enum, default_value_t = efc_config::BandKind::Mono)]
+    pub band: efc_config::BandKind,
+}
+
+/// The configuration of a broadband demo, derived from `config` and
+/// written into the run directory `out`: its path.
+fn broadband_config(config: &Path, out: &Path) -> anyhow::Result<PathBuf> {
+    let mut t = efc_config::derived_table(config)?;
+    let bands = t
+        .entry("bands")
+        .or_insert_with(|| toml::Value::Table(Default::default()));
+    if let Some(b) = bands.as_table_mut() {
+        b.insert("light".into(), "broad".into());
+    }
+    let pd = t
+        .entry("photodiode")
+        .or_insert_with(|| toml::Value::Table(Default::default()));
+    if let Some(p) = pd.as_table_mut() {
+        p.insert(
+            "backend".into(),
+            efc_hw::devices::SIM_SPECTROMETER_BACKEND.into(),
+        );
+    }
+    let path = out.join("demo-config.toml");
+    let text = format!(
+        "# efcctl demo --band broad: {} with the broad band's light and a spectrometer.\n{}",
+        config.display(),
+        toml::to_string(&t)?
+    );
+    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    // Checked now: a configuration that cannot run is refused before `up`.
+    efc_config::Config::load(&path)?;
+    Ok(path)
 }
 
 /// `efcctl demo`: `up`, `run`, `down` (always down, even if the run fails).
@@ -42,9 +81,13 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         None => (PathBuf::from("runs/demo"), true),
     };
     efc_runs::rundir::prepare(Some(&out), force, Path::new("runs"), 0)?;
+    let config = match a.band {
+        efc_config::BandKind::Mono => a.config.clone(),
+        efc_config::BandKind::Broad => broadband_config(&a.config, &out)?,
+    };
     let exe = std::env::current_exe().context("locating efcctl")?;
     let t0 = std::time::Instant::now();
-    let mut bus_args = vec!["--config".to_string(), a.config.display().to_string()];
+    let mut bus_args = vec!["--config".to_string(), config.display().to_string()];
     if let Some(i) = &a.instance {
         bus_args.extend(["--instance".into(), i.clone()]);
     }
@@ -65,7 +108,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     let t_up = t0.elapsed().as_secs_f64();
     let result = run(&RunArgs {
         opts: BusOpts {
-            config: Some(a.config.clone()),
+            config: Some(config.clone()),
             instance: a.instance.clone(),
             prefix: a.prefix.clone(),
             root: None,
@@ -73,7 +116,9 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
         iterations: a.iterations,
         mode: a.mode,
         out: Some(out.clone()),
-        force,
+        // The directory was prepared above (it holds the broadband
+        // configuration just written).
+        force: force || a.band == efc_config::BandKind::Broad,
         stall_s: 120.0,
         json: false,
     });
@@ -89,7 +134,7 @@ pub fn demo(a: &DemoArgs) -> anyhow::Result<()> {
     }
     print_gain(&rows);
     // The loop's wall time against the physics it waited for.
-    let settle_s = efc_config::Config::load(&a.config).map(|c| c.dm.settle_ms * 1e-3);
+    let settle_s = efc_config::Config::load(&config).map(|c| c.dm.settle_ms * 1e-3);
     match settle_s.map(|s| efc_runs::budget::of_run(&out, s)) {
         Ok(Ok(b)) => println!("demo: {}", b.line()),
         Ok(Err(e)) => eprintln!("demo: no time budget: {e}"),

@@ -17,7 +17,9 @@ mod feed;
 
 use crate::{DaemonArgs, Mode, mode_from_wire};
 use efc_bus::schema::{FrameHeader, MeasureRequest, MeasureRole, PhotodiodeReading};
-use efc_bus::topics::{DmApplied, DmControl, Estimate, EstimatePlan, Frame, Measure, PdReading};
+use efc_bus::topics::{
+    DmApplied, DmControl, Estimate, EstimatePlan, Frame, Measure, PdReading, PdSpectrum,
+};
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_kit::Kits;
 use efc_runtime::{Daemon, Node, Startup, serve};
@@ -41,6 +43,11 @@ struct Estimator {
     est: Estimation,
     requests: MsgSubscriber<Measure>,
     readings: MsgSubscriber<PdReading>,
+    /// The channels of a detector of several (a spectrometer's, several
+    /// fibers'), each published just before its reading's summary.
+    spectra: SliceSubscriber<PdSpectrum>,
+    /// The spectra by request, until their reading comes.
+    spectrum_of: BTreeMap<u64, Vec<f64>>,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     applied: SliceSubscriber<DmApplied>,
@@ -76,6 +83,8 @@ impl Estimator {
             kits,
             requests: bus.msg_subscriber::<Measure>()?,
             readings: bus.msg_subscriber::<PdReading>()?,
+            spectra: bus.subscriber::<PdSpectrum>()?,
+            spectrum_of: BTreeMap::new(),
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
             applied: bus.subscriber::<DmApplied>()?,
@@ -126,6 +135,7 @@ impl Estimator {
             // before it arrived never estimates at the command before it.
             self.est.take_controls(&self.control, &self.kits)?;
             self.drain_requests()?;
+            self.drain_spectra()?;
             self.reading(&reading)?;
         }
         if self.pending.is_empty() || !self.kits.prepare(Mode::Pixel)? {
@@ -133,6 +143,50 @@ impl Estimator {
         }
         self.est.take_controls(&self.control, &self.kits)?;
         self.frames_of_pixel_mode()
+    }
+
+    /// Takes in the spectra published so far (each before its reading),
+    /// checked against the detector's channels: one that does not match is
+    /// refused, counted and logged, and never reaches the estimation.
+    fn drain_spectra(&mut self) -> anyhow::Result<()> {
+        while let Some(s) = self.spectra.receive()? {
+            let h = *s.header();
+            match self.kits.fiber().spectrum_power(&h, s.payload()) {
+                Ok(values) => {
+                    self.spectrum_of.insert(h.req_seq, values);
+                }
+                Err(e) => {
+                    self.refused += 1;
+                    tracing::error!(
+                        req = h.req_seq,
+                        refused = self.refused,
+                        "spectrum refused: {e}"
+                    );
+                }
+            }
+        }
+        while self.spectrum_of.len() > KEEP {
+            self.spectrum_of.pop_first();
+        }
+        Ok(())
+    }
+
+    /// The fiber-mode values of `reading` [model power units]: its one
+    /// value, or with a detector of several channels its spectrum's (None,
+    /// said why, when that is missing).
+    fn reading_values(&mut self, reading: &PhotodiodeReading) -> Option<Vec<f64>> {
+        let kit = self.kits.fiber();
+        if kit.channels.is_single() {
+            return Some(vec![kit.model_power(reading.mean)]);
+        }
+        let v = self.spectrum_of.remove(&reading.req_seq);
+        if v.is_none() {
+            tracing::error!(
+                req = reading.req_seq,
+                "no usable spectrum of this reading: no estimate from it"
+            );
+        }
+        v
     }
 
     /// Feeds a photodiode reading to the fiber-mode estimation.
@@ -165,10 +219,13 @@ impl Estimator {
         if MeasureRole::from_u32(req.role) == Some(MeasureRole::Unprobed) {
             self.est.follow_dm(&self.applied, req.dm_applied_seq)?;
         }
+        let Some(values) = self.reading_values(reading) else {
+            self.est.fiber.current = None;
+            return Ok(());
+        };
         let kit = self.kits.fiber();
-        let value = kit.model_power(reading.mean);
         let est = &mut self.est;
-        if let Some((mut h, data)) = feed(kit, &mut est.fiber, &est.command, &req, vec![value])? {
+        if let Some((mut h, data)) = feed(kit, &mut est.fiber, &est.command, &req, values)? {
             h.seq = self.seq;
             self.out.send(&h, &data)?;
             est.last_mode = Some(Mode::Fiber);

@@ -40,7 +40,17 @@ pub fn feed(
                 |i, h| kit.relinearize(i, h),
                 || kit.engine.linearize(command),
             )?;
-            let plan = kit.engine.probe_plan(&l.blocks[0], &values);
+            // One control channel: its block; several (a spectrometer's
+            // wavelengths), every channel read at once: the stacked
+            // Jacobian, one probe amplitude for all.
+            let stacked;
+            let g = if l.blocks.len() == 1 {
+                &l.blocks[0]
+            } else {
+                stacked = efc_wfsc::engine::LoopModel::stacked(l);
+                &stacked
+            };
+            let plan = kit.engine.probe_plan(g, &values);
             let mut est = PairwiseEstimator::new(values.len(), kit.engine.pairs());
             est.begin(plan.responses.clone());
             if let Err(e) = est.update(&Measurement::Intensity {
@@ -114,7 +124,7 @@ fn probe(
         residual: q.map_or(f64::NAN, |q| q.residual),
         kind: estimate_kind(kit.mode(), 1) as u32,
         n: e.field.len() as u32,
-        n_wavelengths: 1,
+        n_wavelengths: kit.engine.bench().channels().len() as u32,
         has_covariance: 0,
     };
     let data: Vec<f64> = e.field.iter().flat_map(|z| [z.re, z.im]).collect();

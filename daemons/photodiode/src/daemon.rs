@@ -3,20 +3,26 @@
 //! under, and answers `measure/request`s with readings integrated only over
 //! samples of the requested (applied and settled) DM state. An armed
 //! request waits for its state on `dm/applied` here, not in the supervisor.
+//! A detector of several channels (photodiodes behind several fibers, or a
+//! spectrometer: `[photodiode] backend = "sim-spectrometer"`) integrates
+//! each channel on its own and answers a request with the whole set: the
+//! channels on `photodiode/spectrum`, then their summary (the band's SMF NI
+//! of fiber 0) on `photodiode/reading`.
 
 use crate::DaemonArgs;
 use crate::timer::PreciseTimer;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    DEVICE_PHOTODIODE, NO_SEQ, PhotodiodeBlockHeader, PhotodiodeReading, READING_TIMEOUT,
+    DEVICE_PHOTODIODE, MeasureRequest, NO_SEQ, PhotodiodeBlockHeader, PhotodiodeReading,
+    READING_TIMEOUT,
 };
-use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples};
+use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples, PdSpectrum};
 use efc_bus::{HeartbeatSender, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_hw::backend::open_photodiode;
-use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::devices::{Photodiode, PhotodiodeParams, SampleBlock};
 use efc_hw::integrator::Integrator;
 use efc_hw::trigger::Trigger;
+use efc_kit::channels::{Channels, Gather};
 use efc_runtime::{Daemon, Node, Startup, serve};
 use std::time::Duration;
 
@@ -27,18 +33,24 @@ pub fn main() -> std::process::ExitCode {
     serve(NAME, Sampler::build)
 }
 
-/// The photodiode daemon: the device, the integrator of readings, and when
-/// the loop wakes next.
+/// The photodiode daemon: the device, the integrators of readings (one per
+/// channel), and when the loop wakes next.
 struct Sampler {
     p: PhotodiodeParams,
-    /// The ADC's full scale [ADU].
-    full_scale_adu: f64,
+    /// The channels read, their calibrations and bands.
+    channels: Channels,
+    /// Each channel's ADC full scale [ADU].
+    full_scale_adu: Vec<f64>,
     device: Box<dyn Photodiode>,
     requests: MsgSubscriber<Measure>,
     applied: SliceSubscriber<DmApplied>,
     samples_pub: SlicePublisher<PdSamples>,
     readings: MsgPublisher<PdReading>,
-    integ: Integrator,
+    spectra: SlicePublisher<PdSpectrum>,
+    /// One integrator per channel.
+    integ: Vec<Integrator>,
+    /// The channels' readings of each request, until all are in.
+    gather: Gather,
     /// Armed requests, waiting for their DM state on `dm/applied`.
     trigger: Trigger,
     /// For a device that does not know the DM state: the latest settled one.
@@ -62,24 +74,48 @@ impl Sampler {
         let setup = s.setup;
         let p = setup.config.photodiode.clone();
         let node = s.node(efc_bus::health::periods::PHOTODIODE)?;
-        let model = PhotodiodeModel::new(
-            setup.config.plant.photodiode.as_ref(),
-            p.samples_per_reading,
+        let cfg = &setup.config;
+        let band = cfg
+            .band(s.args.band.unwrap_or(cfg.bands.light))
+            .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
+        let broad = cfg
+            .band(efc_config::BandKind::Broad)
+            .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
+        let channels = Channels::new(
+            &p,
+            cfg.plant.photodiode.as_ref(),
+            cfg.optics.fibers.len(),
+            &band,
+            &broad,
         );
-        let full_scale_adu = model.full_scale_e / model.electrons_per_adu();
+        let full_scale_adu = (channels.specs.iter())
+            .map(|c| c.model.full_scale_e / c.model.electrons_per_adu())
+            .collect();
         // The photodiode of `[photodiode] backend`, read on this loop's
         // thread: `read_block` returns what the ADC's buffer holds without
         // waiting, so a device thread would only add its two wake-ups to
         // every reading.
-        let settle = std::time::Duration::from_secs_f64(setup.config.dm.settle_ms * 1e-3);
+        let settle = std::time::Duration::from_secs_f64(cfg.dm.settle_ms * 1e-3);
         let seed = s.args.seed.wrapping_add(1);
-        let device = open_photodiode(&p, 0, model, seed, settle, &node.bus)?;
-        let integ = Integrator::new(
-            0,
-            p.samples_per_reading as u32,
-            (p.request_timeout_ms * 1e6) as u64,
-        )
-        .keeping(4 * (p.samples_per_reading + p.block));
+        let device = open_photodiode(&p, channels.specs.clone(), seed, settle, &node.bus)?;
+        let integ = (channels.specs.iter())
+            .map(|c| {
+                Integrator::new(
+                    c.fiber as u32,
+                    p.samples_per_reading as u32,
+                    (p.request_timeout_ms * 1e6) as u64,
+                )
+                .keeping(4 * (p.samples_per_reading + p.block))
+            })
+            .collect();
+        if !channels.is_single() {
+            tracing::info!(
+                channels = channels.len(),
+                fibers = channels.n_fibers,
+                wavelengths = channels.n_wavelengths,
+                "reading several channels at once"
+            );
+        }
         let block_period =
             Duration::from_secs_f64(p.block as f64 / p.rate_hz).max(Duration::from_millis(1));
         let d = Sampler {
@@ -89,7 +125,10 @@ impl Sampler {
             applied: node.bus.subscriber::<DmApplied>()?,
             samples_pub: node.bus.publisher::<PdSamples>()?,
             readings: node.bus.msg_publisher::<PdReading>()?,
+            spectra: node.bus.publisher::<PdSpectrum>()?,
             integ,
+            gather: Gather::new(channels.len()),
+            channels,
             trigger: Trigger::new(),
             settled_state: NO_SEQ,
             next_sample_seq: 0,
@@ -105,20 +144,24 @@ impl Sampler {
         Ok((d, node))
     }
 
-    /// Takes in the new requests and DM states at `now` [ns]: the readings
-    /// they complete (or refuse) go to `done`.
-    fn take_requests(&mut self, now: u64, done: &mut Vec<PhotodiodeReading>) -> anyhow::Result<()> {
+    /// Takes in the new requests and DM states at `now` [ns]: the channels'
+    /// readings they complete (or refuse) go to `done`, with their channel.
+    fn take_requests(
+        &mut self,
+        now: u64,
+        done: &mut Vec<(usize, PhotodiodeReading)>,
+    ) -> anyhow::Result<()> {
         while let Some(req) = self.requests.receive()? {
             if req.devices & DEVICE_PHOTODIODE == 0 {
                 continue;
             }
             let fired = self.trigger.request(req, now);
             for r in fired.bound {
-                done.extend(self.integ.request(r, now));
+                self.bind(r, now, done);
             }
             for r in fired.dropped {
                 tracing::warn!(req = r.req_seq, "too many armed requests: dropped");
-                done.push(self.integ.unanswered(r, READING_TIMEOUT, now));
+                self.unanswered(r, now, done);
             }
         }
         while let Some(s) = self.applied.receive()? {
@@ -127,8 +170,49 @@ impl Sampler {
                 self.settled_state = h.applied_seq;
             }
             for r in self.trigger.applied(&h) {
-                done.extend(self.integ.request(r, now));
+                self.bind(r, now, done);
             }
+        }
+        Ok(())
+    }
+
+    /// Request `r`, its DM state known, to every channel's integrator.
+    fn bind(&mut self, r: MeasureRequest, now: u64, done: &mut Vec<(usize, PhotodiodeReading)>) {
+        for (k, integ) in self.integ.iter_mut().enumerate() {
+            done.extend(integ.request(r, now).into_iter().map(|x| (k, x)));
+        }
+    }
+
+    /// Request `r` answered unmeasured ([`READING_TIMEOUT`]) by every channel.
+    fn unanswered(
+        &mut self,
+        r: MeasureRequest,
+        now: u64,
+        done: &mut Vec<(usize, PhotodiodeReading)>,
+    ) {
+        for (k, integ) in self.integ.iter_mut().enumerate() {
+            done.push((k, integ.unanswered(r, READING_TIMEOUT, now)));
+        }
+    }
+
+    /// Publishes the channels' readings `done` of the requests they make
+    /// whole: with several channels, each request's spectrum, then (with
+    /// one, alone) its reading.
+    fn answer(&mut self, done: Vec<(usize, PhotodiodeReading)>) -> anyhow::Result<()> {
+        for (k, r) in done {
+            let Some(set) = self.gather.add(k, r) else {
+                continue;
+            };
+            if !self.channels.is_single() {
+                let (h, payload) = self.channels.spectrum(&set);
+                self.spectra
+                    .send_parts(&h, &[&payload], |h| h.t_write_ns = now_ns())?;
+            }
+            let mut r = self.channels.summary(&set);
+            // The integrator stamps its last sample's time; the header's
+            // t_write_ns is when the reading is published.
+            r.t_write_ns = now_ns();
+            self.readings.send(&r)?;
         }
         Ok(())
     }
@@ -137,8 +221,14 @@ impl Sampler {
     /// a message.
     fn publish_blocks(&mut self, blocks: &[SampleBlock]) -> anyhow::Result<()> {
         let n = self.p.block;
+        let n_channels = self.channels.len() as u32;
         for block in blocks {
             let state = block.dm_state.unwrap_or(self.settled_state);
+            let fiber = self
+                .channels
+                .specs
+                .get(block.channel)
+                .map_or(0, |c| c.fiber) as u32;
             for (i, chunk) in block.samples_adu.chunks(n).enumerate() {
                 let h = PhotodiodeBlockHeader {
                     first_seq: self.next_sample_seq,
@@ -147,10 +237,14 @@ impl Sampler {
                     dm_applied_seq: state,
                     t_write_ns: now_ns(),
                     n: chunk.len() as u32,
-                    fiber: 0,
+                    fiber,
+                    channel: block.channel as u32,
+                    n_channels,
                 };
                 self.samples_pub.send(&h, chunk)?;
-                self.next_sample_seq += chunk.len() as u64;
+                if block.channel == 0 {
+                    self.next_sample_seq += chunk.len() as u64;
+                }
             }
         }
         Ok(())
@@ -160,7 +254,12 @@ impl Sampler {
     /// reading can be complete: when its last missing sample is over, on
     /// the sampling grid (not a whole block, nor a sample period, later).
     fn schedule(&mut self) {
-        let missing = self.integ.head_missing() as u64;
+        let missing = self
+            .integ
+            .iter()
+            .map(|i| i.head_missing())
+            .max()
+            .unwrap_or(0) as u64;
         let now = now_ns();
         let block_end = now + self.block_period.as_nanos() as u64;
         self.next = if missing == 0 {
@@ -182,26 +281,29 @@ impl Sampler {
 
     /// Answers the requests that timed out.
     fn expire(&mut self) -> anyhow::Result<()> {
-        for mut r in self.integ.expire(now_ns()) {
-            r.t_write_ns = now_ns();
-            tracing::warn!(
-                req = r.req_seq,
-                n = r.n,
-                "request timed out waiting for DM state {}",
-                r.dm_applied_seq
-            );
-            self.readings.send(&r)?;
+        let now = now_ns();
+        let mut done = Vec::new();
+        for (k, integ) in self.integ.iter_mut().enumerate() {
+            for r in integ.expire(now) {
+                if k == 0 {
+                    tracing::warn!(
+                        req = r.req_seq,
+                        n = r.n,
+                        "request timed out waiting for DM state {}",
+                        r.dm_applied_seq
+                    );
+                }
+                done.push((k, r));
+            }
         }
-        for r in self.trigger.expire(now_ns()) {
+        for r in self.trigger.expire(now) {
             tracing::warn!(
                 req = r.req_seq,
                 "armed request timed out: no DM state with its commands"
             );
-            let mut r = self.integ.unanswered(r, READING_TIMEOUT, now_ns());
-            r.t_write_ns = now_ns();
-            self.readings.send(&r)?;
+            self.unanswered(r, now, &mut done);
         }
-        Ok(())
+        self.answer(done)
     }
 }
 
@@ -225,22 +327,31 @@ impl Daemon for Sampler {
         let blocks = self.device.read_block(self.p.block * 4)?;
         for block in &blocks {
             let state = block.dm_state.unwrap_or(self.settled_state);
-            done.extend(self.integ.samples(
-                state,
-                block.t0_ns,
-                block.dt_ns,
-                &block.samples_adu,
-                self.full_scale_adu,
-            ));
-            self.sample_end = Some(block.t0_ns + block.samples_adu.len() as u64 * block.dt_ns);
+            let (Some(integ), Some(&full_scale)) = (
+                self.integ.get_mut(block.channel),
+                self.full_scale_adu.get(block.channel),
+            ) else {
+                continue;
+            };
+            let k = block.channel;
+            done.extend(
+                integ
+                    .samples(
+                        state,
+                        block.t0_ns,
+                        block.dt_ns,
+                        &block.samples_adu,
+                        full_scale,
+                    )
+                    .into_iter()
+                    .map(|r| (k, r)),
+            );
+            if k == 0 {
+                self.sample_end = Some(block.t0_ns + block.samples_adu.len() as u64 * block.dt_ns);
+            }
         }
         // Readings first: the loop waits for them, not for the blocks.
-        for mut r in done {
-            // The integrator stamps its last sample's time; the header's
-            // t_write_ns is when the reading is published.
-            r.t_write_ns = now_ns();
-            self.readings.send(&r)?;
-        }
+        self.answer(done)?;
         self.publish_blocks(&blocks)?;
         self.schedule();
         self.expire()

@@ -60,7 +60,7 @@ impl Bench {
     fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(Bench, Node)> {
         let cfg = &s.setup.config;
         let band = cfg
-            .band(s.args.band)
+            .band(s.args.band.unwrap_or(cfg.bands.light))
             .map_err(|e| ConfigInvalid(e.to_string()))?;
         let t0 = Instant::now();
         let plant = Plant::new(&cfg.optics, &band, &cfg.plant, s.args.seed)
@@ -102,7 +102,7 @@ impl Bench {
         let (dm_seq, ttm_seq) = (self.dm_seq, self.ttm_seq);
         let t = Instant::now();
         let surface = self.plant.surface(&self.heights);
-        let fiber_power = self.plant.fiber_power_of(&surface, self.tip_tilt);
+        let (fiber_power, per_wavelength) = self.plant.fiber_powers_of(&surface, self.tip_tilt);
         let (camera, size) = if image {
             self.plant.camera_of(&surface, self.tip_tilt)
         } else {
@@ -117,10 +117,12 @@ impl Bench {
             width: size as u32,
             height: size as u32,
             drift_steps: self.drift_steps as u32,
+            n_wavelengths: (per_wavelength.len() / fiber_power.len().max(1)) as u32,
+            reserved: 0,
         };
         let stamp = |h: &mut SimStateHeader| h.t_write_ns = now_ns();
         self.state_pub
-            .send_parts(&h, &[&fiber_power, &camera], stamp)?;
+            .send_parts(&h, &[&fiber_power, &per_wavelength, &camera], stamp)?;
         tracing::debug!(
             dm_seq,
             ttm_seq,

@@ -13,7 +13,7 @@ use efc_bus::schema::{
 };
 use efc_bus::topics::{
     ControlIn, ControlOut, DmApplied, DmControl, DmProbe, EstimatePlan, Frame, Measure, PdReading,
-    Status,
+    PdSpectrum, Status,
 };
 use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
@@ -110,6 +110,10 @@ pub struct BusIo {
     ctrl_in: MsgSubscriber<ControlIn>,
     applied: SliceSubscriber<DmApplied>,
     readings: MsgSubscriber<PdReading>,
+    /// The spectra of a detector of several channels, handed to the model
+    /// (its probe plan) before their readings.
+    spectra: SliceSubscriber<PdSpectrum>,
+    spectrum_store: super::model::Spectra,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     /// The EKF estimator's probe plans.
@@ -124,12 +128,14 @@ pub struct BusIo {
 }
 
 impl BusIo {
-    /// Opens the endpoints on `bus`.
+    /// Opens the endpoints on `bus`; the spectra go to `spectrum_store`
+    /// (the model's).
     pub fn open(
         bus: &Bus,
         monitor: Monitor,
         samples: u32,
         wakeup_latency: Option<u32>,
+        spectrum_store: super::model::Spectra,
     ) -> Result<Self, efc_bus::BusError> {
         Ok(BusIo {
             monitor,
@@ -140,6 +146,8 @@ impl BusIo {
             ctrl_in: bus.msg_subscriber::<ControlIn>()?,
             applied: bus.subscriber::<DmApplied>()?,
             readings: bus.msg_subscriber::<PdReading>()?,
+            spectra: bus.subscriber::<PdSpectrum>()?,
+            spectrum_store,
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
             plans: bus.subscriber::<EstimatePlan>()?,
@@ -162,6 +170,10 @@ impl BusIo {
             self.feed(seq, Event::Applied(*a.header(), a.payload().to_vec()))?;
         }
         while let Some(r) = self.readings.receive()? {
+            // A reading's spectrum was published before it.
+            while let Some(s) = self.spectra.receive()? {
+                self.spectrum_store.put(*s.header(), s.payload().to_vec());
+            }
             self.feed(seq, Event::Reading(r))?;
         }
         while let Some(f) = self.frames.receive()? {

@@ -4,6 +4,10 @@
 //! from its predicted brightest pixel), linearised ahead of the iteration;
 //! or, with `[estimator] kind = "ekf"`, the DM steps of the plan the
 //! estimator chose (the model's unit probe shapes × sign × amplitude).
+//! Behind a detector of several channels (a spectrometer's wavelengths,
+//! several fibers) the plan is the stacked Jacobian's, scaled to every
+//! channel's unprobed intensity from the reading's spectrum, exactly as
+//! the estimator scales it.
 
 use crate::Mode;
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
@@ -23,18 +27,49 @@ pub struct KitModel {
     mode: Mode,
     lin: Ahead<Linearization>,
     estimator_plans: bool,
+    spectra: Spectra,
+}
+
+/// The spectra (`photodiode/spectrum`) the bus adapter took in, by
+/// request, for the model's probe plans; shared by the two (the
+/// sequencer owns the model).
+#[derive(Clone, Default)]
+pub struct Spectra(std::rc::Rc<std::cell::RefCell<std::collections::BTreeMap<u64, Spectrum>>>);
+
+/// One spectrum: its header and payload.
+type Spectrum = (efc_bus::schema::SpectrumHeader, Vec<f64>);
+
+/// Spectra kept, at most (the oldest go first).
+const SPECTRA_KEPT: usize = 64;
+
+impl Spectra {
+    /// Keeps spectrum `h`, `payload` for its request.
+    pub fn put(&self, h: efc_bus::schema::SpectrumHeader, payload: Vec<f64>) {
+        let mut m = self.0.borrow_mut();
+        m.insert(h.req_seq, (h, payload));
+        while m.len() > SPECTRA_KEPT {
+            m.pop_first();
+        }
+    }
+
+    /// The spectrum of request `req_seq`, taken out.
+    fn take(&self, req_seq: u64) -> Option<Spectrum> {
+        self.0.borrow_mut().remove(&req_seq)
+    }
 }
 
 impl KitModel {
     /// Over `kits` (the fiber kit built; the pixel one on first use);
     /// `estimator_plans`: the estimator chooses each iteration's probes
-    /// (the EKF).
-    pub fn new(kits: Kits, estimator_plans: bool) -> Self {
+    /// (the EKF); `spectra`: where the bus adapter leaves the readings'
+    /// spectra.
+    pub fn new(kits: Kits, estimator_plans: bool, spectra: Spectra) -> Self {
         KitModel {
             kits,
             mode: Mode::Fiber,
             lin: Ahead::new(),
             estimator_plans,
+            spectra,
         }
     }
 }
@@ -74,18 +109,6 @@ impl Model for KitModel {
         self.kits.fiber().dark_hole.min_exposure_s()
     }
 
-    fn refuses(&self, mode: Mode) -> Option<String> {
-        let fibers = self.kits.fiber().engine.bench().params().fibers.len();
-        // The photodiode reads the first fiber, a reading is one power.
-        // (The answer fits the control response's 112 bytes.)
-        (mode == Mode::Fiber && fibers > 1).then(|| {
-            format!(
-                "fiber mode senses one fiber over the bus; [[optics.fibers]] has {fibers}: \
-                 several run in process (efcctl simulate)"
-            )
-        })
-    }
-
     fn begin_run(&mut self, mode: Mode) {
         self.mode = mode;
         self.lin = Ahead::new();
@@ -122,9 +145,21 @@ impl Model for KitModel {
                 let next = kit.dark_hole.exposure_for(2.0 * f.max_ni());
                 (plan, t, Some(next))
             }
-            _ => {
+            _ if kit.channels.is_single() => {
                 let i0 = [kit.model_power(reading.mean)];
                 (kit.engine.probe_plan(&l.blocks[0], &i0), Vec::new(), None)
+            }
+            _ => {
+                // Every channel of the reading at once: the stacked
+                // Jacobian, one amplitude from all their intensities.
+                let (h, payload) = self.spectra.take(reading.req_seq).ok_or_else(|| {
+                    format!("no spectrum of reading {} to plan from", reading.req_seq)
+                })?;
+                let i0 = kit
+                    .spectrum_power(&h, &payload)
+                    .map_err(|e| e.to_string())?;
+                let g = efc_wfsc::engine::LoopModel::stacked(l);
+                (kit.engine.probe_plan(&g, &i0), Vec::new(), None)
             }
         };
         let steps = (0..plan.shapes.len())

@@ -131,6 +131,8 @@ pub struct SizingDesc {
     pub estimate_values: usize,
     /// Fibers.
     pub fibers: usize,
+    /// Spectral channels (wavelengths) at most.
+    pub wavelengths: usize,
 }
 
 /// A named value of the schema (a flag bit, an enum's wire number).
@@ -204,7 +206,7 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(MeasureRequest; req_seq, dm_applied_seq, iteration, t_write_ns, exposure_s, role,
             probe_index, probe_sign, samples, devices, mode, after_channel_seq),
         layout!(PhotodiodeBlockHeader; first_seq, t0_ns, dt_ns, dm_applied_seq, t_write_ns, n,
-            fiber),
+            fiber, channel, n_channels),
         layout!(PhotodiodeReading; seq, req_seq, dm_applied_seq, t0_ns, t1_ns, t_write_ns, mean,
             variance, n, fiber, saturated, flags),
         layout!(FrameHeader; frame_seq, req_seq, dm_applied_seq, t_acq_ns, t_write_ns,
@@ -217,12 +219,14 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(SimDmHeader; applied_seq, t_write_ns, n, reserved),
         layout!(SimTtm; applied_seq, t_write_ns, tip, tilt),
         layout!(SimStateHeader; dm_applied_seq, ttm_applied_seq, t_write_ns, compute_s,
-            n_fibers, width, height, drift_steps),
+            n_fibers, width, height, drift_steps, n_wavelengths, reserved),
         layout!(ControlRequest; seq, iterations, command, mode),
         layout!(ControlResponse; request_seq, iteration, state, code, message),
         layout!(SimExpose; dm_applied_seq, t_write_ns),
         layout!(EstimatePlanHeader; seq, iteration, req_seq, dm_applied_seq, t_write_ns, n,
             flags),
+        layout!(SpectrumHeader; seq, req_seq, dm_applied_seq, t0_ns, t1_ns, t_write_ns,
+            n_channels, n_fibers, n, flags),
     ]
 }
 
@@ -293,6 +297,7 @@ pub fn topics(p: &BusParams, s: &Sizing) -> Vec<TopicSchema> {
         message::<DmResponse>(p),
         message::<SimExposeTopic>(p),
         slice::<EstimatePlan>(p, s),
+        slice::<PdSpectrum>(p, s),
     ]
 }
 
@@ -345,6 +350,7 @@ pub fn describe(p: &BusParams, sizing: &Sizing) -> SchemaDescription {
     ));
     constants.push(named("MAX_PLAN_STEPS", MAX_PLAN_STEPS as u64));
     constants.push(named("NAME_LEN", NAME_LEN as u64));
+    constants.push(named("SPECTRUM_FIELDS", SPECTRUM_FIELDS as u64));
     SchemaDescription {
         schema_version: SCHEMA_VERSION,
         schema_attribute: SCHEMA_ATTRIBUTE,
@@ -357,6 +363,7 @@ pub fn describe(p: &BusParams, sizing: &Sizing) -> SchemaDescription {
             photodiode_block: sizing.photodiode_block,
             estimate_values: sizing.estimate_values,
             fibers: sizing.fibers,
+            wavelengths: sizing.wavelengths,
         },
         types: types(),
         topics: topics(p, sizing),
@@ -493,6 +500,7 @@ mod tests {
             photodiode_block: 7,
             estimate_values: 3,
             fibers: 2,
+            wavelengths: 3,
         };
         let d = describe(&BusParams::default(), &s);
         let len = |name| d.topics.iter().find(|t| t.topic == name).map(|t| t.max_len);
@@ -500,7 +508,9 @@ mod tests {
         assert_eq!(len("camera/frame"), Some(100));
         assert_eq!(len("photodiode/samples"), Some(7));
         assert_eq!(len("estimate/field"), Some(15));
-        assert_eq!(len("sim/state"), Some(102));
+        // 2 fibers × (band + 3 wavelengths) + the image.
+        assert_eq!(len("sim/state"), Some(108));
+        assert_eq!(len("photodiode/spectrum"), Some(2 * 3 * 5));
         assert_eq!(len("loop/status"), Some(0));
     }
 
@@ -513,7 +523,7 @@ mod tests {
             .as_array()
             .unwrap()
             .iter()
-            .find(|t| t["name"] == "efc_v3_Heartbeat")
+            .find(|t| t["name"] == "efc_v4_Heartbeat")
             .unwrap();
         assert_eq!(hb["fields"][3]["name"], "name");
         assert_eq!(hb["fields"][3]["type"], "u8");
@@ -523,7 +533,7 @@ mod tests {
         assert_eq!(v["enums"][0][1][3]["value"], 3);
         assert!(
             describe_text(&BusParams::default(), &Sizing::default())
-                .contains("efc_v3_FrameHeader (64 bytes, align 8)")
+                .contains("efc_v4_FrameHeader (64 bytes, align 8)")
         );
     }
 }

@@ -22,8 +22,12 @@ use iceoryx2::prelude::ZeroCopySend;
 /// attribute of every service, so that processes of mismatched builds fail
 /// to connect with [`crate::BusError::SchemaMismatch`]. v3: a
 /// [`Heartbeat`] states the digest of the configuration its daemon runs with
-/// ([`Heartbeat::config_sha256`]).
-pub const SCHEMA_VERSION: u32 = 3;
+/// ([`Heartbeat::config_sha256`]). v4: spectral channels — a reading of
+/// several channels (wavelengths × fibers) on `photodiode/spectrum`
+/// ([`SpectrumHeader`]), the plant's light per channel on `sim/state`
+/// ([`SimStateHeader::n_wavelengths`]), a sample block's channel
+/// ([`PhotodiodeBlockHeader::channel`]).
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -58,7 +62,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_DmChannelHeader")]
+#[type_name("efc_v4_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -95,7 +99,7 @@ pub const CLEAR_WITH_CONTROL: i32 = 2;
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_DmAppliedHeader")]
+#[type_name("efc_v4_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -138,7 +142,7 @@ pub const APPLIED_RAMPING: u32 = 8;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_TtmCommand")]
+#[type_name("efc_v4_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -153,7 +157,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_TtmApplied")]
+#[type_name("efc_v4_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -203,7 +207,7 @@ pub const DEVICE_CAMERA: u32 = 2;
 /// a round trip through the supervisor; its answers carry the state measured.
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_MeasureRequest")]
+#[type_name("efc_v4_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
@@ -273,7 +277,7 @@ impl MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_PhotodiodeBlockHeader")]
+#[type_name("efc_v4_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (samples are numbered from 0).
     pub first_seq: u64,
@@ -287,14 +291,20 @@ pub struct PhotodiodeBlockHeader {
     pub t_write_ns: u64,
     /// Number of samples.
     pub n: u32,
-    /// Fiber (photodiode channel) index.
+    /// Fiber index.
     pub fiber: u32,
+    /// Channel index of a reading of several channels (wavelength index ×
+    /// fibers + fiber, as [`SpectrumHeader`]'s payload); 0 for a photodiode
+    /// of one fiber.
+    pub channel: u32,
+    /// Channels the device reads (1 for a photodiode of one fiber).
+    pub n_channels: u32,
 }
 
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_PhotodiodeReading")]
+#[type_name("efc_v4_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -327,11 +337,50 @@ pub const READING_INCOMPLETE: u32 = 1;
 /// [`PhotodiodeReading::flags`]: the requested DM state was not seen in time.
 pub const READING_TIMEOUT: u32 = 2;
 
+/// Header of `photodiode/spectrum`: a reading of every channel of a
+/// detector that reads several at once — a spectrometer behind the fiber
+/// (one channel per wavelength of the run's band) or photodiodes behind
+/// several fibers — answering one request. It is published just before
+/// the request's `photodiode/reading`, which summarises it (the band's SMF
+/// NI of fiber 0 in that reading's ADU). Payload `[f64]`: per channel, in
+/// channel order (wavelength-major, then fiber: channel = wavelength index
+/// × `n_fibers` + fiber, the order of the estimates' elements),
+/// [`SPECTRUM_FIELDS`] values: band start [m], band end [m], mean [ADU],
+/// sample variance [ADU²], samples at the ADC's full scale.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v4_SpectrumHeader")]
+pub struct SpectrumHeader {
+    /// The sequence number of the `photodiode/reading` it goes with.
+    pub seq: u64,
+    /// The request answered.
+    pub req_seq: u64,
+    /// DM applied state the samples were taken under (settled).
+    pub dm_applied_seq: u64,
+    /// First sample time [ns].
+    pub t0_ns: u64,
+    /// Last sample time [ns].
+    pub t1_ns: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Number of channels (`n_wavelengths` × `n_fibers`).
+    pub n_channels: u32,
+    /// Fibers read.
+    pub n_fibers: u32,
+    /// Samples integrated per channel.
+    pub n: u32,
+    /// Bit set of the channels' flags ([`READING_INCOMPLETE`], [`READING_TIMEOUT`]).
+    pub flags: u32,
+}
+
+/// Values per channel in `photodiode/spectrum`'s payload ([`SpectrumHeader`]).
+pub const SPECTRUM_FIELDS: usize = 5;
+
 /// Header of `camera/frame`; payload `[f32]` pixels [ADU], row-major, row 0 at
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_FrameHeader")]
+#[type_name("efc_v4_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -379,7 +428,7 @@ crate::wire_enum! {
 /// (payload length 5 `n`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_EstimateHeader")]
+#[type_name("efc_v4_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -417,7 +466,7 @@ pub struct EstimateHeader {
 /// amplitude from the covariance after the pair before ([`PLAN_MORE`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_EstimatePlanHeader")]
+#[type_name("efc_v4_EstimatePlanHeader")]
 pub struct EstimatePlanHeader {
     /// Plan sequence number.
     pub seq: u64,
@@ -448,7 +497,7 @@ pub const PLAN_RETRY: u32 = 2;
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_LoopStatus")]
+#[type_name("efc_v4_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -491,7 +540,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_Heartbeat")]
+#[type_name("efc_v4_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -557,7 +606,7 @@ crate::wire_enum! {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_ControlRequest")]
+#[type_name("efc_v4_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -572,7 +621,7 @@ pub struct ControlRequest {
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_ControlResponse")]
+#[type_name("efc_v4_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -617,7 +666,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_SimDmHeader")]
+#[type_name("efc_v4_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -632,7 +681,7 @@ pub struct SimDmHeader {
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_SimTtm")]
+#[type_name("efc_v4_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -650,7 +699,7 @@ pub struct SimTtm {
 /// image).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_SimExpose")]
+#[type_name("efc_v4_SimExpose")]
 pub struct SimExpose {
     /// The DM applied sequence whose image the camera waits for.
     pub dm_applied_seq: u64,
@@ -662,11 +711,14 @@ pub struct SimExpose {
 /// and TTM state, published by efc-plant after each change and, with the
 /// camera image, when a camera asks on `sim/expose`. Payload `[f64]`:
 /// `n_fibers` powers coupled into the fibers relative to P0 (band-weighted,
-/// both polarizations), then `width × height` camera irradiances relative to
-/// the non-coronagraphic PSF peak (row-major, row 0 at the bottom).
+/// both polarizations), then `n_wavelengths × n_fibers` of them per
+/// wavelength of the band (wavelength-major, each relative to that
+/// wavelength's P0: its SMF NI), then `width × height` camera irradiances
+/// relative to the non-coronagraphic PSF peak (row-major, row 0 at the
+/// bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v3_SimStateHeader")]
+#[type_name("efc_v4_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,
@@ -687,4 +739,22 @@ pub struct SimStateHeader {
     /// (`[plant.drift]`, modulo 2³²; 0 without drift): a drifted state is
     /// published again with the same state numbers and a new count.
     pub drift_steps: u32,
+    /// Wavelengths of the plant's band (the per-wavelength powers' blocks).
+    pub n_wavelengths: u32,
+    /// Reserved (0).
+    pub reserved: u32,
+}
+
+impl SimStateHeader {
+    /// Where the per-wavelength fiber powers lie in the payload (after the
+    /// band-weighted ones): `n_wavelengths × n_fibers` values.
+    pub fn per_wavelength_range(&self) -> std::ops::Range<usize> {
+        let nf = self.n_fibers as usize;
+        nf..nf + nf * self.n_wavelengths as usize
+    }
+
+    /// Where the camera image begins in the payload.
+    pub fn camera_offset(&self) -> usize {
+        self.per_wavelength_range().end
+    }
 }

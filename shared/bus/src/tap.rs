@@ -181,6 +181,7 @@ macro_rules! for_each_topic {
             $msg!(DmResponse),
             $msg!(SimExposeTopic),
             $slice!(EstimatePlan),
+            $slice!(PdSpectrum),
         ]
     };
 }

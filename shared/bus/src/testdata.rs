@@ -59,7 +59,8 @@ pub fn max_len(id: u16, sizing: &Sizing) -> usize {
         PdSamples,
         Frame,
         Estimate,
-        EstimatePlan
+        EstimatePlan,
+        PdSpectrum
     );
     0
 }

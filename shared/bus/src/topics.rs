@@ -22,6 +22,7 @@
 //! | `measure/request` | 2 | 8 | 32 | 0 | ≤ 2·3+2 requests per iteration |
 //! | `photodiode/samples` | 2 | 4 | 256 | 0 | blocks at ≤ 100 Hz: 2.5 s of slack for the recorder |
 //! | `photodiode/reading` | 2 | 8 | 64 | 0 | one per request |
+//! | `photodiode/spectrum` | 2 | 8 | 64 | 0 | one per request of a detector of several channels (a spectrometer, several fibers) |
 //! | `camera/frame` | 2 | 6 | 8 | 0 | frames are large (pool = subs·buffer frames); one per request |
 //! | `estimate/field` | 2 | 6 | 16 | 1 | one per iteration |
 //! | `loop/status` | 2 | 8 | 64 | 1 | one per iteration; history 1 for `efcctl status` |
@@ -62,10 +63,14 @@ pub struct Sizing {
     pub estimate_values: usize,
     /// Fibers of the bench.
     pub fibers: usize,
+    /// Spectral channels at most: wavelengths of the broad band (a
+    /// spectrometer's channels, the plant's per-wavelength powers).
+    pub wavelengths: usize,
 }
 
 impl Default for Sizing {
-    /// HCST-T: 12×12 DM, 256×256 camera at most, 1000-sample blocks, 4096 values, 1 fiber.
+    /// HCST-T: 12×12 DM, 256×256 camera at most, 1000-sample blocks, 4096
+    /// values, 1 fiber, 5 wavelengths.
     fn default() -> Self {
         Sizing {
             actuators: 144,
@@ -73,6 +78,7 @@ impl Default for Sizing {
             photodiode_block: 1000,
             estimate_values: 4096,
             fibers: 1,
+            wavelengths: 5,
         }
     }
 }
@@ -202,6 +208,18 @@ topic!(
     /// `estimate/plan`: the EKF estimator's probe plan of an iteration.
     EstimatePlan, "estimate/plan", 23, qos(2, 6, 16, 0));
 
+topic!(
+    /// `photodiode/spectrum`: a reading of every channel (wavelengths × fibers).
+    PdSpectrum, "photodiode/spectrum", 24, qos(2, 8, 64, 0));
+
+impl SliceTopic for PdSpectrum {
+    type Header = SpectrumHeader;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        SPECTRUM_FIELDS * s.fibers.max(1) * s.wavelengths.max(1)
+    }
+}
+
 impl MsgTopic for SimExposeTopic {
     type Msg = SimExpose;
 }
@@ -233,7 +251,7 @@ impl SliceTopic for SimState {
     type Header = SimStateHeader;
     type Elem = f64;
     fn max_len(s: &Sizing) -> usize {
-        s.fibers + s.frame_pixels
+        s.fibers * (1 + s.wavelengths.max(1)) + s.frame_pixels
     }
 }
 
@@ -382,5 +400,6 @@ pub fn all_topics() -> Vec<TopicDesc> {
         msg_desc::<DmResponse>(),
         msg_desc::<SimExposeTopic>(),
         slice_desc::<EstimatePlan>(),
+        slice_desc::<PdSpectrum>(),
     ]
 }

@@ -39,8 +39,8 @@ fn message_layouts_are_fixed() {
     layout!(MeasureRequest, 96, 8; req_seq = 0, dm_applied_seq = 8, iteration = 16,
         t_write_ns = 24, exposure_s = 32, role = 40, probe_index = 44, probe_sign = 48,
         samples = 52, devices = 56, mode = 60, after_channel_seq = 64);
-    layout!(PhotodiodeBlockHeader, 48, 8; first_seq = 0, t0_ns = 8, dt_ns = 16,
-        dm_applied_seq = 24, t_write_ns = 32, n = 40, fiber = 44);
+    layout!(PhotodiodeBlockHeader, 56, 8; first_seq = 0, t0_ns = 8, dt_ns = 16,
+        dm_applied_seq = 24, t_write_ns = 32, n = 40, fiber = 44, channel = 48, n_channels = 52);
     layout!(PhotodiodeReading, 80, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,
         t1_ns = 32, t_write_ns = 40, mean = 48, variance = 56, n = 64, fiber = 68,
         saturated = 72, flags = 76);
@@ -59,8 +59,11 @@ fn message_layouts_are_fixed() {
     layout!(SimDmHeader, 24, 8; applied_seq = 0, t_write_ns = 8, n = 16, reserved = 20);
     layout!(SimTtm, 32, 8; applied_seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
     layout!(SimExpose, 16, 8; dm_applied_seq = 0, t_write_ns = 8);
-    layout!(SimStateHeader, 48, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
-        compute_s = 24, n_fibers = 32, width = 36, height = 40, drift_steps = 44);
+    layout!(SimStateHeader, 56, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
+        compute_s = 24, n_fibers = 32, width = 36, height = 40, drift_steps = 44,
+        n_wavelengths = 48, reserved = 52);
+    layout!(SpectrumHeader, 64, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,
+        t1_ns = 32, t_write_ns = 40, n_channels = 48, n_fibers = 52, n = 56, flags = 60);
     layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
     layout!(ControlResponse, 136, 8; request_seq = 0, iteration = 8, state = 16, code = 20,
         message = 24);
@@ -69,7 +72,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 23);
+    assert_eq!(t.len(), 24);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -78,7 +81,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 23, "unique names");
+    assert_eq!(names.len(), 24, "unique names");
 }
 
 #[test]

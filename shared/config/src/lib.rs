@@ -51,6 +51,16 @@ pub struct Bands {
     pub mono: BandParams,
     /// The broadband case.
     pub broad: BandParams,
+    /// The light the simulated bench (efc-plant) shines over the bus:
+    /// `"mono"` (default) or `"broad"`. A spectrometer behind the fiber
+    /// (`[photodiode] backend = "sim-spectrometer"`) resolves the broad
+    /// band, so a broadband run over the bus sets `light = "broad"`.
+    #[serde(default = "mono_light")]
+    pub light: BandKind,
+}
+
+fn mono_light() -> BandKind {
+    BandKind::Mono
 }
 
 /// Which band to use.
@@ -266,6 +276,49 @@ impl ConfigError {
         match self {
             ConfigError::Io { .. } => "<document>",
             ConfigError::Parse { key, .. } | ConfigError::Invalid { key, .. } => key,
+        }
+    }
+}
+
+/// The configuration at `path` as a TOML table for a derived copy written
+/// elsewhere (e.g. a run directory): every relative path it names (a key
+/// `file` or ending in `_file`) made absolute against `path`'s directory,
+/// so that the copy names the same files.
+pub fn derived_table(path: &Path) -> Result<toml::Table, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    let mut t: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+        path: path.display().to_string(),
+        key: locate_key(&text, &e),
+        reason: e.message().to_string() + &location(&text, &e),
+    })?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+    absolutize(&mut t, &dir);
+    Ok(t)
+}
+
+/// Makes every relative path under a key `file` or `*_file` in `t` absolute
+/// against `dir` (recursively, in tables and arrays of tables).
+fn absolutize(t: &mut toml::Table, dir: &Path) {
+    for (k, v) in t.iter_mut() {
+        match v {
+            toml::Value::String(s)
+                if (k == "file" || k.ends_with("_file")) && Path::new(s.as_str()).is_relative() =>
+            {
+                *s = dir.join(s.as_str()).display().to_string();
+            }
+            toml::Value::Table(sub) => absolutize(sub, dir),
+            toml::Value::Array(items) => {
+                for item in items {
+                    if let toml::Value::Table(sub) = item {
+                        absolutize(sub, dir);
+                    }
+                }
+            }
+            _ => {}
         }
     }
 }
@@ -535,6 +588,7 @@ impl Config {
             photodiode_block: self.photodiode.block,
             estimate_values: (px * n_wl).max(self.optics.fibers.len() * n_wl),
             fibers: self.optics.fibers.len(),
+            wavelengths: n_wl,
         }
     }
 

@@ -453,7 +453,8 @@ fn every_device_backend_defaults_to_the_simulation_and_is_checked() {
     )
     .unwrap();
     assert_eq!(named.dm, cfg.dm);
-    // An unknown driver is refused under its key, with the known ones.
+    // An unknown driver is refused under its key, with the known ones
+    // (the photodiode's: sim, sim-spectrometer).
     for (section, key, device) in [
         ("dm", "backend", "DM"),
         ("dm", "ttm_backend", "tip-tilt mirror"),
@@ -463,7 +464,7 @@ fn every_device_backend_defaults_to_the_simulation_and_is_checked() {
         rejects(
             &format!("{t}\n[{section}]\n{key} = \"bmc\"\n"),
             &format!("{section}.{key}"),
-            &format!("`bmc` is no {device} backend of efc (one of sim)"),
+            &format!("`bmc` is no {device} backend of efc (one of sim"),
         );
     }
     rejects(

@@ -6,7 +6,7 @@
 //! new name in the section's list ([`DM_BACKENDS`], …), which efc-config
 //! checks, so a name that reaches here is known.
 
-use crate::detectors::{CameraModel, PhotodiodeModel};
+use crate::detectors::CameraModel;
 use crate::devices::*;
 use crate::sim::{SimCamera, SimDeformableMirror, SimPhotodiode, SimTipTilt};
 use efc_bus::Bus;
@@ -78,21 +78,23 @@ pub fn open_camera(
     }
 }
 
-/// The photodiode of `[photodiode] backend` behind fiber `fiber`, clocked
-/// as `[photodiode] sampling`; the simulated one makes its samples with
-/// `model`, its noise seeded by `seed`, and sees a DM state's light once
-/// the DM has settled (`dm_settle` after the plant's light changed).
+/// The photodiode of `[photodiode] backend` reading `channels` (one per
+/// fiber for a photodiode, one per wavelength and fiber for a
+/// spectrometer: [`crate::devices::PdChannel`]), clocked as `[photodiode]
+/// sampling`; the simulated one makes its samples with each channel's
+/// model, channel k's noise seeded by `seed` + k, and sees a DM state's
+/// light once the DM has settled (`dm_settle` after the plant's light
+/// changed).
 pub fn open_photodiode(
     p: &PhotodiodeParams,
-    fiber: usize,
-    model: PhotodiodeModel,
+    channels: Vec<PdChannel>,
     seed: u64,
     dm_settle: Duration,
     bench: &Bus,
 ) -> Result<Box<dyn Photodiode>, HwError> {
     match p.backend.as_str() {
-        SIM_BACKEND => Ok(Box::new(
-            SimPhotodiode::new(bench, fiber, p.rate_hz, model, seed)?
+        SIM_BACKEND | SIM_SPECTROMETER_BACKEND => Ok(Box::new(
+            SimPhotodiode::of_channels(bench, channels, p.rate_hz, seed)?
                 .with_sampling(p.sampling)
                 .with_settle(dm_settle),
         )),

@@ -230,12 +230,35 @@ pub struct SampleBlock {
     /// (simulation: blocks never span a state change); `None` for real
     /// hardware, whose samples the sampler attributes by time.
     pub dm_state: Option<u64>,
+    /// The channel the samples are of (0 for a photodiode of one fiber;
+    /// see [`Photodiode::channels`]).
+    pub channel: usize,
 }
 
-/// The photodiode behind a fiber, read by an ADC.
+/// What one channel of a photodiode device senses: the light of fiber
+/// `fiber`, band-integrated (`wavelength` None: a photodiode) or at one
+/// wavelength of the band (a spectrometer's channel), with the detector
+/// `model`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PdChannel {
+    /// The fiber (index in `[[optics.fibers]]`).
+    pub fiber: usize,
+    /// The wavelength's index in the plant's band, or None: all of it.
+    pub wavelength: Option<usize>,
+    /// The channel's detector (its share of the photons, noise, ADC).
+    pub model: crate::detectors::PhotodiodeModel,
+}
+
+/// The photodiode behind a fiber, read by an ADC; or a detector of several
+/// channels read at once (photodiodes behind several fibers, or a
+/// spectrometer's channels), whose blocks say their channel.
 pub trait Photodiode {
     /// Sample rate [Hz].
     fn rate_hz(&self) -> f64;
+    /// Channels read (each block says its own, `0..channels`).
+    fn channels(&self) -> usize {
+        1
+    }
     /// The samples taken since the last call (at most `max` of them; blocks
     /// end at DM state changes when the device knows them).
     fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError>;

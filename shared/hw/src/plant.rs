@@ -194,21 +194,49 @@ impl Plant {
     /// [`Plant::fiber_power`] of the truth's DM surface `surface` [m] (from
     /// [`Plant::surface`]).
     pub fn fiber_power_of(&self, surface: &DMatrix<f64>, tip_tilt: [f64; 2]) -> Vec<f64> {
+        self.fiber_powers_of(surface, tip_tilt).0
+    }
+
+    /// The fiber powers of [`Plant::fiber_power_of`] (band-weighted, per
+    /// fiber) and per wavelength of the band: `n_wavelengths × n_fibers`
+    /// SMF NI (each relative to its wavelength's P0, both polarizations),
+    /// wavelength-major — what a spectrometer behind each fiber sees
+    /// before its throughput.
+    pub fn fiber_powers_of(
+        &self,
+        surface: &DMatrix<f64>,
+        tip_tilt: [f64; 2],
+    ) -> (Vec<f64>, Vec<f64>) {
         let n_fibers = self.truth.channels()[0].lyot_modes.len();
+        let n_wl = self.truth.channels().len();
         let mut fiber_power = vec![0.0; n_fibers];
+        let mut per_wavelength = vec![0.0; n_fibers * n_wl];
         let eta = self.opposite.as_ref().map_or(0.0, |o| o.1);
-        for (ch, x) in self
+        for (c, (ch, x)) in self
             .truth
             .channels()
             .iter()
             .zip(self.floor.values(surface, tip_tilt))
+            .enumerate()
         {
             for (k, x) in x.iter().enumerate() {
                 let share = if k < n_fibers { 1.0 - eta } else { eta };
+                let ni = share * x.norm_sqr() / ch.p0;
                 fiber_power[k % n_fibers] += ch.weight * share * x.norm_sqr() / ch.p0;
+                per_wavelength[c * n_fibers + k % n_fibers] += ni;
             }
         }
-        fiber_power
+        (fiber_power, per_wavelength)
+    }
+
+    /// The band's wavelengths [m] and weights (Σ = 1), in the order of
+    /// [`Plant::fiber_powers_of`]'s per-wavelength blocks.
+    pub fn band(&self) -> (Vec<f64>, Vec<f64>) {
+        self.truth
+            .channels()
+            .iter()
+            .map(|ch| (ch.wavelength_m, ch.weight))
+            .unzip()
     }
 
     /// [`Plant::fiber_power`] by propagating the pupil field through the

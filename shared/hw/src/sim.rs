@@ -23,18 +23,25 @@ use std::time::{Duration, Instant};
 pub struct StateView {
     /// The plant's header.
     pub header: SimStateHeader,
-    /// Fiber powers relative to P0.
+    /// Fiber powers relative to P0 (band-weighted).
     pub fiber_power: Vec<f64>,
+    /// Fiber powers per wavelength of the band, wavelength-major, each
+    /// relative to its wavelength's P0.
+    pub per_wavelength: Vec<f64>,
     /// Camera irradiance relative to the peak (row-major).
     pub camera: Vec<f64>,
 }
 
 fn view(h: &SimStateHeader, payload: &[f64]) -> StateView {
-    let nf = (h.n_fibers as usize).min(payload.len());
+    let n = payload.len();
+    let nf = (h.n_fibers as usize).min(n);
+    let pw = h.per_wavelength_range();
+    let (a, b) = (pw.start.min(n), pw.end.min(n));
     StateView {
         header: *h,
         fiber_power: payload[..nf].to_vec(),
-        camera: payload[nf..].to_vec(),
+        per_wavelength: payload[a..b].to_vec(),
+        camera: payload[h.camera_offset().min(n)..].to_vec(),
     }
 }
 
@@ -517,6 +524,7 @@ impl SampleClock {
                     dt_ns: dt,
                     samples_adu: vec![v],
                     dm_state: Some(seq),
+                    channel: 0,
                 }),
             }
             self.next_t_ns += dt;
@@ -530,22 +538,30 @@ impl SampleClock {
     }
 }
 
-/// The simulated photodiode behind fiber `fiber`, sampled in real time.
-/// A DM state's light reaches it once the DM has settled, `settle` after
-/// the plant published it: as on a bench, the samples taken while the DM
-/// settles belong to the state before.
+/// The simulated photodiode behind fiber `fiber`, sampled in real time;
+/// or, with several [`PdChannel`]s, the detector of several channels read
+/// at once on one sample clock (photodiodes behind several fibers, a
+/// spectrometer's channels), each with its own noise. A DM state's light
+/// reaches it once the DM has settled, `settle` after the plant published
+/// it: as on a bench, the samples taken while the DM settles belong to the
+/// state before.
 pub struct SimPhotodiode {
     state: SliceSubscriber<SimState>,
-    clock: SampleClock,
-    model: PhotodiodeModel,
-    rng: SeededRng,
+    channels: Vec<SimChannel>,
     rate_hz: f64,
-    fiber: usize,
+}
+
+/// One channel of a [`SimPhotodiode`]: what it senses, its clock (every
+/// channel's runs from the same start on the same period) and its noise.
+struct SimChannel {
+    spec: PdChannel,
+    clock: SampleClock,
+    rng: SeededRng,
 }
 
 impl SimPhotodiode {
-    /// A photodiode at `rate_hz` on `bus` with `model`; `seed` seeds its
-    /// noise. Its ADC runs free ([`Sampling::FreeRunning`]).
+    /// A photodiode at `rate_hz` on `bus` behind `fiber` with `model`;
+    /// `seed` seeds its noise. Its ADC runs free ([`Sampling::FreeRunning`]).
     pub fn new(
         bus: &Bus,
         fiber: usize,
@@ -553,34 +569,84 @@ impl SimPhotodiode {
         model: PhotodiodeModel,
         seed: u64,
     ) -> Result<Self, HwError> {
+        let one = PdChannel {
+            fiber,
+            wavelength: None,
+            model,
+        };
+        Self::of_channels(bus, vec![one], rate_hz, seed)
+    }
+
+    /// A detector of `channels` read at once at `rate_hz` on `bus`; channel
+    /// k's noise is seeded by `seed` + k (channel 0's as [`Self::new`]'s).
+    pub fn of_channels(
+        bus: &Bus,
+        channels: Vec<PdChannel>,
+        rate_hz: f64,
+        seed: u64,
+    ) -> Result<Self, HwError> {
         let dt = (1e9 / rate_hz).round().max(1.0) as u64;
+        let start = now_ns();
         Ok(SimPhotodiode {
             state: bus.subscriber::<SimState>()?,
-            clock: SampleClock::new(now_ns(), dt, Sampling::FreeRunning),
-            model,
-            rng: SeededRng::new(seed),
+            channels: (channels.into_iter().enumerate())
+                .map(|(k, spec)| SimChannel {
+                    spec,
+                    clock: SampleClock::new(start, dt, Sampling::FreeRunning),
+                    rng: SeededRng::new(seed.wrapping_add(k as u64)),
+                })
+                .collect(),
             rate_hz,
-            fiber,
         })
     }
 
     /// The same photodiode behind a DM that settles in `settle` after each
     /// write (`[dm] settle_ms`; none by default).
     pub fn with_settle(mut self, settle: Duration) -> Self {
-        self.clock.settle_ns = u64::try_from(settle.as_nanos()).unwrap_or(u64::MAX);
+        for c in &mut self.channels {
+            c.clock.settle_ns = u64::try_from(settle.as_nanos()).unwrap_or(u64::MAX);
+        }
         self
     }
 
     /// The same photodiode with its ADC clocked by `sampling`.
     pub fn with_sampling(mut self, sampling: Sampling) -> Self {
-        self.clock.sampling = sampling;
+        for c in &mut self.channels {
+            c.clock.sampling = sampling;
+        }
         self
     }
 
-    /// The detector model.
+    /// The detector model (of channel 0).
     pub fn model(&self) -> &PhotodiodeModel {
-        &self.model
+        &self.channels[0].spec.model
     }
+}
+
+/// Channel `spec`'s light in a `sim/state` payload `p` of header `h`
+/// [relative to P0], or why the plant's light has none for it.
+fn channel_power(spec: &PdChannel, h: &SimStateHeader, p: &[f64]) -> Result<f64, String> {
+    let nf = h.n_fibers as usize;
+    if spec.fiber >= nf.max(1) {
+        return Err(format!(
+            "the plant's light has {nf} fibers, this detector reads fiber {}",
+            spec.fiber
+        ));
+    }
+    let at = match spec.wavelength {
+        None => spec.fiber,
+        Some(w) if w < h.n_wavelengths as usize => {
+            h.per_wavelength_range().start + w * nf + spec.fiber
+        }
+        Some(w) => {
+            return Err(format!(
+                "the plant's light has {} wavelengths, this spectrometer's channel reads \
+                 wavelength {w} (run the plant in the spectrometer's band, `--band broad`)",
+                h.n_wavelengths
+            ));
+        }
+    };
+    Ok(p.get(at).copied().unwrap_or(0.0))
 }
 
 impl Photodiode for SimPhotodiode {
@@ -588,17 +654,37 @@ impl Photodiode for SimPhotodiode {
         self.rate_hz
     }
 
+    fn channels(&self) -> usize {
+        self.channels.len()
+    }
+
     fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError> {
         while let Some(s) = self.state.receive()? {
             let h = s.header();
-            let p = s.payload().get(self.fiber).copied().unwrap_or(0.0);
-            self.clock.push(h.t_write_ns, h.dm_applied_seq, p);
+            for c in &mut self.channels {
+                let p =
+                    channel_power(&c.spec, h, s.payload()).map_err(|reason| HwError::Invalid {
+                        device: "photodiode",
+                        reason,
+                    })?;
+                c.clock.push(h.t_write_ns, h.dm_applied_seq, p);
+            }
         }
-        let (model, rng) = (&self.model, &mut self.rng);
-        Ok(self.clock.take(now_ns(), max, |p| {
-            let mut saturated = false;
-            model.sample(rng, p, &mut saturated)
-        }))
+        let now = now_ns();
+        let mut out = Vec::new();
+        for (k, c) in self.channels.iter_mut().enumerate() {
+            let (model, rng) = (&c.spec.model, &mut c.rng);
+            out.extend(
+                c.clock
+                    .take(now, max, |p| {
+                        let mut saturated = false;
+                        model.sample(rng, p, &mut saturated)
+                    })
+                    .into_iter()
+                    .map(|b| SampleBlock { channel: k, ..b }),
+            );
+        }
+        Ok(out)
     }
 }
 

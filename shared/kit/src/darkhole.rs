@@ -264,9 +264,11 @@ mod tests {
     /// The kit parameters of `cfg`.
     fn params(cfg: &efc_config::Config) -> crate::KitParams {
         let band = cfg.band(efc_config::BandKind::Mono).expect("band");
+        let broad = cfg.band(efc_config::BandKind::Broad).expect("band");
         crate::KitParams::new(
             &cfg.optics,
             band,
+            broad,
             &cfg.control,
             &cfg.plant,
             &cfg.photodiode,

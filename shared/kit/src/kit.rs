@@ -11,14 +11,21 @@ use efc_wfsc::noise::{CameraNoise, PhotodiodeNoise};
 use efc_wfsc::plant::PlantParams;
 use efc_wfsc::sim::{ControlParams, Mode};
 
-/// What a kit is built from: the model's optics, its (monochromatic) band,
-/// the control settings and the detectors' calibration.
+/// What a kit is built from: the model's optics, its bands, the control
+/// settings and the detectors' calibration.
 #[derive(Clone, Debug)]
 pub struct KitParams {
     /// The model bench (`[optics]`).
     pub optics: BenchParams,
-    /// The band the model spans (the mono band: one spectral channel).
+    /// The band the pixel model spans (the mono band: one camera image).
     pub band: Band,
+    /// The band the fiber model spans: one control channel per wavelength
+    /// the fiber detector resolves (`[bands] broad` behind a spectrometer,
+    /// else the mono band).
+    pub fiber_band: Band,
+    /// The fiber detector's channels (wavelengths × fibers) and their
+    /// calibrations.
+    pub channels: crate::Channels,
     /// The control settings (`[control]`): probes, regularisation, the dark
     /// hole's radius [λ0/D], the relinearisation period.
     pub control: ControlParams,
@@ -33,20 +40,36 @@ pub struct KitParams {
 }
 
 impl KitParams {
-    /// The kit parameters of a bench: its model optics, the band the model
-    /// spans, the control settings, the plant's detector calibrations and
-    /// the photodiode's and camera's settings.
+    /// The kit parameters of a bench: its model optics, the mono band and
+    /// `broad` (`[bands]`: a spectrometer's channels), the control
+    /// settings, the plant's detector calibrations and the photodiode's and
+    /// camera's settings.
     pub fn new(
         optics: &BenchParams,
         band: Band,
+        broad: Band,
         control: &ControlParams,
         plant: &PlantParams,
         photodiode: &PhotodiodeParams,
         camera: &CameraParams,
     ) -> KitParams {
+        let channels = crate::Channels::new(
+            photodiode,
+            plant.photodiode.as_ref(),
+            optics.fibers.len(),
+            &band,
+            &broad,
+        );
+        let fiber_band = if efc_hw::devices::is_spectrometer(&photodiode.backend) {
+            broad
+        } else {
+            band.clone()
+        };
         KitParams {
             optics: optics.clone(),
             band,
+            fiber_band,
+            channels,
             control: control.clone(),
             photodiode: plant.photodiode.clone(),
             samples_per_reading: photodiode.samples_per_reading,
@@ -71,14 +94,24 @@ pub struct LoopKit {
     pub dark_hole: DarkHole,
     /// Relinearise every this many iterations.
     pub relinearize_every: usize,
+    /// The fiber detector's channels (their calibrations: ADU → SMF NI).
+    pub channels: crate::Channels,
     mode: Mode,
 }
 
 impl LoopKit {
-    /// Builds the model of `mode` over the mono band (one spectral channel:
-    /// the photodiode sees one band-integrated power, the camera one image).
+    /// Builds the model of `mode`: in fiber mode over the band the fiber
+    /// detector resolves (`KitParams::fiber_band`: the mono band for a
+    /// photodiode, which sees one band-integrated power; every wavelength
+    /// of a spectrometer), in pixel mode over the mono band (the camera
+    /// takes one image).
     pub fn new(p: &KitParams, mode: Mode) -> Result<LoopKit, KitError> {
-        let engine = efc_wfsc::engine::LoopModel::new(&p.optics, &p.band, &p.control, mode)
+        let band = if mode == Mode::Fiber {
+            &p.fiber_band
+        } else {
+            &p.band
+        };
+        let engine = efc_wfsc::engine::LoopModel::new(&p.optics, band, &p.control, mode)
             .map_err(|e| KitError::Model(e.to_string()))?;
         let dark_hole = DarkHole::of(engine.bench(), p);
         if mode == Mode::Pixel {
@@ -112,6 +145,7 @@ impl LoopKit {
             ),
             dark_hole,
             relinearize_every: p.control.relinearize_every.max(1),
+            channels: p.channels.clone(),
             mode,
         })
     }
@@ -130,6 +164,32 @@ impl LoopKit {
     /// what the fiber-mode pairwise estimator takes.
     pub fn model_power(&self, mean_adu: f64) -> f64 {
         self.ni(mean_adu) * self.engine.norm(0)
+    }
+
+    /// The values of a `photodiode/spectrum` payload (checked against the
+    /// channels: [`crate::Channels::check`]) in the model's power units:
+    /// channel k's NI (its own calibration) × the P0 of its wavelength's
+    /// control channel, in channel order — the rows of the stacked
+    /// Jacobian ([`efc_wfsc::engine::LoopModel::stacked`]).
+    pub fn spectrum_power(
+        &self,
+        h: &efc_bus::schema::SpectrumHeader,
+        payload: &[f64],
+    ) -> Result<Vec<f64>, KitError> {
+        let ch = &self.channels;
+        ch.check(h, payload).map_err(KitError::Model)?;
+        let n_control = self.engine.bench().channels().len();
+        if ch.n_wavelengths != n_control {
+            return Err(KitError::Model(format!(
+                "the detector resolves {} wavelengths, the model {n_control}",
+                ch.n_wavelengths
+            )));
+        }
+        Ok(payload
+            .chunks(efc_bus::schema::SPECTRUM_FIELDS)
+            .enumerate()
+            .map(|(k, c)| ch.ni(k, c[2]) * self.engine.norm(k / ch.n_fibers))
+            .collect())
     }
 
     /// The variance [model power²] of photodiode reading `r` whose mean is

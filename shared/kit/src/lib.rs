@@ -9,11 +9,13 @@
 //! configuration; efc-config's `Config` gives them (`efc_daemon::kit_params`).
 
 pub mod ahead;
+pub mod channels;
 pub mod darkhole;
 pub mod ekf;
 mod filter;
 mod kit;
 
+pub use channels::Channels;
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};
 pub use kit::{KitParams, Kits, LoopKit};
 

@@ -34,6 +34,10 @@ pub struct Row {
     pub t_s: f64,
     /// DM states measured in the run up to this iteration's report.
     pub dm_states: u64,
+    /// Behind a detector of several channels, each channel's SMF NI (NaN:
+    /// no spectrum seen), in the order of [`Csv`]'s channel columns; empty
+    /// behind a photodiode of one fiber.
+    pub channels: Vec<f64>,
 }
 
 impl Row {
@@ -49,13 +53,14 @@ impl Row {
             dm_pv_m: s.dm_pv_m,
             t_s,
             dm_states: u64::from(s.dm_states),
+            channels: Vec::new(),
         }
     }
 
     /// Its line of `iterations.csv` (heights in nm), with its newline.
     pub fn csv_line(&self) -> String {
-        format!(
-            "{},{:e},{:e},{},{},{},{}\n",
+        let mut line = format!(
+            "{},{:e},{:e},{},{},{},{}",
             self.iteration,
             self.ni_smf,
             self.ni_camera,
@@ -63,15 +68,21 @@ impl Row {
             self.dm_pv_m * 1e9,
             self.t_s,
             self.dm_states
-        )
+        );
+        for v in &self.channels {
+            line.push_str(&format!(",{v:e}"));
+        }
+        line.push('\n');
+        line
     }
 
     /// Its JSON object (`efcctl run --json`): the columns of
     /// `iterations.csv` by name, heights in nm, a NaN (no value) as
-    /// `null`; no newline.
-    pub fn json_line(&self) -> String {
+    /// `null`; the channels' under their column names `columns` (those of
+    /// [`crate::spectral::ChannelReport::columns`]); no newline.
+    pub fn json_line(&self, columns: &[String]) -> String {
         // serde_json writes a non-finite number as `null`.
-        serde_json::json!({
+        let mut j = serde_json::json!({
             "iteration": self.iteration,
             "smf_ni": self.ni_smf,
             "camera_ni": self.ni_camera,
@@ -79,8 +90,11 @@ impl Row {
             "dm_pv_nm": self.dm_pv_m * 1e9,
             "t_s": self.t_s,
             "dm_states": self.dm_states,
-        })
-        .to_string()
+        });
+        for (name, v) in columns.iter().zip(&self.channels) {
+            j[name] = serde_json::json!(v);
+        }
+        j.to_string()
     }
 }
 
@@ -118,16 +132,23 @@ pub struct Csv {
 }
 
 impl Csv {
-    /// Creates the file at `path` with its header.
-    pub fn create(path: PathBuf) -> Result<Csv, RunsError> {
+    /// Creates the file at `path` with its header: [`CSV_HEADER`]'s
+    /// columns, then `channels` (one per channel of a detector of several).
+    pub fn create(path: PathBuf, channels: &[String]) -> Result<Csv, RunsError> {
         let mut file = std::fs::File::create(&path)
             .map_err(RunsError::io(format!("creating {}", path.display())))?;
-        file.write_all(CSV_HEADER.as_bytes())
+        let mut header = CSV_HEADER.trim_end().to_string();
+        for c in channels {
+            header.push(',');
+            header.push_str(c);
+        }
+        header.push('\n');
+        file.write_all(header.as_bytes())
             .map_err(RunsError::io(format!("writing {}", path.display())))?;
         Ok(Csv {
             file,
             path,
-            len: CSV_HEADER.len() as u64,
+            len: header.len() as u64,
         })
     }
 
@@ -169,6 +190,12 @@ pub struct Follow {
     pub last_dm: Option<Vec<f64>>,
     /// The telemetry so far.
     pub rows: Vec<Row>,
+    /// Behind a detector of several channels: the channels, and each
+    /// iteration's SMF NI per channel.
+    pub spectral: Option<(
+        crate::spectral::ChannelReport,
+        crate::spectral::SpectraByIteration,
+    )>,
 }
 
 impl Follow {
@@ -188,6 +215,24 @@ impl Follow {
         }
         while let Some(s) = applied.receive()? {
             self.last_dm = Some(s.payload().to_vec());
+        }
+        Ok(())
+    }
+
+    /// Takes in the spectra of a detector of several channels (after the
+    /// requests they answer, [`Self::take`]).
+    pub fn take_spectra(
+        &mut self,
+        spectra: &SliceSubscriber<efc_bus::topics::PdSpectrum>,
+    ) -> Result<(), BusError> {
+        while let Some(s) = spectra.receive()? {
+            let Some((report, by_it)) = self.spectral.as_mut() else {
+                continue;
+            };
+            let h = *s.header();
+            if let Some(&(it, role)) = self.roles.get(&h.req_seq) {
+                by_it.take(report, it, role, &h, s.payload());
+            }
         }
         Ok(())
     }
@@ -258,7 +303,18 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
             "{}: {mode} EFC over the bus, {} estimator",
             cfg.bench.name, cfg.estimator.kind
         );
-        attempt(products::NI_PLOT, products::ni_plot(dir, &title, &series));
+        let mut with_channels = series.clone();
+        if let Some((report, _)) = &f.spectral {
+            with_channels.extend(crate::spectral::channel_series(report, rows));
+            attempt(
+                crate::spectral::SPECTRUM_PLOT,
+                crate::spectral::spectrum_plot(dir, &title, report, rows),
+            );
+        }
+        attempt(
+            products::NI_PLOT,
+            products::ni_plot(dir, &title, &with_channels),
+        );
         // The same NI against what it cost: DM states measured, and time.
         let smf = |x: Vec<f64>| Series {
             x,
@@ -452,10 +508,29 @@ mod tests {
         assert!(progress_line(&s, 0.5).contains("SMF NI invalid"));
         let dir = std::env::temp_dir().join(format!("efc-csv-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let mut csv = Csv::create(dir.join("iterations.csv")).unwrap();
+        let mut csv = Csv::create(dir.join("iterations.csv"), &[]).unwrap();
         csv.append(&r).unwrap();
         let text = std::fs::read_to_string(dir.join("iterations.csv")).unwrap();
         assert_eq!(text, format!("{CSV_HEADER}3,NaN,2e-8,1.5,4,0.5,17\n"));
+        // A detector of several channels: a column each, in the JSON by name.
+        let cols = ["smf_ni_600.0nm".to_string(), "smf_ni_650.0nm".to_string()];
+        let mut csv = Csv::create(dir.join("iterations.csv"), &cols).unwrap();
+        let two = Row {
+            channels: vec![1e-9, f64::NAN],
+            ..r
+        };
+        csv.append(&two).unwrap();
+        let text = std::fs::read_to_string(dir.join("iterations.csv")).unwrap();
+        let header = CSV_HEADER.trim_end();
+        assert_eq!(
+            text,
+            format!("{header},smf_ni_600.0nm,smf_ni_650.0nm\n3,NaN,2e-8,1.5,4,0.5,17,1e-9,NaN\n")
+        );
+        let j: serde_json::Value = serde_json::from_str(&two.json_line(&cols)).unwrap();
+        assert_eq!(
+            (j["smf_ni_600.0nm"].as_f64(), j["smf_ni_650.0nm"].is_null()),
+            (Some(1e-9), true)
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -44,6 +44,7 @@ pub mod run_config;
 pub mod rundir;
 pub mod sim_loop;
 pub mod sim_run;
+pub mod spectral;
 pub mod tap_file;
 pub mod trace;
 pub mod traffic;

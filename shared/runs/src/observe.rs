@@ -230,6 +230,7 @@ mod tests {
             dm_pv_m: 0.0,
             t_s: 0.0,
             dm_states: 0,
+            channels: Vec::new(),
         };
         assert!(!complete(&[], 0));
         assert!(complete(&[row(1), row(2), row(2)], 2));

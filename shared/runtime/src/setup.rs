@@ -32,9 +32,10 @@ pub struct DaemonArgs {
     /// Seed of the simulated detectors' noise and the plant's gain errors.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Light the plant is evaluated in (efc-plant only).
-    #[arg(long, value_enum, default_value_t = BandKind::Mono)]
-    pub band: BandKind,
+    /// Light the plant is evaluated in (efc-plant and the photodiode;
+    /// default: the configuration's `[bands] light`).
+    #[arg(long, value_enum)]
+    pub band: Option<BandKind>,
 }
 
 impl AsRef<DaemonArgs> for DaemonArgs {

@@ -16,7 +16,8 @@
 use crate::efc::{EfcSolver, clip_to_stroke};
 use crate::jacobian::{Elements, pixels_in_disc};
 use crate::probes::{
-    actuator_positions, fiber_probes, pixel_probes, polarization_probes, scheduled_amplitude,
+    actuator_positions, fiber_probes, fiber_probes_at, pixel_probes, polarization_probes,
+    scheduled_amplitude,
 };
 use crate::sim::{ControlParams, Mode, SimError};
 use efc_optics::{
@@ -139,6 +140,12 @@ impl LoopModel {
         }
         let shapes = match mode {
             Mode::Fiber if eta > 0.0 => polarization_probes(&pos, &controlled, fiber, p.pairs),
+            Mode::Fiber if model_params.fibers.len() > 1 => {
+                let at: Vec<[f64; 2]> = (model_params.fibers.iter())
+                    .map(|f| f.position_lam0_d)
+                    .collect();
+                fiber_probes_at(&pos, &controlled, &at, p.pairs)
+            }
             Mode::Fiber => fiber_probes(&pos, &controlled, fiber, p.pairs),
             Mode::Pixel => pixel_probes(&pos, &controlled, fiber, p.pixel_region_lam0_d, p.pairs),
         };
@@ -292,15 +299,31 @@ impl LoopModel {
 
     /// The probe plan of a channel with Jacobian block `g`, given the
     /// unprobed intensities `i0` [model power units]: the amplitude is
-    /// scheduled from the mean measured intensity.
+    /// scheduled from the mean measured intensity (pixel mode) or, in fiber
+    /// mode, is the smallest of the elements' own schedules.
     pub fn probe_plan(&self, g: &DMatrix<C64>, i0: &[f64]) -> ProbePlan {
         let p = &self.control.probes;
         let unit = self.unit_responses(g);
         let n = g.nrows();
-        let mean_i0 = i0.iter().sum::<f64>() / n as f64;
-        let unit_int =
-            unit.iter().flatten().map(|r| r.norm_sqr()).sum::<f64>() / (n * p.pairs) as f64;
-        let a = scheduled_amplitude(mean_i0, unit_int, p);
+        let a = if self.mode == Mode::Fiber && n > 1 {
+            // Several fibxels read at once (wavelengths of a spectrometer,
+            // several fibers) share the amplitude: each element's own
+            // schedule, the smallest of them, so that no element is probed
+            // beyond its ratio (a dim or weakly probed one would otherwise
+            // drive the others into their detector's full scale). One
+            // element: the same as the mean below.
+            (0..n)
+                .map(|j| {
+                    let u = unit.iter().map(|r| r[j].norm_sqr()).sum::<f64>() / p.pairs as f64;
+                    scheduled_amplitude(i0[j], u, p)
+                })
+                .fold(f64::INFINITY, f64::min)
+        } else {
+            let mean_i0 = i0.iter().sum::<f64>() / n as f64;
+            let unit_int =
+                unit.iter().flatten().map(|r| r.norm_sqr()).sum::<f64>() / (n * p.pairs) as f64;
+            scheduled_amplitude(mean_i0, unit_int, p)
+        };
         ProbePlan {
             amplitude_m: a,
             shapes: self.shapes.clone(),

@@ -63,11 +63,28 @@ pub fn fiber_probes(
     freq: [f64; 2],
     pairs: usize,
 ) -> Vec<DVector<f64>> {
+    fiber_probes_at(positions, controlled, &[freq], pairs)
+}
+
+/// Unit-peak fiber probes for several fibers at `freqs` [λ0/D, read as
+/// cycles/D] (one per pair, over all actuators, nonzero only on
+/// `controlled`): the sum of every fiber's sinusoid, each with the pair's
+/// phase φ_p = p·π/P, so that each fiber sees its own quadrature probes
+/// (the other fibers' sinusoids scatter light elsewhere in the focal
+/// plane).
+pub fn fiber_probes_at(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    freqs: &[[f64; 2]],
+    pairs: usize,
+) -> Vec<DVector<f64>> {
     (0..pairs)
         .map(|p| {
             let phi = p as f64 * std::f64::consts::PI / pairs as f64;
             shape(positions, controlled, |x, y| {
-                (2.0 * std::f64::consts::PI * (freq[0] * x + freq[1] * y) + phi).cos()
+                (freqs.iter())
+                    .map(|f| (2.0 * std::f64::consts::PI * (f[0] * x + f[1] * y) + phi).cos())
+                    .sum()
             })
         })
         .collect()
@@ -172,6 +189,38 @@ pub fn scheduled_amplitude(measured: f64, unit_intensity: f64, params: &ProbePar
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One fiber: the probes of several are that fiber's own; two: each
+    /// probe's spatial spectrum has the pair's phase at both frequencies
+    /// (its projection on e^{-i2π f·r} over the actuators has the argument
+    /// φ_p at each fiber's f, to the other sinusoid's leakage).
+    #[test]
+    fn probes_of_several_fibers_carry_each_fibers_sinusoid() {
+        let pos = actuator_positions(12, 10.0);
+        let ctrl: Vec<usize> = (0..144).collect();
+        assert_eq!(
+            fiber_probes_at(&pos, &ctrl, &[[4.0, 0.0]], 2),
+            fiber_probes(&pos, &ctrl, [4.0, 0.0], 2)
+        );
+        let at = [[4.0, 0.0], [-2.5, 3.0]];
+        let probes = fiber_probes_at(&pos, &ctrl, &at, 2);
+        for (p, u) in probes.iter().enumerate() {
+            let phi = p as f64 * std::f64::consts::PI / 2.0;
+            for f in at {
+                let (re, im) = pos
+                    .iter()
+                    .enumerate()
+                    .fold((0.0, 0.0), |(re, im), (k, &(x, y))| {
+                        let a = -2.0 * std::f64::consts::PI * (f[0] * x + f[1] * y);
+                        (re + u[k] * a.cos(), im + u[k] * a.sin())
+                    });
+                let arg = im.atan2(re);
+                let d = (arg - phi + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI)
+                    - std::f64::consts::PI;
+                assert!(d.abs() < 0.15, "pair {p} at {f:?}: phase {arg} vs {phi}");
+            }
+        }
+    }
 
     #[test]
     fn fiber_probe_pairs_are_in_quadrature() {

@@ -135,7 +135,7 @@ impl Observer<'_> {
                 }
                 let t_s = self.t0.elapsed().as_secs_f64();
                 let line = match (self.say.is_json(), self.f.rows.last()) {
-                    (true, Some(row)) => row.json_line(),
+                    (true, Some(row)) => row.json_line(&self.columns),
                     _ => progress_line(&s, t_s),
                 };
                 if !self.say.data(&line) {

@@ -56,6 +56,10 @@ pub struct Observer<'a> {
     pub measure: MsgSubscriber<Measure>,
     /// `dm/applied`.
     pub applied: SliceSubscriber<DmApplied>,
+    /// `photodiode/spectrum` (a detector of several channels).
+    pub spectra: SliceSubscriber<efc_bus::topics::PdSpectrum>,
+    /// The channels' `iterations.csv` columns (none behind one photodiode).
+    pub columns: Vec<String>,
     /// Watches the supervisor (its death or restart loses the run).
     pub supervisor: Monitor,
     /// stdout.
@@ -100,7 +104,9 @@ impl<'a> Observer<'a> {
         let bus = Bus::open(params, &observer::name(seq), sizing)?;
         let mut hb = HeartbeatSender::new(&bus, observer::PERIOD)?;
         hb.beat(0)?;
-        let csv = Csv::create(dir.join("iterations.csv"))?;
+        let report = crate::spectral::ChannelReport::of(plan.cfg);
+        let columns = report.as_ref().map_or_else(Vec::new, |r| r.columns());
+        let csv = Csv::create(dir.join("iterations.csv"), &columns)?;
         let rec_path = dir.join(crate::bus_run::RECORDING);
         let file = RecordFile::create(&rec_path)
             .map_err(RunsError::io(format!("creating {}", rec_path.display())))?;
@@ -110,6 +116,7 @@ impl<'a> Observer<'a> {
         let frames = bus.subscriber::<Frame>()?;
         let measure = bus.msg_subscriber::<Measure>()?;
         let applied = bus.subscriber::<DmApplied>()?;
+        let spectra = bus.subscriber::<efc_bus::topics::PdSpectrum>()?;
         let t0 = ask_run(&bus, &mut hb, &status, seq, &plan)?;
         // The supervisor holds the run: if it dies or restarts, the run is lost.
         let mut supervisor = Monitor::new(&bus)?;
@@ -123,6 +130,8 @@ impl<'a> Observer<'a> {
             frames,
             measure,
             applied,
+            spectra,
+            columns,
             supervisor,
             say,
             signals,
@@ -132,7 +141,10 @@ impl<'a> Observer<'a> {
             iterations: plan.iterations,
             stall_s: plan.stall_s,
             t0,
-            f: Follow::default(),
+            f: Follow {
+                spectral: report.map(|r| (r, Default::default())),
+                ..Follow::default()
+            },
             bus,
         })
     }
@@ -154,13 +166,26 @@ impl<'a> Observer<'a> {
 
     /// Takes in the bus's requests, frames and DM states.
     pub fn take(&mut self) -> Result<(), RunsError> {
-        Ok(self.f.take(&self.measure, &self.frames, &self.applied)?)
+        self.f.take(&self.measure, &self.frames, &self.applied)?;
+        Ok(self.f.take_spectra(&self.spectra)?)
     }
 
     /// Takes in a status row: into `iterations.csv` (the error said), and
     /// into the telemetry.
     pub fn row(&mut self, s: &LoopStatus) -> Result<(), String> {
-        let row = Row::of(s, self.t0.elapsed().as_secs_f64());
+        // The spectra of the iteration's readings came before its status.
+        if let Err(e) = self.take() {
+            tracing::warn!("spectra not taken in: {e}");
+        }
+        let mut row = Row::of(s, self.t0.elapsed().as_secs_f64());
+        if let Some((report, by_it)) = &self.f.spectral {
+            let ni = by_it.of(s.iteration);
+            row.channels = if ni.len() == report.len() {
+                ni
+            } else {
+                vec![f64::NAN; report.len()]
+            };
+        }
         let r = self.csv.append(&row);
         self.f.rows.push(row);
         r
