@@ -46,8 +46,9 @@ struct Estimator {
     /// The channels of a detector of several (a spectrometer's, several
     /// fibers'), each published just before its reading's summary.
     spectra: SliceSubscriber<PdSpectrum>,
-    /// The spectra by request, until their reading comes.
-    spectrum_of: BTreeMap<u64, Vec<f64>>,
+    /// The spectra by request, until their reading comes: each channel's
+    /// value [model power units] and whether it saturated.
+    spectrum_of: BTreeMap<u64, (Vec<f64>, Vec<bool>)>,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     applied: SliceSubscriber<DmApplied>,
@@ -153,7 +154,8 @@ impl Estimator {
             let h = *s.header();
             match self.kits.fiber().spectrum_power(&h, s.payload()) {
                 Ok(values) => {
-                    self.spectrum_of.insert(h.req_seq, values);
+                    let saturated = efc_kit::Channels::saturated(s.payload());
+                    self.spectrum_of.insert(h.req_seq, (values, saturated));
                 }
                 Err(e) => {
                     self.refused += 1;
@@ -172,12 +174,12 @@ impl Estimator {
     }
 
     /// The fiber-mode values of `reading` [model power units]: its one
-    /// value, or with a detector of several channels its spectrum's (None,
-    /// said why, when that is missing).
-    fn reading_values(&mut self, reading: &PhotodiodeReading) -> Option<Vec<f64>> {
+    /// value, or with a detector of several channels its spectrum's, with
+    /// the channels that saturated (None, said why, when that is missing).
+    fn reading_values(&mut self, reading: &PhotodiodeReading) -> Option<(Vec<f64>, Vec<bool>)> {
         let kit = self.kits.fiber();
         if kit.channels.is_single() {
-            return Some(vec![kit.model_power(reading.mean)]);
+            return Some((vec![kit.model_power(reading.mean)], Vec::new()));
         }
         let v = self.spectrum_of.remove(&reading.req_seq);
         if v.is_none() {
@@ -219,13 +221,15 @@ impl Estimator {
         if MeasureRole::from_u32(req.role) == Some(MeasureRole::Unprobed) {
             self.est.follow_dm(&self.applied, req.dm_applied_seq)?;
         }
-        let Some(values) = self.reading_values(reading) else {
+        let Some((values, saturated)) = self.reading_values(reading) else {
             self.est.fiber.current = None;
             return Ok(());
         };
         let kit = self.kits.fiber();
         let est = &mut self.est;
-        if let Some((mut h, data)) = feed(kit, &mut est.fiber, &est.command, &req, values)? {
+        if let Some((mut h, data)) =
+            feed(kit, &mut est.fiber, &est.command, &req, values, &saturated)?
+        {
             h.seq = self.seq;
             self.out.send(&h, &data)?;
             est.last_mode = Some(Mode::Fiber);
@@ -265,7 +269,8 @@ impl Estimator {
                 est.follow_dm(&self.applied, req.dm_applied_seq)?;
             }
             let values = kit.frame_power(&frame)?;
-            if let Some((mut e, data)) = feed(kit, &mut est.pixel, &est.command, &req, values)? {
+            if let Some((mut e, data)) = feed(kit, &mut est.pixel, &est.command, &req, values, &[])?
+            {
                 e.seq = self.seq;
                 self.out.send(&e, &data)?;
                 est.last_mode = Some(Mode::Pixel);

@@ -19,21 +19,33 @@ pub struct Feed {
     /// (iteration, estimator, first request, the unprobed DM state it
     /// estimates: its `dm/applied` sequence number).
     pub current: Option<(u64, PairwiseEstimator, u64, u64)>,
+    /// The elements whose channel saturated in a reading of the current
+    /// iteration: left out of its estimate (zero: no change asked of them).
+    pub excluded: Vec<bool>,
 }
 
 /// An estimate: its header (`seq` still 0) and the field, (re, im) pairs.
 pub type Answer = Option<(EstimateHeader, Vec<f64>)>;
 
-/// Feeds one measurement (`values` in model units, one per sensed element)
-/// of request `req`; returns the estimate when it completes an iteration.
+/// Feeds one measurement (`values` in model units, one per sensed element;
+/// `saturated`: the elements whose channel saturated, or empty) of request
+/// `req`; returns the estimate when it completes an iteration.
 pub fn feed(
     kit: &LoopKit,
     f: &mut Feed,
     command: &DVector<f64>,
     req: &MeasureRequest,
     values: Vec<f64>,
+    saturated: &[bool],
 ) -> anyhow::Result<Answer> {
-    match MeasureRole::from_u32(req.role) {
+    let role = MeasureRole::from_u32(req.role);
+    if role == Some(MeasureRole::Unprobed) {
+        f.excluded = vec![false; values.len()];
+    }
+    for (e, &s) in f.excluded.iter_mut().zip(saturated) {
+        *e |= s;
+    }
+    match role {
         Some(MeasureRole::Unprobed) => {
             let l = f.lin.for_iteration(
                 req.iteration,
@@ -111,6 +123,22 @@ fn probe(
         Ok(e) => e,
         Err(e) => return dropped(f, req, &e),
     };
+    let mut field = e.field;
+    let excluded: Vec<usize> = (f.excluded.iter().enumerate())
+        .filter_map(|(j, &x)| x.then_some(j))
+        .collect();
+    if !excluded.is_empty() {
+        tracing::warn!(
+            iteration = *it,
+            elements = ?excluded,
+            "saturated channels left out of this estimate (their fibxels held)"
+        );
+        for &j in &excluded {
+            if let Some(x) = field.get_mut(j) {
+                *x = efc_optics::C64::new(0.0, 0.0);
+            }
+        }
+    }
     let q = e.quality.first().copied();
     let h = EstimateHeader {
         seq: 0,
@@ -123,11 +151,11 @@ fn probe(
         condition: q.map_or(f64::NAN, |q| q.condition),
         residual: q.map_or(f64::NAN, |q| q.residual),
         kind: estimate_kind(kit.mode(), 1) as u32,
-        n: e.field.len() as u32,
+        n: field.len() as u32,
         n_wavelengths: kit.engine.bench().channels().len() as u32,
         has_covariance: 0,
     };
-    let data: Vec<f64> = e.field.iter().flat_map(|z| [z.re, z.im]).collect();
+    let data: Vec<f64> = field.iter().flat_map(|z| [z.re, z.im]).collect();
     f.current = None;
     Ok(Some((h, data)))
 }

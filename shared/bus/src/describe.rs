@@ -340,6 +340,7 @@ pub fn describe(p: &BusParams, sizing: &Sizing) -> SchemaDescription {
         DEVICE_CAMERA,
         READING_INCOMPLETE,
         READING_TIMEOUT,
+        READING_CHANNEL_SATURATED,
         PLAN_MORE,
         PLAN_RETRY,
     );

@@ -336,6 +336,11 @@ pub struct PhotodiodeReading {
 pub const READING_INCOMPLETE: u32 = 1;
 /// [`PhotodiodeReading::flags`]: the requested DM state was not seen in time.
 pub const READING_TIMEOUT: u32 = 2;
+/// [`PhotodiodeReading::flags`] of a summary of several channels: some
+/// channel (not all) had samples at full scale; its values are excluded
+/// from the estimate ([`PhotodiodeReading::saturated`] counts the
+/// saturated samples only when every channel has some).
+pub const READING_CHANNEL_SATURATED: u32 = 4;
 
 /// Header of `photodiode/spectrum`: a reading of every channel of a
 /// detector that reads several at once — a spectrometer behind the fiber

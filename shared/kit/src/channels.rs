@@ -7,7 +7,9 @@
 //! fiber): the order of the model's elements across its control channels,
 //! so that a reading's values line up with the stacked Jacobian's rows.
 
-use efc_bus::schema::{PhotodiodeReading, SPECTRUM_FIELDS, SpectrumHeader};
+use efc_bus::schema::{
+    PhotodiodeReading, READING_CHANNEL_SATURATED, SPECTRUM_FIELDS, SpectrumHeader,
+};
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::devices::{PdChannel, PhotodiodeParams, is_spectrometer};
 use efc_optics::Band;
@@ -117,8 +119,12 @@ impl Channels {
     /// Σ weight × NI over its channels, as a reading of the band's
     /// photodiode ([`Self::summary_model`], the unit of the supervisor's
     /// and the run products' SMF NI); its variance propagated from the
-    /// channels' (independent); the saturated samples and flags of every
-    /// channel. One channel: that channel's reading, unchanged.
+    /// channels' (independent); the flags of every channel. A channel with
+    /// saturated samples sets [`READING_CHANNEL_SATURATED`] (its values are
+    /// left out of the estimate, the others are used); the saturated
+    /// samples are counted only when every channel has some (the reading
+    /// then measures the ADC's range, not the light). One channel: that
+    /// channel's reading, unchanged.
     pub fn summary(&self, readings: &[PhotodiodeReading]) -> PhotodiodeReading {
         let first = readings.first().copied().unwrap_or_default();
         if readings.len() <= 1 {
@@ -137,11 +143,22 @@ impl Channels {
             let scale = w * gain(sm) / gain(&self.specs[k].model);
             var += scale * scale * r.variance;
         }
+        let all = readings.iter().all(|r| r.saturated > 0);
+        let some = readings.iter().any(|r| r.saturated > 0);
+        let flags = readings.iter().fold(0, |f, r| f | r.flags);
         PhotodiodeReading {
             mean: (ni * sm.electrons_at_p0 + sm.dark_e) / sm.electrons_per_adu(),
             variance: var,
-            saturated: readings.iter().map(|r| r.saturated).sum(),
-            flags: readings.iter().fold(0, |f, r| f | r.flags),
+            saturated: if all {
+                readings.iter().map(|r| r.saturated).sum()
+            } else {
+                0
+            },
+            flags: if some && !all {
+                flags | READING_CHANNEL_SATURATED
+            } else {
+                flags
+            },
             fiber: 0,
             ..first
         }
@@ -169,6 +186,14 @@ impl Channels {
             payload.extend([lo, hi, r.mean, r.variance, f64::from(r.saturated)]);
         }
         (h, payload)
+    }
+
+    /// Which channels of spectrum payload `payload` had saturated samples.
+    pub fn saturated(payload: &[f64]) -> Vec<bool> {
+        payload
+            .chunks(SPECTRUM_FIELDS)
+            .map(|c| c[4] > 0.0)
+            .collect()
     }
 
     /// Checks that spectrum `h` with `payload` is one of these channels':
@@ -391,7 +416,15 @@ mod tests {
         let band: f64 = ni.iter().zip(&c.weights).map(|(a, w)| a * w).sum();
         let got = c.summary_model.relative_power(s.mean);
         assert!((got - band).abs() <= 1e-12 * band, "{got} vs {band}");
-        assert_eq!((s.req_seq, s.saturated), (7, 3));
+        // Channels 1 and 2 saturated, channel 0 not: flagged, not counted.
+        assert_eq!((s.req_seq, s.saturated), (7, 0));
+        assert_eq!(s.flags, READING_CHANNEL_SATURATED);
+        let (_, payload) = c.spectrum(&readings);
+        assert_eq!(Channels::saturated(&payload), [false, true, true]);
+        let mut every = readings.clone();
+        every[0].saturated = 4;
+        let s = c.summary(&every);
+        assert_eq!((s.saturated, s.flags), (7, 0), "every channel: counted");
         // Var(Σ w NI_k) in the summary's ADU², from each channel's variance.
         let g = |m: &PhotodiodeModel| m.electrons_at_p0 / m.electrons_per_adu();
         let want: f64 = (0..3)
