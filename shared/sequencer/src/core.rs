@@ -11,7 +11,7 @@ use efc_bus::DaemonHealth;
 use efc_bus::schema::{
     APPLIED_RAMPING, APPLIED_SAFE, APPLIED_SETTLED, APPLIED_TRIPPED, ChannelRole, ControlCommand,
     ControlRequest, DEVICE_CAMERA, DmAppliedHeader, DmChannelHeader, EstimatePlanHeader, NO_SEQ,
-    PhotodiodeReading,
+    PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT,
 };
 use efc_hw::dm_guard::check_command;
 use efc_wfsc::sim::Mode;
@@ -660,10 +660,12 @@ impl<M: Model> Core<M> {
 
     /// Reading `r` of request `req_seq`, if it can be used.
     fn usable(&self, req_seq: u64, r: PhotodiodeReading) -> Result<PhotodiodeReading, Abort> {
-        if r.flags != 0 {
+        if r.flags & (READING_INCOMPLETE | READING_TIMEOUT) != 0 {
             // The DM state changed under the reading (a safe state, a
             // restarted writer) or it timed out: the iteration starts
-            // again (bounded by the retries).
+            // again (bounded by the retries). A channel of several that
+            // saturated (READING_CHANNEL_SATURATED) is left out by the
+            // estimator: the reading is used.
             return Err(Abort::Retry(format!(
                 "reading {req_seq} flagged {:#x}",
                 r.flags

@@ -196,6 +196,8 @@ struct Bench {
     /// The estimator finds its filter diverged after the first attempt's
     /// last probe reading (it asks for the iteration again).
     diverge_once: bool,
+    /// The flags of every photodiode reading.
+    reading_flags: u32,
 }
 
 impl Bench {
@@ -235,6 +237,7 @@ impl Bench {
             plans_on: true,
             part: (0, 0),
             diverge_once: false,
+            reading_flags: 0,
         };
         b.feed(Event::Applied(b.applied, vec![0.0; N]));
         b
@@ -350,6 +353,7 @@ impl Bench {
             dm_applied_seq: s,
             mean: 1000.0,
             n: 100,
+            flags: self.reading_flags,
             ..Default::default()
         };
         let it = self.seq.iteration() as usize;
@@ -667,6 +671,24 @@ fn a_fiber_run_sends_each_probe_ahead() {
 }
 
 /// The DM states measured, as the statuses of iteration results report them.
+/// A reading of several channels one of which saturated is used (the
+/// estimator leaves that channel out); one that timed out is not: the
+/// iteration starts again, until the retries are spent.
+#[test]
+fn a_partly_saturated_spectrum_is_used_and_a_timed_out_reading_retried() {
+    let mut b = Bench::new(Scripted::default());
+    b.reading_flags = efc_bus::schema::READING_CHANNEL_SATURATED;
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    let mut t = Bench::new(Scripted::default());
+    t.reading_flags = efc_bus::schema::READING_TIMEOUT;
+    t.start(ITS, Mode::Fiber);
+    t.run_for(Duration::from_secs(60));
+    let out = t.outcome();
+    assert!(out.contains("flagged 0x2"), "{out}");
+}
+
 fn reported_states(b: &Bench) -> Vec<u64> {
     b.actions
         .iter()
