@@ -266,6 +266,7 @@ fn the_jacobian_file_is_the_models_and_the_controller_uses_it() {
         control: cfg.control.clone(),
         plant: PlantParams::default(),
         seed: 1,
+        readout: efc_wfsc::sim::Readout::PerChannel,
     };
     let sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
     let n_act = model.bench().dm().n_actuators();

@@ -174,6 +174,7 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
             control: cfg.control.clone(),
             plant: PlantParams::default(),
             seed: 1,
+            readout: efc_wfsc::sim::Readout::PerChannel,
         };
         let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
         let recs = sim.run(|_| {}).unwrap();
@@ -550,6 +551,7 @@ fn pixel_mode_over_the_bus_equals_the_in_process_loop_to_f32_rounding() {
             control: cfg.control.clone(),
             plant: PlantParams::default(),
             seed: 1,
+            readout: efc_wfsc::sim::Readout::PerChannel,
         };
         let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
         let recs = sim.run(|_| {}).unwrap();

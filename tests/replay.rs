@@ -305,6 +305,7 @@ fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
         control: cfg.control.clone(),
         plant: cfg.plant.clone(),
         seed: 1,
+        readout: efc_wfsc::sim::Readout::PerChannel,
     };
     let sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
     let p0 = sim.truth().channels()[0].p0;

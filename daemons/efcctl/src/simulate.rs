@@ -50,6 +50,15 @@ fn closed_loop(a: &LoopArgs) -> anyhow::Result<LoopRun> {
     let setup = |sim: &_| println!("{} (setup {:.2} s)", line(sim), secs());
     let each = |r: &_| println!("{}", efc_runs::sim_run::iteration_line(r));
     let mut run = sim_loop::closed_loop(&cfg, a, &p, setup, each)?;
+    // What the readout cost: a spectrometer reads every channel of a DM
+    // state at once, a per-channel photodiode one channel per DM state.
+    let states = run.sim.dm_states();
+    let total = states.last().copied().unwrap_or(0);
+    println!(
+        "{total} DM states measured ({} per iteration, {} readout)",
+        total / a.iterations.max(1),
+        p.settings.readout
+    );
     if a.maintain > 0 {
         println!(
             "maintenance: {} iterations, hold {}, {} probe(s) per EKF iteration",

@@ -53,6 +53,7 @@ fn drifted_equal(limits: bool) {
         control,
         plant,
         seed,
+        readout: efc_wfsc::sim::Readout::PerChannel,
     };
     let mut sim = Simulation::new(&optics, &mono, &mono, settings).unwrap();
     let n = bench.n_actuators();

@@ -109,6 +109,7 @@ fn in_process_truth_equals_the_plant() {
             control: t["control"].clone().try_into().unwrap(),
             plant: plant_params.clone(),
             seed: 3,
+            readout: efc_wfsc::sim::Readout::PerChannel,
         };
         let sim = Simulation::new(&optics, &mono, &mono, settings.clone()).unwrap();
         let plant = Plant::new(&optics, &mono, &plant_params, 3).unwrap();

@@ -10,7 +10,9 @@ use efc_config::{BandKind, Config};
 use efc_optics::Band;
 use efc_wfsc::model_report::camera_ni;
 use efc_wfsc::sim::maintain::{HoldKind, MaintainSettings};
-use efc_wfsc::sim::{EstimatorKind, IterationRecord, Mode, PlantParams, SimSettings, Simulation};
+use efc_wfsc::sim::{
+    EstimatorKind, IterationRecord, Mode, PlantParams, Readout, SimSettings, Simulation,
+};
 use nalgebra::DVector;
 use std::path::PathBuf;
 
@@ -98,10 +100,15 @@ impl LoopRequest {
     }
 
     /// The line that introduces the run of `sim` (prepared as `p` on `cfg`),
-    /// without the setup time.
+    /// without the setup time; in fiber mode it says how the fiber is read
+    /// when by a spectrometer.
     pub fn setup_line(&self, cfg: &Config, p: &Prepared, sim: &Simulation) -> String {
+        let read = match (self.mode, p.settings.readout) {
+            (Mode::Fiber, Readout::Spectrometer) => ", read by a spectrometer",
+            _ => "",
+        };
         format!(
-            "{} {} EFC, {} estimator, truth in {} light ({} λ), control over {} λ, {} actuators controlled",
+            "{} {} EFC, {} estimator, truth in {} light ({} λ), control over {} λ{read}, {} actuators controlled",
             cfg.bench.name,
             self.mode,
             self.estimator,
@@ -141,12 +148,24 @@ pub fn prepare(cfg: &Config, req: &LoopRequest) -> Result<Prepared, RunsError> {
             cfg.plant.clone()
         },
         seed: req.seed,
+        readout: readout(cfg),
     };
     Ok(Prepared {
         eval: band(req.band)?,
         control: band(req.control_band)?,
         settings,
     })
+}
+
+/// How `cfg`'s fiber light is read: [`Readout::Spectrometer`] when
+/// `[photodiode] backend` names a spectrometer
+/// ([`efc_hw::devices::is_spectrometer`]), else channel by channel.
+pub fn readout(cfg: &Config) -> Readout {
+    if efc_hw::devices::is_spectrometer(&cfg.photodiode.backend) {
+        Readout::Spectrometer
+    } else {
+        Readout::PerChannel
+    }
 }
 
 /// The closed loop and its records.
@@ -321,5 +340,64 @@ mod tests {
                 EstimatorKind::Pairwise
             )
         );
+    }
+
+    fn request(config: &str) -> LoopRequest {
+        LoopRequest {
+            config: config.into(),
+            out: "o".into(),
+            mode: Mode::Fiber,
+            estimator: EstimatorKind::Pairwise,
+            iterations: 1,
+            band: BandKind::Broad,
+            control_band: BandKind::Broad,
+            seed: 1,
+            ideal_plant: true,
+            maintain: 0,
+            hold: HoldKind::Ekf,
+            hold_probes: 1,
+            drift_var: None,
+        }
+    }
+
+    /// config/hcst-t-spectrometer.toml is the shipped bench with two
+    /// changes (a 10 % broad band, a spectrometer photodiode backend), and
+    /// `prepare` reads it by a spectrometer, the shipped bench channel by
+    /// channel.
+    #[test]
+    fn the_spectrometer_config_is_the_shipped_bench_read_by_a_spectrometer() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/");
+        let read = |name: &str| {
+            let path = format!("{dir}{name}");
+            let text = std::fs::read_to_string(&path).unwrap();
+            let cfg = Config::from_toml(&text, name).unwrap();
+            let p = prepare(&cfg, &request(&path)).unwrap();
+            // The settings, without comments and blank lines.
+            let lines: Vec<String> = text
+                .lines()
+                .map(|l| l.trim().to_string())
+                .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                .collect();
+            (p, lines)
+        };
+        let (shipped, a) = read("hcst-t.toml");
+        let (spec, b) = read("hcst-t-spectrometer.toml");
+        assert_eq!(shipped.settings.readout, Readout::PerChannel);
+        assert_eq!(spec.settings.readout, Readout::Spectrometer);
+        let undo: Vec<String> = b
+            .iter()
+            .filter(|l| *l != "[photodiode]" && *l != "backend = \"sim-spectrometer\"")
+            .map(|l| l.replace("fractional_bandwidth = 0.10", "fractional_bandwidth = 0.08"))
+            .collect();
+        assert_eq!(undo, a, "more than the two changes");
+        assert_eq!(b.len(), a.len() + 2);
+        // 10 % against 8 %: the band's span scales by 10/8.
+        let span = |band: &Band| {
+            let w = &band.wavelengths_m;
+            w[w.len() - 1] - w[0]
+        };
+        let r = span(&spec.eval) / span(&shipped.eval);
+        assert!((r - 1.25).abs() < 1e-12, "span ratio {r}");
+        assert_eq!(spec.eval.wavelengths_m.len(), 5);
     }
 }

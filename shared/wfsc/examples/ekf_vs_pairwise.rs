@@ -39,6 +39,7 @@ fn run_one(
         control: control.clone(),
         plant: plant.clone(),
         seed,
+        readout: efc_wfsc::sim::Readout::PerChannel,
     };
     let mut sim = Simulation::new(p, &mono, &mono, s).map_err(|e| e.to_string())?;
     let mut ni = Vec::new();

@@ -19,6 +19,7 @@
 //! the SMF NI and every reading the loop takes have both.)
 
 pub mod maintain;
+pub mod spectrometer;
 
 use crate::drift::Drift;
 use crate::efc::EfcError;
@@ -27,12 +28,13 @@ use crate::ekf::{
     probe_amplitude,
 };
 use crate::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
-use crate::engine::{Linearization, LoopModel};
+use crate::engine::{Linearization, LoopModel, ProbePlan};
 use crate::estimator::{
     Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
 };
 use crate::jacobian::{Elements, pixels_in_disc};
 use crate::metrics::{DmStats, dm_stats, estimate_error};
+use crate::noise::PhotodiodeNoise;
 /// The `[plant]` table, here since the in-process loop takes it.
 pub use crate::plant::PlantParams;
 use crate::probes::ProbeParams;
@@ -45,6 +47,7 @@ use efc_optics::{
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
+pub use spectrometer::{check_readout, spectrometer_plan};
 
 /// What is sensed and nulled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -96,6 +99,41 @@ impl std::fmt::Display for EstimatorKind {
             EstimatorKind::Pairwise => "pairwise",
             EstimatorKind::Ekf => "ekf",
         })
+    }
+}
+
+/// How the light behind the fiber is read in fiber mode (from `[photodiode]
+/// backend`: [`Readout::Spectrometer`] for a spectrometer backend); pixel
+/// mode reads the camera and ignores it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Readout {
+    /// One control channel per reading, each reading its own DM state, each
+    /// channel probed with its own amplitude, with all of the photodiode's
+    /// photons (`[plant.photodiode]`): a sequenced source or filter in
+    /// front of the bench.
+    #[default]
+    PerChannel,
+    /// A spectrometer behind the fiber: every DM state read once, one power
+    /// per control channel (and fibxel), one probe amplitude for all
+    /// channels ([`spectrometer_plan`]); channel c's detector receives its
+    /// band weight w_c of the photons ([`PhotodiodeNoise::channel`]).
+    Spectrometer,
+}
+
+impl Readout {
+    /// The name in the logs: `per-channel`, `spectrometer`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Readout::PerChannel => "per-channel",
+            Readout::Spectrometer => "spectrometer",
+        }
+    }
+}
+
+impl std::fmt::Display for Readout {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -323,6 +361,8 @@ pub struct SimSettings {
     pub plant: PlantParams,
     /// Seed of the noise and of the actuator gain errors.
     pub seed: u64,
+    /// How the fiber's light is read (fiber mode; see [`Readout`]).
+    pub readout: Readout,
 }
 
 /// The record of one iteration (state measured before its correction).
@@ -469,6 +509,12 @@ impl Simulation {
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
         check_estimator(&settings.control, settings.estimator)?;
+        check_readout(
+            &settings.control,
+            settings.mode,
+            settings.estimator,
+            settings.readout,
+        )?;
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -567,8 +613,9 @@ impl Simulation {
         (self.ekf_resets, self.ekf_refused)
     }
 
-    /// DM states measured (readings of a control channel: each call of
-    /// [`Self::measure`]) before each record of the last [`Self::run`]:
+    /// DM states measured (each call of [`Self::measure`], a reading of
+    /// one control channel, and of [`Self::measure_spectrum`], of every
+    /// channel at once) before each record of the last [`Self::run`]:
     /// `[i]` for iteration i.
     pub fn dm_states(&self) -> &[usize] {
         &self.states_at
@@ -668,22 +715,46 @@ impl Simulation {
     }
 
     /// A (noisy) measurement of the element intensities at control channel
-    /// `c` for command `u`, in model power units.
+    /// `c` for command `u`, in model power units: one DM state, read by
+    /// channel `c`'s detector ([`Self::photodiode`] in fiber mode).
     pub fn measure(&mut self, c: usize, u: &DVector<f64>) -> Vec<f64> {
         self.states += 1;
+        self.read(c, u)
+    }
+
+    /// The photodiode that reads control channel `c` in fiber mode (None
+    /// for a noiseless plant): `[plant.photodiode]` itself channel by
+    /// channel ([`Readout::PerChannel`]); behind a spectrometer, its
+    /// channel with the truth's band weight w_c of the photons
+    /// ([`PhotodiodeNoise::channel`]).
+    pub fn photodiode(&self, c: usize) -> Option<PhotodiodeNoise> {
+        let pd = self.settings.plant.photodiode.as_ref()?;
+        Some(match self.settings.readout {
+            Readout::PerChannel => pd.clone(),
+            Readout::Spectrometer => {
+                let w = self
+                    .truth_ctrl
+                    .channels()
+                    .get(c)
+                    .map_or(1.0, |ch| ch.weight);
+                pd.channel(w)
+            }
+        })
+    }
+
+    /// Channel `c`'s reading of command `u` [model power units], not
+    /// counted as a DM state.
+    fn read(&mut self, c: usize, u: &DVector<f64>) -> Vec<f64> {
         let truth_norm = self.norm(&self.truth_ctrl, c);
         let model_norm = self.engine.norm(c);
         let powers = self.truth_powers(c, u);
         let mut saturated = false;
+        let pd = self.photodiode(c);
         powers
             .iter()
             .map(|p| {
                 let ni = p / truth_norm;
-                let noisy = match (
-                    self.settings.mode,
-                    &self.settings.plant.photodiode,
-                    &self.settings.plant.camera,
-                ) {
+                let noisy = match (self.settings.mode, &pd, &self.settings.plant.camera) {
                     (Mode::Fiber, Some(pd), _) => pd.read(&mut self.rng, ni),
                     (Mode::Pixel, _, Some(cam)) => cam.read(&mut self.rng, ni, &mut saturated),
                     _ => ni,
@@ -761,7 +832,23 @@ impl Simulation {
         let u0 = self.command.clone();
         let i0 = self.measure(c, &u0);
         let plan = self.engine.probe_plan(g, &i0);
-        let mut est = PairwiseEstimator::new(g.nrows(), plan.shapes.len());
+        let (field, worst) = self.probe_pairs(&plan, i0, |s, u| s.measure(c, u))?;
+        Ok((field, plan.amplitude_m, worst))
+    }
+
+    /// The pairwise estimate of `plan` about the current command from the
+    /// unprobed readings `i0` [model power units], each probed DM state
+    /// read by `read` (its command [m] → readings), pair by pair, + then
+    /// −; returns (field [model √power], worst condition number of H, at
+    /// least 1).
+    fn probe_pairs(
+        &mut self,
+        plan: &ProbePlan,
+        i0: Vec<f64>,
+        mut read: impl FnMut(&mut Self, &DVector<f64>) -> Vec<f64>,
+    ) -> Result<(Vec<C64>, f64), SimError> {
+        let u0 = self.command.clone();
+        let mut est = PairwiseEstimator::new(i0.len(), plan.shapes.len());
         est.begin(plan.responses.clone());
         est.update(&Measurement::Intensity {
             step: Step::Unprobed,
@@ -769,7 +856,7 @@ impl Simulation {
         })?;
         for k in 0..plan.shapes.len() {
             for (sign, f) in [(Sign::Plus, 1.0), (Sign::Minus, -1.0)] {
-                let values = self.measure(c, &(&u0 + plan.probe(k, f)));
+                let values = read(self, &(&u0 + plan.probe(k, f)));
                 est.update(&Measurement::Intensity {
                     step: Step::Probe { k, sign },
                     values,
@@ -778,7 +865,7 @@ impl Simulation {
         }
         let e = est.estimate()?;
         let worst = e.quality.iter().map(|q| q.condition).fold(1.0, f64::max);
-        Ok((e.field, plan.amplitude_m, worst))
+        Ok((e.field, worst))
     }
 
     /// The variance [model power²] of each reading `values` [model power
@@ -793,8 +880,9 @@ impl Simulation {
     fn reading_variance(&self, c: usize, values: &[f64]) -> (Vec<f64>, bool) {
         let norm = self.engine.norm(c);
         let plant = &self.settings.plant;
+        let pd = self.photodiode(c);
         // (variance [NI²], saturated) of a reading of `ni` [NI].
-        let detector = |ni: f64| match (self.settings.mode, &plant.photodiode, &plant.camera) {
+        let detector = |ni: f64| match (self.settings.mode, &pd, &plant.camera) {
             (Mode::Fiber, Some(pd), _) => Some((pd.variance(ni), pd.saturated(ni))),
             (Mode::Pixel, _, Some(cam)) => Some((cam.variance(ni), cam.saturated(ni))),
             _ => None,
@@ -1037,14 +1125,23 @@ impl Simulation {
             let Some(mut l) = lin.take() else {
                 unreachable!("linearised just above")
             };
-            // Estimate, channel by channel.
+            // Behind a spectrometer, pairwise probing estimates every
+            // channel at once; else, channel by channel.
+            let mut worst = 1.0f64;
+            let mut spectrum = if self.spectrometer_pairwise() {
+                let (x, a, w) = self.spectrometer_estimate(&l)?;
+                rec.probe_amplitude_m = a;
+                worst = w;
+                Some(x)
+            } else {
+                None
+            };
             let mut xhat = Vec::new();
             let mut truth = Vec::new();
             // With two polarizations in the model: the x₋ of every channel,
             // stacked after every channel's x₊.
             let (mut xhat_m, mut truth_m) = (Vec::new(), Vec::new());
             let two = self.engine.polarizations() == 2;
-            let mut worst = 1.0f64;
             for (c, g) in l.blocks.iter().enumerate() {
                 let u = self.command.clone();
                 let (t, tm) = self.truth_fields(c, &u);
@@ -1075,6 +1172,11 @@ impl Simulation {
                         est.update(&Measurement::TrueField(t.clone()))?;
                         est.estimate()?.field
                     }
+                    EstimatorKind::Pairwise if spectrum.is_some() => spectrum
+                        .as_mut()
+                        .and_then(|x| x.get_mut(c))
+                        .map(std::mem::take)
+                        .unwrap_or_default(),
                     EstimatorKind::Pairwise => {
                         let (x, a, w) = self.pairwise(c, g)?;
                         rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);

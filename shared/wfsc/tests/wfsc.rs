@@ -16,5 +16,7 @@ mod in_process_loop;
 mod jacobian;
 #[path = "polarization.rs"]
 mod polarization;
+#[path = "spectrometer.rs"]
+mod spectrometer;
 #[path = "studies.rs"]
 mod studies;

@@ -261,6 +261,14 @@ impl Simulation {
         mut on_iteration: impl FnMut(&IterationRecord, usize),
     ) -> Result<Vec<IterationRecord>, SimError> {
         m.validate().map_err(|e| e.prefixed("maintain"))?;
+        if self.reads_spectra() && m.hold != HoldKind::Open {
+            return Err(ParamError::new(
+                "photodiode.backend",
+                "the maintenance hold reads one channel at a time; behind a spectrometer it \
+                 is not implemented yet: use a per-channel photodiode backend (`sim`)",
+            )
+            .into());
+        }
         let hold = self.settings.control.hold.clone();
         let pairs = self.settings.control.probes.pairs;
         let fits = if hold.pair_differences {

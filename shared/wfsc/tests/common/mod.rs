@@ -49,6 +49,7 @@ pub fn settings(
         control: control(),
         plant,
         seed: 1,
+        readout: efc_wfsc::sim::Readout::PerChannel,
     }
 }
 

@@ -1,0 +1,120 @@
+//! Broadband fiber EFC read by a spectrometer behind the fiber
+//! ([`Readout::Spectrometer`]): every DM state is read once, and the
+//! reading carries one power per control channel (wavelength) and fibxel,
+//! so each probe has one amplitude for all channels.
+//!
+//! One pairwise estimate of every channel per iteration, with the stacked
+//! Jacobian G = [G₀; G₁; …] ([`LoopModel::stacked`]) as the Jacobian of
+//! the spectrum: the unprobed spectrum i₀ (channel 0's readings first, each
+//! channel in its own model power units, NI_c × P0_c), the probe plan of
+//! [`spectrometer_plan`] (one amplitude for every channel, the smallest of
+//! the elements' own schedules, [`LoopModel::probe_plan`]), then each pair
+//! ± measured as whole spectra. The daemons' estimator and supervisor do
+//! the same arithmetic over the bus ([`LoopModel::stacked`] and
+//! [`LoopModel::probe_plan`] of the spectrum's values, which
+//! [`spectrometer_plan`] makes in one call), so that the bus loop equals
+//! this one.
+
+use super::{EstimatorKind, Mode, Readout, SimError, Simulation};
+use crate::engine::{Linearization, LoopModel, ProbePlan};
+use crate::sim::ControlParams;
+use efc_optics::{C64, ParamError};
+use nalgebra::{DMatrix, DVector};
+
+/// The spectrometer's Jacobian and probe plan at linearisation `lin`:
+/// G = [`LoopModel::stacked`]`(lin)` [√power / m] (every channel's block,
+/// channel 0's rows first) and [`LoopModel::probe_plan`]`(G, i0)`, whose
+/// amplitude [m] is scheduled from the unprobed spectrum `i0` (in fiber
+/// mode the smallest of its elements' own schedules) [model power units
+/// of each channel: NI_c × P0_c of the model],
+/// `G.nrows()` values in G's row order. The estimate of its pairs is in
+/// G's row order too, the order of the per-channel estimates concatenated.
+pub fn spectrometer_plan(
+    engine: &LoopModel,
+    lin: &Linearization,
+    i0: &[f64],
+) -> (DMatrix<C64>, ProbePlan) {
+    let g = LoopModel::stacked(lin);
+    let plan = engine.probe_plan(&g, i0);
+    (g, plan)
+}
+
+/// Whether readout `readout` can be estimated by `estimator` with
+/// `control` in `mode`: behind a spectrometer (fiber mode) only pairwise
+/// probing of one polarization is implemented (or the perfect estimator,
+/// which reads no light); the EKF and a model with two polarizations are
+/// refused, naming `photodiode.backend`. Pixel mode reads the camera and
+/// ignores the readout.
+pub fn check_readout(
+    control: &ControlParams,
+    mode: Mode,
+    estimator: EstimatorKind,
+    readout: Readout,
+) -> Result<(), ParamError> {
+    if mode != Mode::Fiber || readout == Readout::PerChannel {
+        return Ok(());
+    }
+    if estimator == EstimatorKind::Ekf {
+        return Err(ParamError::new(
+            "photodiode.backend",
+            "a spectrometer (every channel of a DM state in one reading) is estimated by \
+             pairwise probing only so far; the EKF reads one channel at a time: use \
+             `--estimator pairwise` (`[estimator] kind = \"pairwise\"`) or a per-channel \
+             photodiode backend (`sim`)",
+        ));
+    }
+    if control.opposite_polarization > 0.0 {
+        return Err(ParamError::new(
+            "photodiode.backend",
+            "a spectrometer is estimated with one polarization in the model so far; set \
+             `[control] opposite_polarization` to 0 or use a per-channel photodiode backend \
+             (`sim`)",
+        ));
+    }
+    Ok(())
+}
+
+impl Simulation {
+    /// Whether this run's estimates are one spectrometer pairwise estimate
+    /// of every channel per iteration (fiber mode, pairwise, a
+    /// spectrometer).
+    pub(super) fn spectrometer_pairwise(&self) -> bool {
+        self.reads_spectra() && self.settings.estimator == EstimatorKind::Pairwise
+    }
+
+    /// Whether the fiber's light is read by a spectrometer (fiber mode,
+    /// [`Readout::Spectrometer`]).
+    pub(super) fn reads_spectra(&self) -> bool {
+        self.settings.mode == Mode::Fiber && self.settings.readout == Readout::Spectrometer
+    }
+
+    /// The spectrum of command `u` [model power units of each channel]:
+    /// one DM state, every control channel's readings in channel order
+    /// (each by its own detector, [`Self::photodiode`], its own noise
+    /// draws).
+    pub fn measure_spectrum(&mut self, u: &DVector<f64>) -> Vec<f64> {
+        self.states += 1;
+        let n = self.engine.bench().channels().len();
+        (0..n).flat_map(|c| self.read(c, u)).collect()
+    }
+
+    /// The spectrometer's pairwise estimate at linearisation `lin` (see the
+    /// module doc): per control channel its field [model √power], the
+    /// probe amplitude [m] and the worst condition number of H (at least 1).
+    pub(super) fn spectrometer_estimate(
+        &mut self,
+        lin: &Linearization,
+    ) -> Result<(Vec<Vec<C64>>, f64, f64), SimError> {
+        let u0 = self.command.clone();
+        let i0 = self.measure_spectrum(&u0);
+        let (_, plan) = spectrometer_plan(&self.engine, lin, &i0);
+        let (field, worst) = self.probe_pairs(&plan, i0, |s, u| s.measure_spectrum(u))?;
+        let mut field = field.into_iter();
+        let per_channel = lin
+            .blocks
+            .iter()
+            .map(|b| field.by_ref().take(b.nrows()).collect())
+            .collect();
+        Ok((per_channel, plan.amplitude_m, worst))
+    }
+}

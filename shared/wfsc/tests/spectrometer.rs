@@ -1,0 +1,234 @@
+//! Broadband fiber EFC read by a spectrometer in process
+//! (`Readout::Spectrometer`): one pairwise estimate of every channel per
+//! iteration from whole-spectrum readings, against the channel-by-channel
+//! loop, the truth's field, the DM-state count and the detector noise.
+
+use crate::common;
+use common::*;
+use efc_optics::Band;
+use efc_wfsc::noise::PhotodiodeNoise;
+use efc_wfsc::sim::{
+    EstimatorKind, IterationRecord, Mode, PlantParams, Readout, SimSettings, Simulation,
+    check_readout,
+};
+
+/// 10 % band around λ0 = 635 nm, `n` wavelengths, equal weights.
+fn broad(n: usize) -> Band {
+    band(603.25, 666.75, n)
+}
+
+fn spectrometer(mut s: SimSettings) -> SimSettings {
+    s.readout = Readout::Spectrometer;
+    s
+}
+
+fn run(s: SimSettings, b: &Band) -> (Vec<IterationRecord>, Vec<usize>) {
+    let mut sim = Simulation::new(&optics(64), b, b, s).unwrap();
+    let recs = sim.run(|_| {}).unwrap();
+    (recs, sim.dm_states().to_vec())
+}
+
+/// The bits of every number of a record the loop's arithmetic makes.
+fn bits(r: &IterationRecord) -> Vec<u64> {
+    let c = |v: &[efc_optics::C64]| -> Vec<f64> { v.iter().flat_map(|z| [z.re, z.im]).collect() };
+    [
+        r.band.smf_ni.clone(),
+        vec![
+            r.estimate_error,
+            r.log10reg,
+            r.beta,
+            r.probe_amplitude_m,
+            r.worst_condition,
+            r.dm.rms_m,
+        ],
+        r.command_m.clone(),
+        c(&r.estimate),
+        c(&r.true_field),
+    ]
+    .concat()
+    .iter()
+    .map(|v| v.to_bits())
+    .collect()
+}
+
+/// With one channel (a monochromatic band) a spectrometer's reading is the
+/// photodiode's: the spectrometer loop and the channel-by-channel loop make
+/// bit-identical records and DM-state counts, with the shipped `[plant]`'s
+/// noise (the same draws in the same order; the channel's band weight is
+/// exactly 1).
+#[test]
+fn one_channel_spectrometer_equals_per_channel() {
+    let mono = Band::mono(635.0);
+    let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 3, plant());
+    let (a, sa) = run(s.clone(), &mono);
+    let (b, sb) = run(spectrometer(s), &mono);
+    assert_eq!(sa, sb, "DM states");
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(bits(x) == bits(y), "iteration {} differs", x.iteration);
+    }
+    // Not a loop that did nothing: the null deepened.
+    let (first, last) = (a[0].band.smf_ni[0], a[3].band.smf_ni[0]);
+    assert!(last < first / 100.0, "SMF NI {first:e} → {last:e}");
+}
+
+/// Noiseless, truth = model, 3 wavelengths over a 10 % band: the
+/// spectrometer's one estimate of every channel (one probe amplitude for
+/// all, the smallest of the channels' own schedules)
+/// equals the truth's field. As in the monochromatic pairwise-vs-truth
+/// check (`in_process_loop`), the residual is the probe's nonlinearity
+/// (the second-order term of the field in the probe amplitude a, an error
+/// ∝ a²), so it is stated at the shipped schedule with a 3× margin for
+/// rounding that differs between CPUs (measured 9.864e-4 at a = 3.14 nm;
+/// the mono test's 1.06e-3), and the probe at half the amplitude
+/// (`intensity_ratio` / 4) must cut it to a quarter (measured 2.467e-4,
+/// 0.250; the test allows 0.25 ± 0.05).
+#[test]
+fn spectrometer_estimate_equals_the_truth_in_the_linear_regime() {
+    let b = broad(3);
+    let err = |ratio: f64| {
+        let mut s = settings(
+            Mode::Fiber,
+            EstimatorKind::Pairwise,
+            1,
+            PlantParams::default(),
+        );
+        s.control.probes.intensity_ratio = ratio;
+        let (recs, _) = run(spectrometer(s), &b);
+        let r = &recs[0];
+        eprintln!(
+            "intensity ratio {ratio}: amplitude {:.3e} m, estimate error {:.3e}, cond {:.2}",
+            r.probe_amplitude_m, r.estimate_error, r.worst_condition
+        );
+        assert_eq!(r.estimate.len(), 3, "one fibxel per channel");
+        (r.estimate_error, r.probe_amplitude_m)
+    };
+    let (shipped, a1) = err(1.0);
+    let (half, a2) = err(0.25);
+    assert!(
+        (a2 / a1 - 0.5).abs() < 1e-9,
+        "amplitudes {a1:e}, {a2:e}: not halved (the schedule clamps?)"
+    );
+    assert!(
+        shipped < 3.0 * MEASURED_BROAD_ERROR,
+        "estimate error {shipped:e}"
+    );
+    let ratio = half / shipped;
+    assert!(
+        (ratio - 0.25).abs() < 0.05,
+        "error {shipped:e} → {half:e} at half the probe: ratio {ratio:.3}, not ∝ a²"
+    );
+}
+
+/// The estimate error measured at the shipped probe schedule (N = 64,
+/// noiseless, 3 wavelengths over 10 %; deterministic).
+const MEASURED_BROAD_ERROR: f64 = 9.864e-4;
+
+/// DM states per iteration: a spectrometer reads every channel of a DM
+/// state at once, 1 + 2 × pairs per iteration; channel by channel it is
+/// n_channels × (1 + 2 × pairs).
+#[test]
+fn spectrometer_dm_states_per_iteration() {
+    let b = broad(3);
+    let s = settings(
+        Mode::Fiber,
+        EstimatorKind::Pairwise,
+        2,
+        PlantParams::default(),
+    );
+    let per_state = 1 + 2 * s.control.probes.pairs;
+    let (_, per) = run(s.clone(), &b);
+    let (_, spec) = run(spectrometer(s), &b);
+    let steps = |v: &[usize]| v.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>();
+    assert_eq!(steps(&spec), vec![per_state; 2], "spectrometer {spec:?}");
+    assert_eq!(steps(&per), vec![3 * per_state; 2], "per channel {per:?}");
+}
+
+/// Behind a spectrometer, channel c's detector gets its band weight w_c of
+/// the photons: at a fixed DM, the sample variance of channel c's readings
+/// [NI²] is `pd.channel(w_c).variance(NI_c)`. With n readings,
+/// (n − 1) s² / σ² is χ²(n − 1) (the Poisson counts of ≈ 1e3 e⁻ are
+/// Gaussian to 4 %), held within z = ±4 (Wilson–Hilferty, ±13 % at
+/// n = 2000); the whole photodiode's variance is ≈ w_c times the channel's
+/// (measured 0.48, 0.27, 0.17), far outside. The means agree
+/// within 4 standard errors. Unequal weights (0.5, 0.3, 0.2) show that each
+/// channel has its own.
+#[test]
+fn spectrometer_channels_have_their_own_noise() {
+    let mut b = broad(3);
+    b.weights = vec![0.5, 0.3, 0.2];
+    let pd = PhotodiodeNoise {
+        electrons_at_p0: 1e7,
+        read_noise_e: 10.0,
+        dark_e: 100.0,
+        adc_bits: 32,
+        full_scale_e: 1e7,
+    };
+    let plant = PlantParams {
+        photodiode: Some(pd.clone()),
+        ..PlantParams::default()
+    };
+    let s = spectrometer(settings(Mode::Fiber, EstimatorKind::Pairwise, 1, plant));
+    let mut sim = Simulation::new(&optics(64), &b, &b, s).unwrap();
+    let u = sim.command.clone();
+    let n = 2000;
+    let readings: Vec<Vec<f64>> = (0..n).map(|_| sim.measure_spectrum(&u)).collect();
+    let k = (n - 1) as f64;
+    let (lo, hi) = (chi2_quantile(k, -4.0) / k, chi2_quantile(k, 4.0) / k);
+    for c in 0..3 {
+        let w = sim.truth().channels()[c].weight;
+        assert_eq!(w, b.weights[c]);
+        let ni = sim.truth_powers(c, &u)[0] / sim.truth().channels()[c].p0;
+        let p0 = sim.model().channels()[c].p0;
+        let x: Vec<f64> = readings.iter().map(|r| r[c] / p0).collect();
+        let mean = x.iter().sum::<f64>() / n as f64;
+        let s2 = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / k;
+        let var = pd.channel(w).variance(ni);
+        eprintln!(
+            "channel {c}: w {w}, NI {ni:.3e}, mean {mean:.4e}, s²/σ² {:.3} (χ² band [{lo:.3}, {hi:.3}]), whole photodiode's σ² / channel's {:.3}",
+            s2 / var,
+            pd.variance(ni) / var
+        );
+        assert!(
+            (lo..=hi).contains(&(s2 / var)),
+            "channel {c}: s² {s2:e}, expected {var:e}"
+        );
+        assert!(
+            (mean - ni).abs() < 4.0 * (var / n as f64).sqrt(),
+            "channel {c}: mean {mean:e}, NI {ni:e}"
+        );
+    }
+}
+
+/// The EKF reads one channel at a time: behind a spectrometer it is
+/// refused, naming `photodiode.backend`; pixel mode (the camera) ignores
+/// the readout.
+#[test]
+fn spectrometer_refuses_the_ekf_in_fiber_mode() {
+    let b = broad(3);
+    let s = spectrometer(settings(
+        Mode::Fiber,
+        EstimatorKind::Ekf,
+        1,
+        PlantParams::default(),
+    ));
+    let err = Simulation::new(&optics(64), &b, &b, s)
+        .err()
+        .expect("the EKF behind a spectrometer is refused")
+        .to_string();
+    assert!(err.contains("photodiode.backend"), "{err}");
+    let c = control();
+    assert!(check_readout(&c, Mode::Pixel, EstimatorKind::Ekf, Readout::Spectrometer).is_ok());
+    assert!(check_readout(&c, Mode::Fiber, EstimatorKind::Ekf, Readout::PerChannel).is_ok());
+    let mut two = c.clone();
+    two.opposite_polarization = 0.005;
+    two.probes.pairs = 4;
+    let e = check_readout(
+        &two,
+        Mode::Fiber,
+        EstimatorKind::Perfect,
+        Readout::Spectrometer,
+    )
+    .expect_err("two polarizations behind a spectrometer are refused");
+    assert_eq!(e.key, "photodiode.backend");
+}
