@@ -95,6 +95,22 @@ fn five_iterations_over_the_bus_equal_the_in_process_loop() {
     bus_equals_in_process("loop", EstimatorKind::Pairwise, 1e4);
 }
 
+/// The same behind a spectrometer in the 8 % band (`[photodiode] backend =
+/// "sim-spectrometer"`, `[bands] light = "broad"`): the in-process loop
+/// with `Readout::Spectrometer` over the broad band, bit for bit.
+#[test]
+fn five_spectrometer_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("specloop", EstimatorKind::Pairwise, 1e2);
+}
+
+/// The same behind a filter stepped through the band for each reading
+/// (`"sim-filter"`): the photodiode reads the bands one after another, the
+/// values are the spectrometer's, so the loop is too, bit for bit.
+#[test]
+fn five_filter_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("filterloop", EstimatorKind::Pairwise, 1e2);
+}
+
 /// The same with `[estimator] kind = "ekf"`: the estimator daemon's filter,
 /// kept across iterations and fed one reading at a time, chooses the
 /// probes (both pairs as pair differences in the first iteration, a pair
@@ -125,7 +141,23 @@ fn five_two_polarization_ekf_iterations_over_the_bus_equal_the_in_process_loop()
 fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let tb = TestBus::new(tag);
     let two = tag == "polloop";
+    let filter = tag == "filterloop";
+    let spec = tag == "specloop" || filter;
     let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
+        if spec {
+            let mut pd = toml::Table::new();
+            let backend = if filter {
+                "sim-filter"
+            } else {
+                "sim-spectrometer"
+            };
+            pd.insert("backend".into(), toml::Value::String(backend.into()));
+            t.insert("photodiode".into(), toml::Value::Table(pd));
+            t["bands"]
+                .as_table_mut()
+                .unwrap()
+                .insert("light".into(), toml::Value::String("broad".into()));
+        }
         if two {
             t["control"]["opposite_polarization"] = toml::Value::Float(0.005);
             t["control"]["probes"]["pairs"] = toml::Value::Integer(4);
@@ -144,7 +176,17 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
         "efcctl run: {}",
         String::from_utf8_lossy(&run.stderr)
     );
-    let (bus_ni, _) = ni_columns(&out);
+    let bus_ni: Vec<f64> = if spec {
+        csv_columns(
+            &std::fs::read_to_string(out.join("iterations.csv")).unwrap(),
+            &["smf_ni"],
+        )
+        .iter()
+        .map(|r| r[0].parse().unwrap())
+        .collect()
+    } else {
+        ni_columns(&out).0
+    };
     for f in [
         "config.toml",
         "ni.png",
@@ -159,7 +201,13 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
         assert!(out.join(f).exists(), "run product {f} missing");
     }
 
-    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let band = cfg
+        .band(if spec {
+            efc_config::BandKind::Broad
+        } else {
+            efc_config::BandKind::Mono
+        })
+        .unwrap();
     // The in-process loop after k = 0..=5 iterations (a run of k iterations
     // ends in the same state as the first k of a longer one): its records
     // and the DM command it leaves.
@@ -174,7 +222,11 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
             control: cfg.control.clone(),
             plant: PlantParams::default(),
             seed: 1,
-            readout: efc_wfsc::sim::Readout::PerChannel,
+            readout: if spec {
+                efc_wfsc::sim::Readout::Spectrometer
+            } else {
+                efc_wfsc::sim::Readout::PerChannel
+            },
         };
         let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
         let recs = sim.run(|_| {}).unwrap();

@@ -4,16 +4,8 @@
 //! on stderr), read back as JSON and against the run's `iterations.csv`.
 
 use crate::common::*;
-use std::process::Command;
 
-fn efcctl(cmd: &str, args: &[String], extra: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_efcctl"))
-        .arg(cmd)
-        .args(args)
-        .args(extra)
-        .output()
-        .unwrap()
-}
+use crate::common::efcctl_output as efcctl;
 
 #[test]
 fn status_and_run_print_json_that_matches_the_run() {

@@ -4,10 +4,9 @@
 //! channel together, `iterations.csv` reports each, and the recording
 //! carries the spectra (`photodiode/spectrum`).
 
-use crate::common::{Cleanup, TestBus, demo_of, n64_config, short_demo_with};
+use crate::common::{Cleanup, TestBus, demo_of, efcctl_output, n64_config, short_demo_with};
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
 use efc_bus::topics::{PdSpectrum, Topic};
-use std::process::Command;
 
 /// `iterations.csv`'s header and rows (as numbers).
 fn csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
@@ -48,7 +47,78 @@ fn spectra(out: &std::path::Path) -> Vec<(SpectrumHeader, Vec<f64>)> {
 fn a_spectrometer_run_over_the_bus_nulls_every_wavelength() {
     let tb = TestBus::new("spec");
     let (out, _clean) = short_demo_with(&tb, "spec", 4, &["--band", "broad"]);
-    let (header, rows) = csv(&out);
+    every_wavelength_nulled(&out, 4);
+}
+
+/// The same behind a filter stepped through the band for each reading
+/// (`"sim-filter"`, 20 ms a move): the photodiode reads the 5 bands one
+/// after another, the loop nulls them as behind the spectrometer.
+#[test]
+fn a_filter_run_over_the_bus_nulls_every_wavelength() {
+    let tb = TestBus::new("filter");
+    let cfg = n64_config(&tb, |t| set_broad(t, "sim-filter"));
+    let (out, _clean) = demo_of(&tb, cfg, "filter", 4, &[]);
+    every_wavelength_nulled(&out, 4);
+}
+
+/// A filter that takes longer to move than `filter_timeout_ms`: each
+/// reading times out (the filter named in the photodiode's log), the
+/// supervisor starts the iteration again as for a DM state not seen, and
+/// gives the run up after its retries, saying why; nothing panics.
+#[test]
+fn a_filter_that_does_not_reach_its_band_times_the_reading_out() {
+    let tb = TestBus::new("stuck");
+    let cfg = n64_config(&tb, |t| {
+        set_broad(t, "sim-filter");
+        let pd = t["photodiode"].as_table_mut().unwrap();
+        pd.insert("filter_move_ms".into(), toml::Value::Float(200.0));
+        pd.insert("filter_timeout_ms".into(), toml::Value::Float(30.0));
+    });
+    let out = std::env::temp_dir().join(format!("{}-stuck", tb.params.prefix));
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let _clean = Cleanup {
+        args: args.clone(),
+        files: vec![out.clone(), cfg.clone()],
+        stopped: vec![],
+    };
+    let up = efcctl_output("up", &args, &[]);
+    assert!(
+        up.status.success(),
+        "{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    let run = efcctl_output(
+        "run",
+        &args,
+        &["--iterations", "1", "--out", out.to_str().unwrap()],
+    );
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{err}");
+    assert!(
+        err.contains("flagged 0x2") && err.contains("gave up after restarting"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+/// `[bands] light = "broad"` and `[photodiode] backend = backend` in `t`.
+fn set_broad(t: &mut toml::Table, backend: &str) {
+    t["bands"]
+        .as_table_mut()
+        .unwrap()
+        .insert("light".into(), "broad".into());
+    t.entry("photodiode")
+        .or_insert_with(|| toml::Value::Table(Default::default()))
+        .as_table_mut()
+        .unwrap()
+        .insert("backend".into(), backend.into());
+}
+
+/// The checks of a broadband run in `out` of `iterations` (see
+/// [`a_spectrometer_run_over_the_bus_nulls_every_wavelength`]).
+fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
+    let (header, rows) = csv(out);
     let channels: Vec<&String> = header.iter().filter(|h| h.starts_with("smf_ni_")).collect();
     assert_eq!(
         channels,
@@ -61,7 +131,7 @@ fn a_spectrometer_run_over_the_bus_nulls_every_wavelength() {
         ]
     );
     let (first, last) = (&rows[0], rows.last().unwrap());
-    assert_eq!(last[0], 4.0, "the last row is iteration 4");
+    assert_eq!(last[0], f64::from(iterations), "the last row");
     let band_gain = first[1] / last[1];
     assert!(band_gain >= 30.0, "band SMF NI {} → {}", first[1], last[1]);
     for k in 7..7 + channels.len() {
@@ -80,8 +150,12 @@ fn a_spectrometer_run_over_the_bus_nulls_every_wavelength() {
         assert!((mean - r[1]).abs() <= 1e-6 * r[1], "{mean} vs {}", r[1]);
     }
     assert!(out.join("spectrum.png").exists());
-    let s = spectra(&out);
-    assert!(s.len() >= 4 * 5, "a spectrum per DM state: {}", s.len());
+    let s = spectra(out);
+    assert!(
+        s.len() >= 5 * iterations as usize,
+        "a spectrum per DM state: {}",
+        s.len()
+    );
     for (h, p) in &s {
         assert_eq!((h.n_channels, h.n_fibers), (5, 1));
         assert_eq!(p.len(), 5 * SPECTRUM_FIELDS);
@@ -129,11 +203,7 @@ fn two_fibers_are_read_and_nulled_together_over_the_bus() {
 fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
     let tb = TestBus::new("ekfspec");
     let cfg = n64_config(&tb, |t| {
-        t.entry("photodiode")
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .unwrap()
-            .insert("backend".into(), "sim-spectrometer".into());
+        set_broad(t, "sim-spectrometer");
         t["estimator"]["kind"] = "ekf".into();
     });
     let mut args = vec!["--config".to_string(), cfg.display().to_string()];
@@ -143,11 +213,7 @@ fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
         files: vec![cfg.clone()],
         stopped: vec![],
     };
-    let up = Command::new(env!("CARGO_BIN_EXE_efcctl"))
-        .arg("up")
-        .args(&args)
-        .output()
-        .unwrap();
+    let up = efcctl_output("up", &args, &[]);
     let err = String::from_utf8_lossy(&up.stderr);
     assert!(!up.status.success(), "must be refused: {err}");
     assert!(

@@ -153,6 +153,17 @@ pub fn pid_of(name: &str, prefix: &str) -> Option<u32> {
     None
 }
 
+/// `efcctl <cmd> <args> <extra>` run to its end (stdin closed): its output.
+pub fn efcctl_output(cmd: &str, args: &[String], extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg(cmd)
+        .args(args)
+        .args(extra)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .expect("run efcctl")
+}
+
 /// HCST-T (`config/hcst-t.toml`) at N = 64 with `edit` applied, written
 /// to a temp file named after `tb`'s prefix.
 pub fn n64_config(tb: &TestBus, edit: impl FnOnce(&mut toml::Table)) -> std::path::PathBuf {

@@ -7,7 +7,11 @@
 //! spectrometer: `[photodiode] backend = "sim-spectrometer"`) integrates
 //! each channel on its own and answers a request with the whole set: the
 //! channels on `photodiode/spectrum`, then their summary (the band's SMF NI
-//! of fiber 0) on `photodiode/reading`.
+//! of fiber 0) on `photodiode/reading`. Behind a filter (`"sim-filter"`)
+//! the channels are read one after another: for each request the filter
+//! steps through the bands and each channel's integrator takes the request
+//! once the filter is there (efc-kit's `FilterSteps`); a band not reached
+//! within `filter_timeout_ms` answers the request timed out.
 
 use crate::DaemonArgs;
 use crate::timer::PreciseTimer;
@@ -23,6 +27,7 @@ use efc_hw::devices::{Photodiode, PhotodiodeParams, SampleBlock};
 use efc_hw::integrator::Integrator;
 use efc_hw::trigger::Trigger;
 use efc_kit::channels::{Channels, Gather};
+use efc_kit::stepper::{FilterSteps, Step};
 use efc_runtime::{Daemon, Node, Startup, serve};
 use std::time::Duration;
 
@@ -51,6 +56,8 @@ struct Sampler {
     integ: Vec<Integrator>,
     /// The channels' readings of each request, until all are in.
     gather: Gather,
+    /// Behind a filter: the requests it steps through.
+    steps: Option<FilterSteps>,
     /// Armed requests, waiting for their DM state on `dm/applied`.
     trigger: Trigger,
     /// For a device that does not know the DM state: the latest settled one.
@@ -128,6 +135,8 @@ impl Sampler {
             spectra: node.bus.publisher::<PdSpectrum>()?,
             integ,
             gather: Gather::new(channels.len()),
+            steps: efc_hw::devices::is_sequential(&p.backend)
+                .then(|| FilterSteps::new(channels.len(), (p.filter_timeout_ms * 1e6) as u64)),
             channels,
             trigger: Trigger::new(),
             settled_state: NO_SEQ,
@@ -176,10 +185,58 @@ impl Sampler {
         Ok(())
     }
 
-    /// Request `r`, its DM state known, to every channel's integrator.
+    /// Request `r`, its DM state known, to every channel's integrator (or,
+    /// behind a filter, to the filter's queue).
     fn bind(&mut self, r: MeasureRequest, now: u64, done: &mut Vec<(usize, PhotodiodeReading)>) {
+        if let Some(steps) = self.steps.as_mut() {
+            steps.request(r);
+            return;
+        }
         for (k, integ) in self.integ.iter_mut().enumerate() {
             done.extend(integ.request(r, now).into_iter().map(|x| (k, x)));
+        }
+    }
+
+    /// Behind a filter: tells it the channels' readings in `done` from
+    /// `from` on, and carries out its steps (moves, a channel's request, a
+    /// band not reached) until it waits.
+    fn step_filter(
+        &mut self,
+        now: u64,
+        done: &mut Vec<(usize, PhotodiodeReading)>,
+    ) -> anyhow::Result<()> {
+        let Some(steps) = self.steps.as_mut() else {
+            return Ok(());
+        };
+        let mut told = 0;
+        loop {
+            for (k, r) in &done[told..] {
+                steps.done(*k, r.req_seq);
+            }
+            told = done.len();
+            let actions = steps.poll(now, self.device.in_position());
+            if actions.is_empty() {
+                return Ok(());
+            }
+            for a in actions {
+                match a {
+                    Step::Select(k) => self.device.select(k)?,
+                    Step::Bind(r, k) => {
+                        done.extend((self.integ[k].request(r, now).into_iter()).map(|x| (k, x)))
+                    }
+                    Step::GiveUp(r, k) => {
+                        tracing::warn!(
+                            req = r.req_seq,
+                            band = k,
+                            "the filter did not reach band {k} within {} ms: reading timed out",
+                            self.p.filter_timeout_ms
+                        );
+                        for j in k..self.integ.len() {
+                            done.push((j, self.integ[j].unanswered(r, READING_TIMEOUT, now)));
+                        }
+                    }
+                }
+            }
         }
     }
 
@@ -271,6 +328,10 @@ impl Sampler {
             }
             .clamp(now, block_end)
         };
+        // A filter stepping: looked at every millisecond (its arrival).
+        if self.steps.as_ref().is_some_and(|s| s.pending() > 0) {
+            self.next = self.next.min(now + 1_000_000);
+        }
         // Waking ahead pays only for a reading's end, not for a block's.
         self.ahead = if self.next < block_end {
             self.wake_ahead_ns
@@ -303,6 +364,7 @@ impl Sampler {
             );
             self.unanswered(r, now, &mut done);
         }
+        self.step_filter(now, &mut done)?;
         self.answer(done)
     }
 }
@@ -350,6 +412,7 @@ impl Daemon for Sampler {
                 self.sample_end = Some(block.t0_ns + block.samples_adu.len() as u64 * block.dt_ns);
             }
         }
+        self.step_filter(now_ns(), &mut done)?;
         // Readings first: the loop waits for them, not for the blocks.
         self.answer(done)?;
         self.publish_blocks(&blocks)?;

@@ -98,6 +98,12 @@ pub fn open_photodiode(
                 .with_sampling(p.sampling)
                 .with_settle(dm_settle),
         )),
+        SIM_FILTER_BACKEND => Ok(Box::new(
+            SimPhotodiode::of_channels(bench, channels, p.rate_hz, seed)?
+                .with_sampling(p.sampling)
+                .with_settle(dm_settle)
+                .with_filter(Duration::from_secs_f64(p.filter_move_ms * 1e-3)),
+        )),
         other => Err(unknown("photodiode", other, PHOTODIODE_BACKENDS)),
     }
 }

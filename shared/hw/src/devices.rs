@@ -259,6 +259,18 @@ pub trait Photodiode {
     fn channels(&self) -> usize {
         1
     }
+    /// A detector whose channels are read one at a time (a filter in
+    /// front of it): moves to channel `k` (returns at once; see
+    /// [`Self::in_position`]). Others: nothing to do.
+    fn select(&mut self, _k: usize) -> Result<(), HwError> {
+        Ok(())
+    }
+    /// The channel a one-at-a-time detector is in position at (its samples
+    /// are that channel's; none while moving); None for a detector that
+    /// reads every channel at once.
+    fn in_position(&self) -> Option<usize> {
+        None
+    }
     /// The samples taken since the last call (at most `max` of them; blocks
     /// end at DM state changes when the device knows them).
     fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError>;
@@ -409,6 +421,22 @@ pub struct PhotodiodeParams {
     /// the due time.
     #[serde(default = "default_wake_ahead")]
     pub wake_ahead_us: f64,
+    /// Behind a filter (`backend = "sim-filter"`): how long the filter
+    /// may take to reach a band before the reading is given up (flagged
+    /// timed out: the supervisor starts the iteration again) [ms].
+    #[serde(default = "default_filter_timeout")]
+    pub filter_timeout_ms: f64,
+    /// The simulated filter's move from one band to another [ms] (a real
+    /// filter says when it is in position).
+    #[serde(default = "default_filter_move")]
+    pub filter_move_ms: f64,
+}
+
+fn default_filter_timeout() -> f64 {
+    500.0
+}
+fn default_filter_move() -> f64 {
+    20.0
 }
 
 /// How a photodiode's ADC clocks its samples.
@@ -452,6 +480,8 @@ impl Default for PhotodiodeParams {
             request_timeout_ms: default_timeout(),
             sampling: Sampling::default(),
             wake_ahead_us: default_wake_ahead(),
+            filter_timeout_ms: default_filter_timeout(),
+            filter_move_ms: default_filter_move(),
         }
     }
 }
@@ -499,17 +529,31 @@ pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND];
 /// The camera drivers `[camera] backend` may name.
 pub const CAMERA_BACKENDS: &[&str] = &[SIM_BACKEND];
 /// The simulated spectrometer behind the fiber (`[photodiode] backend`):
-/// one detector channel per wavelength of the run's band and per fiber,
+/// one detector channel per wavelength of `[bands.broad]` and per fiber,
 /// all read at once, each with its share of the photons
 /// (`[plant.photodiode]` scaled by the channel's band weight).
 pub const SIM_SPECTROMETER_BACKEND: &str = "sim-spectrometer";
+/// The simulated photodiode behind a filter wheel (or tunable filter) in
+/// front of the bench (`[photodiode] backend`): for each reading the
+/// filter steps through the wavelengths of `[bands.broad]` and the
+/// photodiode reads each band in turn (the same channels as the
+/// spectrometer's, one after another, `filter_move_ms` per move).
+pub const SIM_FILTER_BACKEND: &str = "sim-filter";
 /// The photodiode drivers `[photodiode] backend` may name.
-pub const PHOTODIODE_BACKENDS: &[&str] = &[SIM_BACKEND, SIM_SPECTROMETER_BACKEND];
+pub const PHOTODIODE_BACKENDS: &[&str] =
+    &[SIM_BACKEND, SIM_SPECTROMETER_BACKEND, SIM_FILTER_BACKEND];
 
-/// Whether `[photodiode] backend` names a spectrometer: a reading carries
-/// one power per spectral channel of the run's band (and per fiber).
+/// Whether `[photodiode] backend` resolves wavelengths (a spectrometer, or
+/// a photodiode behind a filter): a reading carries one power per
+/// wavelength of `[bands.broad]` (and per fiber).
 pub fn is_spectrometer(backend: &str) -> bool {
-    backend == SIM_SPECTROMETER_BACKEND
+    backend == SIM_SPECTROMETER_BACKEND || backend == SIM_FILTER_BACKEND
+}
+
+/// Whether `[photodiode] backend` reads its wavelengths one after another
+/// (a filter stepped for each reading) rather than at once.
+pub fn is_sequential(backend: &str) -> bool {
+    backend == SIM_FILTER_BACKEND
 }
 
 /// Checks that `name`, the value of `key`, is one of the `known` backends
@@ -637,6 +681,16 @@ impl PhotodiodeParams {
             self.wake_ahead_us.is_finite() && (0.0..=1000.0).contains(&self.wake_ahead_us),
             "wake_ahead_us",
             "must be in [0, 1000] µs",
+        )?;
+        check(
+            self.filter_timeout_ms.is_finite() && self.filter_timeout_ms > 0.0,
+            "filter_timeout_ms",
+            "must be > 0",
+        )?;
+        check(
+            self.filter_move_ms.is_finite() && (0.0..=60_000.0).contains(&self.filter_move_ms),
+            "filter_move_ms",
+            "must be in [0, 60000] ms",
         )?;
         // A reading must be able to complete before its request times out.
         // (A count beyond the bus's u32 is efc-config's error, with its key.)

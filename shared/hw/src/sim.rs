@@ -549,6 +549,18 @@ pub struct SimPhotodiode {
     state: SliceSubscriber<SimState>,
     channels: Vec<SimChannel>,
     rate_hz: f64,
+    /// Behind a filter: the channel it is moving to (or at) and when it
+    /// is there [ns]; its move time [ns]. Only that channel's samples are
+    /// kept, from its arrival on.
+    filter: Option<SimFilter>,
+}
+
+/// The simulated filter in front of a [`SimPhotodiode`].
+#[derive(Debug, Clone, Copy)]
+struct SimFilter {
+    move_ns: u64,
+    target: Option<usize>,
+    arrive_ns: u64,
 }
 
 /// One channel of a [`SimPhotodiode`]: what it senses, its clock (every
@@ -597,7 +609,20 @@ impl SimPhotodiode {
                 })
                 .collect(),
             rate_hz,
+            filter: None,
         })
+    }
+
+    /// The same detector behind a filter that takes `move_time` to reach a
+    /// channel ([`Photodiode::select`]): only the channel it is at is
+    /// sampled, from its arrival on.
+    pub fn with_filter(mut self, move_time: Duration) -> Self {
+        self.filter = Some(SimFilter {
+            move_ns: u64::try_from(move_time.as_nanos()).unwrap_or(u64::MAX),
+            target: None,
+            arrive_ns: 0,
+        });
+        self
     }
 
     /// The same photodiode behind a DM that settles in `settle` after each
@@ -658,6 +683,28 @@ impl Photodiode for SimPhotodiode {
         self.channels.len()
     }
 
+    fn select(&mut self, k: usize) -> Result<(), HwError> {
+        let Some(f) = self.filter.as_mut() else {
+            return Ok(());
+        };
+        if k >= self.channels.len() {
+            return Err(HwError::Invalid {
+                device: "photodiode",
+                reason: format!("no filter position {k} of {}", self.channels.len()),
+            });
+        }
+        if f.target != Some(k) {
+            f.target = Some(k);
+            f.arrive_ns = now_ns().saturating_add(f.move_ns);
+        }
+        Ok(())
+    }
+
+    fn in_position(&self) -> Option<usize> {
+        let f = self.filter.as_ref()?;
+        f.target.filter(|_| now_ns() >= f.arrive_ns)
+    }
+
     fn read_block(&mut self, max: usize) -> Result<Vec<SampleBlock>, HwError> {
         while let Some(s) = self.state.receive()? {
             let h = s.header();
@@ -672,17 +719,32 @@ impl Photodiode for SimPhotodiode {
         }
         let now = now_ns();
         let mut out = Vec::new();
+        let filter = self.filter;
         for (k, c) in self.channels.iter_mut().enumerate() {
             let (model, rng) = (&c.spec.model, &mut c.rng);
-            out.extend(
-                c.clock
-                    .take(now, max, |p| {
-                        let mut saturated = false;
-                        model.sample(rng, p, &mut saturated)
-                    })
-                    .into_iter()
-                    .map(|b| SampleBlock { channel: k, ..b }),
-            );
+            let blocks = c.clock.take(now, max, |p| {
+                let mut saturated = false;
+                model.sample(rng, p, &mut saturated)
+            });
+            for b in blocks {
+                match filter {
+                    None => out.push(SampleBlock { channel: k, ..b }),
+                    Some(f) if f.target == Some(k) => {
+                        // The samples begun once the filter was there.
+                        let skip = f.arrive_ns.saturating_sub(b.t0_ns).div_ceil(b.dt_ns.max(1));
+                        let skip = usize::try_from(skip).unwrap_or(usize::MAX);
+                        if skip < b.samples_adu.len() {
+                            out.push(SampleBlock {
+                                t0_ns: b.t0_ns + skip as u64 * b.dt_ns,
+                                samples_adu: b.samples_adu[skip..].to_vec(),
+                                channel: k,
+                                ..b
+                            });
+                        }
+                    }
+                    Some(_) => {} // the filter is elsewhere: no light of this band
+                }
+            }
         }
         Ok(out)
     }

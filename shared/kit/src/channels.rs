@@ -149,6 +149,10 @@ impl Channels {
         PhotodiodeReading {
             mean: (ni * sm.electrons_at_p0 + sm.dark_e) / sm.electrons_per_adu(),
             variance: var,
+            // The whole reading's span: the channels' (behind a filter,
+            // one after another).
+            t0_ns: readings.iter().map(|r| r.t0_ns).min().unwrap_or(0),
+            t1_ns: readings.iter().map(|r| r.t1_ns).max().unwrap_or(0),
             saturated: if all {
                 readings.iter().map(|r| r.saturated).sum()
             } else {
@@ -173,7 +177,7 @@ impl Channels {
             seq: first.seq,
             req_seq: first.req_seq,
             dm_applied_seq: first.dm_applied_seq,
-            t0_ns: first.t0_ns,
+            t0_ns: readings.iter().map(|r| r.t0_ns).min().unwrap_or(0),
             t1_ns: readings.iter().map(|r| r.t1_ns).max().unwrap_or(0),
             t_write_ns: 0,
             n_channels: readings.len() as u32,
