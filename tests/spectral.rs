@@ -221,3 +221,30 @@ fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
         "{err}"
     );
 }
+
+/// A spectrometer (or filter) reads the broad band's wavelengths: with the
+/// simulated bench shining the mono band (`[bands] light` left out) the
+/// photodiode refuses to start, naming the key, and `efcctl up` fails
+/// (exit 2: not restarted).
+#[test]
+fn a_spectrometer_without_broadband_light_is_refused_naming_the_key() {
+    let tb = TestBus::new("speclight");
+    let cfg = n64_config(&tb, |t| {
+        set_broad(t, "sim-spectrometer");
+        t["bands"].as_table_mut().unwrap().remove("light");
+    });
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let _clean = Cleanup {
+        args: args.clone(),
+        files: vec![cfg.clone()],
+        stopped: vec![],
+    };
+    let up = efcctl_output("up", &args, &[]);
+    let err = String::from_utf8_lossy(&up.stderr);
+    assert!(!up.status.success(), "must be refused: {err}");
+    assert!(
+        err.contains("bands.light") && err.contains("light = \"broad\""),
+        "{err}"
+    );
+}

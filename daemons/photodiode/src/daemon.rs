@@ -82,8 +82,19 @@ impl Sampler {
         let p = setup.config.photodiode.clone();
         let node = s.node(efc_bus::health::periods::PHOTODIODE)?;
         let cfg = &setup.config;
+        let light = s.args.band.unwrap_or(cfg.bands.light);
+        if efc_hw::devices::is_spectrometer(&p.backend) && light != efc_config::BandKind::Broad {
+            // The simulated bench shines one band; these channels are the
+            // broad band's wavelengths (the plant's light has no others).
+            return Err(crate::ConfigInvalid(format!(
+                "bands.light: photodiode.backend `{}` reads the wavelengths of [bands.broad]; \
+                 the simulated bench must shine them: set light = \"broad\"",
+                p.backend
+            ))
+            .into());
+        }
         let band = cfg
-            .band(s.args.band.unwrap_or(cfg.bands.light))
+            .band(light)
             .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
         let broad = cfg
             .band(efc_config::BandKind::Broad)

@@ -283,7 +283,11 @@ pub fn write_products(dir: &Path, cfg: &efc_config::Config, mode: &str, f: Follo
     let rows = &f.rows;
     if !rows.is_empty() {
         let mut series = vec![Series {
-            label: "SMF NI (photodiode)".into(),
+            label: if f.spectral.is_some() {
+                "SMF NI (band, fiber 0)".into()
+            } else {
+                "SMF NI (photodiode)".into()
+            },
             x: rows.iter().map(|r| r.iteration as f64).collect(),
             y: rows.iter().map(|r| r.ni_smf.max(1e-30)).collect(),
             color: PALETTE[0],
