@@ -201,24 +201,13 @@ fn two_fibers_are_read_and_nulled_together_over_the_bus() {
 /// at start, naming the key, and nothing runs.
 #[test]
 fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
-    let tb = TestBus::new("ekfspec");
-    let cfg = n64_config(&tb, |t| {
-        set_broad(t, "sim-spectrometer");
-        t["estimator"]["kind"] = "ekf".into();
-    });
-    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
-    args.extend(tb.args());
-    let _clean = Cleanup {
-        args: args.clone(),
-        files: vec![cfg.clone()],
-        stopped: vec![],
-    };
-    let up = efcctl_output("up", &args, &[]);
-    let err = String::from_utf8_lossy(&up.stderr);
-    assert!(!up.status.success(), "must be refused: {err}");
-    assert!(
-        err.contains("estimator.kind") && err.contains("sim-spectrometer"),
-        "{err}"
+    refused_at_up(
+        "ekfspec",
+        |t| {
+            set_broad(t, "sim-spectrometer");
+            t["estimator"]["kind"] = "ekf".into();
+        },
+        &["estimator.kind", "sim-spectrometer"],
     );
 }
 
@@ -228,11 +217,21 @@ fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
 /// (exit 2: not restarted).
 #[test]
 fn a_spectrometer_without_broadband_light_is_refused_naming_the_key() {
-    let tb = TestBus::new("speclight");
-    let cfg = n64_config(&tb, |t| {
-        set_broad(t, "sim-spectrometer");
-        t["bands"].as_table_mut().unwrap().remove("light");
-    });
+    refused_at_up(
+        "speclight",
+        |t| {
+            set_broad(t, "sim-spectrometer");
+            t["bands"].as_table_mut().unwrap().remove("light");
+        },
+        &["bands.light", "light = \"broad\""],
+    );
+}
+
+/// `efcctl up` of the N = 64 bench with `edit` fails, its stderr holding
+/// every one of `needles`.
+fn refused_at_up(tag: &str, edit: impl FnOnce(&mut toml::Table), needles: &[&str]) {
+    let tb = TestBus::new(tag);
+    let cfg = n64_config(&tb, edit);
     let mut args = vec!["--config".to_string(), cfg.display().to_string()];
     args.extend(tb.args());
     let _clean = Cleanup {
@@ -244,7 +243,7 @@ fn a_spectrometer_without_broadband_light_is_refused_naming_the_key() {
     let err = String::from_utf8_lossy(&up.stderr);
     assert!(!up.status.success(), "must be refused: {err}");
     assert!(
-        err.contains("bands.light") && err.contains("light = \"broad\""),
-        "{err}"
+        needles.iter().all(|n| err.contains(n)),
+        "{needles:?} not all in: {err}"
     );
 }
