@@ -150,6 +150,30 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
         assert!((mean - r[1]).abs() <= 1e-6 * r[1], "{mean} vs {}", r[1]);
     }
     assert!(out.join("spectrum.png").exists());
+    // The supervisor's loop/spectrum: each iteration's channels as
+    // iterations.csv has them (λ centre, fiber, SMF NI a channel).
+    let reported: Vec<(u64, Vec<f64>)> = efc_bus::recording::open_file(&out.join("bus.efcrec"))
+        .unwrap()
+        .map(|r| r.unwrap())
+        .filter(|r| r.topic == efc_bus::topics::LoopSpectrum::ID)
+        .map(|r| {
+            let h: efc_bus::schema::LoopSpectrumHeader = bytemuck::pod_read_unaligned(&r.header);
+            let p: Vec<f64> = (r.payload.chunks_exact(8))
+                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            (h.iteration, p.chunks(3).map(|c| c[2]).collect())
+        })
+        .collect();
+    assert_eq!(reported.len(), rows.len(), "a loop/spectrum per row");
+    for ((it, ni), row) in reported.iter().zip(&rows) {
+        assert_eq!(*it as f64, row[0]);
+        for (a, b) in ni.iter().zip(&row[7..]) {
+            assert!(
+                (a - b).abs() <= 1e-12 * b.abs(),
+                "iteration {it}: {a} vs {b}"
+            );
+        }
+    }
     let s = spectra(out);
     assert!(
         s.len() >= 5 * iterations as usize,

@@ -9,11 +9,12 @@ use crate::cpu_latency::{self, CpuLatencyRequest};
 use crate::{mode_to_wire, observer};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopStatus, MeasureRequest,
+    CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopSpectrumHeader,
+    LoopStatus, MeasureRequest, SPECTRUM_FIELDS,
 };
 use efc_bus::topics::{
-    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, EstimatePlan, Frame, Measure, PdReading,
-    PdSpectrum, Status,
+    ControlIn, ControlOut, DmApplied, DmControl, DmProbe, EstimatePlan, Frame, LoopSpectrum,
+    Measure, PdReading, PdSpectrum, Status,
 };
 use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
@@ -114,6 +115,12 @@ pub struct BusIo {
     /// (its probe plan) before their readings.
     spectra: SliceSubscriber<PdSpectrum>,
     spectrum_store: super::model::Spectra,
+    /// The detector's channels (their calibrations), and the newest
+    /// spectrum of each DM state: each iteration's result is reported per
+    /// channel on `loop/spectrum`.
+    channels: efc_kit::Channels,
+    spectrum_of_state: std::collections::BTreeMap<u64, Vec<f64>>,
+    loop_spectrum: SlicePublisher<LoopSpectrum>,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     /// The EKF estimator's probe plans.
@@ -129,13 +136,13 @@ pub struct BusIo {
 
 impl BusIo {
     /// Opens the endpoints on `bus`; the spectra go to `spectrum_store`
-    /// (the model's).
+    /// (the model's), and are reported per channel of `channels`.
     pub fn open(
         bus: &Bus,
         monitor: Monitor,
         samples: u32,
         wakeup_latency: Option<u32>,
-        spectrum_store: super::model::Spectra,
+        (spectrum_store, channels): (super::model::Spectra, efc_kit::Channels),
     ) -> Result<Self, efc_bus::BusError> {
         Ok(BusIo {
             monitor,
@@ -148,6 +155,9 @@ impl BusIo {
             readings: bus.msg_subscriber::<PdReading>()?,
             spectra: bus.subscriber::<PdSpectrum>()?,
             spectrum_store,
+            channels,
+            spectrum_of_state: Default::default(),
+            loop_spectrum: bus.publisher::<LoopSpectrum>()?,
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
             plans: bus.subscriber::<EstimatePlan>()?,
@@ -172,7 +182,18 @@ impl BusIo {
         while let Some(r) = self.readings.receive()? {
             // A reading's spectrum was published before it.
             while let Some(s) = self.spectra.receive()? {
-                self.spectrum_store.put(*s.header(), s.payload().to_vec());
+                let h = *s.header();
+                if let Ok(ni) = self.channels.check(&h, s.payload()).map(|()| {
+                    (s.payload().chunks(SPECTRUM_FIELDS).enumerate())
+                        .map(|(k, c)| self.channels.ni(k, c[2]))
+                        .collect::<Vec<f64>>()
+                }) {
+                    self.spectrum_of_state.insert(h.dm_applied_seq, ni);
+                    while self.spectrum_of_state.len() > 64 {
+                        self.spectrum_of_state.pop_first();
+                    }
+                }
+                self.spectrum_store.put(h, s.payload().to_vec());
             }
             self.feed(seq, Event::Reading(r))?;
         }
@@ -309,6 +330,27 @@ impl BusIo {
             faults: 0,
             dm_states: u32::try_from(s.dm_states).unwrap_or(u32::MAX),
         })?;
+        // Behind several channels: each channel's NI of the result.
+        if let Some(ni) = s
+            .measured_state
+            .and_then(|d| self.spectrum_of_state.get(&d))
+        {
+            let c = &self.channels;
+            let h = LoopSpectrumHeader {
+                seq: self.status_seq,
+                iteration: s.iteration,
+                t_write_ns: now_ns(),
+                n_channels: ni.len() as u32,
+                n_fibers: c.n_fibers as u32,
+            };
+            let payload: Vec<f64> = (ni.iter().enumerate())
+                .flat_map(|(k, &v)| {
+                    let (lo, hi) = c.bands_m[k];
+                    [(lo + hi) / 2.0, c.specs[k].fiber as f64, v]
+                })
+                .collect();
+            self.loop_spectrum.send(&h, &payload)?;
+        }
         self.status_seq += 1;
         Ok(())
     }

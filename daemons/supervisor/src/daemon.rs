@@ -75,8 +75,9 @@ fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(bus::Supervisor, Node)>
     let params = Params::new(needs, samples, cam.exposure_s * 1e-2);
     let ekf = config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf;
     let spectra = model::Spectra::default();
+    let channels = kits.fiber().channels.clone();
     let seq = Sequencer::new(model::KitModel::new(kits, ekf, spectra.clone()), params);
     let latency = config.supervisor.cpu_wakeup_latency_us;
-    let io = bus::BusIo::open(&node.bus, monitor, samples, latency, spectra)?;
+    let io = bus::BusIo::open(&node.bus, monitor, samples, latency, (spectra, channels))?;
     Ok((bus::Supervisor::new(io, seq), node))
 }

@@ -227,6 +227,7 @@ pub fn types() -> Vec<TypeLayout> {
             flags),
         layout!(SpectrumHeader; seq, req_seq, dm_applied_seq, t0_ns, t1_ns, t_write_ns,
             n_channels, n_fibers, n, flags),
+        layout!(LoopSpectrumHeader; seq, iteration, t_write_ns, n_channels, n_fibers),
     ]
 }
 
@@ -298,6 +299,7 @@ pub fn topics(p: &BusParams, s: &Sizing) -> Vec<TopicSchema> {
         message::<SimExposeTopic>(p),
         slice::<EstimatePlan>(p, s),
         slice::<PdSpectrum>(p, s),
+        slice::<LoopSpectrum>(p, s),
     ]
 }
 
@@ -352,6 +354,7 @@ pub fn describe(p: &BusParams, sizing: &Sizing) -> SchemaDescription {
     constants.push(named("MAX_PLAN_STEPS", MAX_PLAN_STEPS as u64));
     constants.push(named("NAME_LEN", NAME_LEN as u64));
     constants.push(named("SPECTRUM_FIELDS", SPECTRUM_FIELDS as u64));
+    constants.push(named("LOOP_SPECTRUM_FIELDS", LOOP_SPECTRUM_FIELDS as u64));
     SchemaDescription {
         schema_version: SCHEMA_VERSION,
         schema_attribute: SCHEMA_ATTRIBUTE,

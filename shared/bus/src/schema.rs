@@ -539,6 +539,32 @@ pub struct LoopStatus {
     pub dm_states: u32,
 }
 
+/// Header of `loop/spectrum`: behind a detector of several channels, the
+/// SMF NI of every channel of an iteration's result, published by the
+/// supervisor with the iteration's [`LoopStatus`] (of the same `seq`).
+/// Payload `[f64]`: per channel, in channel order (wavelength-major, then
+/// fiber), [`LOOP_SPECTRUM_FIELDS`] values: the channel's centre
+/// wavelength [m] (a photodiode's: its band's centre), its fiber, its SMF
+/// NI.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v4_LoopSpectrumHeader")]
+pub struct LoopSpectrumHeader {
+    /// The `seq` of the `loop/status` it goes with.
+    pub seq: u64,
+    /// Control iteration (completed).
+    pub iteration: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// Number of channels.
+    pub n_channels: u32,
+    /// Fibers read.
+    pub n_fibers: u32,
+}
+
+/// Values per channel in `loop/spectrum`'s payload ([`LoopSpectrumHeader`]).
+pub const LOOP_SPECTRUM_FIELDS: usize = 3;
+
 /// Longest daemon name in a [`Heartbeat`] [bytes].
 pub const NAME_LEN: usize = 32;
 

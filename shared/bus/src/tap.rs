@@ -182,6 +182,7 @@ macro_rules! for_each_topic {
             $msg!(SimExposeTopic),
             $slice!(EstimatePlan),
             $slice!(PdSpectrum),
+            $slice!(LoopSpectrum),
         ]
     };
 }

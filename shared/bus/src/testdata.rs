@@ -60,7 +60,8 @@ pub fn max_len(id: u16, sizing: &Sizing) -> usize {
         Frame,
         Estimate,
         EstimatePlan,
-        PdSpectrum
+        PdSpectrum,
+        LoopSpectrum
     );
     0
 }

@@ -26,6 +26,7 @@
 //! | `camera/frame` | 2 | 6 | 8 | 0 | frames are large (pool = subs·buffer frames); one per request |
 //! | `estimate/field` | 2 | 6 | 16 | 1 | one per iteration |
 //! | `loop/status` | 2 | 8 | 64 | 1 | one per iteration; history 1 for `efcctl status` |
+//! | `loop/spectrum` | 2 | 8 | 64 | 1 | with an iteration's `loop/status`, behind several channels |
 //! | `health` | 16 | 8 | 256 | 0 | one publisher per daemon at ≤ 20 Hz |
 //! | `sim/dm`, `sim/ttm` | 2 | 4 | 16 | 1 | DM writer → plant (simulation only) |
 //! | `control/request`, `control/response` | 4 / 2 | 4 / 8 | 16 | 0 | efcctl ↔ supervisor (pub-sub pairs matched by sequence number) |
@@ -211,6 +212,18 @@ topic!(
 topic!(
     /// `photodiode/spectrum`: a reading of every channel (wavelengths × fibers).
     PdSpectrum, "photodiode/spectrum", 24, qos(2, 8, 64, 0));
+
+topic!(
+    /// `loop/spectrum`: each channel's SMF NI of an iteration.
+    LoopSpectrum, "loop/spectrum", 25, qos(2, 8, 64, 1));
+
+impl SliceTopic for LoopSpectrum {
+    type Header = LoopSpectrumHeader;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        LOOP_SPECTRUM_FIELDS * s.fibers.max(1) * s.wavelengths.max(1)
+    }
+}
 
 impl SliceTopic for PdSpectrum {
     type Header = SpectrumHeader;
@@ -401,5 +414,6 @@ pub fn all_topics() -> Vec<TopicDesc> {
         msg_desc::<SimExposeTopic>(),
         slice_desc::<EstimatePlan>(),
         slice_desc::<PdSpectrum>(),
+        slice_desc::<LoopSpectrum>(),
     ]
 }

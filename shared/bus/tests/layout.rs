@@ -62,6 +62,8 @@ fn message_layouts_are_fixed() {
     layout!(SimStateHeader, 56, 8; dm_applied_seq = 0, ttm_applied_seq = 8, t_write_ns = 16,
         compute_s = 24, n_fibers = 32, width = 36, height = 40, drift_steps = 44,
         n_wavelengths = 48, reserved = 52);
+    layout!(LoopSpectrumHeader, 32, 8; seq = 0, iteration = 8, t_write_ns = 16,
+        n_channels = 24, n_fibers = 28);
     layout!(SpectrumHeader, 64, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,
         t1_ns = 32, t_write_ns = 40, n_channels = 48, n_fibers = 52, n = 56, flags = 60);
     layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
@@ -72,7 +74,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 24);
+    assert_eq!(t.len(), 25);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -81,7 +83,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 24, "unique names");
+    assert_eq!(names.len(), 25, "unique names");
 }
 
 #[test]

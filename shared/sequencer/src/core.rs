@@ -269,6 +269,7 @@ impl<M: Model> Core<M> {
             dm_pv_m,
             dm_states: self.measured,
             t_iteration_s: (now - self.last_report).as_secs_f64(),
+            measured_state: dm_state,
         }));
         self.last_report = now;
     }

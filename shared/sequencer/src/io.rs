@@ -178,4 +178,7 @@ pub struct StatusReport {
     /// Time since the run's previous report (for the first, since the run
     /// began) [s].
     pub t_iteration_s: f64,
+    /// The DM state (`dm/applied` seq) whose reading gave `ni_smf`, when
+    /// the report is an iteration's result (None: a state change's report).
+    pub measured_state: Option<u64>,
 }
