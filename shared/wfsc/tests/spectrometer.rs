@@ -232,3 +232,36 @@ fn spectrometer_refuses_the_ekf_in_fiber_mode() {
     .expect_err("two polarizations behind a spectrometer are refused");
     assert_eq!(e.key, "photodiode.backend");
 }
+
+/// A channel whose detector saturates (here the band's first, with 0.8
+/// of the photons behind a full scale of 3e5 e⁻, the others 0.1 each) is
+/// left out of the spectrometer's estimate, as over the bus: its fibxel
+/// zero, the others estimated; with the shipped full scale none is.
+#[test]
+fn a_saturated_channel_is_left_out_of_the_estimate() {
+    let b = efc_optics::Band {
+        weights: vec![0.8, 0.1, 0.1],
+        ..broad(3)
+    };
+    let mut p = plant();
+    let pd = p
+        .photodiode
+        .as_mut()
+        .expect("the shipped [plant.photodiode]");
+    pd.full_scale_e = 3e5;
+    let s = spectrometer(settings(Mode::Fiber, EstimatorKind::Pairwise, 1, p));
+    let (recs, _) = run(s, &b);
+    let x = &recs[0].estimate;
+    assert_eq!(x.len(), 3);
+    assert_eq!(
+        x[0],
+        efc_optics::C64::new(0.0, 0.0),
+        "channel 0 saturated: left out"
+    );
+    assert!(x[1].norm() > 0.0 && x[2].norm() > 0.0, "{x:?}");
+    let (shipped, _) = run(
+        spectrometer(settings(Mode::Fiber, EstimatorKind::Pairwise, 1, plant())),
+        &b,
+    );
+    assert!(shipped[0].estimate.iter().all(|z| z.norm() > 0.0));
+}

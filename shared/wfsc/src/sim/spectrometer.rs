@@ -98,9 +98,27 @@ impl Simulation {
         (0..n).flat_map(|c| self.read(c, u)).collect()
     }
 
+    /// Which values of spectrum `values` [model power units, channel
+    /// order] sit at their channel detector's full scale (none without a
+    /// detector model).
+    fn spectrum_saturation(&self, values: &[f64]) -> Vec<bool> {
+        let n = self.engine.bench().channels().len().max(1);
+        let per = (values.len() / n).max(1);
+        (values.iter().enumerate())
+            .map(|(j, v)| {
+                let c = j / per;
+                self.photodiode(c)
+                    .is_some_and(|pd| pd.saturated(v / self.engine.norm(c)))
+            })
+            .collect()
+    }
+
     /// The spectrometer's pairwise estimate at linearisation `lin` (see the
     /// module doc): per control channel its field [model √power], the
     /// probe amplitude [m] and the worst condition number of H (at least 1).
+    /// An element whose channel saturated in one of the iteration's
+    /// spectra (but not every element) is left out, as over the bus: its
+    /// field zero, so that EFC asks no change of it.
     pub(super) fn spectrometer_estimate(
         &mut self,
         lin: &Linearization,
@@ -108,7 +126,19 @@ impl Simulation {
         let u0 = self.command.clone();
         let i0 = self.measure_spectrum(&u0);
         let (_, plan) = spectrometer_plan(&self.engine, lin, &i0);
-        let (field, worst) = self.probe_pairs(&plan, i0, |s, u| s.measure_spectrum(u))?;
+        let mut excluded = self.spectrum_saturation(&i0);
+        let (mut field, worst) = self.probe_pairs(&plan, i0, |s, u| {
+            let v = s.measure_spectrum(u);
+            for (e, x) in excluded.iter_mut().zip(s.spectrum_saturation(&v)) {
+                *e |= x;
+            }
+            v
+        })?;
+        if !excluded.iter().all(|&e| e) {
+            for (x, _) in field.iter_mut().zip(&excluded).filter(|(_, e)| **e) {
+                *x = C64::new(0.0, 0.0);
+            }
+        }
         let mut field = field.into_iter();
         let per_channel = lin
             .blocks
