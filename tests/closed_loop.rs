@@ -111,6 +111,14 @@ fn five_filter_iterations_over_the_bus_equal_the_in_process_loop() {
     bus_equals_in_process("filterloop", EstimatorKind::Pairwise, 1e2);
 }
 
+/// The same with two fibers, monochromatic (a photodiode each, nulled
+/// together; the probes the sum of both fibers' sinusoids): fiber 0's row
+/// (the reading's summary) and every control command, bit for bit.
+#[test]
+fn five_two_fiber_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("portloop", EstimatorKind::Pairwise, 1e2);
+}
+
 /// The same with `[estimator] kind = "ekf"`: the estimator daemon's filter,
 /// kept across iterations and fed one reading at a time, chooses the
 /// probes (both pairs as pair differences in the first iteration, a pair
@@ -143,6 +151,7 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let two = tag == "polloop";
     let filter = tag == "filterloop";
     let spec = tag == "specloop" || filter;
+    let ports = tag == "portloop";
     let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
         if spec {
             let mut pd = toml::Table::new();
@@ -157,6 +166,13 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
                 .as_table_mut()
                 .unwrap()
                 .insert("light".into(), toml::Value::String("broad".into()));
+        }
+        if ports {
+            let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
+            let mut second = fibers[0].clone();
+            second["position_lam0_d"] =
+                toml::Value::Array(vec![toml::Value::Float(-2.5), toml::Value::Float(3.0)]);
+            fibers.push(second);
         }
         if two {
             t["control"]["opposite_polarization"] = toml::Value::Float(0.005);
@@ -176,7 +192,7 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
         "efcctl run: {}",
         String::from_utf8_lossy(&run.stderr)
     );
-    let bus_ni: Vec<f64> = if spec {
+    let bus_ni: Vec<f64> = if spec || ports {
         csv_columns(
             &std::fs::read_to_string(out.join("iterations.csv")).unwrap(),
             &["smf_ni"],
