@@ -174,6 +174,27 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
             );
         }
     }
+    // Each channel's sample blocks number its own samples, one after another.
+    let mut next: std::collections::BTreeMap<u32, u64> = Default::default();
+    let mut blocks = 0;
+    for r in efc_bus::recording::open_file(&out.join("bus.efcrec")).unwrap() {
+        let r = r.unwrap();
+        if r.topic != efc_bus::topics::PdSamples::ID {
+            continue;
+        }
+        let h: efc_bus::schema::PhotodiodeBlockHeader = bytemuck::pod_read_unaligned(&r.header);
+        assert_eq!(h.n_channels, 5);
+        if let Some(&want) = next.get(&h.channel) {
+            assert_eq!(h.first_seq, want, "channel {}'s samples", h.channel);
+        }
+        next.insert(h.channel, h.first_seq + u64::from(h.n));
+        blocks += 1;
+    }
+    assert!(
+        next.len() == 5 && blocks > 5,
+        "{blocks} blocks of {} channels",
+        next.len()
+    );
     let s = spectra(out);
     assert!(
         s.len() >= 5 * iterations as usize,

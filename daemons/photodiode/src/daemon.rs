@@ -62,7 +62,9 @@ struct Sampler {
     trigger: Trigger,
     /// For a device that does not know the DM state: the latest settled one.
     settled_state: u64,
-    next_sample_seq: u64,
+    /// Each channel's next sample number (`photodiode/samples` numbers
+    /// every channel's samples from 0).
+    next_sample_seq: Vec<u64>,
     block_period: Duration,
     timer: PreciseTimer,
     /// The sample period [ns].
@@ -136,6 +138,7 @@ impl Sampler {
         }
         let block_period =
             Duration::from_secs_f64(p.block as f64 / p.rate_hz).max(Duration::from_millis(1));
+        let n_channels = channels.len();
         let d = Sampler {
             full_scale_adu,
             device,
@@ -145,13 +148,13 @@ impl Sampler {
             readings: node.bus.msg_publisher::<PdReading>()?,
             spectra: node.bus.publisher::<PdSpectrum>()?,
             integ,
-            gather: Gather::new(channels.len()),
+            gather: Gather::new(n_channels),
             steps: efc_hw::devices::is_sequential(&p.backend)
                 .then(|| FilterSteps::new(channels.len(), (p.filter_timeout_ms * 1e6) as u64)),
             channels,
             trigger: Trigger::new(),
             settled_state: NO_SEQ,
-            next_sample_seq: 0,
+            next_sample_seq: vec![0; n_channels],
             block_period,
             timer: PreciseTimer::new()?,
             dt_ns: (1e9 / p.rate_hz).round().max(1.0) as u64,
@@ -299,7 +302,11 @@ impl Sampler {
                 .map_or(0, |c| c.fiber) as u32;
             for (i, chunk) in block.samples_adu.chunks(n).enumerate() {
                 let h = PhotodiodeBlockHeader {
-                    first_seq: self.next_sample_seq,
+                    first_seq: self
+                        .next_sample_seq
+                        .get(block.channel)
+                        .copied()
+                        .unwrap_or(0),
                     t0_ns: block.t0_ns + (i * n) as u64 * block.dt_ns,
                     dt_ns: block.dt_ns,
                     dm_applied_seq: state,
@@ -310,8 +317,8 @@ impl Sampler {
                     n_channels,
                 };
                 self.samples_pub.send(&h, chunk)?;
-                if block.channel == 0 {
-                    self.next_sample_seq += chunk.len() as u64;
+                if let Some(s) = self.next_sample_seq.get_mut(block.channel) {
+                    *s += chunk.len() as u64;
                 }
             }
         }

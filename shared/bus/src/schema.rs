@@ -279,7 +279,8 @@ impl MeasureRequest {
 #[repr(C)]
 #[type_name("efc_v4_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
-    /// Sequence number of the first sample of the block (samples are numbered from 0).
+    /// Sequence number of the first sample of the block (each channel's
+    /// samples are numbered from 0).
     pub first_seq: u64,
     /// Time of the first sample [ns].
     pub t0_ns: u64,
