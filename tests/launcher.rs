@@ -430,3 +430,63 @@ fn the_launcher_gives_up_after_three_restarts_and_down_stops_in_reverse_order() 
     assert_eq!(gone, want, "stop order");
     guard.passed = true;
 }
+
+/// `efcctl down` whose stdout is closed before it writes (a pipe whose
+/// reader is gone: `efcctl down | head -0`, or `efcctl bench loop | head`,
+/// whose `down` inherits the closed stdout) still stops the instance: its
+/// report's write fails, not the stop. Before, its first `println!` ended
+/// it (exit 141) with the launcher and every daemon left running.
+#[test]
+fn down_with_a_closed_stdout_still_stops_everything() {
+    let tb = TestBus::new("downpipe");
+    let cfg = config(&tb);
+    let mut bus = tb.args();
+    bus.extend(s(&["--config", cfg.to_str().unwrap()]));
+    let state = PathBuf::from(format!(
+        "/tmp/efc-{}-{}",
+        tb.params.instance, tb.params.prefix
+    ));
+    let mut guard = Guard {
+        bus: bus.clone(),
+        cfg: cfg.clone(),
+        state: state.clone(),
+        passed: false,
+    };
+    let out = efcctl(
+        "up",
+        &bus,
+        &["--only", "efc-plant,efc-dm", "--timeout-s", "120"],
+    );
+    assert_eq!(out.status.code(), Some(0), "efcctl up failed");
+    let pids: Vec<u32> = ["efc-plant", "efc-dm"]
+        .iter()
+        .map(|d| pid_of(d, &tb.params.prefix).expect("daemon running"))
+        .collect();
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let down = Command::new(env!("CARGO_BIN_EXE_efcctl"))
+        .arg("down")
+        .args(&bus)
+        .stdout(writer)
+        .output()
+        .unwrap();
+    assert_eq!(
+        down.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&down.stderr)
+    );
+    let t0 = Instant::now();
+    while pids.iter().any(|&p| alive(p)) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "daemons left running"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        files_of(&tb.params.prefix).is_empty(),
+        "iceoryx2 files left"
+    );
+    guard.passed = true;
+}
