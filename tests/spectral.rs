@@ -214,15 +214,35 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
 /// refused before spectral channels), each reported.
 #[test]
 fn two_fibers_are_read_and_nulled_together_over_the_bus() {
-    let tb = TestBus::new("ports");
+    two_fibers_nulled("ports", false);
+}
+
+/// The same in the broad band's light, each photodiode integrating it
+/// (the λ0 model): the photodiode's channels are those the estimator and
+/// the supervisor check its spectra against. Before, the photodiode
+/// described its channels by the light's span (600–650 nm) and the kits by
+/// the mono band's (635 nm): every spectrum was refused and the run ended
+/// at its first iteration.
+#[test]
+fn two_fibers_in_broadband_light_are_nulled_together_over_the_bus() {
+    two_fibers_nulled("portsb", true);
+}
+
+/// Two fibers, photodiodes (in the broad band's light when `broad`),
+/// 3 iterations: both ports' SMF NI fall 10×.
+fn two_fibers_nulled(tag: &str, broad: bool) {
+    let tb = TestBus::new(tag);
     let cfg = n64_config(&tb, |t| {
         let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
         let mut second = fibers[0].clone();
         second["position_lam0_d"] =
             toml::Value::Array(vec![toml::Value::Float(-2.5), toml::Value::Float(3.0)]);
         fibers.push(second);
+        if broad {
+            set_broad(t, "sim");
+        }
     });
-    let (out, _clean) = demo_of(&tb, cfg, "ports", 3, &[]);
+    let (out, _clean) = demo_of(&tb, cfg, tag, 3, &[]);
     let (header, rows) = csv(&out);
     assert_eq!(header[7..], ["smf_ni_f0", "smf_ni_f1"]);
     let (first, last) = (&rows[0], rows.last().unwrap());

@@ -61,20 +61,21 @@ pub fn mode_of_kind(kind: u32) -> Option<(Mode, usize)> {
     }
 }
 
-/// The kit parameters of a configuration: its optics, mono and broad
-/// bands (a spectrometer's fiber model spans the broad one), control
-/// settings and detector calibrations.
+/// The kit parameters of a configuration: its optics, its bands (a
+/// spectrometer's fiber model spans the broad one; the fiber detector's
+/// channels are those of `[bands] light`), control settings and detector
+/// calibrations. efc-photodiode reads the channels these describe, so the
+/// estimator and the supervisor check its spectra against the same ones.
 pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
-    let band = config
-        .band(efc_config::BandKind::Mono)
-        .map_err(|e| ConfigInvalid(e.to_string()))?;
-    let broad = config
-        .band(efc_config::BandKind::Broad)
-        .map_err(|e| ConfigInvalid(e.to_string()))?;
+    let band = |kind| config.band(kind).map_err(|e| ConfigInvalid(e.to_string()));
+    let bands = efc_kit::KitBands {
+        mono: band(efc_config::BandKind::Mono)?,
+        broad: band(efc_config::BandKind::Broad)?,
+        light: band(config.bands.light)?,
+    };
     Ok(KitParams::new(
         &config.optics,
-        band,
-        broad,
+        bands,
         &config.control,
         &config.plant,
         &config.photodiode,

@@ -95,19 +95,9 @@ impl Sampler {
             ))
             .into());
         }
-        let band = cfg
-            .band(light)
-            .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
-        let broad = cfg
-            .band(efc_config::BandKind::Broad)
-            .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
-        let channels = Channels::new(
-            &p,
-            cfg.plant.photodiode.as_ref(),
-            cfg.optics.fibers.len(),
-            &band,
-            &broad,
-        );
+        // The channels the estimator and the supervisor expect (their kits'):
+        // one construction, so a spectrum's bands match theirs.
+        let channels = crate::kit_params(cfg)?.channels;
         let full_scale_adu = (channels.specs.iter())
             .map(|c| c.model.full_scale_e / c.model.electrons_per_adu())
             .collect();

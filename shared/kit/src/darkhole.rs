@@ -263,12 +263,15 @@ mod tests {
 
     /// The kit parameters of `cfg`.
     fn params(cfg: &efc_config::Config) -> crate::KitParams {
-        let band = cfg.band(efc_config::BandKind::Mono).expect("band");
-        let broad = cfg.band(efc_config::BandKind::Broad).expect("band");
+        let band = |k| cfg.band(k).expect("band");
+        let bands = crate::KitBands {
+            mono: band(efc_config::BandKind::Mono),
+            broad: band(efc_config::BandKind::Broad),
+            light: band(cfg.bands.light),
+        };
         crate::KitParams::new(
             &cfg.optics,
-            band,
-            broad,
+            bands,
             &cfg.control,
             &cfg.plant,
             &cfg.photodiode,

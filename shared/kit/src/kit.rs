@@ -39,25 +39,41 @@ pub struct KitParams {
     pub exposure_s: f64,
 }
 
+/// The bands a kit is built from (`[bands]`).
+#[derive(Clone, Debug)]
+pub struct KitBands {
+    /// The mono band: the pixel model's, and the fiber model's behind a
+    /// photodiode.
+    pub mono: Band,
+    /// The broad band: a spectrometer's (or filter's) channels.
+    pub broad: Band,
+    /// The light the bench shines (`[bands] light`): the band a
+    /// photodiode's channel integrates, as the fiber detector reports it.
+    pub light: Band,
+}
+
 impl KitParams {
-    /// The kit parameters of a bench: its model optics, the mono band and
-    /// `broad` (`[bands]`: a spectrometer's channels), the control
-    /// settings, the plant's detector calibrations and the photodiode's and
-    /// camera's settings.
+    /// The kit parameters of a bench: its model optics, its bands, the
+    /// control settings, the plant's detector calibrations and the
+    /// photodiode's and camera's settings.
     pub fn new(
         optics: &BenchParams,
-        band: Band,
-        broad: Band,
+        bands: KitBands,
         control: &ControlParams,
         plant: &PlantParams,
         photodiode: &PhotodiodeParams,
         camera: &CameraParams,
     ) -> KitParams {
+        let KitBands {
+            mono: band,
+            broad,
+            light,
+        } = bands;
         let channels = crate::Channels::new(
             photodiode,
             plant.photodiode.as_ref(),
             optics.fibers.len(),
-            &band,
+            &light,
             &broad,
         );
         let fiber_band = if efc_hw::devices::is_spectrometer(&photodiode.backend) {

@@ -18,7 +18,7 @@ pub mod stepper;
 
 pub use channels::Channels;
 pub use darkhole::{DarkHole, DarkHoleFrame, FrameError};
-pub use kit::{KitParams, Kits, LoopKit};
+pub use kit::{KitBands, KitParams, Kits, LoopKit};
 
 /// Why a kit cannot be built or used.
 #[derive(Debug, thiserror::Error)]
