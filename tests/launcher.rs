@@ -46,6 +46,28 @@ struct Guard {
     passed: bool,
 }
 
+impl Guard {
+    /// The bus and `--config` arguments of an instance on `tb`'s bus with
+    /// the N = 64 configuration, and the guard that stops it and removes
+    /// its files.
+    fn of(tb: &TestBus) -> (Vec<String>, Guard) {
+        let cfg = config(tb);
+        let mut bus = tb.args();
+        bus.extend(s(&["--config", cfg.to_str().unwrap()]));
+        let state = PathBuf::from(format!(
+            "/tmp/efc-{}-{}",
+            tb.params.instance, tb.params.prefix
+        ));
+        let guard = Guard {
+            bus: bus.clone(),
+            cfg,
+            state,
+            passed: false,
+        };
+        (bus, guard)
+    }
+}
+
 impl Drop for Guard {
     fn drop(&mut self) {
         let _ = Command::new(env!("CARGO_BIN_EXE_efcctl"))
@@ -134,19 +156,8 @@ fn files_of(prefix: &str) -> Vec<PathBuf> {
 #[test]
 fn up_restarts_a_killed_daemon_and_down_leaves_nothing() {
     let tb = TestBus::new("launch");
-    let cfg = config(&tb);
-    let mut bus = tb.args();
-    bus.extend(s(&["--config", cfg.to_str().unwrap()]));
-    let state = PathBuf::from(format!(
-        "/tmp/efc-{}-{}",
-        tb.params.instance, tb.params.prefix
-    ));
-    let mut guard = Guard {
-        bus: bus.clone(),
-        cfg: cfg.clone(),
-        state: state.clone(),
-        passed: false,
-    };
+    let (bus, mut guard) = Guard::of(&tb);
+    let state = guard.state.clone();
     let only = DEVICES.join(",");
 
     // Up: every device daemon alive.
@@ -315,19 +326,7 @@ fn the_launcher_gives_up_after_three_restarts_and_down_stops_in_reverse_order() 
         "efc-supervisor",
     ];
     let tb = TestBus::new("limit");
-    let cfg = config(&tb);
-    let mut bus = tb.args();
-    bus.extend(s(&["--config", cfg.to_str().unwrap()]));
-    let state = PathBuf::from(format!(
-        "/tmp/efc-{}-{}",
-        tb.params.instance, tb.params.prefix
-    ));
-    let mut guard = Guard {
-        bus: bus.clone(),
-        cfg: cfg.clone(),
-        state,
-        passed: false,
-    };
+    let (bus, mut guard) = Guard::of(&tb);
     let out = efcctl("up", &bus, &["--timeout-s", "120"]);
     assert_eq!(out.status.code(), Some(0), "efcctl up failed");
     let (text, r) = status(&bus);
@@ -439,19 +438,7 @@ fn the_launcher_gives_up_after_three_restarts_and_down_stops_in_reverse_order() 
 #[test]
 fn down_with_a_closed_stdout_still_stops_everything() {
     let tb = TestBus::new("downpipe");
-    let cfg = config(&tb);
-    let mut bus = tb.args();
-    bus.extend(s(&["--config", cfg.to_str().unwrap()]));
-    let state = PathBuf::from(format!(
-        "/tmp/efc-{}-{}",
-        tb.params.instance, tb.params.prefix
-    ));
-    let mut guard = Guard {
-        bus: bus.clone(),
-        cfg: cfg.clone(),
-        state: state.clone(),
-        passed: false,
-    };
+    let (bus, mut guard) = Guard::of(&tb);
     let out = efcctl(
         "up",
         &bus,

@@ -6,7 +6,7 @@
 
 use crate::common::{Cleanup, TestBus, demo_of, efcctl_output, n64_config, short_demo_with};
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
-use efc_bus::topics::{PdSpectrum, Topic};
+use efc_bus::topics::PdSpectrum;
 
 /// `iterations.csv`'s header and rows (as numbers).
 fn csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
@@ -19,14 +19,18 @@ fn csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (header, rows)
 }
 
-/// The spectra recorded in the run's `bus.efcrec`: (header, payload).
-fn spectra(out: &std::path::Path) -> Vec<(SpectrumHeader, Vec<f64>)> {
+/// The messages of slice topic `T` (its payload of f64) recorded in the
+/// run's `bus.efcrec`: (header, payload).
+fn recorded<T>(out: &std::path::Path) -> Vec<(T::Header, Vec<f64>)>
+where
+    T: efc_bus::topics::SliceTopic,
+{
     efc_bus::recording::open_file(&out.join("bus.efcrec"))
         .unwrap()
         .map(|r| r.unwrap())
-        .filter(|r| r.topic == PdSpectrum::ID)
+        .filter(|r| r.topic == T::ID)
         .map(|r| {
-            let h: SpectrumHeader = bytemuck::pod_read_unaligned(&r.header);
+            let h: T::Header = bytemuck::pod_read_unaligned(&r.header);
             (
                 h,
                 r.payload
@@ -36,6 +40,11 @@ fn spectra(out: &std::path::Path) -> Vec<(SpectrumHeader, Vec<f64>)> {
             )
         })
         .collect()
+}
+
+/// The spectra recorded in the run's `bus.efcrec`: (header, payload).
+fn spectra(out: &std::path::Path) -> Vec<(SpectrumHeader, Vec<f64>)> {
+    recorded::<PdSpectrum>(out)
 }
 
 /// With the shipped noisy plant (leakage, the other polarization) in the
@@ -152,17 +161,9 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
     assert!(out.join("spectrum.png").exists());
     // The supervisor's loop/spectrum: each iteration's channels as
     // iterations.csv has them (λ centre, fiber, SMF NI a channel).
-    let reported: Vec<(u64, Vec<f64>)> = efc_bus::recording::open_file(&out.join("bus.efcrec"))
-        .unwrap()
-        .map(|r| r.unwrap())
-        .filter(|r| r.topic == efc_bus::topics::LoopSpectrum::ID)
-        .map(|r| {
-            let h: efc_bus::schema::LoopSpectrumHeader = bytemuck::pod_read_unaligned(&r.header);
-            let p: Vec<f64> = (r.payload.chunks_exact(8))
-                .map(|b| f64::from_le_bytes(b.try_into().unwrap()))
-                .collect();
-            (h.iteration, p.chunks(3).map(|c| c[2]).collect())
-        })
+    let reported: Vec<(u64, Vec<f64>)> = recorded::<efc_bus::topics::LoopSpectrum>(out)
+        .into_iter()
+        .map(|(h, p)| (h.iteration, p.chunks(3).map(|c| c[2]).collect()))
         .collect();
     assert_eq!(reported.len(), rows.len(), "a loop/spectrum per row");
     for ((it, ni), row) in reported.iter().zip(&rows) {
@@ -177,12 +178,7 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
     // Each channel's sample blocks number its own samples, one after another.
     let mut next: std::collections::BTreeMap<u32, u64> = Default::default();
     let mut blocks = 0;
-    for r in efc_bus::recording::open_file(&out.join("bus.efcrec")).unwrap() {
-        let r = r.unwrap();
-        if r.topic != efc_bus::topics::PdSamples::ID {
-            continue;
-        }
-        let h: efc_bus::schema::PhotodiodeBlockHeader = bytemuck::pod_read_unaligned(&r.header);
+    for (h, _) in recorded::<efc_bus::topics::PdSamples>(out) {
         assert_eq!(h.n_channels, 5);
         if let Some(&want) = next.get(&h.channel) {
             assert_eq!(h.first_seq, want, "channel {}'s samples", h.channel);

@@ -329,7 +329,8 @@ pub struct PhotodiodeReading {
     pub fiber: u32,
     /// Samples at the ADC's full scale.
     pub saturated: u32,
-    /// Bit set: [`READING_INCOMPLETE`], [`READING_TIMEOUT`].
+    /// Bit set: [`READING_INCOMPLETE`], [`READING_TIMEOUT`],
+    /// [`READING_CHANNEL_SATURATED`].
     pub flags: u32,
 }
 
