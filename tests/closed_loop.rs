@@ -142,6 +142,23 @@ fn five_two_polarization_ekf_iterations_over_the_bus_equal_the_in_process_loop()
     bus_equals_in_process("polloop", EstimatorKind::Ekf, 1e2);
 }
 
+/// The EKF behind the spectrometer in the 8 % band: one filter over every
+/// channel's fibxel (the stacked Jacobian's rows, each in its wavelength's
+/// P0), every spectrum one update with each channel's own variance, one
+/// probe amplitude for all (the smallest of the elements' own): bit for
+/// bit the in-process loop's with `Readout::Spectrometer` and the EKF.
+#[test]
+fn five_spectrometer_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("ekfspecloop", EstimatorKind::Ekf, 1e2);
+}
+
+/// The EKF with two fibers at λ0 (a photodiode each, read at once): one
+/// filter of both fibxels, bit for bit the in-process loop's.
+#[test]
+fn five_two_fiber_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("ekfportloop", EstimatorKind::Ekf, 1e2);
+}
+
 /// 5 noiseless iterations of `kind` over the bus (test bus `tag`) against
 /// the in-process loop, bit for bit; the in-process SMF NI must fall by
 /// `gain` in 2 iterations. Test bus `polloop`: a model of both
@@ -150,8 +167,8 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let tb = TestBus::new(tag);
     let two = tag == "polloop";
     let filter = tag == "filterloop";
-    let spec = tag == "specloop" || filter;
-    let ports = tag == "portloop";
+    let spec = tag == "specloop" || tag == "ekfspecloop" || filter;
+    let ports = tag == "portloop" || tag == "ekfportloop";
     let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
         if spec {
             let mut pd = toml::Table::new();

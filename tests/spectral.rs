@@ -258,17 +258,40 @@ fn two_fibers_nulled(tag: &str, broad: bool) {
     assert!(spectra(&out).iter().all(|(h, _)| h.n_channels == 2));
 }
 
-/// The EKF reads one channel a reading: with a spectrometer it is refused
-/// at start, naming the key, and nothing runs.
+/// The EKF behind the spectrometer, with the shipped noisy plant: one
+/// filter over the 5 channels' fibxels, each spectrum an update with each
+/// channel's own variance; every channel falls as with pairwise probing,
+/// and the estimates carry a covariance per channel.
 #[test]
-fn the_ekf_behind_a_spectrometer_is_refused_naming_the_key() {
+fn the_ekf_behind_a_spectrometer_nulls_every_wavelength() {
+    let tb = TestBus::new("ekfspec");
+    let cfg = n64_config(&tb, |t| {
+        set_broad(t, "sim-spectrometer");
+        t["estimator"]["kind"] = "ekf".into();
+    });
+    let (out, _clean) = demo_of(&tb, cfg, "ekfspec", 4, &[]);
+    every_wavelength_nulled(&out, 4);
+    let estimates = recorded::<efc_bus::topics::Estimate>(&out);
+    assert!(!estimates.is_empty());
+    for (h, p) in &estimates {
+        assert_eq!((h.n, h.n_wavelengths, h.has_covariance), (5, 5, 1), "{h:?}");
+        assert_eq!(p.len(), 5 * 5, "a field and a covariance per channel");
+    }
+}
+
+/// A model of both polarizations behind a spectrometer is not estimated
+/// yet: refused at start, naming the key, and nothing runs.
+#[test]
+fn two_polarizations_behind_a_spectrometer_are_refused_naming_the_key() {
     refused_at_up(
-        "ekfspec",
+        "polspec",
         |t| {
             set_broad(t, "sim-spectrometer");
             t["estimator"]["kind"] = "ekf".into();
+            t["control"]["opposite_polarization"] = 0.005.into();
+            t["control"]["probes"]["pairs"] = 4.into();
         },
-        &["estimator.kind", "sim-spectrometer"],
+        &["photodiode.backend", "opposite_polarization"],
     );
 }
 

@@ -88,8 +88,9 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 /// its key) is a [`ConfigInvalid`]: the daemon exits with code 2 and is not
 /// restarted, as for any other bad configuration value.
 ///
-/// The EKF behind a detector of several channels (a spectrometer, several
-/// fibers) is refused so (it reads one channel a reading).
+/// A model with two polarizations behind a spectrometer is refused so
+/// ([`efc_wfsc::sim::check_readout`], naming `photodiode.backend`), as in
+/// process.
 ///
 /// Pairwise probing with a two-polarization model (`[control]
 /// opposite_polarization` > 0 and `[estimator] kind = "pairwise"`) is
@@ -97,17 +98,13 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
     efc_wfsc::sim::check_estimator(&config.control, config.estimator.kind)
         .map_err(|e| ConfigInvalid(e.to_string()))?;
-    let several = efc_hw::devices::is_spectrometer(&config.photodiode.backend)
-        || config.optics.fibers.len() > 1;
-    if several && config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf {
-        return Err(ConfigInvalid(format!(
-            "estimator.kind: the EKF reads one channel; photodiode.backend `{}` with {} \
-             fiber(s) reads several: use kind = \"pairwise\"",
-            config.photodiode.backend,
-            config.optics.fibers.len()
-        ))
-        .into());
-    }
+    let readout = if efc_hw::devices::is_spectrometer(&config.photodiode.backend) {
+        efc_wfsc::sim::Readout::Spectrometer
+    } else {
+        efc_wfsc::sim::Readout::PerChannel
+    };
+    efc_wfsc::sim::check_readout(&config.control, efc_wfsc::sim::Mode::Fiber, readout)
+        .map_err(|e| ConfigInvalid(e.to_string()))?;
     efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
         efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),
         e => e.into(),

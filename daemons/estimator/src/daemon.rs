@@ -49,6 +49,9 @@ struct Estimator {
     /// The spectra by request, until their reading comes: each channel's
     /// value [model power units] and whether it saturated.
     spectrum_of: BTreeMap<u64, (Vec<f64>, Vec<bool>)>,
+    /// With the EKF, the same spectra's channel variances [model
+    /// power²] by request.
+    variance_of: BTreeMap<u64, Vec<f64>>,
     frames: SliceSubscriber<Frame>,
     control: SliceSubscriber<DmControl>,
     applied: SliceSubscriber<DmApplied>,
@@ -86,6 +89,7 @@ impl Estimator {
             readings: bus.msg_subscriber::<PdReading>()?,
             spectra: bus.subscriber::<PdSpectrum>()?,
             spectrum_of: BTreeMap::new(),
+            variance_of: BTreeMap::new(),
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
             applied: bus.subscriber::<DmApplied>()?,
@@ -152,9 +156,14 @@ impl Estimator {
     fn drain_spectra(&mut self) -> anyhow::Result<()> {
         while let Some(s) = self.spectra.receive()? {
             let h = *s.header();
-            match self.kits.fiber().spectrum_power(&h, s.payload()) {
+            let kit = self.kits.fiber();
+            match kit.spectrum_power(&h, s.payload()) {
                 Ok(values) => {
                     let saturated = efc_kit::Channels::saturated(s.payload());
+                    if self.est.ekf.is_some() {
+                        let var = kit.spectrum_variance(&h, s.payload(), &values);
+                        self.variance_of.insert(h.req_seq, var);
+                    }
                     self.spectrum_of.insert(h.req_seq, (values, saturated));
                 }
                 Err(e) => {
@@ -169,6 +178,9 @@ impl Estimator {
         }
         while self.spectrum_of.len() > KEEP {
             self.spectrum_of.pop_first();
+        }
+        while self.variance_of.len() > KEEP {
+            self.variance_of.pop_first();
         }
         Ok(())
     }

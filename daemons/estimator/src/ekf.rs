@@ -11,7 +11,7 @@ use efc_bus::schema::{
     EstimateHeader, EstimatePlanHeader, MeasureRequest, MeasureRole, PLAN_MORE, PLAN_RETRY,
     PhotodiodeReading, READING_INCOMPLETE, READING_TIMEOUT,
 };
-use efc_kit::ekf::{Next, Plan, Responses};
+use efc_kit::ekf::{Next, Plan, Reading, Responses};
 use efc_wfsc::ekf::{EkfError, ReadingFlags};
 use efc_wfsc::estimator::Estimate;
 
@@ -27,13 +27,18 @@ impl Estimator {
         if role == Some(MeasureRole::Unprobed) {
             self.est.follow_dm(&self.applied, req.dm_applied_seq)?;
         }
-        let kit = self.kits.fiber();
-        let value = kit.model_power(reading.mean);
-        let var = kit.reading_variance(reading, value);
+        // One channel: the reading itself; several (a spectrometer, several
+        // fibers): its spectrum, each channel with its own variance, the
+        // channels that saturated left out.
+        let Some((values, var, skip)) = self.ekf_values(reading) else {
+            return Ok(());
+        };
         let flags = ReadingFlags {
             saturated: reading.saturated > 0,
             incomplete: reading.flags & (READING_INCOMPLETE | READING_TIMEOUT) != 0,
         };
+        let r = Reading::new(&values, &var, flags).except(&skip);
+        let kit = self.kits.fiber();
         let est = &mut self.est;
         let Some(ekf) = est.ekf.as_mut() else {
             return Ok(());
@@ -45,25 +50,48 @@ impl Estimator {
                     |i, h| kit.relinearize(i, h),
                     || kit.engine.linearize(&est.command),
                 )?;
-                let g = &l.blocks[0];
+                // Every channel read at once: the stacked Jacobian (one
+                // channel: its block).
+                let g = efc_wfsc::engine::LoopModel::stacked(l);
                 let resp = Responses {
-                    g: g.clone(),
-                    unit: kit.engine.unit_responses(g),
+                    unit: kit.engine.unit_responses(&g),
+                    g,
                     // With two polarizations, G₋ and its probe responses.
                     minus: (l.minus.first()).map(|gm| (gm.clone(), kit.engine.unit_responses(gm))),
                 };
                 est.ekf_at = (req.iteration, req.req_seq, req.dm_applied_seq);
-                let norm = kit.engine.norm(0);
-                ekf.unprobed(req.iteration, resp, norm, &[value], &[var], flags)
+                ekf.unprobed(req.iteration, resp, &kit.element_norms(), r)
             }
             Some(MeasureRole::Probe) if req.probe_index >= 0 => {
                 let k = req.probe_index as usize;
-                ekf.probe(req.iteration, k, req.probe_sign, &[value], &[var], flags)
+                ekf.probe(req.iteration, k, req.probe_sign, r)
             }
             _ => return Ok(()),
         };
         let unprobed = role == Some(MeasureRole::Unprobed);
         self.ekf_answer(req, reading, unprobed, next)
+    }
+
+    /// The values [model power units], variances [model power²] and the
+    /// channels left out (saturated) of `reading`: one channel's reading
+    /// itself; behind several channels its spectrum's (None, said why,
+    /// when that is missing).
+    fn ekf_values(
+        &mut self,
+        reading: &PhotodiodeReading,
+    ) -> Option<(Vec<f64>, Vec<f64>, Vec<bool>)> {
+        let kit = self.kits.fiber();
+        if kit.channels.is_single() {
+            let value = kit.model_power(reading.mean);
+            return Some((
+                vec![value],
+                vec![kit.reading_variance(reading, value)],
+                Vec::new(),
+            ));
+        }
+        let (values, saturated) = self.reading_values(reading)?;
+        let var = self.variance_of.remove(&reading.req_seq)?;
+        Some((values, var, saturated))
     }
 
     /// Publishes what reading `reading` of request `req` (`unprobed` or a
@@ -179,7 +207,7 @@ impl Estimator {
             residual: 0.0,
             kind: estimate_kind(Mode::Fiber, self.kits.fiber().engine.polarizations()) as u32,
             n: e.field.len() as u32,
-            n_wavelengths: 1,
+            n_wavelengths: self.kits.fiber().engine.bench().channels().len() as u32,
             has_covariance: 1,
         };
         let mut data: Vec<f64> = e.field.iter().flat_map(|z| [z.re, z.im]).collect();

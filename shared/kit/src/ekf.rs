@@ -42,7 +42,7 @@
 //! starts a new filter, as a new in-process run does.
 
 use crate::filter::Filter;
-pub use crate::filter::Responses;
+pub use crate::filter::{Reading, Responses};
 use efc_wfsc::ekf::{EkfError, EkfParams, ReadingFlags, UpdateSummary};
 use efc_wfsc::estimator::Estimate;
 use efc_wfsc::probes::ProbeParams;
@@ -100,8 +100,9 @@ struct Iteration {
     part: usize,
     steps: Vec<PlanStep>,
     read: usize,
-    /// The + reading of a pair difference: values and variances.
-    plus: Option<(Vec<f64>, Vec<f64>)>,
+    /// The + reading of a pair difference: values, variances, the
+    /// elements left out.
+    plus: Option<(Vec<f64>, Vec<f64>, Vec<bool>)>,
     /// The model's responses at the iteration's command (Jacobians, unit
     /// probe responses), the unprobed reading's standard deviations
     /// [power], elements reset in this iteration.
@@ -164,19 +165,20 @@ impl EkfLoop {
         self.resets
     }
 
-    /// The unprobed reading `values` [power] (variances `var` [power²],
-    /// `flags`) of iteration `it`, whose model responses (Jacobian blocks,
-    /// unit probe responses per pair) are `resp`; `norm` is the model's
-    /// normalisation [power] (P0). Returns the iteration's plan.
+    /// The unprobed reading `r` (values [power], variances [power²],
+    /// flags, elements left out) of iteration `it`, whose model responses
+    /// (Jacobian, unit probe responses per pair) are `resp`; `norms` is
+    /// each element's normalisation [power] (the P0 of its wavelength;
+    /// behind several channels the stacked Jacobian's rows). Returns the
+    /// iteration's plan.
     pub fn unprobed(
         &mut self,
         it: u64,
         resp: Responses,
-        norm: f64,
-        values: &[f64],
-        var: &[f64],
-        flags: ReadingFlags,
+        norms: &[f64],
+        r: Reading<'_>,
     ) -> Result<Next, EkfError> {
+        let (values, var, flags) = (r.values, r.var, r.flags);
         if self.last_it.is_some_and(|l| it < l) {
             tracing::info!(it, "a new run: a new filter");
             (self.filter, self.fresh, self.before) = (None, true, None);
@@ -201,14 +203,14 @@ impl EkfLoop {
             )));
         }
         match self.filter.as_mut() {
-            Some(f) => f.set_priors(&self.params, values, norm)?,
+            Some(f) => f.set_priors(&self.params, values, norms)?,
             None => {
-                self.filter = Some(Filter::new(&self.params, self.eta, values, norm)?);
+                self.filter = Some(Filter::new(&self.params, self.eta, values, norms)?);
                 self.fresh = true;
             }
         }
         let f = self.filter.as_mut().expect("made above");
-        let sum = f.update_reading(&resp, None, values, var, flags)?;
+        let sum = f.update_reading(&resp, None, &r)?;
         let every_pair = f.every_pair();
         let mut cur = Iteration {
             it,
@@ -238,17 +240,17 @@ impl EkfLoop {
         Ok(self.next_part())
     }
 
-    /// A probe reading of iteration `it`, probe pair `k` with sign `sign`,
-    /// `values` [power] with variances `var` [power²].
+    /// A probe reading `r` of iteration `it`, probe pair `k` with sign
+    /// `sign` (values [power], variances [power²], flags, elements left
+    /// out).
     pub fn probe(
         &mut self,
         it: u64,
         k: usize,
         sign: i32,
-        values: &[f64],
-        var: &[f64],
-        flags: ReadingFlags,
+        r: Reading<'_>,
     ) -> Result<Next, EkfError> {
+        let flags = r.flags;
         let Some(mut cur) = self.current.take() else {
             return Ok(Next::Ignored("no iteration being estimated".into()));
         };
@@ -266,18 +268,19 @@ impl EkfLoop {
         cur.read += 1;
         let sum = if cur.pair_difference {
             if sign > 0 {
-                cur.plus = Some((values.to_vec(), var.to_vec()));
+                cur.plus = Some((r.values.to_vec(), r.var.to_vec(), r.skip.to_vec()));
                 self.current = Some(cur);
                 return Ok(Next::Wait);
             }
-            let Some((pv, pvar)) = cur.plus.take() else {
+            let Some((pv, pvar, pskip)) = cur.plus.take() else {
                 return Ok(Next::Refused(format!("probe {k} − without its +")));
             };
             let a = (k, step.amplitude_m);
-            f.update_pair_difference(&cur.resp, a, (&pv, &pvar), (values, var), flags)?
+            let plus = Reading::new(&pv, &pvar, r.flags).except(&pskip);
+            f.update_pair_difference(&cur.resp, a, &plus, &r)?
         } else {
             let a = (k, step.amplitude_m * f64::from(sign));
-            f.update_reading(&cur.resp, Some(a), values, var, flags)?
+            f.update_reading(&cur.resp, Some(a), &r)?
         };
         if self.note(&mut cur, &sum) {
             self.fresh = true;
@@ -447,7 +450,9 @@ mod tests {
         for s in &plan.steps {
             let r = unit()[s.k][0] * (s.amplitude_m * f64::from(s.sign));
             let (v, var) = read(x, r);
-            last = f.probe(it, s.k, s.sign, &v, &var, ok()).unwrap();
+            last = f
+                .probe(it, s.k, s.sign, Reading::new(&v, &var, ok()))
+                .unwrap();
         }
         last
     }
@@ -463,7 +468,10 @@ mod tests {
     fn a_fresh_filter_takes_each_pair_in_a_part_then_one_pair_an_iteration() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let p0 = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let p0 = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         assert!(p0.more);
         assert_eq!(p0.steps.len(), 2);
         assert_eq!(
@@ -486,7 +494,10 @@ mod tests {
         f.control(&du).unwrap();
         let x1 = X + (g() * nalgebra::DVector::from_column_slice(&du).map(|d| C64::new(d, 0.0)))[0];
         let (v, var) = read(x1, C64::new(0.0, 0.0));
-        let p = plan(f.unprobed(1, resp(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(
+            f.unprobed(1, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         assert!(!p.more);
         assert_eq!(
             p.steps.iter().map(|s| (s.k, s.sign)).collect::<Vec<_>>(),
@@ -541,7 +552,9 @@ mod tests {
         let mut last = None;
         for it in 0..6 {
             let (v, var) = pol_read(x, (C64::default(), C64::default()), eta);
-            let mut next = f.unprobed(it, r.clone(), 1.0, &v, &var, ok()).unwrap();
+            let mut next = f
+                .unprobed(it, r.clone(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap();
             let mut parts = Vec::new();
             while let Next::Plan(p) = next {
                 parts.push((p.steps[0].k, p.more));
@@ -550,7 +563,9 @@ mod tests {
                     let a = s.amplitude_m * f64::from(s.sign);
                     let (_, um) = r.minus.as_ref().unwrap();
                     let (v, var) = pol_read(x, (r.unit[s.k][0] * a, um[s.k][0] * a), eta);
-                    next = f.probe(it, s.k, s.sign, &v, &var, ok()).unwrap();
+                    next = f
+                        .probe(it, s.k, s.sign, Reading::new(&v, &var, ok()))
+                        .unwrap();
                 }
             }
             assert_eq!(
@@ -579,20 +594,35 @@ mod tests {
         // Without G₋ the two-polarization filter refuses the reading.
         let one = resp();
         let (v, var) = pol_read(x, (C64::default(), C64::default()), eta);
-        assert!(f.unprobed(6, one, 1.0, &v, &var, ok()).is_err());
+        assert!(
+            f.unprobed(6, one, &[1.0], Reading::new(&v, &var, ok()))
+                .is_err()
+        );
     }
 
     #[test]
     fn a_new_run_starts_a_new_filter() {
         let mut a = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let first = plan(a.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let first = plan(
+            a.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         let second = plan(run_plan(&mut a, 0, X, &first));
         run_plan(&mut a, 0, X, &second);
-        assert!(!plan(a.unprobed(1, resp(), 1.0, &v, &var, ok()).unwrap()).more);
+        assert!(
+            !plan(
+                a.unprobed(1, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                    .unwrap()
+            )
+            .more
+        );
         // Iteration 0 again: every pair, as from a new filter.
         assert_eq!(
-            plan(a.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap()),
+            plan(
+                a.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                    .unwrap()
+            ),
             first
         );
     }
@@ -601,15 +631,21 @@ mod tests {
     fn a_retried_attempt_starts_from_the_filter_before_it() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let first = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let first = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         // The attempt's + reading, then the retry's unprobed reading.
         let s = first.steps[0];
         let (pv, pvar) = read(X, unit()[0][0] * s.amplitude_m);
         assert!(matches!(
-            f.probe(0, 0, 1, &pv, &pvar, ok()).unwrap(),
+            f.probe(0, 0, 1, Reading::new(&pv, &pvar, ok())).unwrap(),
             Next::Wait
         ));
-        let again = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let again = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         assert_eq!(again, first);
     }
 
@@ -621,19 +657,24 @@ mod tests {
             saturated: true,
             incomplete: false,
         };
-        let n = f.unprobed(0, resp(), 1.0, &v, &var, saturated).unwrap();
+        let n = f
+            .unprobed(0, resp(), &[1.0], Reading::new(&v, &var, saturated))
+            .unwrap();
         assert!(
             matches!(n, Next::Refused(ref w) if w.contains("saturated")),
             "{n:?}"
         );
-        let p = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         // A probe not next in the plan, or of another iteration: ignored.
         assert!(matches!(
-            f.probe(0, 1, 1, &v, &var, ok()).unwrap(),
+            f.probe(0, 1, 1, Reading::new(&v, &var, ok())).unwrap(),
             Next::Ignored(_)
         ));
         assert!(matches!(
-            f.probe(3, 0, 1, &v, &var, ok()).unwrap(),
+            f.probe(3, 0, 1, Reading::new(&v, &var, ok())).unwrap(),
             Next::Ignored(_)
         ));
         let incomplete = ReadingFlags {
@@ -641,14 +682,16 @@ mod tests {
             incomplete: true,
         };
         let s = p.steps[0];
-        let n = f.probe(0, s.k, s.sign, &v, &var, incomplete).unwrap();
+        let n = f
+            .probe(0, s.k, s.sign, Reading::new(&v, &var, incomplete))
+            .unwrap();
         assert!(
             matches!(n, Next::Refused(ref w) if w.contains("incomplete")),
             "{n:?}"
         );
         // The iteration is abandoned: its next step is no step of it.
         assert!(matches!(
-            f.probe(0, 0, -1, &v, &var, ok()).unwrap(),
+            f.probe(0, 0, -1, Reading::new(&v, &var, ok())).unwrap(),
             Next::Ignored(_)
         ));
     }
@@ -657,16 +700,19 @@ mod tests {
     fn an_iteration_that_resets_every_element_gives_no_estimate() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         let (v, var) = read(X, C64::new(0.0, 0.0));
-        let p = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let p = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         // + readings 1e6 times the light: every pair difference diverges.
         let wild = [1e6 * v[0]];
-        f.probe(0, 0, 1, &wild, &var, ok()).unwrap();
-        let n = f.probe(0, 0, -1, &v, &var, ok()).unwrap();
+        f.probe(0, 0, 1, Reading::new(&wild, &var, ok())).unwrap();
+        let n = f.probe(0, 0, -1, Reading::new(&v, &var, ok())).unwrap();
         let n = match n {
             Next::Plan(p1) => {
                 let s = p1.steps[0];
-                f.probe(0, s.k, 1, &wild, &var, ok()).unwrap();
-                f.probe(0, s.k, -1, &v, &var, ok()).unwrap()
+                f.probe(0, s.k, 1, Reading::new(&wild, &var, ok())).unwrap();
+                f.probe(0, s.k, -1, Reading::new(&v, &var, ok())).unwrap()
             }
             other => other,
         };
@@ -676,7 +722,10 @@ mod tests {
         );
         assert!(f.resets() >= 1);
         // The retry starts fresh (every pair again) from the reset filter.
-        let again = plan(f.unprobed(0, resp(), 1.0, &v, &var, ok()).unwrap());
+        let again = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
         assert!(again.more);
     }
 }

@@ -7,7 +7,8 @@
 
 use efc_optics::C64;
 use efc_wfsc::ekf::{
-    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, probe_amplitude,
+    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, fiber_probe_amplitude,
+    loop_priors_each,
 };
 use efc_wfsc::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
 use efc_wfsc::estimator::Estimate;
@@ -38,34 +39,37 @@ pub(crate) enum Filter {
 impl Filter {
     /// A filter of fraction `eta` of the other polarization (0: one
     /// polarization) whose priors come from the unprobed readings `i0`
-    /// [power] of a model normalised to `norm` [power].
+    /// [power], element j's in a model power normalised to `norms[j]`
+    /// [power] (P0 of its wavelength). Both polarizations take one
+    /// normalisation (the first: they are refused behind a spectrometer).
     pub(crate) fn new(
         params: &EkfParams,
         eta: f64,
         i0: &[f64],
-        norm: f64,
+        norms: &[f64],
     ) -> Result<Filter, EkfError> {
         if eta > 0.0 {
-            let priors = pol_loop_priors(params, i0, norm);
+            let priors = pol_loop_priors(params, i0, first(norms));
             Ok(Filter::Two(PolEkf::new(params.clone(), eta, priors)?))
         } else {
-            let priors = loop_priors(params, i0, norm);
+            let priors = loop_priors_each(params, i0, norms);
             Ok(Filter::One(EkfEstimator::new(params.clone(), priors)?))
         }
     }
 
     /// Refreshes the priors (what a reset returns to) from the unprobed
-    /// readings `i0` [power] (both polarizations: x₋'s never shrink,
+    /// readings `i0` [power], normalisations `norms` as for [`Self::new`]
+    /// (both polarizations: x₋'s never shrink,
     /// [`PolEkf::refresh_priors`]); the state is kept.
     pub(crate) fn set_priors(
         &mut self,
         params: &EkfParams,
         i0: &[f64],
-        norm: f64,
+        norms: &[f64],
     ) -> Result<(), EkfError> {
         match self {
-            Filter::One(f) => f.set_priors(loop_priors(params, i0, norm)),
-            Filter::Two(f) => f.refresh_priors(pol_loop_priors(params, i0, norm)),
+            Filter::One(f) => f.set_priors(loop_priors_each(params, i0, norms)),
+            Filter::Two(f) => f.refresh_priors(pol_loop_priors(params, i0, first(norms))),
         }
     }
 
@@ -94,7 +98,10 @@ impl Filter {
 
     /// The amplitude [m] of probe pair `k` from the covariance now (not
     /// clamped; NaN when undefined), `noise_sd` the readings' standard
-    /// deviations [power], `ratio` the probe-to-error intensity ratio.
+    /// deviations [power], `ratio` the probe-to-error intensity ratio. One
+    /// polarization: the smallest of the elements' own
+    /// ([`fiber_probe_amplitude`]: fibxels read at once share the DM
+    /// state); both: [`pol_probe_amplitude`].
     pub(crate) fn amplitude(
         &self,
         resp: &Responses,
@@ -110,7 +117,9 @@ impl Filter {
                 ratio,
                 f.eta(),
             ),
-            (Filter::One(f), _) => probe_amplitude(f.covariances(), &resp.unit[k], noise_sd, ratio),
+            (Filter::One(f), _) => {
+                fiber_probe_amplitude(f.covariances(), &resp.unit[k], noise_sd, ratio)
+            }
             (Filter::Two(_), None) => f64::NAN,
         }
     }
@@ -125,45 +134,56 @@ impl Filter {
         )
     }
 
-    /// An update after one reading `values` [power] (variances `var`
-    /// [power²]) of the DM probed with pair `k` at signed amplitude `a` [m]
-    /// (None: unprobed).
+    /// An update after one reading `r` of the DM probed with pair `k` at
+    /// signed amplitude `a` [m] (None: unprobed). The elements `r.skip`
+    /// marks are left out (one polarization); both polarizations refuse
+    /// such a reading whole, as saturated.
     pub(crate) fn update_reading(
         &mut self,
         resp: &Responses,
         probe: Option<(usize, f64)>,
-        values: &[f64],
-        var: &[f64],
-        flags: ReadingFlags,
+        r: &Reading<'_>,
     ) -> Result<UpdateSummary, EkfError> {
-        let r = probe.map(|(k, a)| Filter::probe(resp, k, a));
-        match (self, r) {
-            (Filter::One(f), r) => {
-                f.update_reading(r.as_ref().map(|r| &r.0[..]), values, var, flags)
-            }
-            (Filter::Two(f), None) => f.update_reading(None, values, var, flags),
+        let p = probe.map(|(k, a)| Filter::probe(resp, k, a));
+        let flags = r.flags_for(self);
+        match (self, p) {
+            (Filter::One(f), p) => f.update_reading_except(
+                p.as_ref().map(|p| &p.0[..]),
+                r.values,
+                r.var,
+                flags,
+                r.skip,
+            ),
+            (Filter::Two(f), None) => f.update_reading(None, r.values, r.var, flags),
             (Filter::Two(f), Some((p, Some(m)))) => {
-                f.update_reading(Some((&p, &m)), values, var, flags)
+                f.update_reading(Some((&p, &m)), r.values, r.var, flags)
             }
             (Filter::Two(_), Some((_, None))) => Err(missing_minus()),
         }
     }
 
-    /// An update after the pair of readings of pair `k` at amplitude `a`
-    /// [m]: `plus` and `minus` = (values [power], variances [power²]).
+    /// An update after the pair of readings `plus`, `minus` of pair `k` at
+    /// amplitude `a` [m], taken as one pair difference; skipped elements
+    /// and flags as for [`Self::update_reading`] (either reading's).
     pub(crate) fn update_pair_difference(
         &mut self,
         resp: &Responses,
         (k, a): (usize, f64),
-        plus: (&[f64], &[f64]),
-        minus: (&[f64], &[f64]),
-        flags: ReadingFlags,
+        plus: &Reading<'_>,
+        minus: &Reading<'_>,
     ) -> Result<UpdateSummary, EkfError> {
+        let (fp, fm) = (plus.flags_for(self), minus.flags_for(self));
+        let flags = ReadingFlags {
+            saturated: fp.saturated || fm.saturated,
+            incomplete: fp.incomplete || fm.incomplete,
+        };
+        let skip: Vec<bool> = (0..plus.values.len())
+            .map(|j| plus.skipped(j) || minus.skipped(j))
+            .collect();
+        let (pv, mv) = ((plus.values, plus.var), (minus.values, minus.var));
         match (self, Filter::probe(resp, k, a)) {
-            (Filter::One(f), (p, _)) => f.update_pair_difference(&p, plus, minus, flags),
-            (Filter::Two(f), (p, Some(m))) => {
-                f.update_pair_difference((&p, &m), plus, minus, flags)
-            }
+            (Filter::One(f), (p, _)) => f.update_pair_difference_except(&p, pv, mv, flags, &skip),
+            (Filter::Two(f), (p, Some(m))) => f.update_pair_difference((&p, &m), pv, mv, flags),
             (Filter::Two(_), (_, None)) => Err(missing_minus()),
         }
     }
@@ -186,6 +206,58 @@ impl Filter {
             Filter::Two(f) => f.current(),
         }
     }
+}
+
+/// One reading of the fiber detector, as the filter takes it.
+#[derive(Clone, Copy, Debug)]
+pub struct Reading<'a> {
+    /// The values [model power units], one per element.
+    pub values: &'a [f64],
+    /// Their variances [model power²].
+    pub var: &'a [f64],
+    /// The reading's flags (saturated: every channel; incomplete).
+    pub flags: ReadingFlags,
+    /// The elements whose channel saturated (not every one): left out of
+    /// the update. Empty: none.
+    pub skip: &'a [bool],
+}
+
+impl<'a> Reading<'a> {
+    /// A reading of `values` with variances `var` and `flags`, no element
+    /// left out.
+    pub fn new(values: &'a [f64], var: &'a [f64], flags: ReadingFlags) -> Self {
+        Reading {
+            values,
+            var,
+            flags,
+            skip: &[],
+        }
+    }
+
+    /// The same reading leaving out the elements `skip` marks.
+    pub fn except(self, skip: &'a [bool]) -> Self {
+        Reading { skip, ..self }
+    }
+
+    /// Whether element `j` is left out.
+    fn skipped(&self, j: usize) -> bool {
+        self.skip.get(j).copied().unwrap_or(false)
+    }
+
+    /// The flags `filter` applies: both polarizations cannot leave an
+    /// element out, so a reading with one left out is saturated to them.
+    fn flags_for(&self, filter: &Filter) -> ReadingFlags {
+        let partial = self.skip.iter().any(|&s| s);
+        ReadingFlags {
+            saturated: self.flags.saturated || (partial && matches!(filter, Filter::Two(_))),
+            ..self.flags
+        }
+    }
+}
+
+/// The first of the normalisations `norms` [power] (1 when there is none).
+fn first(norms: &[f64]) -> f64 {
+    norms.first().copied().unwrap_or(1.0)
 }
 
 /// A two-polarization filter given responses of one polarization.

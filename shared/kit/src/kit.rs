@@ -225,6 +225,43 @@ impl LoopKit {
         r.variance.max(1.0 / 12.0) / f64::from(r.n) * per_adu * per_adu
     }
 
+    /// The variances [model power²] of a `photodiode/spectrum` payload's
+    /// channels whose values are `values` [model power units]
+    /// ([`Self::spectrum_power`]): channel k's as [`Self::reading_variance`]
+    /// gives a reading's, with channel k's own calibration and its
+    /// wavelength's P0; nominal without a detector model.
+    pub fn spectrum_variance(
+        &self,
+        h: &efc_bus::schema::SpectrumHeader,
+        payload: &[f64],
+        values: &[f64],
+    ) -> Vec<f64> {
+        let ch = &self.channels;
+        (payload
+            .chunks(efc_bus::schema::SPECTRUM_FIELDS)
+            .zip(values)
+            .enumerate())
+        .map(|(k, (c, &value))| {
+            let norm = self.engine.norm(k / ch.n_fibers);
+            let pd = &ch.specs[k].model;
+            if pd.is_noiseless() || h.n == 0 || !c[3].is_finite() {
+                return efc_wfsc::ekf::nominal_variance(value, norm);
+            }
+            let per_adu = pd.electrons_per_adu() / pd.electrons_at_p0 * norm;
+            c[3].max(1.0 / 12.0) / f64::from(h.n) * per_adu * per_adu
+        })
+        .collect()
+    }
+
+    /// Each fibxel's normalisation [model power]: the P0 of its channel's
+    /// wavelength, in channel order (the stacked Jacobian's rows).
+    pub fn element_norms(&self) -> Vec<f64> {
+        let ch = &self.channels;
+        (0..ch.len())
+            .map(|k| self.engine.norm(k / ch.n_fibers.max(1)))
+            .collect()
+    }
+
     /// A reduced frame's dark-hole intensities in the pixel model's units
     /// (NI × the model's non-coronagraphic peak, `LoopModel::norm(0)` in
     /// pixel mode), what the pixel-mode pairwise estimator and probe plan

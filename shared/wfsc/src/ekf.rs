@@ -282,6 +282,25 @@ pub fn probe_amplitude(cov: &[Matrix3<f64>], unit: &[C64], noise_sd: &[f64], rat
     }
 }
 
+/// The probe amplitude of fibxels read at once (several fibers, or a
+/// spectrometer's wavelengths: one DM state serves them all): each
+/// element's own [`probe_amplitude`] (its covariance, response, noise),
+/// and the smallest of them, so that no element is probed beyond its
+/// ratio — the rule of pairwise probing's fiber plan
+/// (`LoopModel::probe_plan`). One element: [`probe_amplitude`] itself, to
+/// the bit. NaN when no element's is defined (the caller clamps).
+pub fn fiber_probe_amplitude(
+    cov: &[Matrix3<f64>],
+    unit: &[C64],
+    noise_sd: &[f64],
+    ratio: f64,
+) -> f64 {
+    (0..cov.len().min(unit.len()).min(noise_sd.len()))
+        .map(|j| probe_amplitude(&cov[j..=j], &unit[j..=j], &noise_sd[j..=j], ratio))
+        .filter(|a| !a.is_nan())
+        .fold(f64::NAN, f64::min)
+}
+
 /// The variance [power²] of a reading `value` [power] that no detector
 /// model describes (a noiseless plant): a nominal 1e-6 relative error plus
 /// 1e-15 of the normalisation `norm` [power] (P0 of a fibxel, the PSF peak
@@ -299,6 +318,18 @@ pub fn loop_priors(params: &EkfParams, i0: &[f64], norm: f64) -> Vec<Prior> {
     let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
     i0.iter()
         .map(|&i| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
+        .collect()
+}
+
+/// [`loop_priors`] of elements in different power units: element j's
+/// floor is 1e-14 of its own normalisation `norms[j]` [power] (a
+/// spectrometer's channels, each in its wavelength's P0). With one
+/// normalisation for all, [`loop_priors`] itself.
+pub fn loop_priors_each(params: &EkfParams, i0: &[f64], norms: &[f64]) -> Vec<Prior> {
+    let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
+    i0.iter()
+        .zip(norms)
+        .map(|(&i, &norm)| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
         .collect()
 }
 
@@ -663,9 +694,28 @@ impl EkfEstimator {
         variances: &[f64],
         flags: ReadingFlags,
     ) -> Result<UpdateSummary, EkfError> {
+        self.update_reading_except(probe, values, variances, flags, &[])
+    }
+
+    /// [`Self::update_reading`] leaving out the elements `skip` marks
+    /// (`skip[j]` true: element j's value is not used, its state and
+    /// covariance are kept — a spectrometer channel that saturated while
+    /// the others did not). An empty or short `skip` leaves out nothing
+    /// beyond its length.
+    pub fn update_reading_except(
+        &mut self,
+        probe: Option<&[C64]>,
+        values: &[f64],
+        variances: &[f64],
+        flags: ReadingFlags,
+        skip: &[bool],
+    ) -> Result<UpdateSummary, EkfError> {
         self.check_reading(probe, values, variances, flags)?;
         let mut sum = UpdateSummary::default();
         for j in 0..self.len() {
+            if skip.get(j).copied().unwrap_or(false) {
+                continue;
+            }
             let r = probe.map_or(C64::new(0.0, 0.0), |p| p[j]);
             let s = self.mean[j];
             let mut h = measurement_jacobian(&s, r);
@@ -711,10 +761,26 @@ impl EkfEstimator {
         minus: (&[f64], &[f64]),
         flags: ReadingFlags,
     ) -> Result<UpdateSummary, EkfError> {
+        self.update_pair_difference_except(probe, plus, minus, flags, &[])
+    }
+
+    /// [`Self::update_pair_difference`] leaving out the elements `skip`
+    /// marks, as [`Self::update_reading_except`] does.
+    pub fn update_pair_difference_except(
+        &mut self,
+        probe: &[C64],
+        plus: (&[f64], &[f64]),
+        minus: (&[f64], &[f64]),
+        flags: ReadingFlags,
+        skip: &[bool],
+    ) -> Result<UpdateSummary, EkfError> {
         self.check_reading(Some(probe), plus.0, plus.1, flags)?;
         self.check_reading(Some(probe), minus.0, minus.1, flags)?;
         let mut sum = UpdateSummary::default();
         for (j, r) in probe.iter().enumerate() {
+            if skip.get(j).copied().unwrap_or(false) {
+                continue;
+            }
             let h = RowVector3::new(r.re, r.im, 0.0);
             let z = (plus.0[j] - minus.0[j]) / 4.0;
             let nu = z - (h * self.mean[j])[0];

@@ -24,8 +24,8 @@ pub mod spectrometer;
 use crate::drift::Drift;
 use crate::efc::EfcError;
 use crate::ekf::{
-    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, loop_priors, nominal_variance,
-    probe_amplitude,
+    EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, fiber_probe_amplitude,
+    loop_priors_each, nominal_variance, probe_amplitude,
 };
 use crate::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
 use crate::engine::{Linearization, LoopModel, ProbePlan};
@@ -483,6 +483,16 @@ pub struct Simulation {
     drift: Option<Drift>,
 }
 
+/// Where an in-process EKF's readings come from.
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum EkfSource {
+    /// Control channel c, read alone (a photodiode per wavelength, or the
+    /// camera's pixels).
+    Channel(usize),
+    /// Every control channel at once: a spectrometer's spectrum.
+    Spectrum,
+}
+
 /// Whether estimator `kind` can estimate the model of `control`: pairwise
 /// probing estimates one polarization, so it is refused with `[control]
 /// opposite_polarization` > 0 (the in-process loop's and the daemons' rule).
@@ -509,12 +519,7 @@ impl Simulation {
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
         check_estimator(&settings.control, settings.estimator)?;
-        check_readout(
-            &settings.control,
-            settings.mode,
-            settings.estimator,
-            settings.readout,
-        )?;
+        check_readout(&settings.control, settings.mode, settings.readout)?;
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -901,40 +906,78 @@ impl Simulation {
         (var, any_saturated)
     }
 
-    /// Feed one reading `values` at channel `c`, probed with `probe`, to
-    /// the EKF; a saturated reading is refused by the filter and counted.
+    /// One DM state's readings for an EKF from `src` [model power units].
+    fn ekf_read(&mut self, src: EkfSource, u: &DVector<f64>) -> Vec<f64> {
+        match src {
+            EkfSource::Channel(c) => self.measure(c, u),
+            EkfSource::Spectrum => self.measure_spectrum(u),
+        }
+    }
+
+    /// The variances [model power²] of readings `values` from `src`, their
+    /// flags and the elements left out: one channel's reading is refused
+    /// whole when saturated; a spectrum leaves out the channels that
+    /// saturated and is refused only when every one did (as over the bus).
+    fn ekf_variance(&self, src: EkfSource, values: &[f64]) -> (Vec<f64>, ReadingFlags, Vec<bool>) {
+        match src {
+            EkfSource::Channel(c) => {
+                let (var, saturated) = self.reading_variance(c, values);
+                let flags = ReadingFlags {
+                    saturated,
+                    incomplete: false,
+                };
+                (var, flags, Vec::new())
+            }
+            EkfSource::Spectrum => {
+                let n = self.engine.bench().channels().len().max(1);
+                let per = (values.len() / n).max(1);
+                let var = (values.chunks(per).enumerate())
+                    .flat_map(|(c, v)| self.reading_variance(c, v).0)
+                    .collect();
+                let skip = self.spectrum_saturation(values);
+                let flags = ReadingFlags {
+                    saturated: !skip.is_empty() && skip.iter().all(|&s| s),
+                    incomplete: false,
+                };
+                (var, flags, skip)
+            }
+        }
+    }
+
+    /// Feed one reading `values` from `src`, probed with `probe`, to EKF
+    /// `f`; a saturated reading is refused by the filter and counted.
     fn ekf_feed(
         &mut self,
-        c: usize,
+        f: usize,
+        src: EkfSource,
         probe: Option<&[C64]>,
         values: &[f64],
     ) -> Result<(), SimError> {
-        let (var, saturated) = self.reading_variance(c, values);
-        let flags = ReadingFlags {
-            saturated,
-            incomplete: false,
-        };
-        let res = self.ekf[c].update_reading(probe, values, &var, flags);
-        self.ekf_outcome(c, res)
+        let (var, flags, skip) = self.ekf_variance(src, values);
+        let res = self.ekf[f].update_reading_except(probe, values, &var, flags, &skip);
+        self.ekf_outcome(f, res)
     }
 
-    /// Feed the readings `plus`, `minus` of probe ±r at channel `c` to the
-    /// EKF as one pair difference.
+    /// Feed the readings `plus`, `minus` of probe ±r from `src` to EKF `f`
+    /// as one pair difference.
     fn ekf_feed_pair(
         &mut self,
-        c: usize,
+        f: usize,
+        src: EkfSource,
         r: &[C64],
         plus: &[f64],
         minus: &[f64],
     ) -> Result<(), SimError> {
-        let (vp, sp) = self.reading_variance(c, plus);
-        let (vm, sm) = self.reading_variance(c, minus);
+        let (vp, fp, sp) = self.ekf_variance(src, plus);
+        let (vm, fm, sm) = self.ekf_variance(src, minus);
         let flags = ReadingFlags {
-            saturated: sp || sm,
+            saturated: fp.saturated || fm.saturated,
             incomplete: false,
         };
-        let res = self.ekf[c].update_pair_difference(r, (plus, &vp), (minus, &vm), flags);
-        self.ekf_outcome(c, res)
+        let skip: Vec<bool> = sp.iter().zip(&sm).map(|(a, b)| *a || *b).collect();
+        let res =
+            self.ekf[f].update_pair_difference_except(r, (plus, &vp), (minus, &vm), flags, &skip);
+        self.ekf_outcome(f, res)
     }
 
     fn ekf_outcome(
@@ -955,50 +998,95 @@ impl Simulation {
         Ok(())
     }
 
-    /// EKF estimate at channel `c` (Jacobian block `g`) in iteration `it`:
-    /// the unprobed reading, then the pair `it mod pairs` at the amplitude
-    /// of [`probe_amplitude`] (ratio `probes.intensity_ratio`, clamped to
-    /// the probe bounds); each element's prior (what a reset returns to) is
-    /// refreshed from its unprobed reading. Returns (field, amplitude [m],
-    /// worst condition of the field covariance).
+    /// EKF estimate at channel `c` (Jacobian block `g`) in iteration `it`
+    /// ([`Self::ekf_loop_estimate`] of channel `c`'s readings, its own
+    /// filter).
     fn ekf_estimate(
         &mut self,
         c: usize,
         g: &DMatrix<C64>,
         it: usize,
     ) -> Result<(Vec<C64>, f64, f64), SimError> {
-        let norm = self.engine.norm(c);
+        let norms = vec![self.engine.norm(c); g.nrows()];
+        self.ekf_loop_estimate(c, EkfSource::Channel(c), g, &norms, it)
+    }
+
+    /// The EKF estimate of every channel behind a spectrometer at
+    /// linearisation `lin` in iteration `it`: one filter over the stacked
+    /// Jacobian's rows ([`LoopModel::stacked`]; every channel's elements,
+    /// each with its channel's normalisation), every DM state read as one
+    /// spectrum, one probe amplitude for all ([`fiber_probe_amplitude`]).
+    /// Returns (per control channel its field, amplitude [m], worst
+    /// condition), as [`Self::spectrometer_estimate`].
+    pub(super) fn spectrometer_ekf_estimate(
+        &mut self,
+        lin: &Linearization,
+        it: usize,
+    ) -> Result<(Vec<Vec<C64>>, f64, f64), SimError> {
+        let g = LoopModel::stacked(lin);
+        let norms: Vec<f64> = (lin.blocks.iter().enumerate())
+            .flat_map(|(c, b)| std::iter::repeat_n(self.engine.norm(c), b.nrows()))
+            .collect();
+        let (field, a, worst) = self.ekf_loop_estimate(0, EkfSource::Spectrum, &g, &norms, it)?;
+        let mut field = field.into_iter();
+        let per_channel = (lin.blocks.iter())
+            .map(|b| field.by_ref().take(b.nrows()).collect())
+            .collect();
+        Ok((per_channel, a, worst))
+    }
+
+    /// EKF estimate with filter `f` of the readings from `src` (Jacobian
+    /// `g`, elements' normalisations `norms` [model power]) in iteration
+    /// `it`: the unprobed reading, then the pair `it mod pairs` at the
+    /// amplitude of [`probe_amplitude`] (fiber mode:
+    /// [`fiber_probe_amplitude`]; ratio `probes.intensity_ratio`, clamped
+    /// to the probe bounds); each element's prior (what a reset returns
+    /// to) is refreshed from its unprobed reading. Returns (field,
+    /// amplitude [m], worst condition of the field covariance).
+    fn ekf_loop_estimate(
+        &mut self,
+        f: usize,
+        src: EkfSource,
+        g: &DMatrix<C64>,
+        norms: &[f64],
+        it: usize,
+    ) -> Result<(Vec<C64>, f64, f64), SimError> {
         let u0 = self.command.clone();
-        let i0 = self.measure(c, &u0);
-        let priors = loop_priors(&self.ekf_params, &i0, norm);
-        if self.ekf.len() <= c {
+        let i0 = self.ekf_read(src, &u0);
+        let priors = loop_priors_each(&self.ekf_params, &i0, norms);
+        if self.ekf.len() <= f {
             self.ekf
                 .push(EkfEstimator::new(self.ekf_params.clone(), priors)?);
             self.ekf_fresh.push(true);
         } else {
-            self.ekf[c].set_priors(priors)?;
+            self.ekf[f].set_priors(priors)?;
         }
-        self.ekf_feed(c, None, &i0)?;
+        self.ekf_feed(f, src, None, &i0)?;
         let unit = self.engine.unit_responses(g);
         // A fresh (or reset) filter knows no direction of the field: it
         // takes every pair once, each as its linear pair difference (the
         // pairwise measurement, exact where the linearisation of a broad
         // prior is not); then one pair an iteration, in turn, every reading
         // an update.
-        let fresh = self.ekf_fresh[c];
+        let fresh = self.ekf_fresh[f];
         let pairs: Vec<usize> = if fresh {
             (0..unit.len()).collect()
         } else {
             vec![it % unit.len()]
         };
-        self.ekf_fresh[c] = false;
-        let (noise_sd, _) = self.reading_variance(c, &i0);
+        self.ekf_fresh[f] = false;
+        let (noise_sd, _, _) = self.ekf_variance(src, &i0);
         let noise_sd: Vec<f64> = noise_sd.iter().map(|v| v.sqrt()).collect();
+        let rule = if self.settings.mode == Mode::Fiber {
+            fiber_probe_amplitude
+        } else {
+            probe_amplitude
+        };
         let mut amplitude = 0.0f64;
         for k in pairs {
             let p = &self.settings.control.probes;
-            let a = probe_amplitude(
-                self.ekf[c].covariances(),
+            let a = rule(
+                self.ekf[f].covariances(),
                 &unit[k],
                 &noise_sd,
                 p.intensity_ratio,
@@ -1008,18 +1096,18 @@ impl Simulation {
             let shape = self.engine.shapes()[k].clone();
             let r: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
             if fresh {
-                let plus = self.measure(c, &(&u0 + &shape * a));
-                let minus = self.measure(c, &(&u0 - &shape * a));
-                self.ekf_feed_pair(c, &r, &plus, &minus)?;
+                let plus = self.ekf_read(src, &(&u0 + &shape * a));
+                let minus = self.ekf_read(src, &(&u0 - &shape * a));
+                self.ekf_feed_pair(f, src, &r, &plus, &minus)?;
             } else {
                 for sign in [1.0, -1.0] {
                     let rs: Vec<C64> = r.iter().map(|v| v * sign).collect();
-                    let values = self.measure(c, &(&u0 + &shape * (a * sign)));
-                    self.ekf_feed(c, Some(&rs), &values)?;
+                    let values = self.ekf_read(src, &(&u0 + &shape * (a * sign)));
+                    self.ekf_feed(f, src, Some(&rs), &values)?;
                 }
             }
         }
-        let (field, worst) = self.ekf_current(c);
+        let (field, worst) = self.ekf_current(f);
         Ok((field, amplitude, worst))
     }
 
@@ -1133,6 +1221,11 @@ impl Simulation {
                 rec.probe_amplitude_m = a;
                 worst = w;
                 Some(x)
+            } else if self.spectrometer_ekf() {
+                let (x, a, w) = self.spectrometer_ekf_estimate(&l, it)?;
+                rec.probe_amplitude_m = a;
+                worst = w;
+                Some(x)
             } else {
                 None
             };
@@ -1172,7 +1265,7 @@ impl Simulation {
                         est.update(&Measurement::TrueField(t.clone()))?;
                         est.estimate()?.field
                     }
-                    EstimatorKind::Pairwise if spectrum.is_some() => spectrum
+                    EstimatorKind::Pairwise | EstimatorKind::Ekf if spectrum.is_some() => spectrum
                         .as_mut()
                         .and_then(|x| x.get_mut(c))
                         .map(std::mem::take)
@@ -1225,8 +1318,15 @@ impl Simulation {
                     .iter()
                     .map(|&k| up.command[k] - self.command[k])
                     .collect();
-                for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
-                    f.predict(g, &du)?;
+                if self.spectrometer_ekf() {
+                    // One filter over every channel's elements.
+                    if let Some(f) = self.ekf.first_mut() {
+                        f.predict(&LoopModel::stacked(&l), &du)?;
+                    }
+                } else {
+                    for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
+                        f.predict(g, &du)?;
+                    }
                 }
                 for ((f, g), gm) in self.ekf_pol.iter_mut().zip(&l.blocks).zip(&l.minus) {
                     f.predict(g, gm, &du)?;

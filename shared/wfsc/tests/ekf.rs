@@ -7,8 +7,8 @@ use common::*;
 use efc_optics::rng::SeededRng;
 use efc_optics::{Band, C64};
 use efc_wfsc::ekf::{
-    EkfError, EkfEstimator, EkfParams, NIS_LIMIT_1E6, Prior, ReadingFlags, measurement,
-    measurement_jacobian, probe_amplitude,
+    EkfError, EkfEstimator, EkfParams, NIS_LIMIT_1E6, Prior, ReadingFlags, fiber_probe_amplitude,
+    loop_priors, loop_priors_each, measurement, measurement_jacobian, probe_amplitude,
 };
 use efc_wfsc::estimator::{Estimator, Measurement, PairwiseEstimator, Sign, Step};
 use efc_wfsc::sim::{EstimatorKind, Mode, PlantParams, Simulation};
@@ -444,6 +444,82 @@ fn probe_amplitude_follows_the_covariance_or_the_noise() {
     let want = ((1e-6 + 2.0 * 4e-8) / 2.6e13f64).sqrt();
     assert!((a / want - 1.0).abs() < 1e-12, "{a:e} vs {want:e}");
     assert!(probe_amplitude(&cov, &[c(0.0, 0.0); 2], &[1e-6; 2], 1.0).is_nan());
+}
+
+/// Fibxels read at once share a probe: the fiber rule is each element's
+/// own amplitude (computed by hand, to 1e-12) and the smallest of them;
+/// with one element it is `probe_amplitude` to the bit; an element whose
+/// own is undefined (no response) does not count.
+#[test]
+fn fiber_probe_amplitude_is_the_smallest_of_the_elements_own() {
+    let cov = vec![
+        Matrix3::from_diagonal(&Vector3::new(1e-8, 3e-8, 1e-20)),
+        Matrix3::from_diagonal(&Vector3::new(2e-8, 2e-8, 1e-20)),
+    ];
+    let unit = [c(3e6, 4e6), c(0.0, 1e6)];
+    let noise = [1e-12, 1e-12];
+    let own0 = (2.0 * 4e-8 / 2.5e13f64).sqrt();
+    let own1 = (2.0 * 4e-8 / 1e12f64).sqrt();
+    let a = fiber_probe_amplitude(&cov, &unit, &noise, 2.0);
+    assert!((a / own0.min(own1) - 1.0).abs() < 1e-12, "{a:e}");
+    for j in 0..2 {
+        let one = fiber_probe_amplitude(&cov[j..=j], &unit[j..=j], &noise[j..=j], 2.0);
+        let own = probe_amplitude(&cov[j..=j], &unit[j..=j], &noise[j..=j], 2.0);
+        assert_eq!(one.to_bits(), own.to_bits(), "element {j}");
+    }
+    let a = fiber_probe_amplitude(&cov, &[c(0.0, 0.0), unit[1]], &noise, 2.0);
+    assert!((a / own1 - 1.0).abs() < 1e-12, "{a:e}");
+    assert!(fiber_probe_amplitude(&cov, &[c(0.0, 0.0); 2], &noise, 2.0).is_nan());
+}
+
+/// Priors of elements in their own power units: element j's floor is
+/// 1e-14 of its own normalisation; with one normalisation for all they are
+/// `loop_priors`'.
+#[test]
+fn priors_each_take_their_own_normalisation() {
+    let p = EkfParams::default();
+    let i0 = [1e-30, 1e-30, 4e-9];
+    let each = loop_priors_each(&p, &i0, &[1.0, 100.0, 1.0]);
+    assert_eq!(each, loop_priors_each(&p, &i0, &[1.0, 100.0, 1.0]));
+    let tr = |q: &Prior| q.cov[(0, 0)] + q.cov[(1, 1)];
+    assert!((tr(&each[0]) / 1e-14 - 1.0).abs() < 1e-12);
+    assert!((tr(&each[1]) / 1e-12 - 1.0).abs() < 1e-12);
+    assert!((tr(&each[2]) / 4e-9 - 1.0).abs() < 1e-12);
+    assert_eq!(
+        loop_priors_each(&p, &i0, &[2.0; 3]),
+        loop_priors(&p, &i0, 2.0)
+    );
+}
+
+/// A reading with an element left out (its channel saturated) updates the
+/// others exactly as the whole reading does and leaves that element's
+/// state and covariance as they were; so does a pair difference.
+#[test]
+fn an_element_left_out_keeps_its_state() {
+    let (mut whole, mut part) = (filter(), filter());
+    let before = (part.state(1), part.covariances()[1]);
+    // Readings near the prior's prediction |x + r|² + b (x = 1e-3, b =
+    // 1e-8), so that no element is found diverging.
+    let v = [1.32e-6, 1.1e-6, 1.2e-6];
+    let var = [1e-14; 3];
+    let r = [c(1e-4, 0.0), c(0.0, 1e-4), c(5e-5, 5e-5)];
+    let ok = ReadingFlags::default();
+    let skip = [false, true, false];
+    whole.update_reading(Some(&r), &v, &var, ok).unwrap();
+    part.update_reading_except(Some(&r), &v, &var, ok, &skip)
+        .unwrap();
+    let minus = [0.8e-6, 1.0e-6, 0.9e-6];
+    whole
+        .update_pair_difference(&r, (&v, &var), (&minus, &var), ok)
+        .unwrap();
+    part.update_pair_difference_except(&r, (&v, &var), (&minus, &var), ok, &skip)
+        .unwrap();
+    for j in [0, 2] {
+        assert_eq!(whole.state(j), part.state(j), "element {j}");
+        assert_eq!(whole.covariances()[j], part.covariances()[j]);
+    }
+    assert_eq!((part.state(1), part.covariances()[1]), before);
+    assert_ne!(whole.state(1), before.0, "the whole reading moves it");
 }
 
 fn filter() -> EkfEstimator {

@@ -200,46 +200,57 @@ fn spectrometer_channels_have_their_own_noise() {
     }
 }
 
-/// The EKF reads one channel at a time: behind a spectrometer it is
-/// refused, naming `photodiode.backend`; pixel mode (the camera) ignores
-/// the readout.
+/// Behind a spectrometer every estimator of one polarization runs; two
+/// polarizations in the model are refused, naming `photodiode.backend`;
+/// pixel mode (the camera) and a per-channel readout ignore the readout.
 #[test]
-fn spectrometer_refuses_the_ekf_in_fiber_mode() {
+fn spectrometer_refuses_two_polarizations_only() {
+    let c = control();
+    assert!(check_readout(&c, Mode::Fiber, Readout::Spectrometer).is_ok());
+    let mut two = c.clone();
+    two.opposite_polarization = 0.005;
+    two.probes.pairs = 4;
+    assert!(check_readout(&two, Mode::Pixel, Readout::Spectrometer).is_ok());
+    assert!(check_readout(&two, Mode::Fiber, Readout::PerChannel).is_ok());
+    let e = check_readout(&two, Mode::Fiber, Readout::Spectrometer)
+        .expect_err("two polarizations behind a spectrometer are refused");
+    assert_eq!(e.key, "photodiode.backend");
     let b = broad(3);
-    let s = spectrometer(settings(
+    let mut s = spectrometer(settings(
         Mode::Fiber,
         EstimatorKind::Ekf,
         1,
         PlantParams::default(),
     ));
+    s.control = two;
     let err = Simulation::new(&optics(64), &b, &b, s)
         .err()
-        .expect("the EKF behind a spectrometer is refused")
+        .expect("refused")
         .to_string();
     assert!(err.contains("photodiode.backend"), "{err}");
-    let c = control();
-    assert!(check_readout(&c, Mode::Pixel, EstimatorKind::Ekf, Readout::Spectrometer).is_ok());
-    assert!(check_readout(&c, Mode::Fiber, EstimatorKind::Ekf, Readout::PerChannel).is_ok());
-    let mut two = c.clone();
-    two.opposite_polarization = 0.005;
-    two.probes.pairs = 4;
-    let e = check_readout(
-        &two,
-        Mode::Fiber,
-        EstimatorKind::Perfect,
-        Readout::Spectrometer,
-    )
-    .expect_err("two polarizations behind a spectrometer are refused");
-    assert_eq!(e.key, "photodiode.backend");
 }
 
-/// A channel whose detector saturates (here the band's first, with 0.8
-/// of the photons behind a full scale of 3e5 e⁻, the others 0.1 each) is
-/// left out of the spectrometer's estimate, as over the bus: its fibxel
-/// zero, the others estimated; with the shipped full scale none is.
+/// With one channel the spectrometer's EKF (one filter over the stacked
+/// rows, the fiber rule's amplitude) is the per-channel EKF, to the bit,
+/// with the shipped `[plant]`'s noise: the same draws, the same updates.
 #[test]
-fn a_saturated_channel_is_left_out_of_the_estimate() {
-    let b = efc_optics::Band {
+fn one_channel_spectrometer_ekf_equals_per_channel() {
+    let mono = Band::mono(635.0);
+    let s = settings(Mode::Fiber, EstimatorKind::Ekf, 4, plant());
+    let (a, sa) = run(s.clone(), &mono);
+    let (b, sb) = run(spectrometer(s), &mono);
+    assert_eq!(sa, sb, "DM states");
+    for (x, y) in a.iter().zip(&b) {
+        assert!(bits(x) == bits(y), "iteration {} differs", x.iteration);
+    }
+    let (first, last) = (a[0].band.smf_ni[0], a[4].band.smf_ni[0]);
+    assert!(last < first / 100.0, "SMF NI {first:e} → {last:e}");
+}
+
+/// A band whose first channel's detector saturates (0.8 of the photons
+/// behind a full scale of 3e5 e⁻, the others 0.1 each), and its plant.
+fn saturating() -> (Band, PlantParams) {
+    let b = Band {
         weights: vec![0.8, 0.1, 0.1],
         ..broad(3)
     };
@@ -249,6 +260,16 @@ fn a_saturated_channel_is_left_out_of_the_estimate() {
         .as_mut()
         .expect("the shipped [plant.photodiode]");
     pd.full_scale_e = 3e5;
+    (b, p)
+}
+
+/// A channel whose detector saturates (here the band's first, with 0.8
+/// of the photons behind a full scale of 3e5 e⁻, the others 0.1 each) is
+/// left out of the spectrometer's estimate, as over the bus: its fibxel
+/// zero, the others estimated; with the shipped full scale none is.
+#[test]
+fn a_saturated_channel_is_left_out_of_the_estimate() {
+    let (b, p) = saturating();
     let s = spectrometer(settings(Mode::Fiber, EstimatorKind::Pairwise, 1, p));
     let (recs, _) = run(s, &b);
     let x = &recs[0].estimate;
@@ -264,4 +285,39 @@ fn a_saturated_channel_is_left_out_of_the_estimate() {
         &b,
     );
     assert!(shipped[0].estimate.iter().all(|z| z.norm() > 0.0));
+}
+
+/// The EKF behind the spectrometer leaves a saturated channel out of each
+/// update as pairwise does (the same plant as above: channel 0 saturates):
+/// its fibxel keeps its prior's zero mean while the others are estimated;
+/// noiseless it nulls every channel of the 10 % band within 20
+/// iterations, with fewer DM states than pairwise (measured 6.34e-11 at
+/// 20 with 62 states against pairwise's 5.82e-11 with 100, N = 128; here
+/// N = 64, 3 channels: the test asks ≤ 1e-9 and fewer states).
+#[test]
+fn the_spectrometer_ekf_nulls_the_band_and_leaves_a_saturated_channel_out() {
+    let (b, p) = saturating();
+    let (recs, _) = run(
+        spectrometer(settings(Mode::Fiber, EstimatorKind::Ekf, 1, p)),
+        &b,
+    );
+    let x = &recs[0].estimate;
+    assert_eq!(x.len(), 3);
+    assert_eq!(x[0], efc_optics::C64::new(0.0, 0.0), "channel 0 left out");
+    assert!(x[1].norm() > 0.0 && x[2].norm() > 0.0, "{x:?}");
+
+    let b = broad(3);
+    let ideal = |kind| spectrometer(settings(Mode::Fiber, kind, 20, PlantParams::default()));
+    let (ekf, se) = run(ideal(EstimatorKind::Ekf), &b);
+    let (pw, sp) = run(ideal(EstimatorKind::Pairwise), &b);
+    let band = |r: &IterationRecord| r.band.smf_ni[0];
+    let (first, last) = (band(&ekf[0]), band(&ekf[20]));
+    eprintln!(
+        "EKF {first:e} → {last:e} in {} states; pairwise {:e} in {}",
+        se.last().unwrap(),
+        band(&pw[20]),
+        sp.last().unwrap()
+    );
+    assert!(last <= 1e-9, "band SMF NI {first:e} → {last:e}");
+    assert!(se.last() < sp.last(), "DM states {se:?} against {sp:?}");
 }

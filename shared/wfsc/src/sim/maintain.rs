@@ -49,7 +49,7 @@
 //!
 //! [`EstimatorKind::Ekf`]: super::EstimatorKind::Ekf
 
-use super::{IterationRecord, Mode, SimError, Simulation, TruthLimits};
+use super::{EkfSource, IterationRecord, Mode, SimError, Simulation, TruthLimits};
 use crate::drift::{Drift, displaced_floor, displaced_lyot_modes, drift_field_variance};
 use crate::ekf::{loop_priors, probe_amplitude};
 use crate::engine::Linearization;
@@ -413,7 +413,7 @@ impl Simulation {
         let reference = if hold.unprobed {
             let i0 = self.measure(c, &u0);
             self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
-            self.ekf_feed(c, None, &i0)?;
+            self.ekf_feed(c, EkfSource::Channel(c), None, &i0)?;
             i0
         } else {
             vec![0.0; g.nrows()]
@@ -439,7 +439,7 @@ impl Simulation {
             let r: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
             let plus = self.measure(c, &(&u0 + &shape * a));
             let minus = self.measure(c, &(&u0 - &shape * a));
-            self.ekf_feed_pair(c, &r, &plus, &minus)?;
+            self.ekf_feed_pair(c, EkfSource::Channel(c), &r, &plus, &minus)?;
         }
         let (field, worst) = self.ekf_current(c);
         Ok((field, amplitude, worst))
@@ -495,7 +495,7 @@ impl Simulation {
         let u0 = self.command.clone();
         let i0 = self.measure(c, &u0);
         self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
-        self.ekf_feed(c, None, &i0)?;
+        self.ekf_feed(c, EkfSource::Channel(c), None, &i0)?;
         if !probe {
             let (field, worst) = self.ekf_current(c);
             return Ok((field, 0.0, worst));
@@ -514,7 +514,7 @@ impl Simulation {
         let r: Vec<C64> = unit[k].iter().map(|v| v * (a * sign)).collect();
         let shape = self.engine.shapes()[k].clone();
         let values = self.measure(c, &(&u0 + &shape * (a * sign)));
-        self.ekf_feed(c, Some(&r), &values)?;
+        self.ekf_feed(c, EkfSource::Channel(c), Some(&r), &values)?;
         let (field, worst) = self.ekf_current(c);
         Ok((field, a, worst))
     }

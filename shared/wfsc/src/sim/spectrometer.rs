@@ -14,6 +14,14 @@
 //! [`LoopModel::probe_plan`] of the spectrum's values, which
 //! [`spectrometer_plan`] makes in one call), so that the bus loop equals
 //! this one.
+//!
+//! With `[estimator] kind = "ekf"` the same DM states feed one EKF over
+//! the stacked Jacobian's rows ([`Simulation::spectrometer_ekf_estimate`]):
+//! every channel's fibxel is an element of its own (in its channel's power
+//! units), every spectrum one update, the probe amplitude the smallest of
+//! the elements' own ([`crate::ekf::fiber_probe_amplitude`]). A channel
+//! that saturated is left out of that update; the estimator daemon does the
+//! same with the `photodiode/spectrum` it receives.
 
 use super::{EstimatorKind, Mode, Readout, SimError, Simulation};
 use crate::engine::{Linearization, LoopModel, ProbePlan};
@@ -39,29 +47,19 @@ pub fn spectrometer_plan(
     (g, plan)
 }
 
-/// Whether readout `readout` can be estimated by `estimator` with
-/// `control` in `mode`: behind a spectrometer (fiber mode) only pairwise
-/// probing of one polarization is implemented (or the perfect estimator,
-/// which reads no light); the EKF and a model with two polarizations are
-/// refused, naming `photodiode.backend`. Pixel mode reads the camera and
-/// ignores the readout.
+/// Whether readout `readout` can be estimated with `control` in `mode`:
+/// behind a spectrometer (fiber mode) every estimator of one polarization
+/// is implemented (pairwise, the EKF over every channel at once, the
+/// perfect estimator); a model with two polarizations is refused, naming
+/// `photodiode.backend`. Pixel mode reads the camera and ignores the
+/// readout.
 pub fn check_readout(
     control: &ControlParams,
     mode: Mode,
-    estimator: EstimatorKind,
     readout: Readout,
 ) -> Result<(), ParamError> {
     if mode != Mode::Fiber || readout == Readout::PerChannel {
         return Ok(());
-    }
-    if estimator == EstimatorKind::Ekf {
-        return Err(ParamError::new(
-            "photodiode.backend",
-            "a spectrometer (every channel of a DM state in one reading) is estimated by \
-             pairwise probing only so far; the EKF reads one channel at a time: use \
-             `--estimator pairwise` (`[estimator] kind = \"pairwise\"`) or a per-channel \
-             photodiode backend (`sim`)",
-        ));
     }
     if control.opposite_polarization > 0.0 {
         return Err(ParamError::new(
@@ -80,6 +78,12 @@ impl Simulation {
     /// spectrometer).
     pub(super) fn spectrometer_pairwise(&self) -> bool {
         self.reads_spectra() && self.settings.estimator == EstimatorKind::Pairwise
+    }
+
+    /// Whether this run's estimates are one spectrometer EKF of every
+    /// channel (fiber mode, the EKF, a spectrometer).
+    pub(super) fn spectrometer_ekf(&self) -> bool {
+        self.reads_spectra() && self.settings.estimator == EstimatorKind::Ekf
     }
 
     /// Whether the fiber's light is read by a spectrometer (fiber mode,
@@ -101,7 +105,7 @@ impl Simulation {
     /// Which values of spectrum `values` [model power units, channel
     /// order] sit at their channel detector's full scale (none without a
     /// detector model).
-    fn spectrum_saturation(&self, values: &[f64]) -> Vec<bool> {
+    pub(super) fn spectrum_saturation(&self, values: &[f64]) -> Vec<bool> {
         let n = self.engine.bench().channels().len().max(1);
         let per = (values.len() / n).max(1);
         (values.iter().enumerate())
