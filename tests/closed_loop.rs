@@ -152,6 +152,16 @@ fn five_spectrometer_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
     bus_equals_in_process("ekfspecloop", EstimatorKind::Ekf, 1e2);
 }
 
+/// Both polarizations behind the spectrometer (η = 0.5 %, 4 pairs): one
+/// 5-state filter over every channel's x₊ and x₋ (the stacked G₊ and G₋),
+/// every pair every iteration; the estimate every channel's x₊ then every
+/// x₋, and the controller nulls the total in every channel: bit for bit
+/// the in-process loop's.
+#[test]
+fn five_two_polarization_spectrometer_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("polspecloop", EstimatorKind::Ekf, 1e2);
+}
+
 /// The EKF with two fibers at λ0 (a photodiode each, read at once): one
 /// filter of both fibxels, bit for bit the in-process loop's.
 #[test]
@@ -165,9 +175,9 @@ fn five_two_fiber_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
 /// polarizations.
 fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let tb = TestBus::new(tag);
-    let two = tag == "polloop";
+    let two = tag == "polloop" || tag == "polspecloop";
     let filter = tag == "filterloop";
-    let spec = tag == "specloop" || tag == "ekfspecloop" || filter;
+    let spec = ["specloop", "ekfspecloop", "polspecloop"].contains(&tag) || filter;
     let ports = tag == "portloop" || tag == "ekfportloop";
     let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
         if spec {
@@ -348,7 +358,14 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
             u.len()
         );
     }
-    check_plans_and_covariances(&out.join("bus.efcrec"), kind, two);
+    let elements = if spec {
+        5
+    } else if ports {
+        2
+    } else {
+        1
+    };
+    check_plans_and_covariances(&out.join("bus.efcrec"), kind, two, elements);
     if tag == "loop" {
         reapply_the_solution(&cfg, &tb, &bus, &out, &controls[controls.len() - 1].1);
     }
@@ -429,8 +446,14 @@ fn reapply_the_solution(
 /// with the EKF, its plans (iteration 0 in two parts, a pair each, the
 /// first flagged `PLAN_MORE`; then one pair an iteration, `it mod 2`; with
 /// `two` polarizations, every iteration in 4 parts, a pair each) and
-/// estimates with covariances (5 values per element); pairwise, neither.
-fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind, two: bool) {
+/// estimates of `elements` fibxels with covariances (5 values per value);
+/// pairwise, neither.
+fn check_plans_and_covariances(
+    rec: &std::path::Path,
+    kind: EstimatorKind,
+    two: bool,
+    elements: u32,
+) {
     use efc_bus::schema::{EstimateHeader, EstimateKind, EstimatePlanHeader, PLAN_MORE};
     use efc_bus::topics::{Estimate, EstimatePlan};
     let records: Vec<_> = recording::open_file(rec)
@@ -466,7 +489,7 @@ fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind, two: 
         assert_eq!(plans, want, "the two-polarization EKF's plans");
         for (h, len) in &estimates {
             assert_eq!(h.kind, EstimateKind::FibxelTwoPolarizations as u32);
-            assert_eq!(h.n, 2, "x₊ and x₋ of the one fiber");
+            assert_eq!(h.n, 2 * elements, "x₊ and x₋ of every fibxel");
             assert_eq!(h.has_covariance, 1);
             assert_eq!(*len, 5 * h.n as usize, "values and covariances");
         }
@@ -481,6 +504,7 @@ fn check_plans_and_covariances(rec: &std::path::Path, kind: EstimatorKind, two: 
         ];
         assert_eq!(plans, want, "the EKF's plans");
         for (h, len) in &estimates {
+            assert_eq!(h.n, elements, "a value per fibxel");
             assert_eq!(h.has_covariance, 1);
             assert_eq!(*len, 5 * h.n as usize, "values and covariances");
         }

@@ -279,22 +279,6 @@ fn the_ekf_behind_a_spectrometer_nulls_every_wavelength() {
     }
 }
 
-/// A model of both polarizations behind a spectrometer is not estimated
-/// yet: refused at start, naming the key, and nothing runs.
-#[test]
-fn two_polarizations_behind_a_spectrometer_are_refused_naming_the_key() {
-    refused_at_up(
-        "polspec",
-        |t| {
-            set_broad(t, "sim-spectrometer");
-            t["estimator"]["kind"] = "ekf".into();
-            t["control"]["opposite_polarization"] = 0.005.into();
-            t["control"]["probes"]["pairs"] = 4.into();
-        },
-        &["photodiode.backend", "opposite_polarization"],
-    );
-}
-
 /// A spectrometer (or filter) reads the broad band's wavelengths: with the
 /// simulated bench shining the mono band (`[bands] light` left out) the
 /// photodiode refuses to start, naming the key, and `efcctl up` fails

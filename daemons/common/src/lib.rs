@@ -88,22 +88,11 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 /// its key) is a [`ConfigInvalid`]: the daemon exits with code 2 and is not
 /// restarted, as for any other bad configuration value.
 ///
-/// A model with two polarizations behind a spectrometer is refused so
-/// ([`efc_wfsc::sim::check_readout`], naming `photodiode.backend`), as in
-/// process.
-///
 /// Pairwise probing with a two-polarization model (`[control]
 /// opposite_polarization` > 0 and `[estimator] kind = "pairwise"`) is
 /// refused so too ([`efc_wfsc::sim::check_estimator`]).
 pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
     efc_wfsc::sim::check_estimator(&config.control, config.estimator.kind)
-        .map_err(|e| ConfigInvalid(e.to_string()))?;
-    let readout = if efc_hw::devices::is_spectrometer(&config.photodiode.backend) {
-        efc_wfsc::sim::Readout::Spectrometer
-    } else {
-        efc_wfsc::sim::Readout::PerChannel
-    };
-    efc_wfsc::sim::check_readout(&config.control, efc_wfsc::sim::Mode::Fiber, readout)
         .map_err(|e| ConfigInvalid(e.to_string()))?;
     efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
         efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),

@@ -53,11 +53,17 @@ impl Estimator {
                 // Every channel read at once: the stacked Jacobian (one
                 // channel: its block).
                 let g = efc_wfsc::engine::LoopModel::stacked(l);
+                // With two polarizations, G₋ (stacked too) and its probe
+                // responses.
+                let minus = (!l.minus.is_empty()).then(|| {
+                    let gm = efc_wfsc::engine::weighted_stack(&l.minus, &[], 0.0, g.ncols());
+                    let unit = kit.engine.unit_responses(&gm);
+                    (gm, unit)
+                });
                 let resp = Responses {
                     unit: kit.engine.unit_responses(&g),
                     g,
-                    // With two polarizations, G₋ and its probe responses.
-                    minus: (l.minus.first()).map(|gm| (gm.clone(), kit.engine.unit_responses(gm))),
+                    minus,
                 };
                 est.ekf_at = (req.iteration, req.req_seq, req.dm_applied_seq);
                 ekf.unprobed(req.iteration, resp, &kit.element_norms(), r)

@@ -10,7 +10,7 @@ use efc_wfsc::ekf::{
     EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, fiber_probe_amplitude,
     loop_priors_each,
 };
-use efc_wfsc::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
+use efc_wfsc::ekf_pol::{PolEkf, fiber_pol_probe_amplitude, pol_loop_priors_each};
 use efc_wfsc::estimator::Estimate;
 use nalgebra::DMatrix;
 
@@ -40,8 +40,7 @@ impl Filter {
     /// A filter of fraction `eta` of the other polarization (0: one
     /// polarization) whose priors come from the unprobed readings `i0`
     /// [power], element j's in a model power normalised to `norms[j]`
-    /// [power] (P0 of its wavelength). Both polarizations take one
-    /// normalisation (the first: they are refused behind a spectrometer).
+    /// [power] (P0 of its wavelength).
     pub(crate) fn new(
         params: &EkfParams,
         eta: f64,
@@ -49,7 +48,7 @@ impl Filter {
         norms: &[f64],
     ) -> Result<Filter, EkfError> {
         if eta > 0.0 {
-            let priors = pol_loop_priors(params, i0, first(norms));
+            let priors = pol_loop_priors_each(params, i0, norms);
             Ok(Filter::Two(PolEkf::new(params.clone(), eta, priors)?))
         } else {
             let priors = loop_priors_each(params, i0, norms);
@@ -69,7 +68,7 @@ impl Filter {
     ) -> Result<(), EkfError> {
         match self {
             Filter::One(f) => f.set_priors(loop_priors_each(params, i0, norms)),
-            Filter::Two(f) => f.refresh_priors(pol_loop_priors(params, i0, first(norms))),
+            Filter::Two(f) => f.refresh_priors(pol_loop_priors_each(params, i0, norms)),
         }
     }
 
@@ -98,10 +97,10 @@ impl Filter {
 
     /// The amplitude [m] of probe pair `k` from the covariance now (not
     /// clamped; NaN when undefined), `noise_sd` the readings' standard
-    /// deviations [power], `ratio` the probe-to-error intensity ratio. One
-    /// polarization: the smallest of the elements' own
-    /// ([`fiber_probe_amplitude`]: fibxels read at once share the DM
-    /// state); both: [`pol_probe_amplitude`].
+    /// deviations [power], `ratio` the probe-to-error intensity ratio: the
+    /// smallest of the elements' own (fibxels read at once share the DM
+    /// state; [`fiber_probe_amplitude`], with both polarizations
+    /// [`fiber_pol_probe_amplitude`]).
     pub(crate) fn amplitude(
         &self,
         resp: &Responses,
@@ -110,7 +109,7 @@ impl Filter {
         ratio: f64,
     ) -> f64 {
         match (self, &resp.minus) {
-            (Filter::Two(f), Some((_, um))) => pol_probe_amplitude(
+            (Filter::Two(f), Some((_, um))) => fiber_pol_probe_amplitude(
                 f.covariances(),
                 (&resp.unit[k], &um[k]),
                 noise_sd,
@@ -253,11 +252,6 @@ impl<'a> Reading<'a> {
             ..self.flags
         }
     }
-}
-
-/// The first of the normalisations `norms` [power] (1 when there is none).
-fn first(norms: &[f64]) -> f64 {
-    norms.first().copied().unwrap_or(1.0)
 }
 
 /// A two-polarization filter given responses of one polarization.

@@ -87,6 +87,16 @@ pub fn pol_loop_priors(params: &EkfParams, i0: &[f64], norm: f64) -> Vec<PolPrio
         .collect()
 }
 
+/// [`pol_loop_priors`] of elements in their own power units: element j's
+/// field floor is 1e-14 of `norms[j]` [power] (a spectrometer's channels).
+pub fn pol_loop_priors_each(params: &EkfParams, i0: &[f64], norms: &[f64]) -> Vec<PolPrior> {
+    let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
+    i0.iter()
+        .zip(norms)
+        .map(|(&i, &norm)| PolPrior::from_intensity(i, 1e-14 * norm, b_fraction))
+        .collect()
+}
+
 /// The measurement y = (1−η)|x₊ + r₊|² + η|x₋ + r₋|² + b [power].
 pub fn pol_measurement(s: &Vector5<f64>, r: (C64, C64), eta: f64) -> f64 {
     (1.0 - eta) * (C64::new(s[0], s[1]) + r.0).norm_sqr()
@@ -130,6 +140,31 @@ pub fn pol_probe_amplitude(
     } else {
         f64::NAN
     }
+}
+
+/// [`pol_probe_amplitude`] of fibxels read at once (several fibers, a
+/// spectrometer's wavelengths): each element's own, the smallest of them
+/// (`crate::ekf::fiber_probe_amplitude`'s rule); one element:
+/// [`pol_probe_amplitude`] itself, to the bit; NaN when none is defined.
+pub fn fiber_pol_probe_amplitude(
+    cov: &[Matrix5<f64>],
+    unit: (&[C64], &[C64]),
+    noise_sd: &[f64],
+    ratio: f64,
+    eta: f64,
+) -> f64 {
+    let n = cov
+        .len()
+        .min(unit.0.len())
+        .min(unit.1.len())
+        .min(noise_sd.len());
+    (0..n)
+        .map(|j| {
+            let u = (&unit.0[j..=j], &unit.1[j..=j]);
+            pol_probe_amplitude(&cov[j..=j], u, &noise_sd[j..=j], ratio, eta)
+        })
+        .filter(|a| !a.is_nan())
+        .fold(f64::NAN, f64::min)
 }
 
 /// tr(A P) = (1−η)(P₀₀ + P₁₁) + η(P₂₂ + P₃₃): the expected intensity of the

@@ -27,8 +27,10 @@ use crate::ekf::{
     EkfError, EkfEstimator, EkfParams, ReadingFlags, UpdateSummary, fiber_probe_amplitude,
     loop_priors_each, nominal_variance, probe_amplitude,
 };
-use crate::ekf_pol::{PolEkf, pol_loop_priors, pol_probe_amplitude};
-use crate::engine::{Linearization, LoopModel, ProbePlan};
+use crate::ekf_pol::{
+    PolEkf, fiber_pol_probe_amplitude, pol_loop_priors_each, pol_probe_amplitude,
+};
+use crate::engine::{Linearization, LoopModel, ProbePlan, weighted_stack};
 use crate::estimator::{
     Estimator, EstimatorError, Measurement, PairwiseEstimator, PerfectEstimator, Sign, Step,
 };
@@ -47,7 +49,7 @@ use efc_optics::{
 };
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
-pub use spectrometer::{check_readout, spectrometer_plan};
+pub use spectrometer::spectrometer_plan;
 
 /// What is sensed and nulled.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -483,6 +485,9 @@ pub struct Simulation {
     drift: Option<Drift>,
 }
 
+/// Per control channel, its fibxels' fields [model √power].
+type PerChannel = Vec<Vec<C64>>;
+
 /// Where an in-process EKF's readings come from.
 #[derive(Clone, Copy, Debug)]
 pub(crate) enum EkfSource {
@@ -519,7 +524,6 @@ impl Simulation {
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
         check_estimator(&settings.control, settings.estimator)?;
-        check_readout(&settings.control, settings.mode, settings.readout)?;
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -1132,25 +1136,72 @@ impl Simulation {
         g: &DMatrix<C64>,
         gm: &DMatrix<C64>,
     ) -> Result<(Vec<C64>, Vec<C64>, f64, f64), SimError> {
-        let norm = self.engine.norm(c);
+        let norms = vec![self.engine.norm(c); g.nrows()];
+        self.ekf_pol_loop_estimate(c, EkfSource::Channel(c), (g, gm), &norms)
+    }
+
+    /// The two-polarization EKF estimate of every channel behind a
+    /// spectrometer at linearisation `lin`: one filter over the stacked
+    /// G₊ and G₋ (every channel's elements, each with its channel's
+    /// normalisation), every DM state read as one spectrum. Returns (per
+    /// control channel x̂₊, per control channel x̂₋, amplitude [m], worst
+    /// condition).
+    pub(super) fn spectrometer_pol_estimate(
+        &mut self,
+        lin: &Linearization,
+    ) -> Result<(PerChannel, PerChannel, f64, f64), SimError> {
+        let g = LoopModel::stacked(lin);
+        let gm = weighted_stack(&lin.minus, &[], 0.0, g.ncols());
+        let norms: Vec<f64> = (lin.blocks.iter().enumerate())
+            .flat_map(|(c, b)| std::iter::repeat_n(self.engine.norm(c), b.nrows()))
+            .collect();
+        let (xp, xm, a, worst) =
+            self.ekf_pol_loop_estimate(0, EkfSource::Spectrum, (&g, &gm), &norms)?;
+        let split = |x: Vec<C64>| -> Vec<Vec<C64>> {
+            let mut x = x.into_iter();
+            (lin.blocks.iter())
+                .map(|b| x.by_ref().take(b.nrows()).collect())
+                .collect()
+        };
+        Ok((split(xp), split(xm), a, worst))
+    }
+
+    /// The two-polarization EKF estimate with filter `f` of the readings
+    /// from `src` (Jacobians `g` = (G₊, G₋), elements' normalisations
+    /// `norms` [model power]), as [`Self::ekf_pol_estimate`] describes. A
+    /// reading with a saturated element is refused whole (the 5-state
+    /// filter leaves no element out).
+    fn ekf_pol_loop_estimate(
+        &mut self,
+        f: usize,
+        src: EkfSource,
+        (g, gm): (&DMatrix<C64>, &DMatrix<C64>),
+        norms: &[f64],
+    ) -> Result<(Vec<C64>, Vec<C64>, f64, f64), SimError> {
         let eta = self.engine.eta();
         let u0 = self.command.clone();
-        let i0 = self.measure(c, &u0);
-        let priors = pol_loop_priors(&self.ekf_params, &i0, norm);
-        if self.ekf_pol.len() <= c {
+        let i0 = self.ekf_read(src, &u0);
+        let priors = pol_loop_priors_each(&self.ekf_params, &i0, norms);
+        if self.ekf_pol.len() <= f {
             self.ekf_pol
                 .push(PolEkf::new(self.ekf_params.clone(), eta, priors)?);
             self.ekf_fresh.push(true);
         } else {
-            self.ekf_pol[c].refresh_priors(priors)?;
+            self.ekf_pol[f].refresh_priors(priors)?;
         }
-        let (var0, sat0) = self.reading_variance(c, &i0);
+        // (variances, flags): any element saturated refuses the reading.
+        let variance = |s: &Self, values: &[f64]| {
+            let (var, flags, skip) = s.ekf_variance(src, values);
+            let saturated = flags.saturated || skip.iter().any(|&x| x);
+            (var, saturated)
+        };
         let flags = |saturated| ReadingFlags {
             saturated,
             incomplete: false,
         };
-        let res = self.ekf_pol[c].update_reading(None, &i0, &var0, flags(sat0));
-        self.ekf_outcome(c, res)?;
+        let (var0, sat0) = variance(self, &i0);
+        let res = self.ekf_pol[f].update_reading(None, &i0, &var0, flags(sat0));
+        self.ekf_outcome(f, res)?;
         let unit = self.engine.unit_responses(g);
         let unit_m = self.engine.unit_responses(gm);
         // Every pair, every iteration: the other field's signal in a pair
@@ -1159,11 +1210,16 @@ impl Simulation {
         // (≈ 2 behind the shipped polarizers), so x₋ needs many pairs.
         let pairs: Vec<usize> = (0..unit.len()).collect();
         let noise_sd: Vec<f64> = var0.iter().map(|v| v.sqrt()).collect();
+        let rule = if self.settings.mode == Mode::Fiber {
+            fiber_pol_probe_amplitude
+        } else {
+            pol_probe_amplitude
+        };
         let mut amplitude = 0.0f64;
         for k in pairs {
             let p = &self.settings.control.probes;
-            let a = pol_probe_amplitude(
-                self.ekf_pol[c].covariances(),
+            let a = rule(
+                self.ekf_pol[f].covariances(),
                 (&unit[k], &unit_m[k]),
                 &noise_sd,
                 p.intensity_ratio,
@@ -1174,20 +1230,20 @@ impl Simulation {
             let shape = self.engine.shapes()[k].clone();
             let rp: Vec<C64> = unit[k].iter().map(|v| v * a).collect();
             let rm: Vec<C64> = unit_m[k].iter().map(|v| v * a).collect();
-            let plus = self.measure(c, &(&u0 + &shape * a));
-            let minus = self.measure(c, &(&u0 - &shape * a));
-            let (vp, sp) = self.reading_variance(c, &plus);
-            let (vm, sm) = self.reading_variance(c, &minus);
-            let res = self.ekf_pol[c].update_pair_difference(
+            let plus = self.ekf_read(src, &(&u0 + &shape * a));
+            let minus = self.ekf_read(src, &(&u0 - &shape * a));
+            let (vp, sp) = variance(self, &plus);
+            let (vm, sm) = variance(self, &minus);
+            let res = self.ekf_pol[f].update_pair_difference(
                 (&rp, &rm),
                 (&plus, &vp),
                 (&minus, &vm),
                 flags(sp || sm),
             );
-            self.ekf_outcome(c, res)?;
+            self.ekf_outcome(f, res)?;
         }
-        let (xp, xm) = self.ekf_pol[c].fields();
-        Ok((xp, xm, amplitude, self.ekf_pol[c].worst_condition()))
+        let (xp, xm) = self.ekf_pol[f].fields();
+        Ok((xp, xm, amplitude, self.ekf_pol[f].worst_condition()))
     }
 
     /// Run the loop; `on_iteration` sees each record as it is made. The last
@@ -1221,11 +1277,22 @@ impl Simulation {
                 rec.probe_amplitude_m = a;
                 worst = w;
                 Some(x)
-            } else if self.spectrometer_ekf() {
+            } else if self.spectrometer_ekf() && self.engine.polarizations() == 1 {
                 let (x, a, w) = self.spectrometer_ekf_estimate(&l, it)?;
                 rec.probe_amplitude_m = a;
                 worst = w;
                 Some(x)
+            } else {
+                None
+            };
+            let take = std::mem::take::<Vec<C64>>;
+            // Behind a spectrometer with both polarizations: one filter of
+            // every channel's x₊ and x₋.
+            let mut spectrum_pol = if self.spectrometer_ekf() && self.engine.polarizations() == 2 {
+                let (xp, xm, a, w) = self.spectrometer_pol_estimate(&l)?;
+                rec.probe_amplitude_m = a;
+                worst = w;
+                Some((xp, xm))
             } else {
                 None
             };
@@ -1243,6 +1310,10 @@ impl Simulation {
                     // has its field; it is not read (no light): 0.
                     let tm = tm.unwrap_or_else(|| vec![C64::new(0.0, 0.0); t.len()]);
                     let (xp, xm) = match self.settings.estimator {
+                        EstimatorKind::Ekf if spectrum_pol.is_some() => spectrum_pol
+                            .as_mut()
+                            .and_then(|(p, m)| Some((take(p.get_mut(c)?), take(m.get_mut(c)?))))
+                            .unwrap_or_default(),
                         EstimatorKind::Ekf => {
                             let (xp, xm, a, w) = self.ekf_pol_estimate(c, g, &l.minus[c])?;
                             rec.probe_amplitude_m = rec.probe_amplitude_m.max(a);
@@ -1320,16 +1391,21 @@ impl Simulation {
                     .collect();
                 if self.spectrometer_ekf() {
                     // One filter over every channel's elements.
+                    let g = LoopModel::stacked(&l);
                     if let Some(f) = self.ekf.first_mut() {
-                        f.predict(&LoopModel::stacked(&l), &du)?;
+                        f.predict(&g, &du)?;
+                    }
+                    if let Some(f) = self.ekf_pol.first_mut() {
+                        let gm = weighted_stack(&l.minus, &[], 0.0, g.ncols());
+                        f.predict(&g, &gm, &du)?;
                     }
                 } else {
                     for (f, g) in self.ekf.iter_mut().zip(&l.blocks) {
                         f.predict(g, &du)?;
                     }
-                }
-                for ((f, g), gm) in self.ekf_pol.iter_mut().zip(&l.blocks).zip(&l.minus) {
-                    f.predict(g, gm, &du)?;
+                    for ((f, g), gm) in self.ekf_pol.iter_mut().zip(&l.blocks).zip(&l.minus) {
+                        f.predict(g, gm, &du)?;
+                    }
                 }
             }
             self.command = up.command;

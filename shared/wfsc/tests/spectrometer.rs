@@ -9,7 +9,6 @@ use efc_optics::Band;
 use efc_wfsc::noise::PhotodiodeNoise;
 use efc_wfsc::sim::{
     EstimatorKind, IterationRecord, Mode, PlantParams, Readout, SimSettings, Simulation,
-    check_readout,
 };
 
 /// 10 % band around λ0 = 635 nm, `n` wavelengths, equal weights.
@@ -200,34 +199,23 @@ fn spectrometer_channels_have_their_own_noise() {
     }
 }
 
-/// Behind a spectrometer every estimator of one polarization runs; two
-/// polarizations in the model are refused, naming `photodiode.backend`;
-/// pixel mode (the camera) and a per-channel readout ignore the readout.
+/// With a model of both polarizations (η = 0.5 %, 4 pairs) and one
+/// channel, the spectrometer's 5-state EKF (one filter over the stacked
+/// G₊ and G₋) is the per-channel one to the bit, with the shipped
+/// `[plant]`'s noise.
 #[test]
-fn spectrometer_refuses_two_polarizations_only() {
-    let c = control();
-    assert!(check_readout(&c, Mode::Fiber, Readout::Spectrometer).is_ok());
-    let mut two = c.clone();
-    two.opposite_polarization = 0.005;
-    two.probes.pairs = 4;
-    assert!(check_readout(&two, Mode::Pixel, Readout::Spectrometer).is_ok());
-    assert!(check_readout(&two, Mode::Fiber, Readout::PerChannel).is_ok());
-    let e = check_readout(&two, Mode::Fiber, Readout::Spectrometer)
-        .expect_err("two polarizations behind a spectrometer are refused");
-    assert_eq!(e.key, "photodiode.backend");
-    let b = broad(3);
-    let mut s = spectrometer(settings(
-        Mode::Fiber,
-        EstimatorKind::Ekf,
-        1,
-        PlantParams::default(),
-    ));
-    s.control = two;
-    let err = Simulation::new(&optics(64), &b, &b, s)
-        .err()
-        .expect("refused")
-        .to_string();
-    assert!(err.contains("photodiode.backend"), "{err}");
+fn one_channel_spectrometer_pol_ekf_equals_per_channel() {
+    let mono = Band::mono(635.0);
+    let mut s = settings(Mode::Fiber, EstimatorKind::Ekf, 3, plant());
+    s.control.opposite_polarization = 0.005;
+    s.control.probes.pairs = 4;
+    let (a, sa) = run(s.clone(), &mono);
+    let (b, sb) = run(spectrometer(s), &mono);
+    assert_eq!(sa, sb, "DM states");
+    for (x, y) in a.iter().zip(&b) {
+        assert!(bits(x) == bits(y), "iteration {} differs", x.iteration);
+    }
+    assert_eq!(a[1].estimate.len(), 2, "x₊ and x₋");
 }
 
 /// With one channel the spectrometer's EKF (one filter over the stacked
@@ -320,4 +308,30 @@ fn the_spectrometer_ekf_nulls_the_band_and_leaves_a_saturated_channel_out() {
     );
     assert!(last <= 1e-9, "band SMF NI {first:e} → {last:e}");
     assert!(se.last() < sp.last(), "DM states {se:?} against {sp:?}");
+}
+
+/// With the shipped `[plant]` (0.5 % of the light in the other
+/// polarization) behind the spectrometer, the model of both polarizations
+/// (η = 0.5 %, 4 pairs) digs below the one-polarization model's floor,
+/// which the other polarization's light sets: the median true band SMF NI
+/// of iterations 10–20 at least 3× lower (N = 64, 3 channels over 10 %;
+/// measured 2.07e-6 against 9.17e-8, 22.5×).
+#[test]
+fn both_polarizations_behind_the_spectrometer_dig_below_one() {
+    let b = broad(3);
+    let floor = |eta: f64, pairs: usize| {
+        let mut s = spectrometer(settings(Mode::Fiber, EstimatorKind::Ekf, 20, plant()));
+        s.control.opposite_polarization = eta;
+        s.control.probes.pairs = pairs;
+        let (recs, _) = run(s, &b);
+        let mut v: Vec<f64> = recs[10..].iter().map(|r| r.band.smf_ni[0]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (one, two) = (floor(0.0, 2), floor(0.005, 4));
+    eprintln!(
+        "median true band SMF NI, iterations 10–20: one polarization {one:e}, both {two:e}, {:.1}×",
+        one / two
+    );
+    assert!(two * 3.0 <= one, "one polarization {one:e}, both {two:e}");
 }

@@ -21,12 +21,16 @@
 //! units), every spectrum one update, the probe amplitude the smallest of
 //! the elements' own ([`crate::ekf::fiber_probe_amplitude`]). A channel
 //! that saturated is left out of that update; the estimator daemon does the
-//! same with the `photodiode/spectrum` it receives.
+//! same with the `photodiode/spectrum` it receives. With a model of both
+//! polarizations (`[control] opposite_polarization` η > 0) the filter is
+//! the 5-state one over the stacked G₊ and G₋
+//! ([`Simulation::spectrometer_pol_estimate`]), every pair every
+//! iteration; a spectrum with a saturated channel is then refused whole.
 
 use super::{EstimatorKind, Mode, Readout, SimError, Simulation};
 use crate::engine::{Linearization, LoopModel, ProbePlan};
-use crate::sim::ControlParams;
-use efc_optics::{C64, ParamError};
+
+use efc_optics::C64;
 use nalgebra::{DMatrix, DVector};
 
 /// The spectrometer's Jacobian and probe plan at linearisation `lin`:
@@ -45,31 +49,6 @@ pub fn spectrometer_plan(
     let g = LoopModel::stacked(lin);
     let plan = engine.probe_plan(&g, i0);
     (g, plan)
-}
-
-/// Whether readout `readout` can be estimated with `control` in `mode`:
-/// behind a spectrometer (fiber mode) every estimator of one polarization
-/// is implemented (pairwise, the EKF over every channel at once, the
-/// perfect estimator); a model with two polarizations is refused, naming
-/// `photodiode.backend`. Pixel mode reads the camera and ignores the
-/// readout.
-pub fn check_readout(
-    control: &ControlParams,
-    mode: Mode,
-    readout: Readout,
-) -> Result<(), ParamError> {
-    if mode != Mode::Fiber || readout == Readout::PerChannel {
-        return Ok(());
-    }
-    if control.opposite_polarization > 0.0 {
-        return Err(ParamError::new(
-            "photodiode.backend",
-            "a spectrometer is estimated with one polarization in the model so far; set \
-             `[control] opposite_polarization` to 0 or use a per-channel photodiode backend \
-             (`sim`)",
-        ));
-    }
-    Ok(())
 }
 
 impl Simulation {
