@@ -4,20 +4,11 @@
 //! channel together, `iterations.csv` reports each, and the recording
 //! carries the spectra (`photodiode/spectrum`).
 
-use crate::common::{Cleanup, TestBus, demo_of, efcctl_output, n64_config, short_demo_with};
+use crate::common::{
+    Cleanup, TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, short_demo_with,
+};
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
 use efc_bus::topics::PdSpectrum;
-
-/// `iterations.csv`'s header and rows (as numbers).
-fn csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
-    let text = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
-    let mut lines = text.lines();
-    let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines
-        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
-        .collect();
-    (header, rows)
-}
 
 /// The messages of slice topic `T` (its payload of f64) recorded in the
 /// run's `bus.efcrec`: (header, payload).
@@ -192,10 +183,12 @@ fn every_wavelength_nulled(out: &std::path::Path, iterations: u32) {
         next.len()
     );
     let s = spectra(out);
+    let states = header.iter().position(|h| h == "dm_states").unwrap();
     assert!(
-        s.len() >= 5 * iterations as usize,
-        "a spectrum per DM state: {}",
-        s.len()
+        s.len() as f64 >= last[states],
+        "a spectrum per DM state: {} spectra, {} DM states",
+        s.len(),
+        last[states]
     );
     for (h, p) in &s {
         assert_eq!((h.n_channels, h.n_fibers), (5, 1));

@@ -7,6 +7,8 @@
 
 #[path = "bad_input.rs"]
 mod bad_input;
+#[path = "benches.rs"]
+mod benches;
 #[path = "bus.rs"]
 mod bus;
 #[path = "calibrate.rs"]

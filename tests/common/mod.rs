@@ -313,3 +313,15 @@ pub fn log_tails(dir: &std::path::Path, keep: usize) -> String {
         .collect::<Vec<_>>()
         .join("\n")
 }
+
+/// The `iterations.csv` of run directory `out`: its header and its rows
+/// as numbers.
+pub fn iterations_csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(out.join("iterations.csv")).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    (header, rows)
+}

@@ -158,7 +158,7 @@ impl Controller {
         let l = self.lins[i].for_iteration(
             h.iteration,
             |it, had| kit.relinearize(it, had),
-            || kit.engine.linearize(command),
+            || linearized(kit, command, hb),
         )?;
         let t_acq_ns = now_ns();
         let up = kit
@@ -191,10 +191,26 @@ impl Controller {
         self.lins[i].prepare(
             h.iteration + 1,
             |it, had| kit.relinearize(it, had),
-            || kit.engine.linearize(command),
+            || linearized(kit, command, hb),
         )?;
         Ok(())
     }
+}
+
+/// The linearisation of `kit`'s model at `command` [m] with its EFC solver
+/// made (the SVD), computed on a thread of its own while this one beats
+/// `hb` (`efc_runtime::beating`): at a thousand actuators it takes longer
+/// than the DM writer's deadline for this daemon's heartbeat.
+fn linearized(
+    kit: &efc_kit::LoopKit,
+    command: &DVector<f64>,
+    hb: &mut HeartbeatSender,
+) -> Result<Linearization, efc_wfsc::sim::SimError> {
+    efc_runtime::beating(hb, || {
+        let mut l = kit.engine.linearize(command)?;
+        l.solver()?;
+        Ok(l)
+    })
 }
 
 impl Daemon for Controller {

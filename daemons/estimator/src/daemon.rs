@@ -121,8 +121,8 @@ impl Estimator {
 
     /// One pass over the inputs: controls, requests, frames, readings, and
     /// the frames waiting for the pixel model.
-    fn process(&mut self) -> anyhow::Result<()> {
-        self.est.take_controls(&self.control, &self.kits)?;
+    fn process(&mut self, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.est.take_controls(&self.control, &self.kits, hb)?;
         self.drain_requests()?;
         while let Some(s) = self.frames.receive()? {
             self.drain_requests()?;
@@ -138,7 +138,7 @@ impl Estimator {
             // The control update a reading's state includes was published
             // before the reading: taken in first, so that a pass begun
             // before it arrived never estimates at the command before it.
-            self.est.take_controls(&self.control, &self.kits)?;
+            self.est.take_controls(&self.control, &self.kits, hb)?;
             self.drain_requests()?;
             self.drain_spectra()?;
             self.reading(&reading)?;
@@ -146,7 +146,7 @@ impl Estimator {
         if self.pending.is_empty() || !self.kits.prepare(Mode::Pixel)? {
             return Ok(());
         }
-        self.est.take_controls(&self.control, &self.kits)?;
+        self.est.take_controls(&self.control, &self.kits, hb)?;
         self.frames_of_pixel_mode()
     }
 
@@ -308,12 +308,12 @@ impl Daemon for Estimator {
         Ok(())
     }
 
-    async fn on_ready(&mut self, (): (), _: &mut HeartbeatSender) -> anyhow::Result<()> {
-        self.process()
+    async fn on_ready(&mut self, (): (), hb: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.process(hb)
     }
 
     /// The tick also polls a pixel model being built.
-    async fn on_tick(&mut self, _: &mut HeartbeatSender) -> anyhow::Result<()> {
-        self.process()
+    async fn on_tick(&mut self, hb: &mut HeartbeatSender) -> anyhow::Result<()> {
+        self.process(hb)
     }
 }

@@ -42,11 +42,13 @@ const REMEMBER: usize = 32;
 impl Estimation {
     /// Takes in the controller's new commands: `command` [m] is what the
     /// next iteration starts from, and (after an estimate in `last_mode`)
-    /// its linearisation is computed now, while the DM applies it.
+    /// its linearisation is computed now, while the DM applies it (and
+    /// this daemon beats `hb`).
     pub fn take_controls(
         &mut self,
         control: &efc_bus::SliceSubscriber<DmControl>,
         kits: &Kits,
+        hb: &mut efc_bus::HeartbeatSender,
     ) -> anyhow::Result<()> {
         while let Some(c) = control.receive()? {
             let h = c.header();
@@ -91,11 +93,14 @@ impl Estimation {
                 } else {
                     &mut self.fiber
                 };
+                // On a thread of its own while this one beats: at a
+                // thousand actuators the Jacobian outlasts the DM writer's
+                // deadline for this daemon's heartbeat.
                 let command = &self.command;
                 f.lin.prepare(
                     h.iteration + 1,
                     |i, had| kit.relinearize(i, had),
-                    || kit.engine.linearize(command),
+                    || efc_runtime::beating(hb, || kit.engine.linearize(command)),
                 )?;
             }
         }

@@ -42,6 +42,7 @@
 //! }
 //! ```
 
+mod busy;
 pub mod cpu_latency;
 pub mod cpus;
 pub mod flags;
@@ -50,6 +51,7 @@ mod setup;
 pub mod ticks;
 pub mod timer;
 
+pub use busy::{BUSY_LIMIT, beating, beating_for};
 pub use serve::{Daemon, Startup, drive, serve};
 pub use setup::{ConfigDigest, ConfigInvalid, DaemonArgs, Node, Setup};
 

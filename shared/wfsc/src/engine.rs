@@ -13,10 +13,10 @@
 //! −√(1−η) x̂₊ and −√η x̂₋, so that |√(1−η)(x̂₊ + G₊u)|² + |√η(x̂₋ + G₋u)|²
 //! is the modelled I after the step.
 
-use crate::efc::{EfcSolver, clip_to_stroke};
+use crate::efc::{EfcError, EfcSolver, clip_to_stroke};
 use crate::jacobian::{Elements, pixels_in_disc};
 use crate::probes::{
-    actuator_positions, fiber_probes, fiber_probes_at, pixel_probes, polarization_probes,
+    actuator_positions, fiber_probes, fiber_probes_at, pixel_probes_at, polarization_probes,
     scheduled_amplitude,
 };
 use crate::sim::{ControlParams, Mode, SimError};
@@ -58,8 +58,28 @@ pub struct Linearization {
     /// control channel [√power / m] (empty with one); the solver's rows
     /// are then √(1−η) G₊ of every channel, then √η G₋ of every channel.
     pub minus: Vec<DMatrix<C64>>,
-    /// The stacked-Jacobian solver (SVD cached per β).
-    pub solver: EfcSolver,
+    /// The fraction η of the other polarization weighting the solver's
+    /// rows (0: one polarization).
+    eta: f64,
+    /// The stacked-Jacobian solver (SVD cached per β), made on first use
+    /// ([`Self::solver`]).
+    solver: Option<EfcSolver>,
+}
+
+impl Linearization {
+    /// The stacked-Jacobian solver of the weighted G (`weighted_stack` of
+    /// the blocks), made on first use: its SVD is most of a linearisation's
+    /// cost at many actuators, and only the EFC step needs it (the
+    /// supervisor's probe plans and the estimator's responses take the
+    /// blocks alone). A non-finite Jacobian is refused here.
+    pub fn solver(&mut self) -> Result<&mut EfcSolver, EfcError> {
+        if self.solver.is_none() {
+            let cols = self.blocks.first().map_or(0, |b| b.ncols());
+            let g = weighted_stack(&self.blocks, &self.minus, self.eta, cols);
+            self.solver = Some(EfcSolver::new(&g)?);
+        }
+        Ok(self.solver.as_mut().expect("made above"))
+    }
 }
 
 /// The probes of one channel's estimate.
@@ -138,16 +158,17 @@ impl LoopModel {
             )
             .into());
         }
+        let at: Vec<[f64; 2]> = (model_params.fibers.iter())
+            .map(|f| f.position_lam0_d)
+            .collect();
         let shapes = match mode {
             Mode::Fiber if eta > 0.0 => polarization_probes(&pos, &controlled, fiber, p.pairs),
             Mode::Fiber if model_params.fibers.len() > 1 => {
-                let at: Vec<[f64; 2]> = (model_params.fibers.iter())
-                    .map(|f| f.position_lam0_d)
-                    .collect();
                 fiber_probes_at(&pos, &controlled, &at, p.pairs)
             }
             Mode::Fiber => fiber_probes(&pos, &controlled, fiber, p.pairs),
-            Mode::Pixel => pixel_probes(&pos, &controlled, fiber, p.pixel_region_lam0_d, p.pairs),
+            // Every fiber's dark hole is probed.
+            Mode::Pixel => pixel_probes_at(&pos, &controlled, &at, p.pixel_region_lam0_d, p.pairs),
         };
         let floor = (mode == Mode::Fiber).then(|| FiberFloor::new(&model));
         let opposite = if eta > 0.0 {
@@ -248,13 +269,11 @@ impl LoopModel {
                 })
                 .collect()
         };
-        let blocks = jacobians(&self.elements);
-        let minus = jacobians(self.opposite_elements());
-        let g = weighted_stack(&blocks, &minus, self.eta(), self.controlled.len());
         Ok(Linearization {
-            solver: EfcSolver::new(&g)?,
-            blocks,
-            minus,
+            blocks: jacobians(&self.elements),
+            minus: jacobians(self.opposite_elements()),
+            eta: self.eta(),
+            solver: None,
         })
     }
 
@@ -274,9 +293,10 @@ impl LoopModel {
             .map(|c| g.rows(c * per, per).into_owned())
             .collect();
         Ok(Linearization {
-            solver: EfcSolver::new(g)?,
+            solver: Some(EfcSolver::new(g)?),
             blocks,
             minus: Vec::new(),
+            eta: 0.0,
         })
     }
 
@@ -450,7 +470,7 @@ impl LoopModel {
         if let Some(cands) = self.control.log10reg_search.clone() {
             let mut best = (f64::INFINITY, log10reg);
             for l in cands {
-                let du = self.scatter(&lin.solver.step(xhat, l, gain)?, n);
+                let du = self.scatter(&lin.solver()?.step(xhat, l, gain)?, n);
                 let cost = self.model_cost(&(command + du));
                 if cost < best.0 {
                     best = (cost, l);
@@ -458,12 +478,12 @@ impl LoopModel {
             }
             log10reg = best.1;
         }
-        let du = self.scatter(&lin.solver.step(xhat, log10reg, gain)?, n);
+        let du = self.scatter(&lin.solver()?.step(xhat, log10reg, gain)?, n);
         let clipped = clip_to_stroke(&(command + du), self.control.stroke_limit_nm * 1e-9);
         Ok(ControlUpdate {
             command: clipped.command,
             log10reg,
-            beta: lin.solver.beta(log10reg),
+            beta: lin.solver()?.beta(log10reg),
             clipped: clipped.n_clipped,
         })
     }

@@ -149,6 +149,37 @@ pub fn pixel_probes(
         .collect()
 }
 
+/// [`pixel_probes`] of a dark hole around several fibers: each probe the
+/// sum of the fibers' own (a `width` λ0/D square centred on each of
+/// `centers` [λ0/D], the pair's phase at each), unit peak, so that every
+/// fiber's dark-hole pixels are probed. One centre: [`pixel_probes`]
+/// itself.
+pub fn pixel_probes_at(
+    positions: &[(f64, f64)],
+    controlled: &[usize],
+    centers: &[[f64; 2]],
+    width: f64,
+    pairs: usize,
+) -> Vec<DVector<f64>> {
+    if let [center] = centers {
+        return pixel_probes(positions, controlled, *center, width, pairs);
+    }
+    (0..pairs)
+        .map(|p| {
+            let phi = p as f64 * std::f64::consts::PI / pairs as f64;
+            shape(positions, controlled, |x, y| {
+                (centers.iter())
+                    .map(|c| {
+                        sinc(width * x)
+                            * sinc(width * y)
+                            * (2.0 * std::f64::consts::PI * (c[0] * x + c[1] * y) + phi).cos()
+                    })
+                    .sum()
+            })
+        })
+        .collect()
+}
+
 fn shape(
     positions: &[(f64, f64)],
     controlled: &[usize],

@@ -48,3 +48,36 @@ fn noiseless_fiber_efc_pairwise_reaches_1e10() {
     let last = recs.last().unwrap().band.smf_ni[0];
     assert!(last <= 1e-15, "final SMF NI {last:e}");
 }
+
+/// Pixel mode on `config/bench-34.toml` (a 34×34 DM, a charge-6 vortex,
+/// two fibers at (5, 0) and (−3, 6) λ0/D; its `[plant]` with noise and
+/// model errors; N = 128): the dark hole is every fiber's disc and the
+/// probes light every one (`pixel_probes_at`), so both are dug. With
+/// probes around the first fiber only, the second's pixels were never
+/// probed, their estimate was noise, and the loop diverged (measured: mean
+/// disc NI at fiber 0 9.3e-5 → 4.8e-4 in 10 iterations, DM rms 107 nm).
+/// Measured now: 9.33e-5 → 5.38e-7 at fiber 0 (174×) and 5.96e-5 → 4.37e-7 at
+/// fiber 1; the test asks ≥ 10× at each in 10 iterations.
+#[test]
+fn pixel_mode_digs_the_dark_hole_of_every_fiber() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../../config/bench-34.toml");
+    let t: toml::Table = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let o: efc_optics::BenchParams = t["optics"].clone().try_into().unwrap();
+    let mut s = settings(
+        Mode::Pixel,
+        EstimatorKind::Pairwise,
+        10,
+        t["plant"].clone().try_into().unwrap(),
+    );
+    s.control = t["control"].clone().try_into().unwrap();
+    let mono = Band::mono(775.0);
+    let mut sim = Simulation::new(&o, &mono, &mono, s).unwrap();
+    let recs = sim.run(|_| {}).unwrap();
+    let (first, last) = (&recs[0].band, &recs[10].band);
+    assert_eq!(first.mean_disc_ni.len(), 2, "two fibers");
+    for f in 0..2 {
+        let (a, b) = (first.mean_disc_ni[f], last.mean_disc_ni[f]);
+        eprintln!("fiber {f}: mean disc NI {a:e} → {b:e} ({:.0}×)", a / b);
+        assert!(b * 10.0 <= a, "fiber {f}: mean disc NI {a:e} → {b:e}");
+    }
+}
