@@ -50,6 +50,25 @@ impl Drop for Down {
     }
 }
 
+/// The in-process settings of a noiseless (truth = model) run of `cfg` in
+/// `mode` with `kind`, `k` iterations, seed 1, read out so.
+fn noiseless(
+    cfg: &efc_config::Config,
+    (mode, kind): (Mode, EstimatorKind),
+    k: usize,
+    readout: efc_wfsc::sim::Readout,
+) -> SimSettings {
+    SimSettings {
+        mode,
+        estimator: kind,
+        iterations: k,
+        control: cfg.control.clone(),
+        plant: PlantParams::default(),
+        seed: 1,
+        readout,
+    }
+}
+
 /// HCST-T at N = 64 with truth = model (no `[plant]`), its daemons up on
 /// this test's bus: the parsed config, efcctl's `--config … --instance …`
 /// arguments, and the guard that stops them.
@@ -258,19 +277,12 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let mut sim_states = Vec::new();
     let mut sim_cmds = Vec::new();
     for k in 0..=5 {
-        let settings = SimSettings {
-            mode: Mode::Fiber,
-            estimator: kind,
-            iterations: k,
-            control: cfg.control.clone(),
-            plant: PlantParams::default(),
-            seed: 1,
-            readout: if spec {
-                efc_wfsc::sim::Readout::Spectrometer
-            } else {
-                efc_wfsc::sim::Readout::PerChannel
-            },
+        let readout = if spec {
+            efc_wfsc::sim::Readout::Spectrometer
+        } else {
+            efc_wfsc::sim::Readout::PerChannel
         };
+        let settings = noiseless(&cfg, (Mode::Fiber, kind), k, readout);
         let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
         let recs = sim.run(|_| {}).unwrap();
         if k == 5 {
@@ -653,15 +665,8 @@ fn pixel_mode_over_the_bus_equals_the_in_process_loop_to_f32_rounding() {
     let mut sim_smf = Vec::new();
     let mut sim_cam = Vec::new();
     for k in 0..=iterations {
-        let settings = SimSettings {
-            mode: Mode::Pixel,
-            estimator: EstimatorKind::Pairwise,
-            iterations: k,
-            control: cfg.control.clone(),
-            plant: PlantParams::default(),
-            seed: 1,
-            readout: efc_wfsc::sim::Readout::PerChannel,
-        };
+        let per_channel = efc_wfsc::sim::Readout::PerChannel;
+        let settings = noiseless(&cfg, (Mode::Pixel, EstimatorKind::Pairwise), k, per_channel);
         let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
         let recs = sim.run(|_| {}).unwrap();
         sim_smf.push(recs[k].band.smf_ni[0]);
@@ -758,5 +763,147 @@ fn the_pixel_demo_reduces_the_dark_hole_ni_10_times() {
         text.contains("nothing left") || text.contains(" 0 files"),
         "status after down: {text}"
     );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `efcctl set` over the bus, noiseless HCST-T at N = 64: a pause set
+/// between runs (from the next run's start) spaces the iterations 0.7 s
+/// apart; `set --gain 0.5` in the run applies from the next iteration f
+/// (the supervisor's answer says which), so the control command of every
+/// iteration before f is the in-process loop's (gain 1) bit for bit and
+/// iteration f's step is half the in-process one's from the same state
+/// (the same estimate, half the gain: to 1e-9 of the step and the rounding
+/// of the commands it is read back from). Each accepted set is
+/// a `control/params` in the recording, and every later `loop/status`
+/// states it. An invalid set (gain 2) is refused naming `control.gain`,
+/// exits 1 and changes nothing.
+#[test]
+fn set_changes_the_gain_from_the_next_iteration_and_a_bad_set_nothing() {
+    use efc_bus::schema::{LoopParams, LoopStatus};
+    use efc_bus::topics::{Params, Status};
+    let tb = TestBus::new("set");
+    let (cfg, bus, _down) = up_noiseless(&tb);
+    let efcctl = env!("CARGO_BIN_EXE_efcctl");
+    let set = |args: &[&str]| {
+        Command::new(efcctl)
+            .arg("set")
+            .args(&bus)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let pause = set(&["--pause-s", "0.7"]);
+    assert!(pause.status.success(), "{pause:?}");
+    let out = std::env::temp_dir().join(format!("{}-run", tb.params.prefix));
+    let mut run = Proc(
+        Command::new(efcctl)
+            .arg("run")
+            .args(&bus)
+            .args(["--iterations", "4", "--out", out.to_str().unwrap()])
+            .spawn()
+            .unwrap(),
+    );
+    let node = tb.open("test-set");
+    let status = node.msg_subscriber::<Status>().unwrap();
+    let end = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    while !std::iter::from_fn(|| status.receive().unwrap())
+        .any(|s| s.iteration >= 1 && s.ni_smf.is_finite())
+    {
+        assert!(std::time::Instant::now() < end, "no iteration 1");
+        status.wait(std::time::Duration::from_millis(20)).unwrap();
+    }
+    let bad = set(&["--gain", "2"]);
+    let why = String::from_utf8_lossy(&bad.stderr);
+    assert_eq!(bad.status.code(), Some(1), "{why}");
+    assert!(why.contains("control.gain"), "{why}");
+    let good = set(&["--gain", "0.5"]);
+    let said = String::from_utf8_lossy(&good.stdout).to_string();
+    assert!(good.status.success(), "{good:?}");
+    let from: u64 = said
+        .split("from iteration ")
+        .nth(1)
+        .and_then(|t| t.split(|c: char| !c.is_ascii_digit()).next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no iteration in {said:?}"));
+    assert!((2..4).contains(&from), "{said}");
+    assert!(run.0.wait().unwrap().success(), "efcctl run failed");
+
+    let records: Vec<_> = recording::open_file(&out.join("bus.efcrec"))
+        .unwrap()
+        .map(|r| r.expect("a valid recording"))
+        .collect();
+    let params: Vec<LoopParams> = (records.iter())
+        .filter(|r| r.topic == Params::ID)
+        .map(|r| bytemuck::pod_read_unaligned(&r.header))
+        .collect();
+    let last = params.last().expect("control/params recorded");
+    assert_eq!((last.gain, last.from_iteration), (0.5, from), "{params:?}");
+    assert_eq!(last.pause_s, 0.7, "the pause is kept");
+    assert!(
+        params.iter().all(|p| p.gain != 2.0),
+        "the bad set is not announced"
+    );
+    let statuses: Vec<LoopStatus> = (records.iter())
+        .filter(|r| r.topic == Status::ID)
+        .map(|r| bytemuck::pod_read_unaligned(&r.header))
+        .filter(|s: &LoopStatus| s.ni_smf.is_finite())
+        .collect();
+    // Every status states the parameters in force for the next iteration:
+    // the set's from iteration f on, the pause's before f − 1 (whose
+    // status may come before or after the set).
+    for s in &statuses {
+        if s.iteration >= from {
+            assert_eq!(s.gain, 0.5, "loop/status of iteration {}", s.iteration);
+        } else if s.iteration + 1 < from {
+            assert_eq!(s.gain, 1.0, "loop/status of iteration {}", s.iteration);
+        }
+    }
+    // The control commands, by iteration, against the in-process loop's.
+    let controls: Vec<(u64, Vec<f64>)> = (records.iter())
+        .filter(|r| r.topic == DmControl::ID)
+        .filter_map(|r| {
+            let h: DmChannelHeader = bytemuck::pod_read_unaligned(&r.header);
+            (h.seq != NO_SEQ).then(|| {
+                let u = (r.payload.chunks_exact(8))
+                    .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                    .collect();
+                (h.iteration, u)
+            })
+        })
+        .collect();
+    assert_eq!(controls.len(), 4, "one command per iteration");
+    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let sim_cmd = |k: usize| {
+        let per_channel = efc_wfsc::sim::Readout::PerChannel;
+        let settings = noiseless(&cfg, (Mode::Fiber, EstimatorKind::Pairwise), k, per_channel);
+        let mut sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
+        sim.run(|_| {}).unwrap();
+        sim.command.as_slice().to_vec()
+    };
+    let f = from as usize;
+    for (it, u) in controls.iter().take(f) {
+        let want = sim_cmd(*it as usize + 1);
+        assert!(
+            u.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "iteration {it}: not the in-process command"
+        );
+    }
+    let (before, sim_after) = (sim_cmd(f), sim_cmd(f + 1));
+    let bus_after = &controls[f].1;
+    let full: Vec<f64> = sim_after.iter().zip(&before).map(|(a, b)| a - b).collect();
+    let scale = full.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+    assert!(scale > 0.0);
+    // Half the gain is the same solution × 0.5; the steps are read back as
+    // differences of commands, so to the commands' rounding (1e-15 of the
+    // largest height) besides 1e-9 of the step.
+    let heights = before.iter().fold(0.0f64, |m, u| m.max(u.abs()));
+    for (k, d) in full.iter().enumerate() {
+        let half = bus_after[k] - before[k];
+        assert!(
+            (half - 0.5 * d).abs() <= 1e-9 * scale + 1e-15 * heights,
+            "actuator {k}: step {half:e}, half the gain-1 step {:e}",
+            0.5 * d
+        );
+    }
     let _ = std::fs::remove_dir_all(&out);
 }

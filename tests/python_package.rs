@@ -317,7 +317,7 @@ fn the_package_reads_recordings_as_the_rust_reader() {
     let dump = Path::new(ROOT).join("python/tests/dump_recording.py");
     let py = |p: &Path| run_python(&[dump.to_str().unwrap(), p.to_str().unwrap()], None);
     let whole = rust_dump(&data);
-    assert!(whole.ends_with("end 79\n"), "{whole}");
+    assert!(whole.ends_with("end 80\n"), "{whole}");
     assert_eq!(py(&data), whole);
 
     // A flipped byte in record 40, and the file cut inside record 60.
@@ -372,7 +372,7 @@ fn the_package_reads_recordings_as_the_rust_reader() {
         let cols: Vec<&str> = line.split_whitespace().collect();
         assert_eq!(cols[2], n.to_string(), "{line}");
     }
-    assert!(summary.contains("79 records in 24 topics"), "{summary}");
+    assert!(summary.contains("80 records in 26 topics"), "{summary}");
 }
 
 fn desc(name: &str) -> TopicDesc {
@@ -540,7 +540,7 @@ fn the_readme_recording_example_runs() {
     let out = run_python(&["-c", &code], Some(&dir));
     // The recorded run's loop/status: 5 reports of iterations 0..=3.
     assert!(
-        out.contains("(18, 144)"),
+        out.contains("(19, 144)"),
         "the DM states × actuators: {out}"
     );
     assert!(!out.trim().is_empty());
@@ -768,7 +768,7 @@ fn to_fits(rec: &Path, dir: &Path, topics: &[&str]) -> Vec<Vec<efc_io::fits_hdus
         .collect()
 }
 
-/// `efc.to_fits` of `dm/applied` (tests/data/replay/run.efcrec, 18 states
+/// `efc.to_fits` of `dm/applied` (tests/data/replay/run.efcrec, 19 states
 /// of 12 × 12 actuators) read back by efc_io's own FITS reader: the cube
 /// (18 × 12 × 12, `BUNIT = 'm'`) is the Rust recording reader's payloads
 /// bit for bit, the `HEADERS` table's `applied_seq` its headers'; without
@@ -787,11 +787,11 @@ fn to_fits_writes_a_topic_as_the_rust_reader_reads_it() {
         .iter()
         .filter(|r| r.topic == <efc_bus::topics::DmApplied as efc_bus::Topic>::ID)
         .collect();
-    assert_eq!(states.len(), 18);
+    assert_eq!(states.len(), 19);
     let efc_io::fits_hdus::HduData::Image(cube, _) = &hdus[0].data else {
         panic!("no image: {:?}", hdus[0].cards)
     };
-    assert_eq!(cube.axes, [12, 12, 18]);
+    assert_eq!(cube.axes, [12, 12, 19]);
     let heights: Vec<f64> = states
         .iter()
         .flat_map(|r| r.payload.chunks_exact(8))

@@ -11,8 +11,8 @@ use crate::{DaemonArgs, Mode, mode_of_kind};
 use channel::{publish_zero, tripped};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{ChannelRole, DmChannelHeader, EstimateHeader};
-use efc_bus::topics::{DmApplied, DmControl, Estimate};
-use efc_bus::{HeartbeatSender, SlicePublisher, SliceSubscriber};
+use efc_bus::topics::{DmApplied, DmControl, Estimate, Params};
+use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_kit::Kits;
 use efc_kit::ahead::Ahead;
 use efc_optics::C64;
@@ -61,6 +61,10 @@ struct Controller {
     /// The DM's states, read on the heartbeat tick (never woken by them):
     /// a trip zeroes the DM's correction, and the controller follows.
     applied: SliceSubscriber<DmApplied>,
+    /// The loop's parameters (`control/params`), applied from their
+    /// iteration on.
+    params: MsgSubscriber<Params>,
+    follower: efc_kit::settings::ParamsFollower,
 }
 
 impl Controller {
@@ -105,6 +109,8 @@ impl Controller {
             estimates: node.bus.subscriber::<Estimate>()?,
             control,
             applied: node.bus.subscriber::<DmApplied>()?,
+            params: node.bus.msg_subscriber::<Params>()?,
+            follower: efc_kit::settings::ParamsFollower::new(),
         };
         Ok((c, node))
     }
@@ -134,6 +140,25 @@ impl Controller {
                 self.lins[1].set(l, 0);
             }
         }
+        // The loop's parameters due at this iteration (`efcctl set`).
+        while let Some(p) = self.params.receive()? {
+            self.follower.take(p);
+        }
+        if let Some((seq, s)) = self.follower.due(h.iteration) {
+            match self.kits.apply_settings(&s) {
+                Ok(()) => tracing::info!(
+                    seq,
+                    it = h.iteration,
+                    gain = s.gain,
+                    log10reg = ?s.log10reg,
+                    "loop parameters applied"
+                ),
+                Err(e) => tracing::error!(seq, "loop parameters refused, kept the last: {e}"),
+            }
+        }
+        let Some(kit) = self.kits.get(mode) else {
+            return Ok(());
+        };
         let i = slot(mode);
         let model = kit.engine.polarizations();
         if polarizations != model {

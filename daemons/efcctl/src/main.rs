@@ -83,6 +83,11 @@ enum Command {
     Resume(control::ControlArgs),
     /// Stop the running loop (the DM keeps its last control command).
     Stop(control::ControlArgs),
+    /// Change the loop's parameters from the next iteration on (gain,
+    /// regularisation, probe amplitude bounds, pause), validated as the
+    /// configuration is: an invalid value is refused with the reason and
+    /// changes nothing.
+    Set(control::SetArgs),
     /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
     Demo(demo::DemoArgs),
     /// The supervisor of the daemons' processes (started by `efcctl up`).
@@ -193,6 +198,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
             control::control_cmd(&args, efc_bus::schema::ControlCommand::Resume)
         }
         Command::Stop(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
+        Command::Set(args) => control::set_cmd(&args),
         Command::Up(args) => launch::up(&args),
         Command::Down(args) => down::down(&args),
         Command::Status(args) => status::status(&args),

@@ -18,7 +18,7 @@ mod feed;
 use crate::{DaemonArgs, Mode, mode_from_wire};
 use efc_bus::schema::{FrameHeader, MeasureRequest, MeasureRole, PhotodiodeReading};
 use efc_bus::topics::{
-    DmApplied, DmControl, Estimate, EstimatePlan, Frame, Measure, PdReading, PdSpectrum,
+    DmApplied, DmControl, Estimate, EstimatePlan, Frame, Measure, Params, PdReading, PdSpectrum,
 };
 use efc_bus::{HeartbeatSender, MsgSubscriber, SlicePublisher, SliceSubscriber};
 use efc_kit::Kits;
@@ -66,6 +66,10 @@ struct Estimator {
     seq: u64,
     /// Readings refused (saturated) since start.
     refused: u64,
+    /// The loop's parameters (`control/params`), applied from their
+    /// iteration on.
+    params: MsgSubscriber<Params>,
+    follower: efc_kit::settings::ParamsFollower,
 }
 
 impl Estimator {
@@ -90,6 +94,8 @@ impl Estimator {
             spectra: bus.subscriber::<PdSpectrum>()?,
             spectrum_of: BTreeMap::new(),
             variance_of: BTreeMap::new(),
+            params: bus.msg_subscriber::<Params>()?,
+            follower: efc_kit::settings::ParamsFollower::new(),
             frames: bus.subscriber::<Frame>()?,
             control: bus.subscriber::<DmControl>()?,
             applied: bus.subscriber::<DmApplied>()?,
@@ -111,10 +117,35 @@ impl Estimator {
             if mode_from_wire(r.mode) == Some(Mode::Pixel) {
                 self.kits.prepare(Mode::Pixel)?;
             }
+            if MeasureRole::from_u32(r.role) == Some(MeasureRole::Unprobed) {
+                self.apply_params(r.iteration)?;
+            }
             self.asked.insert(r.req_seq, r);
         }
         while self.asked.len() > KEEP {
             self.asked.pop_first();
+        }
+        Ok(())
+    }
+
+    /// The loop's parameters due at iteration `it` (`efcctl set`; its
+    /// unprobed request is their start): the probe bounds of its probe
+    /// plans (the models', the EKF's), as the supervisor applies them.
+    fn apply_params(&mut self, it: u64) -> anyhow::Result<()> {
+        while let Some(p) = self.params.receive()? {
+            self.follower.take(p);
+        }
+        let Some((seq, s)) = self.follower.due(it) else {
+            return Ok(());
+        };
+        match self.kits.apply_settings(&s) {
+            Ok(()) => {
+                if let Some(ekf) = self.est.ekf.as_mut() {
+                    ekf.set_probes(self.kits.fiber().engine.control().probes.clone());
+                }
+                tracing::info!(seq, it, "loop parameters applied");
+            }
+            Err(e) => tracing::error!(seq, "loop parameters refused, kept the last: {e}"),
         }
         Ok(())
     }

@@ -9,12 +9,12 @@ use crate::cpu_latency::{self, CpuLatencyRequest};
 use crate::{mode_to_wire, observer};
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
-    CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopSpectrumHeader,
-    LoopStatus, MeasureRequest, SPECTRUM_FIELDS,
+    CLEAR_WITH_CONTROL, ChannelRole, ControlResponse, DmChannelHeader, LoopParams,
+    LoopSpectrumHeader, LoopStatus, MeasureRequest, SPECTRUM_FIELDS,
 };
 use efc_bus::topics::{
     ControlIn, ControlOut, DmApplied, DmControl, DmProbe, EstimatePlan, Frame, LoopSpectrum,
-    Measure, PdReading, PdSpectrum, Status,
+    Measure, Params, PdReading, PdSpectrum, Status,
 };
 use efc_bus::{
     Bus, HeartbeatSender, Monitor, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber,
@@ -107,6 +107,8 @@ pub struct BusIo {
     probe: SlicePublisher<DmProbe>,
     measure: MsgPublisher<Measure>,
     status: MsgPublisher<Status>,
+    /// The loop's parameters (`set`), from an iteration on.
+    params: MsgPublisher<Params>,
     resp: MsgPublisher<ControlOut>,
     ctrl_in: MsgSubscriber<ControlIn>,
     applied: SliceSubscriber<DmApplied>,
@@ -149,6 +151,7 @@ impl BusIo {
             probe: bus.publisher::<DmProbe>()?,
             measure: bus.msg_publisher::<Measure>()?,
             status: bus.msg_publisher::<Status>()?,
+            params: bus.msg_publisher::<Params>()?,
             resp: bus.msg_publisher::<ControlOut>()?,
             ctrl_in: bus.msg_subscriber::<ControlIn>()?,
             applied: bus.subscriber::<DmApplied>()?,
@@ -289,7 +292,18 @@ impl BusIo {
                 self.latency = cpu_latency::hold(self.wakeup_latency);
             }
             Action::Running(false) => self.latency = None,
+            Action::Params(p) => self.publish_params(p)?,
         }
+        Ok(())
+    }
+
+    /// Publishes the loop's parameters `p` on `control/params` (at start,
+    /// the configuration's; then each accepted `set`).
+    pub fn publish_params(&mut self, p: LoopParams) -> Result<(), efc_bus::BusError> {
+        self.params.send(&LoopParams {
+            t_write_ns: now_ns(),
+            ..p
+        })?;
         Ok(())
     }
 
@@ -329,6 +343,9 @@ impl BusIo {
             mode: mode_to_wire(s.mode),
             faults: 0,
             dm_states: u32::try_from(s.dm_states).unwrap_or(u32::MAX),
+            params_seq: s.params_seq,
+            gain: s.gain,
+            log10reg: s.log10reg,
         })?;
         // Behind several channels: each channel's NI of the result.
         if let Some(ni) = s

@@ -72,12 +72,16 @@ fn build(s: &Startup<'_, DaemonArgs>) -> anyhow::Result<(bus::Supervisor, Node)>
     let samples = config.photodiode.samples_per_reading as u32;
     // PSF exposures short enough that the speckle field (1e-4 of the peak)
     // stays far below the full well.
-    let params = Params::new(needs, samples, cam.exposure_s * 1e-2);
+    // The loop's parameters at start are the configuration's (`set`
+    // changes them), announced at once on `control/params`.
+    let start = efc_wfsc::settings::LoopSettings::of(&config.control);
+    let params = Params::new(needs, samples, cam.exposure_s * 1e-2).with_settings(start);
     let ekf = config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf;
     let spectra = model::Spectra::default();
     let channels = kits.fiber().channels.clone();
     let seq = Sequencer::new(model::KitModel::new(kits, ekf, spectra.clone()), params);
     let latency = config.supervisor.cpu_wakeup_latency_us;
-    let io = bus::BusIo::open(&node.bus, monitor, samples, latency, (spectra, channels))?;
+    let mut io = bus::BusIo::open(&node.bus, monitor, samples, latency, (spectra, channels))?;
+    io.publish_params(efc_sequencer::settings::Settings::initial(start).wire())?;
     Ok((bus::Supervisor::new(io, seq), node))
 }

@@ -180,6 +180,23 @@ impl Model for KitModel {
         self.estimator_plans
     }
 
+    /// The configuration's rules (`ControlParams::with_settings`, the
+    /// fiber model's `[control]` with `s`): the error names the key.
+    fn check_settings(&self, s: &efc_wfsc::settings::LoopSettings) -> Result<(), String> {
+        let kit = self.kits.fiber();
+        let n = kit.engine.bench().dm().n_actuators();
+        (kit.engine.control().with_settings(s, n))
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    }
+
+    /// The probe bounds of the plans from now on, in both modes' models.
+    fn apply_settings(&mut self, s: &efc_wfsc::settings::LoopSettings) {
+        if let Err(e) = self.kits.apply_settings(s) {
+            tracing::error!("settings not applied: {e}");
+        }
+    }
+
     fn plan_of(&mut self, _: u64, _: &[f64], chosen: &[Chosen]) -> Result<Plan, String> {
         let kit = self.kits.require(self.mode).map_err(|e| e.to_string())?;
         let shapes = kit.engine.shapes();

@@ -214,13 +214,15 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(EstimateHeader; seq, iteration, t_write_ns, first_req_seq, last_req_seq,
             dm_applied_seq, condition, residual, kind, n, n_wavelengths, has_covariance),
         layout!(LoopStatus; seq, iteration, t_write_ns, ni_smf, ni_camera, dm_rms_m, dm_pv_m,
-            t_iteration_s, t_estimate_s, t_control_s, state, mode, faults, dm_states),
+            t_iteration_s, t_estimate_s, t_control_s, state, mode, faults, dm_states, params_seq,
+            gain, log10reg),
         layout!(Heartbeat; seq, t_write_ns, period_ns, name, state, pid, config_sha256),
         layout!(SimDmHeader; applied_seq, t_write_ns, n, reserved),
         layout!(SimTtm; applied_seq, t_write_ns, tip, tilt),
         layout!(SimStateHeader; dm_applied_seq, ttm_applied_seq, t_write_ns, compute_s,
             n_fibers, width, height, drift_steps, n_wavelengths, reserved),
-        layout!(ControlRequest; seq, iterations, command, mode),
+        layout!(ControlRequest; seq, iterations, command, mode, gain, log10reg, probe_min_nm,
+            probe_max_nm, pause_s),
         layout!(ControlResponse; request_seq, iteration, state, code, message),
         layout!(SimExpose; dm_applied_seq, t_write_ns),
         layout!(EstimatePlanHeader; seq, iteration, req_seq, dm_applied_seq, t_write_ns, n,
@@ -228,6 +230,8 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(SpectrumHeader; seq, req_seq, dm_applied_seq, t0_ns, t1_ns, t_write_ns,
             n_channels, n_fibers, n, flags),
         layout!(LoopSpectrumHeader; seq, iteration, t_write_ns, n_channels, n_fibers),
+        layout!(LoopParams; seq, request_seq, from_iteration, t_write_ns, gain, log10reg,
+            probe_min_nm, probe_max_nm, pause_s),
     ]
 }
 
@@ -300,6 +304,7 @@ pub fn topics(p: &BusParams, s: &Sizing) -> Vec<TopicSchema> {
         slice::<EstimatePlan>(p, s),
         slice::<PdSpectrum>(p, s),
         slice::<LoopSpectrum>(p, s),
+        message::<Params>(p),
     ]
 }
 
@@ -527,7 +532,7 @@ mod tests {
             .as_array()
             .unwrap()
             .iter()
-            .find(|t| t["name"] == "efc_v4_Heartbeat")
+            .find(|t| t["name"] == "efc_v5_Heartbeat")
             .unwrap();
         assert_eq!(hb["fields"][3]["name"], "name");
         assert_eq!(hb["fields"][3]["type"], "u8");
@@ -537,7 +542,7 @@ mod tests {
         assert_eq!(v["enums"][0][1][3]["value"], 3);
         assert!(
             describe_text(&BusParams::default(), &Sizing::default())
-                .contains("efc_v4_FrameHeader (64 bytes, align 8)")
+                .contains("efc_v5_FrameHeader (64 bytes, align 8)")
         );
     }
 }

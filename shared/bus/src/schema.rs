@@ -27,7 +27,7 @@ use iceoryx2::prelude::ZeroCopySend;
 /// ([`SpectrumHeader`]), the plant's light per channel on `sim/state`
 /// ([`SimStateHeader::n_wavelengths`]), a sample block's channel
 /// ([`PhotodiodeBlockHeader::channel`]).
-pub const SCHEMA_VERSION: u32 = 4;
+pub const SCHEMA_VERSION: u32 = 5;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -62,7 +62,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_DmChannelHeader")]
+#[type_name("efc_v5_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -99,7 +99,7 @@ pub const CLEAR_WITH_CONTROL: i32 = 2;
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_DmAppliedHeader")]
+#[type_name("efc_v5_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -142,7 +142,7 @@ pub const APPLIED_RAMPING: u32 = 8;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_TtmCommand")]
+#[type_name("efc_v5_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -157,7 +157,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_TtmApplied")]
+#[type_name("efc_v5_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -207,7 +207,7 @@ pub const DEVICE_CAMERA: u32 = 2;
 /// a round trip through the supervisor; its answers carry the state measured.
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_MeasureRequest")]
+#[type_name("efc_v5_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
@@ -277,7 +277,7 @@ impl MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_PhotodiodeBlockHeader")]
+#[type_name("efc_v5_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (each channel's
     /// samples are numbered from 0).
@@ -305,7 +305,7 @@ pub struct PhotodiodeBlockHeader {
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_PhotodiodeReading")]
+#[type_name("efc_v5_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -356,7 +356,7 @@ pub const READING_CHANNEL_SATURATED: u32 = 4;
 /// sample variance [ADU²], samples at the ADC's full scale.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_SpectrumHeader")]
+#[type_name("efc_v5_SpectrumHeader")]
 pub struct SpectrumHeader {
     /// The sequence number of the `photodiode/reading` it goes with.
     pub seq: u64,
@@ -387,7 +387,7 @@ pub const SPECTRUM_FIELDS: usize = 5;
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_FrameHeader")]
+#[type_name("efc_v5_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -435,7 +435,7 @@ crate::wire_enum! {
 /// (payload length 5 `n`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_EstimateHeader")]
+#[type_name("efc_v5_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -473,7 +473,7 @@ pub struct EstimateHeader {
 /// amplitude from the covariance after the pair before ([`PLAN_MORE`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_EstimatePlanHeader")]
+#[type_name("efc_v5_EstimatePlanHeader")]
 pub struct EstimatePlanHeader {
     /// Plan sequence number.
     pub seq: u64,
@@ -504,7 +504,7 @@ pub const PLAN_RETRY: u32 = 2;
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_LoopStatus")]
+#[type_name("efc_v5_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -539,6 +539,13 @@ pub struct LoopStatus {
     /// included (the supervisor's measurement requests answered, a retried
     /// iteration's too; saturates at `u32::MAX`).
     pub dm_states: u32,
+    /// The `control/params` in force for the next iteration (its `seq`).
+    pub params_seq: u64,
+    /// Their EFC gain.
+    pub gain: f64,
+    /// Their regularisation log10 β/β_max (NaN: the configuration's
+    /// schedule).
+    pub log10reg: f64,
 }
 
 /// Header of `loop/spectrum`: behind a detector of several channels, the
@@ -550,7 +557,7 @@ pub struct LoopStatus {
 /// NI.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_LoopSpectrumHeader")]
+#[type_name("efc_v5_LoopSpectrumHeader")]
 pub struct LoopSpectrumHeader {
     /// The `seq` of the `loop/status` it goes with.
     pub seq: u64,
@@ -573,7 +580,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_Heartbeat")]
+#[type_name("efc_v5_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -623,6 +630,10 @@ crate::wire_enum! {
         Pause = 3,
         /// Resume a paused run.
         Resume = 4,
+        /// Change the loop's parameters from the next iteration on (the
+        /// request's `gain`, `log10reg`, probe bounds and pause; NaN:
+        /// unchanged), validated as the configuration is.
+        Set = 5,
     }
 }
 
@@ -639,7 +650,7 @@ crate::wire_enum! {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_ControlRequest")]
+#[type_name("efc_v5_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -649,12 +660,71 @@ pub struct ControlRequest {
     pub command: u32,
     /// 0 fiber, 1 pixel (Start).
     pub mode: u32,
+    /// Set: the EFC gain (`[control] gain`); NaN: unchanged.
+    pub gain: f64,
+    /// Set: the EFC regularisation log10 β/β_max from the next iteration
+    /// on (`[control] log10reg`, one value for every later iteration);
+    /// NaN: unchanged.
+    pub log10reg: f64,
+    /// Set: the smallest probe amplitude [nm] (`[control.probes]
+    /// min_amplitude_nm`); NaN: unchanged.
+    pub probe_min_nm: f64,
+    /// Set: the largest probe amplitude [nm] (`max_amplitude_nm`); NaN:
+    /// unchanged.
+    pub probe_max_nm: f64,
+    /// Set: the pause before each iteration [s] (0: none); NaN: unchanged.
+    pub pause_s: f64,
+}
+
+impl ControlRequest {
+    /// A request of `command` with every parameter of Set unchanged (NaN).
+    pub fn of(command: ControlCommand) -> Self {
+        ControlRequest {
+            command: command as u32,
+            gain: f64::NAN,
+            log10reg: f64::NAN,
+            probe_min_nm: f64::NAN,
+            probe_max_nm: f64::NAN,
+            pause_s: f64::NAN,
+            ..Default::default()
+        }
+    }
+}
+
+/// `control/params`: the loop's parameters in force from iteration
+/// `from_iteration` on, published by the supervisor at start (the
+/// configuration's) and after each accepted Set (the whole set, not the
+/// change); the controller, the estimator and the supervisor apply them
+/// from that iteration. History 1: a (re)started daemon gets the current.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v5_LoopParams")]
+pub struct LoopParams {
+    /// Sequence number (0: the configuration's, at the supervisor's start).
+    pub seq: u64,
+    /// The Set request these come from (`ControlRequest::seq`; 0 at start).
+    pub request_seq: u64,
+    /// The first iteration they apply to.
+    pub from_iteration: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// EFC gain.
+    pub gain: f64,
+    /// EFC regularisation log10 β/β_max, for every iteration from
+    /// `from_iteration` on; NaN: the configuration's schedule.
+    pub log10reg: f64,
+    /// Probe amplitude bounds [nm].
+    pub probe_min_nm: f64,
+    /// Probe amplitude bounds [nm].
+    pub probe_max_nm: f64,
+    /// Pause before each iteration [s].
+    pub pause_s: f64,
 }
 
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_ControlResponse")]
+#[type_name("efc_v5_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -699,7 +769,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_SimDmHeader")]
+#[type_name("efc_v5_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -714,7 +784,7 @@ pub struct SimDmHeader {
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_SimTtm")]
+#[type_name("efc_v5_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -732,7 +802,7 @@ pub struct SimTtm {
 /// image).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_SimExpose")]
+#[type_name("efc_v5_SimExpose")]
 pub struct SimExpose {
     /// The DM applied sequence whose image the camera waits for.
     pub dm_applied_seq: u64,
@@ -751,7 +821,7 @@ pub struct SimExpose {
 /// bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v4_SimStateHeader")]
+#[type_name("efc_v5_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,

@@ -183,6 +183,7 @@ macro_rules! for_each_topic {
             $slice!(EstimatePlan),
             $slice!(PdSpectrum),
             $slice!(LoopSpectrum),
+            $msg!(Params),
         ]
     };
 }

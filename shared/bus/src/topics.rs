@@ -30,6 +30,7 @@
 //! | `health` | 16 | 8 | 256 | 0 | one publisher per daemon at ≤ 20 Hz |
 //! | `sim/dm`, `sim/ttm` | 2 | 4 | 16 | 1 | DM writer → plant (simulation only) |
 //! | `control/request`, `control/response` | 4 / 2 | 4 / 8 | 16 | 0 | efcctl ↔ supervisor (pub-sub pairs matched by sequence number) |
+//! | `control/params` | 2 | 8 | 16 | 1 | supervisor → controller, estimator, recorders: one per accepted `set`; history 1 gives a (re)started daemon the parameters in force |
 //! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
 //! | `sim/expose` | 4 | 6 | 16 | 0 | simulated camera (and replay, `bus send`) → plant, the recorders: the image of a state, asked for by an exposure |
 
@@ -216,6 +217,14 @@ topic!(
 topic!(
     /// `loop/spectrum`: each channel's SMF NI of an iteration.
     LoopSpectrum, "loop/spectrum", 25, qos(2, 8, 64, 1));
+
+topic!(
+    /// `control/params`: the loop's parameters, from an iteration on.
+    Params, "control/params", 26, qos(2, 8, 16, 1));
+
+impl MsgTopic for Params {
+    type Msg = LoopParams;
+}
 
 impl SliceTopic for LoopSpectrum {
     type Header = LoopSpectrumHeader;
@@ -415,5 +424,6 @@ pub fn all_topics() -> Vec<TopicDesc> {
         slice_desc::<EstimatePlan>(),
         slice_desc::<PdSpectrum>(),
         slice_desc::<LoopSpectrum>(),
+        msg_desc::<Params>(),
     ]
 }

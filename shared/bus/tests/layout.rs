@@ -51,9 +51,10 @@ fn message_layouts_are_fixed() {
         n_wavelengths = 72, has_covariance = 76);
     layout!(EstimatePlanHeader, 48, 8; seq = 0, iteration = 8, req_seq = 16,
         dm_applied_seq = 24, t_write_ns = 32, n = 40, flags = 44);
-    layout!(LoopStatus, 96, 8; seq = 0, iteration = 8, t_write_ns = 16, ni_smf = 24,
+    layout!(LoopStatus, 120, 8; seq = 0, iteration = 8, t_write_ns = 16, ni_smf = 24,
         ni_camera = 32, dm_rms_m = 40, dm_pv_m = 48, t_iteration_s = 56, t_estimate_s = 64,
-        t_control_s = 72, state = 80, mode = 84, faults = 88, dm_states = 92);
+        t_control_s = 72, state = 80, mode = 84, faults = 88, dm_states = 92, params_seq = 96,
+        gain = 104, log10reg = 112);
     layout!(Heartbeat, 96, 8; seq = 0, t_write_ns = 8, period_ns = 16, name = 24, state = 56,
         pid = 60, config_sha256 = 64);
     layout!(SimDmHeader, 24, 8; applied_seq = 0, t_write_ns = 8, n = 16, reserved = 20);
@@ -66,7 +67,10 @@ fn message_layouts_are_fixed() {
         n_channels = 24, n_fibers = 28);
     layout!(SpectrumHeader, 64, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,
         t1_ns = 32, t_write_ns = 40, n_channels = 48, n_fibers = 52, n = 56, flags = 60);
-    layout!(ControlRequest, 24, 8; seq = 0, iterations = 8, command = 16, mode = 20);
+    layout!(ControlRequest, 64, 8; seq = 0, iterations = 8, command = 16, mode = 20,
+        gain = 24, log10reg = 32, probe_min_nm = 40, probe_max_nm = 48, pause_s = 56);
+    layout!(LoopParams, 72, 8; seq = 0, request_seq = 8, from_iteration = 16, t_write_ns = 24,
+        gain = 32, log10reg = 40, probe_min_nm = 48, probe_max_nm = 56, pause_s = 64);
     layout!(ControlResponse, 136, 8; request_seq = 0, iteration = 8, state = 16, code = 20,
         message = 24);
 }
@@ -74,7 +78,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 25);
+    assert_eq!(t.len(), 26);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -83,7 +87,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 25, "unique names");
+    assert_eq!(names.len(), 26, "unique names");
 }
 
 #[test]

@@ -160,6 +160,11 @@ impl EkfLoop {
         }
     }
 
+    /// Probes within `probes`' bounds from the next plan on (`efcctl set`).
+    pub fn set_probes(&mut self, probes: ProbeParams) {
+        self.probes = probes;
+    }
+
     /// Elements reset on divergence so far.
     pub fn resets(&self) -> usize {
         self.resets

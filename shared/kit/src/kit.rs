@@ -317,6 +317,22 @@ impl Kits {
         &self.fiber
     }
 
+    /// Applies the loop settings `s` (`efcctl set`: gain, regularisation,
+    /// probe bounds) to every model built, and to the pixel model's still
+    /// to be built; validated first (an invalid one changes nothing).
+    pub fn apply_settings(
+        &mut self,
+        s: &efc_wfsc::settings::LoopSettings,
+    ) -> Result<(), efc_optics::ParamError> {
+        let n = self.fiber.engine.bench().dm().n_actuators();
+        self.params.control = self.params.control.with_settings(s, n)?;
+        self.fiber.engine.apply_settings(s)?;
+        if let Some(p) = self.pixel.as_mut() {
+            p.engine.apply_settings(s)?;
+        }
+        Ok(())
+    }
+
     /// The kit of `mode`, if built.
     pub fn get(&self, mode: Mode) -> Option<&LoopKit> {
         match mode {
@@ -350,9 +366,11 @@ impl Kits {
             }
             Some((t0, handle)) if handle.is_finished() => {
                 let name = mode.name();
-                let kit = handle.join().map_err(|_| {
+                let mut kit = handle.join().map_err(|_| {
                     KitError::Model(format!("building the {name}-mode model panicked"))
                 })??;
+                // A `set` while it was built: its settings, as the others'.
+                kit.engine.apply_control(&self.params.control);
                 tracing::info!(
                     "{name}-mode model built in {:.2} s ({} dark-hole pixels, {} probe pairs)",
                     t0.elapsed().as_secs_f64(),

@@ -14,6 +14,7 @@ pub mod darkhole;
 pub mod ekf;
 mod filter;
 mod kit;
+pub mod settings;
 pub mod stepper;
 
 pub use channels::Channels;

@@ -29,19 +29,31 @@ where
     I: MsgTopic<Msg = ControlRequest>,
     O: MsgTopic<Msg = ControlResponse>,
 {
+    let req = ControlRequest {
+        command,
+        ..ControlRequest::of(ControlCommand::Status)
+    };
+    ask_with::<I, O>(bus, req, timeout)
+}
+
+/// [`ask`] of the whole request `req` (its `seq` set here).
+pub fn ask_with<I, O>(
+    bus: &Bus,
+    mut req: ControlRequest,
+    timeout: Duration,
+) -> Result<Option<ControlResponse>, BusError>
+where
+    I: MsgTopic<Msg = ControlRequest>,
+    O: MsgTopic<Msg = ControlResponse>,
+{
     let requests = bus.msg_publisher::<I>()?;
     let responses = bus.msg_subscriber::<O>()?;
-    let seq = now_ns();
-    requests.send(&ControlRequest {
-        seq,
-        iterations: 0,
-        command,
-        mode: 0,
-    })?;
+    req.seq = now_ns();
+    requests.send(&req)?;
     let t0 = Instant::now();
     loop {
         while let Some(r) = responses.receive()? {
-            if r.request_seq == seq {
+            if r.request_seq == req.seq {
                 return Ok(Some(r));
             }
         }
@@ -49,6 +61,47 @@ where
             return Ok(None);
         }
         responses.wait(Duration::from_millis(50))?;
+    }
+}
+
+/// The loop parameters a `set` changes (None: unchanged), in the
+/// configuration's units.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SetParams {
+    /// EFC gain (`[control] gain`).
+    pub gain: Option<f64>,
+    /// log10 β/β_max for every later iteration (`[control] log10reg`).
+    pub log10reg: Option<f64>,
+    /// Probe amplitude bounds [nm] (`[control.probes]`).
+    pub probe_min_nm: Option<f64>,
+    /// See `probe_min_nm` [nm].
+    pub probe_max_nm: Option<f64>,
+    /// Pause before each iteration [s].
+    pub pause_s: Option<f64>,
+}
+
+impl SetParams {
+    /// The Set request of these values (NaN for each one left unchanged).
+    pub fn request(&self) -> ControlRequest {
+        let v = |x: Option<f64>| x.unwrap_or(f64::NAN);
+        ControlRequest {
+            gain: v(self.gain),
+            log10reg: v(self.log10reg),
+            probe_min_nm: v(self.probe_min_nm),
+            probe_max_nm: v(self.probe_max_nm),
+            pause_s: v(self.pause_s),
+            ..ControlRequest::of(ControlCommand::Set)
+        }
+    }
+}
+
+/// Asks the supervisor to change the loop's parameters `p` from the next
+/// iteration on; its answer as a line, or its refusal (which names the
+/// key and changes nothing) as an error.
+pub fn set(bus: &Bus, p: &SetParams) -> Result<String, RunsError> {
+    match ask_with::<ControlIn, ControlOut>(bus, p.request(), CONTROL_TIMEOUT)? {
+        Some(r) => answer(ControlCommand::Set, &r),
+        None => Err(RunsError::Failed(NO_ANSWER.into())),
     }
 }
 

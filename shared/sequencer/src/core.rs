@@ -132,6 +132,10 @@ pub(crate) struct Core<M: Model> {
     applied_states: VecDeque<AppliedState>,
     /// (state, iteration, mode) as the driver reads them between events.
     shared: Rc<Cell<(RunState, u64, Mode)>>,
+    /// The loop's parameters in force (or from their iteration on), and
+    /// the `seq` of those last given to the model.
+    pub(crate) settings: crate::settings::Settings,
+    pub(crate) applied_settings: Option<u64>,
 }
 
 impl<M: Model> Core<M> {
@@ -141,6 +145,7 @@ impl<M: Model> Core<M> {
         params: Params,
         shared: Rc<Cell<(RunState, u64, Mode)>>,
     ) -> Self {
+        let settings = params.settings;
         Core {
             port,
             model,
@@ -169,6 +174,8 @@ impl<M: Model> Core<M> {
             early_frames: BTreeMap::new(),
             applied_states: VecDeque::new(),
             shared,
+            settings,
+            applied_settings: None,
         }
     }
 
@@ -270,6 +277,9 @@ impl<M: Model> Core<M> {
             dm_states: self.measured,
             t_iteration_s: (now - self.last_report).as_secs_f64(),
             measured_state: dm_state,
+            params_seq: self.settings.seq,
+            gain: self.settings.loop_settings.gain,
+            log10reg: self.settings.loop_settings.log10reg.unwrap_or(f64::NAN),
         }));
         self.last_report = now;
     }
@@ -330,6 +340,10 @@ impl<M: Model> Core<M> {
 
     /// A control request during a run.
     fn run_request(&mut self, req: &ControlRequest) {
+        if ControlCommand::from_u32(req.command) == Some(ControlCommand::Set) {
+            self.set_request(req);
+            return;
+        }
         let ev = match ControlCommand::from_u32(req.command) {
             Some(ControlCommand::Stop) => Some(RunEvent::Stop),
             Some(ControlCommand::Pause) => Some(RunEvent::Pause),

@@ -150,6 +150,9 @@ pub enum Action {
     Watch(String),
     /// A run began (true: hold the CPU wake-up latency bound) or ended.
     Running(bool),
+    /// Publish the loop's parameters on `control/params` (an accepted
+    /// `set`; the adapter sets the time).
+    Params(efc_bus::schema::LoopParams),
 }
 
 /// What a `loop/status` reports; the adapter adds the sequence number and
@@ -181,4 +184,10 @@ pub struct StatusReport {
     /// The DM state (`dm/applied` seq) whose reading gave `ni_smf`, when
     /// the report is an iteration's result (None: a state change's report).
     pub measured_state: Option<u64>,
+    /// The `control/params` in force for the next iteration: its `seq`.
+    pub params_seq: u64,
+    /// Their gain.
+    pub gain: f64,
+    /// Their log10 β/β_max (NaN: the configuration's schedule).
+    pub log10reg: f64,
 }

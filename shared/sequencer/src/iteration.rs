@@ -61,6 +61,12 @@ impl<M: Model> Core<M> {
         exposure_s: &mut f64,
     ) -> Result<Option<Target>, Abort> {
         self.checkpoint().await?;
+        // A pause set before this iteration (`set --pause`), taking
+        // requests meanwhile; then the settings in force from it on.
+        if it > 0 {
+            self.pause().await?;
+        }
+        self.apply_settings(it);
         if self.mode == Mode::Pixel && self.model.estimator_plans() {
             return Err(Abort::Failed(
                 "the EKF estimator runs fiber mode only ([estimator] kind = \"ekf\"); \

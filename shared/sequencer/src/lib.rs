@@ -56,6 +56,7 @@ pub mod model;
 pub mod observer;
 mod port;
 mod run_state;
+pub mod settings;
 
 mod core;
 mod iteration;
@@ -93,6 +94,9 @@ pub struct Params {
     /// How long any one wait (a DM state, an answer, the controller's
     /// update) may take before the run fails.
     pub timeout: Duration,
+    /// The loop's parameters at start (the configuration's; `set` changes
+    /// them).
+    pub settings: settings::Settings,
 }
 
 impl Params {
@@ -103,7 +107,20 @@ impl Params {
             samples,
             psf_exposure_s,
             timeout: Duration::from_secs(60),
+            settings: settings::Settings::initial(efc_wfsc::settings::LoopSettings {
+                gain: 1.0,
+                log10reg: None,
+                probe_min_nm: 0.1,
+                probe_max_nm: 10.0,
+            }),
         }
+    }
+
+    /// These parameters with the loop's settings at start `s` (the
+    /// configuration's `[control]`).
+    pub fn with_settings(mut self, s: efc_wfsc::settings::LoopSettings) -> Self {
+        self.settings = settings::Settings::initial(s);
+        self
     }
 }
 

@@ -126,4 +126,17 @@ pub trait Model {
     /// update, now being applied): prepare what it needs (its
     /// linearisation) while the DM applies it.
     fn look_ahead(&mut self, next: u64, command: &[f64]) -> Result<(), String>;
+
+    /// The loop's parameters `s` of a `set` checked by the configuration's
+    /// rules (the error names the key and the reason; default: accepted).
+    fn check_settings(&self, s: &efc_wfsc::settings::LoopSettings) -> Result<(), String> {
+        let _ = s;
+        Ok(())
+    }
+
+    /// Applies checked settings `s` from now on (the probe bounds of the
+    /// plans to come; default: nothing).
+    fn apply_settings(&mut self, s: &efc_wfsc::settings::LoopSettings) {
+        let _ = s;
+    }
 }

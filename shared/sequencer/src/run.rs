@@ -46,6 +46,10 @@ impl<M: Model> Core<M> {
     /// A control request between runs; a start runs the loop. Err: the
     /// run ended by a shutdown.
     async fn idle_request(&mut self, req: &ControlRequest) -> Result<(), ()> {
+        if ControlCommand::from_u32(req.command) == Some(ControlCommand::Set) {
+            self.set_request(req);
+            return Ok(());
+        }
         if ControlCommand::from_u32(req.command) != Some(ControlCommand::Start) {
             let status = req.command == ControlCommand::Status as u32;
             let why = match (&self.last_outcome, status) {
@@ -175,6 +179,14 @@ impl<M: Model> Core<M> {
             }
         }
         self.begin_run_reports();
+        // Parameters set for a later iteration of the last run are in
+        // force from this run's start: announced so.
+        if self.settings.from_iteration > 0 {
+            self.settings.from_iteration = 0;
+            self.settings.seq += 1;
+            self.port.act(Action::Params(self.settings.wire()));
+        }
+        self.applied_settings = None;
         self.prepare().await?;
         let mut command = self.starting_command();
         self.model.begin_run(self.mode);

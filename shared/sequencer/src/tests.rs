@@ -65,6 +65,8 @@ type Script = Vec<(Vec<(usize, i32, f64)>, bool)>;
 struct Log {
     planned: Vec<u64>,
     looked_ahead: Vec<u64>,
+    /// The settings given to the model: (iterations planned by then, gain).
+    applied: Vec<(usize, f64)>,
 }
 
 impl Model for Scripted {
@@ -139,6 +141,18 @@ impl Model for Scripted {
     fn look_ahead(&mut self, next: u64, _: &[f64]) -> Result<(), String> {
         self.log.borrow_mut().looked_ahead.push(next);
         Ok(())
+    }
+    fn check_settings(&self, s: &efc_wfsc::settings::LoopSettings) -> Result<(), String> {
+        if s.gain > 0.0 && s.gain <= 1.5 {
+            Ok(())
+        } else {
+            Err(format!("control.gain: must be in (0, 1.5], got {}", s.gain))
+        }
+    }
+    fn apply_settings(&mut self, s: &efc_wfsc::settings::LoopSettings) {
+        let mut log = self.log.borrow_mut();
+        let n = log.planned.len();
+        log.applied.push((n, s.gain));
     }
 }
 
@@ -522,8 +536,8 @@ impl Bench {
         self.feed(Event::Request(ControlRequest {
             seq,
             iterations,
-            command: command as u32,
             mode: crate::mode_to_wire(mode),
+            ..ControlRequest::of(command)
         }));
         seq
     }
@@ -931,6 +945,108 @@ fn too_many_faults_end_the_run() {
     );
 }
 
+/// A Set request: `gain` and `pause_s` (NaN: unchanged).
+fn set(b: &mut Bench, gain: f64, pause_s: f64) {
+    b.feed(Event::Request(ControlRequest {
+        seq: 77,
+        gain,
+        pause_s,
+        ..ControlRequest::of(ControlCommand::Set)
+    }));
+}
+
+/// The `control/params` announced: (seq, from iteration, gain).
+fn announced(b: &Bench) -> Vec<(u64, u64, f64)> {
+    b.actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Params(p) => Some((p.seq, p.from_iteration, p.gain)),
+            _ => None,
+        })
+        .collect()
+}
+
+/// `set` during a run: validated by the model, announced with the
+/// iteration it applies from (the next), given to the model at that
+/// iteration's start, and on every later status; an invalid one is refused
+/// with the model's reason and changes nothing.
+#[test]
+fn set_applies_from_the_next_iteration_and_a_bad_one_changes_nothing() {
+    let mut b = Bench::new(Scripted::default());
+    b.start(ITS, Mode::Fiber);
+    b.run_for(Duration::from_millis(60));
+    let it = b.seq.iteration();
+    set(&mut b, 2.0, f64::NAN);
+    let refused = b.responses().pop().unwrap();
+    assert!(
+        refused.starts_with("refused, nothing changed: control.gain"),
+        "{refused}"
+    );
+    assert!(announced(&b).is_empty(), "a refused set announces nothing");
+    set(&mut b, 0.5, f64::NAN);
+    let ok = b.responses().pop().unwrap();
+    assert!(ok.contains(&format!("from iteration {}", it + 1)), "{ok}");
+    assert_eq!(announced(&b), [(1, it + 1, 0.5)]);
+    b.run_for(Duration::from_secs(5));
+    assert_eq!(b.outcome(), "idle; last run completed");
+    // The configuration's settings at the run's start, the set's at the
+    // start of iteration it + 1 (after it + 1 iterations were planned).
+    let applied = b.log.borrow().applied.clone();
+    assert_eq!(applied, [(0, 1.0), (it as usize + 1, 0.5)]);
+    let statuses: Vec<(u64, f64)> = b
+        .actions
+        .iter()
+        .filter_map(|(_, a)| match a {
+            Action::Status(s) => Some((s.params_seq, s.gain)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(statuses.first(), Some(&(0, 1.0)));
+    assert_eq!(statuses.last(), Some(&(1, 0.5)));
+}
+
+/// `set --pause-s` holds each later iteration back by the pause (in
+/// simulated time: the unprobed measurements come 0.5 s further apart),
+/// and a bad pause is refused.
+#[test]
+fn set_pauses_between_iterations() {
+    let gaps = |pause: f64| {
+        let mut b = Bench::new(Scripted::default());
+        if pause > 0.0 {
+            set(&mut b, f64::NAN, -1.0);
+            assert!(b.responses().pop().unwrap().contains("pause_s"));
+            set(&mut b, f64::NAN, pause);
+            assert_eq!(
+                announced(&b),
+                [(1, 0, 1.0)],
+                "idle: from the next run's start"
+            );
+        }
+        b.start(ITS, Mode::Fiber);
+        b.run_for(Duration::from_secs(10));
+        assert_eq!(b.outcome(), "idle; last run completed");
+        let t: Vec<Duration> = b
+            .actions
+            .iter()
+            .filter_map(|(t, a)| match a {
+                Action::Measure { ask, .. } if ask.probe.is_none() => Some(*t),
+                _ => None,
+            })
+            .collect();
+        t.windows(2)
+            .map(|w| (w[1] - w[0]).as_secs_f64())
+            .collect::<Vec<f64>>()
+    };
+    let (none, paused) = (gaps(0.0), gaps(0.5));
+    assert_eq!(none.len(), paused.len());
+    for (a, b) in none.iter().zip(&paused) {
+        assert!(
+            (b - a - 0.5).abs() < 0.03,
+            "gaps {none:?} against {paused:?}"
+        );
+    }
+}
+
 #[test]
 fn pause_and_resume() {
     let mut b = Bench::new(Scripted::default());
@@ -1032,8 +1148,8 @@ fn requests_between_runs() {
     b.feed(Event::Request(ControlRequest {
         seq: 1,
         iterations: 1,
-        command: ControlCommand::Start as u32,
         mode: 7,
+        ..ControlRequest::of(ControlCommand::Start)
     }));
     assert_eq!(
         b.responses().last().unwrap(),

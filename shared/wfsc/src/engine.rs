@@ -229,6 +229,22 @@ impl LoopModel {
         &self.control
     }
 
+    /// Replaces the gain, the regularisation and the probe amplitude
+    /// bounds with those of `c`, a valid `[control]` (made valid by
+    /// [`ControlParams::with_settings`]); the probe shapes, the elements
+    /// and the controlled actuators stay.
+    pub fn apply_control(&mut self, c: &ControlParams) {
+        self.set_control_params(c.clone());
+    }
+
+    /// See [`Self::apply_control`].
+    pub(crate) fn set_control_params(&mut self, c: ControlParams) {
+        self.control.gain = c.gain;
+        self.control.log10reg = c.log10reg;
+        self.control.probes.min_amplitude_nm = c.probes.min_amplitude_nm;
+        self.control.probes.max_amplitude_nm = c.probes.max_amplitude_nm;
+    }
+
     /// Controlled actuator indices.
     pub fn controlled(&self) -> &[usize] {
         &self.controlled

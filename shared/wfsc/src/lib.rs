@@ -35,4 +35,5 @@ pub mod model_report;
 pub mod noise;
 pub mod plant;
 pub mod probes;
+pub mod settings;
 pub mod sim;

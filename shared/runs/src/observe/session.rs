@@ -212,8 +212,8 @@ fn ask_run(
     requests.send(&ControlRequest {
         seq,
         iterations: plan.iterations,
-        command: ControlCommand::Start as u32,
         mode: mode_to_wire(plan.mode),
+        ..ControlRequest::of(ControlCommand::Start)
     })?;
     let t0 = Instant::now();
     loop {
