@@ -770,7 +770,7 @@ fn to_fits(rec: &Path, dir: &Path, topics: &[&str]) -> Vec<Vec<efc_io::fits_hdus
 
 /// `efc.to_fits` of `dm/applied` (tests/data/replay/run.efcrec, 19 states
 /// of 12 × 12 actuators) read back by efc_io's own FITS reader: the cube
-/// (18 × 12 × 12, `BUNIT = 'm'`) is the Rust recording reader's payloads
+/// (19 × 12 × 12, `BUNIT = 'm'`) is the Rust recording reader's payloads
 /// bit for bit, the `HEADERS` table's `applied_seq` its headers'; without
 /// astropy the call raises ImportError naming the extra.
 #[test]
