@@ -5,6 +5,8 @@
 //! The shared set-up (a unique bus per test, process guards) is
 //! [`common`].
 
+#[path = "align.rs"]
+mod align;
 #[path = "bad_input.rs"]
 mod bad_input;
 #[path = "benches.rs"]

@@ -8,6 +8,7 @@
 //! Exit codes: 0 on success, 2 for a bad configuration, map or usage, 1 for
 //! other failures.
 
+mod align;
 mod bench_bus;
 mod bench_loop;
 mod bus;
@@ -88,6 +89,9 @@ enum Command {
     /// configuration is: an invalid value is refused with the reason and
     /// changes nothing.
     Set(control::SetArgs),
+    /// Find a fiber's position on the bench by a DM sine scan (the loop
+    /// idle): its offset from the model [λ0/D].
+    Align(align::AlignArgs),
     /// The main job: `up`, `run`, `down` on the simulated HCST-T bench.
     Demo(demo::DemoArgs),
     /// The supervisor of the daemons' processes (started by `efcctl up`).
@@ -199,6 +203,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Stop(args) => control::control_cmd(&args, efc_bus::schema::ControlCommand::Stop),
         Command::Set(args) => control::set_cmd(&args),
+        Command::Align(args) => align::align(&args),
         Command::Up(args) => launch::up(&args),
         Command::Down(args) => down::down(&args),
         Command::Status(args) => status::status(&args),

@@ -26,6 +26,8 @@
 //! assert_eq!(dated_name(951_868_799), "20000229-235959");
 //! ```
 
+pub mod align;
+pub mod align_bus;
 pub mod analysis;
 pub mod budget;
 pub mod bus_opts;
