@@ -19,8 +19,13 @@ impl ParamsFollower {
     }
 
     /// Takes in message `p` (in any order; an older or repeated `seq` than
-    /// the last applied is dropped).
+    /// the last applied is dropped). A `seq` of 0 is a (re)started
+    /// supervisor's configuration: the numbering starts again from it.
     pub fn take(&mut self, p: LoopParams) {
+        if p.seq == 0 {
+            self.pending.clear();
+            self.applied = None;
+        }
         if self.applied.is_none_or(|a| p.seq > a) {
             self.pending.push(p);
         }
@@ -84,5 +89,10 @@ mod tests {
         assert_eq!(f.due(7).map(|d| (d.0, d.1.gain)), Some((3, 0.3)));
         f.take(params(2, 7, 0.4));
         assert!(f.due(9).is_none(), "older than the last applied");
+        // A restarted supervisor numbers from 0 again.
+        f.take(params(0, 0, 1.0));
+        f.take(params(1, 2, 0.7));
+        assert_eq!(f.due(1).map(|d| (d.0, d.1.gain)), Some((0, 1.0)));
+        assert_eq!(f.due(2).map(|d| (d.0, d.1.gain)), Some((1, 0.7)));
     }
 }
