@@ -22,6 +22,7 @@
 
 use crate::endpoint::SCHEMA_ATTRIBUTE;
 use crate::schema::*;
+use crate::topics::for_each_topic;
 use crate::topics::*;
 use crate::{BusParams, SCHEMA_VERSION};
 use serde::Serialize;
@@ -278,34 +279,17 @@ fn message<T: MsgTopic>(p: &BusParams) -> TopicSchema {
 /// Every topic of the schema in id order, for instance `p` and sizing `s`
 /// (the same topics as [`all_topics`]; a unit test checks it).
 pub fn topics(p: &BusParams, s: &Sizing) -> Vec<TopicSchema> {
-    vec![
-        slice::<DmFlat>(p, s),
-        slice::<DmControl>(p, s),
-        slice::<DmProbe>(p, s),
-        slice::<DmUser>(p, s),
-        slice::<DmApplied>(p, s),
-        message::<TtmCommandTopic>(p),
-        message::<TtmAppliedTopic>(p),
-        message::<Measure>(p),
-        slice::<PdSamples>(p, s),
-        message::<PdReading>(p),
-        slice::<Frame>(p, s),
-        slice::<Estimate>(p, s),
-        message::<Status>(p),
-        message::<Health>(p),
-        slice::<SimDm>(p, s),
-        message::<SimTtmTopic>(p),
-        slice::<SimState>(p, s),
-        message::<ControlIn>(p),
-        message::<ControlOut>(p),
-        message::<DmRequest>(p),
-        message::<DmResponse>(p),
-        message::<SimExposeTopic>(p),
-        slice::<EstimatePlan>(p, s),
-        slice::<PdSpectrum>(p, s),
-        slice::<LoopSpectrum>(p, s),
-        message::<Params>(p),
-    ]
+    macro_rules! of_slice {
+        ($t:ty) => {
+            slice::<$t>(p, s)
+        };
+    }
+    macro_rules! of_msg {
+        ($t:ty) => {
+            message::<$t>(p)
+        };
+    }
+    for_each_topic!(of_slice, of_msg)
 }
 
 fn named(name: &str, value: impl Into<u64>) -> NamedValue {

@@ -18,6 +18,7 @@ use crate::endpoint::{
 };
 use crate::recording::{Record, RecordingError, RecordingHeader, RecordingWriter, TopicInfo};
 use crate::schema::SCHEMA_VERSION;
+use crate::topics::for_each_topic;
 use crate::topics::*;
 use std::collections::BTreeMap;
 use std::io::{Read, Write};
@@ -153,39 +154,6 @@ impl<T: MsgTopic> Sink for MsgPublisher<T> {
         self.send(&m)?;
         Ok(())
     }
-}
-
-macro_rules! for_each_topic {
-    ($slice:ident, $msg:ident) => {
-        vec![
-            $slice!(DmFlat),
-            $slice!(DmControl),
-            $slice!(DmProbe),
-            $slice!(DmUser),
-            $slice!(DmApplied),
-            $msg!(TtmCommandTopic),
-            $msg!(TtmAppliedTopic),
-            $msg!(Measure),
-            $slice!(PdSamples),
-            $msg!(PdReading),
-            $slice!(Frame),
-            $slice!(Estimate),
-            $msg!(Status),
-            $msg!(Health),
-            $slice!(SimDm),
-            $msg!(SimTtmTopic),
-            $slice!(SimState),
-            $msg!(ControlIn),
-            $msg!(ControlOut),
-            $msg!(DmRequest),
-            $msg!(DmResponse),
-            $msg!(SimExposeTopic),
-            $slice!(EstimatePlan),
-            $slice!(PdSpectrum),
-            $slice!(LoopSpectrum),
-            $msg!(Params),
-        ]
-    };
 }
 
 /// Subscribers to every topic of the instance, as byte taps.

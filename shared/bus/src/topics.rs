@@ -396,34 +396,55 @@ fn slice_desc<T: SliceTopic>() -> TopicDesc {
     }
 }
 
+/// `vec![$slice!(T), $msg!(U), …]` of every topic of the schema, in id
+/// order, each through the macro of its kind: the one list of topics that
+/// [`all_topics`], the recorder's taps (`tap`) and the schema's description
+/// (`describe`) are made from, so that a new topic is in all of them.
+macro_rules! for_each_topic {
+    ($slice:ident, $msg:ident) => {
+        vec![
+            $slice!(DmFlat),
+            $slice!(DmControl),
+            $slice!(DmProbe),
+            $slice!(DmUser),
+            $slice!(DmApplied),
+            $msg!(TtmCommandTopic),
+            $msg!(TtmAppliedTopic),
+            $msg!(Measure),
+            $slice!(PdSamples),
+            $msg!(PdReading),
+            $slice!(Frame),
+            $slice!(Estimate),
+            $msg!(Status),
+            $msg!(Health),
+            $slice!(SimDm),
+            $msg!(SimTtmTopic),
+            $slice!(SimState),
+            $msg!(ControlIn),
+            $msg!(ControlOut),
+            $msg!(DmRequest),
+            $msg!(DmResponse),
+            $msg!(SimExposeTopic),
+            $slice!(EstimatePlan),
+            $slice!(PdSpectrum),
+            $slice!(LoopSpectrum),
+            $msg!(Params),
+        ]
+    };
+}
+pub(crate) use for_each_topic;
+
 /// Every topic of the schema, in id order.
 pub fn all_topics() -> Vec<TopicDesc> {
-    vec![
-        slice_desc::<DmFlat>(),
-        slice_desc::<DmControl>(),
-        slice_desc::<DmProbe>(),
-        slice_desc::<DmUser>(),
-        slice_desc::<DmApplied>(),
-        msg_desc::<TtmCommandTopic>(),
-        msg_desc::<TtmAppliedTopic>(),
-        msg_desc::<Measure>(),
-        slice_desc::<PdSamples>(),
-        msg_desc::<PdReading>(),
-        slice_desc::<Frame>(),
-        slice_desc::<Estimate>(),
-        msg_desc::<Status>(),
-        msg_desc::<Health>(),
-        slice_desc::<SimDm>(),
-        msg_desc::<SimTtmTopic>(),
-        slice_desc::<SimState>(),
-        msg_desc::<ControlIn>(),
-        msg_desc::<ControlOut>(),
-        msg_desc::<DmRequest>(),
-        msg_desc::<DmResponse>(),
-        msg_desc::<SimExposeTopic>(),
-        slice_desc::<EstimatePlan>(),
-        slice_desc::<PdSpectrum>(),
-        slice_desc::<LoopSpectrum>(),
-        msg_desc::<Params>(),
-    ]
+    macro_rules! slice {
+        ($t:ty) => {
+            slice_desc::<$t>()
+        };
+    }
+    macro_rules! msg {
+        ($t:ty) => {
+            msg_desc::<$t>()
+        };
+    }
+    for_each_topic!(slice, msg)
 }
