@@ -75,12 +75,25 @@ mod tests {
             prefix: format!("efcbusy{pid}{tag}_"),
             root: None,
         };
+        /// Removes the bus's files when the test ends, failed or not.
+        struct Files(efc_bus::BusParams);
+        impl Drop for Files {
+            fn drop(&mut self) {
+                self.0.remove_files();
+            }
+        }
+        let files = Files(params.clone());
         let rt = crate::runtime().unwrap();
         let _enter = rt.enter();
         let bus = efc_bus::Bus::open(&params, "busy-test", efc_bus::Sizing::default()).unwrap();
         test(&bus);
         drop(bus);
-        params.remove_files();
+        drop(files);
+        assert!(
+            params.files().is_empty(),
+            "files left: {:?}",
+            params.files()
+        );
     }
 
     /// The heartbeats waiting on `sub`.
