@@ -83,23 +83,6 @@ impl Settings {
         }
     }
 
-    /// The settings a `control/params` message `p` states (the daemons
-    /// that apply them: the controller, the estimator).
-    pub fn of_wire(p: &LoopParams) -> Settings {
-        Settings {
-            seq: p.seq,
-            request_seq: p.request_seq,
-            from_iteration: p.from_iteration,
-            loop_settings: LoopSettings {
-                gain: p.gain,
-                log10reg: (!p.log10reg.is_nan()).then_some(p.log10reg),
-                probe_min_nm: p.probe_min_nm,
-                probe_max_nm: p.probe_max_nm,
-            },
-            pause_s: p.pause_s,
-        }
-    }
-
     /// The pause's own rule (the model checks the rest): finite, ≥ 0 and
     /// at most an hour.
     fn check_pause(&self) -> Result<(), String> {

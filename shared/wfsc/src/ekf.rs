@@ -315,10 +315,7 @@ pub fn nominal_variance(value: f64, norm: f64) -> f64 {
 /// [power] (below any floor of the bench) and, when `params` estimate it,
 /// b within 10 % of the intensity.
 pub fn loop_priors(params: &EkfParams, i0: &[f64], norm: f64) -> Vec<Prior> {
-    let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
-    i0.iter()
-        .map(|&i| Prior::from_intensity(i, 1e-14 * norm, b_fraction))
-        .collect()
+    loop_priors_each(params, i0, &vec![norm; i0.len()])
 }
 
 /// [`loop_priors`] of elements in different power units: element j's

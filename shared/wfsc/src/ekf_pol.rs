@@ -81,10 +81,7 @@ impl PolPrior {
 /// `i0` [power] (as [`crate::ekf::loop_priors`]: a field floor of 1e-14 of
 /// `norm` [power], b within 10 % of the intensity when estimated).
 pub fn pol_loop_priors(params: &EkfParams, i0: &[f64], norm: f64) -> Vec<PolPrior> {
-    let b_fraction = if params.incoherent { 0.1 } else { 0.0 };
-    i0.iter()
-        .map(|&i| PolPrior::from_intensity(i, 1e-14 * norm, b_fraction))
-        .collect()
+    pol_loop_priors_each(params, i0, &vec![norm; i0.len()])
 }
 
 /// [`pol_loop_priors`] of elements in their own power units: element j's
