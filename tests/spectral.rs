@@ -256,15 +256,13 @@ fn two_fibers_nulled(tag: &str, broad: bool) {
 /// channel's own variance; every channel falls as with pairwise probing,
 /// and the estimates carry a covariance per channel.
 ///
-/// Ignored: it fails about one run in three when other tests share the
-/// machine. In those runs every channel's element diverges in the same
-/// update from iteration 3 on (the unprobed reading's, then again after
-/// each reset), the supervisor restarts the iteration 10 times and the
-/// run ends at iteration 3 ("the estimator's filter diverged … gave up").
-/// The cause is not found yet (RELIABILITY.md, open defects); run it with
-/// `cargo test --release --test system -- --ignored spectral::the_ekf`.
+/// Once the null is dug most of each channel's reading is light the DM
+/// does not modulate; in about one run in ten the filter's b is found
+/// wrong at iteration 3 and every element is reset. The retry must then
+/// succeed: before the reset prior's b was widened to the whole reading
+/// (`EkfEstimator::refresh_priors`), every retry diverged again and the
+/// run ended at iteration 3 in about one run in six.
 #[test]
-#[ignore = "intermittent: the EKF behind the spectrometer diverges in some noisy runs"]
 fn the_ekf_behind_a_spectrometer_nulls_every_wavelength() {
     let tb = TestBus::new("ekfspec");
     let cfg = n64_config(&tb, |t| {

@@ -701,6 +701,59 @@ mod tests {
         ));
     }
 
+    /// Light the DM does not modulate (b = 1e-10 [power]) stays when the
+    /// null is dug: at the start it is 7 % of the reading; once the control
+    /// step has dug the field to 1.3e-11 it is 88 % of it. A filter that
+    /// loses track there (every element reset) must find its footing again:
+    /// each following iteration gives an estimate near the field. With the
+    /// first prior's b (within a tenth of the dug reading) the unprobed
+    /// reading after a reset diverged (NIS ≈ 77 against 24), and so did
+    /// every retry's (the bus EKF behind the spectrometer, RELIABILITY.md).
+    #[test]
+    fn a_filter_reset_after_the_dig_accepts_the_light_control_leaves() {
+        let b = 1e-10;
+        let read_b = |x: C64, r: C64| {
+            let y = (x + r).norm_sqr() + b;
+            (vec![y], vec![nominal_variance(y, 1.0)])
+        };
+        let feed = |f: &mut EkfLoop, it: u64, x: C64| -> Next {
+            let (v, var) = read_b(x, C64::new(0.0, 0.0));
+            let mut next = f
+                .unprobed(it, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap();
+            while let Next::Plan(p) = next {
+                next = Next::Wait;
+                for s in &p.steps {
+                    let r = unit()[s.k][0] * (s.amplitude_m * f64::from(s.sign));
+                    let (v, var) = read_b(x, r);
+                    next = f
+                        .probe(it, s.k, s.sign, Reading::new(&v, &var, ok()))
+                        .unwrap();
+                }
+            }
+            next
+        };
+        // A control step of [s, 0, 0] moves the field by G₀₀ s onto `dug`.
+        let s = -3e-8;
+        let dug = C64::new(3e-6, 2e-6);
+        let x0 = dug - g()[(0, 0)] * s;
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        assert!(matches!(feed(&mut f, 0, x0), Next::Estimate(_)));
+        f.control(&[s, 0.0, 0.0]).unwrap();
+        assert!(matches!(feed(&mut f, 1, dug), Next::Estimate(_)));
+        f.lost_track();
+        for it in 2..6 {
+            match feed(&mut f, it, dug) {
+                Next::Estimate(e) => assert!(
+                    (e.field[0] - dug).norm() < 0.05 * dug.norm(),
+                    "iteration {it}: {:?} against {dug}",
+                    e.field
+                ),
+                other => panic!("iteration {it}: no estimate, {other:?}"),
+            }
+        }
+    }
+
     #[test]
     fn an_iteration_that_resets_every_element_gives_no_estimate() {
         let mut f = EkfLoop::new(EkfParams::default(), probes());

@@ -57,9 +57,10 @@ impl Filter {
     }
 
     /// Refreshes the priors (what a reset returns to) from the unprobed
-    /// readings `i0` [power], normalisations `norms` as for [`Self::new`]
-    /// (both polarizations: x₋'s never shrink,
-    /// [`PolEkf::refresh_priors`]); the state is kept.
+    /// readings `i0` [power], normalisations `norms` as for [`Self::new`]:
+    /// b's widened to the whole reading ([`EkfEstimator::refresh_priors`]),
+    /// and with both polarizations x₋'s never shrinking
+    /// ([`PolEkf::refresh_priors`]); the state is kept.
     pub(crate) fn set_priors(
         &mut self,
         params: &EkfParams,
@@ -67,7 +68,7 @@ impl Filter {
         norms: &[f64],
     ) -> Result<(), EkfError> {
         match self {
-            Filter::One(f) => f.set_priors(loop_priors_each(params, i0, norms)),
+            Filter::One(f) => f.refresh_priors(loop_priors_each(params, i0, norms)),
             Filter::Two(f) => f.refresh_priors(pol_loop_priors_each(params, i0, norms)),
         }
     }

@@ -526,6 +526,27 @@ impl EkfEstimator {
         Ok(())
     }
 
+    /// Replace the priors with those of a later unprobed reading
+    /// (`priors`, [`loop_priors`]), b's widened to a standard deviation of
+    /// the whole intensity the prior's field carries (P₀₀ + P₁₁ = the
+    /// reading) when b is estimated. The control digs the light the DM
+    /// modulates and leaves the light it does not (the vortex's leakage,
+    /// the other polarization), so once the null is dug that light can be
+    /// most of a reading: an element reset then must not believe b within
+    /// a tenth of the dug intensity, or no reading of that light could pass
+    /// the divergence test again and every retry would reset it anew. The
+    /// first prior ([`EkfEstimator::new`], before any control) keeps
+    /// [`loop_priors`]' tenth. The state is kept.
+    pub fn refresh_priors(&mut self, mut priors: Vec<Prior>) -> Result<(), EkfError> {
+        if self.params.incoherent {
+            for p in &mut priors {
+                let i = p.cov[(0, 0)] + p.cov[(1, 1)];
+                p.cov[(2, 2)] = p.cov[(2, 2)].max(i * i);
+            }
+        }
+        self.set_priors(priors)
+    }
+
     /// Reset every element to its prior.
     pub fn reset_all(&mut self) {
         for j in 0..self.len() {

@@ -267,11 +267,20 @@ impl PolEkf {
     /// x₊ but not x₋, which the control nulls only through the small
     /// weight η, so an element reset after the null is dug must not
     /// believe x₋ as small as the intensity (its probes could then never
-    /// teach it the other field again). The state is kept.
+    /// teach it the other field again). When b is estimated its standard
+    /// deviation is widened to the whole intensity, as
+    /// [`crate::ekf::EkfEstimator::refresh_priors`] does and for the same
+    /// reason. The state is kept.
     pub fn refresh_priors(&mut self, priors: Vec<PolPrior>) -> Result<(), EkfError> {
         check_len("priors", priors.len(), self.len())?;
+        let eta = self.eta;
+        let incoherent = self.params.incoherent;
         let kept = (priors.into_iter().zip(&self.prior))
             .map(|(mut new, old)| {
+                if incoherent {
+                    let i = weighted_trace(&new.cov, eta);
+                    new.cov[(4, 4)] = new.cov[(4, 4)].max(i * i);
+                }
                 for i in [2, 3] {
                     new.cov[(i, i)] = new.cov[(i, i)].max(old.cov[(i, i)]);
                 }

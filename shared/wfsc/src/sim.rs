@@ -1063,7 +1063,7 @@ impl Simulation {
                 .push(EkfEstimator::new(self.ekf_params.clone(), priors)?);
             self.ekf_fresh.push(true);
         } else {
-            self.ekf[f].set_priors(priors)?;
+            self.ekf[f].refresh_priors(priors)?;
         }
         self.ekf_feed(f, src, None, &i0)?;
         let unit = self.engine.unit_responses(g);

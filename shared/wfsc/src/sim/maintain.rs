@@ -412,7 +412,7 @@ impl Simulation {
         let u0 = self.command.clone();
         let reference = if hold.unprobed {
             let i0 = self.measure(c, &u0);
-            self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
+            self.ekf[c].refresh_priors(loop_priors(&self.ekf_params, &i0, norm))?;
             self.ekf_feed(c, EkfSource::Channel(c), None, &i0)?;
             i0
         } else {
@@ -494,7 +494,7 @@ impl Simulation {
         let norm = self.engine.norm(c);
         let u0 = self.command.clone();
         let i0 = self.measure(c, &u0);
-        self.ekf[c].set_priors(loop_priors(&self.ekf_params, &i0, norm))?;
+        self.ekf[c].refresh_priors(loop_priors(&self.ekf_params, &i0, norm))?;
         self.ekf_feed(c, EkfSource::Channel(c), None, &i0)?;
         if !probe {
             let (field, worst) = self.ekf_current(c);
