@@ -5,7 +5,8 @@
 //! carries the spectra (`photodiode/spectrum`).
 
 use crate::common::{
-    Cleanup, TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, short_demo_with,
+    Cleanup, TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up,
+    short_demo_with,
 };
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
 use efc_bus::topics::PdSpectrum;
@@ -292,26 +293,5 @@ fn a_spectrometer_without_broadband_light_is_refused_naming_the_key() {
             t["bands"].as_table_mut().unwrap().remove("light");
         },
         &["bands.light", "light = \"broad\""],
-    );
-}
-
-/// `efcctl up` of the N = 64 bench with `edit` fails, its stderr holding
-/// every one of `needles`.
-fn refused_at_up(tag: &str, edit: impl FnOnce(&mut toml::Table), needles: &[&str]) {
-    let tb = TestBus::new(tag);
-    let cfg = n64_config(&tb, edit);
-    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
-    args.extend(tb.args());
-    let _clean = Cleanup {
-        args: args.clone(),
-        files: vec![cfg.clone()],
-        stopped: vec![],
-    };
-    let up = efcctl_output("up", &args, &[]);
-    let err = String::from_utf8_lossy(&up.stderr);
-    assert!(!up.status.success(), "must be refused: {err}");
-    assert!(
-        needles.iter().all(|n| err.contains(n)),
-        "{needles:?} not all in: {err}"
     );
 }

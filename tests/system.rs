@@ -42,6 +42,8 @@ mod faults;
 mod fits_astropy;
 #[path = "fuzz_targets.rs"]
 mod fuzz_targets;
+#[path = "hold.rs"]
+mod hold;
 #[path = "instances.rs"]
 mod instances;
 #[path = "journal.rs"]

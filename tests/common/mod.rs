@@ -325,3 +325,24 @@ pub fn iterations_csv(out: &std::path::Path) -> (Vec<String>, Vec<Vec<f64>>) {
         .collect();
     (header, rows)
 }
+
+/// `efcctl up` of the N = 64 bench with `edit` fails, its stderr holding
+/// every one of `needles`.
+pub fn refused_at_up(tag: &str, edit: impl FnOnce(&mut toml::Table), needles: &[&str]) {
+    let tb = TestBus::new(tag);
+    let cfg = n64_config(&tb, edit);
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let _clean = Cleanup {
+        args: args.clone(),
+        files: vec![cfg.clone()],
+        stopped: vec![],
+    };
+    let up = efcctl_output("up", &args, &[]);
+    let err = String::from_utf8_lossy(&up.stderr);
+    assert!(!up.status.success(), "must be refused: {err}");
+    assert!(
+        needles.iter().all(|n| err.contains(n)),
+        "{needles:?} not all in: {err}"
+    );
+}

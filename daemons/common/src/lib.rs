@@ -90,10 +90,15 @@ pub fn kit_params(config: &Config) -> Result<KitParams, ConfigInvalid> {
 ///
 /// Pairwise probing with a two-polarization model (`[control]
 /// opposite_polarization` > 0 and `[estimator] kind = "pairwise"`) is
-/// refused so too ([`efc_wfsc::sim::check_estimator`]).
+/// refused so too ([`efc_wfsc::sim::check_estimator`]), and so is an EKF
+/// hold the daemons cannot run ([`efc_kit::ekf::Hold::of`]: `[control.hold]
+/// unprobed = false`).
 pub fn kits(config: &Config) -> anyhow::Result<efc_kit::Kits> {
     efc_wfsc::sim::check_estimator(&config.control, config.estimator.kind)
         .map_err(|e| ConfigInvalid(e.to_string()))?;
+    if config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf {
+        efc_kit::ekf::Hold::of(&config.control.hold).map_err(|e| ConfigInvalid(e.to_string()))?;
+    }
     efc_kit::Kits::new(&kit_params(config)?).map_err(|e| match e {
         efc_kit::KitError::Config(m) => ConfigInvalid(m).into(),
         e => e.into(),

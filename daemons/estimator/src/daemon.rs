@@ -78,14 +78,22 @@ impl Estimator {
         let kits = crate::kits(config)?;
         let node = s.node(efc_bus::health::periods::ESTIMATOR)?;
         let bus = &node.bus;
-        let ekf = (config.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf).then(|| {
-            let params = efc_wfsc::ekf::EkfParams::default();
-            efc_kit::ekf::EkfLoop::with_polarizations(
-                params,
-                config.control.probes.clone(),
-                config.control.opposite_polarization,
-            )
-        });
+        let ekf = match config.estimator.kind {
+            efc_wfsc::sim::EstimatorKind::Ekf => {
+                let params = efc_wfsc::ekf::EkfParams::default();
+                let hold = efc_kit::ekf::Hold::of(&config.control.hold)
+                    .map_err(|e| crate::ConfigInvalid(e.to_string()))?;
+                Some(
+                    efc_kit::ekf::EkfLoop::with_polarizations(
+                        params,
+                        config.control.probes.clone(),
+                        config.control.opposite_polarization,
+                    )
+                    .with_hold(hold),
+                )
+            }
+            _ => None,
+        };
         let e = Estimator {
             est: Estimation::new(kits.fiber().n_actuators(), ekf),
             kits,

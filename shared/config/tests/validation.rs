@@ -237,9 +237,53 @@ fn hold_values_name_the_key() {
         "control.hold.min_amplitude_nm",
         "set pair_differences = true",
     );
+    // The daemons' keys: pairs within probes.pairs, a drift rate ≥ 0.
+    let daemons = replace(
+        &on,
+        "\nunprobed = false",
+        "\nunprobed = true\npairs = 2\nfrom_iteration = 40\ndrift_ni_per_s = 3e-10",
+    );
+    let cfg = Config::from_toml(&daemons, "test.toml").unwrap();
+    let h = &cfg.control.hold;
+    assert_eq!(
+        (h.pairs, h.from_iteration, h.drift_ni_per_s),
+        (Some(2), 40, Some(3e-10))
+    );
     rejects(
-        &replace(&on, "\nunprobed = false", "\nunprobed = false\npairs = 2"),
+        &replace(&daemons, "\npairs = 2\nfrom", "\npairs = 3\nfrom"),
         "control.hold.pairs",
+        "must be in 1..=probes.pairs = 2, got 3",
+    );
+    rejects(
+        &replace(&daemons, "\npairs = 2\nfrom", "\npairs = 0\nfrom"),
+        "control.hold.pairs",
+        "got 0",
+    );
+    rejects(
+        &replace(
+            &daemons,
+            "drift_ni_per_s = 3e-10",
+            "drift_ni_per_s = -3e-10",
+        ),
+        "control.hold.drift_ni_per_s",
+        "must be finite and ≥ 0",
+    );
+    rejects(
+        &replace(
+            &replace(
+                &daemons,
+                "\npair_differences = true",
+                "\npair_differences = false",
+            ),
+            "\nmin_amplitude_nm = 1.0",
+            "",
+        ),
+        "control.hold.pairs",
+        "set pair_differences = true",
+    );
+    rejects(
+        &replace(&on, "\nunprobed = false", "\nunprobed = false\nturns = 2"),
+        "control.hold.turns",
         "unknown",
     );
 }

@@ -46,6 +46,7 @@ pub use crate::filter::{Reading, Responses};
 use efc_wfsc::ekf::{EkfError, EkfParams, ReadingFlags, UpdateSummary};
 use efc_wfsc::estimator::Estimate;
 use efc_wfsc::probes::ProbeParams;
+use efc_wfsc::sim::maintain::HoldParams;
 use std::collections::BTreeSet;
 
 /// One step of a plan: probe pair `k`, sign ±1, amplitude [m].
@@ -57,6 +58,51 @@ pub struct PlanStep {
     pub sign: i32,
     /// Amplitude [m] (the probe is the unit shape k × sign × amplitude).
     pub amplitude_m: f64,
+}
+
+/// The daemons' hold (`[control.hold]`, efc-wfsc's [`HoldParams`]) as the
+/// loop filter takes it: from `from_iteration` of a run on, `pairs` pair
+/// differences an iteration (pairs k = (i·n + j) mod pairs, i counted from
+/// `from_iteration`: the in-process hold's turn) at least `min_amplitude_m`
+/// each, and the filter's σ_u; through the whole run, the assumed drift.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Hold {
+    /// The run's iteration the hold's plan and σ_u start from.
+    pub from_iteration: u64,
+    /// Pair differences an iteration once the filter has its field (None:
+    /// the dig's plan, one raw pair an iteration).
+    pub pairs: Option<usize>,
+    /// The smallest amplitude of the hold's probes [m] (0: the probes'
+    /// bounds alone).
+    pub min_amplitude_m: f64,
+    /// The filter's random actuator error σ_u in the hold [m] (None: the
+    /// dig's).
+    pub actuator_sigma_m: Option<f64>,
+    /// The field drift assumed, E|δx|² per second of bench time [NI/s].
+    pub drift_ni_per_s: f64,
+}
+
+impl Hold {
+    /// The hold of `[control.hold]` `p`. The daemons read the unprobed
+    /// state every iteration (it is the iteration's measured SMF NI,
+    /// reported on `loop/status` and in `iterations.csv`), so `unprobed =
+    /// false` is refused, naming the key.
+    pub fn of(p: &HoldParams) -> Result<Hold, efc_optics::ParamError> {
+        if !p.unprobed {
+            return Err(efc_optics::ParamError::new(
+                "control.hold.unprobed",
+                "the daemons read the unprobed state every iteration (the iteration's \
+                 measured SMF NI); `unprobed = false` is for `efcctl simulate --maintain` only",
+            ));
+        }
+        Ok(Hold {
+            from_iteration: p.from_iteration,
+            pairs: p.pair_differences.then_some(p.pairs.unwrap_or(1)),
+            min_amplitude_m: p.min_amplitude_nm.map_or(0.0, |a| a * 1e-9),
+            actuator_sigma_m: p.actuator_sigma_m,
+            drift_ni_per_s: p.drift_ni_per_s.unwrap_or(0.0),
+        })
+    }
 }
 
 /// (A part of) an iteration's plan.
@@ -95,6 +141,8 @@ struct Iteration {
     /// The pairs of the iteration, in order; whether as pair differences.
     pairs: Vec<usize>,
     pair_difference: bool,
+    /// The smallest probe amplitude of this iteration [m] (the hold's).
+    lowest: f64,
     /// The part in flight (an index into `pairs`), its steps and how many
     /// of them were read.
     part: usize,
@@ -130,6 +178,9 @@ pub struct EkfLoop {
     /// run's, which starts a new filter (as a new in-process run does).
     last_it: Option<u64>,
     resets: usize,
+    hold: Hold,
+    /// The elements' normalisations [power] of the last unprobed reading.
+    norms: Vec<f64>,
 }
 
 impl EkfLoop {
@@ -157,7 +208,16 @@ impl EkfLoop {
             before: None,
             last_it: None,
             resets: 0,
+            hold: Hold::default(),
+            norms: Vec::new(),
         }
+    }
+
+    /// The filter with the daemons' hold `hold` (default: none, the dig's
+    /// plan throughout and no drift).
+    pub fn with_hold(mut self, hold: Hold) -> Self {
+        self.hold = hold;
+        self
     }
 
     /// Probes within `probes`' bounds from the next plan on (`efcctl set`).
@@ -215,12 +275,18 @@ impl EkfLoop {
             }
         }
         let f = self.filter.as_mut().expect("made above");
+        let holding = it >= self.hold.from_iteration;
+        if let (true, Some(sigma)) = (holding, self.hold.actuator_sigma_m) {
+            f.set_actuator_sigma(&self.params, sigma)?;
+        }
+        self.norms = norms.to_vec();
         let sum = f.update_reading(&resp, None, &r)?;
         let every_pair = f.every_pair();
         let mut cur = Iteration {
             it,
             pairs: Vec::new(),
             pair_difference: false,
+            lowest: 0.0,
             part: 0,
             steps: Vec::new(),
             read: 0,
@@ -232,13 +298,23 @@ impl EkfLoop {
         // An element reset by the unprobed reading makes this iteration
         // fresh (as in process), not the next.
         let fresh = self.note(&mut cur, &sum) || self.fresh || every_pair;
-        let pairs = cur.resp.unit.len();
-        cur.pairs = if fresh {
-            (0..pairs).collect()
-        } else {
-            vec![it as usize % pairs.max(1)]
-        };
-        cur.pair_difference = fresh;
+        let pairs = cur.resp.unit.len().max(1);
+        match (fresh, holding, self.hold.pairs) {
+            (true, _, _) => {
+                cur.pairs = (0..pairs).collect();
+                cur.pair_difference = true;
+            }
+            (false, true, Some(n)) => {
+                let i = (it - self.hold.from_iteration) as usize;
+                cur.pairs = (0..n).map(|j| (i * n + j) % pairs).collect();
+                cur.pair_difference = true;
+                cur.lowest = self.hold.min_amplitude_m;
+            }
+            _ => {
+                cur.pairs = vec![it as usize % pairs];
+                cur.pair_difference = false;
+            }
+        }
         self.fresh = false;
         self.jacobian = Some(cur.resp.clone());
         self.current = Some(cur);
@@ -305,14 +381,22 @@ impl EkfLoop {
     }
 
     /// The control command of the iteration last estimated changed the DM
-    /// by `du` [m] on the controlled actuators: the prediction through
-    /// that iteration's Jacobian. Nothing to predict before a first
-    /// estimate.
-    pub fn control(&mut self, du: &[f64]) -> Result<(), EkfError> {
-        match (self.filter.as_mut(), self.jacobian.as_ref()) {
-            (Some(f), Some(resp)) => f.predict(resp, du),
-            _ => Ok(()),
+    /// by `du` [m] on the controlled actuators, `dt_s` [s] of bench time
+    /// after the one before: the prediction through that iteration's
+    /// Jacobian, and the hold's assumed drift over `dt_s` (E|δx_j|² =
+    /// rate × `dt_s` × element j's normalisation). Nothing to predict
+    /// before a first estimate.
+    pub fn control(&mut self, du: &[f64], dt_s: f64) -> Result<(), EkfError> {
+        let (Some(f), Some(resp)) = (self.filter.as_mut(), self.jacobian.as_ref()) else {
+            return Ok(());
+        };
+        f.predict(resp, du)?;
+        let rate = self.hold.drift_ni_per_s;
+        if rate > 0.0 && dt_s > 0.0 && self.norms.len() == f.len() {
+            let q: Vec<f64> = self.norms.iter().map(|n| rate * dt_s * n).collect();
+            f.add_drift(&q)?;
         }
+        Ok(())
     }
 
     /// The DM no longer holds what the filter followed (a command the DM
@@ -356,7 +440,7 @@ impl EkfLoop {
         };
         let f = self.filter.as_ref().expect("an iteration has a filter");
         let a = f.amplitude(&cur.resp, k, &cur.noise_sd, self.probes.intensity_ratio);
-        let a = self.probes.clamp_amplitude_m(a);
+        let a = self.probes.clamp_amplitude_m(a).max(cur.lowest);
         cur.steps = [1, -1]
             .map(|sign| PlanStep {
                 k,
@@ -496,7 +580,7 @@ mod tests {
         // The control step moves the field by G Δu; the next iteration
         // takes pair 1 mod 2 = 1, alone.
         let du = [1e-10, 0.0, -1e-10];
-        f.control(&du).unwrap();
+        f.control(&du, 0.0).unwrap();
         let x1 = X + (g() * nalgebra::DVector::from_column_slice(&du).map(|d| C64::new(d, 0.0)))[0];
         let (v, var) = read(x1, C64::new(0.0, 0.0));
         let p = plan(
@@ -739,7 +823,7 @@ mod tests {
         let x0 = dug - g()[(0, 0)] * s;
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         assert!(matches!(feed(&mut f, 0, x0), Next::Estimate(_)));
-        f.control(&[s, 0.0, 0.0]).unwrap();
+        f.control(&[s, 0.0, 0.0], 0.0).unwrap();
         assert!(matches!(feed(&mut f, 1, dug), Next::Estimate(_)));
         f.lost_track();
         for it in 2..6 {
@@ -752,6 +836,67 @@ mod tests {
                 other => panic!("iteration {it}: no estimate, {other:?}"),
             }
         }
+    }
+
+    /// The daemons' hold from iteration 2: before it the dig's plan (one
+    /// raw pair an iteration after the fresh filter's every pair); from it
+    /// on `pairs` = 2 pair differences an iteration in the in-process turn
+    /// k = (i·n + j) mod pairs, each at least the hold's smallest
+    /// amplitude; the assumed drift widens the covariance by rate × dt ×
+    /// the element's normalisation at each control step.
+    #[test]
+    fn the_hold_takes_its_pair_differences_from_its_iteration_and_assumes_its_drift() {
+        let hold = Hold {
+            from_iteration: 2,
+            pairs: Some(2),
+            min_amplitude_m: 3e-9,
+            actuator_sigma_m: Some(0.0),
+            drift_ni_per_s: 1e-9,
+        };
+        let mut f = EkfLoop::new(EkfParams::default(), probes()).with_hold(hold);
+        let norm = 2.0;
+        let mut parts_of = Vec::new();
+        for it in 0..4 {
+            let (v, var) = read(X, C64::new(0.0, 0.0));
+            let mut next = f
+                .unprobed(it, resp(), &[norm], Reading::new(&v, &var, ok()))
+                .unwrap();
+            let mut parts = Vec::new();
+            while let Next::Plan(p) = next {
+                parts.push((p.steps[0].k, p.more, p.steps[0].amplitude_m));
+                next = run_plan(&mut f, it, X, &p);
+            }
+            let Next::Estimate(e) = next else {
+                panic!("iteration {it}: {next:?}")
+            };
+            parts_of.push(parts);
+            let before = e.covariance.as_ref().unwrap()[0];
+            // A control step 0.5 s after the last: tr P_x grows by rate ×
+            // dt × norm = 1e-9 (and by the dig's σ_u through G: 4e-18).
+            f.control(&[0.0; 3], 0.5).unwrap();
+            let after = f.filter.as_ref().unwrap().current().covariance.unwrap()[0];
+            let grown = after[(0, 0)] + after[(1, 1)] - before[(0, 0)] - before[(1, 1)];
+            assert!(
+                (grown - 1e-9 * 0.5 * norm).abs() < 1e-8 * 1e-9,
+                "iteration {it}: tr P grew by {grown:e}"
+            );
+        }
+        let ks = |i: usize| parts_of[i].iter().map(|p| (p.0, p.1)).collect::<Vec<_>>();
+        assert_eq!(ks(0), [(0, true), (1, false)], "fresh: every pair");
+        assert_eq!(ks(1), [(1, false)], "the dig: one raw pair, it mod pairs");
+        assert_eq!(ks(2), [(0, true), (1, false)], "hold i = 0: pairs 0, 1");
+        assert_eq!(
+            ks(3),
+            [(0, true), (1, false)],
+            "hold i = 1: pairs 2, 3 mod 2"
+        );
+        for (it, parts) in parts_of.iter().enumerate().skip(2) {
+            assert!(
+                parts.iter().all(|p| p.2 >= 3e-9),
+                "iteration {it}: {parts:?}"
+            );
+        }
+        assert!(parts_of[1][0].2 < 3e-9, "the dig's amplitude is its own");
     }
 
     #[test]

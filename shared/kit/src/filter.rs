@@ -88,6 +88,31 @@ impl Filter {
         }
     }
 
+    /// The filter's random actuator error σ_u [m] from now on (`params`
+    /// otherwise).
+    pub(crate) fn set_actuator_sigma(
+        &mut self,
+        params: &EkfParams,
+        sigma: f64,
+    ) -> Result<(), EkfError> {
+        let p = EkfParams {
+            actuator_sigma_m: sigma,
+            ..params.clone()
+        };
+        match self {
+            Filter::One(f) => f.set_params(p),
+            Filter::Two(f) => f.set_params(p),
+        }
+    }
+
+    /// The drift E|δx_j|² = `q[j]` [power] of each element's field(s).
+    pub(crate) fn add_drift(&mut self, q: &[f64]) -> Result<(), EkfError> {
+        match self {
+            Filter::One(f) => f.add_drift(q),
+            Filter::Two(f) => f.add_drift(q),
+        }
+    }
+
     /// Every element back to its prior.
     pub(crate) fn reset_all(&mut self) {
         match self {

@@ -438,6 +438,18 @@ pub(crate) fn check_finite(
     }
 }
 
+/// A drift's E|δx|² per element: finite and ≥ 0.
+pub(crate) fn check_drift(q: &[f64]) -> Result<(), EkfError> {
+    check_finite("drift", q.iter().copied())?;
+    match q.iter().position(|v| *v < 0.0) {
+        Some(index) => Err(EkfError::Param(ParamError::new(
+            "drift",
+            format!("E|δx|² of element {index} is {}: must be ≥ 0", q[index]),
+        ))),
+        None => Ok(()),
+    }
+}
+
 pub(crate) fn check_flags(flags: ReadingFlags) -> Result<(), EkfError> {
     if flags.saturated {
         return Err(EkfError::Flagged("saturated"));
@@ -650,6 +662,20 @@ impl EkfEstimator {
             p[(1, 1)] += d;
             p[(2, 2)] += db;
             self.cov[j] = p;
+        }
+        Ok(())
+    }
+
+    /// A drift of each element's field since the last prediction: `q[j]`
+    /// = E|δx|² [power], half on Re and half on Im ([`Self::predict_delta`]
+    /// with no mean change). Refused on a wrong length or a value that is
+    /// not finite and ≥ 0.
+    pub fn add_drift(&mut self, q: &[f64]) -> Result<(), EkfError> {
+        check_len("drift", q.len(), self.len())?;
+        check_drift(q)?;
+        for (p, &v) in self.cov.iter_mut().zip(q) {
+            p[(0, 0)] += v / 2.0;
+            p[(1, 1)] += v / 2.0;
         }
         Ok(())
     }

@@ -28,8 +28,8 @@
 //! changed by this module: with η = 0 the loops use it, bit for bit.
 
 use crate::ekf::{
-    EkfError, EkfParams, ReadingFlags, UpdateSummary, check_finite, check_flags, check_len,
-    check_prior, joseph_update,
+    EkfError, EkfParams, ReadingFlags, UpdateSummary, check_drift, check_finite, check_flags,
+    check_len, check_prior, joseph_update,
 };
 use crate::estimator::{Estimate, Quality};
 use efc_optics::C64;
@@ -294,6 +294,37 @@ impl PolEkf {
         self.mean[j] = self.prior[j].mean;
         self.cov[j] = self.prior[j].cov;
         self.resets += 1;
+    }
+
+    /// Replace the settings (the state, covariances and priors are kept),
+    /// as [`crate::ekf::EkfEstimator::set_params`]: refused (nothing
+    /// changes) if `params` fail validation or change `incoherent`.
+    pub fn set_params(&mut self, params: EkfParams) -> Result<(), EkfError> {
+        params.validate()?;
+        if params.incoherent != self.params.incoherent {
+            return Err(efc_optics::ParamError::new(
+                "incoherent",
+                "cannot change while the filter runs (its covariances' shape)",
+            )
+            .into());
+        }
+        self.params = params;
+        Ok(())
+    }
+
+    /// A drift of each element's fields since the last prediction:
+    /// `q[j]` = E|δx|² [power], half on Re and half on Im of x₊ and of x₋
+    /// alike (the two polarizations see the same aberrations). Refused on a
+    /// wrong length or a value that is not finite and ≥ 0.
+    pub fn add_drift(&mut self, q: &[f64]) -> Result<(), EkfError> {
+        check_len("drift", q.len(), self.len())?;
+        check_drift(q)?;
+        for (p, &v) in self.cov.iter_mut().zip(q) {
+            for i in 0..4 {
+                p[(i, i)] += v / 2.0;
+            }
+        }
+        Ok(())
     }
 
     /// Reset every element to its prior.

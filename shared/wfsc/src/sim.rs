@@ -208,8 +208,9 @@ pub struct ControlParams {
     /// two fields respond differently).
     #[serde(default)]
     pub opposite_polarization: f64,
-    /// The EKF hold's readings in maintenance (`[control.hold]`, `efcctl
-    /// simulate --maintain` only; [`maintain::HoldParams`]).
+    /// The EKF hold's readings in maintenance (`[control.hold]`: `efcctl
+    /// simulate --maintain`, and the daemons' EKF from its
+    /// `from_iteration`; [`maintain::HoldParams`]).
     #[serde(default)]
     pub hold: maintain::HoldParams,
 }
@@ -318,7 +319,7 @@ impl ControlParams {
             ));
         }
         self.hold
-            .validate(p.max_amplitude_nm)
+            .validate(p.max_amplitude_nm, p.pairs)
             .map_err(|e| e.prefixed("hold"))?;
         Ok(())
     }

@@ -317,6 +317,7 @@ fn pair_difference_hold_takes_its_pairs_only() {
             unprobed,
             min_amplitude_nm: Some(1.0),
             actuator_sigma_m: Some(0.0),
+            ..HoldParams::default()
         };
         let (gm, used, recs) = held(s, hold, probes)?;
         let lowest = recs[..40]

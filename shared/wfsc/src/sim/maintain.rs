@@ -84,6 +84,25 @@ pub struct HoldParams {
     /// starts; the in-process truth has none); default the dig's (1e-12).
     #[serde(default)]
     pub actuator_sigma_m: Option<f64>,
+    /// The daemons' EKF (`[estimator] kind = "ekf"`, which has no
+    /// separate maintenance phase): the iteration of a run from which it
+    /// takes the hold's plan and σ_u (default 0: the whole run; the
+    /// iterations before it are the dig, as `efcctl simulate --iterations`).
+    #[serde(default)]
+    pub from_iteration: u64,
+    /// The daemons' EKF with `pair_differences`: pair differences an
+    /// iteration once its filter has the field (1 to `probes.pairs`,
+    /// default 1; `efcctl simulate --maintain` takes `--hold-probes`).
+    #[serde(default)]
+    pub pairs: Option<usize>,
+    /// The daemons' EKF: the field drift it assumes, E|δx|² per second of
+    /// bench time [NI/s], added to its covariance with each control step
+    /// for the time since the one before (default 0: a static bench).
+    /// `efcctl simulate` prints the model's expectation per step of
+    /// `[plant.drift]` ("drift_var"), which over `[plant.drift]
+    /// step_period_s` gives this rate.
+    #[serde(default)]
+    pub drift_ni_per_s: Option<f64>,
 }
 
 fn yes() -> bool {
@@ -99,14 +118,17 @@ impl Default for HoldParams {
             unprobed: true,
             min_amplitude_nm: None,
             actuator_sigma_m: None,
+            from_iteration: 0,
+            pairs: None,
+            drift_ni_per_s: None,
         }
     }
 }
 
 impl HoldParams {
-    /// Check the values against the probes' `max_amplitude_nm` [nm] (each
-    /// error names its key under `[control.hold]`).
-    pub fn validate(&self, max_amplitude_nm: f64) -> Result<(), ParamError> {
+    /// Check the values against the probes' `max_amplitude_nm` [nm] and
+    /// `pairs` (each error names its key under `[control.hold]`).
+    pub fn validate(&self, max_amplitude_nm: f64, pairs: usize) -> Result<(), ParamError> {
         let needs = "applies to pair differences only: set pair_differences = true";
         if !self.pair_differences {
             if !self.unprobed {
@@ -115,6 +137,25 @@ impl HoldParams {
             if self.min_amplitude_nm.is_some() {
                 return Err(ParamError::new("min_amplitude_nm", needs));
             }
+            if self.pairs.is_some() {
+                return Err(ParamError::new("pairs", needs));
+            }
+        }
+        if let Some(n) = self.pairs
+            && !(1..=pairs).contains(&n)
+        {
+            return Err(ParamError::new(
+                "pairs",
+                format!("must be in 1..=probes.pairs = {pairs}, got {n}"),
+            ));
+        }
+        if let Some(v) = self.drift_ni_per_s
+            && !(v.is_finite() && v >= 0.0)
+        {
+            return Err(ParamError::new(
+                "drift_ni_per_s",
+                format!("must be finite and ≥ 0, got {v}"),
+            ));
         }
         if let Some(a) = self.min_amplitude_nm
             && !(a.is_finite() && a > 0.0 && a <= max_amplitude_nm)
