@@ -270,7 +270,6 @@ fn a_recorded_run_replayed_into_a_fresh_estimator_and_controller_gives_the_same_
 ///   offset). Below that the estimate measures the floor, not the field.
 #[test]
 fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
-    use efc_wfsc::sim::{EstimatorKind, Mode, SimSettings, Simulation};
     const BOUND: f64 = 0.5;
     const FLOOR: f64 = 2e-6;
     let cfg = efc_config::Config::load(&Path::new(DATA).join("config.toml")).unwrap();
@@ -297,17 +296,7 @@ fn the_recorded_estimates_match_the_plants_true_fibxel_field() {
             measured.entry(st.iteration).or_insert(st.ni_smf);
         }
     }
-    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
-    let settings = SimSettings {
-        mode: Mode::Fiber,
-        estimator: EstimatorKind::Pairwise,
-        iterations: 0,
-        control: cfg.control.clone(),
-        plant: cfg.plant.clone(),
-        seed: 1,
-        readout: efc_wfsc::sim::Readout::PerChannel,
-    };
-    let sim = Simulation::new(&cfg.optics, &band, &band, settings).unwrap();
+    let sim = plant_truth(&cfg);
     let p0 = sim.truth().channels()[0].p0;
     let (mut against_light, mut against_estimate) = (0, 0);
     for r in records.iter().filter(|r| r.topic == Estimate::ID) {

@@ -52,6 +52,8 @@ mod journal;
 mod json_output;
 #[path = "launcher.rs"]
 mod launcher;
+#[path = "measured_jacobian.rs"]
+mod measured_jacobian;
 #[path = "python_bindings.rs"]
 mod python_bindings;
 #[path = "python_package.rs"]

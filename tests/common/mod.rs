@@ -346,3 +346,21 @@ pub fn refused_at_up(tag: &str, edit: impl FnOnce(&mut toml::Table), needles: &[
         "{needles:?} not all in: {err}"
     );
 }
+
+/// The in-process simulation whose truth is efc-plant's for `cfg` (its
+/// `[plant]`, seed 1) at `[bands.mono]`: `truth_values` gives the plant's
+/// fibxel field at a DM command.
+pub fn plant_truth(cfg: &efc_config::Config) -> efc_wfsc::sim::Simulation {
+    use efc_wfsc::sim::{EstimatorKind, Mode, Readout, SimSettings, Simulation};
+    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let settings = SimSettings {
+        mode: Mode::Fiber,
+        estimator: EstimatorKind::Pairwise,
+        iterations: 0,
+        control: cfg.control.clone(),
+        plant: cfg.plant.clone(),
+        seed: 1,
+        readout: Readout::PerChannel,
+    };
+    Simulation::new(&cfg.optics, &band, &band, settings).unwrap()
+}

@@ -6,12 +6,8 @@
 use crate::InputError;
 use crate::bus::BusOpts;
 use crate::dmtools::with_default_config;
-use efc_bus::schema::ControlCommand;
-use efc_bus::topics::{ControlIn, ControlOut};
 use efc_runs::align_bus::{ScanParams, scan};
-use efc_sequencer::RunState;
 use std::path::PathBuf;
-use std::time::Duration;
 
 /// Arguments of `efcctl align`.
 #[derive(clap::Args, Debug)]
@@ -48,16 +44,7 @@ pub fn align(a: &AlignArgs) -> anyhow::Result<()> {
     let cfg = efc_config::Config::load(&path).map_err(|e| InputError(e.to_string()))?;
     let bus = opts.open(&format!("efcctl-align-{}", std::process::id()))?;
     // The scan's sines would mix with a run's probes.
-    let status = efc_runs::control::ask::<ControlIn, ControlOut>(
-        &bus,
-        ControlCommand::Status as u32,
-        Duration::from_secs(5),
-    )?;
-    match status.map(|r| RunState::from_u32(r.state)) {
-        Some(Some(RunState::Idle)) => {}
-        Some(s) => anyhow::bail!("the loop is not idle ({s:?}): stop the run first"),
-        None => anyhow::bail!(efc_runs::control::NO_ANSWER),
-    }
+    efc_runs::control::require_idle(&bus)?;
     let p = ScanParams {
         fiber: a.fiber,
         step: a.step,

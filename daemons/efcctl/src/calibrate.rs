@@ -1,8 +1,12 @@
 //! `efcctl calibrate`: the model Jacobian of the fibxel at the flat DM,
 //! written as a file the controller can load (`[control] jacobian_file`;
-//! [`efc_runs::calibration`]).
+//! [`efc_runs::calibration`]); with `--measured`, the fibxel's Jacobian
+//! measured on the instance's bench by pokes and pairwise probing, beside
+//! the model's ([`efc_runs::measured`]), the loop idle.
 
 use crate::InputError;
+use crate::bus::BusOpts;
+use efc_runs::measured::PokeParams;
 use std::path::PathBuf;
 
 /// Arguments of `efcctl calibrate`.
@@ -15,11 +19,36 @@ pub struct CalibrateArgs {
     /// `.npy` (complex128, rows × controlled actuators).
     #[arg(long)]
     out: PathBuf,
+    /// Measure the fibxel's Jacobian on the running instance's bench (each
+    /// controlled actuator poked ± `--poke-nm`, the field at each poke by
+    /// pairwise probing; the loop must be idle) instead of the model's.
+    #[arg(long)]
+    measured: bool,
+    /// Instance name (with `--measured`; default: the config's).
+    #[arg(long)]
+    instance: Option<String>,
+    /// iceoryx2 prefix (with `--measured`; default: the config's).
+    #[arg(long)]
+    prefix: Option<String>,
+    /// The fiber measured (with `--measured`; index in `[[optics.fibers]]`).
+    #[arg(long, default_value_t = 0)]
+    fiber: usize,
+    /// The poke's height [nm] (with `--measured`): larger pokes measure
+    /// with less noise (σ_G ∝ 1/δ) until the photodiode saturates.
+    #[arg(long, default_value_t = 5.0, value_parser = crate::flags::finite("nm"))]
+    poke_nm: f64,
+    /// Estimates of the unpoked field, whose scatter gives the noise
+    /// (with `--measured`).
+    #[arg(long, default_value_t = 4)]
+    repeats: usize,
 }
 
 /// Run `efcctl calibrate`.
 pub fn run(a: &CalibrateArgs) -> anyhow::Result<()> {
     let cfg = efc_config::Config::load(&a.config).map_err(|e| InputError(e.to_string()))?;
+    if a.measured {
+        return measured(a, &cfg);
+    }
     let file = efc_runs::calibration::jacobian(&cfg)?;
     efc_runs::calibration::write(&a.out, &file)?;
     let npy = a.out.with_extension("npy");
@@ -30,6 +59,61 @@ pub fn run(a: &CalibrateArgs) -> anyhow::Result<()> {
     println!(
         "wrote {}: the same as NumPy complex128, {rows}×{cols}",
         npy.display()
+    );
+    Ok(())
+}
+
+/// `efcctl calibrate --measured`: measures, prints the comparison with the
+/// model, writes the JSON and the `.npy` (1 × controlled, √NI / m).
+fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
+    let p = PokeParams {
+        fiber: a.fiber,
+        poke_m: a.poke_nm * 1e-9,
+        repeats: a.repeats,
+    };
+    p.validate()?;
+    let opts = BusOpts {
+        config: Some(a.config.clone()),
+        instance: a.instance.clone(),
+        prefix: a.prefix.clone(),
+        root: None,
+    };
+    let bus = opts.open(&format!("efcctl-calibrate-{}", std::process::id()))?;
+    // The pokes would mix with a run's probes.
+    efc_runs::control::require_idle(&bus)?;
+    let m = efc_runs::measured_bus::measure(&bus, cfg, &p, |i, n| {
+        if i % 20 == 0 || i == n {
+            eprintln!("calibrate: {i} of {n} actuators");
+        }
+    })?;
+    println!(
+        "fiber {}: {} actuators poked ±{} nm, probes {:.2} nm, {} DM states",
+        m.fiber,
+        m.actuators.len(),
+        a.poke_nm,
+        m.probe_m * 1e9,
+        m.dm_states
+    );
+    println!(
+        "measured against the model: |ΔG|/|G| = {:.4} (noise {:.4}); gains rms {:.4}, \
+         phases rms {:.2}° (actuators ≥ 10 % of the brightest)",
+        m.relative_difference,
+        m.noise_relative,
+        m.gain_rms,
+        m.phase_rms_rad.to_degrees()
+    );
+    let text = serde_json::to_string_pretty(&m)?;
+    std::fs::write(&a.out, text)
+        .map_err(|e| anyhow::anyhow!("writing {}: {e}", a.out.display()))?;
+    let npy = a.out.with_extension("npy");
+    let g = m.jacobian();
+    let bytes = efc_runs::calibration::npy_matrix(1, g.ncols(), g.iter().copied())?;
+    std::fs::write(&npy, bytes).map_err(|e| anyhow::anyhow!("writing {}: {e}", npy.display()))?;
+    println!(
+        "wrote {} and {} (NumPy complex128, 1×{}, √NI per m)",
+        a.out.display(),
+        npy.display(),
+        g.ncols()
     );
     Ok(())
 }

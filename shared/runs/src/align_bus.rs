@@ -39,27 +39,14 @@ pub struct ScanParams {
 /// would mix with the scan's sines).
 pub fn scan(bus: &Bus, cfg: &Config, p: &ScanParams) -> Result<Alignment, RunsError> {
     let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
-    let fibers = cfg.optics.fibers.len();
-    if p.fiber >= fibers {
-        return Err(RunsError::Input(format!(
-            "--fiber {}: the bench has {fibers} fiber(s)",
-            p.fiber
-        )));
-    }
-    if efc_hw::devices::is_spectrometer(&cfg.photodiode.backend) {
-        return Err(RunsError::Input(
-            "photodiode.backend: the scan reads a photodiode per fiber (\"sim\"), not a \
-             spectrometer"
-                .into(),
-        ));
-    }
+    check_reader(cfg, p.fiber)?;
     let band = cfg.band(BandKind::Mono).map_err(|e| input(&e))?;
     let model =
         LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))?;
     let pos = cfg.optics.fibers[p.fiber].position_lam0_d;
     let points = grid(pos, p.step, p.n);
     let predicted = model_couplings(&model, p.fiber, &points, p.height_m);
-    let mut reader = Reader::new(bus, cfg, p.fiber)?;
+    let mut reader = Reader::new(bus, cfg, p.fiber, "a smaller --nm")?;
     let (n, across) = (cfg.optics.dm.n_act, cfg.optics.dm.act_across_pupil);
     let result = (|| {
         let none = reader.at(bus, &vec![0.0; n * n])?;
@@ -88,8 +75,26 @@ pub fn scan(bus: &Bus, cfg: &Config, p: &ScanParams) -> Result<Alignment, RunsEr
     })
 }
 
-/// Reads fiber `fiber`'s SMF NI of DM states through the photodiode.
-struct Reader {
+/// Whether [`Reader`] can read fiber `fiber` of `cfg`'s bench: a fiber of
+/// it, behind a photodiode per fiber (not a spectrometer).
+pub(crate) fn check_reader(cfg: &Config, fiber: usize) -> Result<(), RunsError> {
+    let fibers = cfg.optics.fibers.len();
+    if fiber >= fibers {
+        return Err(RunsError::Input(format!(
+            "--fiber {fiber}: the bench has {fibers} fiber(s)"
+        )));
+    }
+    if efc_hw::devices::is_spectrometer(&cfg.photodiode.backend) {
+        return Err(RunsError::Input(
+            "photodiode.backend: reads a photodiode per fiber (\"sim\"), not a spectrometer".into(),
+        ));
+    }
+    Ok(())
+}
+
+/// Reads fiber `fiber`'s SMF NI of DM states through the photodiode
+/// (also [`crate::measured_bus`]'s).
+pub(crate) struct Reader {
     measure: efc_bus::MsgPublisher<Measure>,
     readings: efc_bus::MsgSubscriber<PdReading>,
     spectra: efc_bus::SliceSubscriber<PdSpectrum>,
@@ -98,10 +103,19 @@ struct Reader {
     fiber: usize,
     several: bool,
     seq: u64,
+    /// What to try when the photodiode saturates (the caller's flag).
+    hint: &'static str,
 }
 
 impl Reader {
-    fn new(bus: &Bus, cfg: &Config, fiber: usize) -> Result<Self, RunsError> {
+    /// A reader of fiber `fiber`; `hint` is what a saturated reading's
+    /// error suggests (e.g. "a smaller --nm").
+    pub(crate) fn new(
+        bus: &Bus,
+        cfg: &Config,
+        fiber: usize,
+        hint: &'static str,
+    ) -> Result<Self, RunsError> {
         let samples = cfg.photodiode.samples_per_reading as u32;
         Ok(Reader {
             measure: bus.msg_publisher::<Measure>()?,
@@ -116,12 +130,13 @@ impl Reader {
             several: cfg.optics.fibers.len() > 1,
             // Far from the supervisor's request numbers.
             seq: now_ns(),
+            hint,
         })
     }
 
     /// The fiber's SMF NI of the DM holding `heights` [m] on its user
     /// channel.
-    fn at(&mut self, bus: &Bus, heights: &[f64]) -> Result<f64, RunsError> {
+    pub(crate) fn at(&mut self, bus: &Bus, heights: &[f64]) -> Result<f64, RunsError> {
         let applied_seq = match send(bus, ChannelRole::User, heights)
             .map_err(|e| RunsError::Failed(e.to_string()))?
         {
@@ -164,8 +179,8 @@ impl Reader {
                 }
                 if r.saturated > 0 {
                     return Err(RunsError::Failed(format!(
-                        "photodiode saturated at a scan point ({} samples): a smaller --nm",
-                        r.saturated
+                        "photodiode saturated at a DM state ({} samples): {}",
+                        r.saturated, self.hint
                     )));
                 }
                 let mean = if self.several { spectrum } else { Some(r.mean) };

@@ -4,6 +4,7 @@
 
 use crate::RunsError;
 use efc_config::{BandKind, Config};
+use efc_optics::C64;
 use efc_wfsc::engine::LoopModel;
 use efc_wfsc::jacobian_file::JacobianFile;
 use efc_wfsc::sim::Mode;
@@ -37,7 +38,6 @@ pub fn write(path: &Path, file: &JacobianFile) -> Result<(), RunsError> {
 /// (rows, controlled actuators), C order [√power / m] — what
 /// `numpy.load` gives a Python user (the JSON keeps the provenance).
 pub fn npy(file: &JacobianFile) -> Result<Vec<u8>, RunsError> {
-    use npyz::WriterBuilder;
     let cols = file.controlled.len();
     let n = file.rows * cols;
     if file.re.len() != n || file.im.len() != n {
@@ -48,16 +48,32 @@ pub fn npy(file: &JacobianFile) -> Result<Vec<u8>, RunsError> {
             file.im.len()
         )));
     }
+    let values = file
+        .re
+        .iter()
+        .zip(&file.im)
+        .map(|(re, im)| C64::new(*re, *im));
+    npy_matrix(file.rows, cols, values)
+}
+
+/// The `rows` × `cols` complex matrix of `values` (row by row) as NumPy's
+/// `.npy` bytes: complex128, C order.
+pub fn npy_matrix(
+    rows: usize,
+    cols: usize,
+    values: impl Iterator<Item = C64>,
+) -> Result<Vec<u8>, RunsError> {
+    use npyz::WriterBuilder;
     let fail = |e: std::io::Error| RunsError::Failed(format!("encoding the .npy: {e}"));
     let mut buf = Vec::new();
     let mut w = npyz::WriteOptions::new()
         .default_dtype()
-        .shape(&[file.rows as u64, cols as u64])
+        .shape(&[rows as u64, cols as u64])
         .writer(&mut buf)
         .begin_nd()
         .map_err(fail)?;
-    for (re, im) in file.re.iter().zip(&file.im) {
-        w.push(&nalgebra::Complex::new(*re, *im)).map_err(fail)?;
+    for v in values {
+        w.push(&v).map_err(fail)?;
     }
     w.finish().map_err(fail)?;
     Ok(buf)

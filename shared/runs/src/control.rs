@@ -18,6 +18,21 @@ pub const NO_ANSWER: &str = "no answer from efc-supervisor (is the instance up? 
 /// How long [`control`] waits for the supervisor's answer.
 pub const CONTROL_TIMEOUT: Duration = Duration::from_secs(5);
 
+/// Whether the supervisor says the loop is idle: an error saying why not
+/// otherwise (a run going on, or no answer within [`CONTROL_TIMEOUT`]).
+/// For the bring-up tools that move the DM themselves (their patterns
+/// would mix with a run's probes).
+pub fn require_idle(bus: &Bus) -> Result<(), RunsError> {
+    let status = ask::<ControlIn, ControlOut>(bus, ControlCommand::Status as u32, CONTROL_TIMEOUT)?;
+    match status.map(|r| RunState::from_u32(r.state)) {
+        Some(Some(RunState::Idle)) => Ok(()),
+        Some(s) => Err(RunsError::Failed(format!(
+            "the loop is not idle ({s:?}): stop the run first"
+        ))),
+        None => Err(RunsError::Failed(NO_ANSWER.into())),
+    }
+}
+
 /// Sends request `command` on topic `I` and waits up to `timeout` for the
 /// answer to it on topic `O` (`None`: no answer in time).
 pub fn ask<I, O>(

@@ -37,6 +37,8 @@ pub mod control;
 pub mod cubes;
 pub mod fits_meta;
 pub mod maps;
+pub mod measured;
+pub mod measured_bus;
 pub mod model_products;
 pub mod model_run;
 pub mod observe;

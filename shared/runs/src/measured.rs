@@ -1,0 +1,331 @@
+//! `efcctl calibrate --measured`: a fibxel's Jacobian measured on the bench
+//! (issue 20), beside the model's.
+//!
+//! **How.** Each controlled actuator k is poked by ±δ (the DM's user
+//! channel), and at each poke the fibxel's field is estimated by pairwise
+//! probing ([`pairwise_field`]): the unprobed state and the model's probe
+//! pairs ±a s_j, a from the unpoked intensity by the loop's own schedule.
+//! The column is the central difference G_k = (x̂(+δe_k) − x̂(−δe_k)) / 2δ
+//! [√NI / m], whose error is O(δ²) (the even terms cancel).
+//!
+//! **What it rests on.** The estimates solve Re(x conj r_j) = (I₊ − I₋)/4 −
+//! Re(q_j conj r_j) with the *model's* probe responses at the poked state:
+//! r_j = (x_m(u + a s_j) − x_m(u − a s_j))/2 and q_j = (x_m(u + a s_j) +
+//! x_m(u − a s_j))/2 − x_m(u), of the model fibxel x_m (not its Jacobian
+//! at the flat DM: a poke of δ changes the response of the probes through
+//! actuator k by ≈ 4πδ/λ of its share, which would bias G_k by a few per
+//! cent). So the measured Jacobian is the bench's as seen through the
+//! model's probes: an error common to every probe (a DM gain, say) scales
+//! every column alike, while what differs from actuator to actuator (their
+//! gains, a misregistration, the fiber's position) is the bench's own.
+//!
+//! **Its noise.** The unpoked field is estimated `repeats` times; the
+//! scatter σ_x of those estimates [√NI] gives each column's σ_G = σ_x / (√2
+//! δ) (per complex entry, rms) — the noise of the measurement itself, not a
+//! model of the detector.
+
+use crate::RunsError;
+use efc_optics::C64;
+use efc_wfsc::engine::LoopModel;
+use nalgebra::{DMatrix, DVector};
+use serde::Serialize;
+
+/// What `efcctl calibrate --measured` measures.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PokeParams {
+    /// The fiber (index in `[[optics.fibers]]`).
+    pub fiber: usize,
+    /// The poke's height δ [m].
+    pub poke_m: f64,
+    /// Estimates of the unpoked field for the noise (≥ 2).
+    pub repeats: usize,
+}
+
+impl PokeParams {
+    /// Check the values (each error names its flag).
+    pub fn validate(&self) -> Result<(), RunsError> {
+        if !(self.poke_m.is_finite() && self.poke_m > 0.0 && self.poke_m <= 20e-9) {
+            return Err(RunsError::Input(format!(
+                "--poke-nm {}: must be in (0, 20] nm",
+                self.poke_m * 1e9
+            )));
+        }
+        if !(2..=100).contains(&self.repeats) {
+            return Err(RunsError::Input(format!(
+                "--repeats {}: must be 2 to 100",
+                self.repeats
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One field estimate's probing: the model's unit-peak probe shapes (all
+/// actuators) at amplitude `amplitude_m` [m].
+#[derive(Clone, Debug)]
+pub struct Probing {
+    /// The probe shapes s_j (1 m peak), one per pair.
+    pub shapes: Vec<DVector<f64>>,
+    /// The probes' amplitude a [m].
+    pub amplitude_m: f64,
+}
+
+impl Probing {
+    /// The DM states of one estimate at command `u` [m]: u, then u + a s_j
+    /// and u − a s_j for each pair j.
+    pub fn states(&self, u: &DVector<f64>) -> Vec<DVector<f64>> {
+        let mut s = vec![u.clone()];
+        for p in &self.shapes {
+            s.push(u + p * self.amplitude_m);
+            s.push(u - p * self.amplitude_m);
+        }
+        s
+    }
+}
+
+/// The model fibxel `fiber`'s field [√NI] at each of `states` [m].
+pub fn model_fields(model: &LoopModel, fiber: usize, states: &[DVector<f64>]) -> Vec<C64> {
+    let root = model.norm(0).sqrt();
+    states
+        .iter()
+        .map(|u| model.element_values(0, &model.bench().dm().surface(u))[fiber] / root)
+        .collect()
+}
+
+/// The pairwise estimate [√NI] of a fibxel's field from the readings
+/// `readings` [NI] of [`Probing::states`] (unprobed, then + and − of each
+/// pair), given the model's fields `model` [√NI] at the same states: the
+/// least-squares solution of Re(x conj r_j) = (I₊ − I₋)/4 − Re(q_j conj
+/// r_j) (see the module doc). None when the pairs do not span the field
+/// (their responses are parallel) or a reading is not finite.
+pub fn pairwise_field(readings: &[f64], model: &[C64]) -> Option<C64> {
+    let pairs = (readings.len().checked_sub(1)?) / 2;
+    if pairs == 0 || readings.len() != 1 + 2 * pairs || model.len() != readings.len() {
+        return None;
+    }
+    if readings.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    // Normal equations of the 2-unknown least squares.
+    let (mut a11, mut a12, mut a22, mut b1, mut b2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for j in 0..pairs {
+        let (plus, minus) = (model[1 + 2 * j], model[2 + 2 * j]);
+        let r = (plus - minus) * 0.5;
+        let q = (plus + minus) * 0.5 - model[0];
+        let z = (readings[1 + 2 * j] - readings[2 + 2 * j]) / 4.0 - (q * r.conj()).re;
+        a11 += r.re * r.re;
+        a12 += r.re * r.im;
+        a22 += r.im * r.im;
+        b1 += r.re * z;
+        b2 += r.im * z;
+    }
+    let det = a11 * a22 - a12 * a12;
+    if !(det.is_finite() && det > 1e-12 * (a11 + a22).powi(2)) {
+        return None;
+    }
+    Some(C64::new(
+        (a22 * b1 - a12 * b2) / det,
+        (a11 * b2 - a12 * b1) / det,
+    ))
+}
+
+/// The scatter of repeated estimates `x` [√NI]: sqrt(Σ |x_i − x̄|² / (n −
+/// 1)), the rms error of one complex estimate (0 for fewer than 2).
+pub fn scatter(x: &[C64]) -> f64 {
+    if x.len() < 2 {
+        return 0.0;
+    }
+    let mean = x.iter().sum::<C64>() / x.len() as f64;
+    let ss: f64 = x.iter().map(|v| (v - mean).norm_sqr()).sum();
+    (ss / (x.len() - 1) as f64).sqrt()
+}
+
+/// The measured Jacobian of one fibxel and its comparison with the model's
+/// (what `efcctl calibrate --measured` writes as JSON).
+#[derive(Clone, Debug, Serialize)]
+pub struct Measured {
+    /// The fiber.
+    pub fiber: usize,
+    /// The controlled actuators (indices into the DM's n × n), the
+    /// columns' order.
+    pub actuators: Vec<usize>,
+    /// The poke δ [m] and the probes' amplitude a [m].
+    pub poke_m: f64,
+    /// See `poke_m`.
+    pub probe_m: f64,
+    /// The measured columns [√NI / m]: [Re, Im] each.
+    pub measured: Vec<[f64; 2]>,
+    /// The model's Jacobian at the flat DM [√NI / m]: [Re, Im] each.
+    pub model: Vec<[f64; 2]>,
+    /// The unpoked field [√NI] (the mean of the repeats).
+    pub field: [f64; 2],
+    /// The scatter of one field estimate [√NI] and each column's noise
+    /// σ_G = σ_x / (√2 δ) [√NI / m] (rms per complex entry).
+    pub field_sd: f64,
+    /// See `field_sd`.
+    pub noise_sd: f64,
+    /// ‖G_measured − G_model‖ / ‖G_model‖, and the part of it the noise
+    /// explains: σ_G √m / ‖G_model‖.
+    pub relative_difference: f64,
+    /// See `relative_difference`.
+    pub noise_relative: f64,
+    /// Per actuator: |G_measured,k| / |G_model,k| and arg(G_measured,k /
+    /// G_model,k) [rad].
+    pub gain_ratio: Vec<f64>,
+    /// See `gain_ratio`.
+    pub phase_rad: Vec<f64>,
+    /// The rms of `gain_ratio` − 1 and of `phase_rad` [rad] over the
+    /// actuators whose model column is at least a tenth of the largest (the
+    /// dimmer ones are mostly noise).
+    pub gain_rms: f64,
+    /// See `gain_rms`.
+    pub phase_rms_rad: f64,
+    /// DM states measured.
+    pub dm_states: usize,
+}
+
+impl Measured {
+    /// The comparison of the measured columns `measured` with the model's
+    /// `model` [√NI / m] (actuators `actuators`), the unpoked field's
+    /// estimates `repeats` [√NI], poke `poke_m` and probe `probe_m` [m].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        fiber: usize,
+        actuators: Vec<usize>,
+        measured: &[C64],
+        model: &[C64],
+        repeats: &[C64],
+        poke_m: f64,
+        probe_m: f64,
+        dm_states: usize,
+    ) -> Measured {
+        let field_sd = scatter(repeats);
+        let noise_sd = field_sd / (std::f64::consts::SQRT_2 * poke_m);
+        let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>().sqrt();
+        let model_norm = norm(&mut model.iter().map(|g| g.norm()));
+        let diff = norm(&mut measured.iter().zip(model).map(|(m, g)| (m - g).norm()));
+        let ratio: Vec<C64> = measured.iter().zip(model).map(|(m, g)| m / g).collect();
+        let largest = model.iter().map(|g| g.norm()).fold(0.0, f64::max);
+        let bright: Vec<usize> = (0..model.len())
+            .filter(|&k| model[k].norm() >= 0.1 * largest)
+            .collect();
+        let rms = |f: &dyn Fn(usize) -> f64| {
+            (bright.iter().map(|&k| f(k).powi(2)).sum::<f64>() / bright.len().max(1) as f64).sqrt()
+        };
+        let field = repeats.iter().sum::<C64>() / repeats.len().max(1) as f64;
+        Measured {
+            fiber,
+            actuators,
+            poke_m,
+            probe_m,
+            measured: measured.iter().map(|g| [g.re, g.im]).collect(),
+            model: model.iter().map(|g| [g.re, g.im]).collect(),
+            field: [field.re, field.im],
+            field_sd,
+            noise_sd,
+            relative_difference: diff / model_norm,
+            noise_relative: noise_sd * (model.len() as f64).sqrt() / model_norm,
+            gain_rms: rms(&|k| ratio[k].norm() - 1.0),
+            phase_rms_rad: rms(&|k| ratio[k].arg()),
+            gain_ratio: ratio.iter().map(|r| r.norm()).collect(),
+            phase_rad: ratio.iter().map(|r| r.arg()).collect(),
+            dm_states,
+        }
+    }
+
+    /// The measured Jacobian as a 1 × m complex matrix [√NI / m].
+    pub fn jacobian(&self) -> DMatrix<C64> {
+        DMatrix::from_iterator(
+            1,
+            self.measured.len(),
+            self.measured.iter().map(|g| C64::new(g[0], g[1])),
+        )
+    }
+}
+
+/// The model's Jacobian row of fibxel `fiber` at the flat DM [√NI / m],
+/// over the controlled actuators.
+pub fn model_row(model: &LoopModel, fiber: usize) -> Result<Vec<C64>, RunsError> {
+    let n = model.bench().dm().n_actuators();
+    let lin = model
+        .linearize(&DVector::zeros(n))
+        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
+    let root = model.norm(0).sqrt();
+    Ok(lin.blocks[0].row(fiber).iter().map(|g| g / root).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A field read through exactly quadratic probes: the estimate is the
+    /// field to rounding, whatever the even part q of the responses.
+    #[test]
+    fn pairwise_field_inverts_noiseless_readings_with_an_even_part() {
+        let x = C64::new(3e-3, -1.2e-3);
+        let r = [C64::new(2e-3, 1e-3), C64::new(-5e-4, 2.5e-3)];
+        let q = [C64::new(1e-4, -2e-4), C64::new(-3e-4, 5e-5)];
+        let x_m0 = C64::new(7e-3, 4e-3);
+        // The model's fields at the states: x_m(u) and x_m(u ± a s_j) =
+        // x_m(u) + q_j ± r_j; the bench's readings |x + q_j ± r_j|².
+        let mut model = vec![x_m0];
+        let mut readings = vec![x.norm_sqr()];
+        for j in 0..2 {
+            for s in [1.0, -1.0] {
+                model.push(x_m0 + q[j] + r[j] * s);
+                readings.push((x + q[j] + r[j] * s).norm_sqr());
+            }
+        }
+        let est = pairwise_field(&readings, &model).unwrap();
+        assert!((est - x).norm() < 1e-12 * x.norm(), "{est} against {x}");
+        // Parallel responses do not span the field.
+        let mut flat = model.clone();
+        flat[3] = x_m0 + q[1] + r[0];
+        flat[4] = x_m0 + q[1] - r[0];
+        assert!(pairwise_field(&readings, &flat).is_none());
+        assert!(pairwise_field(&readings[..4], &model[..4]).is_none());
+        let mut bad = readings.clone();
+        bad[2] = f64::NAN;
+        assert!(pairwise_field(&bad, &model).is_none());
+    }
+
+    /// The scatter of n estimates is the sample rms about their mean.
+    #[test]
+    fn scatter_is_the_sample_rms() {
+        let x = [C64::new(1.0, 0.0), C64::new(-1.0, 0.0), C64::new(0.0, 2.0)];
+        // Mean (0, 2/3); Σ|x − x̄|² = 2 · (1 + 4/9) + 16/9 = 42/9.
+        assert!((scatter(&x) - (42.0f64 / 9.0 / 2.0).sqrt()).abs() < 1e-15);
+        assert_eq!(scatter(&x[..1]), 0.0);
+    }
+
+    /// Measured columns 5 % larger than the model's on every actuator: a
+    /// gain ratio of 1.05, no phase, a relative difference of 0.05.
+    #[test]
+    fn the_comparison_states_gain_phase_and_difference() {
+        let model: Vec<C64> = (0..6).map(|k| C64::new(1.0 + k as f64, -0.5)).collect();
+        let measured: Vec<C64> = model.iter().map(|g| g * 1.05).collect();
+        let repeats = [C64::new(1e-3, 0.0), C64::new(1.2e-3, 0.0)];
+        let m = Measured::new(
+            0,
+            (0..6).collect(),
+            &measured,
+            &model,
+            &repeats,
+            2e-9,
+            1e-9,
+            10,
+        );
+        assert!((m.relative_difference - 0.05).abs() < 1e-12);
+        assert!((m.gain_rms - 0.05).abs() < 1e-12);
+        assert!(m.phase_rms_rad < 1e-12);
+        // Two estimates 2e-4 apart: deviations ±1e-4, sd = √(2e-8 / 1).
+        assert!(
+            (m.field_sd - 2e-8f64.sqrt()).abs() < 1e-18,
+            "{}",
+            m.field_sd
+        );
+        let sigma_g = 2e-8f64.sqrt() / (std::f64::consts::SQRT_2 * 2e-9);
+        assert!((m.noise_sd - sigma_g).abs() < 1e-9 * sigma_g);
+        assert_eq!(m.jacobian().ncols(), 6);
+    }
+}

@@ -1,0 +1,128 @@
+//! `efcctl calibrate --measured` on the simulated bench: the fibxel's
+//! Jacobian measured through the instance's DM writer and photodiode is the
+//! *bench's* (the plant's truth, computed here by central differences of
+//! its fibxel field), not the model's, which the truth's 5 % actuator gain
+//! errors, Lyot shift and fiber offset make differ.
+
+use crate::common::*;
+use efc_optics::C64;
+use nalgebra::DVector;
+
+/// The shipped HCST-T at N = 64 without the lab's limits (vortex leakage,
+/// the other polarization: light the fibxel's field does not carry), its
+/// model errors kept; ±5 nm pokes (the default), 4 repeats. Measured
+/// (2-core VM): the measured Jacobian is 1.7–1.9 % from the truth's, its own
+/// noise estimate 1.3–1.8 %; the model's is 5.3 % from it.
+#[test]
+fn the_measured_jacobian_is_the_benchs_not_the_models() {
+    let tb = TestBus::new("measj");
+    let cfg_path = n64_config(&tb, |t| {
+        let plant = t["plant"].as_table_mut().unwrap();
+        plant.insert("vortex_leakage".into(), 0.0.into());
+        plant.insert("opposite_polarization".into(), 0.0.into());
+    });
+    let out = std::env::temp_dir().join(format!("{}-measj.json", tb.params.prefix));
+    let npy = out.with_extension("npy");
+    let mut args = vec!["--config".to_string(), cfg_path.display().to_string()];
+    args.extend(tb.args());
+    let _clean = Cleanup {
+        args: args.clone(),
+        files: vec![cfg_path.clone(), out.clone(), npy.clone()],
+        stopped: vec![],
+    };
+    let up = efcctl_output("up", &args, &[]);
+    assert!(
+        up.status.success(),
+        "{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    // A poke out of range is refused before anything moves (exit 2).
+    let bad = efcctl_output(
+        "calibrate",
+        &args,
+        &[
+            "--measured",
+            "--poke-nm",
+            "30",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--poke-nm 30"));
+    assert!(!out.exists());
+    let run = efcctl_output(
+        "calibrate",
+        &args,
+        &["--measured", "--out", out.to_str().unwrap()],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let cols = |key: &str| -> Vec<C64> {
+        m[key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| C64::new(v[0].as_f64().unwrap(), v[1].as_f64().unwrap()))
+            .collect()
+    };
+    let (measured, model) = (cols("measured"), cols("model"));
+    let actuators: Vec<usize> = (m["actuators"].as_array().unwrap().iter())
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    // The truth's Jacobian: central differences (±0.1 nm) of the plant's
+    // fibxel field (efc-plant's seed 1), in √NI of the truth's P0.
+    let cfg = efc_config::Config::load(&cfg_path).unwrap();
+    let sim = plant_truth(&cfg);
+    let root = sim.truth().channels()[0].p0.sqrt();
+    let n = cfg.optics.dm.n_act * cfg.optics.dm.n_act;
+    let h = 1e-10;
+    let truth: Vec<C64> = actuators
+        .iter()
+        .map(|&k| {
+            let at = |s: f64| {
+                let mut u = DVector::zeros(n);
+                u[k] = s * h;
+                sim.truth_values(0, &u)[0] / root
+            };
+            (at(1.0) - at(-1.0)) / (2.0 * h)
+        })
+        .collect();
+    let rel = |a: &[C64]| {
+        let d: f64 = a.iter().zip(&truth).map(|(x, t)| (x - t).norm_sqr()).sum();
+        let t: f64 = truth.iter().map(|t| t.norm_sqr()).sum();
+        (d / t).sqrt()
+    };
+    let (of_measured, of_model) = (rel(&measured), rel(&model));
+    let noise = m["noise_relative"].as_f64().unwrap();
+    println!(
+        "|G − G_truth| / |G_truth|: measured {of_measured:.4}, model {of_model:.4}; noise {noise:.4}"
+    );
+    assert!(
+        of_model > 0.03,
+        "the model must differ from the bench here: {of_model}"
+    );
+    assert!(
+        of_measured < 0.5 * of_model,
+        "measured {of_measured} against the model's {of_model}"
+    );
+    // What is left is the noise (measured ≈ its own noise estimate) and a
+    // bias of the model's probes below 1 %.
+    assert!(noise > 0.0, "noise {noise}");
+    assert!(
+        of_measured < (noise.powi(2) + 0.01f64.powi(2)).sqrt() * 1.5,
+        "measured {of_measured}, noise {noise}"
+    );
+    // The .npy beside it: 1 × the controlled actuators, complex128.
+    let bytes = std::fs::read(&npy).unwrap();
+    assert!(bytes.starts_with(b"\x93NUMPY"), "not a .npy");
+    let header = String::from_utf8_lossy(&bytes[..128]);
+    assert!(
+        header.contains("'<c16'") && header.contains(&format!("(1, {},", actuators.len())),
+        "{header}"
+    );
+}
