@@ -27,7 +27,14 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
     args.extend(tb.args());
     let _clean = Cleanup {
         args: args.clone(),
-        files: vec![cfg_path.clone(), out.clone(), npy.clone()],
+        files: ["json", "npy", "-gain.png", "-phase.png", "-jacobian.json"]
+            .iter()
+            .map(|e| match e.strip_prefix('-') {
+                Some(tail) => out.with_file_name(format!("{}-measj-{tail}", tb.params.prefix)),
+                None => out.with_extension(e),
+            })
+            .chain([cfg_path.clone()])
+            .collect(),
         stopped: vec![],
     };
     let up = efcctl_output("up", &args, &[]);
@@ -116,6 +123,47 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
     assert!(
         of_measured < (noise.powi(2) + 0.01f64.powi(2)).sqrt() * 1.5,
         "measured {of_measured}, noise {noise}"
+    );
+    // One EFC step of the model converges on this bench (its errors are
+    // a few per cent): measured 0.03 of the field left.
+    let residual = m["efc_residual"].as_f64().unwrap();
+    assert!(residual > 0.0 && residual < 0.2, "efc_residual {residual}");
+    for map in ["gain", "phase"] {
+        let png =
+            std::fs::read(out.with_file_name(format!("{}-measj-{map}.png", tb.params.prefix)))
+                .unwrap();
+        assert!(png.starts_with(b"\x89PNG"), "{map} map");
+    }
+    // The measured Jacobian as the controller's file: its first step digs
+    // deeper than the model's (measured: 2.5e-8 against 1.3e-7 of 4.7e-4),
+    // the bench's gain errors being in it.
+    let down = efcctl_output("down", &args, &[]);
+    assert!(down.status.success());
+    let file = out.with_file_name(format!("{}-measj-jacobian.json", tb.params.prefix));
+    let first_step = |jacobian: Option<&std::path::Path>, name: &str| {
+        let mut t: toml::Table =
+            toml::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
+        if let Some(j) = jacobian {
+            t["control"]
+                .as_table_mut()
+                .unwrap()
+                .insert("jacobian_file".into(), j.display().to_string().into());
+        }
+        let c = std::env::temp_dir().join(format!("{}-{name}.toml", tb.params.prefix));
+        std::fs::write(&c, toml::to_string(&t).unwrap()).unwrap();
+        let (dir, _clean) = demo_of(&tb, c, name, 1, &[]);
+        let (head, rows) = iterations_csv(&dir);
+        let col = head.iter().position(|h| h == "smf_ni").unwrap();
+        rows[1][col]
+    };
+    let with_model = first_step(None, "measj-model");
+    let with_measured = first_step(Some(&file), "measj-bench");
+    println!(
+        "first step: {with_model:e} with the model's Jacobian, {with_measured:e} with the measured"
+    );
+    assert!(
+        with_measured < 0.5 * with_model,
+        "measured {with_measured:e}, model {with_model:e}"
     );
     // The .npy beside it: 1 × the controlled actuators, complex128.
     let bytes = std::fs::read(&npy).unwrap();

@@ -102,9 +102,35 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         m.gain_rms,
         m.phase_rms_rad.to_degrees()
     );
+    let verdict = if m.efc_residual < 1.0 {
+        "EFC with the model converges on this bench"
+    } else {
+        "EFC with the model does NOT converge on this bench: control with the measured Jacobian"
+    };
+    println!(
+        "one EFC step of the model leaves {:.3} of the field on the bench ({:.3} on the model \
+         itself): {verdict}",
+        m.efc_residual, m.efc_residual_model
+    );
     let text = serde_json::to_string_pretty(&m)?;
     std::fs::write(&a.out, text)
         .map_err(|e| anyhow::anyhow!("writing {}: {e}", a.out.display()))?;
+    let stem = a.out.with_extension("");
+    let (gain, phase) = m.maps(cfg.optics.dm.n_act);
+    for (map, name, unit) in [(&gain, "gain", "ratio - 1"), (&phase, "phase", "deg")] {
+        let path = PathBuf::from(format!("{}-{name}.png", stem.display()));
+        efc_runs::measured::map_png(&path, map, unit)?;
+        println!("wrote {}", path.display());
+    }
+    if cfg.optics.fibers.len() == 1 {
+        let file = efc_runs::measured_bus::jacobian_file(cfg, &m)?;
+        let path = PathBuf::from(format!("{}-jacobian.json", stem.display()));
+        efc_runs::calibration::write(&path, &file)?;
+        println!(
+            "wrote {}: the measured Jacobian as `[control] jacobian_file`",
+            path.display()
+        );
+    }
     let npy = a.out.with_extension("npy");
     let g = m.jacobian();
     let bytes = efc_runs::calibration::npy_matrix(1, g.ncols(), g.iter().copied())?;

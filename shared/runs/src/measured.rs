@@ -182,6 +182,14 @@ pub struct Measured {
     pub phase_rms_rad: f64,
     /// DM states measured.
     pub dm_states: usize,
+    /// Whether EFC with the model's Jacobian can null this bench: the
+    /// worst fraction of the fibxel's field that one step of the model's
+    /// EFC (the loop's first log10reg and gain) leaves on the measured
+    /// bench ([`efc_residual`]), and on the model itself (what the
+    /// regularisation and gain leave anyway). Below 1 the loop converges.
+    pub efc_residual: f64,
+    /// See `efc_residual`.
+    pub efc_residual_model: f64,
 }
 
 impl Measured {
@@ -230,7 +238,36 @@ impl Measured {
             gain_ratio: ratio.iter().map(|r| r.norm()).collect(),
             phase_rad: ratio.iter().map(|r| r.arg()).collect(),
             dm_states,
+            efc_residual: f64::NAN,
+            efc_residual_model: f64::NAN,
         }
+    }
+
+    /// Sets [`Self::efc_residual`] and [`Self::efc_residual_model`] for
+    /// the loop's `log10reg` and `gain`.
+    pub fn with_efc(mut self, log10reg: f64, gain: f64) -> Result<Measured, RunsError> {
+        let (measured, model) = (self.columns(&self.measured), self.columns(&self.model));
+        self.efc_residual = efc_residual(&measured, &model, log10reg, gain)?;
+        self.efc_residual_model = efc_residual(&model, &model, log10reg, gain)?;
+        Ok(self)
+    }
+
+    fn columns(&self, v: &[[f64; 2]]) -> Vec<C64> {
+        v.iter().map(|g| C64::new(g[0], g[1])).collect()
+    }
+
+    /// Maps on the DM's `n` × `n` actuators (row-major, as the command):
+    /// the measured gain ratio − 1 and the phase [deg] of each controlled
+    /// actuator, 0 elsewhere.
+    pub fn maps(&self, n: usize) -> (DMatrix<f64>, DMatrix<f64>) {
+        let (mut gain, mut phase) = (DMatrix::zeros(n, n), DMatrix::zeros(n, n));
+        for (i, &k) in self.actuators.iter().enumerate() {
+            if k < n * n {
+                gain[(k / n, k % n)] = self.gain_ratio[i] - 1.0;
+                phase[(k / n, k % n)] = self.phase_rad[i].to_degrees();
+            }
+        }
+        (gain, phase)
     }
 
     /// The measured Jacobian as a 1 × m complex matrix [√NI / m].
@@ -241,6 +278,64 @@ impl Measured {
             self.measured.iter().map(|g| C64::new(g[0], g[1])),
         )
     }
+}
+
+/// The worst fraction of a fibxel's field that one EFC step computed with
+/// the Jacobian `model` leaves on a bench whose Jacobian is `bench` (both
+/// 1 × m [√NI / m]): the step Δu = efc-wfsc's `EfcSolver::step` of the field
+/// x at `log10reg` and `gain`, the field after it x + bench · Δu; over
+/// every x (the map is real-linear on (Re x, Im x)), the largest singular
+/// value of that 2 × 2 map. 1 − gain when the two are equal and the
+/// regularisation is weak; below 1 the loop converges.
+pub fn efc_residual(
+    bench: &[C64],
+    model: &[C64],
+    log10reg: f64,
+    gain: f64,
+) -> Result<f64, RunsError> {
+    let g = DMatrix::from_row_slice(1, model.len(), model);
+    let mut solver = efc_wfsc::efc::EfcSolver::new(&g)
+        .map_err(|e| RunsError::Failed(format!("the EFC step of the model: {e}")))?;
+    let mut m = nalgebra::Matrix2::zeros();
+    for (c, x) in [C64::new(1.0, 0.0), C64::new(0.0, 1.0)]
+        .into_iter()
+        .enumerate()
+    {
+        let du = solver
+            .step(&[x], log10reg, gain)
+            .map_err(|e| RunsError::Failed(format!("the EFC step of the model: {e}")))?;
+        let after = x + bench
+            .iter()
+            .zip(du.iter())
+            .map(|(g, u)| g * *u)
+            .sum::<C64>();
+        m[(0, c)] = after.re;
+        m[(1, c)] = after.im;
+    }
+    Ok(m.singular_values().max())
+}
+
+/// A map of the DM's actuators (`maps`) as a PNG at `path`: a diverging
+/// colour scale symmetric about 0, the colorbar labelled `unit`, the axes
+/// in actuator indices.
+pub fn map_png(path: &std::path::Path, map: &DMatrix<f64>, unit: &str) -> Result<(), RunsError> {
+    use efc_io::figure::{FigureSpec, write_figure};
+    use efc_io::render::{Colormap, Scale};
+    let spec = FigureSpec {
+        scale: Scale::SymmetricLinear {
+            max_abs: map.amax().max(1e-12),
+        },
+        cmap: Colormap::Diverging,
+        markers: &[],
+        upscale: 24,
+        axes: Some(efc_io::figure::ImageAxes {
+            origin: [0.0, 0.0],
+            step: 1.0,
+            unit: "actuator".into(),
+        }),
+        bar_label: unit,
+    };
+    Ok(write_figure(path, &crate::maps::to_image(map), &spec)?)
 }
 
 /// The model's Jacobian row of fibxel `fiber` at the flat DM [√NI / m],
@@ -296,6 +391,28 @@ mod tests {
         // Mean (0, 2/3); Σ|x − x̄|² = 2 · (1 + 4/9) + 16/9 = 42/9.
         assert!((scatter(&x) - (42.0f64 / 9.0 / 2.0).sqrt()).abs() < 1e-15);
         assert_eq!(scatter(&x[..1]), 0.0);
+    }
+
+    /// One EFC step with the model's own Jacobian leaves 1 − gain of the
+    /// field (weak regularisation); on a bench 10 % stronger, 1 − 1.1 ·
+    /// gain; on one 90° off, the step turns the field instead of nulling
+    /// it: |1 − i · gain| = √2 at gain 1.
+    #[test]
+    fn the_efc_residual_is_one_minus_the_gain_times_the_bench_over_the_model() {
+        let g: Vec<C64> = (0..8)
+            .map(|k| C64::new(1.0 + 0.3 * k as f64, 0.5 - 0.2 * k as f64))
+            .collect();
+        let r = |bench: &[C64], gain| efc_residual(bench, &g, -8.0, gain).unwrap();
+        assert!((r(&g, 1.0)).abs() < 1e-6, "{}", r(&g, 1.0));
+        assert!((r(&g, 0.5) - 0.5).abs() < 1e-6);
+        let strong: Vec<C64> = g.iter().map(|v| v * 1.1).collect();
+        assert!((r(&strong, 1.0) - 0.1).abs() < 1e-6, "{}", r(&strong, 1.0));
+        let turned: Vec<C64> = g.iter().map(|v| v * C64::new(0.0, 1.0)).collect();
+        assert!(
+            (r(&turned, 1.0) - 2f64.sqrt()).abs() < 1e-6,
+            "{}",
+            r(&turned, 1.0)
+        );
     }
 
     /// Measured columns 5 % larger than the model's on every actuator: a

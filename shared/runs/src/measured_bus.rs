@@ -13,6 +13,7 @@ use efc_config::{BandKind, Config};
 use efc_hw::dm_client::send;
 use efc_optics::C64;
 use efc_wfsc::engine::LoopModel;
+use efc_wfsc::jacobian_file::JacobianFile;
 use efc_wfsc::sim::Mode;
 use nalgebra::DVector;
 
@@ -84,7 +85,38 @@ pub fn measure(
     let zeroed = send(bus, ChannelRole::User, zero.as_slice());
     let (columns, repeats, probe_m, states) = result?;
     zeroed.map_err(|e| RunsError::Failed(format!("zeroing the user channel: {e}")))?;
-    Ok(Measured::new(
+    let log10reg = cfg.control.log10reg.first().copied().unwrap_or(-3.0);
+    Measured::new(
         p.fiber, controlled, &columns, &g_model, &repeats, p.poke_m, probe_m, states,
-    ))
+    )
+    .with_efc(log10reg, cfg.control.gain)
+}
+
+/// The measured Jacobian `m` as the controller's `[control]
+/// jacobian_file` for `cfg`'s bench (the model's power units, its
+/// provenance): the loop then controls with the bench's Jacobian. Only a
+/// bench of one fiber at one wavelength, whose whole Jacobian is the one
+/// row measured.
+pub fn jacobian_file(cfg: &Config, m: &Measured) -> Result<JacobianFile, RunsError> {
+    let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
+    let band = cfg.band(BandKind::Mono).map_err(|e| input(&e))?;
+    let model =
+        LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))?;
+    if cfg.optics.fibers.len() != 1 || model.bench().channels().len() != 1 {
+        return Err(RunsError::Input(
+            "a Jacobian file of the measured row needs one fiber and one wavelength \
+             ([[optics.fibers]], [bands.mono])"
+                .into(),
+        ));
+    }
+    if model.controlled() != m.actuators.as_slice() {
+        return Err(RunsError::Input(
+            "the measurement's actuators are not the configuration's controlled ones".into(),
+        ));
+    }
+    let root = model.norm(0).sqrt();
+    let g = m.jacobian().map(|v| v * root);
+    let optics =
+        serde_json::to_string(&cfg.optics).map_err(|e| RunsError::Failed(e.to_string()))?;
+    Ok(JacobianFile::new(&model, &g, &cfg.bench.name, &optics))
 }
