@@ -23,26 +23,14 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
     });
     let out = std::env::temp_dir().join(format!("{}-measj.json", tb.params.prefix));
     let npy = out.with_extension("npy");
-    let mut args = vec!["--config".to_string(), cfg_path.display().to_string()];
-    args.extend(tb.args());
-    let _clean = Cleanup {
-        args: args.clone(),
-        files: ["json", "npy", "-gain.png", "-phase.png", "-jacobian.json"]
-            .iter()
-            .map(|e| match e.strip_prefix('-') {
-                Some(tail) => out.with_file_name(format!("{}-measj-{tail}", tb.params.prefix)),
-                None => out.with_extension(e),
-            })
-            .chain([cfg_path.clone()])
-            .collect(),
-        stopped: vec![],
-    };
-    let up = efcctl_output("up", &args, &[]);
-    assert!(
-        up.status.success(),
-        "{}",
-        String::from_utf8_lossy(&up.stderr)
-    );
+    let products = ["json", "npy", "-gain.png", "-phase.png", "-jacobian.json"]
+        .iter()
+        .map(|e| match e.strip_prefix('-') {
+            Some(tail) => out.with_file_name(format!("{}-measj-{tail}", tb.params.prefix)),
+            None => out.with_extension(e),
+        })
+        .collect();
+    let (args, _clean) = up_instance(&tb, &cfg_path, products);
     // A poke out of range is refused before anything moves (exit 2).
     let bad = efcctl_output(
         "calibrate",

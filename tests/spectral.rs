@@ -5,8 +5,8 @@
 //! carries the spectra (`photodiode/spectrum`).
 
 use crate::common::{
-    Cleanup, TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up,
-    short_demo_with,
+    TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up,
+    short_demo_with, up_instance,
 };
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
 use efc_bus::topics::PdSpectrum;
@@ -76,19 +76,7 @@ fn a_filter_that_does_not_reach_its_band_times_the_reading_out() {
         pd.insert("filter_timeout_ms".into(), toml::Value::Float(30.0));
     });
     let out = std::env::temp_dir().join(format!("{}-stuck", tb.params.prefix));
-    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
-    args.extend(tb.args());
-    let _clean = Cleanup {
-        args: args.clone(),
-        files: vec![out.clone(), cfg.clone()],
-        stopped: vec![],
-    };
-    let up = efcctl_output("up", &args, &[]);
-    assert!(
-        up.status.success(),
-        "{}",
-        String::from_utf8_lossy(&up.stderr)
-    );
+    let (args, _clean) = up_instance(&tb, &cfg, vec![out.clone()]);
     let run = efcctl_output(
         "run",
         &args,
@@ -294,4 +282,50 @@ fn a_spectrometer_without_broadband_light_is_refused_naming_the_key() {
         },
         &["bands.light", "light = \"broad\""],
     );
+}
+
+/// `efcctl status` behind the spectrometer: the loop's latest status with
+/// each channel's SMF NI (`loop/spectrum` of that status) — in the JSON
+/// (`bus.loop.channels`: wavelength, fiber, NI) equal to the last row of
+/// `iterations.csv`, and in the text.
+#[test]
+fn status_shows_each_channels_ni_of_the_latest_iteration() {
+    let tb = TestBus::new("specst");
+    let cfg = n64_config(&tb, |t| set_broad(t, "sim-spectrometer"));
+    let out = std::env::temp_dir().join(format!("{}-specst", tb.params.prefix));
+    let (args, _clean) = up_instance(&tb, &cfg, vec![out.clone()]);
+    let run = efcctl_output(
+        "run",
+        &args,
+        &["--iterations", "2", "--out", out.to_str().unwrap()],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let st = efcctl_output("status", &args, &["--json"]);
+    let j: serde_json::Value = serde_json::from_slice(&st.stdout).unwrap();
+    let lp = &j["bus"]["loop"];
+    assert_eq!(lp["iteration"], 2, "{j}");
+    let channels = lp["channels"].as_array().unwrap();
+    assert_eq!(channels.len(), 5, "{lp}");
+    let (head, rows) = csv(&out);
+    let last = rows.last().unwrap();
+    for c in channels {
+        let name = format!("smf_ni_{:.1}nm", c["wavelength_nm"].as_f64().unwrap());
+        let col = head
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("{name}"));
+        assert_eq!(c["fiber"], 0);
+        assert_eq!(
+            c["smf_ni"].as_f64().unwrap().to_bits(),
+            last[col].to_bits(),
+            "{name}"
+        );
+    }
+    let text = efcctl_output("status", &args, &[]);
+    let text = String::from_utf8_lossy(&text.stdout);
+    assert!(text.contains("(channels: 600.0 nm fiber 0: "), "{text}");
 }

@@ -364,3 +364,28 @@ pub fn plant_truth(cfg: &efc_config::Config) -> efc_wfsc::sim::Simulation {
     };
     Simulation::new(&cfg.optics, &band, &band, settings).unwrap()
 }
+
+/// `efcctl up` of `tb`'s instance on configuration `cfg` (asserted to
+/// succeed): the instance's arguments (`--config`, `--instance`,
+/// `--prefix`) and what takes it down and removes `files` and `cfg`
+/// however the test ends.
+pub fn up_instance(
+    tb: &TestBus,
+    cfg: &std::path::Path,
+    files: Vec<std::path::PathBuf>,
+) -> (Vec<String>, Cleanup) {
+    let mut args = vec!["--config".to_string(), cfg.display().to_string()];
+    args.extend(tb.args());
+    let clean = Cleanup {
+        args: args.clone(),
+        files: files.into_iter().chain([cfg.to_path_buf()]).collect(),
+        stopped: vec![],
+    };
+    let up = efcctl_output("up", &args, &[]);
+    assert!(
+        up.status.success(),
+        "{}",
+        String::from_utf8_lossy(&up.stderr)
+    );
+    (args, clean)
+}

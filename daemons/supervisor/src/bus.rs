@@ -214,8 +214,10 @@ impl BusIo {
 
     /// Reads the health monitor into `seq`.
     fn health(&mut self, seq: &mut Sequencer) -> anyhow::Result<()> {
-        // A late `efcctl status` gets the latest loop status (history 1).
+        // A late `efcctl status` gets the latest loop status and its
+        // channels (history 1).
         self.status.update_connections()?;
+        self.loop_spectrum.update_connections()?;
         let report = self.monitor.poll()?;
         self.feed(seq, Event::Health(report))
     }

@@ -8,7 +8,7 @@ use crate::LaunchError;
 use crate::instance::{FixedConfig, fixed_config};
 use crate::state::{self, Record, launcher_gone, orphans, running_launcher};
 use crate::status_table::{Row, rows, table};
-use efc_bus::topics::Status;
+use efc_bus::topics::{LoopSpectrum, Status};
 use efc_bus::{Bus, BusParams, Monitor, Sizing};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -112,10 +112,45 @@ pub struct BusView {
     pub daemons: Option<Vec<Row>>,
     /// The loop's latest status: iteration, SMF normalized intensity.
     pub loop_status: Option<(u64, f64)>,
+    /// Behind several channels (a spectrometer, several fibers), each
+    /// channel's SMF NI of that status's iteration (`loop/spectrum`):
+    /// centre wavelength [m], fiber, NI; empty otherwise.
+    pub channels: Vec<ChannelNi>,
     /// The prefix's files in `/dev/shm`.
     pub shm_files: usize,
     /// The prefix's files under the iceoryx2 root directory.
     pub root_files: usize,
+}
+
+/// One channel's SMF NI of the loop's latest status (`loop/spectrum`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ChannelNi {
+    /// The channel's centre wavelength [m].
+    pub wavelength_m: f64,
+    /// The fiber (index in `[[optics.fibers]]`).
+    pub fiber: usize,
+    /// Its SMF normalized intensity.
+    pub smf_ni: f64,
+}
+
+/// The channels of a `loop/spectrum` payload (`LOOP_SPECTRUM_FIELDS` a
+/// channel: centre wavelength [m], fiber, NI); None if it is not whole.
+pub fn channels_of(payload: &[f64]) -> Option<Vec<ChannelNi>> {
+    use efc_bus::schema::LOOP_SPECTRUM_FIELDS;
+    if !payload.len().is_multiple_of(LOOP_SPECTRUM_FIELDS) {
+        return None;
+    }
+    payload
+        .chunks_exact(LOOP_SPECTRUM_FIELDS)
+        .map(|c| {
+            let fiber = c[1];
+            (fiber >= 0.0 && fiber.fract() == 0.0 && fiber < 1e6).then_some(ChannelNi {
+                wavelength_m: c[0],
+                fiber: fiber as usize,
+                smf_ni: c[2],
+            })
+        })
+        .collect()
 }
 
 /// Listens for `listen` to the bus of `params` and reads the launcher's
@@ -139,6 +174,7 @@ pub fn bus_view(
         root_dir: params.root_dir(),
         daemons: None,
         loop_status: None,
+        channels: Vec::new(),
         shm_files: shm.len(),
         root_files: tree.len(),
     };
@@ -149,6 +185,7 @@ pub fn bus_view(
     let bus = Bus::open(params, &name, sizing)?;
     let mut mon = Monitor::new(&bus)?;
     let loop_status = bus.msg_subscriber::<Status>()?;
+    let spectra = bus.subscriber::<LoopSpectrum>()?;
     let end = Instant::now() + listen;
     let mut report = mon.poll()?;
     while Instant::now() < end {
@@ -165,6 +202,15 @@ pub fn bus_view(
     while let Some(s) = loop_status.receive()? {
         view.loop_status = Some((s.iteration, s.ni_smf));
     }
+    // The channels of that status's iteration (a spectrum of an older one
+    // is not it; the status after a run's end repeats its last iteration).
+    while let Some(s) = spectra.receive()? {
+        if view.loop_status.map(|l| l.0) == Some(s.header().iteration)
+            && let Some(c) = channels_of(s.payload())
+        {
+            view.channels = c;
+        }
+    }
     Ok(view)
 }
 
@@ -175,7 +221,23 @@ impl fmt::Display for BusView {
             Some(rows) => {
                 write!(f, "{}", table(rows))?;
                 match self.loop_status {
-                    Some((it, ni)) => writeln!(f, "loop: iteration {it}, SMF NI {ni:.3e}")?,
+                    Some((it, ni)) => {
+                        write!(f, "loop: iteration {it}, SMF NI {ni:.3e}")?;
+                        if !self.channels.is_empty() {
+                            let each: Vec<String> = (self.channels.iter())
+                                .map(|c| {
+                                    format!(
+                                        "{:.1} nm fiber {}: {:.3e}",
+                                        c.wavelength_m * 1e9,
+                                        c.fiber,
+                                        c.smf_ni
+                                    )
+                                })
+                                .collect();
+                            write!(f, " (channels: {})", each.join(", "))?;
+                        }
+                        writeln!(f)?;
+                    }
                     None => writeln!(f, "loop: no status message")?,
                 }
             }
@@ -198,6 +260,18 @@ impl fmt::Display for BusView {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A spectrum's channels are read 3 values each; a ragged payload or
+    /// a fiber that is not an index is refused whole.
+    #[test]
+    fn loop_spectrum_channels_are_read_or_refused_whole() {
+        let c = channels_of(&[6.0e-7, 0.0, 1e-7, 6.5e-7, 1.0, 2e-7]).unwrap();
+        assert_eq!(c.len(), 2);
+        assert_eq!((c[1].fiber, c[1].smf_ni), (1, 2e-7));
+        assert!(channels_of(&[6.0e-7, 0.0]).is_none());
+        assert!(channels_of(&[6.0e-7, 0.5, 1e-7]).is_none());
+        assert!(channels_of(&[6.0e-7, f64::NAN, 1e-7]).is_none());
+    }
 
     #[test]
     fn an_instance_without_a_launcher_or_files_has_nothing_to_show() {

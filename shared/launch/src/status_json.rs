@@ -56,7 +56,9 @@ pub fn launcher_json(v: &LauncherView) -> Value {
 /// The bus's part: `prefix`, `root_dir`, `daemons` (each `name`, `state`,
 /// `heartbeat_age_ms`, `pid`, `restarts`, `config_sha256`,
 /// `launcher_state`; `null` when the bus was not opened), `loop`
-/// (`iteration`, `smf_ni`; `null` without a status message) and `files`
+/// (`iteration`, `smf_ni`, `channels`: behind several channels each one's
+/// `wavelength_nm`, `fiber` and `smf_ni` of that status, else empty; `null`
+/// without a status message) and `files`
 /// (`shm`, `root`: the prefix's iceoryx2 files).
 pub fn bus_json(v: &BusView) -> Value {
     let daemons = v.daemons.as_ref().map(|rows| {
@@ -74,9 +76,12 @@ pub fn bus_json(v: &BusView) -> Value {
             })
             .collect::<Vec<Value>>()
     });
+    let channels: Vec<Value> = (v.channels.iter())
+        .map(|c| json!({"wavelength_nm": c.wavelength_m * 1e9, "fiber": c.fiber, "smf_ni": c.smf_ni}))
+        .collect();
     let lp = v.loop_status.map_or(
         Value::Null,
-        |(it, ni)| json!({"iteration": it, "smf_ni": ni}),
+        |(it, ni)| json!({"iteration": it, "smf_ni": ni, "channels": channels}),
     );
     json!({
         "prefix": v.prefix,
@@ -133,6 +138,11 @@ mod tests {
             root_dir: PathBuf::from("/tmp/iceoryx2"),
             daemons: None,
             loop_status: Some((3, f64::NAN)),
+            channels: vec![crate::status::ChannelNi {
+                wavelength_m: 6.25e-7,
+                fiber: 1,
+                smf_ni: 2.5e-7,
+            }],
             shm_files: 2,
             root_files: 5,
         };
@@ -140,6 +150,12 @@ mod tests {
         assert!(j["daemons"].is_null());
         assert_eq!(j["loop"]["iteration"], 3);
         assert!(j["loop"]["smf_ni"].is_null(), "NaN is not JSON");
+        let c = &j["loop"]["channels"][0];
+        assert_eq!(
+            (c["fiber"].as_u64(), c["smf_ni"].as_f64()),
+            (Some(1), Some(2.5e-7))
+        );
+        assert!((c["wavelength_nm"].as_f64().unwrap() - 625.0).abs() < 1e-9);
         assert_eq!(j["files"]["root"], 5);
         // What a script reads back is what was written.
         let text = serde_json::to_string(&j).unwrap();
