@@ -23,8 +23,7 @@ fn set_hold(t: &mut toml::Table, hold: &[(&str, toml::Value)]) {
 /// 2, and iteration 5's unprobed one), iterations 5 and 6 two pair
 /// differences each (4 + 1); every step of their plans is at least the
 /// hold's 1.5 nm, and the dig's are below it (the covariance's amplitude).
-/// Of a retried iteration (the filter reset every element: in these runs
-/// iteration 3, whose first attempt is a reset filter's every pair) the
+/// Of a retried iteration (probe readings that reset every element) the
 /// last attempt counts.
 #[test]
 fn the_hold_takes_its_pair_differences_from_its_iteration_over_the_bus() {

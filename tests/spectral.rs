@@ -246,9 +246,9 @@ fn two_fibers_nulled(tag: &str, broad: bool) {
 /// and the estimates carry a covariance per channel.
 ///
 /// Once the null is dug most of each channel's reading is light the DM
-/// does not modulate; in about one run in ten the filter's b is found
-/// wrong at iteration 3 and every element is reset. The retry must then
-/// succeed: before the reset prior's b was widened to the whole reading
+/// does not modulate; in some runs the filter's b is found wrong at
+/// iteration 3 and every element is reset. The run must go on: before the
+/// reset prior's b was widened to the whole reading
 /// (`EkfEstimator::refresh_priors`), every retry diverged again and the
 /// run ended at iteration 3 in about one run in six.
 #[test]

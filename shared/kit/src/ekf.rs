@@ -35,10 +35,13 @@
 //! abandoned ([`Next::Refused`]; the supervisor retries or ends the run). A
 //! retried iteration starts again from the filter as it was before the
 //! attempt's unprobed reading. Elements found diverging are reset to their
-//! prior and logged; an iteration that reset every element publishes no
-//! estimate ([`Next::Diverged`]: no DM command comes of it; the estimator
-//! asks the supervisor to start the iteration again, `PLAN_RETRY`, and the
-//! retry starts fresh from the reset filter). A run's first iteration after a later one (a new run)
+//! prior and logged. An element reset by the unprobed reading makes the
+//! iteration fresh (every pair from the prior: an estimate of this
+//! iteration's probes alone, as in process); an iteration whose probe
+//! readings reset every element publishes no estimate ([`Next::Diverged`]:
+//! no DM command comes of it; the estimator asks the supervisor to start
+//! the iteration again, `PLAN_RETRY`, and the retry starts fresh from the
+//! reset filter). A run's first iteration after a later one (a new run)
 //! starts a new filter, as a new in-process run does.
 
 use crate::filter::Filter;
@@ -153,7 +156,7 @@ struct Iteration {
     plus: Option<(Vec<f64>, Vec<f64>, Vec<bool>)>,
     /// The model's responses at the iteration's command (Jacobians, unit
     /// probe responses), the unprobed reading's standard deviations
-    /// [power], elements reset in this iteration.
+    /// [power], elements reset by this iteration's probe readings.
     resp: Responses,
     noise_sd: Vec<f64>,
     reset: BTreeSet<usize>,
@@ -296,8 +299,12 @@ impl EkfLoop {
             reset: BTreeSet::new(),
         };
         // An element reset by the unprobed reading makes this iteration
-        // fresh (as in process), not the next.
+        // fresh (as in process), not the next: it takes every pair from its
+        // prior, so its estimate is of this iteration's readings alone (as
+        // pairwise's), not of the state that diverged, and such a reset
+        // does not withhold the estimate (only resets by the probes do).
         let fresh = self.note(&mut cur, &sum) || self.fresh || every_pair;
+        cur.reset.clear();
         let pairs = cur.resp.unit.len().max(1);
         match (fresh, holding, self.hold.pairs) {
             (true, _, _) => {
@@ -897,6 +904,40 @@ mod tests {
             );
         }
         assert!(parts_of[1][0].2 < 3e-9, "the dig's amplitude is its own");
+    }
+
+    /// An unprobed reading that resets every element makes the iteration
+    /// fresh: every pair from the prior, as pair differences, so the
+    /// estimate is of this iteration's probes alone and is published (as
+    /// in process). Before, the bus withheld it and asked for the
+    /// iteration again (a retry of 5 DM states in each noisy N = 64 run).
+    #[test]
+    fn a_reset_by_the_unprobed_reading_still_gives_the_fresh_estimate() {
+        let mut f = EkfLoop::new(EkfParams::default(), probes());
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let p = plan(
+            f.unprobed(0, resp(), &[1.0], Reading::new(&v, &var, ok()))
+                .unwrap(),
+        );
+        let p1 = plan(run_plan(&mut f, 0, X, &p));
+        assert!(matches!(run_plan(&mut f, 0, X, &p1), Next::Estimate(_)));
+        // A wild unprobed reading (1000 times the light).
+        let wild = [1e3 * v[0]];
+        let p = plan(
+            f.unprobed(1, resp(), &[1.0], Reading::new(&wild, &var, ok()))
+                .unwrap(),
+        );
+        assert_eq!(f.resets(), 1, "the unprobed reading reset the element");
+        assert!(p.more, "fresh: every pair, a part each");
+        let p1 = plan(run_plan(&mut f, 1, X, &p));
+        match run_plan(&mut f, 1, X, &p1) {
+            Next::Estimate(e) => assert!(
+                (e.field[0] - X).norm() < 1e-3 * X.norm(),
+                "{:?} against {X}",
+                e.field
+            ),
+            other => panic!("no estimate: {other:?}"),
+        }
     }
 
     #[test]
