@@ -29,8 +29,6 @@ pub struct Estimation {
     pub last_mode: Option<Mode>,
     /// Control commands refused (the DM writer's validity rule) since start.
     rejected: u64,
-    /// When the last control command taken was written [ns, monotonic].
-    last_control_ns: Option<u64>,
     /// The newest control commands taken: (channel seq, heights [m]).
     taken: VecDeque<(u64, Vec<f64>)>,
     /// The newest DM states seen: (`dm/applied` seq, the control channel
@@ -72,17 +70,11 @@ impl Estimation {
                 let du: Vec<f64> = (kits.fiber().engine.controlled().iter())
                     .map(|&k| u[k] - self.command[k])
                     .collect();
-                // The bench time since the last control command, for the
-                // drift the filter assumes (none before the first).
-                let dt_s = self
-                    .last_control_ns
-                    .map_or(0.0, |t| h.t_write_ns.saturating_sub(t) as f64 * 1e-9);
-                if let Err(e) = ekf.control(&du, dt_s) {
+                if let Err(e) = ekf.control(&du, h.t_write_ns) {
                     tracing::error!(seq = h.seq, "EKF prediction refused: {e}");
                 }
             }
             self.command.copy_from_slice(c.payload());
-            self.last_control_ns = Some(h.t_write_ns);
             self.taken.push_back((h.seq, c.payload().to_vec()));
             while self.taken.len() > REMEMBER {
                 self.taken.pop_front();
@@ -179,7 +171,6 @@ impl Estimation {
             ekf_at: (0, 0, 0),
             last_mode: None,
             rejected: 0,
-            last_control_ns: None,
             taken: VecDeque::new(),
             states: VecDeque::new(),
         }

@@ -184,6 +184,9 @@ pub struct EkfLoop {
     hold: Hold,
     /// The elements' normalisations [power] of the last unprobed reading.
     norms: Vec<f64>,
+    /// When the filter's last control command was written [ns] (None: a
+    /// filter that has had none).
+    last_control_ns: Option<u64>,
 }
 
 impl EkfLoop {
@@ -213,6 +216,7 @@ impl EkfLoop {
             resets: 0,
             hold: Hold::default(),
             norms: Vec::new(),
+            last_control_ns: None,
         }
     }
 
@@ -275,6 +279,7 @@ impl EkfLoop {
             None => {
                 self.filter = Some(Filter::new(&self.params, self.eta, values, norms)?);
                 self.fresh = true;
+                self.last_control_ns = None;
             }
         }
         let f = self.filter.as_mut().expect("made above");
@@ -387,16 +392,22 @@ impl EkfLoop {
         }
     }
 
-    /// The control command of the iteration last estimated changed the DM
-    /// by `du` [m] on the controlled actuators, `dt_s` [s] of bench time
-    /// after the one before: the prediction through that iteration's
-    /// Jacobian, and the hold's assumed drift over `dt_s` (E|δx_j|² =
-    /// rate × `dt_s` × element j's normalisation). Nothing to predict
-    /// before a first estimate.
-    pub fn control(&mut self, du: &[f64], dt_s: f64) -> Result<(), EkfError> {
+    /// The control command of the iteration last estimated, written at
+    /// `t_ns` [ns, monotonic], changed the DM by `du` [m] on the
+    /// controlled actuators: the prediction through that iteration's
+    /// Jacobian, and the hold's assumed drift over the bench time dt since
+    /// the filter's last control command (E|δx_j|² = rate × dt × element
+    /// j's normalisation; none at a filter's first, so a new run's filter
+    /// does not take the time between runs). Nothing to predict before a
+    /// first estimate.
+    pub fn control(&mut self, du: &[f64], t_ns: u64) -> Result<(), EkfError> {
         let (Some(f), Some(resp)) = (self.filter.as_mut(), self.jacobian.as_ref()) else {
             return Ok(());
         };
+        let dt_s = self
+            .last_control_ns
+            .map_or(0.0, |t| t_ns.saturating_sub(t) as f64 * 1e-9);
+        self.last_control_ns = Some(t_ns);
         f.predict(resp, du)?;
         let rate = self.hold.drift_ni_per_s;
         if rate > 0.0 && dt_s > 0.0 && self.norms.len() == f.len() {
@@ -587,7 +598,7 @@ mod tests {
         // The control step moves the field by G Δu; the next iteration
         // takes pair 1 mod 2 = 1, alone.
         let du = [1e-10, 0.0, -1e-10];
-        f.control(&du, 0.0).unwrap();
+        f.control(&du, 0).unwrap();
         let x1 = X + (g() * nalgebra::DVector::from_column_slice(&du).map(|d| C64::new(d, 0.0)))[0];
         let (v, var) = read(x1, C64::new(0.0, 0.0));
         let p = plan(
@@ -830,7 +841,7 @@ mod tests {
         let x0 = dug - g()[(0, 0)] * s;
         let mut f = EkfLoop::new(EkfParams::default(), probes());
         assert!(matches!(feed(&mut f, 0, x0), Next::Estimate(_)));
-        f.control(&[s, 0.0, 0.0], 0.0).unwrap();
+        f.control(&[s, 0.0, 0.0], 0).unwrap();
         assert!(matches!(feed(&mut f, 1, dug), Next::Estimate(_)));
         f.lost_track();
         for it in 2..6 {
@@ -878,13 +889,17 @@ mod tests {
             };
             parts_of.push(parts);
             let before = e.covariance.as_ref().unwrap()[0];
-            // A control step 0.5 s after the last: tr P_x grows by rate ×
-            // dt × norm = 1e-9 (and by the dig's σ_u through G: 4e-18).
-            f.control(&[0.0; 3], 0.5).unwrap();
+            // Control steps 0.5 s apart (the first a long time after a
+            // clock's zero): tr P_x grows by rate × dt × norm = 1e-9 from
+            // the second on, by nothing at the filter's first (and by the
+            // dig's σ_u through G: 4e-18).
+            f.control(&[0.0; 3], 3_600_000_000_000 + it * 500_000_000)
+                .unwrap();
             let after = f.filter.as_ref().unwrap().current().covariance.unwrap()[0];
             let grown = after[(0, 0)] + after[(1, 1)] - before[(0, 0)] - before[(1, 1)];
+            let want = if it == 0 { 0.0 } else { 1e-9 * 0.5 * norm };
             assert!(
-                (grown - 1e-9 * 0.5 * norm).abs() < 1e-8 * 1e-9,
+                (grown - want).abs() < 1e-8 * 1e-9,
                 "iteration {it}: tr P grew by {grown:e}"
             );
         }
@@ -904,6 +919,26 @@ mod tests {
             );
         }
         assert!(parts_of[1][0].2 < 3e-9, "the dig's amplitude is its own");
+        // A new run an hour later: a new filter, whose first control step
+        // does not take the hour between the runs.
+        let (v, var) = read(X, C64::new(0.0, 0.0));
+        let mut next = f
+            .unprobed(0, resp(), &[norm], Reading::new(&v, &var, ok()))
+            .unwrap();
+        while let Next::Plan(p) = next {
+            next = run_plan(&mut f, 0, X, &p);
+        }
+        let Next::Estimate(e) = next else {
+            panic!("the new run: {next:?}")
+        };
+        let before = e.covariance.as_ref().unwrap()[0];
+        f.control(&[0.0; 3], 7_200_000_000_000).unwrap();
+        let after = f.filter.as_ref().unwrap().current().covariance.unwrap()[0];
+        let grown = after[(0, 0)] + after[(1, 1)] - before[(0, 0)] - before[(1, 1)];
+        assert!(
+            grown.abs() < 1e-8 * 1e-9,
+            "the new filter grew by {grown:e}"
+        );
     }
 
     /// An unprobed reading that resets every element makes the iteration
