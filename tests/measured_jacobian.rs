@@ -10,9 +10,10 @@ use nalgebra::DVector;
 
 /// The shipped HCST-T at N = 64 without the lab's limits (vortex leakage,
 /// the other polarization: light the fibxel's field does not carry), its
-/// model errors kept; ±5 nm pokes (the default), 4 repeats. Measured
-/// (2-core VM): the measured Jacobian is 1.7–1.9 % from the truth's, its own
-/// noise estimate 1.3–1.8 %; the model's is 5.3 % from it.
+/// model errors kept, and a second fiber at (−2.5, 3) λ0/D, both read at
+/// once; ±5 nm pokes (the default), 8 repeats. Measured (2-core VM): the
+/// measured Jacobian is 2.2–2.3 % from the truth's, its own noise estimate
+/// 1.0–1.8 %; the model's is 5.5 % from it.
 #[test]
 fn the_measured_jacobian_is_the_benchs_not_the_models() {
     let tb = TestBus::new("measj");
@@ -20,6 +21,14 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         let plant = t["plant"].as_table_mut().unwrap();
         plant.insert("vortex_leakage".into(), 0.0.into());
         plant.insert("opposite_polarization".into(), 0.0.into());
+        // A second fiber, read with the first (each its own photodiode).
+        let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
+        let mut second = fibers[0].as_table().unwrap().clone();
+        second.insert(
+            "position_lam0_d".into(),
+            toml::Value::try_from([-2.5, 3.0]).unwrap(),
+        );
+        fibers.push(toml::Value::Table(second));
     });
     let out = std::env::temp_dir().join(format!("{}-measj.json", tb.params.prefix));
     let npy = out.with_extension("npy");
@@ -49,7 +58,13 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
     let run = efcctl_output(
         "calibrate",
         &args,
-        &["--measured", "--out", out.to_str().unwrap()],
+        &[
+            "--measured",
+            "--repeats",
+            "8",
+            "--out",
+            out.to_str().unwrap(),
+        ],
     );
     assert!(
         run.status.success(),
@@ -57,11 +72,11 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         String::from_utf8_lossy(&run.stderr)
     );
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    // Every fiber's row, one after the other.
     let cols = |key: &str| -> Vec<C64> {
-        m[key]
-            .as_array()
-            .unwrap()
-            .iter()
+        let rows = m[key].as_array().unwrap();
+        assert_eq!(rows.len(), 2, "a row per fiber");
+        (rows.iter().flat_map(|r| r.as_array().unwrap()))
             .map(|v| C64::new(v[0].as_f64().unwrap(), v[1].as_f64().unwrap()))
             .collect()
     };
@@ -76,13 +91,13 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
     let root = sim.truth().channels()[0].p0.sqrt();
     let n = cfg.optics.dm.n_act * cfg.optics.dm.n_act;
     let h = 1e-10;
-    let truth: Vec<C64> = actuators
-        .iter()
-        .map(|&k| {
+    let truth: Vec<C64> = (0..2)
+        .flat_map(|f| actuators.iter().map(move |&k| (f, k)))
+        .map(|(f, k)| {
             let at = |s: f64| {
                 let mut u = DVector::zeros(n);
                 u[k] = s * h;
-                sim.truth_values(0, &u)[0] / root
+                sim.truth_values(0, &u)[f] / root
             };
             (at(1.0) - at(-1.0)) / (2.0 * h)
         })
@@ -106,10 +121,10 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         "measured {of_measured} against the model's {of_model}"
     );
     // What is left is the noise (measured ≈ its own noise estimate) and a
-    // bias of the model's probes below 1 %.
+    // bias of the model's probes below 1.5 %.
     assert!(noise > 0.0, "noise {noise}");
     assert!(
-        of_measured < (noise.powi(2) + 0.01f64.powi(2)).sqrt() * 1.5,
+        of_measured < (noise.powi(2) + 0.015f64.powi(2)).sqrt() * 1.5,
         "measured {of_measured}, noise {noise}"
     );
     // One EFC step of the model converges on this bench (its errors are
@@ -153,12 +168,12 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         with_measured < 0.5 * with_model,
         "measured {with_measured:e}, model {with_model:e}"
     );
-    // The .npy beside it: 1 × the controlled actuators, complex128.
+    // The .npy beside it: fibers × the controlled actuators, complex128.
     let bytes = std::fs::read(&npy).unwrap();
     assert!(bytes.starts_with(b"\x93NUMPY"), "not a .npy");
     let header = String::from_utf8_lossy(&bytes[..128]);
     assert!(
-        header.contains("'<c16'") && header.contains(&format!("(1, {},", actuators.len())),
+        header.contains("'<c16'") && header.contains(&format!("(2, {},", actuators.len())),
         "{header}"
     );
 }

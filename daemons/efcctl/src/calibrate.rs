@@ -30,9 +30,6 @@ pub struct CalibrateArgs {
     /// iceoryx2 prefix (with `--measured`; default: the config's).
     #[arg(long)]
     prefix: Option<String>,
-    /// The fiber measured (with `--measured`; index in `[[optics.fibers]]`).
-    #[arg(long, default_value_t = 0)]
-    fiber: usize,
     /// The poke's height [nm] (with `--measured`): larger pokes measure
     /// with less noise (σ_G ∝ 1/δ) until the photodiode saturates.
     #[arg(long, default_value_t = 5.0, value_parser = crate::flags::finite("nm"))]
@@ -64,10 +61,9 @@ pub fn run(a: &CalibrateArgs) -> anyhow::Result<()> {
 }
 
 /// `efcctl calibrate --measured`: measures, prints the comparison with the
-/// model, writes the JSON and the `.npy` (1 × controlled, √NI / m).
+/// model, writes the JSON and the `.npy` (fibers × controlled, √NI / m).
 fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
     let p = PokeParams {
-        fiber: a.fiber,
         poke_m: a.poke_nm * 1e-9,
         repeats: a.repeats,
     };
@@ -87,8 +83,8 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         }
     })?;
     println!(
-        "fiber {}: {} actuators poked ±{} nm, probes {:.2} nm, {} DM states",
-        m.fiber,
+        "{} fiber(s): {} actuators poked ±{} nm, probes {:.2} nm, {} DM states",
+        m.fibers.len(),
         m.actuators.len(),
         a.poke_nm,
         m.probe_m * 1e9,
@@ -122,7 +118,7 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         efc_runs::measured::map_png(&path, map, unit)?;
         println!("wrote {}", path.display());
     }
-    if cfg.optics.fibers.len() == 1 {
+    {
         let file = efc_runs::measured_bus::jacobian_file(cfg, &m)?;
         let path = PathBuf::from(format!("{}-jacobian.json", stem.display()));
         efc_runs::calibration::write(&path, &file)?;
@@ -133,12 +129,16 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
     }
     let npy = a.out.with_extension("npy");
     let g = m.jacobian();
-    let bytes = efc_runs::calibration::npy_matrix(1, g.ncols(), g.iter().copied())?;
+    // Row-major: fiber by fiber (nalgebra's iterator is column-major).
+    let rows = (0..g.nrows()).flat_map(|r| (0..g.ncols()).map(move |c| (r, c)));
+    let bytes =
+        efc_runs::calibration::npy_matrix(g.nrows(), g.ncols(), rows.map(|(r, c)| g[(r, c)]))?;
     std::fs::write(&npy, bytes).map_err(|e| anyhow::anyhow!("writing {}: {e}", npy.display()))?;
     println!(
-        "wrote {} and {} (NumPy complex128, 1×{}, √NI per m)",
+        "wrote {} and {} (NumPy complex128, {}×{}, √NI per m)",
         a.out.display(),
         npy.display(),
+        g.nrows(),
         g.ncols()
     );
     Ok(())

@@ -137,6 +137,16 @@ impl Reader {
     /// The fiber's SMF NI of the DM holding `heights` [m] on its user
     /// channel.
     pub(crate) fn at(&mut self, bus: &Bus, heights: &[f64]) -> Result<f64, RunsError> {
+        let fiber = self.fiber;
+        let all = self.at_all(bus, heights)?;
+        all.get(fiber)
+            .copied()
+            .ok_or_else(|| RunsError::Failed(format!("the reading has no fiber {fiber}")))
+    }
+
+    /// Every fiber's SMF NI (in `[[optics.fibers]]` order) of the DM
+    /// holding `heights` [m] on its user channel.
+    pub(crate) fn at_all(&mut self, bus: &Bus, heights: &[f64]) -> Result<Vec<f64>, RunsError> {
         let applied_seq = match send(bus, ChannelRole::User, heights)
             .map_err(|e| RunsError::Failed(e.to_string()))?
         {
@@ -162,15 +172,11 @@ impl Reader {
             ..Default::default()
         })?;
         let end = Instant::now() + READING_TIMEOUT;
-        let mut spectrum: Option<f64> = None;
+        let mut spectrum: Option<Vec<f64>> = None;
         loop {
             while let Some(s) = self.spectra.receive()? {
                 if s.header().req_seq == req_seq {
-                    spectrum = s
-                        .payload()
-                        .chunks(SPECTRUM_FIELDS)
-                        .nth(self.fiber)
-                        .map(|c| c[2]);
+                    spectrum = Some(s.payload().chunks(SPECTRUM_FIELDS).map(|c| c[2]).collect());
                 }
             }
             while let Some(r) = self.readings.receive()? {
@@ -183,11 +189,18 @@ impl Reader {
                         r.saturated, self.hint
                     )));
                 }
-                let mean = if self.several { spectrum } else { Some(r.mean) };
-                let mean = mean.ok_or_else(|| {
+                let means = if self.several {
+                    spectrum.take()
+                } else {
+                    Some(vec![r.mean])
+                };
+                let means = means.ok_or_else(|| {
                     RunsError::Failed(format!("no spectrum of reading {req_seq}"))
                 })?;
-                return Ok(self.model.relative_power(mean));
+                return Ok(means
+                    .iter()
+                    .map(|&m| self.model.relative_power(m))
+                    .collect());
             }
             if Instant::now() > end {
                 return Err(RunsError::Failed(format!(

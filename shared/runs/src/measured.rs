@@ -33,8 +33,6 @@ use serde::Serialize;
 /// What `efcctl calibrate --measured` measures.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PokeParams {
-    /// The fiber (index in `[[optics.fibers]]`).
-    pub fiber: usize,
     /// The poke's height δ [m].
     pub poke_m: f64,
     /// Estimates of the unpoked field for the noise (≥ 2).
@@ -83,12 +81,18 @@ impl Probing {
     }
 }
 
-/// The model fibxel `fiber`'s field [√NI] at each of `states` [m].
-pub fn model_fields(model: &LoopModel, fiber: usize, states: &[DVector<f64>]) -> Vec<C64> {
+/// Every model fibxel's field [√NI] at each of `states` [m]: `[state][fiber]`.
+pub fn model_fields(model: &LoopModel, states: &[DVector<f64>]) -> Vec<Vec<C64>> {
     let root = model.norm(0).sqrt();
     states
         .iter()
-        .map(|u| model.element_values(0, &model.bench().dm().surface(u))[fiber] / root)
+        .map(|u| {
+            (model
+                .element_values(0, &model.bench().dm().surface(u))
+                .iter())
+            .map(|x| x / root)
+            .collect()
+        })
         .collect()
 }
 
@@ -140,12 +144,13 @@ pub fn scatter(x: &[C64]) -> f64 {
     (ss / (x.len() - 1) as f64).sqrt()
 }
 
-/// The measured Jacobian of one fibxel and its comparison with the model's
-/// (what `efcctl calibrate --measured` writes as JSON).
+/// The measured Jacobian of the fibxels (one row per fiber) and its
+/// comparison with the model's (what `efcctl calibrate --measured` writes
+/// as JSON).
 #[derive(Clone, Debug, Serialize)]
 pub struct Measured {
-    /// The fiber.
-    pub fiber: usize,
+    /// The fibers, the rows' order.
+    pub fibers: Vec<usize>,
     /// The controlled actuators (indices into the DM's n × n), the
     /// columns' order.
     pub actuators: Vec<usize>,
@@ -153,24 +158,26 @@ pub struct Measured {
     pub poke_m: f64,
     /// See `poke_m`.
     pub probe_m: f64,
-    /// The measured columns [√NI / m]: [Re, Im] each.
-    pub measured: Vec<[f64; 2]>,
-    /// The model's Jacobian at the flat DM [√NI / m]: [Re, Im] each.
-    pub model: Vec<[f64; 2]>,
-    /// The unpoked field [√NI] (the mean of the repeats).
-    pub field: [f64; 2],
-    /// The scatter of one field estimate [√NI] and each column's noise
-    /// σ_G = σ_x / (√2 δ) [√NI / m] (rms per complex entry).
+    /// The measured Jacobian [√NI / m]: a row per fiber, [Re, Im] each.
+    pub measured: Vec<Vec<[f64; 2]>>,
+    /// The model's Jacobian at the flat DM [√NI / m], as `measured`.
+    pub model: Vec<Vec<[f64; 2]>>,
+    /// Each fiber's unpoked field [√NI] (the mean of the repeats).
+    pub field: Vec<[f64; 2]>,
+    /// The scatter of one field estimate [√NI] (the rms over the fibers of
+    /// each one's, [`scatter`]) and each entry's noise σ_G = σ_x / (√2 δ)
+    /// [√NI / m] (rms per complex entry).
     pub field_sd: f64,
     /// See `field_sd`.
     pub noise_sd: f64,
-    /// ‖G_measured − G_model‖ / ‖G_model‖, and the part of it the noise
-    /// explains: σ_G √m / ‖G_model‖.
+    /// ‖G_measured − G_model‖ / ‖G_model‖ (Frobenius), and the part of it
+    /// the noise explains: σ_G √(entries) / ‖G_model‖.
     pub relative_difference: f64,
     /// See `relative_difference`.
     pub noise_relative: f64,
-    /// Per actuator: |G_measured,k| / |G_model,k| and arg(G_measured,k /
-    /// G_model,k) [rad].
+    /// Per actuator (a column over the fibers): ‖G_measured,k‖ /
+    /// ‖G_model,k‖ and arg(G_model,kᴴ G_measured,k) [rad] (one fiber:
+    /// |G_measured,k| / |G_model,k| and arg(G_measured,k / G_model,k)).
     pub gain_ratio: Vec<f64>,
     /// See `gain_ratio`.
     pub phase_rad: Vec<f64>,
@@ -183,7 +190,7 @@ pub struct Measured {
     /// DM states measured.
     pub dm_states: usize,
     /// Whether EFC with the model's Jacobian can null this bench: the
-    /// worst fraction of the fibxel's field that one step of the model's
+    /// worst fraction of the fibxels' fields that one step of the model's
     /// EFC (the loop's first log10reg and gain) leaves on the measured
     /// bench ([`efc_residual`]), and on the model itself (what the
     /// regularisation and gain leave anyway). Below 1 the loop converges.
@@ -192,51 +199,80 @@ pub struct Measured {
     pub efc_residual_model: f64,
 }
 
+/// A complex matrix as rows of [Re, Im].
+fn pairs_of(g: &DMatrix<C64>) -> Vec<Vec<[f64; 2]>> {
+    (0..g.nrows())
+        .map(|r| g.row(r).iter().map(|v| [v.re, v.im]).collect())
+        .collect()
+}
+
+/// Rows of [Re, Im] as a complex matrix (empty rows: 0 columns).
+fn matrix_of(rows: &[Vec<[f64; 2]>]) -> DMatrix<C64> {
+    let cols = rows.first().map_or(0, Vec::len);
+    DMatrix::from_fn(rows.len(), cols, |r, c| {
+        C64::new(rows[r][c][0], rows[r][c][1])
+    })
+}
+
 impl Measured {
-    /// The comparison of the measured columns `measured` with the model's
-    /// `model` [√NI / m] (actuators `actuators`), the unpoked field's
-    /// estimates `repeats` [√NI], poke `poke_m` and probe `probe_m` [m].
+    /// The comparison of the measured Jacobian `measured` with the model's
+    /// `model` [√NI / m] (a row per fiber of `fibers`, a column per
+    /// actuator of `actuators`), each fiber's unpoked field estimates
+    /// `repeats[fiber][repeat]` [√NI], poke `poke_m` and probe `probe_m`
+    /// [m].
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        fiber: usize,
+        fibers: Vec<usize>,
         actuators: Vec<usize>,
-        measured: &[C64],
-        model: &[C64],
-        repeats: &[C64],
+        measured: &DMatrix<C64>,
+        model: &DMatrix<C64>,
+        repeats: &[Vec<C64>],
         poke_m: f64,
         probe_m: f64,
         dm_states: usize,
     ) -> Measured {
-        let field_sd = scatter(repeats);
+        let sds: Vec<f64> = repeats.iter().map(|r| scatter(r)).collect();
+        let field_sd = (sds.iter().map(|v| v * v).sum::<f64>() / sds.len().max(1) as f64).sqrt();
         let noise_sd = field_sd / (std::f64::consts::SQRT_2 * poke_m);
-        let norm = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x * x).sum::<f64>().sqrt();
-        let model_norm = norm(&mut model.iter().map(|g| g.norm()));
-        let diff = norm(&mut measured.iter().zip(model).map(|(m, g)| (m - g).norm()));
-        let ratio: Vec<C64> = measured.iter().zip(model).map(|(m, g)| m / g).collect();
-        let largest = model.iter().map(|g| g.norm()).fold(0.0, f64::max);
-        let bright: Vec<usize> = (0..model.len())
-            .filter(|&k| model[k].norm() >= 0.1 * largest)
+        let model_norm = model.norm();
+        let columns: Vec<(f64, C64)> = (0..model.ncols())
+            .map(|k| {
+                let (g, m) = (model.column(k), measured.column(k));
+                (m.norm() / g.norm(), g.dotc(&m))
+            })
+            .collect();
+        let largest = (0..model.ncols())
+            .map(|k| model.column(k).norm())
+            .fold(0.0, f64::max);
+        let bright: Vec<usize> = (0..model.ncols())
+            .filter(|&k| model.column(k).norm() >= 0.1 * largest)
             .collect();
         let rms = |f: &dyn Fn(usize) -> f64| {
             (bright.iter().map(|&k| f(k).powi(2)).sum::<f64>() / bright.len().max(1) as f64).sqrt()
         };
-        let field = repeats.iter().sum::<C64>() / repeats.len().max(1) as f64;
+        let field = repeats
+            .iter()
+            .map(|r| {
+                let m = r.iter().sum::<C64>() / r.len().max(1) as f64;
+                [m.re, m.im]
+            })
+            .collect();
         Measured {
-            fiber,
+            fibers,
             actuators,
             poke_m,
             probe_m,
-            measured: measured.iter().map(|g| [g.re, g.im]).collect(),
-            model: model.iter().map(|g| [g.re, g.im]).collect(),
-            field: [field.re, field.im],
+            measured: pairs_of(measured),
+            model: pairs_of(model),
+            field,
             field_sd,
             noise_sd,
-            relative_difference: diff / model_norm,
-            noise_relative: noise_sd * (model.len() as f64).sqrt() / model_norm,
-            gain_rms: rms(&|k| ratio[k].norm() - 1.0),
-            phase_rms_rad: rms(&|k| ratio[k].arg()),
-            gain_ratio: ratio.iter().map(|r| r.norm()).collect(),
-            phase_rad: ratio.iter().map(|r| r.arg()).collect(),
+            relative_difference: (measured - model).norm() / model_norm,
+            noise_relative: noise_sd * ((model.nrows() * model.ncols()) as f64).sqrt() / model_norm,
+            gain_rms: rms(&|k| columns[k].0 - 1.0),
+            phase_rms_rad: rms(&|k| columns[k].1.arg()),
+            gain_ratio: columns.iter().map(|c| c.0).collect(),
+            phase_rad: columns.iter().map(|c| c.1.arg()).collect(),
             dm_states,
             efc_residual: f64::NAN,
             efc_residual_model: f64::NAN,
@@ -246,14 +282,10 @@ impl Measured {
     /// Sets [`Self::efc_residual`] and [`Self::efc_residual_model`] for
     /// the loop's `log10reg` and `gain`.
     pub fn with_efc(mut self, log10reg: f64, gain: f64) -> Result<Measured, RunsError> {
-        let (measured, model) = (self.columns(&self.measured), self.columns(&self.model));
+        let (measured, model) = (self.jacobian(), matrix_of(&self.model));
         self.efc_residual = efc_residual(&measured, &model, log10reg, gain)?;
         self.efc_residual_model = efc_residual(&model, &model, log10reg, gain)?;
         Ok(self)
-    }
-
-    fn columns(&self, v: &[[f64; 2]]) -> Vec<C64> {
-        v.iter().map(|g| C64::new(g[0], g[1])).collect()
     }
 
     /// Maps on the DM's `n` × `n` actuators (row-major, as the command):
@@ -270,47 +302,55 @@ impl Measured {
         (gain, phase)
     }
 
-    /// The measured Jacobian as a 1 × m complex matrix [√NI / m].
+    /// The measured Jacobian as a fibers × actuators complex matrix [√NI / m].
     pub fn jacobian(&self) -> DMatrix<C64> {
-        DMatrix::from_iterator(
-            1,
-            self.measured.len(),
-            self.measured.iter().map(|g| C64::new(g[0], g[1])),
-        )
+        matrix_of(&self.measured)
     }
 }
 
-/// The worst fraction of a fibxel's field that one EFC step computed with
-/// the Jacobian `model` leaves on a bench whose Jacobian is `bench` (both
-/// 1 × m [√NI / m]): the step Δu = efc-wfsc's `EfcSolver::step` of the field
-/// x at `log10reg` and `gain`, the field after it x + bench · Δu; over
-/// every x (the map is real-linear on (Re x, Im x)), the largest singular
-/// value of that 2 × 2 map. 1 − gain when the two are equal and the
-/// regularisation is weak; below 1 the loop converges.
+/// The model's Jacobian of every fibxel at the flat DM [√NI / m]: a row
+/// per fiber, a column per controlled actuator.
+pub fn model_rows(model: &LoopModel) -> Result<DMatrix<C64>, RunsError> {
+    let n = model.bench().dm().n_actuators();
+    let lin = model
+        .linearize(&DVector::zeros(n))
+        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
+    Ok(lin.blocks[0].map(|g| g / model.norm(0).sqrt()))
+}
+
+/// The worst fraction of the fibxels' fields that one EFC step computed
+/// with the Jacobian `model` leaves on a bench whose Jacobian is `bench`
+/// (both fibers × m [√NI / m]): the step Δu = efc-wfsc's `EfcSolver::step`
+/// of the fields x at `log10reg` and `gain`, the fields after it x + bench
+/// · Δu; over every x (the map is real-linear on (Re x, Im x)), the
+/// largest singular value of that 2n × 2n map. 1 − gain when the two are
+/// equal and the regularisation is weak; below 1 the loop converges.
 pub fn efc_residual(
-    bench: &[C64],
-    model: &[C64],
+    bench: &DMatrix<C64>,
+    model: &DMatrix<C64>,
     log10reg: f64,
     gain: f64,
 ) -> Result<f64, RunsError> {
-    let g = DMatrix::from_row_slice(1, model.len(), model);
-    let mut solver = efc_wfsc::efc::EfcSolver::new(&g)
-        .map_err(|e| RunsError::Failed(format!("the EFC step of the model: {e}")))?;
-    let mut m = nalgebra::Matrix2::zeros();
-    for (c, x) in [C64::new(1.0, 0.0), C64::new(0.0, 1.0)]
-        .into_iter()
-        .enumerate()
-    {
-        let du = solver
-            .step(&[x], log10reg, gain)
-            .map_err(|e| RunsError::Failed(format!("the EFC step of the model: {e}")))?;
-        let after = x + bench
-            .iter()
-            .zip(du.iter())
-            .map(|(g, u)| g * *u)
-            .sum::<C64>();
-        m[(0, c)] = after.re;
-        m[(1, c)] = after.im;
+    let fail =
+        |e: &dyn std::fmt::Display| RunsError::Failed(format!("the EFC step of the model: {e}"));
+    let mut solver = efc_wfsc::efc::EfcSolver::new(model).map_err(|e| fail(&e))?;
+    let n = model.nrows();
+    let mut m = DMatrix::zeros(2 * n, 2 * n);
+    for j in 0..n {
+        for (c, unit) in [C64::new(1.0, 0.0), C64::new(0.0, 1.0)]
+            .into_iter()
+            .enumerate()
+        {
+            let mut x = vec![C64::new(0.0, 0.0); n];
+            x[j] = unit;
+            let du = solver.step(&x, log10reg, gain).map_err(|e| fail(&e))?;
+            let du = DVector::from_iterator(du.len(), du.iter().map(|&u| C64::new(u, 0.0)));
+            let after = DVector::from_vec(x) + bench * du;
+            for (r, v) in after.iter().enumerate() {
+                m[(2 * r, 2 * j + c)] = v.re;
+                m[(2 * r + 1, 2 * j + c)] = v.im;
+            }
+        }
     }
     Ok(m.singular_values().max())
 }
@@ -336,17 +376,6 @@ pub fn map_png(path: &std::path::Path, map: &DMatrix<f64>, unit: &str) -> Result
         bar_label: unit,
     };
     Ok(write_figure(path, &crate::maps::to_image(map), &spec)?)
-}
-
-/// The model's Jacobian row of fibxel `fiber` at the flat DM [√NI / m],
-/// over the controlled actuators.
-pub fn model_row(model: &LoopModel, fiber: usize) -> Result<Vec<C64>, RunsError> {
-    let n = model.bench().dm().n_actuators();
-    let lin = model
-        .linearize(&DVector::zeros(n))
-        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
-    let root = model.norm(0).sqrt();
-    Ok(lin.blocks[0].row(fiber).iter().map(|g| g / root).collect())
 }
 
 #[cfg(test)]
@@ -397,21 +426,41 @@ mod tests {
     /// field (weak regularisation); on a bench 10 % stronger, 1 − 1.1 ·
     /// gain; on one 90° off, the step turns the field instead of nulling
     /// it: |1 − i · gain| = √2 at gain 1.
+    /// With two fibers the same holds for the worst field of both, and a
+    /// bench whose second row alone is 20 % weak leaves 0.2.
     #[test]
     fn the_efc_residual_is_one_minus_the_gain_times_the_bench_over_the_model() {
-        let g: Vec<C64> = (0..8)
-            .map(|k| C64::new(1.0 + 0.3 * k as f64, 0.5 - 0.2 * k as f64))
-            .collect();
-        let r = |bench: &[C64], gain| efc_residual(bench, &g, -8.0, gain).unwrap();
-        assert!((r(&g, 1.0)).abs() < 1e-6, "{}", r(&g, 1.0));
-        assert!((r(&g, 0.5) - 0.5).abs() < 1e-6);
-        let strong: Vec<C64> = g.iter().map(|v| v * 1.1).collect();
-        assert!((r(&strong, 1.0) - 0.1).abs() < 1e-6, "{}", r(&strong, 1.0));
-        let turned: Vec<C64> = g.iter().map(|v| v * C64::new(0.0, 1.0)).collect();
+        let g = DMatrix::from_fn(1, 8, |_, k| {
+            C64::new(1.0 + 0.3 * k as f64, 0.5 - 0.2 * k as f64)
+        });
+        let r = |bench: &DMatrix<C64>, model: &DMatrix<C64>, gain| {
+            efc_residual(bench, model, -8.0, gain).unwrap()
+        };
+        assert!((r(&g, &g, 1.0)).abs() < 1e-6, "{}", r(&g, &g, 1.0));
+        assert!((r(&g, &g, 0.5) - 0.5).abs() < 1e-6);
+        let strong = g.map(|v| v * 1.1);
         assert!(
-            (r(&turned, 1.0) - 2f64.sqrt()).abs() < 1e-6,
+            (r(&strong, &g, 1.0) - 0.1).abs() < 1e-6,
             "{}",
-            r(&turned, 1.0)
+            r(&strong, &g, 1.0)
+        );
+        let two = DMatrix::from_fn(2, 8, |j, k| {
+            let (j, k) = (j as f64, k as f64);
+            C64::new(1.0 + 0.3 * k + j * k.cos(), 0.5 - 0.2 * k + j * k.sin())
+        });
+        let mut weak = two.clone();
+        weak.row_mut(1).scale_mut(0.8);
+        assert!((r(&two, &two, 1.0)).abs() < 1e-6, "{}", r(&two, &two, 1.0));
+        assert!(
+            (r(&weak, &two, 1.0) - 0.2).abs() < 1e-6,
+            "{}",
+            r(&weak, &two, 1.0)
+        );
+        let turned = g.map(|v| v * C64::new(0.0, 1.0));
+        assert!(
+            (r(&turned, &g, 1.0) - 2f64.sqrt()).abs() < 1e-6,
+            "{}",
+            r(&turned, &g, 1.0)
         );
     }
 
@@ -419,11 +468,11 @@ mod tests {
     /// gain ratio of 1.05, no phase, a relative difference of 0.05.
     #[test]
     fn the_comparison_states_gain_phase_and_difference() {
-        let model: Vec<C64> = (0..6).map(|k| C64::new(1.0 + k as f64, -0.5)).collect();
-        let measured: Vec<C64> = model.iter().map(|g| g * 1.05).collect();
-        let repeats = [C64::new(1e-3, 0.0), C64::new(1.2e-3, 0.0)];
+        let model = DMatrix::from_fn(1, 6, |_, k| C64::new(1.0 + k as f64, -0.5));
+        let measured = model.map(|g| g * 1.05);
+        let repeats = [vec![C64::new(1e-3, 0.0), C64::new(1.2e-3, 0.0)]];
         let m = Measured::new(
-            0,
+            vec![0],
             (0..6).collect(),
             &measured,
             &model,
