@@ -310,7 +310,7 @@ impl EkfLoop {
         // does not withhold the estimate (only resets by the probes do).
         let fresh = self.note(&mut cur, &sum) || self.fresh || every_pair;
         cur.reset.clear();
-        let pairs = cur.resp.unit.len().max(1);
+        let pairs = cur.resp.unit.len();
         match (fresh, holding, self.hold.pairs) {
             (true, _, _) => {
                 cur.pairs = (0..pairs).collect();
@@ -318,12 +318,12 @@ impl EkfLoop {
             }
             (false, true, Some(n)) => {
                 let i = (it - self.hold.from_iteration) as usize;
-                cur.pairs = (0..n).map(|j| (i * n + j) % pairs).collect();
+                cur.pairs = (0..n).map(|j| (i * n + j) % pairs.max(1)).collect();
                 cur.pair_difference = true;
                 cur.lowest = self.hold.min_amplitude_m;
             }
             _ => {
-                cur.pairs = vec![it as usize % pairs];
+                cur.pairs = vec![it as usize % pairs.max(1)];
                 cur.pair_difference = false;
             }
         }
