@@ -1,10 +1,13 @@
-//! `efcctl calibrate --measured` on the simulated bench: the fibxel's
-//! Jacobian measured through the instance's DM writer and photodiode is the
-//! *bench's* (the plant's truth, computed here by central differences of
-//! its fibxel field), not the model's, which the truth's 5 % actuator gain
-//! errors, Lyot shift and fiber offset make differ.
+//! `efcctl calibrate --measured` on the simulated bench: the fibxels'
+//! Jacobian measured through the instance's DM writer and photodiode (or
+//! spectrometer) is the *bench's* (the plant's truth, computed here by
+//! central differences of its fibxel fields), not the model's, which the
+//! truth's 5 % actuator gain errors, Lyot shift and fiber offset make
+//! differ; the controller given it as its Jacobian file digs deeper in its
+//! first step than with the model's.
 
 use crate::common::*;
+use efc_config::BandKind;
 use efc_optics::C64;
 use nalgebra::DVector;
 
@@ -13,15 +16,11 @@ use nalgebra::DVector;
 /// model errors kept, and a second fiber at (−2.5, 3) λ0/D, both read at
 /// once; ±5 nm pokes (the default), 8 repeats. Measured (2-core VM): the
 /// measured Jacobian is 2.2–2.3 % from the truth's, its own noise estimate
-/// 1.0–1.8 %; the model's is 5.5 % from it.
+/// 1.8–1.9 %; the model's is 5.5 % from it. The first step with it: fiber
+/// 0 at 1.4–3.9e-8 against 1.8–2.1e-7 with the model's Jacobian.
 #[test]
 fn the_measured_jacobian_is_the_benchs_not_the_models() {
-    let tb = TestBus::new("measj");
-    let cfg_path = n64_config(&tb, |t| {
-        let plant = t["plant"].as_table_mut().unwrap();
-        plant.insert("vortex_leakage".into(), 0.0.into());
-        plant.insert("opposite_polarization".into(), 0.0.into());
-        // A second fiber, read with the first (each its own photodiode).
+    measured_against_truth("measj", BandKind::Mono, 2, ("5", 0.5), |t| {
         let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
         let mut second = fibers[0].as_table().unwrap().clone();
         second.insert(
@@ -30,27 +29,53 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         );
         fibers.push(toml::Value::Table(second));
     });
-    let out = std::env::temp_dir().join(format!("{}-measj.json", tb.params.prefix));
+}
+
+/// The same behind the spectrometer in the 8 % band: a row per wavelength,
+/// each channel by its own calibration (its band weight of the photons,
+/// so ±8 nm pokes against a fifth of the photons a channel), and the
+/// Jacobian file the broadband controller's. Measured (2-core VM): with
+/// ±5 nm the measured Jacobian was 3.6 % from the truth's, all of it its
+/// noise (3.5 %), the model's 5.3 %; with ±8 nm 2.4–2.5 % (noise
+/// 2.0–2.5 %). The first step: 1.1–1.8e-7 against 2.9–3.7e-7 (band SMF
+/// NI, 3 runs), so at most 0.8 of it is asked.
+#[test]
+fn the_measured_jacobian_behind_a_spectrometer_has_a_row_per_wavelength() {
+    measured_against_truth("measjs", BandKind::Broad, 5, ("8", 0.8), |t| {
+        set_broad(t, "sim-spectrometer")
+    });
+}
+
+/// Measures `tag`'s bench (N = 64, no lab limits, `edit` applied) with
+/// pokes of `poke_nm` and checks it against the truth at `band` (`rows`
+/// fibxels, wavelength-major), the products, and that the first step with
+/// the measured Jacobian leaves at most `ratio` of the model's.
+fn measured_against_truth(
+    tag: &str,
+    band: BandKind,
+    rows: usize,
+    (poke_nm, ratio): (&str, f64),
+    edit: impl FnOnce(&mut toml::Table),
+) {
+    let tb = TestBus::new(tag);
+    let cfg_path = n64_config(&tb, |t| {
+        let plant = t["plant"].as_table_mut().unwrap();
+        plant.insert("vortex_leakage".into(), 0.0.into());
+        plant.insert("opposite_polarization".into(), 0.0.into());
+        edit(t);
+    });
+    let out = std::env::temp_dir().join(format!("{}-{tag}.json", tb.params.prefix));
+    let sibling = |tail: &str| out.with_file_name(format!("{}-{tag}-{tail}", tb.params.prefix));
     let npy = out.with_extension("npy");
-    let products = ["json", "npy", "-gain.png", "-phase.png", "-jacobian.json"]
-        .iter()
-        .map(|e| match e.strip_prefix('-') {
-            Some(tail) => out.with_file_name(format!("{}-measj-{tail}", tb.params.prefix)),
-            None => out.with_extension(e),
-        })
-        .collect();
+    let mut products = vec![out.clone(), npy.clone()];
+    products.extend(["gain.png", "phase.png", "jacobian.json"].map(sibling));
     let (args, _clean) = up_instance(&tb, &cfg_path, products);
     // A poke out of range is refused before anything moves (exit 2).
+    let out_arg = out.to_str().unwrap();
     let bad = efcctl_output(
         "calibrate",
         &args,
-        &[
-            "--measured",
-            "--poke-nm",
-            "30",
-            "--out",
-            out.to_str().unwrap(),
-        ],
+        &["--measured", "--poke-nm", "30", "--out", out_arg],
     );
     assert_eq!(bad.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--poke-nm 30"));
@@ -62,8 +87,10 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
             "--measured",
             "--repeats",
             "8",
+            "--poke-nm",
+            poke_nm,
             "--out",
-            out.to_str().unwrap(),
+            out_arg,
         ],
     );
     assert!(
@@ -72,32 +99,34 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         String::from_utf8_lossy(&run.stderr)
     );
     let m: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
-    // Every fiber's row, one after the other.
-    let cols = |key: &str| -> Vec<C64> {
-        let rows = m[key].as_array().unwrap();
-        assert_eq!(rows.len(), 2, "a row per fiber");
-        (rows.iter().flat_map(|r| r.as_array().unwrap()))
+    // Every row, one after the other.
+    let entries = |key: &str| -> Vec<C64> {
+        let r = m[key].as_array().unwrap();
+        assert_eq!(r.len(), rows, "{key}: a row per fibxel");
+        (r.iter().flat_map(|r| r.as_array().unwrap()))
             .map(|v| C64::new(v[0].as_f64().unwrap(), v[1].as_f64().unwrap()))
             .collect()
     };
-    let (measured, model) = (cols("measured"), cols("model"));
+    let (measured, model) = (entries("measured"), entries("model"));
     let actuators: Vec<usize> = (m["actuators"].as_array().unwrap().iter())
         .map(|v| v.as_u64().unwrap() as usize)
         .collect();
     // The truth's Jacobian: central differences (±0.1 nm) of the plant's
-    // fibxel field (efc-plant's seed 1), in √NI of the truth's P0.
+    // fibxel fields (efc-plant's seed 1), in √NI of each wavelength's P0.
     let cfg = efc_config::Config::load(&cfg_path).unwrap();
-    let sim = plant_truth(&cfg);
-    let root = sim.truth().channels()[0].p0.sqrt();
+    let sim = plant_truth_in(&cfg, band);
+    let fibers = cfg.optics.fibers.len();
     let n = cfg.optics.dm.n_act * cfg.optics.dm.n_act;
     let h = 1e-10;
-    let truth: Vec<C64> = (0..2)
-        .flat_map(|f| actuators.iter().map(move |&k| (f, k)))
-        .map(|(f, k)| {
+    let truth: Vec<C64> = (0..rows)
+        .flat_map(|row| actuators.iter().map(move |&k| (row, k)))
+        .map(|(row, k)| {
+            let (c, f) = (row / fibers, row % fibers);
+            let root = sim.truth().channels()[c].p0.sqrt();
             let at = |s: f64| {
                 let mut u = DVector::zeros(n);
                 u[k] = s * h;
-                sim.truth_values(0, &u)[f] / root
+                sim.truth_values(c, &u)[f] / root
             };
             (at(1.0) - at(-1.0)) / (2.0 * h)
         })
@@ -128,21 +157,26 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         "measured {of_measured}, noise {noise}"
     );
     // One EFC step of the model converges on this bench (its errors are
-    // a few per cent): measured 0.03 of the field left.
+    // a few per cent): measured 0.03 of the unpoked field left.
     let residual = m["efc_residual"].as_f64().unwrap();
     assert!(residual > 0.0 && residual < 0.2, "efc_residual {residual}");
     for map in ["gain", "phase"] {
-        let png =
-            std::fs::read(out.with_file_name(format!("{}-measj-{map}.png", tb.params.prefix)))
-                .unwrap();
+        let png = std::fs::read(sibling(&format!("{map}.png"))).unwrap();
         assert!(png.starts_with(b"\x89PNG"), "{map} map");
     }
+    // The .npy beside it: rows × the controlled actuators, complex128.
+    let bytes = std::fs::read(&npy).unwrap();
+    assert!(bytes.starts_with(b"\x93NUMPY"), "not a .npy");
+    let header = String::from_utf8_lossy(&bytes[..128]);
+    assert!(
+        header.contains("'<c16'") && header.contains(&format!("({rows}, {},", actuators.len())),
+        "{header}"
+    );
     // The measured Jacobian as the controller's file: its first step digs
-    // deeper than the model's (measured: 2.5e-8 against 1.3e-7 of 4.7e-4),
-    // the bench's gain errors being in it.
+    // deeper than the model's, the bench's gain errors being in it.
     let down = efcctl_output("down", &args, &[]);
     assert!(down.status.success());
-    let file = out.with_file_name(format!("{}-measj-jacobian.json", tb.params.prefix));
+    let file = sibling("jacobian.json");
     let first_step = |jacobian: Option<&std::path::Path>, name: &str| {
         let mut t: toml::Table =
             toml::from_str(&std::fs::read_to_string(&cfg_path).unwrap()).unwrap();
@@ -159,21 +193,13 @@ fn the_measured_jacobian_is_the_benchs_not_the_models() {
         let col = head.iter().position(|h| h == "smf_ni").unwrap();
         rows[1][col]
     };
-    let with_model = first_step(None, "measj-model");
-    let with_measured = first_step(Some(&file), "measj-bench");
+    let with_model = first_step(None, &format!("{tag}-model"));
+    let with_measured = first_step(Some(&file), &format!("{tag}-bench"));
     println!(
         "first step: {with_model:e} with the model's Jacobian, {with_measured:e} with the measured"
     );
     assert!(
-        with_measured < 0.5 * with_model,
+        with_measured < ratio * with_model,
         "measured {with_measured:e}, model {with_model:e}"
-    );
-    // The .npy beside it: fibers × the controlled actuators, complex128.
-    let bytes = std::fs::read(&npy).unwrap();
-    assert!(bytes.starts_with(b"\x93NUMPY"), "not a .npy");
-    let header = String::from_utf8_lossy(&bytes[..128]);
-    assert!(
-        header.contains("'<c16'") && header.contains(&format!("(2, {},", actuators.len())),
-        "{header}"
     );
 }

@@ -5,7 +5,7 @@
 //! carries the spectra (`photodiode/spectrum`).
 
 use crate::common::{
-    TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up,
+    TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up, set_broad,
     short_demo_with, up_instance,
 };
 use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
@@ -89,19 +89,6 @@ fn a_filter_that_does_not_reach_its_band_times_the_reading_out() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
-}
-
-/// `[bands] light = "broad"` and `[photodiode] backend = backend` in `t`.
-fn set_broad(t: &mut toml::Table, backend: &str) {
-    t["bands"]
-        .as_table_mut()
-        .unwrap()
-        .insert("light".into(), "broad".into());
-    t.entry("photodiode")
-        .or_insert_with(|| toml::Value::Table(Default::default()))
-        .as_table_mut()
-        .unwrap()
-        .insert("backend".into(), backend.into());
 }
 
 /// The checks of a broadband run in `out` of `iterations` (see

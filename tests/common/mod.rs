@@ -351,8 +351,17 @@ pub fn refused_at_up(tag: &str, edit: impl FnOnce(&mut toml::Table), needles: &[
 /// `[plant]`, seed 1) at `[bands.mono]`: `truth_values` gives the plant's
 /// fibxel field at a DM command.
 pub fn plant_truth(cfg: &efc_config::Config) -> efc_wfsc::sim::Simulation {
+    plant_truth_in(cfg, efc_config::BandKind::Mono)
+}
+
+/// [`plant_truth`] at the band `kind` (each wavelength a channel of
+/// `truth_values`).
+pub fn plant_truth_in(
+    cfg: &efc_config::Config,
+    kind: efc_config::BandKind,
+) -> efc_wfsc::sim::Simulation {
     use efc_wfsc::sim::{EstimatorKind, Mode, Readout, SimSettings, Simulation};
-    let band = cfg.band(efc_config::BandKind::Mono).unwrap();
+    let band = cfg.band(kind).unwrap();
     let settings = SimSettings {
         mode: Mode::Fiber,
         estimator: EstimatorKind::Pairwise,
@@ -388,4 +397,17 @@ pub fn up_instance(
         String::from_utf8_lossy(&up.stderr)
     );
     (args, clean)
+}
+
+/// `[bands] light = "broad"` and `[photodiode] backend = backend` in `t`.
+pub fn set_broad(t: &mut toml::Table, backend: &str) {
+    t["bands"]
+        .as_table_mut()
+        .unwrap()
+        .insert("light".into(), "broad".into());
+    t.entry("photodiode")
+        .or_insert_with(|| toml::Value::Table(Default::default()))
+        .as_table_mut()
+        .unwrap()
+        .insert("backend".into(), backend.into());
 }

@@ -83,8 +83,11 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         }
     })?;
     println!(
-        "{} fiber(s): {} actuators poked ±{} nm, probes {:.2} nm, {} DM states",
-        m.fibers.len(),
+        "{} fibxel(s) ({} fiber(s) × {} wavelength(s)): {} actuators poked ±{} nm, \
+         probes {:.2} nm, {} DM states",
+        m.rows.len(),
+        cfg.optics.fibers.len(),
+        m.rows.len() / cfg.optics.fibers.len().max(1),
         m.actuators.len(),
         a.poke_nm,
         m.probe_m * 1e9,
@@ -104,8 +107,8 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         "EFC with the model does NOT converge on this bench: control with the measured Jacobian"
     };
     println!(
-        "one EFC step of the model leaves {:.3} of the field on the bench ({:.3} on the model \
-         itself): {verdict}",
+        "one EFC step of the model from the unpoked field leaves {:.3} of it on the bench \
+         ({:.3} on the model itself): {verdict}",
         m.efc_residual, m.efc_residual_model
     );
     let text = serde_json::to_string_pretty(&m)?;
@@ -119,6 +122,7 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
     }
     {
+        // Every fibxel the detector resolves: the controller's rows.
         let file = efc_runs::measured_bus::jacobian_file(cfg, &m)?;
         let path = PathBuf::from(format!("{}-jacobian.json", stem.display()));
         efc_runs::calibration::write(&path, &file)?;

@@ -98,36 +98,43 @@ pub(crate) struct Reader {
     measure: efc_bus::MsgPublisher<Measure>,
     readings: efc_bus::MsgSubscriber<PdReading>,
     spectra: efc_bus::SliceSubscriber<PdSpectrum>,
-    model: efc_hw::detectors::PhotodiodeModel,
+    /// The detector's channels (their calibrations: a spectrometer's each
+    /// its band weight of the photons).
+    channels: efc_kit::Channels,
     samples: u32,
     fiber: usize,
-    several: bool,
     seq: u64,
     /// What to try when the photodiode saturates (the caller's flag).
     hint: &'static str,
 }
 
 impl Reader {
-    /// A reader of fiber `fiber`; `hint` is what a saturated reading's
-    /// error suggests (e.g. "a smaller --nm").
+    /// A reader of fiber `fiber` (and with [`Self::at_all`] of every
+    /// channel); `hint` is what a saturated reading's error suggests (e.g.
+    /// "a smaller --nm").
     pub(crate) fn new(
         bus: &Bus,
         cfg: &Config,
         fiber: usize,
         hint: &'static str,
     ) -> Result<Self, RunsError> {
-        let samples = cfg.photodiode.samples_per_reading as u32;
+        let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
+        let light = cfg.band(cfg.bands.light).map_err(|e| input(&e))?;
+        let broad = cfg.band(BandKind::Broad).map_err(|e| input(&e))?;
+        let channels = efc_kit::Channels::new(
+            &cfg.photodiode,
+            cfg.plant.photodiode.as_ref(),
+            cfg.optics.fibers.len(),
+            &light,
+            &broad,
+        );
         Ok(Reader {
             measure: bus.msg_publisher::<Measure>()?,
             readings: bus.msg_subscriber::<PdReading>()?,
             spectra: bus.subscriber::<PdSpectrum>()?,
-            model: efc_hw::detectors::PhotodiodeModel::new(
-                cfg.plant.photodiode.as_ref(),
-                samples as usize,
-            ),
-            samples,
+            channels,
+            samples: cfg.photodiode.samples_per_reading as u32,
             fiber,
-            several: cfg.optics.fibers.len() > 1,
             // Far from the supervisor's request numbers.
             seq: now_ns(),
             hint,
@@ -144,8 +151,10 @@ impl Reader {
             .ok_or_else(|| RunsError::Failed(format!("the reading has no fiber {fiber}")))
     }
 
-    /// Every fiber's SMF NI (in `[[optics.fibers]]` order) of the DM
-    /// holding `heights` [m] on its user channel.
+    /// Every channel's SMF NI of the DM holding `heights` [m] on its user
+    /// channel, in the detector's channel order (wavelength-major, then
+    /// fiber: behind photodiodes, every fiber in `[[optics.fibers]]`
+    /// order), each by its own calibration.
     pub(crate) fn at_all(&mut self, bus: &Bus, heights: &[f64]) -> Result<Vec<f64>, RunsError> {
         let applied_seq = match send(bus, ChannelRole::User, heights)
             .map_err(|e| RunsError::Failed(e.to_string()))?
@@ -189,17 +198,23 @@ impl Reader {
                         r.saturated, self.hint
                     )));
                 }
-                let means = if self.several {
-                    spectrum.take()
-                } else {
+                let means = if self.channels.is_single() {
                     Some(vec![r.mean])
+                } else {
+                    spectrum.take()
                 };
                 let means = means.ok_or_else(|| {
                     RunsError::Failed(format!("no spectrum of reading {req_seq}"))
                 })?;
-                return Ok(means
-                    .iter()
-                    .map(|&m| self.model.relative_power(m))
+                if means.len() != self.channels.len() {
+                    return Err(RunsError::Failed(format!(
+                        "a spectrum of {} channels, the detector has {}",
+                        means.len(),
+                        self.channels.len()
+                    )));
+                }
+                return Ok((means.iter().enumerate())
+                    .map(|(k, &m)| self.channels.ni(k, m))
                     .collect());
             }
             if Instant::now() > end {

@@ -81,17 +81,21 @@ impl Probing {
     }
 }
 
-/// Every model fibxel's field [√NI] at each of `states` [m]: `[state][fiber]`.
+/// Every model fibxel's field [√NI of its wavelength's P0] at each of
+/// `states` [m]: `[state][row]`, the rows every wavelength's fibers in
+/// turn (wavelength-major: a spectrometer's channel order).
 pub fn model_fields(model: &LoopModel, states: &[DVector<f64>]) -> Vec<Vec<C64>> {
-    let root = model.norm(0).sqrt();
+    let channels = model.bench().channels().len();
     states
         .iter()
         .map(|u| {
-            (model
-                .element_values(0, &model.bench().dm().surface(u))
-                .iter())
-            .map(|x| x / root)
-            .collect()
+            let surface = model.bench().dm().surface(u);
+            (0..channels)
+                .flat_map(|c| {
+                    let root = model.norm(c).sqrt();
+                    (model.element_values(c, &surface).into_iter()).map(move |x| x / root)
+                })
+                .collect()
         })
         .collect()
 }
@@ -144,13 +148,22 @@ pub fn scatter(x: &[C64]) -> f64 {
     (ss / (x.len() - 1) as f64).sqrt()
 }
 
-/// The measured Jacobian of the fibxels (one row per fiber) and its
-/// comparison with the model's (what `efcctl calibrate --measured` writes
-/// as JSON).
+/// One row of a measured Jacobian: a fibxel at a wavelength.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Row {
+    /// The fiber (index in `[[optics.fibers]]`).
+    pub fiber: usize,
+    /// The wavelength [m] (a channel's centre behind a spectrometer).
+    pub wavelength_m: f64,
+}
+
+/// The measured Jacobian of the fibxels (a row per fiber of each
+/// wavelength the detector resolves) and its comparison with the model's
+/// (what `efcctl calibrate --measured` writes as JSON).
 #[derive(Clone, Debug, Serialize)]
 pub struct Measured {
-    /// The fibers, the rows' order.
-    pub fibers: Vec<usize>,
+    /// The rows: every fiber of each wavelength in turn.
+    pub rows: Vec<Row>,
     /// The controlled actuators (indices into the DM's n × n), the
     /// columns' order.
     pub actuators: Vec<usize>,
@@ -158,13 +171,14 @@ pub struct Measured {
     pub poke_m: f64,
     /// See `poke_m`.
     pub probe_m: f64,
-    /// The measured Jacobian [√NI / m]: a row per fiber, [Re, Im] each.
+    /// The measured Jacobian [√NI / m]: a row of each of `rows`, [Re, Im]
+    /// each.
     pub measured: Vec<Vec<[f64; 2]>>,
     /// The model's Jacobian at the flat DM [√NI / m], as `measured`.
     pub model: Vec<Vec<[f64; 2]>>,
-    /// Each fiber's unpoked field [√NI] (the mean of the repeats).
+    /// Each row's unpoked field [√NI] (the mean of the repeats).
     pub field: Vec<[f64; 2]>,
-    /// The scatter of one field estimate [√NI] (the rms over the fibers of
+    /// The scatter of one field estimate [√NI] (the rms over the rows of
     /// each one's, [`scatter`]) and each entry's noise σ_G = σ_x / (√2 δ)
     /// [√NI / m] (rms per complex entry).
     pub field_sd: f64,
@@ -175,7 +189,7 @@ pub struct Measured {
     pub relative_difference: f64,
     /// See `relative_difference`.
     pub noise_relative: f64,
-    /// Per actuator (a column over the fibers): ‖G_measured,k‖ /
+    /// Per actuator (a column over the rows): ‖G_measured,k‖ /
     /// ‖G_model,k‖ and arg(G_model,kᴴ G_measured,k) [rad] (one fiber:
     /// |G_measured,k| / |G_model,k| and arg(G_measured,k / G_model,k)).
     pub gain_ratio: Vec<f64>,
@@ -190,9 +204,9 @@ pub struct Measured {
     /// DM states measured.
     pub dm_states: usize,
     /// Whether EFC with the model's Jacobian can null this bench: the
-    /// worst fraction of the fibxels' fields that one step of the model's
-    /// EFC (the loop's first log10reg and gain) leaves on the measured
-    /// bench ([`efc_residual`]), and on the model itself (what the
+    /// fraction of the unpoked fields (`field`) that one step of the
+    /// model's EFC (the loop's first log10reg and gain) leaves on the
+    /// measured bench ([`efc_residual`]), and on the model itself (what the
     /// regularisation and gain leave anyway). Below 1 the loop converges.
     pub efc_residual: f64,
     /// See `efc_residual`.
@@ -216,13 +230,12 @@ fn matrix_of(rows: &[Vec<[f64; 2]>]) -> DMatrix<C64> {
 
 impl Measured {
     /// The comparison of the measured Jacobian `measured` with the model's
-    /// `model` [√NI / m] (a row per fiber of `fibers`, a column per
-    /// actuator of `actuators`), each fiber's unpoked field estimates
-    /// `repeats[fiber][repeat]` [√NI], poke `poke_m` and probe `probe_m`
-    /// [m].
+    /// `model` [√NI / m] (a row of each of `rows`, a column per actuator of
+    /// `actuators`), each row's unpoked field estimates `repeats[row][repeat]`
+    /// [√NI], poke `poke_m` and probe `probe_m` [m].
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        fibers: Vec<usize>,
+        rows: Vec<Row>,
         actuators: Vec<usize>,
         measured: &DMatrix<C64>,
         model: &DMatrix<C64>,
@@ -258,7 +271,7 @@ impl Measured {
             })
             .collect();
         Measured {
-            fibers,
+            rows,
             actuators,
             poke_m,
             probe_m,
@@ -283,8 +296,9 @@ impl Measured {
     /// the loop's `log10reg` and `gain`.
     pub fn with_efc(mut self, log10reg: f64, gain: f64) -> Result<Measured, RunsError> {
         let (measured, model) = (self.jacobian(), matrix_of(&self.model));
-        self.efc_residual = efc_residual(&measured, &model, log10reg, gain)?;
-        self.efc_residual_model = efc_residual(&model, &model, log10reg, gain)?;
+        let x0: Vec<C64> = self.field.iter().map(|f| C64::new(f[0], f[1])).collect();
+        self.efc_residual = efc_residual(&measured, &model, &x0, log10reg, gain)?;
+        self.efc_residual_model = efc_residual(&model, &model, &x0, log10reg, gain)?;
         Ok(self)
     }
 
@@ -302,57 +316,54 @@ impl Measured {
         (gain, phase)
     }
 
-    /// The measured Jacobian as a fibers × actuators complex matrix [√NI / m].
+    /// The measured Jacobian as a rows × actuators complex matrix [√NI / m].
     pub fn jacobian(&self) -> DMatrix<C64> {
         matrix_of(&self.measured)
     }
 }
 
 /// The model's Jacobian of every fibxel at the flat DM [√NI / m]: a row
-/// per fiber, a column per controlled actuator.
+/// per fiber of each wavelength (the order of [`model_fields`]), a column
+/// per controlled actuator.
 pub fn model_rows(model: &LoopModel) -> Result<DMatrix<C64>, RunsError> {
     let n = model.bench().dm().n_actuators();
     let lin = model
         .linearize(&DVector::zeros(n))
         .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
-    Ok(lin.blocks[0].map(|g| g / model.norm(0).sqrt()))
+    let mut g = LoopModel::stacked(&lin);
+    let mut r0 = 0;
+    for (c, block) in lin.blocks.iter().enumerate() {
+        let root = model.norm(c).sqrt();
+        for r in r0..r0 + block.nrows() {
+            g.row_mut(r).iter_mut().for_each(|v| *v /= root);
+        }
+        r0 += block.nrows();
+    }
+    Ok(g)
 }
 
-/// The worst fraction of the fibxels' fields that one EFC step computed
-/// with the Jacobian `model` leaves on a bench whose Jacobian is `bench`
-/// (both fibers × m [√NI / m]): the step Δu = efc-wfsc's `EfcSolver::step`
-/// of the fields x at `log10reg` and `gain`, the fields after it x + bench
-/// · Δu; over every x (the map is real-linear on (Re x, Im x)), the
-/// largest singular value of that 2n × 2n map. 1 − gain when the two are
-/// equal and the regularisation is weak; below 1 the loop converges.
+/// The fraction of the fibxels' fields `x0` [√NI] that one EFC step
+/// computed with the Jacobian `model` leaves on a bench whose Jacobian is
+/// `bench` (both rows × m [√NI / m]): the step Δu = efc-wfsc's
+/// `EfcSolver::step` of x0 at `log10reg` and `gain`, and the fields after
+/// it: ‖x0 + bench · Δu‖ / ‖x0‖. 1 − gain when the two are
+/// equal and the regularisation is weak (with several rows, what the
+/// regularisation leaves of x0 besides); below 1 the loop converges from
+/// x0.
 pub fn efc_residual(
     bench: &DMatrix<C64>,
     model: &DMatrix<C64>,
+    x0: &[C64],
     log10reg: f64,
     gain: f64,
 ) -> Result<f64, RunsError> {
     let fail =
         |e: &dyn std::fmt::Display| RunsError::Failed(format!("the EFC step of the model: {e}"));
     let mut solver = efc_wfsc::efc::EfcSolver::new(model).map_err(|e| fail(&e))?;
-    let n = model.nrows();
-    let mut m = DMatrix::zeros(2 * n, 2 * n);
-    for j in 0..n {
-        for (c, unit) in [C64::new(1.0, 0.0), C64::new(0.0, 1.0)]
-            .into_iter()
-            .enumerate()
-        {
-            let mut x = vec![C64::new(0.0, 0.0); n];
-            x[j] = unit;
-            let du = solver.step(&x, log10reg, gain).map_err(|e| fail(&e))?;
-            let du = DVector::from_iterator(du.len(), du.iter().map(|&u| C64::new(u, 0.0)));
-            let after = DVector::from_vec(x) + bench * du;
-            for (r, v) in after.iter().enumerate() {
-                m[(2 * r, 2 * j + c)] = v.re;
-                m[(2 * r + 1, 2 * j + c)] = v.im;
-            }
-        }
-    }
-    Ok(m.singular_values().max())
+    let du = solver.step(x0, log10reg, gain).map_err(|e| fail(&e))?;
+    let du = DVector::from_iterator(du.len(), du.iter().map(|&u| C64::new(u, 0.0)));
+    let x = DVector::from_column_slice(x0);
+    Ok((&x + bench * du).norm() / x.norm())
 }
 
 /// A map of the DM's actuators (`maps`) as a PNG at `path`: a diverging
@@ -425,43 +436,32 @@ mod tests {
     /// One EFC step with the model's own Jacobian leaves 1 − gain of the
     /// field (weak regularisation); on a bench 10 % stronger, 1 − 1.1 ·
     /// gain; on one 90° off, the step turns the field instead of nulling
-    /// it: |1 − i · gain| = √2 at gain 1.
-    /// With two fibers the same holds for the worst field of both, and a
-    /// bench whose second row alone is 20 % weak leaves 0.2.
+    /// it: |1 − i · gain| = √2 at gain 1. With two fibers, a bench whose
+    /// second row alone is 20 % weak leaves 0.2 of a field on that row.
     #[test]
     fn the_efc_residual_is_one_minus_the_gain_times_the_bench_over_the_model() {
         let g = DMatrix::from_fn(1, 8, |_, k| {
             C64::new(1.0 + 0.3 * k as f64, 0.5 - 0.2 * k as f64)
         });
-        let r = |bench: &DMatrix<C64>, model: &DMatrix<C64>, gain| {
-            efc_residual(bench, model, -8.0, gain).unwrap()
+        let x = [C64::new(2e-3, -1e-3)];
+        let r = |bench: &DMatrix<C64>, model: &DMatrix<C64>, x: &[C64], gain| {
+            efc_residual(bench, model, x, -8.0, gain).unwrap()
         };
-        assert!((r(&g, &g, 1.0)).abs() < 1e-6, "{}", r(&g, &g, 1.0));
-        assert!((r(&g, &g, 0.5) - 0.5).abs() < 1e-6);
+        assert!(r(&g, &g, &x, 1.0) < 1e-6, "{}", r(&g, &g, &x, 1.0));
+        assert!((r(&g, &g, &x, 0.5) - 0.5).abs() < 1e-6);
         let strong = g.map(|v| v * 1.1);
-        assert!(
-            (r(&strong, &g, 1.0) - 0.1).abs() < 1e-6,
-            "{}",
-            r(&strong, &g, 1.0)
-        );
+        assert!((r(&strong, &g, &x, 1.0) - 0.1).abs() < 1e-6);
+        let turned = g.map(|v| v * C64::new(0.0, 1.0));
+        assert!((r(&turned, &g, &x, 1.0) - 2f64.sqrt()).abs() < 1e-6);
         let two = DMatrix::from_fn(2, 8, |j, k| {
             let (j, k) = (j as f64, k as f64);
             C64::new(1.0 + 0.3 * k + j * k.cos(), 0.5 - 0.2 * k + j * k.sin())
         });
         let mut weak = two.clone();
         weak.row_mut(1).scale_mut(0.8);
-        assert!((r(&two, &two, 1.0)).abs() < 1e-6, "{}", r(&two, &two, 1.0));
-        assert!(
-            (r(&weak, &two, 1.0) - 0.2).abs() < 1e-6,
-            "{}",
-            r(&weak, &two, 1.0)
-        );
-        let turned = g.map(|v| v * C64::new(0.0, 1.0));
-        assert!(
-            (r(&turned, &g, 1.0) - 2f64.sqrt()).abs() < 1e-6,
-            "{}",
-            r(&turned, &g, 1.0)
-        );
+        let second = [C64::new(0.0, 0.0), C64::new(1e-3, 1e-3)];
+        assert!(r(&two, &two, &second, 1.0) < 1e-6);
+        assert!((r(&weak, &two, &second, 1.0) - 0.2).abs() < 1e-6);
     }
 
     /// Measured columns 5 % larger than the model's on every actuator: a
@@ -472,7 +472,10 @@ mod tests {
         let measured = model.map(|g| g * 1.05);
         let repeats = [vec![C64::new(1e-3, 0.0), C64::new(1.2e-3, 0.0)]];
         let m = Measured::new(
-            vec![0],
+            vec![Row {
+                fiber: 0,
+                wavelength_m: 6.35e-7,
+            }],
             (0..6).collect(),
             &measured,
             &model,

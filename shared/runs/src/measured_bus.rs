@@ -5,8 +5,10 @@
 //! whatever happened.
 
 use crate::RunsError;
-use crate::align_bus::{Reader, check_reader};
-use crate::measured::{Measured, PokeParams, Probing, model_fields, model_rows, pairwise_field};
+use crate::align_bus::Reader;
+use crate::measured::{
+    Measured, PokeParams, Probing, Row, model_fields, model_rows, pairwise_field,
+};
 use efc_bus::Bus;
 use efc_bus::schema::ChannelRole;
 use efc_config::{BandKind, Config};
@@ -29,13 +31,19 @@ pub fn measure(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Measured, RunsError> {
     p.validate()?;
-    let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
-    check_reader(cfg, 0)?;
-    let band = cfg.band(BandKind::Mono).map_err(|e| input(&e))?;
-    let model =
-        LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))?;
+    let model = detector_model(cfg)?;
     let n = model.bench().dm().n_actuators();
+    // The rows: every fiber of each wavelength the detector resolves, in
+    // its channel order.
     let fibers = cfg.optics.fibers.len();
+    let rows: Vec<Row> = (model.bench().channels().iter())
+        .flat_map(|ch| {
+            (0..fibers).map(move |fiber| Row {
+                fiber,
+                wavelength_m: ch.wavelength_m,
+            })
+        })
+        .collect();
     let controlled = model.controlled().to_vec();
     let g_model = model_rows(&model)?;
     let mut reader = Reader::new(bus, cfg, 0, "a smaller --poke-nm")?;
@@ -48,9 +56,17 @@ pub fn measure(
         let lin = model
             .linearize(&zero)
             .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
-        let p0 = model.norm(0);
-        let i0: Vec<f64> = i0.iter().map(|i| i * p0).collect();
-        let plan = model.probe_plan(&lin.blocks[0], &i0);
+        if i0.len() != rows.len() {
+            return Err(RunsError::Failed(format!(
+                "the detector reads {} channels, the model has {} fibxels",
+                i0.len(),
+                rows.len()
+            )));
+        }
+        let i0: Vec<f64> = (i0.iter().enumerate())
+            .map(|(r, i)| i * model.norm(r / fibers))
+            .collect();
+        let plan = model.probe_plan(&LoopModel::stacked(&lin), &i0);
         let probing = Probing {
             shapes: model.shapes().to_vec(),
             amplitude_m: plan.amplitude_m,
@@ -64,26 +80,26 @@ pub fn measure(
                 .collect::<Result<Vec<Vec<f64>>, RunsError>>()?;
             states += at.len();
             let fields = model_fields(&model, &at);
-            (0..fibers)
+            (0..rows.len())
                 .map(|f| {
                     let r: Vec<f64> = readings.iter().map(|v| v[f]).collect();
                     let m: Vec<C64> = fields.iter().map(|v| v[f]).collect();
                     pairwise_field(&r, &m).ok_or_else(|| {
                         RunsError::Failed(format!(
-                            "the probes do not span fiber {f}'s field (their responses are \
+                            "the probes do not span fibxel {f}'s field (their responses are \
                              parallel)"
                         ))
                     })
                 })
                 .collect()
         };
-        let mut repeats = vec![Vec::with_capacity(p.repeats); fibers];
+        let mut repeats = vec![Vec::with_capacity(p.repeats); rows.len()];
         for _ in 0..p.repeats {
             for (f, x) in estimate(&mut reader, &zero)?.into_iter().enumerate() {
                 repeats[f].push(x);
             }
         }
-        let mut g = DMatrix::zeros(fibers, controlled.len());
+        let mut g = DMatrix::zeros(rows.len(), controlled.len());
         for (i, &k) in controlled.iter().enumerate() {
             let mut poked = |sign: f64| {
                 let mut u = zero.clone();
@@ -91,7 +107,7 @@ pub fn measure(
                 estimate(&mut reader, &u)
             };
             let (plus, minus) = (poked(1.0)?, poked(-1.0)?);
-            for f in 0..fibers {
+            for f in 0..rows.len() {
                 g[(f, i)] = (plus[f] - minus[f]) / (2.0 * p.poke_m);
             }
             progress(i + 1, controlled.len());
@@ -104,41 +120,49 @@ pub fn measure(
     zeroed.map_err(|e| RunsError::Failed(format!("zeroing the user channel: {e}")))?;
     let log10reg = cfg.control.log10reg.first().copied().unwrap_or(-3.0);
     Measured::new(
-        (0..fibers).collect(),
-        controlled,
-        &g,
-        &g_model,
-        &repeats,
-        p.poke_m,
-        probe_m,
-        states,
+        rows, controlled, &g, &g_model, &repeats, p.poke_m, probe_m, states,
     )
     .with_efc(log10reg, cfg.control.gain)
 }
 
+/// The model of what `cfg`'s detector resolves: the fibers at `[bands.mono]`
+/// behind photodiodes, at each wavelength of `[bands.broad]` behind a
+/// spectrometer or a stepped filter (the loop's fiber kit's band).
+fn detector_model(cfg: &Config) -> Result<LoopModel, RunsError> {
+    let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
+    let kind = if efc_hw::devices::is_spectrometer(&cfg.photodiode.backend) {
+        BandKind::Broad
+    } else {
+        BandKind::Mono
+    };
+    let band = cfg.band(kind).map_err(|e| input(&e))?;
+    LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))
+}
+
 /// The measured Jacobian `m` as the controller's `[control]
 /// jacobian_file` for `cfg`'s bench (the model's power units, its
-/// provenance): the loop then controls with the bench's Jacobian. Only at
-/// one wavelength, whose whole Jacobian is the rows measured.
+/// provenance, the wavelengths the detector resolves): the loop then
+/// controls with the bench's Jacobian.
 pub fn jacobian_file(cfg: &Config, m: &Measured) -> Result<JacobianFile, RunsError> {
-    let input = |e: &dyn std::fmt::Display| RunsError::Input(e.to_string());
-    let band = cfg.band(BandKind::Mono).map_err(|e| input(&e))?;
-    let model =
-        LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))?;
-    if model.bench().channels().len() != 1 || m.fibers.len() != cfg.optics.fibers.len() {
-        return Err(RunsError::Input(
-            "a Jacobian file of the measured rows needs one wavelength ([bands.mono]) and \
-             every fiber's row"
-                .into(),
-        ));
+    let model = detector_model(cfg)?;
+    let fibers = cfg.optics.fibers.len();
+    if m.rows.len() != fibers * model.bench().channels().len() {
+        return Err(RunsError::Input(format!(
+            "the measurement has {} rows, the bench's model {} fibxels",
+            m.rows.len(),
+            fibers * model.bench().channels().len()
+        )));
     }
     if model.controlled() != m.actuators.as_slice() {
         return Err(RunsError::Input(
             "the measurement's actuators are not the configuration's controlled ones".into(),
         ));
     }
-    let root = model.norm(0).sqrt();
-    let g = m.jacobian().map(|v| v * root);
+    let mut g = m.jacobian();
+    for r in 0..g.nrows() {
+        let root = model.norm(r / fibers).sqrt();
+        g.row_mut(r).iter_mut().for_each(|v| *v *= root);
+    }
     let optics =
         serde_json::to_string(&cfg.optics).map_err(|e| RunsError::Failed(e.to_string()))?;
     Ok(JacobianFile::new(&model, &g, &cfg.bench.name, &optics))
