@@ -77,7 +77,7 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
     let bus = opts.open(&format!("efcctl-calibrate-{}", std::process::id()))?;
     // The pokes would mix with a run's probes.
     efc_runs::control::require_idle(&bus)?;
-    let m = efc_runs::measured_bus::measure(&bus, cfg, &p, |i, n| {
+    let (m, file) = efc_runs::measured_bus::measure(&bus, cfg, &p, |i, n| {
         if i % 20 == 0 || i == n {
             eprintln!("calibrate: {i} of {n} actuators");
         }
@@ -121,16 +121,12 @@ fn measured(a: &CalibrateArgs, cfg: &efc_config::Config) -> anyhow::Result<()> {
         efc_runs::measured::map_png(&path, map, unit)?;
         println!("wrote {}", path.display());
     }
-    {
-        // Every fibxel the detector resolves: the controller's rows.
-        let file = efc_runs::measured_bus::jacobian_file(cfg, &m)?;
-        let path = PathBuf::from(format!("{}-jacobian.json", stem.display()));
-        efc_runs::calibration::write(&path, &file)?;
-        println!(
-            "wrote {}: the measured Jacobian as `[control] jacobian_file`",
-            path.display()
-        );
-    }
+    let path = PathBuf::from(format!("{}-jacobian.json", stem.display()));
+    efc_runs::calibration::write(&path, &file)?;
+    println!(
+        "wrote {}: the measured Jacobian as `[control] jacobian_file`",
+        path.display()
+    );
     let npy = a.out.with_extension("npy");
     let g = m.jacobian();
     // Row-major: fiber by fiber (nalgebra's iterator is column-major).

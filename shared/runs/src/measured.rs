@@ -26,7 +26,7 @@
 
 use crate::RunsError;
 use efc_optics::C64;
-use efc_wfsc::engine::LoopModel;
+use efc_wfsc::engine::{Linearization, LoopModel};
 use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
@@ -322,24 +322,18 @@ impl Measured {
     }
 }
 
-/// The model's Jacobian of every fibxel at the flat DM [√NI / m]: a row
-/// per fiber of each wavelength (the order of [`model_fields`]), a column
-/// per controlled actuator.
-pub fn model_rows(model: &LoopModel) -> Result<DMatrix<C64>, RunsError> {
-    let n = model.bench().dm().n_actuators();
-    let lin = model
-        .linearize(&DVector::zeros(n))
-        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
-    let mut g = LoopModel::stacked(&lin);
-    let mut r0 = 0;
-    for (c, block) in lin.blocks.iter().enumerate() {
-        let root = model.norm(c).sqrt();
-        for r in r0..r0 + block.nrows() {
-            g.row_mut(r).iter_mut().for_each(|v| *v /= root);
-        }
-        r0 += block.nrows();
-    }
-    Ok(g)
+/// √P0 [√power] of each row of the stacked Jacobian of `lin` (a row per
+/// fiber of each wavelength, the order of [`model_fields`]): its
+/// wavelength's normalisation, which turns model power into NI.
+pub fn row_roots(model: &LoopModel, lin: &Linearization) -> Vec<f64> {
+    (lin.blocks.iter().enumerate())
+        .flat_map(|(c, b)| std::iter::repeat_n(model.norm(c).sqrt(), b.nrows()))
+        .collect()
+}
+
+/// `g` with each row r multiplied by `scale[r]`.
+pub fn scale_rows(g: &DMatrix<C64>, scale: &[f64]) -> DMatrix<C64> {
+    DMatrix::from_fn(g.nrows(), g.ncols(), |r, c| g[(r, c)] * scale[r])
 }
 
 /// The fraction of the fibxels' fields `x0` [√NI] that one EFC step

@@ -7,7 +7,7 @@
 use crate::RunsError;
 use crate::align_bus::Reader;
 use crate::measured::{
-    Measured, PokeParams, Probing, Row, model_fields, model_rows, pairwise_field,
+    Measured, PokeParams, Probing, Row, model_fields, pairwise_field, row_roots, scale_rows,
 };
 use efc_bus::Bus;
 use efc_bus::schema::ChannelRole;
@@ -19,17 +19,20 @@ use efc_wfsc::jacobian_file::JacobianFile;
 use efc_wfsc::sim::Mode;
 use nalgebra::{DMatrix, DVector};
 
-/// Measures every fiber's Jacobian row on `cfg`'s bench through `bus`
-/// (see [`crate::measured`]; several fibers are read at once, each its own
-/// channel). The loop must be idle (a run's probes would mix with the
-/// pokes). `progress` sees each actuator done (its index among the
-/// controlled, their count).
+/// Measures every fibxel's Jacobian row on `cfg`'s bench through `bus`
+/// (see [`crate::measured`]; several fibers, and a spectrometer's
+/// wavelengths, are read at once, each its own channel). The loop must be
+/// idle (a run's probes would mix with the pokes). `progress` sees each
+/// actuator done (its index among the controlled, their count). Returns
+/// the measurement and the measured Jacobian as the controller's
+/// `[control] jacobian_file` (the model's power units, its provenance):
+/// the loop then controls with the bench's Jacobian.
 pub fn measure(
     bus: &Bus,
     cfg: &Config,
     p: &PokeParams,
     mut progress: impl FnMut(usize, usize),
-) -> Result<Measured, RunsError> {
+) -> Result<(Measured, JacobianFile), RunsError> {
     p.validate()?;
     let model = detector_model(cfg)?;
     let n = model.bench().dm().n_actuators();
@@ -45,17 +48,20 @@ pub fn measure(
         })
         .collect();
     let controlled = model.controlled().to_vec();
-    let g_model = model_rows(&model)?;
-    let mut reader = Reader::new(bus, cfg, 0, "a smaller --poke-nm")?;
     let zero = DVector::zeros(n);
+    // The model's Jacobian at the flat DM [√power / m], and in √NI / m.
+    let lin = model
+        .linearize(&zero)
+        .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
+    let g_power = LoopModel::stacked(&lin);
+    let roots = row_roots(&model, &lin);
+    let g_model = scale_rows(&g_power, &roots.iter().map(|r| 1.0 / r).collect::<Vec<_>>());
+    let mut reader = Reader::new(bus, cfg, 0, "a smaller --poke-nm")?;
     let result = (|| {
         let i0 = reader.at_all(bus, zero.as_slice())?;
         // The probes' amplitude: the loop's own schedule at the unpoked
-        // intensities (model power units; several fibers: the smallest of
+        // intensities (model power units; several fibxels: the smallest of
         // their own).
-        let lin = model
-            .linearize(&zero)
-            .map_err(|e| RunsError::Failed(crate::chain(&e)))?;
         if i0.len() != rows.len() {
             return Err(RunsError::Failed(format!(
                 "the detector reads {} channels, the model has {} fibxels",
@@ -63,10 +69,8 @@ pub fn measure(
                 rows.len()
             )));
         }
-        let i0: Vec<f64> = (i0.iter().enumerate())
-            .map(|(r, i)| i * model.norm(r / fibers))
-            .collect();
-        let plan = model.probe_plan(&LoopModel::stacked(&lin), &i0);
+        let i0: Vec<f64> = i0.iter().zip(&roots).map(|(i, r)| i * r * r).collect();
+        let plan = model.probe_plan(&g_power, &i0);
         let probing = Probing {
             shapes: model.shapes().to_vec(),
             amplitude_m: plan.amplitude_m,
@@ -118,11 +122,15 @@ pub fn measure(
     let zeroed = send(bus, ChannelRole::User, zero.as_slice());
     let (g, repeats, probe_m, states) = result?;
     zeroed.map_err(|e| RunsError::Failed(format!("zeroing the user channel: {e}")))?;
+    let optics =
+        serde_json::to_string(&cfg.optics).map_err(|e| RunsError::Failed(e.to_string()))?;
+    let file = JacobianFile::new(&model, &scale_rows(&g, &roots), &cfg.bench.name, &optics);
     let log10reg = cfg.control.log10reg.first().copied().unwrap_or(-3.0);
-    Measured::new(
+    let m = Measured::new(
         rows, controlled, &g, &g_model, &repeats, p.poke_m, probe_m, states,
     )
-    .with_efc(log10reg, cfg.control.gain)
+    .with_efc(log10reg, cfg.control.gain)?;
+    Ok((m, file))
 }
 
 /// The model of what `cfg`'s detector resolves: the fibers at `[bands.mono]`
@@ -137,33 +145,4 @@ fn detector_model(cfg: &Config) -> Result<LoopModel, RunsError> {
     };
     let band = cfg.band(kind).map_err(|e| input(&e))?;
     LoopModel::new(&cfg.optics, &band, &cfg.control, Mode::Fiber).map_err(|e| input(&e))
-}
-
-/// The measured Jacobian `m` as the controller's `[control]
-/// jacobian_file` for `cfg`'s bench (the model's power units, its
-/// provenance, the wavelengths the detector resolves): the loop then
-/// controls with the bench's Jacobian.
-pub fn jacobian_file(cfg: &Config, m: &Measured) -> Result<JacobianFile, RunsError> {
-    let model = detector_model(cfg)?;
-    let fibers = cfg.optics.fibers.len();
-    if m.rows.len() != fibers * model.bench().channels().len() {
-        return Err(RunsError::Input(format!(
-            "the measurement has {} rows, the bench's model {} fibxels",
-            m.rows.len(),
-            fibers * model.bench().channels().len()
-        )));
-    }
-    if model.controlled() != m.actuators.as_slice() {
-        return Err(RunsError::Input(
-            "the measurement's actuators are not the configuration's controlled ones".into(),
-        ));
-    }
-    let mut g = m.jacobian();
-    for r in 0..g.nrows() {
-        let root = model.norm(r / fibers).sqrt();
-        g.row_mut(r).iter_mut().for_each(|v| *v *= root);
-    }
-    let optics =
-        serde_json::to_string(&cfg.optics).map_err(|e| RunsError::Failed(e.to_string()))?;
-    Ok(JacobianFile::new(&model, &g, &cfg.bench.name, &optics))
 }
