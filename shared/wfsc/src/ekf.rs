@@ -438,6 +438,21 @@ pub(crate) fn check_finite(
     }
 }
 
+/// Whether a running filter with settings `old` may take `new`: valid, and
+/// the same [`EkfParams::incoherent`] (the covariances' shape). Shared by
+/// the one- and the two-polarization filters.
+pub(crate) fn check_new_params(old: &EkfParams, new: &EkfParams) -> Result<(), EkfError> {
+    new.validate()?;
+    if new.incoherent != old.incoherent {
+        return Err(ParamError::new(
+            "incoherent",
+            "cannot change while the filter runs (its covariances' shape)",
+        )
+        .into());
+    }
+    Ok(())
+}
+
 /// A drift's E|δx|² per element: finite and ≥ 0.
 pub(crate) fn check_drift(q: &[f64]) -> Result<(), EkfError> {
     check_finite("drift", q.iter().copied())?;
@@ -520,14 +535,7 @@ impl EkfEstimator {
     /// if `params` fail [`EkfParams::validate`] or change
     /// [`EkfParams::incoherent`] (the covariances' shape).
     pub fn set_params(&mut self, params: EkfParams) -> Result<(), EkfError> {
-        params.validate()?;
-        if params.incoherent != self.params.incoherent {
-            return Err(ParamError::new(
-                "incoherent",
-                "cannot change while the filter runs (its covariances' shape)",
-            )
-            .into());
-        }
+        check_new_params(&self.params, &params)?;
         self.params = params;
         Ok(())
     }

@@ -29,7 +29,7 @@
 
 use crate::ekf::{
     EkfError, EkfParams, ReadingFlags, UpdateSummary, check_drift, check_finite, check_flags,
-    check_len, check_prior, joseph_update,
+    check_len, check_new_params, check_prior, joseph_update,
 };
 use crate::estimator::{Estimate, Quality};
 use efc_optics::C64;
@@ -300,14 +300,7 @@ impl PolEkf {
     /// as [`crate::ekf::EkfEstimator::set_params`]: refused (nothing
     /// changes) if `params` fail validation or change `incoherent`.
     pub fn set_params(&mut self, params: EkfParams) -> Result<(), EkfError> {
-        params.validate()?;
-        if params.incoherent != self.params.incoherent {
-            return Err(efc_optics::ParamError::new(
-                "incoherent",
-                "cannot change while the filter runs (its covariances' shape)",
-            )
-            .into());
-        }
+        check_new_params(&self.params, &params)?;
         self.params = params;
         Ok(())
     }
