@@ -53,6 +53,7 @@ fn request(p: &efc_bus::MsgPublisher<Measure>, req_seq: u64, exposure_s: f64) {
         devices: DEVICE_CAMERA,
         mode: 0,
         after_channel_seq: [NO_SEQ; 4],
+        ..Default::default()
     })
     .unwrap();
 }

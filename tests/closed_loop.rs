@@ -130,6 +130,16 @@ fn five_filter_iterations_over_the_bus_equal_the_in_process_loop() {
     bus_equals_in_process("filterloop", EstimatorKind::Pairwise, 1e2);
 }
 
+/// The same behind the filter with `[control.probes] per_band`: the
+/// unprobed state read in every band, then each band's probes at its own
+/// amplitude, each read in that band alone (the filter moved once a band):
+/// the in-process loop with `Readout::PerBand`, bit for bit, and its DM
+/// states (1 + 5 bands × 4 probes an iteration).
+#[test]
+fn five_per_band_filter_iterations_over_the_bus_equal_the_in_process_loop() {
+    bus_equals_in_process("perbandloop", EstimatorKind::Pairwise, 1e2);
+}
+
 /// The same with two fibers, monochromatic (a photodiode each, nulled
 /// together; the probes the sum of both fibers' sinusoids): fiber 0's row
 /// (the reading's summary) and every control command, bit for bit.
@@ -195,7 +205,8 @@ fn five_two_fiber_ekf_iterations_over_the_bus_equal_the_in_process_loop() {
 fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let tb = TestBus::new(tag);
     let two = tag == "polloop" || tag == "polspecloop";
-    let filter = tag == "filterloop";
+    let per_band = tag == "perbandloop";
+    let filter = tag == "filterloop" || per_band;
     let spec = ["specloop", "ekfspecloop", "polspecloop"].contains(&tag) || filter;
     let ports = tag == "portloop" || tag == "ekfportloop";
     let (cfg, bus, _down) = up_noiseless_edited(&tb, kind, |t| {
@@ -212,6 +223,12 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
                 .as_table_mut()
                 .unwrap()
                 .insert("light".into(), toml::Value::String("broad".into()));
+        }
+        if per_band {
+            t["control"]["probes"]
+                .as_table_mut()
+                .unwrap()
+                .insert("per_band".into(), toml::Value::Boolean(true));
         }
         if ports {
             let fibers = t["optics"]["fibers"].as_array_mut().unwrap();
@@ -277,7 +294,9 @@ fn bus_equals_in_process(tag: &str, kind: EstimatorKind, gain: f64) {
     let mut sim_states = Vec::new();
     let mut sim_cmds = Vec::new();
     for k in 0..=5 {
-        let readout = if spec {
+        let readout = if per_band {
+            efc_wfsc::sim::Readout::PerBand
+        } else if spec {
             efc_wfsc::sim::Readout::Spectrometer
         } else {
             efc_wfsc::sim::Readout::PerChannel

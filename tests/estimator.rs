@@ -32,6 +32,7 @@ fn measure(
         devices: DEVICE_PHOTODIODE,
         mode: 0,
         after_channel_seq: [NO_SEQ; 4],
+        ..Default::default()
     })
     .unwrap();
     let t = now_ns();

@@ -8,7 +8,7 @@ use crate::common::{
     TestBus, demo_of, efcctl_output, iterations_csv as csv, n64_config, refused_at_up, set_broad,
     short_demo_with, up_instance,
 };
-use efc_bus::schema::{SPECTRUM_FIELDS, SpectrumHeader};
+use efc_bus::schema::{READING_NOT_READ, SPECTRUM_FIELDS, SpectrumHeader};
 use efc_bus::topics::PdSpectrum;
 
 /// The messages of slice topic `T` (its payload of f64) recorded in the
@@ -60,6 +60,48 @@ fn a_filter_run_over_the_bus_nulls_every_wavelength() {
     let cfg = n64_config(&tb, |t| set_broad(t, "sim-filter"));
     let (out, _clean) = demo_of(&tb, cfg, "filter", 4, &[]);
     every_wavelength_nulled(&out, 4);
+}
+
+/// Behind the filter with `[control.probes] per_band` and the shipped
+/// noisy plant: the unprobed state read in every band, each probed state
+/// in its band alone (the other channels answered not read, their means
+/// NaN), every band probed in every iteration; the loop nulls every
+/// wavelength as with one amplitude for all.
+#[test]
+fn a_per_band_filter_run_over_the_bus_nulls_every_wavelength() {
+    let tb = TestBus::new("perband");
+    let cfg = n64_config(&tb, |t| {
+        set_broad(t, "sim-filter");
+        (t["control"]["probes"].as_table_mut().unwrap()).insert("per_band".into(), true.into());
+    });
+    let (out, _clean) = demo_of(&tb, cfg, "perband", 4, &[]);
+    every_wavelength_nulled(&out, 4);
+    let s = spectra(&out);
+    let mut bands = std::collections::BTreeMap::<usize, usize>::new();
+    for (h, p) in s.iter().filter(|(h, _)| h.flags & READING_NOT_READ != 0) {
+        let read: Vec<usize> = (p.chunks(SPECTRUM_FIELDS).enumerate())
+            .filter(|(_, c)| c[2].is_finite())
+            .map(|(k, _)| k)
+            .collect();
+        assert_eq!(
+            read.len(),
+            1,
+            "request {}: channels {read:?} read",
+            h.req_seq
+        );
+        *bands.entry(read[0]).or_default() += 1;
+    }
+    // 4 iterations × 2 pairs × ± in each of the 5 bands, at least.
+    assert_eq!(bands.len(), 5, "{bands:?}");
+    assert!(bands.values().all(|&n| n >= 16), "{bands:?}");
+    let whole = s
+        .iter()
+        .filter(|(h, _)| h.flags & READING_NOT_READ == 0)
+        .count();
+    assert!(
+        whole >= 5,
+        "the unprobed states read in every band: {whole}"
+    );
 }
 
 /// A filter that takes longer to move than `filter_timeout_ms`: each

@@ -37,7 +37,9 @@ pub struct DemoArgs {
     /// the fiber reads each of its wavelengths (the configuration with
     /// `[bands] light = "broad"` and `[photodiode] backend =
     /// "sim-spectrometer"`, written to the run directory as
-    /// `demo-config.toml`), so the loop controls every wavelength.
+    /// `demo-config.toml`), so the loop controls every wavelength; a
+    /// configuration whose photodiode already reads several wavelengths
+    /// (`"sim-filter"`) keeps it.
     #[arg(long, value_enum, default_value_t = efc_config::BandKind::Mono)]
     pub band: efc_config::BandKind,
 }
@@ -55,15 +57,20 @@ fn broadband_config(config: &Path, out: &Path) -> anyhow::Result<PathBuf> {
     let pd = t
         .entry("photodiode")
         .or_insert_with(|| toml::Value::Table(Default::default()));
+    // A detector of several wavelengths the configuration names (a
+    // filter) is kept; a photodiode of one band becomes the spectrometer.
+    let mut backend = efc_hw::devices::SIM_SPECTROMETER_BACKEND.to_string();
     if let Some(p) = pd.as_table_mut() {
-        p.insert(
-            "backend".into(),
-            efc_hw::devices::SIM_SPECTROMETER_BACKEND.into(),
-        );
+        if let Some(own) = (p.get("backend").and_then(|v| v.as_str()))
+            .filter(|b| efc_hw::devices::is_spectrometer(b))
+        {
+            backend = own.to_string();
+        }
+        p.insert("backend".into(), backend.clone().into());
     }
     let path = out.join("demo-config.toml");
     let text = format!(
-        "# efcctl demo --band broad: {} with the broad band's light and a spectrometer.\n{}",
+        "# efcctl demo --band broad: {} with the broad band's light, read by `{backend}`.\n{}",
         config.display(),
         toml::to_string(&t)?
     );

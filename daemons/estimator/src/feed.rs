@@ -16,9 +16,9 @@ pub struct Feed {
     /// The Jacobian at the command of the iteration being estimated,
     /// computed when that command was published.
     pub lin: Ahead<Linearization>,
-    /// (iteration, estimator, first request, the unprobed DM state it
-    /// estimates: its `dm/applied` sequence number).
-    pub current: Option<(u64, PairwiseEstimator, u64, u64)>,
+    /// (iteration, the estimators of its bands, first request, the
+    /// unprobed DM state it estimates: its `dm/applied` sequence number).
+    pub current: Option<(u64, Vec<Band>, u64, u64)>,
     /// The elements whose channel saturated in a reading of the current
     /// iteration: left out of its estimate (zero: no change asked of them).
     pub excluded: Vec<bool>,
@@ -26,6 +26,17 @@ pub struct Feed {
 
 /// An estimate: its header (`seq` still 0) and the field, (re, im) pairs.
 pub type Answer = Option<(EstimateHeader, Vec<f64>)>;
+
+/// One pairwise estimate of an iteration: of every element read at once
+/// (`band` None), or of one band's elements alone (a per-band plan,
+/// `[control.probes] per_band`), in the order the plan runs them.
+pub struct Band {
+    /// The band its probes are read in (`MeasureRequest::band`), or None.
+    band: Option<usize>,
+    /// Its elements' rows among the reading's values.
+    rows: std::ops::Range<usize>,
+    est: PairwiseEstimator,
+}
 
 /// Feeds one measurement (`values` in model units, one per sensed element;
 /// `saturated`: the elements whose channel saturated, or empty) of request
@@ -52,26 +63,34 @@ pub fn feed(
                 |i, h| kit.relinearize(i, h),
                 || kit.engine.linearize(command),
             )?;
+            let n = values.len();
             // One control channel: its block; several (a spectrometer's
             // wavelengths), every channel read at once: the stacked
-            // Jacobian, one probe amplitude for all.
-            let stacked;
-            let g = if l.blocks.len() == 1 {
-                &l.blocks[0]
+            // Jacobian, one probe amplitude for all; or per band, each
+            // band's block at its own amplitude, as the supervisor plans.
+            let plans = if l.blocks.len() > 1 && kit.engine.control().probes.per_band {
+                (kit.engine.per_band_plans(l, &values).into_iter())
+                    .map(|(c, rows, plan)| (Some(c), rows, plan))
+                    .collect()
+            } else if l.blocks.len() == 1 {
+                vec![(None, 0..n, kit.engine.probe_plan(&l.blocks[0], &values))]
             } else {
-                stacked = efc_wfsc::engine::LoopModel::stacked(l);
-                &stacked
+                let g = efc_wfsc::engine::LoopModel::stacked(l);
+                vec![(None, 0..n, kit.engine.probe_plan(&g, &values))]
             };
-            let plan = kit.engine.probe_plan(g, &values);
-            let mut est = PairwiseEstimator::new(values.len(), kit.engine.pairs());
-            est.begin(plan.responses.clone());
-            if let Err(e) = est.update(&Measurement::Intensity {
-                step: Step::Unprobed,
-                values,
-            }) {
-                return dropped(f, req, &e);
+            let mut bands = Vec::with_capacity(plans.len());
+            for (band, rows, plan) in plans {
+                let mut est = PairwiseEstimator::new(rows.len(), kit.engine.pairs());
+                est.begin(plan.responses);
+                if let Err(e) = est.update(&Measurement::Intensity {
+                    step: Step::Unprobed,
+                    values: values[rows.clone()].to_vec(),
+                }) {
+                    return dropped(f, req, &e);
+                }
+                bands.push(Band { band, rows, est });
             }
-            f.current = Some((req.iteration, est, req.req_seq, req.dm_applied_seq));
+            f.current = Some((req.iteration, bands, req.req_seq, req.dm_applied_seq));
             Ok(None)
         }
         Some(MeasureRole::Probe) => probe(kit, f, req, values),
@@ -87,7 +106,7 @@ fn probe(
     values: Vec<f64>,
 ) -> anyhow::Result<Answer> {
     let pairs = kit.engine.pairs();
-    let Some((it, est, first, unprobed)) = f.current.as_mut() else {
+    let Some((it, bands, first, unprobed)) = f.current.as_mut() else {
         return Ok(None);
     };
     if *it != req.iteration || req.probe_index < 0 {
@@ -107,23 +126,51 @@ fn probe(
     } else {
         Sign::Minus
     };
-    if let Err(e) = est.update(&Measurement::Intensity {
+    let band = usize::try_from(req.band).ok();
+    let Some(at) = bands.iter().position(|b| b.band == band) else {
+        let why = efc_wfsc::estimator::EstimatorError::Unexpected(format!(
+            "a probe read in band {} of a plan of bands {:?}",
+            req.band,
+            bands.iter().map(|b| b.band).collect::<Vec<_>>()
+        ));
+        return dropped(f, req, &why);
+    };
+    let b = &mut bands[at];
+    let Some(values) = values.get(b.rows.clone()) else {
+        let why = efc_wfsc::estimator::EstimatorError::Unexpected(format!(
+            "{} values, band {:?} has rows {:?}",
+            values.len(),
+            b.band,
+            b.rows
+        ));
+        return dropped(f, req, &why);
+    };
+    if let Err(e) = b.est.update(&Measurement::Intensity {
         step: Step::Probe {
             k: req.probe_index as usize,
             sign,
         },
-        values,
+        values: values.to_vec(),
     }) {
         return dropped(f, req, &e);
     }
-    if req.probe_index as usize != pairs - 1 || sign != Sign::Minus {
+    if at + 1 != bands.len() || req.probe_index as usize != pairs - 1 || sign != Sign::Minus {
         return Ok(None);
     }
-    let e = match est.estimate() {
-        Ok(e) => e,
-        Err(e) => return dropped(f, req, &e),
-    };
-    let mut field = e.field;
+    // Every band's estimate, in row order (the plan ran the last first).
+    let mut order: Vec<&Band> = bands.iter().collect();
+    order.sort_by_key(|b| b.rows.start);
+    let mut field = Vec::new();
+    let mut quality = Vec::new();
+    for b in order {
+        match b.est.estimate() {
+            Ok(e) => {
+                field.extend(e.field);
+                quality.extend(e.quality.first().copied());
+            }
+            Err(e) => return dropped(f, req, &e),
+        }
+    }
     let excluded: Vec<usize> = (f.excluded.iter().enumerate())
         .filter_map(|(j, &x)| x.then_some(j))
         .collect();
@@ -139,7 +186,10 @@ fn probe(
             }
         }
     }
-    let q = e.quality.first().copied();
+    // One estimate: its quality, as before; per band, the worst band's.
+    let q = quality
+        .into_iter()
+        .reduce(|a, b| if b.condition > a.condition { b } else { a });
     let h = EstimateHeader {
         seq: 0,
         iteration: *it,

@@ -11,14 +11,17 @@
 //! the channels are read one after another: for each request the filter
 //! steps through the bands and each channel's integrator takes the request
 //! once the filter is there (efc-kit's `FilterSteps`); a band not reached
-//! within `filter_timeout_ms` answers the request timed out.
+//! within `filter_timeout_ms` answers the request timed out. A request of
+//! one band (`MeasureRequest::band`, a per-band probe plan) moves the
+//! filter through that band's channels only, and its other channels are
+//! answered not read (`READING_NOT_READ`).
 
 use crate::DaemonArgs;
 use crate::timer::PreciseTimer;
 use efc_bus::clock::now_ns;
 use efc_bus::schema::{
     DEVICE_PHOTODIODE, MeasureRequest, NO_SEQ, PhotodiodeBlockHeader, PhotodiodeReading,
-    READING_TIMEOUT,
+    READING_NOT_READ, READING_TIMEOUT,
 };
 use efc_bus::topics::{DmApplied, Measure, PdReading, PdSamples, PdSpectrum};
 use efc_bus::{HeartbeatSender, MsgPublisher, MsgSubscriber, SlicePublisher, SliceSubscriber};
@@ -139,8 +142,10 @@ impl Sampler {
             spectra: node.bus.publisher::<PdSpectrum>()?,
             integ,
             gather: Gather::new(n_channels),
-            steps: efc_hw::devices::is_sequential(&p.backend)
-                .then(|| FilterSteps::new(channels.len(), (p.filter_timeout_ms * 1e6) as u64)),
+            steps: efc_hw::devices::is_sequential(&p.backend).then(|| {
+                let timeout_ns = (p.filter_timeout_ms * 1e6) as u64;
+                FilterSteps::new(channels.len(), channels.n_fibers, timeout_ns)
+            }),
             channels,
             trigger: Trigger::new(),
             settled_state: NO_SEQ,
@@ -228,14 +233,19 @@ impl Sampler {
                     Step::Bind(r, k) => {
                         done.extend((self.integ[k].request(r, now).into_iter()).map(|x| (k, x)))
                     }
-                    Step::GiveUp(r, k) => {
+                    Step::Skip(r, k) => {
+                        let mut x = self.integ[k].unanswered(r, READING_NOT_READ, now);
+                        (x.mean, x.variance) = (f64::NAN, f64::NAN);
+                        done.push((k, x));
+                    }
+                    Step::GiveUp(r, k, end) => {
                         tracing::warn!(
                             req = r.req_seq,
                             band = k,
                             "the filter did not reach band {k} within {} ms: reading timed out",
                             self.p.filter_timeout_ms
                         );
-                        for j in k..self.integ.len() {
+                        for j in k..end.min(self.integ.len()) {
                             done.push((j, self.integ[j].unanswered(r, READING_TIMEOUT, now)));
                         }
                     }

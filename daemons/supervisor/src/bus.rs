@@ -326,6 +326,8 @@ impl BusIo {
             samples: self.samples,
             devices: ask.devices,
             mode: mode_to_wire(ask.mode),
+            band: ProbeId::band_wire(ask.probe),
+            reserved: 0,
         }
     }
 

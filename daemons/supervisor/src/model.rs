@@ -7,7 +7,8 @@
 //! Behind a detector of several channels (a spectrometer's wavelengths,
 //! several fibers) the plan is the stacked Jacobian's, scaled to every
 //! channel's unprobed intensity from the reading's spectrum, exactly as
-//! the estimator scales it.
+//! the estimator scales it; with `[control.probes] per_band`, each band's
+//! probes at its own amplitude, read in that band alone.
 
 use crate::Mode;
 use efc_bus::schema::{FrameHeader, PhotodiodeReading};
@@ -71,6 +72,33 @@ impl KitModel {
             estimator_plans,
             spectra,
         }
+    }
+}
+
+/// A per-band plan (`[control.probes] per_band`) at `l` from the unprobed
+/// spectrum `i0` [model power units]: band by band, the last first, each
+/// band's probes at its own amplitude and read in that band alone
+/// ([`efc_wfsc::engine::LoopModel::per_band_plans`], as in process).
+fn per_band_plan(engine: &efc_wfsc::engine::LoopModel, l: &Linearization, i0: &[f64]) -> Plan {
+    let steps = (engine.per_band_plans(l, i0).into_iter())
+        .flat_map(|(c, _, plan)| {
+            (0..plan.shapes.len())
+                .flat_map(|k| [(k, 1i32), (k, -1)])
+                .map(|(k, sign)| Step {
+                    probe: ProbeId {
+                        k,
+                        sign,
+                        band: Some(c),
+                    },
+                    heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
+                    exposure_s: 0.0,
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    Plan {
+        steps,
+        next_exposure_s: None,
     }
 }
 
@@ -158,6 +186,9 @@ impl Model for KitModel {
                 let i0 = kit
                     .spectrum_power(&h, &payload)
                     .map_err(|e| e.to_string())?;
+                if kit.engine.control().probes.per_band {
+                    return Ok(per_band_plan(&kit.engine, l, &i0));
+                }
                 let g = efc_wfsc::engine::LoopModel::stacked(l);
                 (kit.engine.probe_plan(&g, &i0), Vec::new(), None)
             }
@@ -165,7 +196,11 @@ impl Model for KitModel {
         let steps = (0..plan.shapes.len())
             .flat_map(|k| [(k, 1i32), (k, -1)])
             .map(|(k, sign)| Step {
-                probe: ProbeId { k, sign },
+                probe: ProbeId {
+                    k,
+                    sign,
+                    band: None,
+                },
                 heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
                 exposure_s: exposures.get(k).copied().unwrap_or(0.0),
             })

@@ -205,7 +205,7 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(TtmApplied; applied_seq, command_seq, t_write_ns, t_settled_ns, tip, tilt,
             clipped, settled),
         layout!(MeasureRequest; req_seq, dm_applied_seq, iteration, t_write_ns, exposure_s, role,
-            probe_index, probe_sign, samples, devices, mode, after_channel_seq),
+            probe_index, probe_sign, samples, devices, mode, after_channel_seq, band, reserved),
         layout!(PhotodiodeBlockHeader; first_seq, t0_ns, dt_ns, dm_applied_seq, t_write_ns, n,
             fiber, channel, n_channels),
         layout!(PhotodiodeReading; seq, req_seq, dm_applied_seq, t0_ns, t1_ns, t_write_ns, mean,
@@ -516,7 +516,7 @@ mod tests {
             .as_array()
             .unwrap()
             .iter()
-            .find(|t| t["name"] == "efc_v5_Heartbeat")
+            .find(|t| t["name"] == "efc_v6_Heartbeat")
             .unwrap();
         assert_eq!(hb["fields"][3]["name"], "name");
         assert_eq!(hb["fields"][3]["type"], "u8");
@@ -526,7 +526,7 @@ mod tests {
         assert_eq!(v["enums"][0][1][3]["value"], 3);
         assert!(
             describe_text(&BusParams::default(), &Sizing::default())
-                .contains("efc_v5_FrameHeader (64 bytes, align 8)")
+                .contains("efc_v6_FrameHeader (64 bytes, align 8)")
         );
     }
 }

@@ -26,8 +26,10 @@ use iceoryx2::prelude::ZeroCopySend;
 /// several channels (wavelengths × fibers) on `photodiode/spectrum`
 /// ([`SpectrumHeader`]), the plant's light per channel on `sim/state`
 /// ([`SimStateHeader::n_wavelengths`]), a sample block's channel
-/// ([`PhotodiodeBlockHeader::channel`]).
-pub const SCHEMA_VERSION: u32 = 5;
+/// ([`PhotodiodeBlockHeader::channel`]). v6: a request of one band
+/// ([`MeasureRequest::band`], `[control.probes] per_band`), its other
+/// channels answered [`READING_NOT_READ`].
+pub const SCHEMA_VERSION: u32 = 6;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -62,7 +64,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_DmChannelHeader")]
+#[type_name("efc_v6_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -99,7 +101,7 @@ pub const CLEAR_WITH_CONTROL: i32 = 2;
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_DmAppliedHeader")]
+#[type_name("efc_v6_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -142,7 +144,7 @@ pub const APPLIED_RAMPING: u32 = 8;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_TtmCommand")]
+#[type_name("efc_v6_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -157,7 +159,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_TtmApplied")]
+#[type_name("efc_v6_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -207,7 +209,7 @@ pub const DEVICE_CAMERA: u32 = 2;
 /// a round trip through the supervisor; its answers carry the state measured.
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_MeasureRequest")]
+#[type_name("efc_v6_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
@@ -239,6 +241,14 @@ pub struct MeasureRequest {
     /// [`ChannelRole`] order, the oldest command seq the measured state must
     /// include ([`NO_SEQ`]: any).
     pub after_channel_seq: [u64; 4],
+    /// The wavelength (band) to read, an index of `[bands] broad`'s
+    /// wavelengths behind a spectrometer or a filter; −1: every channel.
+    /// Behind a filter only that band's channels are read (the others are
+    /// answered [`READING_NOT_READ`]); a spectrometer reads every channel
+    /// anyway. A per-band probe plan (`[control.probes] per_band`) asks so.
+    pub band: i32,
+    /// Zero (keeps the struct free of padding).
+    pub reserved: u32,
 }
 
 impl Default for MeasureRequest {
@@ -247,6 +257,7 @@ impl Default for MeasureRequest {
     fn default() -> Self {
         MeasureRequest {
             after_channel_seq: [NO_SEQ; 4],
+            band: -1,
             ..bytemuck::Zeroable::zeroed()
         }
     }
@@ -277,7 +288,7 @@ impl MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_PhotodiodeBlockHeader")]
+#[type_name("efc_v6_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (each channel's
     /// samples are numbered from 0).
@@ -305,7 +316,7 @@ pub struct PhotodiodeBlockHeader {
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_PhotodiodeReading")]
+#[type_name("efc_v6_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -330,7 +341,7 @@ pub struct PhotodiodeReading {
     /// Samples at the ADC's full scale.
     pub saturated: u32,
     /// Bit set: [`READING_INCOMPLETE`], [`READING_TIMEOUT`],
-    /// [`READING_CHANNEL_SATURATED`].
+    /// [`READING_CHANNEL_SATURATED`], [`READING_NOT_READ`].
     pub flags: u32,
 }
 
@@ -343,6 +354,11 @@ pub const READING_TIMEOUT: u32 = 2;
 /// from the estimate ([`PhotodiodeReading::saturated`] counts the
 /// saturated samples only when every channel has some).
 pub const READING_CHANNEL_SATURATED: u32 = 4;
+/// [`PhotodiodeReading::flags`] of one channel's reading: not read, as the
+/// request asked for another band ([`MeasureRequest::band`]); its mean is
+/// NaN and its samples none. A summary of several channels carries it when
+/// some were not read (its mean is then the read channels' band NI).
+pub const READING_NOT_READ: u32 = 8;
 
 /// Header of `photodiode/spectrum`: a reading of every channel of a
 /// detector that reads several at once — a spectrometer behind the fiber
@@ -356,7 +372,7 @@ pub const READING_CHANNEL_SATURATED: u32 = 4;
 /// sample variance [ADU²], samples at the ADC's full scale.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_SpectrumHeader")]
+#[type_name("efc_v6_SpectrumHeader")]
 pub struct SpectrumHeader {
     /// The sequence number of the `photodiode/reading` it goes with.
     pub seq: u64,
@@ -387,7 +403,7 @@ pub const SPECTRUM_FIELDS: usize = 5;
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_FrameHeader")]
+#[type_name("efc_v6_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -435,7 +451,7 @@ crate::wire_enum! {
 /// (payload length 5 `n`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_EstimateHeader")]
+#[type_name("efc_v6_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -473,7 +489,7 @@ pub struct EstimateHeader {
 /// amplitude from the covariance after the pair before ([`PLAN_MORE`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_EstimatePlanHeader")]
+#[type_name("efc_v6_EstimatePlanHeader")]
 pub struct EstimatePlanHeader {
     /// Plan sequence number.
     pub seq: u64,
@@ -504,7 +520,7 @@ pub const PLAN_RETRY: u32 = 2;
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_LoopStatus")]
+#[type_name("efc_v6_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -557,7 +573,7 @@ pub struct LoopStatus {
 /// NI.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_LoopSpectrumHeader")]
+#[type_name("efc_v6_LoopSpectrumHeader")]
 pub struct LoopSpectrumHeader {
     /// The `seq` of the `loop/status` it goes with.
     pub seq: u64,
@@ -580,7 +596,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_Heartbeat")]
+#[type_name("efc_v6_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -650,7 +666,7 @@ crate::wire_enum! {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_ControlRequest")]
+#[type_name("efc_v6_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -698,7 +714,7 @@ impl ControlRequest {
 /// from that iteration. History 1: a (re)started daemon gets the current.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_LoopParams")]
+#[type_name("efc_v6_LoopParams")]
 pub struct LoopParams {
     /// Sequence number (0: the configuration's, at the supervisor's start).
     pub seq: u64,
@@ -724,7 +740,7 @@ pub struct LoopParams {
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_ControlResponse")]
+#[type_name("efc_v6_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -769,7 +785,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_SimDmHeader")]
+#[type_name("efc_v6_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -784,7 +800,7 @@ pub struct SimDmHeader {
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_SimTtm")]
+#[type_name("efc_v6_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -802,7 +818,7 @@ pub struct SimTtm {
 /// image).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_SimExpose")]
+#[type_name("efc_v6_SimExpose")]
 pub struct SimExpose {
     /// The DM applied sequence whose image the camera waits for.
     pub dm_applied_seq: u64,
@@ -821,7 +837,7 @@ pub struct SimExpose {
 /// bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v5_SimStateHeader")]
+#[type_name("efc_v6_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,

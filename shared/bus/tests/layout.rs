@@ -36,9 +36,10 @@ fn message_layouts_are_fixed() {
     layout!(TtmCommand, 32, 8; seq = 0, t_write_ns = 8, tip = 16, tilt = 24);
     layout!(TtmApplied, 56, 8; applied_seq = 0, command_seq = 8, t_write_ns = 16,
         t_settled_ns = 24, tip = 32, tilt = 40, clipped = 48, settled = 52);
-    layout!(MeasureRequest, 96, 8; req_seq = 0, dm_applied_seq = 8, iteration = 16,
+    layout!(MeasureRequest, 104, 8; req_seq = 0, dm_applied_seq = 8, iteration = 16,
         t_write_ns = 24, exposure_s = 32, role = 40, probe_index = 44, probe_sign = 48,
-        samples = 52, devices = 56, mode = 60, after_channel_seq = 64);
+        samples = 52, devices = 56, mode = 60, after_channel_seq = 64, band = 96,
+        reserved = 100);
     layout!(PhotodiodeBlockHeader, 56, 8; first_seq = 0, t0_ns = 8, dt_ns = 16,
         dm_applied_seq = 24, t_write_ns = 32, n = 40, fiber = 44, channel = 48, n_channels = 52);
     layout!(PhotodiodeReading, 80, 8; seq = 0, req_seq = 8, dm_applied_seq = 16, t0_ns = 24,

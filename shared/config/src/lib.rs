@@ -419,6 +419,7 @@ impl Config {
                 ),
             ));
         }
+        self.validate_per_band()?;
         self.camera.validate().map_err(|e| e.prefixed("camera"))?;
         self.validate_deadlines()?;
         self.cpus.validate().map_err(|e| e.prefixed("cpus"))?;
@@ -436,6 +437,34 @@ impl Config {
             }
             other => ParamError::new("bus", other.to_string()),
         })?;
+        Ok(())
+    }
+
+    /// `[control.probes] per_band` needs a detector of several
+    /// wavelengths behind the fiber and pairwise probing.
+    fn validate_per_band(&self) -> Result<(), ParamError> {
+        if !self.control.probes.per_band {
+            return Ok(());
+        }
+        let key = "control.probes.per_band";
+        if !efc_hw::devices::is_spectrometer(&self.photodiode.backend) {
+            return Err(ParamError::new(
+                key,
+                format!(
+                    "needs a detector of several wavelengths behind the fiber ([photodiode] \
+                     backend = \"sim-spectrometer\" or \"sim-filter\"), got \"{}\", which reads \
+                     one band",
+                    self.photodiode.backend
+                ),
+            ));
+        }
+        if self.estimator.kind == efc_wfsc::sim::EstimatorKind::Ekf {
+            return Err(ParamError::new(
+                key,
+                "is pairwise probing's: the EKF ([estimator] kind = \"ekf\") chooses its own \
+                 probes, one amplitude for every band",
+            ));
+        }
         Ok(())
     }
 

@@ -584,3 +584,24 @@ fn fiber_mode_tables_are_checked_against_the_bands() {
         "weakly guiding",
     );
 }
+
+/// `[control.probes] per_band` needs a detector of several wavelengths
+/// (the shipped photodiode reads one band) and pairwise probing.
+#[test]
+fn per_band_probing_needs_bands_and_pairwise() {
+    let t = replace(
+        &shipped(),
+        "pixel_region_lam0_d = 4.0",
+        "pixel_region_lam0_d = 4.0\nper_band = true",
+    );
+    rejects(
+        &t,
+        "control.probes.per_band",
+        "needs a detector of several wavelengths",
+    );
+    let filter =
+        format!("{t}\n[photodiode]\nbackend = \"sim-filter\"\n[bands]\nlight = \"broad\"\n");
+    Config::from_toml(&filter, "test.toml").expect("per band behind a filter");
+    let ekf = replace(&filter, "kind = \"pairwise\"", "kind = \"ekf\"");
+    rejects(&ekf, "control.probes.per_band", "is pairwise probing's");
+}

@@ -8,7 +8,7 @@
 //! so that a reading's values line up with the stacked Jacobian's rows.
 
 use efc_bus::schema::{
-    PhotodiodeReading, READING_CHANNEL_SATURATED, SPECTRUM_FIELDS, SpectrumHeader,
+    PhotodiodeReading, READING_CHANNEL_SATURATED, READING_NOT_READ, SPECTRUM_FIELDS, SpectrumHeader,
 };
 use efc_hw::detectors::PhotodiodeModel;
 use efc_hw::devices::{PdChannel, PhotodiodeParams, is_spectrometer};
@@ -123,8 +123,10 @@ impl Channels {
     /// saturated samples sets [`READING_CHANNEL_SATURATED`] (its values are
     /// left out of the estimate, the others are used); the saturated
     /// samples are counted only when every channel has some (the reading
-    /// then measures the ADC's range, not the light). One channel: that
-    /// channel's reading, unchanged.
+    /// then measures the ADC's range, not the light). Channels not read
+    /// ([`READING_NOT_READ`]: a request of one band) are left out, the
+    /// weights of those read renormalised to 1, and the flag kept. One
+    /// channel: that channel's reading, unchanged.
     pub fn summary(&self, readings: &[PhotodiodeReading]) -> PhotodiodeReading {
         let first = readings.first().copied().unwrap_or_default();
         if readings.len() <= 1 {
@@ -133,26 +135,50 @@ impl Channels {
         let sm = &self.summary_model;
         // d ADU / d NI of the summary, and of channel k.
         let gain = |m: &PhotodiodeModel| m.electrons_at_p0 / m.electrons_per_adu();
+        let read = |r: &&PhotodiodeReading| r.flags & READING_NOT_READ == 0;
+        // A request of one band: the weights of its channels, renormalised.
+        let partial = !readings.iter().all(|r| read(&r));
+        let w_read: f64 = (readings.iter().enumerate())
+            .filter(|(k, r)| read(r) && self.specs.get(*k).is_some_and(|s| s.fiber == 0))
+            .map(|(k, _)| self.weights[k])
+            .sum();
         let (mut ni, mut var) = (0.0, 0.0);
         for (k, r) in readings.iter().enumerate() {
-            if self.specs.get(k).is_none_or(|s| s.fiber != 0) {
+            if self.specs.get(k).is_none_or(|s| s.fiber != 0) || !read(&r) {
                 continue;
             }
-            let w = self.weights[k];
+            let w = if partial {
+                self.weights[k] / w_read
+            } else {
+                self.weights[k]
+            };
             ni += w * self.ni(k, r.mean);
             let scale = w * gain(sm) / gain(&self.specs[k].model);
             var += scale * scale * r.variance;
         }
-        let all = readings.iter().all(|r| r.saturated > 0);
+        if partial && w_read <= 0.0 {
+            (ni, var) = (f64::NAN, f64::NAN);
+        }
+        let all = readings.iter().filter(read).all(|r| r.saturated > 0);
         let some = readings.iter().any(|r| r.saturated > 0);
         let flags = readings.iter().fold(0, |f, r| f | r.flags);
         PhotodiodeReading {
             mean: (ni * sm.electrons_at_p0 + sm.dark_e) / sm.electrons_per_adu(),
             variance: var,
-            // The whole reading's span: the channels' (behind a filter,
-            // one after another).
-            t0_ns: readings.iter().map(|r| r.t0_ns).min().unwrap_or(0),
-            t1_ns: readings.iter().map(|r| r.t1_ns).max().unwrap_or(0),
+            // The whole reading's span: the channels read (behind a
+            // filter, one after another).
+            t0_ns: readings
+                .iter()
+                .filter(read)
+                .map(|r| r.t0_ns)
+                .min()
+                .unwrap_or(0),
+            t1_ns: readings
+                .iter()
+                .filter(read)
+                .map(|r| r.t1_ns)
+                .max()
+                .unwrap_or(0),
             saturated: if all {
                 readings.iter().map(|r| r.saturated).sum()
             } else {
@@ -441,6 +467,49 @@ mod tests {
         // One channel: the reading itself.
         let one = Channels::new(&params("sim"), Some(&n), 1, &broad(), &broad());
         assert_eq!(one.summary(&readings[..1]), readings[0]);
+    }
+
+    /// A reading of one band (the others not read): its summary is that
+    /// band's SMF NI of fiber 0, flagged; the others' NaN means unused.
+    #[test]
+    fn the_summary_of_one_band_is_that_bands_ni() {
+        let n = noise();
+        let c = Channels::new(&params("sim-filter"), Some(&n), 1, &broad(), &broad());
+        let ni = 3e-5;
+        let readings: Vec<PhotodiodeReading> = (0..3)
+            .map(|k| {
+                if k != 1 {
+                    return PhotodiodeReading {
+                        mean: f64::NAN,
+                        flags: READING_NOT_READ,
+                        t0_ns: 1,
+                        ..Default::default()
+                    };
+                }
+                let (mean, variance) = c.specs[k].model.expected(ni);
+                PhotodiodeReading {
+                    mean,
+                    variance,
+                    n: 100,
+                    t0_ns: 50,
+                    t1_ns: 60,
+                    ..Default::default()
+                }
+            })
+            .collect();
+        let s = c.summary(&readings);
+        let got = c.summary_model.relative_power(s.mean);
+        assert!((got - ni).abs() <= 1e-12 * ni, "{got} vs {ni}");
+        assert_eq!((s.flags, s.t0_ns, s.t1_ns), (READING_NOT_READ, 50, 60));
+        assert!(s.variance.is_finite() && s.variance > 0.0);
+        let none: Vec<_> = readings
+            .iter()
+            .map(|r| PhotodiodeReading {
+                flags: READING_NOT_READ,
+                ..*r
+            })
+            .collect();
+        assert!(c.summary(&none).mean.is_nan(), "nothing read: no value");
     }
 
     #[test]

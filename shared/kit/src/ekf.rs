@@ -520,6 +520,7 @@ mod tests {
             min_amplitude_nm: 0.1,
             max_amplitude_nm: 10.0,
             pixel_region_lam0_d: 4.0,
+            per_band: false,
         }
     }
 

@@ -101,10 +101,11 @@ impl LoopRequest {
 
     /// The line that introduces the run of `sim` (prepared as `p` on `cfg`),
     /// without the setup time; in fiber mode it says how the fiber is read
-    /// when by a spectrometer.
+    /// when by a spectrometer, or band by band.
     pub fn setup_line(&self, cfg: &Config, p: &Prepared, sim: &Simulation) -> String {
         let read = match (self.mode, p.settings.readout) {
             (Mode::Fiber, Readout::Spectrometer) => ", read by a spectrometer",
+            (Mode::Fiber, Readout::PerBand) => ", each band probed alone",
             _ => "",
         };
         format!(
@@ -158,10 +159,15 @@ pub fn prepare(cfg: &Config, req: &LoopRequest) -> Result<Prepared, RunsError> {
 }
 
 /// How `cfg`'s fiber light is read: [`Readout::Spectrometer`] when
-/// `[photodiode] backend` names a spectrometer
-/// ([`efc_hw::devices::is_spectrometer`]), else channel by channel.
+/// `[photodiode] backend` names a detector of several wavelengths
+/// ([`efc_hw::devices::is_spectrometer`]: a spectrometer or a filter),
+/// [`Readout::PerBand`] there with `[control.probes] per_band`, else
+/// channel by channel.
 pub fn readout(cfg: &Config) -> Readout {
     if efc_hw::devices::is_spectrometer(&cfg.photodiode.backend) {
+        if cfg.control.probes.per_band {
+            return Readout::PerBand;
+        }
         Readout::Spectrometer
     } else {
         Readout::PerChannel

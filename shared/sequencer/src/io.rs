@@ -37,19 +37,28 @@ pub enum Event {
     Shutdown,
 }
 
-/// A probe of a plan: pair `k`, sign ±1.
+/// A probe of a plan: pair `k`, sign ±1, and the band it is read in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ProbeId {
     /// Probe pair index.
     pub k: usize,
     /// +1 or −1.
     pub sign: i32,
+    /// The wavelength index the probe is read in alone (a per-band plan,
+    /// `[control.probes] per_band`); None: every channel of the detector.
+    pub band: Option<usize>,
 }
 
 impl ProbeId {
     /// `(probe_index, probe_sign)` as the wire carries them (−1 and 0: none).
     pub fn wire(p: Option<ProbeId>) -> (i32, i32) {
         p.map_or((-1, 0), |p| (p.k as i32, p.sign))
+    }
+
+    /// [`efc_bus::schema::MeasureRequest::band`] of a measurement of `p`:
+    /// its band, or −1 (every channel; the unprobed state's too).
+    pub fn band_wire(p: Option<ProbeId>) -> i32 {
+        p.and_then(|p| p.band).map_or(-1, |b| b as i32)
     }
 }
 

@@ -34,6 +34,7 @@ pub(crate) fn chosen_steps(h: &EstimatePlanHeader, p: &[f64]) -> Result<Vec<Chos
                 probe: ProbeId {
                     k: k as usize,
                     sign: sign as i32,
+                    band: None,
                 },
                 amplitude_m: a,
             })

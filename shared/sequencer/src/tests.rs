@@ -110,6 +110,7 @@ impl Model for Scripted {
                 probe: ProbeId {
                     k: i / 2,
                     sign: if i % 2 == 0 { 1 } else { -1 },
+                    band: None,
                 },
                 heights: vec![1e-9 * (i + 1) as f64; N],
                 exposure_s: 0.5,
@@ -1207,7 +1208,14 @@ fn the_estimators_plan_is_run_in_its_parts() {
     assert_eq!(probes_sent(&b), [once, once].concat());
     let probes: Vec<ProbeId> = b.measures().iter().filter_map(|(_, a)| a.probe).collect();
     assert_eq!(probes.len(), 8);
-    assert_eq!(probes[2], ProbeId { k: 1, sign: 1 });
+    assert_eq!(
+        probes[2],
+        ProbeId {
+            k: 1,
+            sign: 1,
+            band: None
+        }
+    );
     // The model was asked for the DM steps of each part.
     assert_eq!(b.log.borrow().planned, [0, 0, 1, 1]);
     // The second part's first probe goes out after the first part's last

@@ -370,6 +370,31 @@ impl LoopModel {
         }
     }
 
+    /// The probe plans of a per-band plan (`[control.probes] per_band`) at
+    /// linearisation `lin`, in the order they are run: the last control
+    /// channel (band) first. Each is (band c, the rows of its elements in
+    /// the stacked order of [`Self::stacked`], its plan
+    /// [`Self::probe_plan`]`(lin.blocks[c], i0[rows])`), its amplitude
+    /// scheduled from its own unprobed values; `i0` [model power units]
+    /// has a value per stacked row (the unprobed spectrum).
+    pub fn per_band_plans(
+        &self,
+        lin: &Linearization,
+        i0: &[f64],
+    ) -> Vec<(usize, std::ops::Range<usize>, ProbePlan)> {
+        let mut start = 0;
+        let mut plans: Vec<_> = (lin.blocks.iter().enumerate())
+            .map(|(c, b)| {
+                let rows = start..(start + b.nrows()).min(i0.len());
+                start += b.nrows();
+                let plan = self.probe_plan(b, &i0[rows.clone()]);
+                (c, rows, plan)
+            })
+            .collect();
+        plans.reverse();
+        plans
+    }
+
     /// The modelled responses G s_k of the elements to each unit-peak probe
     /// shape s_k (1 m peak) through the Jacobian block `g` [√power/m]:
     /// `[k][j]`, pair k, element j.

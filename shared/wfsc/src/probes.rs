@@ -27,6 +27,16 @@ pub struct ProbeParams {
     pub max_amplitude_nm: f64,
     /// Width of the pixel-probe region [λ0/D].
     pub pixel_region_lam0_d: f64,
+    /// Fiber mode behind a detector of several wavelengths (a filter or a
+    /// spectrometer): probe each band alone, at the amplitude of its own
+    /// unprobed intensity and Jacobian block, each probed DM state read in
+    /// that band only; the unprobed state is still read in every band.
+    /// Costs bands × the probed DM states; behind a filter it moves the
+    /// filter once a band instead of once a band per DM state. false (the
+    /// default): one amplitude for all bands, every DM state read in every
+    /// band. Pairwise probing only.
+    #[serde(default)]
+    pub per_band: bool,
 }
 
 impl ProbeParams {
@@ -283,6 +293,7 @@ mod tests {
             min_amplitude_nm: 0.1,
             max_amplitude_nm: 10.0,
             pixel_region_lam0_d: 3.0,
+            per_band: false,
         };
         // Unit amplitude (1 m) gives intensity 1e16 → 1e-4 measured needs 1e-10 m.
         let a = scheduled_amplitude(1e-4, 1e16, &params);

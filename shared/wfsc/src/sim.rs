@@ -121,14 +121,23 @@ pub enum Readout {
     /// channels ([`spectrometer_plan`]); channel c's detector receives its
     /// band weight w_c of the photons ([`PhotodiodeNoise::channel`]).
     Spectrometer,
+    /// A detector of several wavelengths (a filter stepped through the
+    /// band, or a spectrometer) with `[control.probes] per_band`: the
+    /// unprobed DM state read once in every band, then each band probed
+    /// alone at its own amplitude, each probed state read in that band
+    /// only ([`Simulation::per_band_estimate`]); channel c's detector
+    /// receives its band weight w_c of the photons, as behind the
+    /// spectrometer. Pairwise only.
+    PerBand,
 }
 
 impl Readout {
-    /// The name in the logs: `per-channel`, `spectrometer`.
+    /// The name in the logs: `per-channel`, `spectrometer`, `per-band`.
     pub fn name(self) -> &'static str {
         match self {
             Readout::PerChannel => "per-channel",
             Readout::Spectrometer => "spectrometer",
+            Readout::PerBand => "per-band",
         }
     }
 }
@@ -525,6 +534,14 @@ impl Simulation {
     ) -> Result<Self, SimError> {
         settings.plant.validate().map_err(|e| e.prefixed("plant"))?;
         check_estimator(&settings.control, settings.estimator)?;
+        if settings.readout == Readout::PerBand && settings.estimator == EstimatorKind::Ekf {
+            return Err(ParamError::new(
+                "control.probes.per_band",
+                "is pairwise probing's (the EKF chooses its own probes, one amplitude for \
+                 every band); set it false, or estimate pairwise",
+            )
+            .into());
+        }
         let engine = LoopModel::new(model_params, control_band, &settings.control, settings.mode)?;
         let model = engine.bench();
         let truth_eval = settings.plant.truth_bench(model_params, eval_band)?;
@@ -741,7 +758,7 @@ impl Simulation {
         let pd = self.settings.plant.photodiode.as_ref()?;
         Some(match self.settings.readout {
             Readout::PerChannel => pd.clone(),
-            Readout::Spectrometer => {
+            Readout::Spectrometer | Readout::PerBand => {
                 let w = self
                     .truth_ctrl
                     .channels()
@@ -1273,7 +1290,12 @@ impl Simulation {
             // Behind a spectrometer, pairwise probing estimates every
             // channel at once; else, channel by channel.
             let mut worst = 1.0f64;
-            let mut spectrum = if self.spectrometer_pairwise() {
+            let mut spectrum = if self.per_band_pairwise() {
+                let (x, a, w) = self.per_band_estimate(&l)?;
+                rec.probe_amplitude_m = a;
+                worst = w;
+                Some(x)
+            } else if self.spectrometer_pairwise() {
                 let (x, a, w) = self.spectrometer_estimate(&l)?;
                 rec.probe_amplitude_m = a;
                 worst = w;

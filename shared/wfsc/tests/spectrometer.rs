@@ -335,3 +335,117 @@ fn both_polarizations_behind_the_spectrometer_dig_below_one() {
     );
     assert!(two * 3.0 <= one, "one polarization {one:e}, both {two:e}");
 }
+
+fn per_band(mut s: SimSettings) -> SimSettings {
+    s.readout = Readout::PerBand;
+    s.control.probes.per_band = true;
+    s
+}
+
+/// Per band (`[control.probes] per_band`), each band's probe meets its own
+/// intensity target: a² × mean |G_c s_k|² = ratio × I0_c for band c (one
+/// fibxel a band, amplitudes inside the bounds), so the bands' amplitudes
+/// differ as their intensities do; the spectrometer's one amplitude is
+/// the smallest of them, exactly (its per-element schedule is the same
+/// arithmetic), and the plans run the last band first.
+#[test]
+fn each_band_is_probed_at_its_own_intensity_target() {
+    let b = broad(3);
+    let c = control();
+    let engine = efc_wfsc::engine::LoopModel::new(&optics(64), &b, &c, Mode::Fiber).unwrap();
+    let lin = engine.linearize(&nalgebra::DVector::zeros(144)).unwrap();
+    // Unequal unprobed intensities: 1e-6, 4e-6 and 2e-5 of each P0.
+    let ni = [1e-6, 4e-6, 2e-5];
+    let i0: Vec<f64> = (0..3).map(|k| ni[k] * engine.norm(k)).collect();
+    let plans = engine.per_band_plans(&lin, &i0);
+    assert_eq!(plans.iter().map(|p| p.0).collect::<Vec<_>>(), [2, 1, 0]);
+    let p = &c.probes;
+    for (band, rows, plan) in &plans {
+        assert_eq!(*rows, *band..*band + 1, "one fibxel a band");
+        let a = plan.amplitude_m;
+        assert!(
+            a > p.min_amplitude_nm * 1e-9 && a < p.max_amplitude_nm * 1e-9,
+            "{a:e}"
+        );
+        let mean: f64 = plan.responses.iter().map(|r| r[0].norm_sqr()).sum::<f64>()
+            / plan.responses.len() as f64;
+        let want = p.intensity_ratio * i0[*band];
+        assert!(
+            (mean - want).abs() <= 1e-9 * want,
+            "band {band}: {mean:e} vs {want:e}"
+        );
+    }
+    let a: Vec<f64> = plans.iter().map(|p| p.2.amplitude_m).collect();
+    assert!(
+        a[0] > 2.0 * a[2],
+        "the brightest band's probe is the largest: {a:?}"
+    );
+    let g = efc_wfsc::engine::LoopModel::stacked(&lin);
+    let shared = engine.probe_plan(&g, &i0).amplitude_m;
+    let smallest = a.iter().copied().fold(f64::INFINITY, f64::min);
+    assert_eq!(
+        shared.to_bits(),
+        smallest.to_bits(),
+        "{shared:e} vs {smallest:e}"
+    );
+}
+
+/// With one band, per band is the spectrometer's loop: bit-identical
+/// records and DM-state counts with the shipped `[plant]`'s noise (the
+/// same plan, the same draws in the same order).
+#[test]
+fn one_band_per_band_equals_the_spectrometer() {
+    let mono = Band::mono(635.0);
+    let s = settings(Mode::Fiber, EstimatorKind::Pairwise, 3, plant());
+    let (a, sa) = run(spectrometer(s.clone()), &mono);
+    let (b, sb) = run(per_band(s), &mono);
+    assert_eq!(sa, sb, "DM states");
+    for (x, y) in a.iter().zip(&b) {
+        assert!(bits(x) == bits(y), "iteration {} differs", x.iteration);
+    }
+}
+
+/// DM states per iteration per band: the unprobed state once, each band's
+/// probes on their own, 1 + n_bands × 2 × pairs. Noiseless over 3
+/// wavelengths of a 10 % band the loop nulls every band as the
+/// spectrometer's does: within 5 % of its SMF NI after 3 iterations
+/// (measured 1.2722e-8 against 1.2691e-8, from 4.88e-4), both ≥ 1e3
+/// below the start.
+#[test]
+fn per_band_probing_nulls_the_band_with_a_state_per_band_probe() {
+    let b = broad(3);
+    let s = settings(
+        Mode::Fiber,
+        EstimatorKind::Pairwise,
+        3,
+        PlantParams::default(),
+    );
+    let pairs = s.control.probes.pairs;
+    let (pb, states) = run(per_band(s.clone()), &b);
+    let (sp, _) = run(spectrometer(s), &b);
+    let steps: Vec<usize> = states.windows(2).map(|w| w[1] - w[0]).collect();
+    assert_eq!(steps, vec![1 + 3 * 2 * pairs; 3], "{states:?}");
+    let (start, end, spec) = (
+        pb[0].band.smf_ni[0],
+        pb[3].band.smf_ni[0],
+        sp[3].band.smf_ni[0],
+    );
+    eprintln!("per band {start:e} → {end:e}, spectrometer {spec:e}");
+    assert!(end < start / 1e3 && spec < start / 1e3);
+    assert!(
+        (end / spec - 1.0).abs() < 0.05,
+        "per band {end:e}, spectrometer {spec:e}"
+    );
+}
+
+/// Per band with the EKF is refused, naming the key: the EKF chooses its
+/// own probes, one amplitude for every band.
+#[test]
+fn per_band_with_the_ekf_is_refused_naming_the_key() {
+    let b = broad(3);
+    let s = settings(Mode::Fiber, EstimatorKind::Ekf, 1, PlantParams::default());
+    let e = Simulation::new(&optics(64), &b, &b, per_band(s))
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("control.probes.per_band"), "{e}");
+}

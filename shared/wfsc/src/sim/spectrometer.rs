@@ -59,6 +59,14 @@ impl Simulation {
         self.reads_spectra() && self.settings.estimator == EstimatorKind::Pairwise
     }
 
+    /// Whether this run's estimates are per-band pairwise estimates (fiber
+    /// mode, pairwise, [`Readout::PerBand`]).
+    pub(super) fn per_band_pairwise(&self) -> bool {
+        self.settings.mode == Mode::Fiber
+            && self.settings.readout == Readout::PerBand
+            && self.settings.estimator == EstimatorKind::Pairwise
+    }
+
     /// Whether this run's estimates are one spectrometer EKF of every
     /// channel (fiber mode, the EKF, a spectrometer).
     pub(super) fn spectrometer_ekf(&self) -> bool {
@@ -129,5 +137,51 @@ impl Simulation {
             .map(|b| field.by_ref().take(b.nrows()).collect())
             .collect();
         Ok((per_channel, plan.amplitude_m, worst))
+    }
+
+    /// The per-band pairwise estimate at linearisation `lin`
+    /// ([`Readout::PerBand`]): the unprobed spectrum read once (one DM
+    /// state, every band), then band by band, the last first (behind a
+    /// filter it is where the unprobed sweep ended), band c's plan from
+    /// its own block and unprobed values ([`LoopModel::per_band_plans`])
+    /// and each of its probes a DM state read in band c alone. The daemons do
+    /// the same over the bus (the supervisor's plan, the estimator's
+    /// feed). Returns per control channel its field [model √power], the
+    /// largest band's probe amplitude [m] and the worst condition number
+    /// of H (at least 1); saturated elements are left out as in
+    /// [`Self::spectrometer_estimate`].
+    pub fn per_band_estimate(
+        &mut self,
+        lin: &Linearization,
+    ) -> Result<(Vec<Vec<C64>>, f64, f64), SimError> {
+        let u0 = self.command.clone();
+        let i0 = self.measure_spectrum(&u0);
+        let mut excluded = self.spectrum_saturation(&i0);
+        let mut per_channel = vec![Vec::new(); lin.blocks.len()];
+        let (mut amplitude, mut worst) = (0.0f64, 1.0f64);
+        for (c, rows, plan) in self.engine.per_band_plans(lin, &i0) {
+            let mut sat = vec![false; rows.len()];
+            let (field, w) = self.probe_pairs(&plan, i0[rows.clone()].to_vec(), |s, u| {
+                let v = s.measure(c, u);
+                let norm = s.engine.norm(c);
+                let pd = s.photodiode(c);
+                for (e, x) in sat.iter_mut().zip(&v) {
+                    *e |= pd.as_ref().is_some_and(|pd| pd.saturated(x / norm));
+                }
+                v
+            })?;
+            for (e, x) in excluded[rows].iter_mut().zip(sat) {
+                *e |= x;
+            }
+            amplitude = amplitude.max(plan.amplitude_m);
+            worst = worst.max(w);
+            per_channel[c] = field;
+        }
+        if !excluded.iter().all(|&e| e) {
+            for (x, _) in (per_channel.iter_mut().flatten().zip(&excluded)).filter(|(_, e)| **e) {
+                *x = C64::new(0.0, 0.0);
+            }
+        }
+        Ok((per_channel, amplitude, worst))
     }
 }
