@@ -30,6 +30,8 @@ mod dm_limits;
 mod dm_safety;
 #[path = "dm_watch.rs"]
 mod dm_watch;
+#[path = "drivers.rs"]
+mod drivers;
 #[path = "efcctl_model.rs"]
 mod efcctl_model;
 #[path = "efcctl_simulate.rs"]

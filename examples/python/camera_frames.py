@@ -7,8 +7,8 @@ This example shows how a Python process joins an efc instance's bus:
   ``global.prefix`` set to the instance's prefix (no config file is read);
 * opening the publish-subscribe service ``efc/<instance>/camera/frame`` with
   efc's message type (a ``[f32]`` slice of pixels behind the user header
-  ``efc_v6_FrameHeader``, mirrored here as a ctypes ``Structure``), its
-  sizing, and the required service attribute ``efc.schema`` = ``"6"`` (``SCHEMA_VERSION`` below);
+  ``efc_v7_FrameHeader``, mirrored here as a ctypes ``Structure``), its
+  sizing, and the required service attribute ``efc.schema`` = ``"7"`` (``SCHEMA_VERSION`` below);
 * waiting on the companion event service of the same name, which efc's
   publishers notify after every send (so the script sleeps until a frame
   arrives instead of polling);
@@ -37,7 +37,7 @@ import zlib
 import iceoryx2 as iox2
 
 # Must match efc_bus::schema::SCHEMA_VERSION and SCHEMA_ATTRIBUTE.
-SCHEMA_VERSION = "6"
+SCHEMA_VERSION = "7"
 SCHEMA_ATTRIBUTE = "efc.schema"
 
 TOPIC = "camera/frame"
@@ -84,7 +84,7 @@ class FrameHeader(ctypes.Structure):
     @staticmethod
     def type_name() -> str:
         """The iceoryx2 type name: the Rust struct's `#[type_name]`."""
-        return "efc_v6_FrameHeader"
+        return "efc_v7_FrameHeader"
 
 
 # iceoryx2 compares the header's name, size and alignment with the Rust side.

@@ -9,7 +9,11 @@
 * :func:`to_fits` writes a recording topic's arrays as a FITS cube with its
   headers as a binary table (needs astropy, the ``fits`` extra);
 * :class:`Schema` is the message schema, built from the JSON that
-  ``efcctl bus schema --json`` prints (shipped as ``schema.json``).
+  ``efcctl bus schema --json`` prints (shipped as ``schema.json``);
+* :mod:`efc.drivers` is the DM driver kit: a lab's DM as a driver process
+  of efc-dm (``DmDriver``, ``serve_dm``), and ``FakeDm``, a driver of no
+  hardware with faults to try (``python3 -m efc.drivers fake-dm``;
+  ``docs/DRIVERS.md``); ``bus.publish(topic)`` gives its publishers.
 
 The command line ``efc-rec summary FILE`` and ``efc-rec truth FILE`` are
 in :mod:`efc.cli`. The bus needs the ``iceoryx2`` bindings (0.10), which are

@@ -60,8 +60,10 @@ class Message:
         return f"<Message {self.topic}: {self.header!r}, {n} elements>"
 
 
-class Subscription:
-    """A subscriber to one topic (from :meth:`Bus.subscribe`)."""
+class _Endpoint:
+    """The publish-subscribe and event services of one topic, opened (or
+    created) as efc's daemons do; a schema mismatch raises
+    :class:`SchemaMismatch`."""
 
     def __init__(self, bus: "Bus", spec: TopicSpec):
         iox2 = bus._iox2
@@ -82,10 +84,6 @@ class Subscription:
                     f"daemons (or use another instance) and retry"
                 ) from e
             raise
-        # The listener first: a message sent once the subscriber exists
-        # always leaves a notification behind.
-        self._listener = self._ev.listener_builder().create()
-        self._sub = self._ps.subscriber_builder().create()
         self._iox2 = iox2
 
     def _open(self, bus: "Bus", name, schema) -> None:
@@ -116,6 +114,67 @@ class Subscription:
             .max_listeners(q["subscribers"])
             .open_or_create_with_attributes(schema)
         )
+
+
+class Publication(_Endpoint):
+    """A publisher of one topic (from :meth:`Bus.publish`): each
+    :meth:`send` also notifies the topic's event service, which wakes
+    efc's subscribers."""
+
+    def __init__(self, bus: "Bus", spec: TopicSpec):
+        super().__init__(bus, spec)
+        builder = self._ps.publisher_builder()
+        if spec.kind == "slice":
+            builder = builder.initial_max_slice_len(max(spec.max_len, 1))
+        self._pub = builder.create()
+        self._notifier = self._ev.notifier_builder().create()
+
+    def header(self, **fields) -> np.ndarray:
+        """A zeroed header (or message) of this topic as a one-element numpy
+        array, with ``fields`` set (a ``bytes`` value fills a byte array)."""
+        h = np.zeros(1, dtype=self.spec.header.dtype)
+        for k, v in fields.items():
+            if isinstance(v, (bytes, bytearray)):
+                n = h.dtype.fields[k][0].shape[0]
+                h[k][0][: min(len(v), n)] = np.frombuffer(bytes(v[:n]), dtype=np.uint8)
+            else:
+                h[k] = v
+        return h
+
+    def send(self, header: np.ndarray, data: Optional[np.ndarray] = None) -> None:
+        """Sends ``header`` (from :meth:`header`) and, for a slice topic, the
+        payload ``data`` (converted to the topic's element type)."""
+        raw = header.tobytes()
+        if len(raw) != self.spec.header.size:
+            raise ValueError(f"{self.spec.topic}: a header of {len(raw)} bytes, the schema's has {self.spec.header.size}")
+        if self.spec.kind == "slice":
+            payload = np.ascontiguousarray(
+                np.zeros(0) if data is None else data, dtype=self.spec.element_dtype
+            )
+            sample = self._pub.loan_slice_uninit(len(payload))
+            ctypes.memmove(sample.user_header_ptr, raw, len(raw))
+            if len(payload):
+                ctypes.memmove(sample.payload_ptr, payload.ctypes.data, payload.nbytes)
+        else:
+            sample = self._pub.loan_uninit()
+            ctypes.memmove(sample.payload_ptr, raw, len(raw))
+        sample.assume_init().send()
+        self._notifier.notify()
+
+    def close(self) -> None:
+        """Releases the ports."""
+        self._pub = self._notifier = self._ps = self._ev = None
+
+
+class Subscription(_Endpoint):
+    """A subscriber to one topic (from :meth:`Bus.subscribe`)."""
+
+    def __init__(self, bus: "Bus", spec: TopicSpec):
+        super().__init__(bus, spec)
+        # The listener first: a message sent once the subscriber exists
+        # always leaves a notification behind.
+        self._listener = self._ev.listener_builder().create()
+        self._sub = self._ps.subscriber_builder().create()
 
     def _message(self, sample, copy: bool) -> Message:
         spec = self.spec
@@ -226,6 +285,11 @@ class Bus:
     def subscribe(self, topic: str) -> Subscription:
         """A new subscriber to ``topic`` (e.g. ``"camera/frame"``)."""
         return Subscription(self, self.schema.topic(topic))
+
+    def publish(self, topic: str) -> Publication:
+        """A new publisher of ``topic`` (e.g. ``"driver/dm/ack"``, for a
+        driver process: ``efc.drivers``)."""
+        return Publication(self, self.schema.topic(topic))
 
     def latest(self, topic: str, timeout: Optional[float] = 1.0, copy: bool = True) -> Optional[Message]:
         """The newest message of ``topic`` (its current value for a topic

@@ -233,6 +233,8 @@ pub fn types() -> Vec<TypeLayout> {
         layout!(LoopSpectrumHeader; seq, iteration, t_write_ns, n_channels, n_fibers),
         layout!(LoopParams; seq, request_seq, from_iteration, t_write_ns, gain, log10reg,
             probe_min_nm, probe_max_nm, pause_s),
+        layout!(DriverCommand; seq, applied_seq, t_write_ns, kind, n),
+        layout!(DriverAck; seq, t_write_ns, status, protocol, message),
     ]
 }
 
@@ -516,7 +518,7 @@ mod tests {
             .as_array()
             .unwrap()
             .iter()
-            .find(|t| t["name"] == "efc_v6_Heartbeat")
+            .find(|t| t["name"] == "efc_v7_Heartbeat")
             .unwrap();
         assert_eq!(hb["fields"][3]["name"], "name");
         assert_eq!(hb["fields"][3]["type"], "u8");
@@ -526,7 +528,7 @@ mod tests {
         assert_eq!(v["enums"][0][1][3]["value"], 3);
         assert!(
             describe_text(&BusParams::default(), &Sizing::default())
-                .contains("efc_v6_FrameHeader (64 bytes, align 8)")
+                .contains("efc_v7_FrameHeader (64 bytes, align 8)")
         );
     }
 }

@@ -28,8 +28,9 @@ use iceoryx2::prelude::ZeroCopySend;
 /// ([`SimStateHeader::n_wavelengths`]), a sample block's channel
 /// ([`PhotodiodeBlockHeader::channel`]). v6: a request of one band
 /// ([`MeasureRequest::band`], `[control.probes] per_band`), its other
-/// channels answered [`READING_NOT_READ`].
-pub const SCHEMA_VERSION: u32 = 6;
+/// channels answered [`READING_NOT_READ`]. v7: the DM driver protocol
+/// (`driver/dm/command`, `driver/dm/ack`: [`DriverCommand`], [`DriverAck`]).
+pub const SCHEMA_VERSION: u32 = 7;
 
 /// Sequence number meaning "none" (no cause, not yet applied).
 pub const NO_SEQ: u64 = u64::MAX;
@@ -64,7 +65,7 @@ impl ChannelRole {
 /// heights [m], actuator k = row·n + col.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_DmChannelHeader")]
+#[type_name("efc_v7_DmChannelHeader")]
 pub struct DmChannelHeader {
     /// Sequence number of this channel's commands (per publisher, from 0).
     pub seq: u64,
@@ -101,7 +102,7 @@ pub const CLEAR_WITH_CONTROL: i32 = 2;
 /// Header of `dm/applied`; payload `[f64]` the total command written [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_DmAppliedHeader")]
+#[type_name("efc_v7_DmAppliedHeader")]
 pub struct DmAppliedHeader {
     /// Sequence number of the applied state: increments by one on every
     /// write; a DM writer starts at its start time (CLOCK_MONOTONIC, µs), so
@@ -144,7 +145,7 @@ pub const APPLIED_RAMPING: u32 = 8;
 /// `ttm/command`: tip-tilt mirror command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_TtmCommand")]
+#[type_name("efc_v7_TtmCommand")]
 pub struct TtmCommand {
     /// Sequence number.
     pub seq: u64,
@@ -159,7 +160,7 @@ pub struct TtmCommand {
 /// `ttm/applied`: what the tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_TtmApplied")]
+#[type_name("efc_v7_TtmApplied")]
 pub struct TtmApplied {
     /// Sequence number of the applied state.
     pub applied_seq: u64,
@@ -209,7 +210,7 @@ pub const DEVICE_CAMERA: u32 = 2;
 /// a round trip through the supervisor; its answers carry the state measured.
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_MeasureRequest")]
+#[type_name("efc_v7_MeasureRequest")]
 pub struct MeasureRequest {
     /// Request sequence number (answers carry it).
     pub req_seq: u64,
@@ -288,7 +289,7 @@ impl MeasureRequest {
 /// loop over the bus must reproduce the in-process one to 1e-9).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_PhotodiodeBlockHeader")]
+#[type_name("efc_v7_PhotodiodeBlockHeader")]
 pub struct PhotodiodeBlockHeader {
     /// Sequence number of the first sample of the block (each channel's
     /// samples are numbered from 0).
@@ -316,7 +317,7 @@ pub struct PhotodiodeBlockHeader {
 /// `photodiode/reading`: an integrated photodiode measurement answering a request.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_PhotodiodeReading")]
+#[type_name("efc_v7_PhotodiodeReading")]
 pub struct PhotodiodeReading {
     /// Sequence number of readings.
     pub seq: u64,
@@ -372,7 +373,7 @@ pub const READING_NOT_READ: u32 = 8;
 /// sample variance [ADU²], samples at the ADC's full scale.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_SpectrumHeader")]
+#[type_name("efc_v7_SpectrumHeader")]
 pub struct SpectrumHeader {
     /// The sequence number of the `photodiode/reading` it goes with.
     pub seq: u64,
@@ -403,7 +404,7 @@ pub const SPECTRUM_FIELDS: usize = 5;
 /// the bottom (y up), `width` fastest.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_FrameHeader")]
+#[type_name("efc_v7_FrameHeader")]
 pub struct FrameHeader {
     /// Frame sequence number.
     pub frame_seq: u64,
@@ -451,7 +452,7 @@ crate::wire_enum! {
 /// (payload length 5 `n`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_EstimateHeader")]
+#[type_name("efc_v7_EstimateHeader")]
 pub struct EstimateHeader {
     /// Estimate sequence number.
     pub seq: u64,
@@ -489,7 +490,7 @@ pub struct EstimateHeader {
 /// amplitude from the covariance after the pair before ([`PLAN_MORE`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_EstimatePlanHeader")]
+#[type_name("efc_v7_EstimatePlanHeader")]
 pub struct EstimatePlanHeader {
     /// Plan sequence number.
     pub seq: u64,
@@ -520,7 +521,7 @@ pub const PLAN_RETRY: u32 = 2;
 /// `loop/status`: one line of the run's telemetry, published by the supervisor.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_LoopStatus")]
+#[type_name("efc_v7_LoopStatus")]
 pub struct LoopStatus {
     /// Status sequence number.
     pub seq: u64,
@@ -573,7 +574,7 @@ pub struct LoopStatus {
 /// NI.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_LoopSpectrumHeader")]
+#[type_name("efc_v7_LoopSpectrumHeader")]
 pub struct LoopSpectrumHeader {
     /// The `seq` of the `loop/status` it goes with.
     pub seq: u64,
@@ -596,7 +597,7 @@ pub const NAME_LEN: usize = 32;
 /// `health`: a daemon's heartbeat, published every period.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_Heartbeat")]
+#[type_name("efc_v7_Heartbeat")]
 pub struct Heartbeat {
     /// Heartbeat sequence number of this daemon (restarts from 0 with the daemon).
     pub seq: u64,
@@ -666,7 +667,7 @@ crate::wire_enum! {
 /// `control` request (efcctl → supervisor).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_ControlRequest")]
+#[type_name("efc_v7_ControlRequest")]
 pub struct ControlRequest {
     /// Request sequence number.
     pub seq: u64,
@@ -714,7 +715,7 @@ impl ControlRequest {
 /// from that iteration. History 1: a (re)started daemon gets the current.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_LoopParams")]
+#[type_name("efc_v7_LoopParams")]
 pub struct LoopParams {
     /// Sequence number (0: the configuration's, at the supervisor's start).
     pub seq: u64,
@@ -740,7 +741,7 @@ pub struct LoopParams {
 /// `control` response (supervisor → efcctl).
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_ControlResponse")]
+#[type_name("efc_v7_ControlResponse")]
 pub struct ControlResponse {
     /// The request answered.
     pub request_seq: u64,
@@ -785,7 +786,7 @@ impl Default for ControlResponse {
 /// Header of `sim/dm`: what the simulated DM was set to; payload `[f64]` heights [m].
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_SimDmHeader")]
+#[type_name("efc_v7_SimDmHeader")]
 pub struct SimDmHeader {
     /// The DM applied sequence this surface belongs to.
     pub applied_seq: u64,
@@ -797,10 +798,82 @@ pub struct SimDmHeader {
     pub reserved: u32,
 }
 
+/// Header of `driver/dm/command`: the DM writer's command to the DM's
+/// driver process ([`DRIVER_PROTOCOL`]; `docs/DRIVERS.md`); payload `[f64]`
+/// heights [m], one per actuator, for [`DRIVER_WRITE`] (already validated
+/// by the DM writer: finite, within the stroke and the step limit), none
+/// otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v7_DriverCommand")]
+pub struct DriverCommand {
+    /// Command sequence number, +1 each command (a restarted DM writer
+    /// starts above its predecessor's: the clock at its start [ns]); the
+    /// driver's acknowledgement carries it.
+    pub seq: u64,
+    /// The DM applied state the heights become (`dm/applied`); 0 for a
+    /// safe or close command.
+    pub applied_seq: u64,
+    /// When written to the bus [ns].
+    pub t_write_ns: u64,
+    /// [`DRIVER_WRITE`], [`DRIVER_SAFE`] or [`DRIVER_CLOSE`].
+    pub kind: u32,
+    /// Number of heights in the payload.
+    pub n: u32,
+}
+
+/// [`DriverCommand::kind`]: set the heights of the payload.
+pub const DRIVER_WRITE: u32 = 1;
+/// [`DriverCommand::kind`]: put the DM in its safe state by the vendor's
+/// own call (the DM writer asks so on a fault, shutdown or crash).
+pub const DRIVER_SAFE: u32 = 2;
+/// [`DriverCommand::kind`]: the DM writer is closing the device (after its
+/// safe state); the driver releases it and may exit.
+pub const DRIVER_CLOSE: u32 = 3;
+/// The driver protocol's version: a [`DriverAck`] of another is refused.
+pub const DRIVER_PROTOCOL: u32 = 1;
+
+/// `driver/dm/ack`: the driver's answer to one [`DriverCommand`], once the
+/// device accepted it (not settled: the DM writer waits `[dm] settle_ms`).
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable, ZeroCopySend)]
+#[repr(C)]
+#[type_name("efc_v7_DriverAck")]
+pub struct DriverAck {
+    /// The command acknowledged ([`DriverCommand::seq`]).
+    pub seq: u64,
+    /// When written [ns].
+    pub t_write_ns: u64,
+    /// [`DRIVER_OK`], or the driver's error code (the device refused or
+    /// failed the command): the DM writer treats it as a device fault.
+    pub status: u32,
+    /// [`DRIVER_PROTOCOL`].
+    pub protocol: u32,
+    /// The driver's reason when `status` is not [`DRIVER_OK`], UTF-8,
+    /// zero-padded.
+    pub message: [u8; 64],
+}
+
+/// [`DriverAck::status`]: done.
+pub const DRIVER_OK: u32 = 0;
+
+impl Default for DriverAck {
+    fn default() -> Self {
+        Zeroable::zeroed()
+    }
+}
+
+impl DriverAck {
+    /// The reason text of [`Self::message`] (up to the first zero byte).
+    pub fn text(&self) -> String {
+        let end = self.message.iter().position(|&b| b == 0).unwrap_or(64);
+        String::from_utf8_lossy(&self.message[..end]).into_owned()
+    }
+}
+
 /// `sim/ttm`: what the simulated tip-tilt mirror was set to.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_SimTtm")]
+#[type_name("efc_v7_SimTtm")]
 pub struct SimTtm {
     /// The TTM applied sequence.
     pub applied_seq: u64,
@@ -818,7 +891,7 @@ pub struct SimTtm {
 /// image).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_SimExpose")]
+#[type_name("efc_v7_SimExpose")]
 pub struct SimExpose {
     /// The DM applied sequence whose image the camera waits for.
     pub dm_applied_seq: u64,
@@ -837,7 +910,7 @@ pub struct SimExpose {
 /// bottom).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Pod, Zeroable, ZeroCopySend)]
 #[repr(C)]
-#[type_name("efc_v6_SimStateHeader")]
+#[type_name("efc_v7_SimStateHeader")]
 pub struct SimStateHeader {
     /// DM applied sequence of this state ([`NO_SEQ`] before the first DM write).
     pub dm_applied_seq: u64,

@@ -32,6 +32,7 @@
 //! | `control/request`, `control/response` | 4 / 2 | 4 / 8 | 16 | 0 | efcctl ↔ supervisor (pub-sub pairs matched by sequence number) |
 //! | `control/params` | 2 | 8 | 16 | 1 | supervisor → controller, estimator, recorders: one per accepted `set`; history 1 gives a (re)started daemon the parameters in force |
 //! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
+//! | `driver/dm/command`, `driver/dm/ack` | 2 | 4 | 16 | 0 | DM writer ↔ the DM's driver process (`[dm] backend = "driver"`; `docs/DRIVERS.md`) |
 //! | `sim/expose` | 4 | 6 | 16 | 0 | simulated camera (and replay, `bus send`) → plant, the recorders: the image of a state, asked for by an exposure |
 
 use crate::schema::*;
@@ -224,6 +225,24 @@ topic!(
 
 impl MsgTopic for Params {
     type Msg = LoopParams;
+}
+
+topic!(
+    /// `driver/dm/command`: the DM writer → the DM's driver process.
+    DriverDmCommand, "driver/dm/command", 27, qos(2, 4, 16, 0));
+topic!(
+    /// `driver/dm/ack`: the DM's driver process → the DM writer.
+    DriverDmAck, "driver/dm/ack", 28, qos(2, 4, 16, 0));
+
+impl SliceTopic for DriverDmCommand {
+    type Header = DriverCommand;
+    type Elem = f64;
+    fn max_len(s: &Sizing) -> usize {
+        s.actuators
+    }
+}
+impl MsgTopic for DriverDmAck {
+    type Msg = DriverAck;
 }
 
 impl SliceTopic for LoopSpectrum {
@@ -429,6 +448,8 @@ macro_rules! for_each_topic {
             $slice!(PdSpectrum),
             $slice!(LoopSpectrum),
             $msg!(Params),
+            $slice!(DriverDmCommand),
+            $msg!(DriverDmAck),
         ]
     };
 }

@@ -74,12 +74,14 @@ fn message_layouts_are_fixed() {
         gain = 32, log10reg = 40, probe_min_nm = 48, probe_max_nm = 56, pause_s = 64);
     layout!(ControlResponse, 136, 8; request_seq = 0, iteration = 8, state = 16, code = 20,
         message = 24);
+    layout!(DriverCommand, 32, 8; seq = 0, applied_seq = 8, t_write_ns = 16, kind = 24, n = 28);
+    layout!(DriverAck, 88, 8; seq = 0, t_write_ns = 8, status = 16, protocol = 20, message = 24);
 }
 
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 26);
+    assert_eq!(t.len(), 28);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -88,7 +90,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 26, "unique names");
+    assert_eq!(names.len(), 28, "unique names");
 }
 
 #[test]

@@ -35,6 +35,9 @@ pub fn open_dm(
 ) -> Result<Box<dyn DeformableMirror>, HwError> {
     match p.backend.as_str() {
         SIM_BACKEND => Ok(Box::new(open_sim_dm(p, actuators, bench)?)),
+        crate::driver::DRIVER_BACKEND => {
+            Ok(Box::new(crate::driver::DriverDm::new(p, actuators, bench)?))
+        }
         other => Err(unknown("dm", other, DM_BACKENDS)),
     }
 }

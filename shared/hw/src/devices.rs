@@ -325,6 +325,14 @@ pub struct DmWriterParams {
     /// Range of each tip-tilt axis [λ0/D].
     #[serde(default = "default_ttm_range")]
     pub ttm_range_lam0_d: f64,
+    /// With `backend = "driver"`: how long the driver process may take to
+    /// acknowledge a command [ms] before it is a device fault.
+    #[serde(default = "default_driver_timeout")]
+    pub driver_timeout_ms: f64,
+}
+
+fn default_driver_timeout() -> f64 {
+    1000.0
 }
 
 fn default_ttm_range() -> f64 {
@@ -385,6 +393,7 @@ impl Default for DmWriterParams {
             heartbeat_ms: default_period(),
             flat_file: None,
             ttm_range_lam0_d: default_ttm_range(),
+            driver_timeout_ms: default_driver_timeout(),
         }
     }
 }
@@ -522,8 +531,9 @@ impl Default for CameraParams {
 /// The simulated backend of every device: it talks to efc-plant over the
 /// bus ([`crate::sim`]).
 pub const SIM_BACKEND: &str = "sim";
-/// The DM drivers `[dm] backend` may name.
-pub const DM_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The DM drivers `[dm] backend` may name: the simulated DM, or the DM of
+/// a driver process on the bus ([`crate::driver`]).
+pub const DM_BACKENDS: &[&str] = &[SIM_BACKEND, crate::driver::DRIVER_BACKEND];
 /// The tip-tilt mirror drivers `[dm] ttm_backend` may name.
 pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND];
 /// The camera drivers `[camera] backend` may name.
@@ -634,6 +644,11 @@ impl DmWriterParams {
             "must be in (0, 1]",
         )?;
         check(self.trip_updates > 0, "trip_updates", "must be ≥ 1")?;
+        check(
+            pos(self.driver_timeout_ms) && self.driver_timeout_ms <= MAX_DEADLINE_MS,
+            "driver_timeout_ms",
+            "must be in (0, 60000] ms",
+        )?;
         check(
             pos(self.deadline_ms) && self.deadline_ms <= MAX_DEADLINE_MS,
             "deadline_ms",

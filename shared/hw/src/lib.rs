@@ -15,6 +15,7 @@ pub mod devices;
 pub mod dm_client;
 pub mod dm_guard;
 pub mod dm_patterns;
+pub mod driver;
 pub mod exposure;
 pub mod hold;
 pub mod integrator;
