@@ -38,9 +38,14 @@ impl Driver {
     /// The fake DM driver on `tb`'s bus with fault options `faults`, its
     /// output in `log`; returned once it serves.
     fn start(tb: &TestBus, log: PathBuf, faults: &[&str]) -> Driver {
+        Driver::start_kind(tb, "dm", log, faults)
+    }
+
+    /// The fake driver of `kind` (`dm`, `ttm`), as [`Self::start`].
+    fn start_kind(tb: &TestBus, kind: &str, log: PathBuf, faults: &[&str]) -> Driver {
         let out = std::fs::File::create(&log).unwrap();
         let child = python()
-            .args(["-m", "efc.drivers", "fake-dm"])
+            .args(["-m", "efc.drivers", &format!("fake-{kind}")])
             .args(tb.args())
             .args(faults)
             .stdout(out.try_clone().unwrap())
@@ -49,7 +54,8 @@ impl Driver {
             .expect("start python3");
         let d = Driver(child, log);
         let end = Instant::now() + Duration::from_secs(20);
-        while !d.log().contains("serving FakeDm") {
+        let serving = format!("serving Fake{}", if kind == "dm" { "Dm" } else { "Ttm" });
+        while !d.log().contains(&serving) {
             assert!(
                 Instant::now() < end,
                 "the driver did not start: {}",
@@ -225,4 +231,91 @@ fn a_failed_command_is_a_device_fault_with_the_drivers_reason() {
         "status 7 (fake failure)",
         true,
     );
+}
+
+/// The tip-tilt mirror behind the Python driver (`[dm] ttm_backend =
+/// "driver"`): a `ttm/command` reaches the driver as a write of (tip,
+/// tilt) and the plant, and comes back on `ttm/applied`; then a driver
+/// that fails its commands is a device fault of efc-dm, named in its log,
+/// with the safe command sent to the driver.
+#[test]
+fn the_tip_tilt_mirror_runs_through_its_python_driver_and_its_faults_are_device_faults() {
+    use efc_bus::schema::TtmCommand;
+    use efc_bus::topics::{SimState, TtmAppliedTopic, TtmCommandTopic};
+    if python_missing(python(), "numpy, iceoryx2, efc.drivers").is_some() {
+        return;
+    }
+    let tb = TestBus::new("drvttm");
+    let cfg = n64_config(&tb, |t| {
+        let dm = t
+            .entry("dm")
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .unwrap();
+        dm.insert("ttm_backend".into(), "driver".into());
+        dm.insert("driver_timeout_ms".into(), 2000.0.into());
+    });
+    let log = std::env::temp_dir().join(format!("{}-ttm.log", tb.params.prefix));
+    // Good for 2 commands, then every one fails.
+    let driver = Driver::start_kind(&tb, "ttm", log.clone(), &["--fail-after", "1"]);
+    let (_args, _clean) = up_instance(&tb, &cfg, vec![log]);
+    let bus = tb.open("ttm-test");
+    let cmd = bus.msg_publisher::<TtmCommandTopic>().unwrap();
+    let applied = bus.msg_subscriber::<TtmAppliedTopic>().unwrap();
+    let state = bus.subscriber::<SimState>().unwrap();
+    let move_to = |seq: u64, tip: f64, tilt: f64| {
+        cmd.send(&TtmCommand {
+            seq,
+            t_write_ns: efc_bus::clock::now_ns(),
+            tip,
+            tilt,
+        })
+        .unwrap();
+    };
+    move_to(1, 0.3, -0.2);
+    let end = Instant::now() + Duration::from_secs(10);
+    let a = loop {
+        if let Some(a) = applied.receive().unwrap()
+            && a.command_seq == 1
+        {
+            break a;
+        }
+        assert!(Instant::now() < end, "no ttm/applied: {}", driver.log());
+        applied.wait(Duration::from_millis(100)).unwrap();
+    };
+    assert_eq!((a.tip, a.tilt), (0.3, -0.2));
+    // The plant took the move from the driver: its state names it.
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        if let Some(s) = state.receive().unwrap()
+            && s.header().ttm_applied_seq == a.applied_seq
+        {
+            break;
+        }
+        assert!(Instant::now() < end, "the plant never showed the move");
+        state.wait(Duration::from_millis(100)).unwrap();
+    }
+    assert!(driver.log().contains(" write "), "{}", driver.log());
+    // The next move fails at the driver: a device fault.
+    move_to(2, 0.1, 0.1);
+    let logs = efc_daemon::instance::state_dir(&tb.params);
+    let end = Instant::now() + Duration::from_secs(15);
+    let dm_log = loop {
+        let l = std::fs::read_to_string(logs.join("efc-dm.log")).unwrap_or_default();
+        if l.contains("asking the driver for the tip-tilt mirror's safe state") {
+            break l;
+        }
+        assert!(
+            Instant::now() < end,
+            "no device fault in efc-dm's log:\n{l}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(dm_log.contains("status 7 (fake failure)"), "{dm_log}");
+    assert!(!dm_log.contains("panicked"), "{dm_log}");
+    let end = Instant::now() + Duration::from_secs(5);
+    while !driver.log().contains(" safe ") {
+        assert!(Instant::now() < end, "no safe command: {}", driver.log());
+        std::thread::sleep(Duration::from_millis(50));
+    }
 }

@@ -372,7 +372,7 @@ fn the_package_reads_recordings_as_the_rust_reader() {
         let cols: Vec<&str> = line.split_whitespace().collect();
         assert_eq!(cols[2], n.to_string(), "{line}");
     }
-    assert!(summary.contains("80 records in 28 topics"), "{summary}");
+    assert!(summary.contains("80 records in 30 topics"), "{summary}");
 }
 
 fn desc(name: &str) -> TopicDesc {

@@ -117,10 +117,39 @@ def serve_dm(
     ``driver/dm/command`` is carried out and acknowledged on
     ``driver/dm/ack``, one line logged each (``command SEQ KIND applied=N
     status=S``); until ``until()`` is true (or for ever)."""
+
+    def write(data, applied):
+        driver.write(np.array(data, dtype=np.float64), applied)
+
+    _serve(driver, write, bus, "dm", faults, log, until)
+
+
+def serve_ttm(
+    driver: "TtmDriver",
+    bus,
+    faults: Optional[Faults] = None,
+    log: Callable[[str], None] = lambda s: print(s, flush=True),
+    until: Optional[Callable[[], bool]] = None,
+) -> None:
+    """As :func:`serve_dm`, for a tip-tilt mirror's driver on
+    ``driver/ttm/command`` and ``driver/ttm/ack`` (a write's payload is
+    (tip, tilt) [λ0/D])."""
+
+    def write(data, applied):
+        if len(data) != 2:
+            raise DriverError(2, f"{len(data)} values, a tip-tilt write has 2 (tip, tilt)")
+        driver.write(float(data[0]), float(data[1]), applied)
+
+    _serve(driver, write, bus, "ttm", faults, log, until)
+
+
+def _serve(driver, write, bus, device: str, faults, log, until) -> None:
+    """The protocol loop of ``device``'s driver: ``write(payload,
+    applied_seq)`` carries out a write."""
     faults = faults or Faults()
     rng = random.Random(faults.seed)
-    commands = bus.subscribe("driver/dm/command")
-    acks = bus.publish("driver/dm/ack")
+    commands = bus.subscribe(f"driver/{device}/command")
+    acks = bus.publish(f"driver/{device}/ack")
     opened = False
     answered = 0
     log(f"serving {type(driver).__name__} on {commands.service}")
@@ -144,7 +173,7 @@ def serve_dm(
             if kind == WRITE:
                 if m.data is None or len(m.data) != int(h.n):
                     raise DriverError(2, f"{0 if m.data is None else len(m.data)} heights, the header says {int(h.n)}")
-                driver.write(np.array(m.data, dtype=np.float64), applied)
+                write(m.data, applied)
             elif kind == SAFE:
                 driver.safe()
             elif kind == CLOSE:
@@ -178,7 +207,82 @@ def serve_dm(
         answered += 1
 
 
-class FakeDm(DmDriver):
+class TtmDriver:
+    """A tip-tilt mirror driver: subclass it and fill :meth:`open`,
+    :meth:`write`, :meth:`safe` and :meth:`close`."""
+
+    def open(self) -> None:
+        """Opens the device."""
+
+    def write(self, tip: float, tilt: float, applied_seq: int) -> None:
+        """Moves to (``tip``, ``tilt``) [λ0/D] (state ``applied_seq`` of
+        ``ttm/applied``), already within ``[dm] ttm_range_lam0_d``."""
+        raise NotImplementedError
+
+    def safe(self) -> None:
+        """Puts the mirror in its safe state (centred, or the vendor's own)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Releases the device."""
+
+
+class _Simulated:
+    """What the fake drivers share: the simulated bench's topic they write
+    (``topic``), its ``sim/state`` they wait on, and the safe calls counted."""
+
+    def __init__(self, bus, topic: str, plant_timeout_s: float):
+        self.bus = bus
+        self.topic = topic
+        self.plant_timeout_s = plant_timeout_s
+        self.safe_calls = 0
+        self._sim = None
+        self._state = None
+
+    def open(self) -> None:
+        if self._sim is None:
+            self._sim = self.bus.publish(self.topic)
+            self._state = self.bus.subscribe("sim/state")
+
+    def safe(self) -> None:
+        self.safe_calls += 1
+
+
+class FakeTtm(_Simulated, TtmDriver):
+    """A tip-tilt mirror of no hardware in front of efc's simulated bench:
+    each move checked (finite, within ±``range_lam0_d``), sent to efc-plant
+    on ``sim/ttm`` and acknowledged once its ``sim/state`` shows it;
+    :meth:`safe` counted in ``safe_calls``."""
+
+    def __init__(self, bus, range_lam0_d: float = 2.0, plant_timeout_s: float = 30.0):
+        _Simulated.__init__(self, bus, "sim/ttm", plant_timeout_s)
+        self.range_lam0_d = range_lam0_d
+
+    def write(self, tip: float, tilt: float, applied_seq: int) -> None:
+        for v in (tip, tilt):
+            if not np.isfinite(v) or abs(v) > self.range_lam0_d:
+                raise DriverError(2, f"({tip}, {tilt}) outside ±{self.range_lam0_d} λ0/D")
+        msg = self._sim.header(applied_seq=applied_seq, t_write_ns=time.monotonic_ns(), tip=tip, tilt=tilt)
+        _until_shown(self._sim, msg, None, self._state, "ttm_applied_seq", applied_seq, self.plant_timeout_s)
+
+
+def _until_shown(pub, header, data, state, field: str, seq: int, timeout_s: float) -> None:
+    """Sends ``header`` (and ``data``) on ``pub`` until the plant's
+    ``sim/state`` (``state``) shows ``field`` = ``seq``, re-sent every
+    0.25 s; a :class:`DriverError` after ``timeout_s``."""
+    end = time.monotonic() + timeout_s
+    while True:
+        pub.send(header, data)
+        resend = min(time.monotonic() + 0.25, end)
+        while time.monotonic() < resend:
+            s = state.receive(timeout=resend - time.monotonic(), copy=True)
+            if s is not None and int(getattr(s.header, field)) == seq:
+                return
+        if time.monotonic() >= end:
+            raise DriverError(4, f"the simulated bench did not show state {seq} within {timeout_s} s")
+
+
+class FakeDm(_Simulated, DmDriver):
     """A DM of no hardware in front of efc's simulated bench: each write is
     checked as a vendor driver would (``actuators`` heights, finite, within
     ±``stroke_m``), then sent to efc-plant on ``sim/dm`` and acknowledged
@@ -189,18 +293,9 @@ class FakeDm(DmDriver):
     could)."""
 
     def __init__(self, bus, actuators: int, stroke_m: float = 1.75e-6, plant_timeout_s: float = 30.0):
-        self.bus = bus
+        _Simulated.__init__(self, bus, "sim/dm", plant_timeout_s)
         self.actuators = actuators
         self.stroke_m = stroke_m
-        self.plant_timeout_s = plant_timeout_s
-        self.safe_calls = 0
-        self._sim = None
-        self._state = None
-
-    def open(self) -> None:
-        if self._sim is None:
-            self._sim = self.bus.publish("sim/dm")
-            self._state = self.bus.subscribe("sim/state")
 
     def write(self, heights_m: np.ndarray, applied_seq: int) -> None:
         if len(heights_m) != self.actuators:
@@ -211,22 +306,8 @@ class FakeDm(DmDriver):
         if worst > self.stroke_m:
             raise DriverError(2, f"a height of {worst:.3e} m beyond the ±{self.stroke_m:.3e} m stroke")
         header = self._sim.header(applied_seq=applied_seq, t_write_ns=time.monotonic_ns(), n=len(heights_m))
-        end = time.monotonic() + self.plant_timeout_s
-        while True:
-            self._sim.send(header, heights_m)
-            resend = min(time.monotonic() + 0.25, end)
-            while time.monotonic() < resend:
-                s = self._state.receive(timeout=resend - time.monotonic(), copy=True)
-                if s is not None and int(s.header.dm_applied_seq) == applied_seq:
-                    return
-            if time.monotonic() >= end:
-                raise DriverError(4, f"the simulated bench did not show state {applied_seq} within {self.plant_timeout_s} s")
+        _until_shown(self._sim, header, heights_m, self._state, "dm_applied_seq", applied_seq, self.plant_timeout_s)
 
-    def safe(self) -> None:
-        self.safe_calls += 1
-
-    def close(self) -> None:
-        pass
 
 
 def _main(argv=None) -> int:
@@ -236,22 +317,14 @@ def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python3 -m efc.drivers", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
     f = sub.add_parser("fake-dm", help="a DM driver of no hardware, in front of efc's simulated bench")
-    f.add_argument("--instance", default="hcst")
-    f.add_argument("--prefix", default="efc_")
-    f.add_argument("--root", default=None, help="the bus's root directory ([bus] root)")
-    f.add_argument("--config", default=None, help="a bench config: the schema's sizing from `efcctl bus schema`")
-    f.add_argument("--efcctl", default="efcctl", help="efcctl, for --config")
+    t = sub.add_parser("fake-ttm", help="a tip-tilt mirror driver of no hardware, in front of efc's simulated bench")
     f.add_argument("--stroke-nm", type=float, default=1750.0, help="the fake DM's stroke, ± [nm]")
-    f.add_argument("--latency-ms", type=float, default=0.0)
-    f.add_argument("--jitter-ms", type=float, default=0.0)
-    f.add_argument("--stuck-after", type=int, default=None, help="stop acknowledging after N commands")
-    f.add_argument("--crash-after", type=int, default=None, help="exit (status 3) at the command after N")
-    f.add_argument("--wrong-seq-after", type=int, default=None, help="acknowledge the wrong command after N")
-    f.add_argument("--fail-after", type=int, default=None, help="fail every command after N (status 7)")
+    t.add_argument("--range-lam0-d", type=float, default=2.0, help="the fake mirror's range, ± [λ0/D] ([dm] ttm_range_lam0_d)")
+    for p in (f, t):
+        _common_args(p)
     a = ap.parse_args(argv)
     schema = Schema.from_efcctl(a.efcctl, a.config) if a.config else None
-    bus = Bus(instance=a.instance, prefix=a.prefix, root=a.root, schema=schema, name="efc-driver-dm")
-    actuators = bus.schema.sizing["actuators"]
+    bus = Bus(instance=a.instance, prefix=a.prefix, root=a.root, schema=schema, name=f"efc-driver-{a.what[5:]}")
     faults = Faults(
         latency_s=a.latency_ms * 1e-3,
         jitter_s=a.jitter_ms * 1e-3,
@@ -261,10 +334,29 @@ def _main(argv=None) -> int:
         fail_after=a.fail_after,
     )
     try:
-        serve_dm(FakeDm(bus, actuators, stroke_m=a.stroke_nm * 1e-9), bus, faults)
+        if a.what == "fake-dm":
+            actuators = bus.schema.sizing["actuators"]
+            serve_dm(FakeDm(bus, actuators, stroke_m=a.stroke_nm * 1e-9), bus, faults)
+        else:
+            serve_ttm(FakeTtm(bus, range_lam0_d=a.range_lam0_d), bus, faults)
     except KeyboardInterrupt:
         return 0
     return 0
+
+
+def _common_args(f) -> None:
+    """The options every fake driver takes."""
+    f.add_argument("--instance", default="hcst")
+    f.add_argument("--prefix", default="efc_")
+    f.add_argument("--root", default=None, help="the bus's root directory ([bus] root)")
+    f.add_argument("--config", default=None, help="a bench config: the schema's sizing from `efcctl bus schema`")
+    f.add_argument("--efcctl", default="efcctl", help="efcctl, for --config")
+    f.add_argument("--latency-ms", type=float, default=0.0)
+    f.add_argument("--jitter-ms", type=float, default=0.0)
+    f.add_argument("--stuck-after", type=int, default=None, help="stop acknowledging after N commands")
+    f.add_argument("--crash-after", type=int, default=None, help="exit (status 3) at the command after N")
+    f.add_argument("--wrong-seq-after", type=int, default=None, help="acknowledge the wrong command after N")
+    f.add_argument("--fail-after", type=int, default=None, help="fail every command after N (status 7)")
 
 
 if __name__ == "__main__":

@@ -28,8 +28,9 @@ use iceoryx2::prelude::ZeroCopySend;
 /// ([`SimStateHeader::n_wavelengths`]), a sample block's channel
 /// ([`PhotodiodeBlockHeader::channel`]). v6: a request of one band
 /// ([`MeasureRequest::band`], `[control.probes] per_band`), its other
-/// channels answered [`READING_NOT_READ`]. v7: the DM driver protocol
-/// (`driver/dm/command`, `driver/dm/ack`: [`DriverCommand`], [`DriverAck`]).
+/// channels answered [`READING_NOT_READ`]. v7: the driver protocol of
+/// the DM and the tip-tilt mirror (`driver/dm/*`, `driver/ttm/*`:
+/// [`DriverCommand`], [`DriverAck`]).
 pub const SCHEMA_VERSION: u32 = 7;
 
 /// Sequence number meaning "none" (no cause, not yet applied).

@@ -33,6 +33,7 @@
 //! | `control/params` | 2 | 8 | 16 | 1 | supervisor → controller, estimator, recorders: one per accepted `set`; history 1 gives a (re)started daemon the parameters in force |
 //! | `sim/state` | 2 | 8 | 16 | 1 | plant → simulated detectors and the DM's settle; history 1 gives a late detector the current light |
 //! | `driver/dm/command`, `driver/dm/ack` | 2 | 4 | 16 | 0 | DM writer ↔ the DM's driver process (`[dm] backend = "driver"`; `docs/DRIVERS.md`) |
+//! | `driver/ttm/command`, `driver/ttm/ack` | 2 | 4 | 16 | 0 | DM writer ↔ the tip-tilt mirror's driver process (`[dm] ttm_backend = "driver"`) |
 //! | `sim/expose` | 4 | 6 | 16 | 0 | simulated camera (and replay, `bus send`) → plant, the recorders: the image of a state, asked for by an exposure |
 
 use crate::schema::*;
@@ -244,6 +245,24 @@ impl SliceTopic for DriverDmCommand {
 impl MsgTopic for DriverDmAck {
     type Msg = DriverAck;
 }
+topic!(
+    /// `driver/ttm/command`: the DM writer → the tip-tilt mirror's driver process.
+    DriverTtmCommand, "driver/ttm/command", 29, qos(2, 4, 16, 0));
+topic!(
+    /// `driver/ttm/ack`: the tip-tilt mirror's driver process → the DM writer.
+    DriverTtmAck, "driver/ttm/ack", 30, qos(2, 4, 16, 0));
+
+impl SliceTopic for DriverTtmCommand {
+    type Header = DriverCommand;
+    type Elem = f64;
+    /// (tip, tilt) [λ0/D].
+    fn max_len(_: &Sizing) -> usize {
+        2
+    }
+}
+impl MsgTopic for DriverTtmAck {
+    type Msg = DriverAck;
+}
 
 impl SliceTopic for LoopSpectrum {
     type Header = LoopSpectrumHeader;
@@ -450,6 +469,8 @@ macro_rules! for_each_topic {
             $msg!(Params),
             $slice!(DriverDmCommand),
             $msg!(DriverDmAck),
+            $slice!(DriverTtmCommand),
+            $msg!(DriverTtmAck),
         ]
     };
 }

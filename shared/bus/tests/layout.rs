@@ -81,7 +81,7 @@ fn message_layouts_are_fixed() {
 #[test]
 fn topic_table_is_consistent() {
     let t = all_topics();
-    assert_eq!(t.len(), 28);
+    assert_eq!(t.len(), 30);
     for (i, d) in t.iter().enumerate() {
         assert_eq!(d.id as usize, i + 1, "ids are 1.. in order");
         assert!(d.type_name.starts_with(&format!("efc_v{SCHEMA_VERSION}_")));
@@ -90,7 +90,7 @@ fn topic_table_is_consistent() {
     let mut names: Vec<_> = t.iter().map(|d| d.name).collect();
     names.sort();
     names.dedup();
-    assert_eq!(names.len(), 28, "unique names");
+    assert_eq!(names.len(), 30, "unique names");
 }
 
 #[test]

@@ -62,6 +62,7 @@ pub fn open_ttm(p: &DmWriterParams, bench: &Bus) -> Result<Box<dyn TipTiltMirror
             p.ttm_range_lam0_d,
             SIM_ACK_TIMEOUT,
         )?)),
+        crate::driver::DRIVER_BACKEND => Ok(Box::new(crate::driver::DriverTtm::new(p, bench)?)),
         other => Err(unknown("ttm", other, TTM_BACKENDS)),
     }
 }

@@ -325,8 +325,9 @@ pub struct DmWriterParams {
     /// Range of each tip-tilt axis [λ0/D].
     #[serde(default = "default_ttm_range")]
     pub ttm_range_lam0_d: f64,
-    /// With `backend = "driver"`: how long the driver process may take to
-    /// acknowledge a command [ms] before it is a device fault.
+    /// With `backend` or `ttm_backend` = `"driver"`: how long the driver
+    /// process may take to acknowledge a command [ms] before it is a
+    /// device fault.
     #[serde(default = "default_driver_timeout")]
     pub driver_timeout_ms: f64,
 }
@@ -534,8 +535,9 @@ pub const SIM_BACKEND: &str = "sim";
 /// The DM drivers `[dm] backend` may name: the simulated DM, or the DM of
 /// a driver process on the bus ([`crate::driver`]).
 pub const DM_BACKENDS: &[&str] = &[SIM_BACKEND, crate::driver::DRIVER_BACKEND];
-/// The tip-tilt mirror drivers `[dm] ttm_backend` may name.
-pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND];
+/// The tip-tilt mirror drivers `[dm] ttm_backend` may name: the simulated
+/// one, or a driver process's ([`crate::driver`]).
+pub const TTM_BACKENDS: &[&str] = &[SIM_BACKEND, crate::driver::DRIVER_BACKEND];
 /// The camera drivers `[camera] backend` may name.
 pub const CAMERA_BACKENDS: &[&str] = &[SIM_BACKEND];
 /// The simulated spectrometer behind the fiber (`[photodiode] backend`):
