@@ -130,7 +130,7 @@ fn the_loop_runs_through_the_python_fake_dm_driver() {
 /// `alive`: the driver is then asked for the DM's safe state (its log
 /// shows the safe command). efc-dm exits (restarted by its launcher, which
 /// gives up after 3 restarts: the fault persists), the supervisor pauses
-/// the loop, and the run gives up after 5 s without progress; nothing
+/// the loop, and the run gives up after 3 s without progress; nothing
 /// panics.
 fn a_driver_fault(tag: &str, faults: &[&str], reason: &str, alive: bool) {
     if python_missing(python(), "numpy, iceoryx2, efc.drivers").is_some() {
@@ -143,7 +143,7 @@ fn a_driver_fault(tag: &str, faults: &[&str], reason: &str, alive: bool) {
     let driver = Driver::start(&tb, log.clone(), faults);
     let (args, _clean) = up_instance(&tb, &cfg, vec![log, out.clone()]);
     // The loop pauses while the DM writer is gone; the run gives up after
-    // 5 s without progress (120 s by default).
+    // 3 s without progress (120 s by default).
     let run = efcctl_output(
         "run",
         &args,
@@ -151,14 +151,14 @@ fn a_driver_fault(tag: &str, faults: &[&str], reason: &str, alive: bool) {
             "--iterations",
             "3",
             "--stall-s",
-            "5",
+            "3",
             "--out",
             out.to_str().unwrap(),
         ],
     );
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success(), "the run must end: {err}");
-    assert!(err.contains("no progress for 5 s"), "{err}");
+    assert!(err.contains("no progress for 3 s"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
     let logs = efc_daemon::instance::state_dir(&tb.params);
     let read = |name: &str| std::fs::read_to_string(logs.join(name)).unwrap_or_default();
