@@ -86,8 +86,9 @@ fn config(tb: &TestBus, timeout_ms: f64) -> PathBuf {
 }
 
 /// 3 iterations with every DM command through the Python driver: the
-/// fiber's SMF NI falls ≥ 30× (the simulated DM's run: ≈ 100× in 3), and
-/// every DM state the run measured was a write the driver acknowledged.
+/// fiber's SMF NI falls ≥ 30× (the simulated DM's run: ≈ 100× in 3),
+/// every DM state the run measured was a write the driver acknowledged,
+/// and `efcctl status` lists the driver by its heartbeat.
 #[test]
 fn the_loop_runs_through_the_python_fake_dm_driver() {
     if python_missing(python(), "numpy, iceoryx2, efc.drivers").is_some() {
@@ -106,6 +107,13 @@ fn the_loop_runs_through_the_python_fake_dm_driver() {
     );
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "{err}\ndriver: {}", driver.log());
+    // The driver's heartbeat: `efcctl status` lists it.
+    let status = efcctl_output("status", &args, &["--json"]);
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(
+        text.contains("efc-driver-dm"),
+        "the driver not in efcctl status: {text}"
+    );
     let (head, rows) = iterations_csv(&out);
     let ni = head.iter().position(|h| h == "smf_ni").unwrap();
     let states = head.iter().position(|h| h == "dm_states").unwrap();

@@ -116,7 +116,8 @@ def serve_dm(
     """Serves ``driver`` on ``bus`` (an :class:`efc.Bus`): every command on
     ``driver/dm/command`` is carried out and acknowledged on
     ``driver/dm/ack``, one line logged each (``command SEQ KIND applied=N
-    status=S``); until ``until()`` is true (or for ever)."""
+    status=S``), and a heartbeat as ``efc-driver-dm`` on ``health`` every
+    0.1 s between commands; until ``until()`` is true (or for ever)."""
 
     def write(data, applied):
         driver.write(np.array(data, dtype=np.float64), applied)
@@ -150,11 +151,13 @@ def _serve(driver, write, bus, device: str, faults, log, until) -> None:
     rng = random.Random(faults.seed)
     commands = bus.subscribe(f"driver/{device}/command")
     acks = bus.publish(f"driver/{device}/ack")
+    beat = _Heartbeat(bus, f"efc-driver-{device}")
     opened = False
     answered = 0
     log(f"serving {type(driver).__name__} on {commands.service}")
     while until is None or not until():
-        m = commands.receive(timeout=0.2, copy=True)
+        beat.if_due()
+        m = commands.receive(timeout=_HEARTBEAT_S / 2, copy=True)
         if m is None:
             continue
         h = m.header
@@ -280,6 +283,39 @@ def _until_shown(pub, header, data, state, field: str, seq: int, timeout_s: floa
                 return
         if time.monotonic() >= end:
             raise DriverError(4, f"the simulated bench did not show state {seq} within {timeout_s} s")
+
+
+#: The driver's heartbeat period [s] on ``health``.
+_HEARTBEAT_S = 0.1
+
+
+class _Heartbeat:
+    """The driver's heartbeat on ``health`` (as efc's daemons beat, no
+    configuration digest): ``efcctl status`` lists the driver, and a
+    monitor sees it go silent or its process die."""
+
+    def __init__(self, bus, name: str):
+        self.pub = bus.publish("health")
+        self.name = name.encode("utf-8")
+        self.seq = 0
+        self.next = 0.0
+
+    def if_due(self) -> None:
+        now = time.monotonic()
+        if now < self.next:
+            return
+        self.next = now + _HEARTBEAT_S
+        self.pub.send(
+            self.pub.header(
+                seq=self.seq,
+                t_write_ns=time.monotonic_ns(),
+                period_ns=int(_HEARTBEAT_S * 1e9),
+                name=self.name,
+                state=0,
+                pid=os.getpid(),
+            )
+        )
+        self.seq += 1
 
 
 class FakeDm(_Simulated, DmDriver):
