@@ -17,7 +17,7 @@ use efc_kit::darkhole::probed_peak_ni;
 use efc_kit::{DarkHoleFrame, Kits};
 use efc_sequencer::ProbeId;
 use efc_sequencer::model::{Chosen, Model, Plan, Step};
-use efc_wfsc::engine::Linearization;
+use efc_wfsc::engine::{Linearization, ProbePlan};
 use efc_wfsc::metrics::dm_stats;
 use nalgebra::DVector;
 
@@ -80,26 +80,26 @@ impl KitModel {
 /// band's probes at its own amplitude and read in that band alone
 /// ([`efc_wfsc::engine::LoopModel::per_band_plans`], as in process).
 fn per_band_plan(engine: &efc_wfsc::engine::LoopModel, l: &Linearization, i0: &[f64]) -> Plan {
-    let steps = (engine.per_band_plans(l, i0).into_iter())
-        .flat_map(|(c, _, plan)| {
-            (0..plan.shapes.len())
-                .flat_map(|k| [(k, 1i32), (k, -1)])
-                .map(|(k, sign)| Step {
-                    probe: ProbeId {
-                        k,
-                        sign,
-                        band: Some(c),
-                    },
-                    heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
-                    exposure_s: 0.0,
-                })
-                .collect::<Vec<_>>()
-        })
-        .collect();
     Plan {
-        steps,
+        steps: (engine.per_band_plans(l, i0).iter())
+            .flat_map(|(c, _, plan)| steps_of(plan, Some(*c), &[]))
+            .collect(),
         next_exposure_s: None,
     }
+}
+
+/// The DM steps of `plan`, pair by pair, + then −, read in `band` (None:
+/// every channel); pair k's camera exposure `exposures[k]` [s] (0 when
+/// not given).
+fn steps_of(plan: &ProbePlan, band: Option<usize>, exposures: &[f64]) -> Vec<Step> {
+    (0..plan.shapes.len())
+        .flat_map(|k| [(k, 1i32), (k, -1)])
+        .map(|(k, sign)| Step {
+            probe: ProbeId { k, sign, band },
+            heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
+            exposure_s: exposures.get(k).copied().unwrap_or(0.0),
+        })
+        .collect()
 }
 
 impl Model for KitModel {
@@ -193,20 +193,8 @@ impl Model for KitModel {
                 (kit.engine.probe_plan(&g, &i0), Vec::new(), None)
             }
         };
-        let steps = (0..plan.shapes.len())
-            .flat_map(|k| [(k, 1i32), (k, -1)])
-            .map(|(k, sign)| Step {
-                probe: ProbeId {
-                    k,
-                    sign,
-                    band: None,
-                },
-                heights: plan.probe(k, f64::from(sign)).as_slice().to_vec(),
-                exposure_s: exposures.get(k).copied().unwrap_or(0.0),
-            })
-            .collect();
         Ok(Plan {
-            steps,
+            steps: steps_of(&plan, None, &exposures),
             next_exposure_s,
         })
     }

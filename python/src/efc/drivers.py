@@ -120,7 +120,7 @@ def serve_dm(
     0.1 s between commands; until ``until()`` is true (or for ever)."""
 
     def write(data, applied):
-        driver.write(np.array(data, dtype=np.float64), applied)
+        driver.write(np.asarray(data, dtype=np.float64), applied)
 
     _serve(driver, write, bus, "dm", faults, log, until)
 

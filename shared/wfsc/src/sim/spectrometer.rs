@@ -95,12 +95,18 @@ impl Simulation {
     pub(super) fn spectrum_saturation(&self, values: &[f64]) -> Vec<bool> {
         let n = self.engine.bench().channels().len().max(1);
         let per = (values.len() / n).max(1);
-        (values.iter().enumerate())
-            .map(|(j, v)| {
-                let c = j / per;
-                self.photodiode(c)
-                    .is_some_and(|pd| pd.saturated(v / self.engine.norm(c)))
-            })
+        (values.chunks(per).enumerate())
+            .flat_map(|(c, v)| self.channel_saturation(c, v))
+            .collect()
+    }
+
+    /// Which of control channel `c`'s readings `values` [model power
+    /// units] sit at its detector's full scale (none without one).
+    fn channel_saturation(&self, c: usize, values: &[f64]) -> Vec<bool> {
+        let pd = self.photodiode(c);
+        let norm = self.engine.norm(c);
+        (values.iter())
+            .map(|v| pd.as_ref().is_some_and(|pd| pd.saturated(v / norm)))
             .collect()
     }
 
@@ -125,11 +131,7 @@ impl Simulation {
             }
             v
         })?;
-        if !excluded.iter().all(|&e| e) {
-            for (x, _) in field.iter_mut().zip(&excluded).filter(|(_, e)| **e) {
-                *x = C64::new(0.0, 0.0);
-            }
-        }
+        leave_out(field.iter_mut(), &excluded);
         let mut field = field.into_iter();
         let per_channel = lin
             .blocks
@@ -160,28 +162,33 @@ impl Simulation {
         let mut per_channel = vec![Vec::new(); lin.blocks.len()];
         let (mut amplitude, mut worst) = (0.0f64, 1.0f64);
         for (c, rows, plan) in self.engine.per_band_plans(lin, &i0) {
-            let mut sat = vec![false; rows.len()];
             let (field, w) = self.probe_pairs(&plan, i0[rows.clone()].to_vec(), |s, u| {
                 let v = s.measure(c, u);
-                let norm = s.engine.norm(c);
-                let pd = s.photodiode(c);
-                for (e, x) in sat.iter_mut().zip(&v) {
-                    *e |= pd.as_ref().is_some_and(|pd| pd.saturated(x / norm));
+                for (e, x) in excluded[rows.clone()]
+                    .iter_mut()
+                    .zip(s.channel_saturation(c, &v))
+                {
+                    *e |= x;
                 }
                 v
             })?;
-            for (e, x) in excluded[rows].iter_mut().zip(sat) {
-                *e |= x;
-            }
             amplitude = amplitude.max(plan.amplitude_m);
             worst = worst.max(w);
             per_channel[c] = field;
         }
-        if !excluded.iter().all(|&e| e) {
-            for (x, _) in (per_channel.iter_mut().flatten().zip(&excluded)).filter(|(_, e)| **e) {
-                *x = C64::new(0.0, 0.0);
-            }
-        }
+        leave_out(per_channel.iter_mut().flatten(), &excluded);
         Ok((per_channel, amplitude, worst))
+    }
+}
+
+/// Zeroes the elements of `field` (in stacked order) that `excluded`
+/// marks, so that EFC asks no change of them — unless every element is
+/// excluded (the run then ends on the saturation, as over the bus).
+fn leave_out<'a>(field: impl Iterator<Item = &'a mut C64>, excluded: &[bool]) {
+    if excluded.iter().all(|&e| e) {
+        return;
+    }
+    for (x, _) in field.zip(excluded).filter(|(_, e)| **e) {
+        *x = C64::new(0.0, 0.0);
     }
 }
