@@ -74,13 +74,19 @@ impl Driver {
 /// HCST-T at N = 64 with the DM behind the driver, `timeout_ms` an
 /// acknowledgement.
 fn config(tb: &TestBus, timeout_ms: f64) -> PathBuf {
+    config_of(tb, "backend", timeout_ms)
+}
+
+/// HCST-T at N = 64 with `[dm] key = "driver"` (`backend`, `ttm_backend`),
+/// `timeout_ms` an acknowledgement.
+fn config_of(tb: &TestBus, key: &str, timeout_ms: f64) -> PathBuf {
     n64_config(tb, |t| {
         let dm = t
             .entry("dm")
             .or_insert_with(|| toml::Value::Table(Default::default()))
             .as_table_mut()
             .unwrap();
-        dm.insert("backend".into(), "driver".into());
+        dm.insert(key.into(), "driver".into());
         dm.insert("driver_timeout_ms".into(), timeout_ms.into());
     })
 }
@@ -243,9 +249,9 @@ fn a_failed_command_is_a_device_fault_with_the_drivers_reason() {
 
 /// The tip-tilt mirror behind the Python driver (`[dm] ttm_backend =
 /// "driver"`): a `ttm/command` reaches the driver as a write of (tip,
-/// tilt) and the plant, and comes back on `ttm/applied`; then a driver
-/// that fails its commands is a device fault of efc-dm, named in its log,
-/// with the safe command sent to the driver.
+/// tilt) and the plant, and comes back on `ttm/applied`; then a driver in
+/// its place that fails its commands is a device fault of efc-dm, named
+/// in its log, with the safe command sent to the driver.
 #[test]
 fn the_tip_tilt_mirror_runs_through_its_python_driver_and_its_faults_are_device_faults() {
     use efc_bus::schema::TtmCommand;
@@ -254,19 +260,14 @@ fn the_tip_tilt_mirror_runs_through_its_python_driver_and_its_faults_are_device_
         return;
     }
     let tb = TestBus::new("drvttm");
-    let cfg = n64_config(&tb, |t| {
-        let dm = t
-            .entry("dm")
-            .or_insert_with(|| toml::Value::Table(Default::default()))
-            .as_table_mut()
-            .unwrap();
-        dm.insert("ttm_backend".into(), "driver".into());
-        dm.insert("driver_timeout_ms".into(), 2000.0.into());
-    });
+    let cfg = config_of(&tb, "ttm_backend", 2000.0);
     let log = std::env::temp_dir().join(format!("{}-ttm.log", tb.params.prefix));
-    // Good for 2 commands, then every one fails.
-    let driver = Driver::start_kind(&tb, "ttm", log.clone(), &["--fail-after", "1"]);
-    let (_args, _clean) = up_instance(&tb, &cfg, vec![log]);
+    // A good driver first (efc-dm may centre the mirror before the test's
+    // move, when a watched daemon is late at start-up), then one that
+    // fails every command.
+    let good = Driver::start_kind(&tb, "ttm", log.clone(), &[]);
+    let failing_log = std::env::temp_dir().join(format!("{}-ttm-fail.log", tb.params.prefix));
+    let (_args, _clean) = up_instance(&tb, &cfg, vec![log, failing_log.clone()]);
     let bus = tb.open("ttm-test");
     let cmd = bus.msg_publisher::<TtmCommandTopic>().unwrap();
     let applied = bus.msg_subscriber::<TtmAppliedTopic>().unwrap();
@@ -280,15 +281,21 @@ fn the_tip_tilt_mirror_runs_through_its_python_driver_and_its_faults_are_device_
         })
         .unwrap();
     };
-    move_to(1, 0.3, -0.2);
+    // Sent again every 0.5 s until applied: a DM writer holding its safe
+    // state at start-up (a watched daemon late) drops a command.
     let end = Instant::now() + Duration::from_secs(10);
+    let mut resend = Instant::now();
     let a = loop {
+        if Instant::now() >= resend {
+            move_to(1, 0.3, -0.2);
+            resend = Instant::now() + Duration::from_millis(500);
+        }
         if let Some(a) = applied.receive().unwrap()
             && a.command_seq == 1
         {
             break a;
         }
-        assert!(Instant::now() < end, "no ttm/applied: {}", driver.log());
+        assert!(Instant::now() < end, "no ttm/applied: {}", good.log());
         applied.wait(Duration::from_millis(100)).unwrap();
     };
     assert_eq!((a.tip, a.tilt), (0.3, -0.2));
@@ -303,12 +310,18 @@ fn the_tip_tilt_mirror_runs_through_its_python_driver_and_its_faults_are_device_
         assert!(Instant::now() < end, "the plant never showed the move");
         state.wait(Duration::from_millis(100)).unwrap();
     }
-    assert!(driver.log().contains(" write "), "{}", driver.log());
+    assert!(good.log().contains(" write "), "{}", good.log());
+    drop(good);
     // The next move fails at the driver: a device fault.
-    move_to(2, 0.1, 0.1);
+    let driver = Driver::start_kind(&tb, "ttm", failing_log, &["--fail-after", "0"]);
     let logs = efc_daemon::instance::state_dir(&tb.params);
     let end = Instant::now() + Duration::from_secs(15);
+    let mut resend = Instant::now();
     let dm_log = loop {
+        if Instant::now() >= resend {
+            move_to(2, 0.1, 0.1);
+            resend = Instant::now() + Duration::from_millis(500);
+        }
         let l = std::fs::read_to_string(logs.join("efc-dm.log")).unwrap_or_default();
         if l.contains("asking the driver for the tip-tilt mirror's safe state") {
             break l;
