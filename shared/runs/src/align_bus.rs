@@ -155,6 +155,21 @@ impl Reader {
     /// channel, in the detector's channel order (wavelength-major, then
     /// fiber: behind photodiodes, every fiber in `[[optics.fibers]]`
     /// order), each by its own calibration.
+    /// Takes in the spectra received: the one of request `req_seq`
+    /// (each channel's mean [ADU]) into `spectrum`.
+    fn take_spectrum(
+        &mut self,
+        req_seq: u64,
+        spectrum: &mut Option<Vec<f64>>,
+    ) -> Result<(), RunsError> {
+        while let Some(s) = self.spectra.receive()? {
+            if s.header().req_seq == req_seq {
+                *spectrum = Some(s.payload().chunks(SPECTRUM_FIELDS).map(|c| c[2]).collect());
+            }
+        }
+        Ok(())
+    }
+
     pub(crate) fn at_all(&mut self, bus: &Bus, heights: &[f64]) -> Result<Vec<f64>, RunsError> {
         let applied_seq = match send(bus, ChannelRole::User, heights)
             .map_err(|e| RunsError::Failed(e.to_string()))?
@@ -183,14 +198,15 @@ impl Reader {
         let end = Instant::now() + READING_TIMEOUT;
         let mut spectrum: Option<Vec<f64>> = None;
         loop {
-            while let Some(s) = self.spectra.receive()? {
-                if s.header().req_seq == req_seq {
-                    spectrum = Some(s.payload().chunks(SPECTRUM_FIELDS).map(|c| c[2]).collect());
-                }
-            }
+            self.take_spectrum(req_seq, &mut spectrum)?;
             while let Some(r) = self.readings.receive()? {
                 if r.req_seq != req_seq {
                     continue;
+                }
+                // The photodiode sends a reading's spectrum before it: one
+                // sent since the drain above is in the buffer now.
+                if spectrum.is_none() {
+                    self.take_spectrum(req_seq, &mut spectrum)?;
                 }
                 if r.saturated > 0 {
                     return Err(RunsError::Failed(format!(
